@@ -1,0 +1,1 @@
+"""I/O at the edges: schemas, atomic writes, provenance, Parquet."""

@@ -1,0 +1,42 @@
+"""Provenance: what an output was made from, with what, by which version."""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from pipeline import __version__
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def created_at() -> str:
+    """UTC now, or SOURCE_DATE_EPOCH when set (for byte-identical reruns)."""
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    moment = (dt.datetime.fromtimestamp(int(epoch), dt.UTC) if epoch
+              else dt.datetime.now(dt.UTC).replace(microsecond=0))
+    return moment.isoformat()
+
+
+def provenance(inputs: Mapping[str, str | Path], parameters: Mapping[str, Any],
+               stage: str) -> dict[str, Any]:
+    """A provenance record: each input's name, SHA-256, the parameters, version, time."""
+    return {
+        "stage": stage,
+        "package": "assembly-pipeline",
+        "version": __version__,
+        "created": created_at(),
+        "inputs": {name: {"path": str(path), "sha256": sha256_file(path)}
+                   for name, path in inputs.items()},
+        "parameters": dict(parameters),
+    }

@@ -1,0 +1,138 @@
+"""Qualtrics legacy CSV export -> tidy ratings and explanations (identifying columns dropped).
+
+The legacy export has three header rows: column ids, question texts, and
+`{"ImportId": ...}`. Ratings are numbers, except the scale's ends, written as
+labels such as `1 (No effort at all)` / `7 (A lot of effort)`.
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from pipeline.errors import InputError
+from pipeline.study import Study
+
+# Qualtrics' standard columns that identify a person or their device.
+IDENTIFYING_COLUMNS: frozenset[str] = frozenset({
+    "IPAddress", "LocationLatitude", "LocationLongitude", "RecipientLastName",
+    "RecipientFirstName", "RecipientEmail", "ExternalReference", "ExternalDataReference",
+    "ResponseId",
+})
+
+_LABELLED = re.compile(r"^\s*(-?\d+(?:\.\d+)?)\s*\(.*\)\s*$")  # "7 (A lot of effort)"
+_NUMBER = re.compile(r"^\s*-?\d+(?:\.0+)?\s*$")
+
+
+@dataclass(frozen=True)
+class Questionnaire:
+    """A parsed export: participants in survey row order, and the two tables."""
+
+    participants: tuple[str, ...]
+    ratings: pd.DataFrame
+    explanations: pd.DataFrame
+    source: Path
+
+
+def parse_rating(value: str) -> int | None:
+    """'4' -> 4, '1 (No effort at all)' -> 1; None if it is neither."""
+    labelled = _LABELLED.match(value)
+    text = labelled.group(1) if labelled else value
+    if not _NUMBER.match(text):
+        return None
+    return int(float(text))
+
+
+def read_questionnaire(path: str | Path, study: Study) -> Questionnaire:
+    path = Path(path)
+    q = study.questionnaire
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as handle:
+            reader = csv.reader(handle)
+            header = next(reader, None)
+            texts = next(reader, None)
+            import_ids = next(reader, None)
+            if header is None or texts is None or import_ids is None:
+                raise InputError(path, None, "expected a Qualtrics legacy export with three header rows")
+            if not any(cell.lstrip().startswith('{"ImportId"') for cell in import_ids):
+                raise InputError(path, "row 3",
+                                 'expected the Qualtrics ImportId header row ({"ImportId": ...})')
+            drop = IDENTIFYING_COLUMNS | set(q.identifying_columns)
+            keep = [i for i, name in enumerate(header) if name not in drop]
+            columns = {header[i]: i for i in keep}
+            question = {header[i]: texts[i] if i < len(texts) else "" for i in keep}
+            # Identifying values are never held: rows are cut to the kept columns as read.
+            rows = [(reader.line_num, [row[i] if i < len(row) else "" for i in keep])
+                    for row in reader if any(cell.strip() for cell in row)]
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read questionnaire ({exc.strerror})") from None
+    except (csv.Error, UnicodeDecodeError) as exc:
+        raise InputError(path, None, f"not a readable CSV file: {exc}") from None
+
+    position = {name: k for k, name in enumerate(columns)}  # column -> index in a cut row
+    if q.participant_column not in position:
+        raise InputError(path, f"column {q.participant_column}",
+                         "participant id column (questionnaire.participant_column) is missing")
+    rating_columns = []
+    for task in study.tasks.values():
+        for action in task.actions:
+            if action.ratings is None:
+                continue
+            for kind in ("physical", "mental", "familiarity"):
+                column = getattr(action.ratings, kind)
+                if column is None:
+                    continue
+                if column not in position:
+                    raise InputError(path, f"column {column}",
+                                     f"{kind} rating of '{action.name}' ({task.key}) is missing")
+                rating_columns.append((task.key, action.id, action.name, kind, column))
+
+    lo, hi = q.scale
+    participants: list[str] = []
+    ratings: dict[tuple[str, str, int], dict[str, object]] = {}
+    explanations = []
+    for line, row in rows:
+        raw_id = row[position[q.participant_column]].strip()
+        if not _NUMBER.match(raw_id):
+            raise InputError(path, f"line {line}, column {q.participant_column}",
+                             f"expected a numeric participant id, got '{raw_id}'")
+        participant = q.participant_id(int(float(raw_id)))
+        if participant in participants:
+            raise InputError(path, f"line {line}, participant {participant}, "
+                             f"column {q.participant_column}", "duplicated participant")
+        participants.append(participant)
+        for task_key, action_id, action_name, kind, column in rating_columns:
+            value = row[position[column]].strip()
+            where = f"line {line}, participant {participant}, column {column}"
+            if not value:
+                raise InputError(path, where, f"missing {kind} rating of '{action_name}'")
+            rating = parse_rating(value)
+            if rating is None:
+                raise InputError(path, where, f"expected a rating {lo}-{hi}, got '{value}'")
+            if not lo <= rating <= hi:
+                raise InputError(path, where, f"rating {rating} outside {lo}-{hi}")
+            record = ratings.setdefault((participant, task_key, action_id), {
+                "participant": participant, "task": task_key, "action_id": action_id,
+                "action": action_name, "physical": None, "mental": None, "familiarity": None})
+            record[kind] = rating
+        for column, task_key in q.explanations:
+            if column not in position:
+                raise InputError(path, f"column {column}", "explanation column is missing")
+            answer = row[position[column]].strip()
+            if answer:
+                explanations.append({"participant": participant, "task": task_key,
+                                     "question_id": column, "question": question[column],
+                                     "answer": answer})
+
+    ratings_table = pd.DataFrame(list(ratings.values()),
+                                 columns=["participant", "task", "action_id", "action",
+                                          "physical", "mental", "familiarity"])
+    for column in ("physical", "mental", "familiarity"):
+        ratings_table[column] = ratings_table[column].astype("Int64")
+    explanations_table = pd.DataFrame(explanations, columns=[
+        "participant", "task", "question_id", "question", "answer"])
+    return Questionnaire(tuple(participants), ratings_table, explanations_table, path)

@@ -1,0 +1,201 @@
+"""The study declaration (`sessions/study.toml`): load, validate, typed config."""
+
+from __future__ import annotations
+
+import hashlib
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import InputError
+from pipeline.io.schemas import validate
+
+
+@dataclass(frozen=True)
+class Requirement:
+    """A precondition on another action of the same task.
+
+    `per_repetition=False`: every repetition of `action` must be done.
+    `per_repetition=True`: the k-th repetition needs at least k of `action`.
+    """
+
+    action: int
+    per_repetition: bool = False
+
+
+@dataclass(frozen=True)
+class RatingColumns:
+    """Questionnaire export columns holding one action's ratings."""
+
+    physical: str
+    mental: str
+    familiarity: str | None = None
+
+
+@dataclass(frozen=True)
+class ActionSpec:
+    id: int
+    name: str
+    part: str
+    tool: str | None
+    repetitions: int
+    requires: tuple[Requirement, ...]
+    ratings: RatingColumns | None
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    key: str
+    title: str
+    actions: tuple[ActionSpec, ...]
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.actions)
+
+    @property
+    def n_steps(self) -> int:
+        """Length of every complete demonstration."""
+        return sum(a.repetitions for a in self.actions)
+
+    def resolve_action(self, token: str | int) -> int | None:
+        """An action id from its id (int or digits) or its exact name; None if unknown."""
+        if isinstance(token, int) or (isinstance(token, str) and token.strip().isdigit()):
+            index = int(token)
+            return index if 0 <= index < self.n_actions else None
+        wanted = token.strip().casefold()
+        for action in self.actions:
+            if action.name.casefold() == wanted:
+                return action.id
+        return None
+
+
+@dataclass(frozen=True)
+class QuestionnaireSpec:
+    participant_column: str
+    participant_format: str = "P{:02d}"
+    scale: tuple[int, int] = (1, 7)
+    identifying_columns: tuple[str, ...] = ()
+    explanations: tuple[tuple[str, str], ...] = ()  # (column, task key)
+
+    def participant_id(self, raw: int) -> str:
+        return self.participant_format.format(raw)
+
+
+@dataclass(frozen=True)
+class Study:
+    name: str
+    canonical_task: str
+    actual_task: str
+    questionnaire: QuestionnaireSpec
+    tasks: dict[str, TaskSpec]
+    source: Path | None = None
+    sha256: str = ""
+    raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def canonical(self) -> TaskSpec:
+        return self.tasks[self.canonical_task]
+
+    @property
+    def actual(self) -> TaskSpec:
+        return self.tasks[self.actual_task]
+
+
+def default_study_path() -> Path:
+    return Path("sessions") / "study.toml"
+
+
+def load_study(path: str | Path | None = None) -> Study:
+    """Read and validate a study declaration; raises InputError naming the key."""
+    path = Path(path) if path is not None else default_study_path()
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read study file ({exc.strerror})") from None
+    try:
+        document = tomllib.loads(data.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(path, None, f"not valid TOML: {exc}") from None
+    study = parse_study(document, path)
+    return Study(
+        name=study.name,
+        canonical_task=study.canonical_task,
+        actual_task=study.actual_task,
+        questionnaire=study.questionnaire,
+        tasks=study.tasks,
+        source=path,
+        sha256=hashlib.sha256(data).hexdigest(),
+        raw=document,
+    )
+
+
+def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> Study:
+    """Validate a parsed study document (schema first, then cross-references)."""
+    validate(document, "study.schema.json", path)
+    tasks = {key: _parse_task(key, spec, path) for key, spec in document["tasks"].items()}
+    for role in ("canonical_task", "actual_task"):
+        if document[role] not in tasks:
+            raise InputError(path, role, f"unknown task '{document[role]}' (tasks: {sorted(tasks)})")
+    q = document["questionnaire"]
+    explanations = []
+    for i, item in enumerate(q.get("explanations", [])):
+        if item["task"] not in tasks:
+            raise InputError(path, f"questionnaire.explanations[{i}].task",
+                             f"unknown task '{item['task']}'")
+        explanations.append((item["column"], item["task"]))
+    questionnaire = QuestionnaireSpec(
+        participant_column=q["participant_column"],
+        participant_format=q.get("participant_format", "P{:02d}"),
+        scale=tuple(q.get("scale", [1, 7])),  # type: ignore[arg-type]
+        identifying_columns=tuple(q.get("identifying_columns", [])),
+        explanations=tuple(explanations),
+    )
+    lo, hi = questionnaire.scale
+    if lo >= hi:
+        raise InputError(path, "questionnaire.scale", f"expected [low, high] with low < high, got {[lo, hi]}")
+    return Study(
+        name=document["name"],
+        canonical_task=document["canonical_task"],
+        actual_task=document["actual_task"],
+        questionnaire=questionnaire,
+        tasks=tasks,
+        raw=document,
+    )
+
+
+def _parse_task(key: str, spec: dict[str, Any], path: str | Path) -> TaskSpec:
+    where = f"tasks.{key}.actions"
+    raw_actions = spec["actions"]
+    names: dict[str, int] = {}
+    for i, action in enumerate(raw_actions):
+        if action["id"] != i:
+            raise InputError(path, f"{where}[{i}].id",
+                             f"expected ids 0, 1, 2, ... in order; got {action['id']} at position {i}")
+        if action["name"] in names:
+            raise InputError(path, f"{where}[{i}].name", f"duplicate action name '{action['name']}'")
+        names[action["name"]] = i
+
+    actions = []
+    for i, action in enumerate(raw_actions):
+        requires = []
+        for j, req in enumerate(action.get("requires", [])):
+            target = names.get(req["action"])
+            if target is None:
+                raise InputError(path, f"{where}[{i}].requires[{j}]", f"unknown action '{req['action']}'")
+            if target == i:
+                raise InputError(path, f"{where}[{i}].requires[{j}]", "an action cannot require itself")
+            requires.append(Requirement(target, req.get("count", "all") == "per_repetition"))
+        ratings = action.get("ratings")
+        actions.append(ActionSpec(
+            id=i,
+            name=action["name"],
+            part=action["part"],
+            tool=action.get("tool"),
+            repetitions=action.get("repetitions", 1),
+            requires=tuple(requires),
+            ratings=RatingColumns(ratings["physical"], ratings["mental"], ratings.get("familiarity"))
+            if ratings else None,
+        ))
+    return TaskSpec(key=key, title=spec.get("title", key), actions=tuple(actions))

@@ -1,0 +1,1 @@
+"""Preference transfer: learn weights on the canonical task, predict the actual task."""
