@@ -78,18 +78,11 @@ def read_questionnaire(path: str | Path, study: Study) -> Questionnaire:
         raise InputError(path, f"column {q.participant_column}",
                          "participant id column (questionnaire.participant_column) is missing")
     rating_columns = []
-    for task in study.tasks.values():
-        for action in task.actions:
-            if action.ratings is None:
-                continue
-            for kind in ("physical", "mental", "familiarity"):
-                column = getattr(action.ratings, kind)
-                if column is None:
-                    continue
-                if column not in position:
-                    raise InputError(path, f"column {column}",
-                                     f"{kind} rating of '{action.name}' ({task.key}) is missing")
-                rating_columns.append((task.key, action.id, action.name, kind, column))
+    for task, action, kind, column in study.rating_columns():
+        if column not in position:
+            raise InputError(path, f"column {column}",
+                             f"{kind} rating of '{action.name}' ({task.key}) is missing")
+        rating_columns.append((task.key, action.id, action.name, kind, column))
 
     lo, hi = q.scale
     participants: list[str] = []

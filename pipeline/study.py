@@ -24,6 +24,9 @@ class Requirement:
     per_repetition: bool = False
 
 
+RATING_KINDS = ("physical", "mental", "familiarity")
+
+
 @dataclass(frozen=True)
 class RatingColumns:
     """Questionnaire export columns holding one action's ratings."""
@@ -93,6 +96,14 @@ class Study:
     source: Path | None = None
     sha256: str = ""
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+
+    def rating_columns(self) -> list[tuple[TaskSpec, ActionSpec, str, str]]:
+        """(task, action, kind, export column) of every mapped rating; kind is
+        physical, mental or familiarity."""
+        return [(task, action, kind, column)
+                for task in self.tasks.values() for action in task.actions if action.ratings
+                for kind in RATING_KINDS
+                if (column := getattr(action.ratings, kind)) is not None]
 
     @property
     def canonical(self) -> TaskSpec:

@@ -24,7 +24,7 @@ from typing import Literal
 import numpy as np
 
 from pipeline.tasks import TaskGraph
-from pipeline.transfer.planning import best_actions, layer_moves, successor_values, value_iteration
+from pipeline.transfer.planning import best_actions, layer_moves, padded, padded_value_iteration
 
 Method = Literal["paper", "maxent"]
 METHODS: tuple[Method, ...] = ("paper", "maxent")
@@ -45,16 +45,16 @@ def demo_feature_counts(graph: TaskGraph, phi: np.ndarray, sequence: Sequence[in
 
 def greedy_visitation(graph: TaskGraph, reward: np.ndarray) -> np.ndarray:
     """Probability of visiting each state under the greedy policy (ties split evenly)."""
-    values = value_iteration(graph, reward)
-    visits = np.zeros(graph.n_states)
+    values = padded_value_iteration(graph, reward)
+    visits = np.zeros(graph.n_states + 1)  # + the sentinel, which receives nothing
     visits[0] = 1.0
     for move in layer_moves(graph):
         here = visits[move.states]
-        q = reward[move.states][:, None] + successor_values(values, move)
+        q = reward[move.states][:, None] + values[move.successor]
         best = best_actions(q)
         share = np.where(best, (here / best.sum(axis=1))[:, None], 0.0)
         visits += np.bincount(move.successor.ravel(), share.ravel(), minlength=len(visits))
-    return visits
+    return visits[: graph.n_states]
 
 
 def _logsumexp_rows(x: np.ndarray) -> np.ndarray:
@@ -63,27 +63,31 @@ def _logsumexp_rows(x: np.ndarray) -> np.ndarray:
     return peak + np.log(np.exp(x - peak[:, None]).sum(axis=1))
 
 
-def soft_values(graph: TaskGraph, reward: np.ndarray) -> np.ndarray:
-    """Soft value iteration: V(s) = R(s) + log sum_a exp V(s')."""
-    values = np.empty_like(reward, dtype=float)
+def _padded_soft_values(graph: TaskGraph, reward: np.ndarray) -> np.ndarray:
+    values = padded(graph, reward)
     terminal = graph.layer_slice(graph.n_steps)
     values[terminal] = reward[terminal]
     for move in reversed(layer_moves(graph)):
-        values[move.states] = reward[move.states] + _logsumexp_rows(successor_values(values, move))
+        values[move.states] = reward[move.states] + _logsumexp_rows(values[move.successor])
     return values
+
+
+def soft_values(graph: TaskGraph, reward: np.ndarray) -> np.ndarray:
+    """Soft value iteration: V(s) = R(s) + log sum_a exp V(s')."""
+    return _padded_soft_values(graph, reward)[: graph.n_states]
 
 
 def soft_visitation(graph: TaskGraph, reward: np.ndarray) -> np.ndarray:
     """State visitation of the maximum-entropy policy pi(a|s) = exp(V(s') - (V(s) - R(s)))."""
-    values = soft_values(graph, reward)
-    visits = np.zeros(graph.n_states)
+    values = _padded_soft_values(graph, reward)
+    visits = np.zeros(graph.n_states + 1)
     visits[0] = 1.0
     for move in layer_moves(graph):
-        vn = successor_values(values, move)
+        vn = values[move.successor]
         policy = np.exp(vn - (values[move.states] - reward[move.states])[:, None])
         flow = visits[move.states][:, None] * policy  # 0 where infeasible (exp(-inf))
         visits += np.bincount(move.successor.ravel(), flow.ravel(), minlength=len(visits))
-    return visits
+    return visits[: graph.n_states]
 
 
 def log_likelihood(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,

@@ -19,10 +19,14 @@ TIE_ATOL = 1e-12  # floor so that ties at Q = 0 are still ties
 
 @dataclass(frozen=True)
 class LayerMoves:
-    """Successors of one layer, padded so a layer is one fancy-indexing step."""
+    """Successors of one layer as an (n, A) array, so a layer is one indexing step.
+
+    Infeasible entries point at a sentinel row (index S) of the padded value
+    arrays, which holds -inf: no masking is needed in the inner loops.
+    """
 
     states: slice
-    successor: np.ndarray  # (n, A) int64, infeasible entries point at state 0
+    successor: np.ndarray  # (n, A) int64; S where infeasible
     infeasible: np.ndarray  # (n, A) bool
 
 
@@ -32,25 +36,30 @@ def layer_moves(graph: TaskGraph) -> tuple[LayerMoves, ...]:
     for k in range(graph.n_steps):
         sl = graph.layer_slice(k)
         succ = graph.successor[sl].astype(np.int64)
-        moves.append(LayerMoves(sl, np.where(succ >= 0, succ, 0), succ < 0))
+        moves.append(LayerMoves(sl, np.where(succ >= 0, succ, graph.n_states), succ < 0))
     return tuple(moves)
 
 
-def successor_values(values: np.ndarray, move: LayerMoves) -> np.ndarray:
-    """V(s') for every (state, action) of a layer; -inf where infeasible."""
-    vn = values[move.successor]
-    mask = move.infeasible if vn.ndim == 2 else move.infeasible[..., None]
-    return np.where(mask, -np.inf, vn)
+def padded(graph: TaskGraph, reward: np.ndarray) -> np.ndarray:
+    """An empty value array with the -inf sentinel row at index S."""
+    values = np.empty((graph.n_states + 1, *reward.shape[1:]))
+    values[graph.n_states] = -np.inf
+    return values
+
+
+def padded_value_iteration(graph: TaskGraph, reward: np.ndarray) -> np.ndarray:
+    """Values with the sentinel row, for the inner loops of IRL."""
+    values = padded(graph, reward)
+    terminal = graph.layer_slice(graph.n_steps)
+    values[terminal] = reward[terminal]
+    for move in reversed(layer_moves(graph)):
+        values[move.states] = reward[move.states] + values[move.successor].max(axis=1)
+    return values
 
 
 def value_iteration(graph: TaskGraph, reward: np.ndarray) -> np.ndarray:
     """State values V for reward (S,) or (S, K)."""
-    values = np.empty_like(reward, dtype=float)
-    terminal = graph.layer_slice(graph.n_steps)
-    values[terminal] = reward[terminal]
-    for move in reversed(layer_moves(graph)):
-        values[move.states] = reward[move.states] + successor_values(values, move).max(axis=1)
-    return values
+    return padded_value_iteration(graph, reward)[: graph.n_states]
 
 
 def q_values(graph: TaskGraph, reward: np.ndarray, values: np.ndarray, state: int) -> np.ndarray:

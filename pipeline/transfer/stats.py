@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import special
 
 
 @dataclass(frozen=True)
@@ -41,7 +42,16 @@ def paired_test(method: str, baseline: str, method_accuracy: np.ndarray,
     a, b = method_accuracy.mean(axis=1), baseline_accuracy.mean(axis=1)
     if len(a) < 2:
         return PairedTest(method, baseline, float("nan"), 0, float("nan"))
-    from scipy import stats  # imported here: scipy.stats costs ~0.5 s at start-up
+    # t = mean(d) / (sd(d) / sqrt(n)), as scipy.stats.ttest_rel; the p-value from
+    # scipy.special, because importing scipy.stats costs ~0.5 s at start-up.
+    diff = a - b
+    df = len(diff) - 1
+    t = float(diff.mean() / (diff.std(ddof=1) / np.sqrt(len(diff))))
+    return PairedTest(method, baseline, t, df, float(2.0 * special.stdtr(df, -abs(t))))
 
-    result = stats.ttest_rel(a, b)
-    return PairedTest(method, baseline, float(result.statistic), len(a) - 1, float(result.pvalue))
+
+def cosine_to_truth(recovered: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Row-wise cosine similarity: weights matter only up to scale for a greedy policy."""
+    recovered, truth = np.atleast_2d(recovered), np.atleast_2d(truth)
+    return (recovered * truth).sum(axis=1) / (
+        np.linalg.norm(recovered, axis=1) * np.linalg.norm(truth, axis=1))

@@ -1,0 +1,96 @@
+"""`pipeline study reproduce`: published-layout data in, the study's tables out.
+
+Reading and writing live here; the computation is `join` and `transfer_study`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipeline.demonstrations import read_published_demonstrations
+from pipeline.errors import InputError
+from pipeline.io.atomic import staged_directory
+from pipeline.io.provenance import provenance
+from pipeline.io.tables import write_table
+from pipeline.join import JoinedStudy, join
+from pipeline.questionnaire import read_questionnaire
+from pipeline.study import Study
+from pipeline.transfer.stage import TransferConfig, TransferTables, transfer_study
+
+# File names of the authors' release (src/data/), also written by `simulate study`.
+QUESTIONNAIRE_FILE = "survey_data.csv"
+DEMO_FILES = {"canonical": "canonical_demos.csv", "actual": "complex_demos.csv"}
+
+
+@dataclass(frozen=True)
+class StudyInputs:
+    questionnaire: Path
+    canonical_demos: Path
+    actual_demos: Path
+
+
+@dataclass(frozen=True)
+class ReproduceResult:
+    joined: JoinedStudy
+    tables: TransferTables
+    out: Path
+    files: dict[str, Path]
+
+
+def locate_inputs(data_dir: str | Path) -> StudyInputs:
+    data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise InputError(data_dir, None, "study data directory not found")
+    inputs = StudyInputs(data_dir / QUESTIONNAIRE_FILE, data_dir / DEMO_FILES["canonical"],
+                         data_dir / DEMO_FILES["actual"])
+    for path in (inputs.questionnaire, inputs.canonical_demos, inputs.actual_demos):
+        if not path.is_file():
+            raise InputError(path, None, "missing: expected the published layout "
+                             f"({QUESTIONNAIRE_FILE}, {', '.join(DEMO_FILES.values())})")
+    return inputs
+
+
+def load_published_study(study: Study, inputs: StudyInputs) -> JoinedStudy:
+    questionnaire = read_questionnaire(inputs.questionnaire, study)
+    demos = [
+        read_published_demonstrations(inputs.canonical_demos, study.canonical,
+                                      questionnaire.participants),
+        read_published_demonstrations(inputs.actual_demos, study.actual,
+                                      questionnaire.participants),
+    ]
+    return join(study, questionnaire, demos)
+
+
+def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTables,
+                       record: dict[str, object]) -> dict[str, Path]:
+    """Write every table into `out_dir` (already a staging directory)."""
+    frames = {
+        "ratings": joined.ratings, "explanations": joined.explanations,
+        "demonstrations": joined.demonstrations, "weights": tables.weights,
+        "predictions": tables.predictions, "summary": tables.summary, "tests": tables.tests,
+    }
+    return {name: write_table(frame, name, out_dir / f"{name}.parquet", record)
+            for name, frame in frames.items()}
+
+
+def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
+              config: TransferConfig) -> ReproduceResult:
+    """Compute everything first, then swap the whole output directory in at once."""
+    inputs = locate_inputs(data_dir)
+    joined = load_published_study(study, inputs)
+    if not joined.participants:
+        raise InputError(inputs.questionnaire, None, "no participant has ratings and both demonstrations")
+    tables = transfer_study(study, joined, config)
+    sources = {"questionnaire": inputs.questionnaire, "canonical_demos": inputs.canonical_demos,
+               "actual_demos": inputs.actual_demos}
+    if study.source is not None:
+        sources["study"] = study.source
+    record = provenance(sources, config.as_dict(), stage="study reproduce")
+    out = Path(out_dir)
+    with staged_directory(out) as staging:
+        write_study_tables(staging, joined, tables, record)
+    files = {name: out / f"{name}.parquet" for name in
+             ("ratings", "explanations", "demonstrations", "weights", "predictions", "summary",
+              "tests")}
+    return ReproduceResult(joined, tables, out, files)

@@ -1,0 +1,1 @@
+"""Synthetic data: simulated participants and rendered overhead sessions."""

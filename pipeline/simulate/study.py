@@ -1,0 +1,193 @@
+"""Synthetic participants with known weights, written in the published formats.
+
+Each participant gets random 1-7 ratings and preference weights; their
+demonstrations are the optimal (greedy) policy of those weights on both tasks,
+ties broken by the seeded generator. The files match the authors' release so
+`study reproduce` reads them unchanged: a Qualtrics legacy export (with
+placeholder identifying columns, which the reader must drop) and the
+published demonstration layout.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline.io.atomic import atomic_path, staged_directory
+from pipeline.io.tables import write_table
+from pipeline.reproduce import DEMO_FILES, QUESTIONNAIRE_FILE
+from pipeline.study import RATING_KINDS, Study, TaskSpec
+from pipeline.tasks import TaskGraph, build_task_graph
+from pipeline.transfer.features import FEATURE_NAMES, N_FEATURES, state_features
+from pipeline.transfer.planning import best_actions, value_iteration
+
+TRUTH_FILE = "truth_weights.csv"
+WEIGHT_LOW = 0.2  # synthetic weights are drawn from U[WEIGHT_LOW, 1)
+END_LABELS = {"effort": ("No effort at all", "A lot of effort"),
+              "familiarity": ("Not at all familiar", "Highly familiar")}
+# Qualtrics' standard leading columns; the identifying ones get placeholder values.
+LEADING_COLUMNS = [
+    ("StartDate", "Start Date", "startDate"), ("EndDate", "End Date", "endDate"),
+    ("Status", "Response Type", "status"), ("IPAddress", "IP Address", "ipAddress"),
+    ("Progress", "Progress", "progress"), ("Duration (in seconds)", "Duration (in seconds)", "duration"),
+    ("Finished", "Finished", "finished"), ("RecordedDate", "Recorded Date", "recordedDate"),
+    ("ResponseId", "Response ID", "_recordId"),
+    ("RecipientLastName", "Recipient Last Name", "recipientLastName"),
+    ("RecipientFirstName", "Recipient First Name", "recipientFirstName"),
+    ("RecipientEmail", "Recipient Email", "recipientEmail"),
+    ("ExternalReference", "External Data Reference", "externalDataReference"),
+    ("LocationLatitude", "Location Latitude", "locationLatitude"),
+    ("LocationLongitude", "Location Longitude", "locationLongitude"),
+    ("DistributionChannel", "Distribution Channel", "distributionChannel"),
+    ("UserLanguage", "User Language", "userLanguage"),
+]
+
+
+@dataclass(frozen=True)
+class SyntheticParticipant:
+    participant: str
+    number: int  # the questionnaire's raw User ID
+    weights: np.ndarray  # (6,) true preference weights
+    ratings: dict[str, np.ndarray]  # task key -> (A, 3) physical, mental, familiarity
+    sequences: dict[str, tuple[int, ...]]  # task key -> demonstration
+
+
+def optimal_sequence(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
+                     rng: np.random.Generator) -> tuple[int, ...]:
+    """Follow the greedy policy of `weights` from the start; ties at random."""
+    reward = phi @ weights
+    values = value_iteration(graph, reward)
+    state, sequence = 0, []
+    for _ in range(graph.n_steps):
+        succ = graph.successor[state]
+        q = np.where(succ >= 0, reward[state] + values[np.where(succ >= 0, succ, 0)], -np.inf)
+        action = int(rng.choice(np.flatnonzero(best_actions(q))))
+        sequence.append(action)
+        state = int(succ[action])
+    return tuple(sequence)
+
+
+def simulate_participant(study: Study, number: int, rng: np.random.Generator,
+                         weights: np.ndarray | None = None) -> SyntheticParticipant:
+    """One participant: ratings, weights and optimal demonstrations of both tasks."""
+    lo, hi = study.questionnaire.scale
+    if weights is None:
+        # Every feature carries some weight (none exactly 0): U[0.2, 1)^6.
+        weights = WEIGHT_LOW + (1.0 - WEIGHT_LOW) * rng.random(N_FEATURES)
+    weights = np.asarray(weights, dtype=float)
+    ratings, sequences = {}, {}
+    for key in (study.canonical_task, study.actual_task):
+        task = study.tasks[key]
+        ratings[key] = rng.integers(lo, hi + 1, size=(task.n_actions, 3))
+        graph = build_task_graph(task)
+        phi = state_features(graph, ratings[key][:, :2])
+        sequences[key] = optimal_sequence(graph, phi, weights, rng)
+    return SyntheticParticipant(study.questionnaire.participant_id(number), number, weights,
+                                ratings, sequences)
+
+
+def simulate_participants(study: Study, n: int, rng: np.random.Generator) -> list[SyntheticParticipant]:
+    return [simulate_participant(study, number, rng) for number in range(1, n + 1)]
+
+
+def _label(value: int, scale: tuple[int, int], kind: str) -> str:
+    """Qualtrics writes the scale's ends as labels: '1 (No effort at all)'."""
+    low, high = END_LABELS[kind]
+    if value == scale[0]:
+        return f"{value} ({low})"
+    if value == scale[1]:
+        return f"{value} ({high})"
+    return str(value)
+
+
+def _export_columns(study: Study) -> list[tuple[str, str, str]]:
+    """(column id, question text, ImportId) of every mapped column, in a stable order."""
+    columns = [(study.questionnaire.participant_column, "User ID", "QID_USER_TEXT")]
+    for _, action, kind, column in study.rating_columns():
+        effort = "effort " if kind != "familiarity" else ""
+        text = f"How would you rate the {kind} {effort}(on a scale of 1-7) - {action.name}"
+        columns.append((column, text, f"QID_{column}"))
+    for column, task_key in study.questionnaire.explanations:
+        columns.append((column, f"Explain why you performed the {task_key} task in this order",
+                        f"QID_{column}_TEXT"))
+    seen: set[str] = set()
+    return [c for c in columns if not (c[0] in seen or seen.add(c[0]))]
+
+
+def _cell(study: Study, person: SyntheticParticipant, column: str) -> str:
+    if column == study.questionnaire.participant_column:
+        return str(person.number)
+    for task, action, kind, mapped in study.rating_columns():
+        if mapped == column:
+            value = int(person.ratings[task.key][action.id, RATING_KINDS.index(kind)])
+            label_kind = "familiarity" if kind == "familiarity" else "effort"
+            return _label(value, study.questionnaire.scale, label_kind)
+    for explained, task_key in study.questionnaire.explanations:
+        if explained == column:
+            return f"I preferred this order for the {task_key} task (synthetic)."
+    return ""
+
+
+def write_qualtrics_export(path: Path, study: Study,
+                           participants: Sequence[SyntheticParticipant]) -> None:
+    """A Qualtrics legacy CSV export: column ids, question texts, ImportIds, then one row each."""
+    mapped = _export_columns(study)
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow([c[0] for c in LEADING_COLUMNS] + [c[0] for c in mapped])
+        writer.writerow([c[1] for c in LEADING_COLUMNS] + [c[1] for c in mapped])
+        writer.writerow([json.dumps({"ImportId": c[2]}, separators=(",", ":"))
+                         for c in LEADING_COLUMNS + mapped])
+        for person in participants:
+            leading = {
+                "StartDate": "1/1/2026 10:00", "EndDate": "1/1/2026 11:00", "Status": "IP Address",
+                "IPAddress": f"192.0.2.{person.number}", "Progress": "100",
+                "Duration (in seconds)": "3600", "Finished": "TRUE",
+                "RecordedDate": "1/1/2026 11:00", "ResponseId": f"R_synthetic{person.number:04d}",
+                "RecipientLastName": "Doe", "RecipientFirstName": f"Person{person.number}",
+                "RecipientEmail": f"person{person.number}@example.invalid",
+                "ExternalReference": f"ext-{person.number}", "LocationLatitude": "34.0224",
+                "LocationLongitude": "-118.2851", "DistributionChannel": "anonymous",
+                "UserLanguage": "EN",
+            }
+            writer.writerow([leading[c[0]] for c in LEADING_COLUMNS]
+                            + [_cell(study, person, c[0]) for c in mapped])
+
+
+def write_published_demos(path: Path, task: TaskSpec,
+                          participants: Sequence[SyntheticParticipant]) -> None:
+    """Rows = steps, columns = participants in questionnaire order."""
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        for step in range(task.n_steps):
+            writer.writerow([p.sequences[task.key][step] for p in participants])
+
+
+def truth_table(participants: Sequence[SyntheticParticipant]) -> pd.DataFrame:
+    return pd.DataFrame([{"participant": p.participant,
+                          **dict(zip(FEATURE_NAMES, map(float, p.weights), strict=True))}
+                         for p in participants])
+
+
+def simulate_study(study: Study, out_dir: str | Path, n_participants: int,
+                   seed: int) -> list[SyntheticParticipant]:
+    """Write a synthetic study in the published layout, plus the true weights."""
+    participants = simulate_participants(study, n_participants, np.random.default_rng(seed))
+    with staged_directory(out_dir) as staging:
+        write_qualtrics_export(staging / QUESTIONNAIRE_FILE, study, participants)
+        for key, name in DEMO_FILES.items():
+            write_published_demos(staging / name, study.tasks[getattr(study, f"{key}_task")],
+                                  participants)
+        truth = truth_table(participants)
+        with atomic_path(staging / TRUTH_FILE) as tmp:
+            truth.to_csv(tmp, index=False)
+        write_table(truth.assign(method="truth", iterations=0, converged=True)
+                    [["participant", "method", *FEATURE_NAMES, "iterations", "converged"]],
+                    "weights", staging / "truth_weights.parquet")
+    return participants

@@ -1,0 +1,34 @@
+"""Shared fixtures: the study declaration, the published data, small toy tasks."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from pipeline.study import Study, load_study
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDY_TOML = ROOT / "sessions" / "study.toml"
+
+
+def study_data_dir() -> Path:
+    return Path(os.environ.get("STUDY_DATA", ROOT.parent / "shared" / "study-2022"))
+
+
+@pytest.fixture(scope="session")
+def study() -> Study:
+    return load_study(STUDY_TOML)
+
+
+@pytest.fixture(scope="session")
+def study_data() -> Path:
+    """The published study's data; absent -> skip, except under CI where it must be there."""
+    path = study_data_dir()
+    if not (path / "survey_data.csv").is_file():
+        reason = f"published study data not found at {path} (set STUDY_DATA)"
+        if os.environ.get("CI"):
+            pytest.fail(f"{reason}; under CI it is required")
+        pytest.skip(reason)
+    return path

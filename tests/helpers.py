@@ -1,0 +1,37 @@
+"""Small builders for tests: toy studies written as TOML, and CLI runs."""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pipeline.study import Study, parse_study
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def base_document() -> dict[str, Any]:
+    return tomllib.loads((ROOT / "sessions" / "study.toml").read_text())
+
+
+TOY_TASK = {
+    "title": "toy: A, B, then C after A",
+    "actions": [
+        {"id": 0, "name": "a", "part": "p1", "ratings": {"physical": "T_1", "mental": "U_1"}},
+        {"id": 1, "name": "b", "part": "p2", "tool": "t",
+         "ratings": {"physical": "T_2", "mental": "U_2"}},
+        {"id": 2, "name": "c", "part": "p1", "tool": "t", "requires": [{"action": "a"}],
+         "ratings": {"physical": "T_3", "mental": "U_3"}},
+    ],
+}
+
+
+def study_with(extra_tasks: dict[str, Any] | None = None, **changes: Any) -> Study:
+    """The real study document plus extra tasks / top-level changes, parsed."""
+    document = copy.deepcopy(base_document())
+    document.pop("rig", None)  # the rig section is tested on its own
+    document["tasks"].update(copy.deepcopy(extra_tasks or {}))
+    document.update(changes)
+    return parse_study(document, "test-study.toml")
