@@ -1,0 +1,33 @@
+"""Reading back the video MCAPs written by `pipeline.video.ingest`."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+VIDEO_TOPIC = "/overhead/video"
+CALIBRATION_TOPIC = "/overhead/calibration"
+METADATA_NAME = "recording"
+
+
+def iter_video_messages(mcap_path: str | Path,
+                        topic: str = VIDEO_TOPIC) -> Iterator[tuple[int, Any]]:
+    """Yield (log_time_ns, foxglove.CompressedVideo) for each frame, in log-time order."""
+    with open(mcap_path, "rb") as handle:
+        reader = make_reader(handle, decoder_factories=[DecoderFactory()])
+        for _schema, _channel, message, decoded in reader.iter_decoded_messages(topics=[topic]):
+            yield message.log_time, decoded
+
+
+def read_recording_metadata(mcap_path: str | Path, name: str = METADATA_NAME) -> dict[str, str]:
+    """The key/value metadata record `name` (empty dict if the file has none)."""
+    with open(mcap_path, "rb") as handle:
+        reader = make_reader(handle)
+        for record in reader.iter_metadata():
+            if record.name == name:
+                return dict(record.metadata)
+    return {}

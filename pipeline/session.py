@@ -1,0 +1,153 @@
+"""Session manifests (`sessions/<id>/session.toml`): load, validate, typed config.
+
+Paths in a manifest are relative to the manifest. A recording is either a
+video (file or image folder) or a hand-annotated demonstration CSV.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import InputError
+from pipeline.io.schemas import validate
+from pipeline.study import Study
+
+MANIFEST = "session.toml"
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics of the overhead camera, in pixels."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion: tuple[float, ...] = ()
+    distortion_model: str = "plumb_bob"
+
+
+@dataclass(frozen=True)
+class Recording:
+    task: str
+    video: Path | None
+    demonstration: Path | None
+    start_time_ns: int  # UTC nanoseconds since the epoch; 0 when not given
+    fps: float | None  # only for image folders
+
+
+@dataclass(frozen=True)
+class Simulated:
+    """How a synthetic session was made, so its files can be rendered on first use."""
+
+    seed: int
+    user_id: int = 1
+    profile: str = "default"
+    width: int = 1280
+    height: int = 720
+    fps: float = 30.0
+
+
+@dataclass(frozen=True)
+class Session:
+    participant: str
+    manifest: Path
+    recordings: dict[str, Recording]
+    questionnaire: Path | None = None
+    camera: Intrinsics | None = None
+    simulated: Simulated | None = None
+
+    @property
+    def root(self) -> Path:
+        return self.manifest.parent
+
+    def missing_files(self) -> list[tuple[str, Path]]:
+        """(manifest key, path) of every referenced file that does not exist."""
+        missing = []
+        for task, rec in self.recordings.items():
+            for kind, path in (("video", rec.video), ("demonstration", rec.demonstration)):
+                if path is not None and not path.exists():
+                    missing.append((f"recordings.{task}.{kind}", path))
+        if self.questionnaire is not None and not self.questionnaire.exists():
+            missing.append(("questionnaire", self.questionnaire))
+        return missing
+
+
+def manifest_path(session: str | Path) -> Path:
+    """A session folder or its manifest -> the manifest's path."""
+    path = Path(session)
+    return path / MANIFEST if path.is_dir() or path.suffix != ".toml" else path
+
+
+def _start_time_ns(value: Any, file: Path, where: str) -> int:
+    if isinstance(value, dt.datetime):
+        moment = value
+    else:
+        try:
+            moment = dt.datetime.fromisoformat(str(value).replace("Z", "+00:00"))
+        except ValueError:
+            raise InputError(file, where, f"expected an RFC 3339 time such as "
+                             f"2026-01-31T14:05:00Z, got '{value}'") from None
+    if moment.tzinfo is None:
+        raise InputError(file, where, "expected a time zone (e.g. 'Z' or '+01:00')")
+    return int(moment.timestamp()) * 1_000_000_000 + moment.microsecond * 1000
+
+
+def load_session(session: str | Path, study: Study, check_files: bool = True) -> Session:
+    """Read and validate a manifest; with `check_files`, every referenced file must exist."""
+    path = manifest_path(session)
+    try:
+        document = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read session manifest ({exc.strerror})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(path, None, f"not valid TOML: {exc}") from None
+    # TOML datetimes are not JSON types: validate them as strings, parse them below.
+    validate(_jsonable(document), "session.schema.json", path)
+    root = path.parent
+    recordings = {}
+    for task, rec in document["recordings"].items():
+        where = f"recordings.{task}"
+        if task not in study.tasks:
+            raise InputError(path, where, f"unknown task '{task}' (study tasks: {sorted(study.tasks)})")
+        recordings[task] = Recording(
+            task=task,
+            video=root / rec["video"] if "video" in rec else None,
+            demonstration=root / rec["demonstration"] if "demonstration" in rec else None,
+            start_time_ns=_start_time_ns(rec["start_time"], path, f"{where}.start_time")
+            if "start_time" in rec else 0,
+            fps=rec.get("fps"),
+        )
+    camera = document.get("camera")
+    simulated = document.get("simulated")
+    result = Session(
+        participant=document["participant"],
+        manifest=path,
+        recordings=recordings,
+        questionnaire=root / document["questionnaire"] if "questionnaire" in document else None,
+        camera=Intrinsics(**{**camera, "distortion": tuple(camera.get("distortion", ()))})
+        if camera else None,
+        simulated=Simulated(**simulated) if simulated else None,
+    )
+    if check_files:
+        require_files(result)
+    return result
+
+
+def require_files(session: Session) -> None:
+    for key, missing in session.missing_files():
+        raise InputError(session.manifest, key, f"file not found: {missing}")
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, dt.datetime | dt.date | dt.time):
+        return value.isoformat()
+    return value

@@ -1,0 +1,560 @@
+"""Overhead video -> MCAP (foxglove.CompressedVideo) that opens in Foxglove and Rerun.
+
+H.264/H.265 without B-frames is remuxed packet by packet into Annex B (no re-encode).
+B-frame streams, MJPEG and numbered-image folders are transcoded once to H.264
+without B-frames, because neither Foxglove nor Rerun plays B-frames.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import re
+import statistics
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import av.error
+import cv2
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
+from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import register_schema
+
+from pipeline import __version__
+from pipeline.errors import InputError
+from pipeline.io.atomic import atomic_path
+from pipeline.io.mcap_video import CALIBRATION_TOPIC, METADATA_NAME, VIDEO_TOPIC
+from pipeline.io.provenance import sha256_file
+from pipeline.session import Intrinsics
+
+FRAME_ID = "overhead"
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+REMUX_CODECS = {"h264": "h264", "hevc": "h265"}
+TRANSCODE_CODECS = {"mjpeg"}
+PROGRESS_EVERY = 10
+MIN_CHUNK_BYTES = 32 * 1024
+MAX_CHUNK_BYTES = 8 * 1024 * 1024
+# Annex B NAL types: parameter sets that must precede every keyframe.
+H264_PARAM_SETS = (7, 8)          # SPS, PPS
+HEVC_PARAM_SETS = (32, 33, 34)    # VPS, SPS, PPS
+H264_IDR = frozenset({5})
+HEVC_IRAP = frozenset(range(16, 24))  # BLA, IDR, CRA (and reserved IRAP types)
+NS = 1_000_000_000
+_SALVAGE_NOTE = "kept the readable prefix"
+
+Progress = Callable[[int, int | None], None]
+
+
+@dataclass(frozen=True)
+class IngestResult:
+    path: Path
+    participant: str
+    task: str
+    frames: int
+    duration_s: float
+    codec: str           # "h264" | "h265" as written
+    source_codec: str    # as read
+    width: int
+    height: int
+    transcoded: bool
+    transcode_reason: str | None
+    source_bytes: int
+    mcap_bytes: int
+    warnings: tuple[str, ...]
+
+
+@dataclass
+class _Frame:
+    """One encoded frame: time since the first frame, Annex B bytes, keyframe flag."""
+
+    t_ns: int
+    data: bytes
+    key: bool
+    duration_ns: int | None = None
+
+
+@dataclass
+class _Plan:
+    """What we know about the source before writing the first frame."""
+
+    source: Path
+    source_codec: str
+    codec: str
+    width: int
+    height: int
+    expected_frames: int | None
+    expected_duration_s: float | None
+    bytes_per_s: float
+    transcode_reason: str | None = None
+    salvage: bool = False
+
+
+class _NeedsTranscode(Exception):
+    """Raised mid-remux when packets turn out to be reordered (B-frames)."""
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def ingest_recording(source: Path, out_path: Path, *, participant: str, task: str,
+                     start_time_ns: int = 0, intrinsics: Intrinsics | None = None,
+                     image_fps: float = 30.0, salvage: bool = False,
+                     progress: Progress | None = None) -> IngestResult:
+    """Write one recording's overhead video (file or image folder) to `out_path` as MCAP."""
+    source, out_path = Path(source), Path(out_path)
+    if not source.exists():
+        raise InputError(source, None, "file not found (expected a video file or image folder)")
+    warnings: list[str] = []
+    with atomic_path(out_path) as tmp:
+        if source.is_dir():
+            plan, frames = _image_source(source, image_fps, salvage, warnings)
+            stats = _write_mcap(tmp, plan, frames, participant, task, start_time_ns,
+                                intrinsics, warnings, progress)
+        else:
+            plan, stats = _ingest_file(source, tmp, participant, task, start_time_ns,
+                                       intrinsics, salvage, warnings, progress)
+    return IngestResult(
+        path=out_path, participant=participant, task=task, frames=stats.frames,
+        duration_s=stats.duration_s, codec=plan.codec, source_codec=plan.source_codec,
+        width=plan.width, height=plan.height, transcoded=plan.transcode_reason is not None,
+        transcode_reason=plan.transcode_reason, source_bytes=_source_bytes(source),
+        mcap_bytes=out_path.stat().st_size, warnings=tuple(warnings))
+
+
+# --------------------------------------------------------------------------- video files
+
+
+def _ingest_file(source: Path, tmp: Path, participant: str, task: str, start_time_ns: int,
+                 intrinsics: Intrinsics | None, salvage: bool, warnings: list[str],
+                 progress: Progress | None) -> tuple[_Plan, _WriteStats]:
+    """Remux if possible; fall back to one transcode when B-frames appear mid-stream."""
+    with _open_container(source) as container:
+        plan = _plan_file(source, container)
+        plan.salvage = salvage
+        if plan.transcode_reason is None:
+            try:
+                frames = _remux_frames(source, container, plan, salvage, warnings)
+                stats = _write_mcap(tmp, plan, frames, participant, task, start_time_ns,
+                                    intrinsics, warnings, progress)
+                return plan, stats
+            except _NeedsTranscode as reason:
+                plan.transcode_reason = str(reason)
+                plan.codec = "h264"
+    warnings.clear()
+    with _open_container(source) as container:
+        decoded = _decode_frames(source, container, salvage, warnings)
+        frames = _encode_h264(decoded, plan)
+        stats = _write_mcap(tmp, plan, frames, participant, task, start_time_ns,
+                            intrinsics, warnings, progress)
+    return plan, stats
+
+
+def _open_container(source: Path) -> av.container.InputContainer:
+    try:
+        container = av.open(str(source), "r")
+    except (av.error.FFmpegError, UnicodeDecodeError) as exc:
+        raise InputError(source, "container",
+                         f"not a readable video (expected mp4/mkv/avi): {exc}") from None
+    if not container.streams.video:
+        container.close()
+        raise InputError(source, "container", "no video stream found")
+    return container
+
+
+def _plan_file(source: Path, container: av.container.InputContainer) -> _Plan:
+    stream = container.streams.video[0]
+    ctx = stream.codec_context
+    name = ctx.name
+    if name not in REMUX_CODECS and name not in TRANSCODE_CODECS:
+        raise InputError(source, f"stream {stream.index}",
+                         f"unsupported codec {name!r} (expected H.264, H.265 or MJPEG)")
+    if not ctx.width or not ctx.height:
+        raise InputError(source, f"stream {stream.index}", "video stream has no frame size")
+    duration = _container_duration(container, stream)
+    size = source.stat().st_size
+    bitrate = stream.bit_rate or container.bit_rate or (size * 8 / duration if duration else 0)
+    reason = None
+    if name in TRANSCODE_CODECS:
+        reason = f"{name} is not playable in Foxglove/Rerun"
+    elif ctx.has_b_frames:
+        reason = "stream has B-frames (not playable in Foxglove/Rerun)"
+    return _Plan(source=source, source_codec=name,
+                 codec=REMUX_CODECS.get(name, "h264") if reason is None else "h264",
+                 width=ctx.width, height=ctx.height,
+                 expected_frames=stream.frames or None, expected_duration_s=duration,
+                 bytes_per_s=(bitrate or 8_000_000) / 8, transcode_reason=reason)
+
+
+def _container_duration(container: av.container.InputContainer,
+                        stream: av.VideoStream) -> float | None:
+    if stream.duration and stream.time_base:
+        return float(stream.duration * stream.time_base)
+    if container.duration:
+        return container.duration / 1_000_000
+    return None
+
+
+def _ns(ticks: int, time_base: Fraction) -> int:
+    """Ticks in `time_base` units to integer nanoseconds (exact rational, then rounded)."""
+    return round(ticks * time_base * NS)
+
+
+def _remux_frames(source: Path, container: av.container.InputContainer, plan: _Plan,
+                  salvage: bool, warnings: list[str]) -> Iterator[_Frame]:
+    """Demux, convert to Annex B, and ensure parameter sets precede every keyframe."""
+    stream = container.streams.video[0]
+    bsf = av.BitStreamFilterContext(f"{stream.codec_context.name}_mp4toannexb", stream)
+    params = _ParamSets(plan.codec, stream.codec_context.extradata)
+    time_base = stream.time_base
+    first: int | None = None
+    last = -math.inf
+    for index, packet in enumerate(_demux(source, container, stream, salvage, warnings)):
+        ticks = packet.pts if packet.pts is not None else packet.dts
+        if ticks is None:
+            _fail_or_warn(source, f"frame {index}", "packet without timestamp", salvage,
+                          warnings)
+            return
+        if ticks < last:
+            raise _NeedsTranscode("packets are reordered (B-frames), not playable in "
+                                  "Foxglove/Rerun")
+        last = ticks
+        first = ticks if first is None else first
+        for out in bsf.filter(packet):
+            data = params.ensure(bytes(out)) if out.is_keyframe else bytes(out)
+            duration = _ns(out.duration, time_base) if out.duration else None
+            yield _Frame(_ns(ticks - first, time_base), data, out.is_keyframe, duration)
+
+
+def _demux(source: Path, container: av.container.InputContainer, stream: av.VideoStream,
+           salvage: bool, warnings: list[str]) -> Iterator[av.Packet]:
+    """Packets with data; a read error or a corrupt (cut-off) packet ends the stream."""
+    index = 0
+    packets = container.demux(stream)
+    while True:
+        try:
+            packet = next(packets)
+        except StopIteration:
+            return
+        except av.error.FFmpegError as exc:
+            _fail_or_warn(source, f"frame {index}", f"unreadable packet ({exc})", salvage,
+                          warnings)
+            return
+        if packet.size == 0:
+            continue
+        if packet.is_corrupt:
+            _fail_or_warn(source, f"frame {index}", "corrupt or cut-off packet", salvage,
+                          warnings)
+            return
+        yield packet
+        index += 1
+
+
+def _fail_or_warn(source: Path, where: str, message: str, salvage: bool,
+                  warnings: list[str]) -> None:
+    if not salvage:
+        raise InputError(source, where, message)
+    warnings.append(f"{source.name}: {where}: {message}; {_SALVAGE_NOTE}")
+
+
+class _ParamSets:
+    """Remember the latest parameter-set NAL units; prepend them to keyframes lacking them.
+
+    The mp4toannexb filter inserts them from mp4/mkv extradata, but Annex B sources
+    (e.g. AVI) carry them only once, in the extradata or the first keyframe.
+    """
+
+    def __init__(self, codec: str, extradata: bytes | None) -> None:
+        self.hevc = codec == "h265"
+        self.required = HEVC_PARAM_SETS if self.hevc else H264_PARAM_SETS
+        self.random_access = HEVC_IRAP if self.hevc else H264_IDR
+        self.latest: dict[int, bytes] = {}
+        if extradata and (extradata.startswith((b"\x00\x00\x01", b"\x00\x00\x00\x01"))):
+            self._remember(extradata)
+
+    def ensure(self, data: bytes) -> bytes:
+        """`data` with any missing parameter sets prepended, if it starts a decodable run.
+
+        Only IDR/IRAP pictures qualify: a container "keyframe" that is a plain I-slice
+        (x264 scene cut) is left untouched so that players do not seek to it.
+        """
+        types = self._remember(data)
+        if not types & self.random_access:
+            return data
+        missing = [t for t in self.required if t not in types]
+        if missing and all(t in self.latest for t in missing):
+            return b"".join(self.latest[t] for t in missing) + data
+        return data
+
+    def _remember(self, data: bytes) -> set[int]:
+        """NAL types present in `data`; parameter sets among them are kept for later."""
+        found = set()
+        for nal_type, nal in nal_units(data, hevc=self.hevc):
+            if nal_type in self.required:
+                self.latest[nal_type] = b"\x00\x00\x00\x01" + nal
+            found.add(nal_type)
+        return found
+
+
+def nal_units(data: bytes, *, hevc: bool) -> Iterator[tuple[int, bytes]]:
+    """Split Annex B bytes into (nal_type, nal_unit_without_start_code)."""
+    starts = []
+    pos = data.find(b"\x00\x00\x01")
+    while pos >= 0:
+        starts.append(pos + 3)
+        pos = data.find(b"\x00\x00\x01", pos + 3)
+    for i, start in enumerate(starts):
+        end = starts[i + 1] - 3 if i + 1 < len(starts) else len(data)
+        nal = data[start:end]
+        # A 4-byte start code leaves a trailing zero on the previous unit.
+        if i + 1 < len(starts) and nal.endswith(b"\x00"):
+            nal = nal[:-1]
+        if nal:
+            yield ((nal[0] >> 1) & 0x3F if hevc else nal[0] & 0x1F), nal
+
+
+# --------------------------------------------------------------------------- transcoding
+
+
+def _decode_frames(source: Path, container: av.container.InputContainer, salvage: bool,
+                   warnings: list[str]) -> Iterator[tuple[int, av.VideoFrame]]:
+    """Decoded frames in presentation order with time since the first frame (ns)."""
+    stream = container.streams.video[0]
+    stream.thread_type = "AUTO"
+    first: int | None = None
+    index = 0
+    for packet in _demux(source, container, stream, salvage, warnings):
+        try:
+            frames = packet.decode()
+        except av.error.FFmpegError as exc:
+            _fail_or_warn(source, f"frame {index}", f"undecodable ({exc})", salvage, warnings)
+            return
+        for frame in frames:
+            ticks = frame.pts if frame.pts is not None else index
+            first = ticks if first is None else first
+            yield _ns(ticks - first, frame.time_base or stream.time_base), frame
+            index += 1
+    try:
+        for frame in stream.codec_context.decode(None):
+            ticks = frame.pts if frame.pts is not None else index
+            yield _ns(ticks - (first or 0), frame.time_base or stream.time_base), frame
+    except av.error.FFmpegError as exc:
+        _fail_or_warn(source, "end of stream", f"undecodable ({exc})", salvage, warnings)
+
+
+def _encode_h264(frames: Iterator[tuple[int, av.VideoFrame]], plan: _Plan,
+                 fps: float | None = None) -> Iterator[_Frame]:
+    """Encode to H.264 (libx264, no B-frames, keyframe each second, SPS/PPS on each)."""
+    rate = Fraction(fps or _nominal_fps(plan)).limit_denominator(1001)
+    width, height = plan.width - plan.width % 2, plan.height - plan.height % 2
+    encoder = av.CodecContext.create("libx264", "w")
+    encoder.width, encoder.height, encoder.pix_fmt = width, height, "yuv420p"
+    encoder.time_base = 1 / rate
+    encoder.framerate = rate
+    keyint = max(1, round(rate))
+    encoder.options = {"preset": "veryfast", "crf": "20", "bf": "0", "g": str(keyint),
+                       "x264-params": f"repeat-headers=1:keyint={keyint}:bframes=0"}
+    params = _ParamSets("h264", None)
+    pending: deque[int] = deque()
+    # The encoder's pts are just frame numbers; real timestamps ride alongside in order,
+    # which holds because there are no B-frames (output order == input order).
+    for index, (t_ns, frame) in enumerate(frames):
+        pending.append(t_ns)
+        image = frame.reformat(width=width, height=height, format="yuv420p")
+        image.pts, image.time_base = index, encoder.time_base
+        yield from _packets_out(encoder.encode(image), pending, params)
+    yield from _packets_out(encoder.encode(None), pending, params)
+
+
+def _packets_out(packets: list[av.Packet], pending: deque[int],
+                 params: _ParamSets) -> Iterator[_Frame]:
+    for packet in packets:
+        data = bytes(packet)
+        yield _Frame(pending.popleft(), params.ensure(data) if packet.is_keyframe else data,
+                     packet.is_keyframe)
+
+
+def _nominal_fps(plan: _Plan) -> float:
+    """Frame rate for the encoder's rate control only; timestamps come from PTS."""
+    if plan.expected_frames and plan.expected_duration_s:
+        return max(1.0, plan.expected_frames / plan.expected_duration_s)
+    return 30.0
+
+
+# --------------------------------------------------------------------------- image folders
+
+
+def _image_source(folder: Path, fps: float, salvage: bool,
+                  warnings: list[str]) -> tuple[_Plan, Iterator[_Frame]]:
+    if not (math.isfinite(fps) and fps > 0):
+        raise InputError(folder, None, f"image frame rate must be positive, got {fps}")
+    files = numbered_images(folder)
+    first = cv2.imread(str(files[0]), cv2.IMREAD_COLOR)
+    if first is None:
+        raise InputError(files[0], "frame 0", "unreadable image (expected png/jpg)")
+    height, width = first.shape[:2]
+    plan = _Plan(source=folder, source_codec=f"images/{files[0].suffix.lower().lstrip('.')}",
+                 codec="h264", width=width, height=height, expected_frames=len(files),
+                 expected_duration_s=len(files) / fps, bytes_per_s=_source_bytes(folder) /
+                 max(len(files) / fps, 1e-9), transcode_reason="image sequence",
+                 salvage=salvage)
+    frames = _read_images(files, width, height, fps, salvage, warnings)
+    return plan, _encode_h264(frames, plan, fps)
+
+
+def numbered_images(folder: Path) -> list[Path]:
+    """png/jpg files in `folder`, sorted by the last number in the name (frame_2 < frame_10)."""
+    images = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+    if not images:
+        raise InputError(folder, None, "no images found (expected numbered .png/.jpg files)")
+    keyed = []
+    for path in images:
+        numbers = re.findall(r"\d+", path.stem)
+        if not numbers:
+            raise InputError(path, None, "image name has no frame number")
+        keyed.append((int(numbers[-1]), path.name, path))
+    return [path for *_, path in sorted(keyed)]
+
+
+def _read_images(files: list[Path], width: int, height: int, fps: float, salvage: bool,
+                 warnings: list[str]) -> Iterator[tuple[int, av.VideoFrame]]:
+    for index, path in enumerate(files):
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None or bgr.shape[:2] != (height, width):
+            problem = ("unreadable image" if bgr is None
+                       else f"image is {bgr.shape[1]}x{bgr.shape[0]}, expected {width}x{height}")
+            _fail_or_warn(path, f"frame {index}", problem, salvage, warnings)
+            return
+        yield round(index * NS / fps), av.VideoFrame.from_ndarray(bgr, format="bgr24")
+
+
+# --------------------------------------------------------------------------- MCAP writing
+
+
+@dataclass
+class _WriteStats:
+    frames: int
+    duration_s: float
+    salvaged: bool
+
+
+def _write_mcap(tmp: Path, plan: _Plan, frames: Iterator[_Frame], participant: str,
+                task: str, start_time_ns: int, intrinsics: Intrinsics | None,
+                warnings: list[str], progress: Progress | None) -> _WriteStats:
+    """Stream frames into an MCAP at `tmp`, flushing a chunk about every second of video."""
+    with open(tmp, "wb") as handle:
+        writer = Writer(handle, chunk_size=_chunk_bytes(plan), compression=CompressionType.ZSTD)
+        writer.start(profile="", library=f"assembly-pipeline {__version__}")
+        video = writer.register_channel(VIDEO_TOPIC, "protobuf",
+                                        register_schema(writer, CompressedVideo))
+        if intrinsics is not None:
+            _write_calibration(writer, intrinsics, plan, start_time_ns)
+        count, last_t, gaps, flushed_at, last_dur = 0, 0, [], 0, None
+        for frame in frames:
+            stamp = start_time_ns + frame.t_ns
+            message = CompressedVideo(timestamp=_timestamp(stamp), frame_id=FRAME_ID,
+                                      data=frame.data, format=plan.codec)
+            writer.add_message(video, log_time=stamp, publish_time=stamp,
+                               data=message.SerializeToString(), sequence=count)
+            if count:
+                gaps.append(frame.t_ns - last_t)
+            count, last_t, last_dur = count + 1, frame.t_ns, frame.duration_ns
+            # Bound what a crash can lose: close the chunk after ~1 s of video.
+            if frame.t_ns - flushed_at >= NS:
+                writer.flush()
+                flushed_at = frame.t_ns
+            if progress is not None and count % PROGRESS_EVERY == 0:
+                progress(count, plan.expected_frames)
+        if count == 0:
+            raise InputError(plan.source, "frame 0", "no readable video frames")
+        duration_s = (last_t + (last_dur or _typical_gap(gaps))) / NS
+        _check_against_container(plan, count, duration_s, warnings)
+        salvaged = any(_SALVAGE_NOTE in w for w in warnings)
+        writer.add_metadata(METADATA_NAME, _metadata(plan, participant, task, count,
+                                                     duration_s, salvaged, start_time_ns))
+        writer.finish()
+    if progress is not None:
+        progress(count, plan.expected_frames)
+    return _WriteStats(count, duration_s, salvaged)
+
+
+def _chunk_bytes(plan: _Plan) -> int:
+    """About one second of video per chunk (the time-based flush is the primary bound)."""
+    return int(min(MAX_CHUNK_BYTES, max(MIN_CHUNK_BYTES, plan.bytes_per_s)))
+
+
+def _typical_gap(gaps: list[int]) -> int:
+    return int(statistics.median(gaps)) if gaps else 0
+
+
+def _timestamp(ns: int) -> Timestamp:
+    stamp = Timestamp()
+    stamp.FromNanoseconds(ns)
+    return stamp
+
+
+def _check_against_container(plan: _Plan, count: int, duration_s: float,
+                             warnings: list[str]) -> None:
+    """The container's frame count/duration, when it states them, must match what we read."""
+    expected, want = plan.expected_frames, plan.expected_duration_s
+    if expected and count != expected:
+        short, message = count < expected, f"read {count} frames, container says {expected}"
+    elif want and abs(duration_s - want) > max(2.5 * duration_s / count, 0.02 * want):
+        short = duration_s < want
+        message = f"video lasts {duration_s:.3f} s, container says {want:.3f} s"
+    else:
+        return
+    if short:
+        _fail_or_warn(plan.source, f"frame {count}", f"file ends early ({message})",
+                      plan.salvage, warnings)
+    else:
+        warnings.append(f"{plan.source.name}: {message}")
+
+
+def _write_calibration(writer: Writer, intrinsics: Intrinsics, plan: _Plan,
+                       stamp: int) -> None:
+    i = intrinsics
+    message = CameraCalibration(
+        timestamp=_timestamp(stamp), frame_id=FRAME_ID, width=plan.width, height=plan.height,
+        distortion_model=i.distortion_model, D=list(i.distortion),
+        K=[i.fx, 0.0, i.cx, 0.0, i.fy, i.cy, 0.0, 0.0, 1.0],
+        R=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        P=[i.fx, 0.0, i.cx, 0.0, 0.0, i.fy, i.cy, 0.0, 0.0, 0.0, 1.0, 0.0])
+    channel = writer.register_channel(CALIBRATION_TOPIC, "protobuf",
+                                      register_schema(writer, CameraCalibration))
+    writer.add_message(channel, log_time=stamp, publish_time=stamp,
+                       data=message.SerializeToString())
+
+
+def _metadata(plan: _Plan, participant: str, task: str, frames: int, duration_s: float,
+              salvaged: bool, start_time_ns: int) -> dict[str, str]:
+    return {
+        "participant": participant, "task": task, "source_file": plan.source.name,
+        "source_bytes": str(_source_bytes(plan.source)),
+        "source_sha256": source_sha256(plan.source),
+        "source_codec": plan.source_codec, "codec": plan.codec,
+        "width": str(plan.width), "height": str(plan.height), "frames": str(frames),
+        "duration_s": f"{duration_s:.6f}", "start_time_ns": str(start_time_ns),
+        "transcoded": str(plan.transcode_reason is not None).lower(),
+        "transcode_reason": plan.transcode_reason or "",
+        "salvaged": str(salvaged).lower(), "pipeline_version": __version__,
+    }
+
+
+def _source_bytes(source: Path) -> int:
+    if source.is_dir():
+        return sum(p.stat().st_size for p in numbered_images(source))
+    return source.stat().st_size
+
+
+def source_sha256(source: Path) -> str:
+    """SHA-256 of the file; for a folder, of its 'name sha256' manifest in frame order."""
+    if not source.is_dir():
+        return sha256_file(source)
+    manifest = "".join(f"{p.name} {sha256_file(p)}\n" for p in numbered_images(source))
+    return hashlib.sha256(manifest.encode()).hexdigest()

@@ -1,0 +1,97 @@
+"""Small synthetic videos made on the fly with PyAV, for the ingest tests."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+
+WIDTH, HEIGHT, FPS = 320, 240, 30
+
+
+def pattern(index: int, width: int = WIDTH, height: int = HEIGHT, noise: int = 24,
+            seed: int = 0) -> np.ndarray:
+    """An RGB frame: a moving gradient and square plus fixed-seed noise (so bitrate is real)."""
+    y, x = np.mgrid[0:height, 0:width]
+    base = np.stack([(x + 4 * index) % 256, (y + 2 * index) % 256,
+                     (x + y + 3 * index) % 256], axis=-1).astype(np.int16)
+    side = max(8, height // 6)
+    left = (index * 7) % max(1, width - side)
+    base[height // 3: height // 3 + side, left:left + side] = (255, 255, 255)
+    if noise:
+        rng = np.random.default_rng(seed + index)
+        base += rng.integers(-noise, noise + 1, size=base.shape, dtype=np.int16)
+    return np.clip(base, 0, 255).astype(np.uint8)
+
+
+def write_video(path: Path, *, codec: str = "libx264", frames: int = 72, fps: int = FPS,
+                bframes: int = 0, pts: Sequence[int] | None = None,
+                time_base: Fraction | None = None, width: int = WIDTH, height: int = HEIGHT,
+                noise: int = 24, crf: int = 23, options: dict[str, str] | None = None,
+                container_options: dict[str, str] | None = None) -> Path:
+    """Encode `frames` pattern frames into `path` (container from the suffix).
+
+    `pts` (in `time_base` units) gives explicit, possibly irregular, timestamps.
+    """
+    with av.open(str(path), "w", options=container_options or {}) as out:
+        stream = out.add_stream(codec, rate=fps)
+        stream.width, stream.height = width, height
+        if codec == "mjpeg":
+            stream.pix_fmt = "yuvj420p"
+            stream.codec_context.qmin = stream.codec_context.qmax = 4
+        else:
+            stream.pix_fmt = "yuv420p"
+            stream.options = _encoder_options(codec, bframes, crf, fps) | (options or {})
+        if time_base is not None:
+            stream.codec_context.time_base = time_base
+            stream.time_base = time_base
+        for i in range(frames):
+            frame = av.VideoFrame.from_ndarray(pattern(i, width, height, noise), format="rgb24")
+            if pts is not None:
+                frame.pts = pts[i]
+                frame.time_base = time_base
+            out.mux(stream.encode(frame))
+        out.mux(stream.encode(None))
+    return path
+
+
+def _encoder_options(codec: str, bframes: int, crf: int, fps: int) -> dict[str, str]:
+    if codec in ("libx265", "hevc"):
+        return {"crf": str(crf), "preset": "ultrafast",
+                "x265-params": f"log-level=none:bframes={bframes}:keyint={fps}"}
+    return {"crf": str(crf), "preset": "veryfast", "bf": str(bframes), "g": str(fps)}
+
+
+def write_image_folder(folder: Path, frames: int = 24, ext: str = "png",
+                       prefix: str = "frame_") -> Path:
+    """Numbered images without zero padding, so a lexical sort would be wrong."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for i in range(frames):
+        bgr = cv2.cvtColor(pattern(i, noise=8), cv2.COLOR_RGB2BGR)
+        cv2.imwrite(str(folder / f"{prefix}{i + 1}.{ext}"), bgr)
+    return folder
+
+
+def truncate(source: Path, target: Path, fraction: float = 0.5) -> Path:
+    data = source.read_bytes()
+    target.write_bytes(data[: int(len(data) * fraction)])
+    return target
+
+
+def garbage(target: Path, size: int = 50_000, seed: int = 1) -> Path:
+    target.write_bytes(np.random.default_rng(seed).bytes(size))
+    return target
+
+
+def vfr_pts(frames: int, time_base: Fraction = Fraction(1, 90_000)) -> list[int]:
+    """Irregular but increasing PTS: frame gaps alternate between ~20 ms and ~50 ms."""
+    gaps_s = [0.020 if i % 3 else 0.050 for i in range(frames)]
+    pts, t = [], 0.0
+    for gap in gaps_s:
+        pts.append(round(t / time_base))
+        t += gap
+    return pts
