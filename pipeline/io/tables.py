@@ -22,6 +22,7 @@ _TYPES: dict[str, pa.DataType] = {
     "bool": pa.bool_(),
     "list<int64>": pa.list_(pa.int64()),
     "list<float64>": pa.list_(pa.float64()),
+    "list<string>": pa.list_(pa.string()),
 }
 
 PROVENANCE_KEY = b"pipeline.provenance"

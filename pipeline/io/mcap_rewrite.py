@@ -1,0 +1,136 @@
+"""Add channels to a recording's MCAP: later stages put their results beside the video.
+
+MCAP files are written once, so adding a channel means streaming every record
+into a new file (raw bytes, nothing decoded) merged in log-time order with the
+new messages, then renaming it over the old one. Re-running a stage replaces
+its own topics.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from pipeline.errors import InputError
+from pipeline.io.atomic import atomic_path
+from pipeline.io.schemas import schema_dir
+
+CHUNK_BYTES = 1 << 20
+
+
+@dataclass(frozen=True)
+class NewChannel:
+    topic: str
+    schema_name: str
+    schema_encoding: str  # "jsonschema" | "protobuf"
+    schema_data: bytes
+    message_encoding: str  # "json" | "protobuf"
+    messages: Iterable[tuple[int, bytes]]  # (log_time_ns, payload), in time order
+
+
+@cache
+def _mcap_schema(name: str) -> bytes:
+    return (schema_dir() / "mcap" / f"{name}.schema.json").read_bytes()
+
+
+def json_channel(topic: str, schema: str, messages: Iterable[tuple[int, Mapping[str, Any]]]) -> NewChannel:
+    """A JSON channel whose JSON Schema is `schemas/mcap/<schema>.schema.json`."""
+    payloads = ((t, json.dumps(m, separators=(",", ":")).encode()) for t, m in messages)
+    return NewChannel(topic, schema, "jsonschema", _mcap_schema(schema), "json", payloads)
+
+
+def protobuf_channel(topic: str, message_type: type,
+                     messages: Iterable[tuple[int, Any]]) -> NewChannel:
+    """A protobuf channel (e.g. foxglove.ImageAnnotations) with its file-descriptor set."""
+    from mcap_protobuf.schema import build_file_descriptor_set
+
+    descriptor = build_file_descriptor_set(message_type).SerializeToString()
+    payloads = ((t, m.SerializeToString()) for t, m in messages)
+    return NewChannel(topic, message_type.DESCRIPTOR.full_name, "protobuf", descriptor, "protobuf",
+                      payloads)
+
+
+def _existing(reader: Any, drop: set[str]) -> Iterator[tuple[int, int, str, Any, Any, Any]]:
+    for order, (schema, channel, message) in enumerate(reader.iter_messages(log_time_order=True)):
+        if channel.topic not in drop:
+            yield message.log_time, 0, str(order), schema, channel, message
+
+
+def _added(index: int, channel: NewChannel) -> Iterator[tuple[int, int, str, Any, Any, Any]]:
+    for order, (t, payload) in enumerate(channel.messages):
+        yield t, 1 + index, str(order), channel, None, payload
+
+
+def rewrite_mcap(path: str | Path, add: Iterable[NewChannel] = (),
+                 replace_topics: Iterable[str] = (),
+                 metadata: Mapping[str, Mapping[str, str]] | None = None) -> None:
+    """Copy `path` with `add` merged in; topics in `replace_topics` and metadata records of the
+    same names are dropped from the copy first. Atomic: on failure `path` is untouched."""
+    path = Path(path)
+    add = list(add)
+    drop = set(replace_topics) | {c.topic for c in add}
+    metadata = dict(metadata or {})
+    try:
+        source = path.open("rb")
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read MCAP ({exc.strerror})") from None
+    with source, atomic_path(path) as tmp, tmp.open("wb") as sink:
+        reader = make_reader(source)
+        try:
+            header = reader.get_header()
+            old_metadata = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
+        except Exception as exc:  # the mcap reader raises many types on corrupt files
+            raise InputError(path, None, f"not a readable MCAP file: {exc}") from None
+        writer = Writer(sink, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        writer.start(profile=header.profile, library=header.library)
+        schema_ids: dict[Any, int] = {}
+        channel_ids: dict[Any, int] = {}
+        new_channel_ids = []
+        for channel in add:
+            sid = writer.register_schema(channel.schema_name, channel.schema_encoding,
+                                         channel.schema_data)
+            new_channel_ids.append(writer.register_channel(channel.topic, channel.message_encoding,
+                                                           sid))
+        streams = [_existing(reader, drop)] + [_added(i, c) for i, c in enumerate(add)]
+        try:
+            for t, origin, _, a, b, c in heapq.merge(*streams, key=lambda r: (r[0], r[1])):
+                if origin:
+                    writer.add_message(new_channel_ids[origin - 1], t, c, t)
+                    continue
+                schema, channel, message = a, b, c
+                if channel.id not in channel_ids:
+                    sid = 0
+                    if schema is not None:
+                        if schema.id not in schema_ids:
+                            schema_ids[schema.id] = writer.register_schema(
+                                schema.name, schema.encoding, schema.data)
+                        sid = schema_ids[schema.id]
+                    channel_ids[channel.id] = writer.register_channel(
+                        channel.topic, channel.message_encoding, sid, dict(channel.metadata))
+                writer.add_message(channel_ids[channel.id], message.log_time, message.data,
+                                   message.publish_time, message.sequence)
+        except InputError:
+            raise
+        except Exception as exc:
+            raise InputError(path, None, f"not a readable MCAP file: {exc}") from None
+        for name, record in old_metadata:
+            if name not in metadata:
+                writer.add_metadata(name, record)
+        for name, record in metadata.items():
+            writer.add_metadata(name, dict(record))
+        writer.finish()
+
+
+def topics(path: str | Path) -> set[str]:
+    """The topics of an MCAP's channels (from its summary)."""
+    with Path(path).open("rb") as handle:
+        summary = make_reader(handle).get_summary()
+    return {c.topic for c in summary.channels.values()} if summary else set()
