@@ -4,15 +4,27 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import pandas as pd
 from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    ProgressColumn,
+    Task,
+    TextColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
+from rich.text import Text
 
 from pipeline.errors import InputError
-from pipeline.study import default_study_path, load_study
+from pipeline.jobs import RecordingOutcome
+from pipeline.session import Session, Simulated
+from pipeline.study import Study, default_study_path, load_study
 
 console = Console(highlight=False)
 
@@ -52,7 +64,36 @@ def build_parser() -> argparse.ArgumentParser:
     sim_study.add_argument("--out", type=Path, required=True)
     sim_study.add_argument("--participants", type=int, default=12)
     sim_study.add_argument("--seed", type=int, default=0)
+    sim_study.add_argument("--video", action="store_true",
+                           help="also render every participant's session (videos + manifest) "
+                           "under OUT/sessions/")
+    sim_study.add_argument("--profile", choices=["default", "hard"], default="default")
     _study_arg(sim_study)
+
+    sim_session = simulate.add_parser("session", help="render one participant's overhead videos")
+    sim_session.add_argument("--out", type=Path, required=True, help="session folder to write")
+    sim_session.add_argument("--participant", type=int, default=1,
+                             help="questionnaire User ID of the simulated participant")
+    sim_session.add_argument("--seed", type=int, default=0)
+    sim_session.add_argument("--profile", choices=["default", "hard"], default="default")
+    sim_session.add_argument("--width", type=int, default=1280)
+    sim_session.add_argument("--height", type=int, default=720)
+    sim_session.add_argument("--fps", type=float, default=30.0)
+    for task in ("canonical", "actual"):
+        sim_session.add_argument(f"--{task}", metavar="IDS",
+                                 help=f"{task} action ids, comma-separated (default: the "
+                                 "simulated participant's optimal order)")
+    _study_arg(sim_session)
+
+    for name, text in (("ingest", "overhead videos -> MCAP"),
+                       ("run", "the whole job for one session")):
+        job = commands.add_parser(name, help=text)
+        job.add_argument("session", type=Path, help="session folder or its session.toml")
+        job.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
+        job.add_argument("--salvage", action="store_true",
+                         help="keep the readable prefix of a truncated or corrupt video")
+        job.add_argument("--force", action="store_true", help="redo outputs that are up to date")
+        _study_arg(job)
     return parser
 
 
@@ -122,7 +163,96 @@ def cmd_simulate_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def progress_bars(progress: Progress) -> Callable[[str], Callable[[int, int | None], None]]:
+    """One rich task per recording, updated from the stage's progress callback."""
+    def factory(label: str) -> Callable[[int, int | None], None]:
+        task = progress.add_task(label, total=None)
+
+        def update(done: int, total: int | None) -> None:
+            progress.update(task, completed=done, total=total)
+        return update
+    return factory
+
+
+class FramesPerSecond(ProgressColumn):
+    def render(self, task: Task) -> Text:
+        return Text(f"{task.speed:.0f} frames/s" if task.speed else "")
+
+
+def new_progress() -> Progress:
+    """Per recording: frames done of total, frames/s, ETA."""
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    FramesPerSecond(), TimeRemainingColumn(), console=console, transient=True)
+
+
+def ingest_with_progress(args: argparse.Namespace) -> tuple[Session, list[RecordingOutcome]]:
+    from pipeline.jobs import ingest_session
+
+    study = load_study(args.study)
+    session = prepare_session(args.session, study)
+    with new_progress() as progress:
+        outcomes = ingest_session(session, args.out, salvage=args.salvage, force=args.force,
+                                  progress=progress_bars(progress))
+    for outcome in outcomes:
+        mark = {"written": "[green]✓[/]", "up to date": "[green]=[/]", "no video": "·",
+                "failed": "[red]✗[/]"}[outcome.status]
+        where = outcome.output if outcome.output else ""
+        console.print(f"{mark} {session.participant} {outcome.task}: {outcome.status} {where}"
+                      + (f" ({outcome.detail})" if outcome.detail else ""))
+    return session, outcomes
+
+
+def prepare_session(path: Path, study: Study) -> Session:
+    """Load a manifest; a simulated session's missing files are rendered first (first use)."""
+    from pipeline.session import load_session, require_files
+
+    session = load_session(path, study, check_files=False)
+    if session.missing_files() and session.simulated is not None:
+        from pipeline.simulate.session import render_missing
+
+        console.print(f"rendering the simulated session {session.root} (first use) ...")
+        with new_progress() as progress:
+            render_missing(study, session, progress=progress_bars(progress))
+        session = load_session(path, study, check_files=False)
+    require_files(session)
+    return session
+
+
+def cmd_ingest(args: argparse.Namespace) -> int:
+    _, outcomes = ingest_with_progress(args)
+    return 1 if any(o.status == "failed" for o in outcomes) else 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    return cmd_ingest(args)
+
+
+def cmd_simulate_session(args: argparse.Namespace) -> int:
+    from pipeline.simulate.session import simulate_session
+
+    study = load_study(args.study)
+    sequences = {}
+    for task in ("canonical", "actual"):
+        text = getattr(args, task)
+        if text:
+            try:
+                sequences[getattr(study, f"{task}_task")] = tuple(int(t) for t in text.split(","))
+            except ValueError:
+                raise InputError(None, f"--{task}", f"expected comma-separated action ids, "
+                                 f"got '{text}'") from None
+    simulated = Simulated(seed=args.seed, profile=args.profile, width=args.width,
+                          height=args.height, fps=args.fps)
+    with new_progress() as progress:
+        manifest = simulate_session(study, args.out, args.participant, simulated,
+                                    sequences=sequences or None, progress=progress_bars(progress))
+    console.print(f"simulated session written: {manifest}")
+    return 0
+
+
 HANDLERS = {
+    ("ingest", None): cmd_ingest,
+    ("run", None): cmd_run,
+    ("simulate", "session"): cmd_simulate_session,
     ("study", "reproduce"): cmd_study_reproduce,
     ("simulate", "study"): cmd_simulate_study,
 }

@@ -1,0 +1,88 @@
+"""A simulated participant's session: overhead videos, truth, questionnaire, manifest.
+
+The participant (ratings, weights, optimal demonstrations) comes from
+`simulate.study`; the videos from `simulate.render`. Each part draws from its
+own seeded stream, so re-rendering one recording reproduces it exactly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline.errors import InputError
+from pipeline.io.atomic import atomic_path, write_text_atomic
+from pipeline.rig import load_rig
+from pipeline.session import MANIFEST, Session, Simulated
+from pipeline.simulate.render import RenderSettings, render_recording
+from pipeline.simulate.study import simulate_participant, truth_table, write_qualtrics_export
+from pipeline.study import Study
+from pipeline.tasks import is_feasible
+
+QUESTIONNAIRE = "questionnaire.csv"
+TRUTH = "truth.csv"
+TRUTH_WEIGHTS = "truth_weights.csv"
+
+ProgressFactory = Callable[[str], Callable[[int, int | None], None]]
+
+
+def manifest_text(participant: str, tasks: Sequence[str], simulated: Simulated) -> str:
+    recordings = "".join(f'\n[recordings.{task}]\nvideo = "{task}.mp4"\n' for task in tasks)
+    return (
+        "# A simulated session: the files it names are rendered on first use\n"
+        "# (`pipeline run` renders them from [simulated] when they are missing).\n"
+        f'participant = "{participant}"\nquestionnaire = "{QUESTIONNAIRE}"\n{recordings}\n'
+        f"[simulated]\nseed = {simulated.seed}\nuser_id = {simulated.user_id}\n"
+        f'profile = "{simulated.profile}"\nwidth = {simulated.width}\nheight = {simulated.height}\n'
+        f"fps = {simulated.fps:g}\n")
+
+
+def simulate_session(study: Study, out_dir: str | Path, user_id: int, simulated: Simulated,
+                     sequences: Mapping[str, Sequence[int]] | None = None,
+                     progress: ProgressFactory | None = None, write_manifest: bool = True) -> Path:
+    """Render both recordings and write truth, questionnaire and manifest into `out_dir`."""
+    out = Path(out_dir)
+    simulated = Simulated(simulated.seed, user_id, simulated.profile, simulated.width,
+                          simulated.height, simulated.fps)
+    person = simulate_participant(study, user_id, np.random.default_rng([simulated.seed, 0]))
+    chosen = dict(person.sequences)
+    for task, sequence in (sequences or {}).items():
+        result = is_feasible(study.tasks[task], list(sequence))
+        if not result:
+            raise InputError(None, f"--{task}", f"step {result.step}: {result.reason}")
+        chosen[task] = tuple(sequence)
+    person = type(person)(person.participant, person.number, person.weights, person.ratings, chosen)
+
+    rig = load_rig(study)
+    settings = RenderSettings(width=simulated.width, height=simulated.height, fps=simulated.fps,
+                              profile=simulated.profile)
+    out.mkdir(parents=True, exist_ok=True)
+    truths = []
+    for k, task in enumerate((study.canonical_task, study.actual_task), start=1):
+        truth = render_recording(rig, task, chosen[task], out / f"{task}.mp4",
+                                 np.random.default_rng([simulated.seed, k]), settings,
+                                 progress=progress(f"render {person.participant} {task}")
+                                 if progress else None)
+        truths.append(truth.assign(task=task))
+    truth = pd.concat(truths, ignore_index=True)
+    truth = truth[["task", *[c for c in truth.columns if c != "task"]]]
+    with atomic_path(out / TRUTH) as tmp:
+        truth.to_csv(tmp, index=False)
+    with atomic_path(out / TRUTH_WEIGHTS) as tmp:
+        truth_table([person]).to_csv(tmp, index=False)
+    write_qualtrics_export(out / QUESTIONNAIRE, study, [person])
+    manifest = out / MANIFEST
+    if write_manifest:
+        write_text_atomic(manifest, manifest_text(
+            person.participant, (study.canonical_task, study.actual_task), simulated))
+    return manifest
+
+
+def render_missing(study: Study, session: Session, progress: ProgressFactory | None = None) -> None:
+    """First use of a simulated session: render its files, keeping its manifest."""
+    assert session.simulated is not None
+    simulate_session(study, session.root, session.simulated.user_id, session.simulated,
+                     progress=progress, write_manifest=False)

@@ -1,0 +1,68 @@
+"""`pipeline simulate session` and `pipeline run` on a small rendered session."""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+
+from pipeline.cli import main
+from pipeline.io.mcap_video import read_recording_metadata
+from pipeline.questionnaire import read_questionnaire
+from pipeline.session import load_session
+
+
+@pytest.fixture(scope="module")
+def session_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "P03"
+    assert main(["simulate", "session", "--out", str(out), "--participant", "3", "--seed", "5",
+                 "--width", "640", "--height", "360", "--actual",
+                 "0,2,2,2,2,4,4,4,4,1,3,5,6,6,6,6,7"]) == 0
+    return out
+
+
+def test_session_folder_is_complete(study, session_dir):
+    session = load_session(session_dir, study)
+    assert session.participant == "P03" and session.simulated.seed == 5
+    truth = pd.read_csv(session_dir / "truth.csv")
+    assert truth.groupby("task").size().to_dict() == {"actual": 17, "canonical": 6}
+    assert truth.query("task == 'actual'").action_id.tolist()[:5] == [0, 2, 2, 2, 2]
+    ratings = read_questionnaire(session.questionnaire, study).ratings
+    assert set(ratings.participant) == {"P03"}
+
+
+def test_run_ingests_and_resumes(session_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["run", str(session_dir), "--out", str(out)]) == 0
+    first = capsys.readouterr().out
+    assert first.count("written") == 2
+    meta = read_recording_metadata(out / "P03" / "actual.mcap")
+    assert meta["participant"] == "P03" and meta["transcoded"] == "false"
+    assert main(["run", str(session_dir), "--out", str(out)]) == 0
+    assert capsys.readouterr().out.count("up to date") == 2
+
+
+def test_a_failing_recording_gives_exit_1(session_dir, tmp_path, capsys):
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "canonical.mp4").write_bytes((session_dir / "canonical.mp4").read_bytes())
+    (broken / "actual.mp4").write_bytes(b"not a video" * 100)
+    (broken / "session.toml").write_text('participant = "P03"\n[recordings.canonical]\n'
+                                         'video = "canonical.mp4"\n[recordings.actual]\n'
+                                         'video = "actual.mp4"\n')
+    assert main(["ingest", str(broken), "--out", str(tmp_path / "out")]) == 1
+    printed = capsys.readouterr().out
+    assert "canonical: written" in printed and "actual: failed" in printed
+    assert not (tmp_path / "out" / "P03" / "actual.mcap").exists()
+
+
+def test_bad_manifest_gives_exit_2(tmp_path, capsys):
+    (tmp_path / "session.toml").write_text('participant = "P03"\n[recordings.canonical]\n'
+                                           'video = "nowhere.mp4"\n')
+    assert main(["run", str(tmp_path)]) == 2
+    assert "recordings.canonical.video: file not found" in capsys.readouterr().err
+
+
+def test_infeasible_sequence_is_refused(tmp_path, capsys):
+    assert main(["simulate", "session", "--out", str(tmp_path / "x"), "--canonical",
+                 "3,0,1,4,2,5"]) == 2
+    assert "--canonical: step 0" in capsys.readouterr().err
