@@ -68,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
                            help="also render every participant's session (videos + manifest) "
                            "under OUT/sessions/")
     sim_study.add_argument("--profile", choices=["default", "hard"], default="default")
+    sim_study.add_argument("--width", type=int, default=1280)
+    sim_study.add_argument("--height", type=int, default=720)
     _study_arg(sim_study)
 
     sim_session = simulate.add_parser("session", help="render one participant's overhead videos")
@@ -160,6 +162,16 @@ def cmd_simulate_study(args: argparse.Namespace) -> int:
         raise InputError(None, "--participants", "expected at least 1")
     participants = simulate_study(study, args.out, args.participants, args.seed)
     console.print(f"simulated {len(participants)} participants (seed {args.seed}) into {args.out}/")
+    if args.video:
+        from pipeline.simulate.session import render_session
+
+        simulated = Simulated(seed=args.seed, profile=args.profile, width=args.width,
+                              height=args.height)
+        with new_progress() as progress:
+            for person in participants:
+                folder = args.out / "sessions" / person.participant
+                render_session(study, folder, person, simulated, progress=progress_bars(progress))
+                console.print(f"rendered {folder}/")
     return 0
 
 

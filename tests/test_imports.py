@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from pipeline.demonstrations import read_published_demonstrations, read_session_demonstration
@@ -17,7 +16,7 @@ from pipeline.simulate.study import simulate_participants, write_qualtrics_expor
 @pytest.fixture()
 def export(tmp_path, study) -> Path:
     path = tmp_path / "survey.csv"
-    write_qualtrics_export(path, study, simulate_participants(study, 3, np.random.default_rng(0)))
+    write_qualtrics_export(path, study, simulate_participants(study, 3, seed=0))
     return path
 
 

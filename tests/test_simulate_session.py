@@ -66,3 +66,14 @@ def test_infeasible_sequence_is_refused(tmp_path, capsys):
     assert main(["simulate", "session", "--out", str(tmp_path / "x"), "--canonical",
                  "3,0,1,4,2,5"]) == 2
     assert "--canonical: step 0" in capsys.readouterr().err
+
+
+def test_study_video_sessions_match_the_study(study, tmp_path):
+    out = tmp_path / "study"
+    assert main(["simulate", "study", "--out", str(out), "--participants", "1", "--seed", "4",
+                 "--video", "--width", "320", "--height", "240"]) == 0
+    session = load_session(out / "sessions" / "P01", study)
+    truth = pd.read_csv(out / "sessions" / "P01" / "truth.csv")
+    published = pd.read_csv(out / "canonical_demos.csv", header=None)
+    assert truth.query("task == 'canonical'").action_id.tolist() == published[0].tolist()
+    assert session.simulated.user_id == 1 and session.simulated.seed == 4

@@ -18,7 +18,13 @@ from pipeline.io.atomic import atomic_path, write_text_atomic
 from pipeline.rig import load_rig
 from pipeline.session import MANIFEST, Session, Simulated
 from pipeline.simulate.render import RenderSettings, render_recording
-from pipeline.simulate.study import simulate_participant, truth_table, write_qualtrics_export
+from pipeline.simulate.study import (
+    SyntheticParticipant,
+    participant_rng,
+    simulate_participant,
+    truth_table,
+    write_qualtrics_export,
+)
 from pipeline.study import Study
 from pipeline.tasks import is_feasible
 
@@ -43,11 +49,21 @@ def manifest_text(participant: str, tasks: Sequence[str], simulated: Simulated) 
 def simulate_session(study: Study, out_dir: str | Path, user_id: int, simulated: Simulated,
                      sequences: Mapping[str, Sequence[int]] | None = None,
                      progress: ProgressFactory | None = None, write_manifest: bool = True) -> Path:
-    """Render both recordings and write truth, questionnaire and manifest into `out_dir`."""
+    """Render both recordings and write truth, questionnaire and manifest into `out_dir`.
+
+    The participant is the one `simulate study --seed` makes with this User ID.
+    """
+    person = simulate_participant(study, user_id, participant_rng(simulated.seed, user_id))
+    return render_session(study, out_dir, person, simulated, sequences, progress, write_manifest)
+
+
+def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipant,
+                   simulated: Simulated, sequences: Mapping[str, Sequence[int]] | None = None,
+                   progress: ProgressFactory | None = None, write_manifest: bool = True) -> Path:
+    """Render a synthetic participant's session into `out_dir`."""
     out = Path(out_dir)
-    simulated = Simulated(simulated.seed, user_id, simulated.profile, simulated.width,
+    simulated = Simulated(simulated.seed, person.number, simulated.profile, simulated.width,
                           simulated.height, simulated.fps)
-    person = simulate_participant(study, user_id, np.random.default_rng([simulated.seed, 0]))
     chosen = dict(person.sequences)
     for task, sequence in (sequences or {}).items():
         result = is_feasible(study.tasks[task], list(sequence))
@@ -63,7 +79,8 @@ def simulate_session(study: Study, out_dir: str | Path, user_id: int, simulated:
     truths = []
     for k, task in enumerate((study.canonical_task, study.actual_task), start=1):
         truth = render_recording(rig, task, chosen[task], out / f"{task}.mp4",
-                                 np.random.default_rng([simulated.seed, k]), settings,
+                                 np.random.default_rng([simulated.seed, person.number, k]),
+                                 settings,
                                  progress=progress(f"render {person.participant} {task}")
                                  if progress else None)
         truths.append(truth.assign(task=task))

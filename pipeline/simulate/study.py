@@ -92,8 +92,14 @@ def simulate_participant(study: Study, number: int, rng: np.random.Generator,
                                 ratings, sequences)
 
 
-def simulate_participants(study: Study, n: int, rng: np.random.Generator) -> list[SyntheticParticipant]:
-    return [simulate_participant(study, number, rng) for number in range(1, n + 1)]
+def participant_rng(seed: int, number: int) -> np.random.Generator:
+    """One stream per participant: a study and a single session of it agree."""
+    return np.random.default_rng([seed, number])
+
+
+def simulate_participants(study: Study, n: int, seed: int) -> list[SyntheticParticipant]:
+    return [simulate_participant(study, number, participant_rng(seed, number))
+            for number in range(1, n + 1)]
 
 
 def _label(value: int, scale: tuple[int, int], kind: str) -> str:
@@ -178,7 +184,7 @@ def truth_table(participants: Sequence[SyntheticParticipant]) -> pd.DataFrame:
 def simulate_study(study: Study, out_dir: str | Path, n_participants: int,
                    seed: int) -> list[SyntheticParticipant]:
     """Write a synthetic study in the published layout, plus the true weights."""
-    participants = simulate_participants(study, n_participants, np.random.default_rng(seed))
+    participants = simulate_participants(study, n_participants, seed)
     with staged_directory(out_dir) as staging:
         write_qualtrics_export(staging / QUESTIONNAIRE_FILE, study, participants)
         for key, name in DEMO_FILES.items():
