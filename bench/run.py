@@ -6,6 +6,7 @@ Machines here are shared and noisy: read the ratios, not only the absolute figur
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 from pathlib import Path
 
@@ -13,8 +14,10 @@ from rich.console import Console
 from rich.table import Table
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("CI", "1")  # keeps Rerun (review bench) from sending usage data
 
-MODULES = ["bench.bench_transfer", "bench.bench_ingest", "bench.bench_render"]
+MODULES = ["bench.bench_transfer", "bench.bench_render", "bench.bench_ingest", "bench.bench_detect",
+           "bench.bench_review"]
 
 
 def main(selected: list[str]) -> int:

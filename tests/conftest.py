@@ -12,6 +12,12 @@ from pipeline.study import Study, load_study
 ROOT = Path(__file__).resolve().parents[1]
 STUDY_TOML = ROOT / "sessions" / "study.toml"
 
+# Whether this is a CI run is decided by the environment the suite started in.
+# After that, CI=1 is set for every test and subprocess: it is also what keeps
+# Rerun's SDK and CLI from sending usage data.
+UNDER_CI = bool(os.environ.get("CI"))
+os.environ["CI"] = os.environ.get("CI") or "1"
+
 
 def study_data_dir() -> Path:
     return Path(os.environ.get("STUDY_DATA", ROOT.parent / "shared" / "study-2022"))
@@ -28,7 +34,7 @@ def study_data() -> Path:
     path = study_data_dir()
     if not (path / "survey_data.csv").is_file():
         reason = f"published study data not found at {path} (set STUDY_DATA)"
-        if os.environ.get("CI"):
+        if UNDER_CI:
             pytest.fail(f"{reason}; under CI it is required")
         pytest.skip(reason)
     return path

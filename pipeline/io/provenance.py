@@ -28,15 +28,22 @@ def created_at() -> str:
     return moment.isoformat()
 
 
-def provenance(inputs: Mapping[str, str | Path], parameters: Mapping[str, Any],
-               stage: str) -> dict[str, Any]:
-    """A provenance record: each input's name, SHA-256, the parameters, version, time."""
+def provenance(inputs: Mapping[str, str | Path | tuple[str | Path, str]],
+               parameters: Mapping[str, Any], stage: str) -> dict[str, Any]:
+    """A provenance record: each input's name, SHA-256, the parameters, version, time.
+
+    An input given as (path, sha256) uses that digest, e.g. an MCAP's source video
+    digest from its metadata (the MCAP itself changes as stages add channels).
+    """
+    def entry(value: str | Path | tuple[str | Path, str]) -> dict[str, str]:
+        path, digest = value if isinstance(value, tuple) else (value, sha256_file(value))
+        return {"path": str(path), "sha256": digest}
+
     return {
         "stage": stage,
         "package": "assembly-pipeline",
         "version": __version__,
         "created": created_at(),
-        "inputs": {name: {"path": str(path), "sha256": sha256_file(path)}
-                   for name, path in inputs.items()},
+        "inputs": {name: entry(value) for name, value in inputs.items()},
         "parameters": dict(parameters),
     }

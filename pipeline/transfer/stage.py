@@ -95,13 +95,22 @@ def tabulate(results: list[ParticipantTransfer], config: TransferConfig) -> Tran
     predictions = pd.DataFrame([row for r in results for row in _prediction_rows(r)],
                                columns=["participant", "method", "step", "true_action",
                                         "predicted", "accuracy", "q_values"])
-    methods = [*config.methods, *BASELINES]
-    accuracy = {m: np.stack([r.predictions[m].accuracy for r in results]) for m in methods}
-    summary = pd.DataFrame([vars(summarise(m, accuracy[m])) for m in methods])
-    tests = pd.DataFrame([vars(paired_test(m, b, accuracy[m], accuracy[b]))
-                          for m in config.methods for b in BASELINES],
-                         columns=["method", "baseline", "t", "df", "p"])
+    summary, tests = summarise_predictions(predictions, config.methods)
     return TransferTables(weights, predictions, summary, tests, results)
+
+
+def summarise_predictions(predictions: pd.DataFrame,
+                          methods: tuple[str, ...] = METHODS) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The summary and t-test tables from a predictions table (any set of participants)."""
+    everything = [*methods, *BASELINES]
+    accuracy = {m: predictions[predictions.method == m]
+                .pivot(index="participant", columns="step", values="accuracy")
+                .sort_index().to_numpy() for m in everything}
+    summary = pd.DataFrame([vars(summarise(m, accuracy[m])) for m in everything])
+    tests = pd.DataFrame([vars(paired_test(m, b, accuracy[m], accuracy[b]))
+                          for m in methods for b in BASELINES],
+                         columns=["method", "baseline", "t", "df", "p"])
+    return summary, tests
 
 
 def transfer_study(study: Study, joined: JoinedStudy, config: TransferConfig) -> TransferTables:

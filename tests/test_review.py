@@ -1,0 +1,456 @@
+"""The Rerun review recordings, read back through the SDK (and the `rerun` CLI)."""
+
+from __future__ import annotations
+
+import os
+
+os.environ["CI"] = "1"  # Rerun sends anonymous usage data unless CI is set: before importing it
+
+import subprocess
+import urllib.request
+from collections import defaultdict
+from dataclasses import replace
+from pathlib import Path
+
+import av
+import numpy as np
+import pandas as pd
+import psutil
+import pytest
+from rerun.chunk import RrdReader
+
+from pipeline import review
+from pipeline.errors import InputError
+from pipeline.io.mcap_video import iter_video_messages
+from pipeline.reproduce import reproduce
+from pipeline.review import RecordingInputs, ReviewInputs, write_review, write_study_review
+from pipeline.simulate.study import simulate_study
+from pipeline.study import Study
+from pipeline.transfer.stage import TransferConfig
+from pipeline.video.ingest import ingest_recording
+from tests.video_fixtures import garbage, truncate, write_video
+
+FRAMES = {"canonical": 36, "actual": 48}
+PARTICIPANT = "P01"
+CI_ENV = {**os.environ, "CI": "1"}
+
+
+@pytest.fixture(autouse=True)
+def _no_telemetry(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("CI", "1")
+
+
+# --------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture(scope="module")
+def tables(study: Study, tmp_path_factory: pytest.TempPathFactory) -> dict[str, pd.DataFrame]:
+    """Real predictions/weights/ratings/... of two synthetic participants."""
+    root = tmp_path_factory.mktemp("study")
+    simulate_study(study, root / "data", 2, seed=0)
+    result = reproduce(study, root / "data", root / "out", TransferConfig(trials=5))
+    return {name: pd.read_parquet(path) for name, path in result.files.items()}
+
+
+@pytest.fixture(scope="module")
+def mcaps(study: Study, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("video")
+    out = {}
+    for role, frames in FRAMES.items():
+        task = getattr(study, f"{role}_task")
+        source = write_video(root / f"{role}.mp4", frames=frames)
+        out[task] = ingest_recording(source, root / f"{role}.mcap", participant=PARTICIPANT,
+                                     task=task).path
+    return out
+
+
+def detections_for(mcap: Path, task: str) -> pd.DataFrame:
+    """Three tags per frame (tag 9 rejected), none on every 7th frame."""
+    rows = []
+    for frame, (t_ns, _msg) in enumerate(iter_video_messages(mcap)):
+        if frame % 7 == 3:
+            continue
+        for tag in (1, 4, 9):
+            cx, cy = 40.0 + 60 * tag % 280 + frame, 60.0 + 10 * tag
+            corners = [cx - 8, cy - 8, cx + 8, cy - 8, cx + 8, cy + 8, cx - 8, cy + 8]
+            accepted = tag != 9
+            rows.append({"participant": PARTICIPANT, "task": task, "frame": frame, "t_ns": t_ns,
+                         "tag_id": tag, "cx": cx, "cy": cy, "corners": corners,
+                         "decision_margin": 50.0, "hamming": 0, "table_x_cm": None, "table_y_cm": None,
+                         "accepted": accepted, "reject_reason": None if accepted else "unknown_id"})
+    return pd.DataFrame(rows)
+
+
+def actions_for(study: Study, task: str, sequence: list[int], duration_s: float) -> pd.DataFrame:
+    spec = study.tasks[task]
+    edges = np.linspace(0.0, duration_s, len(sequence) + 1)
+    n = len(sequence)
+    return pd.DataFrame({
+        "participant": PARTICIPANT, "task": task, "step": np.arange(n), "action_id": sequence,
+        "action": [spec.actions[a].name for a in sequence], "t_start": edges[:-1],
+        "t_end": edges[1:] - 0.01, "confidence": np.linspace(0.9, 0.5, n),
+        "flags": [["low_confidence"] if i == 1 else [] for i in range(n)],
+        "evidence_tags": [[1] for _ in range(n)], "frame_start": np.arange(n), "frame_end": np.arange(n),
+        "corrected": [i == 2 for i in range(n)],
+    })
+
+
+@pytest.fixture(scope="module")
+def inputs(study: Study, mcaps: dict[str, Path], tables: dict[str, pd.DataFrame]) -> ReviewInputs:
+    demos = tables["demonstrations"]
+    recordings = {}
+    for task, mcap in mcaps.items():
+        sequence = demos[(demos.participant == PARTICIPANT) & (demos.task == task)].sort_values("step")
+        duration = FRAMES[review_role(study, task)] / 30
+        recordings[task] = RecordingInputs(task, mcap, detections_for(mcap, task),
+                                           actions_for(study, task, sequence.action_id.tolist(), duration))
+    return ReviewInputs(study=study, participant=PARTICIPANT, recordings=recordings,
+                        predictions=tables["predictions"], weights=tables["weights"],
+                        ratings=tables["ratings"], explanations=tables["explanations"],
+                        demonstrations=tables["demonstrations"])
+
+
+def review_role(study: Study, task: str) -> str:
+    return "canonical" if task == study.canonical_task else "actual"
+
+
+@pytest.fixture(scope="module")
+def written(inputs: ReviewInputs, tmp_path_factory: pytest.TempPathFactory) -> review.ReviewResult:
+    return write_review(inputs, tmp_path_factory.mktemp("review") / PARTICIPANT / "review.rrd")
+
+
+def read_rrd(path: Path) -> dict[str, list[dict]]:
+    """Entity path -> rows (dicts of column -> value) of every chunk of the recording."""
+    rows: dict[str, list[dict]] = defaultdict(list)
+    for chunk in RrdReader(path).stream():
+        rows[chunk.entity_path].extend(chunk.to_record_batch().to_pylist())
+    return rows
+
+
+@pytest.fixture(scope="module")
+def rrd(written: review.ReviewResult) -> dict[str, list[dict]]:
+    return read_rrd(written.path)
+
+
+def temporal(rows: list[dict], column: str, timeline: str = "frame") -> list[tuple[int, object]]:
+    """(time, value) of the rows that carry `column` on `timeline`, sorted by time."""
+    return sorted(((r[timeline], r[column]) for r in rows if r.get(timeline) is not None
+                   and r.get(column) is not None), key=lambda tv: tv[0])
+
+
+def as_ns(value: object) -> int:
+    return int(pd.Timedelta(value).value)
+
+
+# --------------------------------------------------------------------------- participant review
+
+
+def test_entity_paths_and_warnings(written: review.ReviewResult, rrd: dict[str, list[dict]]) -> None:
+    assert written.warnings == ()
+    assert "/review/missing" not in rrd
+    for role in ("canonical", "actual"):
+        for suffix in ("video", "video/tags", "segments", "segments/action", "segments/confidence"):
+            assert f"/{role}/{suffix}" in rrd, f"/{role}/{suffix}"
+    for method in ("paper", "maxent", "random_weights"):
+        assert f"/predictions/{method}/q_values" in rrd
+    for method in review.METHODS:
+        assert {f"/predictions/{method}/{s}" for s in ("accuracy", "row", "log")} <= set(rrd)
+    assert "/predictions/random_actions/q_values" not in rrd  # it has no Q-values
+    assert {f"/weights/paper/{f}" for f in review.FEATURE_NAMES} <= set(rrd)
+    assert {f"/canonical/features/{f}" for f in review.FEATURE_NAMES} <= set(rrd)
+    assert {"/participant/ratings/canonical/table", "/participant/explanations/actual"} <= set(rrd)
+
+
+def test_timelines(written: review.ReviewResult) -> None:
+    timelines = {t for chunk in RrdReader(written.path).stream() for t in chunk.timeline_names}
+    assert timelines == {"video_time", "frame", "step"}  # no wall-clock log_time
+
+
+def test_recording_identity(written: review.ReviewResult) -> None:
+    [store] = RrdReader(written.path).recordings()
+    assert (store.application_id, store.recording_id) == (review.APPLICATION_ID, PARTICIPANT)
+    names = [r["RecordingInfo:name"] for r in read_rrd(written.path)["/__properties"]
+             if r.get("RecordingInfo:name")]
+    assert names and PARTICIPANT in names[0][0]
+
+
+def test_video_samples_are_the_mcap_messages_and_decode(written: review.ReviewResult, study: Study,
+                                                        rrd: dict[str, list[dict]],
+                                                        mcaps: dict[str, Path]) -> None:
+    for task, mcap in mcaps.items():
+        role = review_role(study, task)
+        messages = list(iter_video_messages(mcap))
+        samples = temporal(rrd[f"/{role}/video"], "VideoStream:sample")
+        assert written.video_samples[task] == len(messages) == len(samples) == FRAMES[role]
+        assert [f for f, _ in samples] == list(range(len(messages)))
+        # The same bytes: not re-encoded.
+        assert all(bytes(s[0]) == bytes(m.data) for (_, s), (_, m) in zip(samples, messages, strict=True))
+        times = sorted(as_ns(r["video_time"]) for r in rrd[f"/{role}/video"]
+                       if r.get("video_time") is not None)
+        assert times == [t - messages[0][0] for t, _ in messages]
+        codec = av.CodecContext.create("h264", "r")
+        decoded = sum(len(codec.decode(av.Packet(bytes(s[0])))) for _, s in samples)
+        decoded += len(codec.decode(None))
+        assert decoded == FRAMES[role]
+        keys = temporal(rrd[f"/{role}/video"], "VideoStream:is_keyframe")
+        assert keys[0][1] == [True]
+
+
+def test_tag_overlays_match_detections(study: Study, inputs: ReviewInputs,
+                                       rrd: dict[str, list[dict]]) -> None:
+    for task, recording in inputs.recordings.items():
+        role = review_role(study, task)
+        rows = rrd[f"/{role}/video/tags"]
+        strips = dict(temporal(rows, "LineStrips2D:strips"))
+        colors = dict(temporal(rows, "LineStrips2D:colors"))
+        labels = dict(temporal(rows, "LineStrips2D:labels"))
+        det = recording.detections
+        assert sorted(strips) == list(range(FRAMES[role]))  # every frame, empty ones clear the overlay
+        for frame in range(FRAMES[role]):
+            expected = det[det.frame == frame].sort_values("tag_id")
+            assert len(strips[frame]) == len(expected)
+            for strip, corners in zip(strips[frame], expected.corners, strict=True):
+                assert np.allclose(np.asarray(strip)[:4].reshape(-1), corners)
+                assert np.allclose(strip[0], strip[4])  # closed outline
+            if len(expected):
+                rejected = ~expected.accepted.to_numpy()
+                assert [c == review.REJECTED_RGBA for c in colors[frame]] == rejected.tolist()
+                assert labels[frame] == ["1", "4", "9 ✗ unknown_id"]
+        static = [r for r in rows if r.get("frame") is None]
+        assert any(r.get("LineStrips2D:show_labels") == [True] for r in static)
+
+
+def test_predictions_match_table(inputs: ReviewInputs, rrd: dict[str, list[dict]]) -> None:
+    predictions = inputs.predictions[inputs.predictions.participant == PARTICIPANT]
+    actual = inputs.recordings[inputs.study.actual_task].actions
+    for method, expected in predictions.groupby("method"):
+        expected = expected.sort_values("step")
+        rows = rrd[f"/predictions/{method}/row"]
+        true = temporal(rows, "true_action", "step")
+        assert [s for s, _ in true] == expected.step.tolist()  # one row per step
+        assert [v[0] for _, v in true] == expected.true_action.tolist()
+        assert [list(v) for _, v in temporal(rows, "predicted", "step")] == \
+               [list(p) for p in expected.predicted]
+        accuracy = rrd[f"/predictions/{method}/accuracy"]
+        running = [v[0] for _, v in temporal(accuracy, "Scalars:scalars", "step")]
+        assert np.allclose(running, expected.accuracy.cumsum() / np.arange(1, len(expected) + 1))
+        # On video time too, at each step's start, so the bars follow the video.
+        starts = sorted(as_ns(r["video_time"]) for r in rows if r.get("video_time") is not None)
+        assert starts == [int(round(t * 1e9)) for t in actual.t_start]
+        if method == "random_actions":
+            continue
+        bars = rrd[f"/predictions/{method}/q_values"]
+        values = dict(temporal(bars, "BarChart:values", "step"))
+        abscissa = dict(temporal(bars, "BarChart:abscissa", "step"))
+        assert sorted(values) == expected.step.tolist()
+        for step, q in zip(expected.step, expected.q_values, strict=True):
+            q = np.asarray(q)
+            feasible = np.flatnonzero(np.isfinite(q))
+            assert np.allclose(tensor(values[step]), q[feasible])
+            assert np.allclose(tensor(abscissa[step]), feasible)
+
+
+def tensor(cell: list[dict]) -> np.ndarray:
+    """The numbers of a TensorData cell (a struct with shape and a typed buffer union)."""
+    [data] = cell
+    buffer = data["buffer"]
+    return np.asarray(buffer[1] if isinstance(buffer, tuple) else buffer, dtype=float)
+
+
+def test_weights_and_features(inputs: ReviewInputs, rrd: dict[str, list[dict]]) -> None:
+    weights = inputs.weights[(inputs.weights.participant == PARTICIPANT)].set_index("method")
+    for method in ("paper", "maxent"):
+        for i, name in enumerate(review.FEATURE_NAMES):
+            [row] = [r for r in rrd[f"/weights/{method}/{name}"] if r.get("BarChart:values")]
+            assert np.allclose(tensor(row["BarChart:values"]), [weights.loc[method, name]])
+            assert np.allclose(tensor(row["BarChart:abscissa"]), [i])
+    canonical_steps = inputs.study.canonical.n_steps
+    ends = inputs.recordings[inputs.study.canonical_task].actions.t_end
+    for name in review.FEATURE_NAMES:
+        series = temporal(rrd[f"/canonical/features/{name}"], "Scalars:scalars", "step")
+        assert [s for s, _ in series] == list(range(canonical_steps))
+        times = temporal(rrd[f"/canonical/features/{name}"], "Scalars:scalars", "video_time")
+        assert [as_ns(t) for t, _ in times] == [int(round(t * 1e9)) for t in ends]
+    reward = temporal(rrd["/canonical/features/reward/paper"], "Scalars:scalars", "step")
+    assert len(reward) == canonical_steps
+
+
+def test_segments_are_spans(study: Study, inputs: ReviewInputs, rrd: dict[str, list[dict]]) -> None:
+    actions = inputs.recordings[study.actual_task].actions
+    logs = [r for r in rrd["/actual/segments"] if r.get("TextLog:text")]
+    assert len(logs) == 2 * len(actions)
+    by_text = {r["TextLog:text"][0]: r for r in logs}
+    first = next(r for t, r in by_text.items() if t.startswith("start step 0 "))
+    end0 = next(r for t, r in by_text.items() if t.startswith("end step 0 "))
+    assert (first["step"], end0["step"]) == (0, 1)  # the step index advances at t_end
+    assert as_ns(end0["video_time"]) == int(round(actions.t_end[0] * 1e9))
+    assert any("corrected by a person" in t and t.startswith("start step 2 ") for t in by_text)
+    assert any("flags: low_confidence" in t for t in by_text)
+    states = [r["StateChange:state"][0] for r in rrd["/actual/segments/action"] if r.get("StateChange:state")]
+    assert states[:2] == [f"0: {actions.action[0]}", ""]
+    assert states[4].endswith("✎")
+
+
+def test_context_documents(inputs: ReviewInputs, rrd: dict[str, list[dict]]) -> None:
+    [doc] = [r["TextDocument:text"][0] for r in rrd["/participant/explanations/canonical"]
+             if r.get("TextDocument:text")]
+    answers = inputs.explanations[(inputs.explanations.participant == PARTICIPANT)
+                                  & (inputs.explanations.task == inputs.study.canonical_task)]
+    assert all(a in doc for a in answers.answer)
+    [table] = [r["TextDocument:text"][0] for r in rrd["/participant/ratings/actual/table"]
+               if r.get("TextDocument:text")]
+    assert inputs.study.actual.actions[0].name in table
+
+
+def test_blueprint_is_saved(written: review.ReviewResult) -> None:
+    reader = RrdReader(written.path)
+    [blueprint] = reader.blueprints()
+    assert blueprint.application_id == review.APPLICATION_ID
+    rows = read_rrd_store(reader, blueprint)
+    # The time panel opens on video time.
+    assert [r["TimePanelBlueprint:timeline"] for r in rows["/time_panel"]] == [["video_time"]]
+    origins = {r["ViewBlueprint:space_origin"][0] for p, rs in rows.items() if p.startswith("/view/")
+               for r in rs if r.get("ViewBlueprint:space_origin")}
+    assert {"/actual/video", "/canonical/video", "/predictions/paper/q_values", "/predictions"} <= origins
+
+
+def read_rrd_store(reader: RrdReader, store: object) -> dict[str, list[dict]]:
+    rows: dict[str, list[dict]] = defaultdict(list)
+    for chunk in reader.stream(store=store):
+        rows[chunk.entity_path].extend(chunk.to_record_batch().to_pylist())
+    return rows
+
+
+def test_rrd_verify_passes(written: review.ReviewResult) -> None:
+    rerun = review.rerun_binary()
+    assert rerun is not None
+    done = subprocess.run([rerun, "rrd", "verify", str(written.path)], env=CI_ENV,
+                          capture_output=True, text=True, timeout=60)
+    output = done.stdout + done.stderr
+    assert done.returncode == 0, output
+    assert "verified without error" in output
+    assert "error" not in output.replace("without error", "").lower()
+
+
+def test_size_is_the_video_plus_a_little(written: review.ReviewResult, mcaps: dict[str, Path]) -> None:
+    video = sum(len(m.data) for mcap in mcaps.values() for _, m in iter_video_messages(mcap))
+    assert written.bytes == written.path.stat().st_size
+    assert written.bytes <= 1.2 * (video + 1_000_000)
+
+
+def test_missing_parts_are_reported_and_the_rest_written(inputs: ReviewInputs, tmp_path: Path) -> None:
+    study = inputs.study
+    canonical = inputs.recordings[study.canonical_task]
+    partial = replace(inputs, predictions=None, recordings={
+        study.canonical_task: replace(canonical, detections=None, actions=None),
+    })
+    result = write_review(partial, tmp_path / "review.rrd")
+    text = "\n".join(result.warnings)
+    for expected in ("canonical: no detections", "canonical: no actions", "actual: no recording",
+                     "predictions: none"):
+        assert expected in text
+    rows = read_rrd(result.path)
+    [missing] = [r["TextDocument:text"][0] for r in rows["/review/missing"] if r.get("TextDocument:text")]
+    assert all(w in missing for w in result.warnings)
+    assert result.video_samples == {study.canonical_task: FRAMES["canonical"]}
+    assert "/canonical/video" in rows and "/weights/paper/same_part" in rows
+    assert not any(p.startswith("/predictions") for p in rows)
+
+
+def test_no_mcap_still_draws_tags(inputs: ReviewInputs, tmp_path: Path) -> None:
+    task = inputs.study.actual_task
+    recording = replace(inputs.recordings[task], mcap=None)
+    result = write_review(replace(inputs, recordings={task: recording}), tmp_path / "review.rrd")
+    assert any("actual: no video MCAP" in w for w in result.warnings)
+    strips = temporal(read_rrd(result.path)["/actual/video/tags"], "LineStrips2D:strips")
+    assert len(strips) == recording.detections.frame.nunique()
+
+
+@pytest.mark.parametrize("damage", ["garbage", "truncated"])
+def test_corrupt_mcap_is_input_error_and_nothing_written(inputs: ReviewInputs, tmp_path: Path,
+                                                          damage: str) -> None:
+    task = inputs.study.actual_task
+    good = inputs.recordings[task].mcap
+    bad = tmp_path / "bad.mcap"
+    garbage(bad) if damage == "garbage" else truncate(good, bad, 0.5)
+    recordings = {**inputs.recordings, task: replace(inputs.recordings[task], mcap=bad)}
+    out = tmp_path / "out" / "review.rrd"
+    with pytest.raises(InputError) as err:
+        write_review(replace(inputs, recordings=recordings), out)
+    assert str(bad) in str(err.value)
+    assert not out.exists() and list(out.parent.iterdir()) == []  # no partial or temporary file
+
+
+def test_rewrite_replaces_atomically(inputs: ReviewInputs, written: review.ReviewResult,
+                                     tmp_path: Path) -> None:
+    out = tmp_path / "review.rrd"
+    out.write_bytes(b"old")
+    bad = garbage(tmp_path / "bad.mcap")
+    task = inputs.study.canonical_task
+    recordings = {**inputs.recordings, task: replace(inputs.recordings[task], mcap=bad)}
+    with pytest.raises(InputError):
+        write_review(replace(inputs, recordings=recordings), out)
+    assert out.read_bytes() == b"old"
+
+
+# --------------------------------------------------------------------------- study review
+
+
+def test_study_review(tables: dict[str, pd.DataFrame], tmp_path: Path) -> None:
+    path = write_study_review(tables["predictions"], tables["weights"], tmp_path / "study.rrd")
+    rows = read_rrd(path)
+    predictions = tables["predictions"]
+    for (method, participant), expected in predictions.groupby(["method", "participant"]):
+        series = temporal(rows[f"/accuracy/{method}/{participant}"], "Scalars:scalars", "step")
+        assert [s for s, _ in series] == sorted(expected.step)
+        assert np.allclose([v[0] for _, v in series], expected.sort_values("step").accuracy)
+    for method, expected in predictions.groupby("method"):
+        mean = temporal(rows[f"/accuracy/{method}/mean"], "Scalars:scalars", "step")
+        assert np.allclose([v[0] for _, v in mean], expected.groupby("step").accuracy.mean())
+    weights = tables["weights"]
+    for method in ("paper", "maxent"):
+        [row] = [r for r in rows[f"/weights/{method}/back_mental"] if r.get("BarChart:values")]
+        expected = weights[weights.method == method].sort_values("participant").back_mental
+        assert np.allclose(tensor(row["BarChart:values"]), expected)
+    assert RrdReader(path).blueprints()
+
+
+# --------------------------------------------------------------------------- viewer helpers
+
+
+def test_open_viewer_without_display_says_how(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(review.sys, "platform", "linux")
+    message = review.open_viewer(Path("out/P04/review.rrd"))
+    assert "rerun out/P04/review.rrd" in message and "--serve-web" in message
+
+
+def test_open_viewer_spawns_with_display(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = []
+
+    class FakePopen:
+        pid = 4242
+
+        def __init__(self, command: list[str], **_kwargs: object) -> None:
+            calls.append(command)
+
+    monkeypatch.setenv("DISPLAY", ":0")
+    monkeypatch.setattr(review, "rerun_binary", lambda: "/usr/bin/rerun")
+    monkeypatch.setattr(review.subprocess, "Popen", FakePopen)
+    message = review.open_viewer(Path("out/P04/review.rrd"))
+    assert calls == [["/usr/bin/rerun", "out/P04/review.rrd"]] and "4242" in message
+
+
+def test_serve_binds_loopback_only(written: review.ReviewResult) -> None:
+    with review.serve(written.path, env=CI_ENV, timeout=30) as served:
+        assert served.url.startswith("http://127.0.0.1:")
+        with urllib.request.urlopen(served.url.split("?")[0], timeout=10) as response:
+            assert response.status == 200
+        server = psutil.Process(served.process.pid)
+        processes = [server, *server.children(recursive=True)]  # `rerun` may be a wrapper script
+        listening = [c for p in processes for c in p.net_connections(kind="inet")
+                     if c.status == psutil.CONN_LISTEN]
+        assert listening and all(c.laddr.ip == "127.0.0.1" for c in listening)
+    assert served.process.poll() is not None
+    assert not [p for p in processes if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
