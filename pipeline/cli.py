@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -25,6 +27,8 @@ from pipeline.errors import InputError
 from pipeline.jobs import RecordingOutcome
 from pipeline.session import Session, Simulated
 from pipeline.study import Study, default_study_path, load_study
+from pipeline.transfer.features import FEATURE_NAMES
+from pipeline.transfer.stage import TransferConfig, TransferTables
 
 console = Console(highlight=False)
 
@@ -88,15 +92,37 @@ def build_parser() -> argparse.ArgumentParser:
     _study_arg(sim_session)
 
     for name, text in (("ingest", "overhead videos -> MCAP"),
-                       ("run", "the whole job for one session")):
+                       ("detect", "AprilTags in every ingested video"),
+                       ("segment", "detections -> action sequence (applies corrections.toml)"),
+                       ("run", "the whole job for one session: ingest .. review")):
         job = commands.add_parser(name, help=text)
         job.add_argument("session", type=Path, help="session folder or its session.toml")
-        job.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
-        job.add_argument("--salvage", action="store_true",
-                         help="keep the readable prefix of a truncated or corrupt video")
-        job.add_argument("--force", action="store_true", help="redo outputs that are up to date")
-        _study_arg(job)
+        _job_args(job)
+    review = commands.add_parser("review", help="Rerun recording of a session (or of the study)")
+    review.add_argument("session", type=Path, nargs="?", help="session folder or its session.toml")
+    review.add_argument("--study", dest="study_out", type=Path, metavar="OUT",
+                        help="write OUT/study.rrd from the study tables in OUT instead")
+    _job_args(review)
+    viewer = review.add_mutually_exclusive_group()
+    viewer.add_argument("--open", action="store_true", help="open the native viewer")
+    viewer.add_argument("--serve", action="store_true", help="serve the web viewer on 127.0.0.1")
+
+    study_run = study.add_parser("run", help="`pipeline run` for every session folder, then the "
+                                 "study tables")
+    study_run.add_argument("sessions", type=Path, help="folder of session folders")
+    _job_args(study_run)
     return parser
+
+
+def _job_args(job: argparse.ArgumentParser) -> None:
+    job.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
+    job.add_argument("--salvage", action="store_true",
+                     help="keep the readable prefix of a truncated or corrupt video")
+    job.add_argument("--force", action="store_true", help="redo outputs that are up to date")
+    job.add_argument("--workers", type=int, default=2, help="detection processes (default 2)")
+    job.add_argument("--trials", type=int, default=100, help="random-weight trials")
+    job.add_argument("--seed", type=int, default=0, help="seed of the random-weight baseline")
+    _study_arg(job)
 
 
 def print_results(summary: pd.DataFrame, tests: pd.DataFrame, n_steps: int) -> None:
@@ -197,21 +223,49 @@ def new_progress() -> Progress:
                     FramesPerSecond(), TimeRemainingColumn(), console=console, transient=True)
 
 
-def ingest_with_progress(args: argparse.Namespace) -> tuple[Session, list[RecordingOutcome]]:
-    from pipeline.jobs import ingest_session
-
-    study = load_study(args.study)
-    session = prepare_session(args.session, study)
-    with new_progress() as progress:
-        outcomes = ingest_session(session, args.out, salvage=args.salvage, force=args.force,
-                                  progress=progress_bars(progress))
+def print_outcomes(session: Session, outcomes: list[RecordingOutcome]) -> None:
     for outcome in outcomes:
         mark = {"written": "[green]✓[/]", "up to date": "[green]=[/]", "no video": "·",
                 "failed": "[red]✗[/]"}[outcome.status]
         where = outcome.output if outcome.output else ""
-        console.print(f"{mark} {session.participant} {outcome.task}: {outcome.status} {where}"
-                      + (f" ({outcome.detail})" if outcome.detail else ""))
-    return session, outcomes
+        console.print(f"{mark} {outcome.stage} {session.participant} {outcome.task}: {outcome.status} "
+                      f"{where}" + (f" ({outcome.detail})" if outcome.detail else ""))
+
+
+def ingest_with_progress(args: argparse.Namespace, study: Study,
+                         session: Session) -> list[RecordingOutcome]:
+    from pipeline.jobs import ingest_session
+
+    with new_progress() as progress:
+        outcomes = ingest_session(session, args.out, salvage=args.salvage, force=args.force,
+                                  progress=progress_bars(progress))
+    print_outcomes(session, outcomes)
+    return outcomes
+
+
+def detect_with_progress(args: argparse.Namespace, study: Study,
+                         session: Session) -> list[RecordingOutcome]:
+    from pipeline.jobs import detect_session
+
+    with new_progress() as progress:
+        outcomes = detect_session(study, session, args.out, force=args.force, workers=args.workers,
+                                  progress=progress_bars(progress))
+    print_outcomes(session, outcomes)
+    return outcomes
+
+
+def segment_and_report(args: argparse.Namespace, study: Study,
+                       session: Session) -> list[RecordingOutcome]:
+    from pipeline.jobs import output_path, segment_session
+    from pipeline.video.segment import format_quality
+
+    outcomes = segment_session(study, session, args.out, force=args.force)
+    print_outcomes(session, outcomes)
+    for outcome in outcomes:
+        quality = output_path(args.out, session, outcome.task, "quality.json")
+        if quality.is_file():
+            console.print(format_quality(json.loads(quality.read_text())))
+    return outcomes
 
 
 def prepare_session(path: Path, study: Study) -> Session:
@@ -230,13 +284,167 @@ def prepare_session(path: Path, study: Study) -> Session:
     return session
 
 
-def cmd_ingest(args: argparse.Namespace) -> int:
-    _, outcomes = ingest_with_progress(args)
+def _failed(outcomes: list[RecordingOutcome]) -> int:
     return 1 if any(o.status == "failed" for o in outcomes) else 0
 
 
+def _session(args: argparse.Namespace) -> tuple[Study, Session]:
+    study = load_study(args.study)
+    return study, prepare_session(args.session, study)
+
+
+def cmd_ingest(args: argparse.Namespace) -> int:
+    return _failed(ingest_with_progress(args, *_session(args)))
+
+
+def cmd_detect(args: argparse.Namespace) -> int:
+    return _failed(detect_with_progress(args, *_session(args)))
+
+
+def cmd_segment(args: argparse.Namespace) -> int:
+    return _failed(segment_and_report(args, *_session(args)))
+
+
+def _config(args: argparse.Namespace) -> TransferConfig:
+    return TransferConfig(trials=args.trials, seed=args.seed)
+
+
+def run_one(args: argparse.Namespace, study: Study, session: Session) -> int:
+    """ingest -> detect -> segment -> join + transfer (with a questionnaire) -> review."""
+    from pipeline.jobs import review_session, transfer_session
+
+    ingested = ingest_with_progress(args, study, session)
+    if _failed(ingested):
+        console.print("[red]stopped: a recording could not be ingested[/]")
+        return 1
+    detect_with_progress(args, study, session)
+    segment_and_report(args, study, session)
+    tables = None
+    if session.questionnaire is None:
+        console.print(f"{session.participant}: no questionnaire in {session.manifest}, so no "
+                      "ratings to join: stopped after segmenting (add `questionnaire = ...`).")
+    else:
+        tables = transfer_session(study, session, args.out, _config(args))
+    review = review_session(study, session, args.out)
+    print_run_summary(study, session, args.out, tables, review)
+    return 0
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    return cmd_ingest(args)
+    return run_one(args, *_session(args))
+
+
+def cmd_study_run(args: argparse.Namespace) -> int:
+    from pipeline.io.atomic import staged_directory
+    from pipeline.io.provenance import provenance
+    from pipeline.io.tables import write_table
+    from pipeline.jobs import collect_study_tables, session_folders
+    from pipeline.review import write_study_review
+
+    study = load_study(args.study)
+    folders = session_folders(args.sessions)
+    if not folders:
+        raise InputError(args.sessions, None, "no session folders (*/session.toml) found")
+    status, participants, sessions = 0, [], []
+    for folder in folders:
+        session = prepare_session(folder, study)
+        console.rule(f"{session.participant} ({folder})")
+        status = max(status, run_one(args, study, session))
+        if session.questionnaire is not None:
+            participants.append(session.participant)
+            sessions.append(session.manifest)
+    if not participants:
+        console.print("no session had a questionnaire: no study tables written")
+        return status
+    config = _config(args)
+    tables = collect_study_tables(args.out, participants, config.methods)
+    record = provenance({f"session_{i}": path for i, path in enumerate(sessions)}, config.as_dict(),
+                        "study run")
+    study_dir = args.out / "study"
+    with staged_directory(study_dir) as staging:
+        for name, frame in tables.items():
+            write_table(frame, name, staging / f"{name}.parquet", record)
+    write_study_review(tables["predictions"], tables["weights"], study_dir / "study.rrd")
+    print_results(tables["summary"], tables["tests"], study.actual.n_steps)
+    console.print(f"study tables: {study_dir}/ ; study review: rerun {study_dir / 'study.rrd'}")
+    return status
+
+
+def cmd_review(args: argparse.Namespace) -> int:
+    from pipeline.review import open_viewer, serve, write_study_review
+
+    study = load_study(args.study)
+    if args.study_out is not None:
+        folder = args.study_out / "study" if (args.study_out / "study").is_dir() else args.study_out
+        tables = {}
+        for name in ("predictions", "weights"):
+            path = folder / f"{name}.parquet"
+            if not path.is_file():
+                raise InputError(path, None, "missing: run `pipeline study run` or `study reproduce`")
+            tables[name] = pd.read_parquet(path)
+        path = write_study_review(tables["predictions"], tables["weights"], folder / "study.rrd")
+    elif args.session is not None:
+        from pipeline.jobs import review_session
+
+        session = prepare_session(args.session, study)
+        result = review_session(study, session, args.out)
+        for warning in result.warnings:
+            console.print(f"[yellow]note:[/] {warning}")
+        path = result.path
+    else:
+        raise InputError(None, "review", "give a SESSION or --study OUT")
+    console.print(f"review written: {path}")
+    if args.open:
+        console.print(open_viewer(path))
+    elif args.serve:
+        with serve(path) as viewer:
+            console.print(f"serving {path} on 127.0.0.1 only: {viewer.url}  (Ctrl-C to stop)")
+            with contextlib.suppress(KeyboardInterrupt):
+                viewer.process.wait()
+    return 0
+
+
+def print_run_summary(study: Study, session: Session, out: Path, tables: TransferTables | None,
+                      review: object) -> None:
+    from pipeline.jobs import mcap_path, output_path, recording_dir
+
+    console.rule(f"{session.participant}: summary")
+    for task in session.recordings:
+        actions = output_path(out, session, task, "actions.parquet")
+        if actions.is_file():
+            frame = pd.read_parquet(actions)
+            flagged = frame[frame.flags.map(len) > 0]
+            console.print(f"{task}: {len(frame)} steps found, {len(flagged)} flagged"
+                          + (f" (steps {', '.join(map(str, flagged.step))})" if len(flagged) else ""))
+    if tables is not None:
+        weights = tables.weights.set_index("method")
+        console.print("weights: " + "; ".join(
+            f"{m} " + ", ".join(f"{f}={weights.loc[m, f]:.2f}" for f in FEATURE_NAMES)
+            for m in weights.index))
+        predictions = tables.predictions
+        table = Table(title=f"{session.participant}: next-action prediction, actual task")
+        for column in ("step", "true action", "paper", "maxent", "random actions", "random weights"):
+            table.add_column(column, justify="right" if column == "step" else "left")
+        by = {m: predictions[predictions.method == m].set_index("step") for m in predictions.method.unique()}
+        for step in by["paper"].index:
+            true = int(by["paper"].loc[step, "true_action"])
+            cells = [f"{by[m].loc[step, 'accuracy']:.2f}" for m in ("paper", "maxent", "random_actions",
+                                                                     "random_weights")]
+            table.add_row(str(step), f"{true} {study.actual.actions[true].name}", *cells)
+        console.print(table)
+        console.print("mean accuracy: " + ", ".join(
+            f"{m} {by[m].accuracy.mean():.3f}" for m in by))
+    folder = recording_dir(out, session)
+    console.print("outputs:")
+    for task in session.recordings:
+        mcap = mcap_path(out, session, task)
+        if mcap.is_file():
+            console.print(f"  {mcap}  (open in Foxglove, or: rerun {mcap})")
+    for path in sorted(folder.glob("*.parquet")):
+        console.print(f"  {path}  (duckdb -c \"select * from '{path}'\")")
+    review_path = getattr(review, "path", None)
+    if review_path:
+        console.print(f"  {review_path}  (rerun {review_path})")
 
 
 def cmd_simulate_session(args: argparse.Namespace) -> int:
@@ -263,6 +471,10 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
 
 HANDLERS = {
     ("ingest", None): cmd_ingest,
+    ("detect", None): cmd_detect,
+    ("segment", None): cmd_segment,
+    ("review", None): cmd_review,
+    ("study", "run"): cmd_study_run,
     ("run", None): cmd_run,
     ("simulate", "session"): cmd_simulate_session,
     ("study", "reproduce"): cmd_study_reproduce,

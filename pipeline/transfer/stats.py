@@ -46,7 +46,8 @@ def paired_test(method: str, baseline: str, method_accuracy: np.ndarray,
     # scipy.special, because importing scipy.stats costs ~0.5 s at start-up.
     diff = a - b
     df = len(diff) - 1
-    t = float(diff.mean() / (diff.std(ddof=1) / np.sqrt(len(diff))))
+    with np.errstate(divide="ignore", invalid="ignore"):  # identical pairs: t = ±inf or nan, as scipy
+        t = float(diff.mean() / (diff.std(ddof=1) / np.sqrt(len(diff))))
     return PairedTest(method, baseline, t, df, float(2.0 * special.stdtr(df, -abs(t))))
 
 
