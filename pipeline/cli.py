@@ -40,8 +40,8 @@ METHOD_LABELS = {
 }
 
 
-def _study_arg(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--study", type=Path, default=default_study_path(),
+def _study_arg(parser: argparse.ArgumentParser, flag: str = "--study") -> None:
+    parser.add_argument(flag, dest="study", type=Path, default=default_study_path(),
                         help="study declaration (default: sessions/study.toml)")
 
 
@@ -102,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     review.add_argument("session", type=Path, nargs="?", help="session folder or its session.toml")
     review.add_argument("--study", dest="study_out", type=Path, metavar="OUT",
                         help="write OUT/study.rrd from the study tables in OUT instead")
-    _job_args(review)
+    _job_args(review, study_flag="--study-toml")
     viewer = review.add_mutually_exclusive_group()
     viewer.add_argument("--open", action="store_true", help="open the native viewer")
     viewer.add_argument("--serve", action="store_true", help="serve the web viewer on 127.0.0.1")
@@ -114,7 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _job_args(job: argparse.ArgumentParser) -> None:
+def _job_args(job: argparse.ArgumentParser, study_flag: str = "--study") -> None:
     job.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
     job.add_argument("--salvage", action="store_true",
                      help="keep the readable prefix of a truncated or corrupt video")
@@ -122,7 +122,7 @@ def _job_args(job: argparse.ArgumentParser) -> None:
     job.add_argument("--workers", type=int, default=2, help="detection processes (default 2)")
     job.add_argument("--trials", type=int, default=100, help="random-weight trials")
     job.add_argument("--seed", type=int, default=0, help="seed of the random-weight baseline")
-    _study_arg(job)
+    _study_arg(job, study_flag)
 
 
 def print_results(summary: pd.DataFrame, tests: pd.DataFrame, n_steps: int) -> None:
@@ -413,7 +413,7 @@ def print_run_summary(study: Study, session: Session, out: Path, tables: Transfe
         actions = output_path(out, session, task, "actions.parquet")
         if actions.is_file():
             frame = pd.read_parquet(actions)
-            flagged = frame[frame.flags.map(len) > 0]
+            flagged = frame[frame["flags"].map(len) > 0]
             console.print(f"{task}: {len(frame)} steps found, {len(flagged)} flagged"
                           + (f" (steps {', '.join(map(str, flagged.step))})" if len(flagged) else ""))
     if tables is not None:

@@ -30,15 +30,20 @@ def test_session_folder_is_complete(study, session_dir):
     assert set(ratings.participant) == {"P03"}
 
 
-def test_run_ingests_and_resumes(session_dir, tmp_path, capsys):
+def test_run_goes_end_to_end_and_resumes(session_dir, tmp_path, capsys):
+    """At 640x360 the object tags are too small to segment well: this checks the chain and
+    its resumption, tests/test_accuracy.py checks the segmentation at 1280x720."""
     out = tmp_path / "out"
     assert main(["run", str(session_dir), "--out", str(out)]) == 0
     first = capsys.readouterr().out
-    assert first.count("written") == 2
+    for stage in ("ingest", "detect", "segment"):
+        assert first.count(f"{stage} P03") == 2 and f"{stage} P03 actual: written" in first
     meta = read_recording_metadata(out / "P03" / "actual.mcap")
     assert meta["participant"] == "P03" and meta["transcoded"] == "false"
+    for name in ("predictions.parquet", "weights.parquet", "review.rrd", "actual.quality.json"):
+        assert (out / "P03" / name).is_file(), name
     assert main(["run", str(session_dir), "--out", str(out)]) == 0
-    assert capsys.readouterr().out.count("up to date") == 2
+    assert capsys.readouterr().out.count("up to date") == 6  # ingest, detect, segment x 2
 
 
 def test_a_failing_recording_gives_exit_1(session_dir, tmp_path, capsys):

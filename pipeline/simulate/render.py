@@ -25,10 +25,9 @@ from av.video.frame import PictureType
 
 from pipeline.io.atomic import atomic_path
 from pipeline.rig import Rig
-from pipeline.simulate.scene import HAND, Event, Plan, is_tool, plan_recording
+from pipeline.simulate.scene import HAND, SHOULDER_CM, Event, Plan, is_tool, plan_recording
 
 CANVAS_CM = (-18.0, -14.0, 138.0, 96.0)  # x0, y0, x1, y1 of the drawn world (table + floor)
-SHOULDER_CM = (64.0, 132.0)  # the participant's right shoulder, off the table
 OTHER_SHOULDER_CM = (22.0, 132.0)
 SKIN_BGR = (120, 152, 205)
 SLEEVE_BGR = (110, 80, 60)

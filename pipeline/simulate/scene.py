@@ -19,6 +19,7 @@ from pipeline.rig import PlaceSignature, Rig, RigTask, ToolSignature
 
 HAND = -1  # entity key of the participant's (right) hand
 REST_HAND = (64.0, 104.0)  # off the table, on the participant's side
+SHOULDER_CM = (64.0, 132.0)  # the participant's right shoulder, off the table
 TOOL_GRIP_CM = 11.5  # tag centre -> where the hand holds the handle
 TRUTH_DT = 0.001  # grid on which the truth spans are measured from the track
 
@@ -263,7 +264,7 @@ def plan_recording(rig: Rig, task_key: str, sequence: Sequence[int], rng: np.ran
 
 def _idle(rng: np.random.Generator) -> float:
     """Pause between actions: usually short, sometimes the participant thinks."""
-    return float(rng.uniform(2.0, 4.0) if rng.random() < 0.15 else rng.uniform(0.2, 1.0))
+    return float(rng.uniform(1.5, 3.0) if rng.random() < 0.1 else rng.uniform(0.2, 0.7))
 
 
 def _move_time(distance: float, rng: np.random.Generator, speed: tuple[float, float]) -> float:
@@ -281,9 +282,19 @@ def _reach(state: _State, paths: dict[int, Path], target: tuple[float, float],
 
 
 def _retract(state: _State, paths: dict[int, Path], release_xy: tuple[float, float],
-             rng: np.random.Generator) -> None:
+             rng: np.random.Generator, slide_off: bool = False) -> None:
+    """Hand back to rest. After placing a part it first slides off sideways, quickly:
+    retracting along the arm would keep the forearm over the part's tag, and a camera
+    must see the part come to rest (the place signature ends there)."""
     hand = paths[HAND]
     hand.key(state.t, release_xy, 0.0)
+    if slide_off:
+        arm = np.subtract(release_xy, SHOULDER_CM)
+        side = np.array([-arm[1], arm[0]]) / (np.linalg.norm(arm) or 1.0)
+        side *= 1.0 if release_xy[0] < 100 else -1.0  # towards the table's middle
+        release_xy = tuple(np.add(release_xy, side * rng.uniform(10.0, 12.0)))
+        state.t += rng.uniform(0.12, 0.16)
+        hand.key(state.t, release_xy, 0.0)
     rest = (REST_HAND[0] + rng.uniform(-8, 8), REST_HAND[1] + rng.uniform(-3, 3))
     state.t += _move_time(math.dist(release_xy, rest), rng, (60.0, 110.0))
     hand.key(state.t, rest, 0.0)
@@ -293,7 +304,7 @@ def _carry(state: _State, paths: dict[int, Path], tag: int, dest: tuple[float, f
            yaw: float, rng: np.random.Generator) -> None:
     path = paths[tag]
     path.key(state.t, state.where[tag], state.yaw[tag])
-    state.t += _move_time(math.dist(state.where[tag], dest), rng, (40.0, 70.0))
+    state.t += _move_time(math.dist(state.where[tag], dest), rng, (45.0, 80.0))
     path.key(state.t, dest, yaw)
     state.where[tag], state.yaw[tag] = dest, yaw
 
@@ -314,14 +325,14 @@ def _place(rig: Rig, task: RigTask, sig: PlaceSignature, state: _State,
     tag = int(rng.choice(free))
     _reach(state, paths, _grip(task, state, tag), rng)
     t_grasp = state.t
-    state.t += rng.uniform(0.2, 0.5)
+    state.t += rng.uniform(0.1, 0.25)
     t_start = state.t
     occupied = [state.where[o] for o in state.where if o != tag]
     dest = rest_spot(rig, state.where[sig.anchor], occupied, rng)
     _carry(state, paths, tag, dest, float(rng.uniform(-25, 25)), rng)
-    state.t += rng.uniform(0.2, 0.6)  # hand lingers on the placed part
+    state.t += rng.uniform(0.0, 0.05)  # the hand lets go as the part settles
     holds.append(Hold(t_grasp, state.t, tag))
-    _retract(state, paths, _grip(task, state, tag), rng)
+    _retract(state, paths, _grip(task, state, tag), rng, slide_off=True)
     state.placed.append(tag)
     return t_start, state.t, str(tag)
 
@@ -344,7 +355,7 @@ def _tool(rig: Rig, task: RigTask, sig: ToolSignature, state: _State, paths: dic
     tx, ty = state.where[target]
     off = rng.uniform(-1.0, 1.0, size=2)  # the head sits roughly, not exactly, on the target
     _carry(state, paths, tool, (tx + off[0], ty + off[1]), float(rng.uniform(-20, 20)), rng)
-    dwell = rig.thresholds.tool_dwell_s + rng.uniform(0.8, 3.0)
+    dwell = rig.thresholds.tool_dwell_s + rng.uniform(0.6, 2.0)
     wobbles.setdefault(tool, []).append(Wobble(
         state.t, state.t + dwell, float(rng.uniform(0.4, 0.9)), float(rng.uniform(6, 14)),
         float(rng.uniform(1.0, 2.2)), float(rng.uniform(0, 2 * math.pi))))

@@ -1,0 +1,509 @@
+"""Tag detections -> the action sequence of one recording (the segment stage).
+
+`segment_recording` is pure: detections in, a `Segmentation` out (actions
+table rows, raw events, quality report). `write_segmentation` is the thin
+writer: actions.parquet, the `/segments/actions` MCAP channel, quality JSON.
+
+Events follow the rig contract (`[rig]` of study.toml, thresholds from the Rig):
+- place O -> A: O rests in storage, leaves it, and comes to rest (a stillness of at
+  least `still_min_s`) on the workbench within `place_radius_cm` of A. Span: leaving
+  the storage rest .. the start of that stillness.
+- tool T @ X: T stays within `tool_radius_cm` of X's last known position for at least
+  `tool_dwell_s` (gaps up to `max_gap_s`). Span: the dwell.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import pandas as pd
+
+from pipeline.errors import InputError
+from pipeline.io.atomic import write_text_atomic
+from pipeline.io.mcap_rewrite import json_channel, rewrite_mcap
+from pipeline.io.tables import table_schema, write_table
+from pipeline.rig import PlaceSignature, Rig, RigTask, ToolSignature
+from pipeline.study import Study, TaskSpec
+from pipeline.tasks import build_task_graph, is_feasible
+from pipeline.video.corrections import Corrections, apply_corrections
+from pipeline.video.decode import Alignment, DecodeParams, Step, decode, fill_inferred
+from pipeline.video.tracks import Rest, Timeline, Track, build_timeline, build_track, true_runs
+
+SEGMENTS_TOPIC = "/segments/actions"
+SEGMENT_SCHEMA = "action_segment"
+REQUIRED_COLUMNS = ("frame", "t_ns", "tag_id", "table_x_cm", "table_y_cm", "accepted")
+NO_STORAGE_REST = 0.6  # confidence factor: the part was seen in storage but never at rest there
+
+
+class Candidate(NamedTuple):
+    """One reading of an event: action, confidence, the tags supporting it."""
+
+    action: int
+    confidence: float
+    tags: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class Event:
+    """A raw place or tool event; `candidates[0]` is the best reading."""
+
+    kind: str  # "place" | "tool"
+    candidates: tuple[Candidate, ...]
+    t_start: float
+    t_end: float
+    frame_start: int
+    frame_end: int
+    detail: dict[str, float] = field(default_factory=dict, compare=False)
+
+    @property
+    def action(self) -> int:
+        return self.candidates[0].action
+
+    @property
+    def confidence(self) -> float:
+        return self.candidates[0].confidence
+
+    @property
+    def tags(self) -> tuple[int, ...]:
+        return self.candidates[0].tags
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    actions: pd.DataFrame  # the actions table rows
+    events: list[Event]    # raw events before decoding
+    quality: dict[str, Any]
+    t0_ns: int = 0
+    steps: tuple[Step, ...] = ()
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _sigmoid(x: float) -> float:
+    return 1.0 / (1.0 + math.exp(-max(min(x, 50.0), -50.0)))
+
+
+def _margin(value: float, threshold: float, scale_fraction: float = 0.15) -> float:
+    """0.5 exactly at the threshold, -> 1 as `value` clears it (positive = on the good side)."""
+    return _sigmoid((value - threshold) / (scale_fraction * abs(threshold) or 1.0))
+
+
+def _coverage_score(coverage: float) -> float:
+    # a third of the frames seen is already convincing; none is not evidence
+    return _sigmoid((coverage - 0.3) / 0.1)
+
+
+def _in_zone(zone: Any, xy: np.ndarray) -> np.ndarray:
+    x, y = xy[..., 0], xy[..., 1]
+    with np.errstate(invalid="ignore"):
+        return (x >= zone.x0) & (x < zone.x1) & (y >= zone.y0) & (y < zone.y1)
+
+
+def _close_gaps(mask: np.ndarray, t: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """Fill False runs shorter than `max_gap_s` between True runs (brief exits, e.g. wobble)."""
+    out = mask.copy()
+    runs = true_runs(mask)
+    for (_, b), (a2, _) in zip(runs[:-1], runs[1:], strict=True):
+        if t[a2] - t[b] <= max_gap_s:
+            out[b:a2] = True
+    return out
+
+
+# --------------------------------------------------------------------------- tracks
+
+
+def build_tracks(detections: pd.DataFrame, timeline: Timeline, tags: Sequence[int],
+                 rig: Rig) -> dict[int, Track]:
+    """One track per task tag from the accepted detections with table positions."""
+    th = rig.thresholds
+    ok = _usable(detections)
+    frame = detections["frame"].to_numpy(np.int64)[ok]
+    tag_id = detections["tag_id"].to_numpy(np.int64)[ok]
+    xy = np.stack([detections["table_x_cm"].to_numpy(np.float64)[ok],
+                   detections["table_y_cm"].to_numpy(np.float64)[ok]], axis=1)
+    tracks = {}
+    for tag in tags:
+        mine = tag_id == tag
+        tracks[int(tag)] = build_track(int(tag), frame[mine], xy[mine], timeline,
+                                       still_speed_cm_s=th.still_speed_cm_s, still_min_s=th.still_min_s)
+    return tracks
+
+
+def _usable(detections: pd.DataFrame) -> np.ndarray:
+    accepted = detections["accepted"].fillna(False).to_numpy(bool)
+    x = pd.to_numeric(detections["table_x_cm"], errors="coerce").to_numpy(np.float64)
+    y = pd.to_numeric(detections["table_y_cm"], errors="coerce").to_numpy(np.float64)
+    return accepted & np.isfinite(x) & np.isfinite(y)
+
+
+# --------------------------------------------------------------------------- events
+
+
+@dataclass(frozen=True)
+class _Context:
+    rig: Rig
+    task: RigTask
+    tracks: dict[int, Track]
+    timeline: Timeline
+
+    def last_known(self, tag: int) -> np.ndarray:
+        """(F, 2) last known position; fixed objects fall back to the rig's position."""
+        track = self.tracks.get(tag)
+        out = track.last_known() if track is not None else np.full((self.timeline.n_frames, 2), np.nan)
+        fixed = {o.id: o.position for o in self.task.fixed}
+        if tag in fixed:
+            missing = np.isnan(out[:, 0])
+            if track is not None and track.n_observed:
+                # a fixed object seen later was there all along: back-fill its first sighting
+                out[missing] = track.xy[int(np.argmax(track.observed))]
+            else:
+                out[missing] = fixed[tag]
+        return out
+
+
+def detect_events(tracks: dict[int, Track], timeline: Timeline, rig: Rig, task_key: str) -> list[Event]:
+    """Place and tool events by the rig's signatures, in time order (by t_end)."""
+    ctx = _Context(rig, rig.tasks[task_key], tracks, timeline)
+    events = _place_events(ctx)
+    events += _tool_events(ctx)
+    return sorted(events, key=lambda e: (e.t_end, e.t_start, e.action))
+
+
+def _place_events(ctx: _Context) -> list[Event]:
+    by_object: dict[int, list[PlaceSignature]] = {}
+    for sig in ctx.task.signatures:
+        if isinstance(sig, PlaceSignature):
+            for obj in sig.objects:
+                by_object.setdefault(obj, []).append(sig)
+    events = []
+    for obj, sigs in by_object.items():
+        track = ctx.tracks.get(obj)
+        if track is not None and track.n_observed:
+            event = _place_event(ctx, obj, sigs, track)
+            if event is not None:
+                events.append(event)
+    return events
+
+
+def _place_event(ctx: _Context, obj: int, sigs: list[PlaceSignature], track: Track) -> Event | None:
+    """The first storage -> workbench rest of `obj` near one of its anchors (placed once)."""
+    rig, th, t = ctx.rig, ctx.rig.thresholds, ctx.timeline.t
+    in_storage = _in_zone(rig.storage, track.xy) & track.observed
+    last_storage: Rest | None = None
+    for rest in track.rests:
+        zone = rig.zone_of(*rest.xy)
+        if zone == "storage":
+            last_storage = rest
+            continue
+        if zone != "workbench":
+            continue
+        if last_storage is not None:
+            start, leave = last_storage.last, 1.0
+        else:
+            seen = np.flatnonzero(in_storage[:rest.first])
+            if not seen.size:
+                continue  # never seen in storage: no evidence it was picked up there
+            start, leave = int(seen[-1]), NO_STORAGE_REST
+        window = min(rest.last, ctx.timeline.frame_at(t[rest.first] + th.still_min_s))
+        coverage = float(track.observed[rest.first:window + 1].mean())
+        still = _margin(rest.duration(ctx.timeline), th.still_min_s)
+        candidates = []
+        for sig in sigs:
+            anchor = ctx.last_known(sig.anchor)[rest.first]
+            if np.isnan(anchor).any():
+                continue
+            distance = float(np.hypot(*(np.asarray(rest.xy) - anchor)))
+            if distance <= th.place_radius_cm:
+                # 1 cm inside a 20 cm radius is already fairly clear: scale 5 % of the radius
+                near = _sigmoid((th.place_radius_cm - distance) / (0.05 * th.place_radius_cm))
+                conf = max(near * still * _coverage_score(coverage) * leave, 1e-3)
+                candidates.append((Candidate(sig.action, conf, (obj, sig.anchor)), distance))
+        if not candidates:
+            continue  # put down elsewhere on the bench; it may still be moved to its anchor
+        candidates.sort(key=lambda c: (-c[0].confidence, c[1]))
+        return Event("place", tuple(c for c, _ in candidates), float(t[start]), float(t[rest.first]),
+                     start, rest.first,
+                     {"distance_cm": candidates[0][1], "still_s": rest.duration(ctx.timeline),
+                      "coverage": coverage})
+    return None
+
+
+def _tool_events(ctx: _Context) -> list[Event]:
+    by_tool: dict[int, list[ToolSignature]] = {}
+    for sig in ctx.task.signatures:
+        if isinstance(sig, ToolSignature):
+            by_tool.setdefault(sig.tool, []).append(sig)
+    events = []
+    for tool, sigs in by_tool.items():
+        track = ctx.tracks.get(tool)
+        if track is not None and track.n_observed:
+            events += _dwells(ctx, track, [(x, s.action) for s in sigs for x in s.targets])
+    return events
+
+
+def _dwells(ctx: _Context, tool: Track, targets: list[tuple[int, int]]) -> list[Event]:
+    """Dwells of one tool, each on the target nearest to it; other targets within reach
+    over most of the dwell are alternatives (two bolts close together)."""
+    th, t = ctx.rig.thresholds, ctx.timeline.t
+    radius = th.tool_radius_cm
+    usable = tool.known & (tool.gap_s <= th.max_gap_s) & _in_zone(ctx.rig.workbench, tool.xy)
+    dist = np.full((len(targets), ctx.timeline.n_frames), np.inf)
+    for j, (target, _) in enumerate(targets):
+        where = ctx.last_known(target)
+        ok = usable & _in_zone(ctx.rig.workbench, where)  # a target counts once it is on the bench
+        with np.errstate(invalid="ignore"):
+            d = np.hypot(*(tool.xy - where).T)
+        dist[j, ok] = d[ok]
+    if not len(targets):
+        return []
+    nearest = np.argmin(dist, axis=0)
+    near = dist.min(axis=0) < radius
+    spans = []
+    for j in range(len(targets)):
+        for a, b in true_runs(_close_gaps(near & (nearest == j), t, th.max_gap_s)):
+            if t[b] - t[a] >= th.tool_dwell_s:
+                spans.append((a, b, j))
+    spans.sort()
+    worked: set[int] = set()
+    events = []
+    for a, b, j in spans:
+        length = float(t[b] - t[a])
+        coverage = float(tool.observed[a:b + 1].mean())
+        scored = []
+        for k, (target, action) in enumerate(targets):
+            within = dist[k, a:b + 1] < radius
+            if target in worked or (k != j and within.mean() < 0.5):
+                continue  # each target is worked on once; a later dwell on it is no new action
+            distance = float(np.median(dist[k, a:b + 1][within]))
+            dwell = length * float(within.mean())
+            score = (_margin(dwell, th.tool_dwell_s)
+                     * _sigmoid((radius - distance) / (0.1 * radius)) * _coverage_score(coverage))
+            scored.append((score, distance, target, action, dwell))
+        if not scored:
+            continue
+        scored.sort(key=lambda s: (-s[0], s[1], s[2]))
+        best_per_action: dict[int, tuple] = {}
+        for item in scored:
+            best_per_action.setdefault(item[3], item)
+        total = sum(item[0] for item in best_per_action.values())
+        # targets of two signatures both fit (e.g. a main-wing and the tail-wing bolt): share the belief
+        candidates = tuple(Candidate(item[3], max(item[0] * item[0] / total, 1e-3), (tool.tag, item[2]))
+                           for item in best_per_action.values())
+        best = scored[0]
+        worked.add(best[2])
+        events.append(Event("tool", candidates, float(t[a]), float(t[b]), a, b,
+                            {"distance_cm": best[1], "dwell_s": best[4], "coverage": coverage}))
+    return events
+
+
+# --------------------------------------------------------------------------- decoding -> steps
+
+
+def steps_from_alignment(alignment: Alignment, events: Sequence[Event], timeline: Timeline,
+                         params: DecodeParams) -> list[Step]:
+    """Steps of the decoded sequence; inferred steps share the time between their neighbours."""
+    steps: list[Step | None] = []
+    for item in alignment.steps:
+        if item.event is None:
+            steps.append(None)
+            continue
+        event = events[item.event]
+        tags = next((c.tags for c in event.candidates if c.action == item.action), event.tags)
+        steps.append(Step(item.action, event.t_start, event.t_end, item.confidence,
+                          ("changed",) if item.changed else (), tags, event.frame_start,
+                          event.frame_end, False, item.event))
+    actions = [s.action for s in alignment.steps]
+    end_time = float(timeline.t[-1]) if timeline.n_frames else 0.0
+    out = fill_inferred(steps, actions, timeline, 0.0, end_time, params.inferred_confidence)
+    return [_flag_low(s, params.low_confidence) for s in out]
+
+
+def _flag_low(step: Step, threshold: float) -> Step:
+    if step.confidence < threshold and "low_confidence" not in step.flags:
+        return replace(step, flags=(*step.flags, "low_confidence"))
+    return step
+
+
+def actions_frame(steps: Sequence[Step], task: TaskSpec, participant: str) -> pd.DataFrame:
+    """The actions table rows (columns exactly as schemas/arrow/actions.json)."""
+    rows = {
+        "participant": [participant] * len(steps),
+        "task": [task.key] * len(steps),
+        "step": list(range(len(steps))),
+        "action_id": [s.action for s in steps],
+        "action": [task.actions[s.action].name for s in steps],
+        "t_start": [float(s.t_start) for s in steps],
+        "t_end": [float(s.t_end) for s in steps],
+        "confidence": [float(s.confidence) for s in steps],
+        "flags": [list(s.flags) for s in steps],
+        "evidence_tags": [[int(x) for x in s.evidence_tags] for s in steps],
+        "frame_start": [int(s.frame_start) for s in steps],
+        "frame_end": [int(s.frame_end) for s in steps],
+        "corrected": [bool(s.corrected) for s in steps],
+    }
+    frame = pd.DataFrame(rows, columns=table_schema("actions").names)
+    return frame.astype({"step": "int64", "action_id": "int64", "frame_start": "int64",
+                         "frame_end": "int64", "t_start": "float64", "t_end": "float64",
+                         "confidence": "float64", "corrected": "bool"})
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def segment_recording(detections: pd.DataFrame, study: Study, rig: Rig, task: str, participant: str,
+                      corrections: Corrections | None = None, detect_quality: dict | None = None,
+                      t0_ns: int | None = None, params: DecodeParams | None = None,
+                      frame_times_ns: np.ndarray | None = None) -> Segmentation:
+    """Detections of one recording -> its feasible, corrected action sequence (pure).
+
+    `frame_times_ns` (detect's `DetectResult.frame_times_ns`, one per video frame) gives the
+    exact frame grid; without it, frames are those seen in the detections (gaps interpolated).
+    """
+    params = params or DecodeParams()
+    spec = study.tasks[task]
+    rig_task = rig.tasks[task]
+    where = f"detections of {participant}/{task}"
+    missing = [c for c in REQUIRED_COLUMNS if c not in detections.columns]
+    if missing:
+        raise InputError(None, where, f"missing column(s) {missing}")
+    tag_ids = rig_task.tag_ids
+    usable = _usable(detections) & detections["tag_id"].isin(tag_ids).to_numpy()
+    if not usable.any():
+        raise InputError(None, where, f"none of the task's tags {sorted(tag_ids)} was detected "
+                                      "(wrong task, or no table homography?)")
+    if frame_times_ns is not None and len(frame_times_ns):
+        times = np.asarray(frame_times_ns, dtype=np.int64)
+        timeline = build_timeline(np.arange(times.size), times, t0_ns)
+    else:
+        timeline = build_timeline(detections["frame"].to_numpy(np.int64),
+                                  detections["t_ns"].to_numpy(np.int64), t0_ns)
+    tracks = build_tracks(detections, timeline, tag_ids, rig)
+    events = detect_events(tracks, timeline, rig, task)
+
+    graph = build_task_graph(spec)
+    end_time = float(timeline.t[-1])
+    bounds = [0.0] + [x for e in events for x in (e.t_start, e.t_end)] + [end_time]
+    gaps = [bounds[2 * i + 1] - bounds[2 * i] for i in range(len(events) + 1)]
+    alignment = decode(graph, [[(c.action, c.confidence) for c in e.candidates] for e in events],
+                       params, gaps)
+    steps = steps_from_alignment(alignment, events, timeline, params)
+    applied = 0
+    if corrections is not None:
+        entries = corrections.for_task(task)
+        if entries:
+            steps = apply_corrections(steps, spec, entries, corrections.path, timeline)
+            applied = len(entries)
+    feasible = is_feasible(spec, [s.action for s in steps])
+    if not feasible:  # pragma: no cover - decoding and corrections both guarantee feasibility
+        raise AssertionError(f"infeasible segmentation: {feasible.reason}")
+    actions = actions_frame(steps, spec, participant)
+    quality = quality_report(detections, tracks, timeline, rig_task, events, alignment, steps, spec,
+                             participant, detect_quality, corrections, applied)
+    return Segmentation(actions, events, quality, timeline.t0_ns, tuple(steps))
+
+
+def quality_report(detections: pd.DataFrame, tracks: dict[int, Track], timeline: Timeline,
+                   rig_task: RigTask, events: Sequence[Event], alignment: Alignment,
+                   steps: Sequence[Step], spec: TaskSpec, participant: str,
+                   detect_quality: dict | None, corrections: Corrections | None,
+                   applied: int) -> dict[str, Any]:
+    """A short JSON-able summary: tag visibility, detect's numbers, what decoding changed."""
+    n = max(timeline.n_frames, 1)
+    visibility = {str(tag): {"name": rig_task.name_of(tag), "frames_seen": track.n_observed,
+                             "visible_fraction": round(track.n_observed / n, 4)}
+                  for tag, track in sorted(tracks.items())}
+    detect_quality = dict(detect_quality or {})
+    rejected = detect_quality.get("rejected")
+    if rejected is None and "reject_reason" in detections.columns:
+        refused = detections.loc[~detections["accepted"].fillna(False).astype(bool), "reject_reason"]
+        rejected = {str(k): int(v) for k, v in refused.fillna("unknown").value_counts().sort_index().items()}
+    homography = _homography_summary(detect_quality)
+    return {
+        "participant": participant,
+        "task": spec.key,
+        "t0_ns": timeline.t0_ns,
+        "frames": timeline.n_frames,
+        "duration_s": round(float(timeline.t[-1]) if timeline.n_frames else 0.0, 3),
+        "tag_visibility": visibility,
+        "rejected_detections": rejected or {},
+        "homography": homography,
+        "events": len(events),
+        "raw_sequence": [e.action for e in events],
+        "raw_feasible": bool(is_feasible(spec, [e.action for e in events])),
+        "decode_cost": round(alignment.cost, 4),
+        "dropped_events": [{"event": i, "action_id": events[i].action,
+                            "action": spec.actions[events[i].action].name,
+                            "t_start": round(events[i].t_start, 3), "t_end": round(events[i].t_end, 3),
+                            "confidence": round(events[i].confidence, 4),
+                            "tags": list(events[i].tags)} for i in alignment.dropped],
+        "corrections_file": str(corrections.path) if corrections is not None and applied else None,
+        "corrections_applied": applied,
+        "flagged_steps": [{"step": k, "action_id": s.action, "action": spec.actions[s.action].name,
+                           "flags": list(s.flags), "confidence": round(s.confidence, 4)}
+                          for k, s in enumerate(steps) if s.flags],
+    }
+
+
+def _homography_summary(detect_quality: dict[str, Any]) -> dict[str, Any] | None:
+    """Detect's homography error (and bumps), without its per-segment detail."""
+    value = detect_quality.get("homography")
+    if isinstance(value, dict):
+        return {k: value[k] for k in ("reprojection_error_px", "bumps") if k in value}
+    flat = {k: v for k, v in sorted(detect_quality.items()) if "homography" in k}
+    return flat or None
+
+
+def format_quality(quality: dict[str, Any]) -> str:
+    """A few lines for the terminal."""
+    lines = [f"{quality['participant']}/{quality['task']}: {quality['events']} events -> "
+             f"{quality['events'] - len(quality['dropped_events'])} kept, "
+             f"{len(quality['dropped_events'])} dropped, {len(quality['flagged_steps'])} flagged step(s)"]
+    hidden = [f"{v['name']} ({tag}) {v['visible_fraction']:.0%}"
+              for tag, v in quality["tag_visibility"].items() if v["visible_fraction"] < 0.5]
+    if hidden:
+        lines.append("  mostly hidden tags: " + ", ".join(hidden))
+    for s in quality["flagged_steps"]:
+        flags = ", ".join(s["flags"])
+        lines.append(f"  step {s['step']}: {s['action']} [{flags}] conf {s['confidence']:.2f}")
+    return "\n".join(lines)
+
+
+def segment_messages(seg: Segmentation) -> list[tuple[int, dict[str, Any]]]:
+    """One `/segments/actions` message per step, logged at the step's end."""
+    out = []
+    for row in seg.actions.itertuples(index=False):
+        message = {
+            "participant": row.participant, "task": row.task, "step": int(row.step),
+            "action_id": int(row.action_id), "action": row.action,
+            "t_start": float(row.t_start), "t_end": float(row.t_end),
+            "confidence": float(row.confidence), "flags": [str(f) for f in row.flags],
+            "corrected": bool(row.corrected), "evidence_tags": [int(x) for x in row.evidence_tags],
+            "frame_start": int(row.frame_start), "frame_end": int(row.frame_end),
+        }
+        out.append((seg.t0_ns + max(0, round(float(row.t_end) * 1e9)), message))
+    return sorted(out, key=lambda m: (m[0], m[1]["step"]))
+
+
+def write_segmentation(mcap_path: Path | None, seg: Segmentation, parquet_path: Path, quality_path: Path,
+                       provenance: dict) -> None:
+    """actions.parquet (schema-checked), quality JSON, and the MCAP channel (if an MCAP is given)."""
+    write_table(seg.actions, "actions", parquet_path, provenance)
+    write_text_atomic(quality_path, json.dumps(seg.quality, indent=2, sort_keys=True, default=_jsonable)
+                      + "\n")
+    if mcap_path is not None:
+        rewrite_mcap(mcap_path, add=[json_channel(SEGMENTS_TOPIC, SEGMENT_SCHEMA, segment_messages(seg))])
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
