@@ -4,7 +4,12 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench lint reproduce clean
+.PHONY: run test bench accuracy lint reproduce example-study clean
+
+# Rerun's SDK and CLI send anonymous usage data unless CI is set: the jobs that
+# write or read .rrd files run with CI=1. (`make test` sets it inside the suite,
+# after noting whether this is a real CI run.)
+NO_TELEMETRY := CI=1
 
 $(BIN)/python:
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=...)"; exit 2; }
@@ -15,17 +20,26 @@ $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[test]'
 	@touch $(STAMP)
 
-# The main job on the bundled synthetic example (no ../shared needed).
+# The main job on the bundled example session (rendered on first use; no ../shared needed):
+# render -> ingest -> detect -> segment -> join -> transfer -> review.
 run: $(STAMP)
+	$(NO_TELEMETRY) $(BIN)/pipeline run sessions/example --out out
+
+# A synthetic study in the published layout, reproduced, with the true weights to compare.
+example-study: $(STAMP)
 	$(BIN)/pipeline simulate study --out out/example-study --seed 7
-	$(BIN)/pipeline study reproduce --data out/example-study --out out/example --truth out/example-study/truth_weights.csv
+	$(BIN)/pipeline study reproduce --data out/example-study --out out/example-study-results --truth out/example-study/truth_weights.csv
+
+# Segmentation accuracy on simulated sessions of all 19 published participants, both profiles.
+accuracy: $(STAMP)
+	$(NO_TELEMETRY) $(BIN)/python -m pipeline.evaluate --data $${STUDY_DATA:-../shared/study-2022}
 
 test: $(STAMP)
 	$(BIN)/ruff check pipeline tests bench
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
-	$(BIN)/python bench/run.py
+	$(NO_TELEMETRY) $(BIN)/python bench/run.py
 
 # Reproduce the published study from ../shared/study-2022 (or $$STUDY_DATA).
 reproduce: $(STAMP)

@@ -434,6 +434,9 @@ def print_run_summary(study: Study, session: Session, out: Path, tables: Transfe
         console.print(table)
         console.print("mean accuracy: " + ", ".join(
             f"{m} {by[m].accuracy.mean():.3f}" for m in by))
+        truth = session.root / "truth_weights.csv"
+        if session.simulated is not None and truth.is_file():
+            print_truth_comparison(tables.weights, truth)
     folder = recording_dir(out, session)
     console.print("outputs:")
     for task in session.recordings:

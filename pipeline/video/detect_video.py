@@ -1,0 +1,129 @@
+"""Decode frame ranges of an ingested MCAP's video (Annex B samples) to grey images.
+
+Every keyframe of the ingested stream carries its parameter sets, so a range
+[start, stop) decodes from the last keyframe at or before `start`; earlier
+messages are read but not decoded.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import av
+import av.error
+import numpy as np
+from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
+from mcap.reader import make_reader
+
+from pipeline.errors import InputError
+from pipeline.io.mcap_video import VIDEO_TOPIC
+
+DECODERS = {"h264": "h264", "h265": "hevc"}
+_KEY_TYPES = {"h264": frozenset({5}), "h265": frozenset(range(16, 24))}
+_VCL = {"h264": frozenset(range(1, 6)), "h265": frozenset(range(0, 32))}
+
+
+def video_frame_count(mcap_path: Path) -> int:
+    """Number of /overhead/video messages; InputError if the channel is missing."""
+    try:
+        with open(mcap_path, "rb") as handle:
+            summary = make_reader(handle).get_summary()
+    except OSError as exc:
+        raise InputError(mcap_path, None, f"cannot read MCAP ({exc.strerror})") from None
+    except Exception as exc:  # the mcap reader raises many types on corrupt files
+        raise InputError(mcap_path, None, f"not a readable MCAP file: {exc}") from None
+    if summary is None:
+        raise InputError(mcap_path, None, "MCAP has no summary (not finished writing?)")
+    ids = [c.id for c in summary.channels.values() if c.topic == VIDEO_TOPIC]
+    if not ids:
+        raise InputError(mcap_path, None, "no /overhead/video channel; run `pipeline ingest` first")
+    counts = summary.statistics.channel_message_counts if summary.statistics else {}
+    return int(sum(counts.get(i, 0) for i in ids))
+
+
+def is_keyframe(data: bytes, codec: str) -> bool:
+    """True if the Annex B sample holds a random-access picture (IDR / IRAP)."""
+    hevc = codec == "h265"
+    pos = data.find(b"\x00\x00\x01")
+    while pos >= 0 and pos + 3 < len(data):
+        header = data[pos + 3]
+        nal = (header >> 1) & 0x3F if hevc else header & 0x1F
+        if nal in _KEY_TYPES[codec]:
+            return True
+        if nal in _VCL[codec]:
+            return False  # the first slice decides; parameter sets and SEI come before it
+        pos = data.find(b"\x00\x00\x01", pos + 3)
+    return False
+
+
+def _messages(mcap_path: Path) -> Iterator[tuple[int, CompressedVideo]]:
+    with open(mcap_path, "rb") as handle:
+        reader = make_reader(handle)
+        for _schema, _channel, message in reader.iter_messages(topics=[VIDEO_TOPIC],
+                                                               log_time_order=True):
+            yield message.log_time, CompressedVideo.FromString(message.data)
+
+
+def decode_range(mcap_path: Path, start: int = 0,
+                 stop: int | None = None) -> Iterator[tuple[int, int, np.ndarray]]:
+    """(frame index, log time ns, grey image) for frames [start, stop).
+
+    The grey image is the decoder's luma plane (a view, valid until the next frame):
+    no colour conversion, which would cost about as much as the decoding.
+    """
+    pending: list[tuple[int, bytes]] = []  # since the last keyframe, before `start`
+    decoder = None
+    codec = None
+    times: dict[int, int] = {}
+    for index, (t_ns, message) in enumerate(_messages(mcap_path)):
+        if stop is not None and index >= stop:
+            break
+        if codec is None:
+            codec = message.format or "h264"
+            if codec not in DECODERS:
+                raise InputError(mcap_path, f"{VIDEO_TOPIC} frame {index}",
+                                 f"unsupported video format {codec!r} (expected h264 or h265)")
+        if index < start:
+            if is_keyframe(message.data, codec):
+                pending = []
+            pending.append((index, message.data))
+            continue
+        if decoder is None:
+            decoder = av.CodecContext.create(DECODERS[codec], "r")
+            decoder.thread_count = 1  # parallelism comes from chunks in separate processes
+            for i, data in pending:
+                _decode(decoder, data, i, mcap_path)  # reference frames before the range
+            pending = []
+        times[index] = t_ns
+        for frame in _decode(decoder, message.data, index, mcap_path):
+            if frame.pts >= start:
+                yield frame.pts, times.pop(frame.pts), _luma(frame)
+    if decoder is not None:
+        for frame in _flush(decoder, mcap_path):
+            if frame.pts >= start:
+                yield frame.pts, times.pop(frame.pts), _luma(frame)
+
+
+def _decode(decoder: av.CodecContext, data: bytes, index: int, path: Path) -> list[av.VideoFrame]:
+    packet = av.Packet(data)
+    packet.pts = packet.dts = index
+    try:
+        return decoder.decode(packet)
+    except av.error.FFmpegError as exc:
+        raise InputError(path, f"{VIDEO_TOPIC} frame {index}", f"undecodable video ({exc})") from None
+
+
+def _flush(decoder: av.CodecContext, path: Path) -> list[av.VideoFrame]:
+    try:
+        return decoder.decode(None)
+    except av.error.FFmpegError as exc:
+        raise InputError(path, VIDEO_TOPIC, f"undecodable video at the end ({exc})") from None
+
+
+def _luma(frame: av.VideoFrame) -> np.ndarray:
+    if frame.format.name not in ("yuv420p", "yuvj420p", "yuv422p", "yuv444p", "gray"):
+        return frame.to_ndarray(format="gray")
+    plane = frame.planes[0]
+    rows = np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)
+    return rows[:, :plane.width]

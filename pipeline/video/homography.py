@@ -1,0 +1,258 @@
+"""Image -> table-plane homography from the four fixed corner tags, per camera segment.
+
+The corner tags are observed in many frames, each observation a noisy (or, when a
+hand hides a tag, missing) image position of a known table point. Per segment we
+take each corner's median image position (robust to stray detections), fit the
+homography to the medians and count the observations within `inlier_px` of them.
+A camera bump shows as every visible corner tag jumping by the same kind of
+distance and staying there; the frames from that point get their own segment.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+Matrix = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+
+
+@dataclass(frozen=True)
+class HomographyParams:
+    inlier_px: float = 4.0        # observation within this of its corner's median: an inlier
+    bump_px: float = 6.0          # a corner tag this far from its reference has moved
+    bump_min_frames: int = 10     # ... in this many consecutive observed frames: a bump
+    bump_min_tags: int = 2        # ... and at least this many corner tags moved together
+    reference_frames: int = 15    # a segment's reference position: median of its first N sightings
+
+
+@dataclass(frozen=True)
+class HomographySegment:
+    """Frames [start_frame, end_frame) share `matrix` (image px -> table cm)."""
+
+    start_frame: int
+    end_frame: int
+    matrix: Matrix
+    inliers: int
+    observations: int
+    reprojection_error_px: float   # RMS image distance of inlier observations to the fit
+    bumped: bool                   # True when this segment starts at a detected camera bump
+    corners_seen: tuple[int, ...]
+    fallback: str | None = None    # how the matrix was obtained when < 4 corners were seen
+
+    @property
+    def array(self) -> np.ndarray:
+        return np.asarray(self.matrix, dtype=float)
+
+    def as_dict(self) -> dict[str, object]:
+        return {"start_frame": self.start_frame, "end_frame": self.end_frame,
+                "matrix": [list(r) for r in self.matrix], "inliers": self.inliers,
+                "observations": self.observations,
+                "reprojection_error_px": round(self.reprojection_error_px, 4),
+                "bumped": self.bumped, "corners_seen": list(self.corners_seen),
+                "fallback": self.fallback}
+
+
+class NotEnoughCorners(ValueError):
+    """Fewer than four distinct corner tags were seen; no homography can be fitted."""
+
+
+# --------------------------------------------------------------------------- small numpy helpers
+
+
+def apply_homography(h: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Map (N, 2) points through a 3x3 homography."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    p = np.column_stack([pts, np.ones(len(pts))]) @ np.asarray(h, dtype=float).T
+    return p[:, :2] / p[:, 2:3]
+
+
+def fit_homography(image_pts: np.ndarray, table_pts: np.ndarray, ransac_px: float = 4.0,
+                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """RANSAC homography image -> table over arbitrary correspondences; (H, inlier mask).
+
+    `ransac_px` is measured in image pixels (the fit runs table -> image, then is inverted),
+    since that is where the detection noise lives.
+    """
+    image_pts = np.asarray(image_pts, dtype=np.float64).reshape(-1, 2)
+    table_pts = np.asarray(table_pts, dtype=np.float64).reshape(-1, 2)
+    if len(image_pts) < 4:
+        raise NotEnoughCorners(f"need at least 4 correspondences, got {len(image_pts)}")
+    cv2.setRNGSeed(seed)  # RANSAC sampling, for deterministic output
+    table_to_image, mask = cv2.findHomography(table_pts, image_pts, cv2.RANSAC, ransac_px,
+                                              maxIters=4000, confidence=0.999)
+    if table_to_image is None:
+        raise NotEnoughCorners("degenerate correspondences (collinear points?)")
+    inliers = mask.ravel().astype(bool)
+    h = np.linalg.inv(table_to_image)
+    return h / h[2, 2], inliers
+
+
+def reprojection_errors(h: np.ndarray, image_pts: np.ndarray, table_pts: np.ndarray) -> np.ndarray:
+    """Image-pixel distance between each observation and its table point mapped back."""
+    back = apply_homography(np.linalg.inv(h), table_pts)
+    return np.hypot(*(back - np.asarray(image_pts, dtype=float).reshape(-1, 2)).T)
+
+
+def _as_matrix(h: np.ndarray) -> Matrix:
+    h = h / h[2, 2]
+    return tuple(tuple(float(v) for v in row) for row in h)  # type: ignore[return-value]
+
+
+# --------------------------------------------------------------------------- bump detection
+
+
+def find_bumps(frames: np.ndarray, ids: np.ndarray, xy: np.ndarray,
+               params: HomographyParams = HomographyParams()) -> list[int]:
+    """First frames of camera segments after the first (frame indices where a bump starts).
+
+    `frames`, `ids`, `xy`: corner-tag observations (any order). A frame is a bump
+    candidate when at least `bump_min_tags` visible corners sit more than `bump_px` from
+    their segment reference and none sits near it; `bump_min_frames` consecutive
+    candidates make a bump, which starts at the first of them. Single-frame glitches and
+    a hand hiding some corners never qualify.
+    """
+    order = np.lexsort((ids, frames))
+    frames, ids, xy = frames[order], ids[order], np.asarray(xy, dtype=float)[order]
+    unique, starts = np.unique(frames, return_index=True)
+    bounds = np.append(starts, len(frames))
+    bumps: list[int] = []
+    i = 0
+    while i < len(unique):
+        i = _scan_segment(unique, bounds, ids, xy, i, params)
+        if i < len(unique):
+            bumps.append(int(unique[i]))
+    return bumps
+
+
+def _scan_segment(unique: np.ndarray, bounds: np.ndarray, ids: np.ndarray, xy: np.ndarray,
+                  first: int, params: HomographyParams) -> int:
+    """Index (into `unique`) of the first frame of the next segment, or len(unique)."""
+    sightings: dict[int, list[np.ndarray]] = {}
+    reference: dict[int, np.ndarray] = {}
+    run_start, run = -1, 0
+    for k in range(first, len(unique)):
+        moved = still = 0
+        for j in range(bounds[k], bounds[k + 1]):
+            tag = int(ids[j])
+            ref = reference.get(tag)
+            if ref is None:
+                continue
+            if np.hypot(*(xy[j] - ref)) > params.bump_px:
+                moved += 1
+            else:
+                still += 1
+        if moved >= params.bump_min_tags and still == 0:
+            run_start, run = (k, 1) if run == 0 else (run_start, run + 1)
+            if run >= params.bump_min_frames:
+                return run_start
+            continue
+        run = 0
+        # references come from the segment's first sightings (median: a glitch cannot set them)
+        for j in range(bounds[k], bounds[k + 1]):
+            tag = int(ids[j])
+            seen = sightings.setdefault(tag, [])
+            if len(seen) < params.reference_frames:
+                seen.append(xy[j])
+                reference[tag] = np.median(np.asarray(seen), axis=0)
+    return len(unique)
+
+
+# --------------------------------------------------------------------------- segments
+
+
+def estimate_segments(frames: np.ndarray, ids: np.ndarray, xy: np.ndarray,
+                      corners: Mapping[int, tuple[float, float]], n_frames: int,
+                      params: HomographyParams = HomographyParams()
+                      ) -> tuple[list[HomographySegment], np.ndarray]:
+    """Homography segments covering frames [0, n_frames) and an inlier flag per observation.
+
+    Observations are corner-tag detections (frame, tag id, image xy); `corners` maps
+    each corner tag id to its table-plane centre. Raises NotEnoughCorners when the
+    first segment has fewer than four distinct corner tags; a later (bumped) segment
+    with fewer falls back to the previous homography moved by the similarity transform
+    of the corners it does see.
+    """
+    frames = np.asarray(frames, dtype=np.int64)
+    ids = np.asarray(ids, dtype=np.int64)
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    known = np.isin(ids, list(corners))
+    starts = [0, *find_bumps(frames[known], ids[known], xy[known], params)]
+    ends = [*starts[1:], n_frames]
+    inlier = np.zeros(len(frames), dtype=bool)
+    segments: list[HomographySegment] = []
+    previous_medians: dict[int, np.ndarray] = {}
+    for index, (start, end) in enumerate(zip(starts, ends, strict=True)):
+        in_seg = known & (frames >= start) & (frames < end)
+        medians = {int(tag): np.median(xy[in_seg & (ids == tag)], axis=0)
+                   for tag in np.unique(ids[in_seg])}
+        close = np.zeros(len(frames), dtype=bool)
+        for tag, median in medians.items():
+            sel = in_seg & (ids == tag)
+            close[sel] = np.hypot(*(xy[sel] - median).T) <= params.inlier_px
+        inlier |= close
+        fallback = None
+        if len(medians) >= 4:
+            tags = sorted(medians)
+            image_pts = xy[close]
+            table_pts = np.array([corners[int(t)] for t in ids[close]], dtype=float)
+            # least squares over every inlier sighting (equivalently, weighted medians)
+            table_to_image, _ = cv2.findHomography(table_pts, image_pts, 0)
+            if table_to_image is None:
+                raise NotEnoughCorners(f"frames {start}-{end}: degenerate corner tag positions")
+            h = np.linalg.inv(table_to_image)
+        elif index == 0:
+            raise NotEnoughCorners(f"only corner tags {sorted(medians)} seen")
+        else:
+            tags = sorted(medians)
+            h, fallback = _moved(segments[-1].array, previous_medians, medians)
+        errors = reprojection_errors(h, xy[close],
+                                     np.array([corners[int(t)] for t in ids[close]], dtype=float))
+        rms = float(np.sqrt(np.mean(errors ** 2))) if len(errors) else 0.0
+        segments.append(HomographySegment(
+            start_frame=int(start), end_frame=int(end), matrix=_as_matrix(h),
+            inliers=int(close.sum()), observations=int(in_seg.sum()),
+            reprojection_error_px=rms, bumped=index > 0, corners_seen=tuple(tags),
+            fallback=fallback))
+        previous_medians = {**previous_medians, **medians}
+    return segments, inlier
+
+
+def _moved(previous: np.ndarray, before: Mapping[int, np.ndarray],
+           after: Mapping[int, np.ndarray]) -> tuple[np.ndarray, str]:
+    """The previous homography composed with the image motion of the shared corner tags."""
+    shared = sorted(set(before) & set(after))
+    if not shared:
+        return previous, "previous segment (no shared corner tags)"
+    src = np.array([before[t] for t in shared], dtype=np.float64)
+    dst = np.array([after[t] for t in shared], dtype=np.float64)
+    if len(shared) == 1:
+        motion = np.eye(3)
+        motion[:2, 2] = dst[0] - src[0]
+        how = "previous segment shifted by 1 corner tag"
+    else:
+        affine, _ = cv2.estimateAffinePartial2D(src, dst, method=cv2.LMEDS)
+        motion = np.vstack([affine, [0.0, 0.0, 1.0]])
+        how = f"previous segment moved by {len(shared)} corner tags (similarity)"
+    h = previous @ np.linalg.inv(motion)
+    return h / h[2, 2], how
+
+
+def segment_index(segments: list[HomographySegment], frames: np.ndarray) -> np.ndarray:
+    """Index of the segment holding each frame."""
+    starts = np.array([s.start_frame for s in segments])
+    return np.searchsorted(starts, np.asarray(frames), side="right") - 1
+
+
+def to_table(segments: list[HomographySegment], frames: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Table-plane cm of image points, each through its frame's segment homography."""
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    out = np.full_like(xy, np.nan)
+    which = segment_index(segments, frames)
+    for k, segment in enumerate(segments):
+        sel = which == k
+        if sel.any():
+            out[sel] = apply_homography(segment.array, xy[sel])
+    return out

@@ -1,0 +1,284 @@
+"""The detect stage on composed and rendered clips: rejections, fast path, outputs, bad input."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import cv2
+import jsonschema
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+from mcap_protobuf.decoder import DecoderFactory
+
+from pipeline.errors import InputError
+from pipeline.io.schemas import schema_dir
+from pipeline.io.tables import read_provenance, table_schema
+from pipeline.rig import Rig, load_rig
+from pipeline.study import Study, load_study
+from pipeline.video.detect import (
+    ANNOTATIONS_TOPIC,
+    DETECTIONS_TOPIC,
+    DetectorConfig,
+    DetectResult,
+    detect_recording,
+    load_detector_config,
+    teleports,
+    write_detections,
+)
+from pipeline.video.detect_video import decode_range
+from pipeline.video.ingest import ingest_recording
+
+PX_PER_CM = 8.0           # of the top-down canvas
+SIZE = (960, 640)         # camera image
+FPS = 30
+# canvas px -> camera px: a little rotation, scale and perspective
+CAMERA = np.array([[0.95, 0.03, 22.0], [-0.02, 0.96, 18.0], [1e-5, -2e-5, 1.0]])
+
+Layout = Callable[[int], dict[int, tuple[float, float]]]
+
+
+@pytest.fixture(scope="module")
+def study() -> Study:
+    return load_study()
+
+
+@pytest.fixture(scope="module")
+def rig(study: Study) -> Rig:
+    return load_rig(study)
+
+
+def _tag_patch(tag: int, size_cm: float) -> np.ndarray:
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    side = int(round(size_cm * PX_PER_CM))
+    marker = cv2.resize(cv2.aruco.generateImageMarker(dictionary, tag, 8), (side, side),
+                        interpolation=cv2.INTER_NEAREST)
+    quiet = int(PX_PER_CM)
+    return cv2.copyMakeBorder(np.where(marker > 127, 235, 25).astype(np.uint8),
+                              quiet, quiet, quiet, quiet, cv2.BORDER_CONSTANT, value=235)
+
+
+def _paste(canvas: np.ndarray, patch: np.ndarray, xy: tuple[float, float]) -> None:
+    h, w = patch.shape
+    x0, y0 = int(round(xy[0] * PX_PER_CM - w / 2)), int(round(xy[1] * PX_PER_CM - h / 2))
+    canvas[y0:y0 + h, x0:x0 + w] = patch
+
+
+def compose_clip(path: Path, rig: Rig, layout: Layout, frames: int, corners: bool = True,
+                 camera: Callable[[int], np.ndarray] = lambda f: CAMERA) -> Path:
+    """An MCAP of a synthetic top-down clip: corner tags, `layout(frame)` = {tag: table xy}."""
+    rng = np.random.default_rng(0)
+    base = np.full((int(80 * PX_PER_CM), int(120 * PX_PER_CM)), 150, np.uint8)
+    base += rng.integers(0, 12, base.shape, dtype=np.uint8)  # some table texture
+    if corners:
+        for corner in rig.corners:
+            _paste(base, _tag_patch(corner.id, rig.corner_tag_size_cm), corner.center)
+    patches: dict[int, np.ndarray] = {}
+    mp4 = path.with_suffix(".mp4")
+    with av.open(str(mp4), "w", format="mp4") as container:
+        stream = container.add_stream("libx264", rate=Fraction(FPS))
+        stream.width, stream.height, stream.pix_fmt = SIZE[0], SIZE[1], "yuv420p"
+        stream.options = {"preset": "ultrafast", "crf": "18", "bf": "0", "g": str(FPS)}
+        for f in range(frames):
+            canvas = base.copy()
+            for tag, xy in layout(f).items():
+                size = rig.corner_tag_size_cm if tag in rig.corner_ids else rig.object_tag_size_cm
+                patch = patches.setdefault(tag, _tag_patch(tag, size))
+                _paste(canvas, patch, xy)
+            image = cv2.warpPerspective(canvas, camera(f), SIZE, flags=cv2.INTER_LINEAR,
+                                        borderValue=90)
+            noisy = np.clip(image + rng.normal(0, 1.5, image.shape), 0, 255).astype(np.uint8)
+            frame = av.VideoFrame.from_ndarray(cv2.cvtColor(noisy, cv2.COLOR_GRAY2BGR), format="bgr24")
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode(None))
+    ingest_recording(mp4, path, participant="P01", task="canonical")
+    return path
+
+
+def _canonical_layout(f: int) -> dict[int, tuple[float, float]]:
+    """Fixed boxes at their rig positions, a bolt sliding slowly, a false tag id 99, and
+    a short bolt that teleports far away for two frames (40, 41) and comes back."""
+    layout = {10: (66.0, 36.0), 11: (96.0, 46.0), 12: (15.0 + 0.2 * f, 20.0), 99: (25.0, 60.0),
+              13: (15.0, 40.0)}
+    if f in (40, 41):
+        layout[13] = (85.0, 70.0)
+    return layout
+
+
+@pytest.fixture(scope="module")
+def composed(rig: Rig, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return compose_clip(tmp_path_factory.mktemp("detect") / "canonical.mcap", rig,
+                        _canonical_layout, 90)
+
+
+@pytest.fixture(scope="module")
+def composed_result(composed: Path, study: Study, rig: Rig) -> DetectResult:
+    return detect_recording(composed, study, rig, "canonical", "P01", DetectorConfig(), workers=1)
+
+
+def test_config_from_study_toml(study: Study) -> None:
+    config = load_detector_config(study)
+    assert config.quad_decimate == 2.0 and config.max_hamming == 1
+    bare = Study(**{**study.__dict__, "raw": {k: v for k, v in study.raw.items() if k != "detector"}})
+    assert load_detector_config(bare) == DetectorConfig()
+
+
+def test_positions_and_rejections_on_a_composed_clip(composed_result: DetectResult) -> None:
+    df = composed_result.detections
+    assert composed_result.quality["frames"] == 90
+    ok = df[df["accepted"]]
+    for tag, (x, y) in {10: (66.0, 36.0), 11: (96.0, 46.0), 13: (15.0, 40.0)}.items():
+        rows = ok[ok["tag_id"] == tag]
+        assert len(rows) >= 85
+        assert abs(rows["table_x_cm"] - x).max() < 0.5 and abs(rows["table_y_cm"] - y).max() < 0.5
+    false_id = df[df["tag_id"] == 99]
+    assert len(false_id) and (false_id["reject_reason"] == "unknown_id").all()
+    jumped = df[(df["tag_id"] == 13) & df["frame"].isin([40, 41])]
+    # the fast path may only see the jump at the full pass it triggers (frame 41)
+    assert 1 <= len(jumped) <= 2 and (jumped["reject_reason"] == "teleport").all()
+    quality = composed_result.quality
+    assert quality["rejected"]["teleport"] == len(jumped)
+    assert quality["rejected"]["unknown_id"] == len(false_id)
+    assert quality["visibility"]["10"] > 0.95
+    assert len(composed_result.homographies) == 1 and not composed_result.homographies[0].bumped
+
+
+def test_a_chunk_decodes_from_the_previous_keyframe(composed: Path) -> None:
+    whole = {i: (t, img.copy()) for i, t, img in decode_range(composed)}
+    assert sorted(whole) == list(range(90))
+    part = {i: (t, img.copy()) for i, t, img in decode_range(composed, 45, 62)}  # keyframes 30, 60
+    assert sorted(part) == list(range(45, 62))
+    for i, (t, img) in part.items():
+        assert t == whole[i][0] and np.array_equal(img, whole[i][1])
+
+
+def test_teleport_filter_keeps_fast_real_motion() -> None:
+    t = np.arange(30) / 30.0
+    moving = np.column_stack([100.0 * t, np.zeros(30)])  # 1 m/s: a hand carrying a part
+    assert not teleports(t, moving, 300.0, 3).any()
+    spike = moving.copy()
+    spike[10] += [60.0, 0.0]
+    assert teleports(t, spike, 300.0, 3).tolist() == [i == 10 for i in range(30)]
+    moved = np.where(t[:, None] < 0.5, 0.0, 50.0) * np.array([1.0, 0.0])  # put down elsewhere
+    assert not teleports(t, moved, 300.0, 3)[16:].any()
+
+
+def test_bumped_camera_end_to_end(rig: Rig, study: Study, tmp_path: Path) -> None:
+    shifted = np.array([[1.0, 0.0, 14.0], [0.0, 1.0, -10.0], [0.0, 0.0, 1.0]]) @ CAMERA
+    path = compose_clip(tmp_path / "bump.mcap", rig, lambda f: {10: (66.0, 36.0)}, 60,
+                        camera=lambda f: CAMERA if f < 30 else shifted)
+    result = detect_recording(path, study, rig, "canonical", "P01", DetectorConfig(), workers=1)
+    assert [(s.start_frame, s.bumped) for s in result.homographies] == [(0, False), (30, True)]
+    rows = result.detections[result.detections["tag_id"] == 10]
+    assert abs(rows["table_x_cm"] - 66.0).max() < 0.5  # both sides of the bump
+    assert result.quality["homography"]["bumps"] == 1
+
+
+def test_outputs_parquet_and_mcap_channels(composed: Path, composed_result: DetectResult,
+                                           tmp_path: Path) -> None:
+    mcap = tmp_path / "copy.mcap"
+    mcap.write_bytes(composed.read_bytes())
+    parquet = tmp_path / "detections.parquet"
+    write_detections(mcap, composed_result, parquet, {"stage": "detect"})
+    assert pq.read_schema(parquet).remove_metadata().equals(table_schema("detections").remove_metadata())
+    back = pd.read_parquet(parquet)
+    assert len(back) == len(composed_result.detections)
+    assert read_provenance(parquet) == {"stage": "detect"}
+
+    schema = json.loads((schema_dir() / "mcap" / "tag_detections.schema.json").read_text())
+    validator = jsonschema.Draft202012Validator(schema)
+    counts: dict[str, int] = {}
+    df = composed_result.detections
+    jumps = set(df.loc[df["reject_reason"] == "teleport", "frame"])
+    with mcap.open("rb") as handle:
+        reader = make_reader(handle, decoder_factories=[DecoderFactory()])
+        for _s, channel, message in reader.iter_messages(topics=[DETECTIONS_TOPIC]):
+            payload = json.loads(message.data)
+            validator.validate(payload)
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if payload["frame"] in jumps:
+                reasons = {d["id"]: d["reject_reason"] for d in payload["detections"]}
+                assert reasons[13] == "teleport" and reasons[10] is None
+        for _s, channel, message, decoded in reader.iter_decoded_messages(topics=[ANNOTATIONS_TOPIC]):
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            assert len(decoded.points) == len(decoded.texts)
+            assert all(len(p.points) == 4 for p in decoded.points)
+            assert message.log_time == decoded.points[0].timestamp.ToNanoseconds()
+        topics = {c.topic for c in reader.get_summary().channels.values()}
+    assert {"/overhead/video", DETECTIONS_TOPIC, ANNOTATIONS_TOPIC} <= topics
+    assert counts == {DETECTIONS_TOPIC: 90, ANNOTATIONS_TOPIC: 90}
+
+
+def test_no_video_channel(study: Study, rig: Rig, tmp_path: Path) -> None:
+    path = tmp_path / "empty.mcap"
+    with path.open("wb") as handle:
+        writer = Writer(handle)
+        writer.start()
+        channel = writer.register_channel("/other", "json", writer.register_schema("x", "jsonschema", b"{}"))
+        writer.add_message(channel, 0, b"{}", 0)
+        writer.finish()
+    with pytest.raises(InputError, match="no /overhead/video channel; run `pipeline ingest` first"):
+        detect_recording(path, study, rig, "canonical", "P01", DetectorConfig())
+
+
+def test_no_corner_tags(study: Study, rig: Rig, tmp_path: Path) -> None:
+    path = compose_clip(tmp_path / "nocorners.mcap", rig, lambda f: {10: (66.0, 36.0)}, 12,
+                        corners=False)
+    with pytest.raises(InputError, match=r"no corner tags 0-3 seen in 12 frames: cannot compute"):
+        detect_recording(path, study, rig, "canonical", "P01", DetectorConfig(), workers=1)
+
+
+def test_none_of_the_task_tags(study: Study, rig: Rig, tmp_path: Path) -> None:
+    path = compose_clip(tmp_path / "other.mcap", rig, lambda f: {20: (68.0, 36.0)}, 12)
+    with pytest.raises(InputError, match=r"none of task 'canonical' tags .* seen in 12 frames"):
+        detect_recording(path, study, rig, "canonical", "P01", DetectorConfig(), workers=1)
+
+
+# ------------------------------------------------------------------ rendered video
+
+
+@pytest.fixture(scope="module")
+def rendered(rig: Rig, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from pipeline.simulate.render import RenderSettings, render_recording
+
+    out = tmp_path_factory.mktemp("rendered")
+    video = out / "canonical.mp4"
+    render_recording(rig, "canonical", [0], video, np.random.default_rng(5),
+                     RenderSettings(width=1280, height=720, fps=30.0))
+    ingest_recording(video, out / "canonical.mcap", participant="P02", task="canonical")
+    return out / "canonical.mcap"
+
+
+def test_rendered_fixed_objects_and_fast_path_agreement(rendered: Path, study: Study, rig: Rig) -> None:
+    calls: list[tuple[int, int | None]] = []
+    fast = detect_recording(rendered, study, rig, "canonical", "P02", DetectorConfig(), workers=2,
+                            progress=lambda done, total: calls.append((done, total)))
+    frames = fast.quality["frames"]
+    assert calls[-1] == (frames, frames) and [c[0] for c in calls] == sorted(c[0] for c in calls)
+    assert fast.quality["search"]["chunks"] == 2
+    full = detect_recording(rendered, study, rig, "canonical", "P02",
+                            DetectorConfig(full_frame_every=1), workers=1)
+    assert fast.quality["search"]["roi_passes"] > fast.quality["search"]["full_frame_passes"]
+    assert full.quality["search"]["roi_passes"] == 0
+    ok = fast.detections[fast.detections["accepted"]]
+    for obj in rig.tasks["canonical"].fixed:
+        rows = ok[ok["tag_id"] == obj.id]
+        assert len(rows) > 0.5 * frames
+        x, y = rows["table_x_cm"].median(), rows["table_y_cm"].median()
+        assert np.hypot(x - obj.position[0], y - obj.position[1]) < 1.0
+    # resting tags (the full-frame detector sees them within 0.3 px of their previous frame)
+    keys = ["frame", "tag_id"]
+    a = full.detections[full.detections["accepted"]].sort_values(keys)
+    prev = a.groupby("tag_id")[["cx", "cy"]].shift(1)
+    resting = a[np.hypot(a["cx"] - prev["cx"], a["cy"] - prev["cy"]) < 0.3]
+    both = resting.merge(ok, on=keys, suffixes=("_full", "_fast"))
+    assert len(both) >= 0.97 * len(resting)
+    corner_diff = np.abs(np.stack(both["corners_full"]) - np.stack(both["corners_fast"]))
+    assert np.percentile(corner_diff, 99) < 0.3 and corner_diff.max() < 1.0
