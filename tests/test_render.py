@@ -108,7 +108,8 @@ def test_truth_matches_the_object_track(rig: Rig, canonical: tuple[Path, pd.Data
             target_xy = plan.pose(target, t)[0]
             assert np.ptp(target_xy, axis=0).max() == 0  # the target does not move
             gap = np.hypot(*(plan.pose(tool, t)[0] - target_xy).T)
-            assert gap.max() < th.tool_radius_cm
+            # truth times are rounded to 1 ms: at hand speeds that is < 0.1 cm of travel
+            assert gap.max() < th.tool_radius_cm + 0.1
             assert row.t_end - row.t_start >= th.tool_dwell_s
             outside = plan.pose(tool, np.array([row.t_start - 0.05, row.t_end + 0.05]))[0]
             assert (np.hypot(*(outside - target_xy[:2]).T) >= th.tool_radius_cm).all()

@@ -406,7 +406,9 @@ def test_simulated_plans_segment_to_their_truth(study, rig, task, sequence):
         if "@" in true.objects:  # tool: the dwell is seen directly
             assert row.evidence_tags == [int(x) for x in true.objects.split("@")]
             assert abs(row.t_start - true.t_start) < 0.1 and abs(row.t_end - true.t_end) < 0.1
-        else:  # place: the hand hides the part, so the span is bounded by the sightings around it
+        else:  # place: the hand hides the part while carried; the span ends as it settles
             assert row.evidence_tags[0] == int(true.objects)
             assert true.t_start - 1.0 < row.t_start <= true.t_start + FRAME
-            assert true.t_end - FRAME <= row.t_end < true.t_end + 1.0
+            # the part is in view as it settles: its stillness is found from frame-rate samples
+            # of a decelerating track, so up to two frames early; the contract allows 0.5 s late
+            assert true.t_end - 2 * FRAME <= row.t_end < true.t_end + 0.5

@@ -292,7 +292,7 @@ def _retract(state: _State, paths: dict[int, Path], release_xy: tuple[float, flo
         arm = np.subtract(release_xy, SHOULDER_CM)
         side = np.array([-arm[1], arm[0]]) / (np.linalg.norm(arm) or 1.0)
         side *= 1.0 if release_xy[0] < 100 else -1.0  # towards the table's middle
-        release_xy = tuple(np.add(release_xy, side * rng.uniform(10.0, 12.0)))
+        release_xy = tuple(np.add(release_xy, side * rng.uniform(13.0, 15.0)))
         state.t += rng.uniform(0.12, 0.16)
         hand.key(state.t, release_xy, 0.0)
     rest = (REST_HAND[0] + rng.uniform(-8, 8), REST_HAND[1] + rng.uniform(-3, 3))
@@ -330,7 +330,9 @@ def _place(rig: Rig, task: RigTask, sig: PlaceSignature, state: _State,
     occupied = [state.where[o] for o in state.where if o != tag]
     dest = rest_spot(rig, state.where[sig.anchor], occupied, rng)
     _carry(state, paths, tag, dest, float(rng.uniform(-25, 25)), rng)
-    state.t += rng.uniform(0.0, 0.05)  # the hand lets go as the part settles
+    # The hand lets go during the last, slowest moments of the carry and slides off,
+    # so the part is in view as it comes to rest (where the place signature ends).
+    state.t -= rng.uniform(0.10, 0.16)
     holds.append(Hold(t_grasp, state.t, tag))
     _retract(state, paths, _grip(task, state, tag), rng, slide_off=True)
     state.placed.append(tag)
