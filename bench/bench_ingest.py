@@ -13,47 +13,16 @@ import time
 from pathlib import Path
 
 import av
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as `python bench/bench_ingest.py`
     sys.path.insert(0, str(ROOT))
 
+from bench.common import textured_clip  # noqa: E402
 from pipeline.video.ingest import ingest_recording  # noqa: E402
 
 CACHE = ROOT / ".bench" / "ingest"
 WIDTH, HEIGHT, FPS, SECONDS = 1920, 1080, 30, 10
-
-
-def _texture(seed: int = 0) -> np.ndarray:
-    """Smoothed noise twice the frame size; scrolling it gives realistic motion and detail."""
-    rng = np.random.default_rng(seed)
-    coarse = rng.integers(0, 256, size=(HEIGHT // 4 + 2, WIDTH // 2 + 2, 3), dtype=np.uint8)
-    big = np.repeat(np.repeat(coarse, 4, axis=0), 4, axis=1)
-    fine = rng.integers(-12, 13, size=big.shape, dtype=np.int16)
-    return np.clip(big.astype(np.int16) + fine, 0, 255).astype(np.uint8)
-
-
-def render_source(path: Path, bframes: int) -> Path:
-    """Encode SECONDS of 1080p30 textured, moving content with libx264."""
-    if path.exists():
-        return path
-    path.parent.mkdir(parents=True, exist_ok=True)
-    texture = _texture()
-    tmp = path.with_suffix(".tmp.mp4")
-    with av.open(str(tmp), "w") as out:
-        stream = out.add_stream("libx264", rate=FPS)
-        stream.width, stream.height, stream.pix_fmt = WIDTH, HEIGHT, "yuv420p"
-        stream.options = {"preset": "veryfast", "crf": "23", "bf": str(bframes), "g": str(FPS)}
-        for i in range(FPS * SECONDS):
-            dx, dy = (6 * i) % WIDTH, (2 * i) % (texture.shape[0] - HEIGHT)
-            frame = np.ascontiguousarray(texture[dy:dy + HEIGHT, dx:dx + WIDTH])
-            left = (11 * i) % (WIDTH - 200)
-            frame[400:600, left:left + 200] = 255  # a moving part on the bench
-            out.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
-        out.mux(stream.encode(None))
-    tmp.replace(path)
-    return path
 
 
 def decode_only(path: Path) -> tuple[int, float]:
@@ -78,8 +47,8 @@ def timed_ingest(source: Path, out_dir: Path, repeats: int = 1) -> tuple[object,
 
 def run() -> list[dict]:
     """Measure and return benchmark rows (name, value, unit[, baseline, ratio])."""
-    plain = render_source(CACHE / "overhead_1080p30_nob.mp4", bframes=0)
-    with_b = render_source(CACHE / "overhead_1080p30_bframes.mp4", bframes=2)
+    plain = textured_clip(CACHE / "overhead_1080p30_nob.mp4", SECONDS)
+    with_b = textured_clip(CACHE / "overhead_1080p30_bframes.mp4", SECONDS, bframes=2)
     frames, decode_s = decode_only(plain)
     duration = frames / FPS
     decode_x = duration / decode_s

@@ -25,6 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as `python bench/bench_review.py`
     sys.path.insert(0, str(ROOT))
 
+from bench.common import textured_clip  # noqa: E402
 from pipeline.io.mcap_video import iter_video_messages  # noqa: E402
 from pipeline.study import Study, load_study  # noqa: E402
 from pipeline.video.ingest import ingest_recording  # noqa: E402
@@ -34,39 +35,6 @@ WIDTH, HEIGHT, FPS, CLIP_SECONDS = 1920, 1080, 30, 60
 MINUTES = {"canonical": 5, "actual": 7}
 TAGS_PER_FRAME = 20
 TARGET_S = 10.0
-
-
-def _texture(seed: int = 0) -> np.ndarray:
-    """Smoothed noise larger than the frame; scrolling it gives motion and detail."""
-    rng = np.random.default_rng(seed)
-    coarse = rng.integers(0, 256, size=(HEIGHT // 8 + 40, WIDTH // 8 + 40, 3), dtype=np.uint8)
-    big = np.repeat(np.repeat(coarse, 8, axis=0), 8, axis=1)
-    fine = rng.integers(-6, 7, size=big.shape, dtype=np.int16)
-    return np.clip(big.astype(np.int16) + fine, 0, 255).astype(np.uint8)
-
-
-def render_clip(path: Path) -> Path:
-    """CLIP_SECONDS of 1080p30 H.264, no B-frames, 1 s GOP, ~6 Mbit/s."""
-    if path.exists():
-        return path
-    path.parent.mkdir(parents=True, exist_ok=True)
-    texture = _texture()
-    tmp = path.with_suffix(".tmp.mp4")
-    with av.open(str(tmp), "w") as out:
-        stream = out.add_stream("libx264", rate=FPS)
-        stream.width, stream.height, stream.pix_fmt = WIDTH, HEIGHT, "yuv420p"
-        stream.bit_rate = 6_000_000
-        stream.options = {"preset": "veryfast", "bf": "0", "g": str(FPS)}
-        span_x, span_y = texture.shape[1] - WIDTH, texture.shape[0] - HEIGHT
-        for i in range(FPS * CLIP_SECONDS):
-            dx, dy = (3 * i) % span_x, i % span_y
-            frame = np.ascontiguousarray(texture[dy:dy + HEIGHT, dx:dx + WIDTH])
-            left = (11 * i) % (WIDTH - 200)
-            frame[400:600, left:left + 200] = 255  # a moving part on the bench
-            out.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
-        out.mux(stream.encode(None))
-    tmp.replace(path)
-    return path
 
 
 def loop_clip(clip: Path, path: Path, minutes: int) -> Path:
@@ -126,7 +94,7 @@ def synthetic_actions(study: Study, task: str, participant: str, duration_s: flo
 
 def prepare(study: Study) -> dict[str, Path]:
     """Cached MCAPs of both recordings."""
-    clip = render_clip(CACHE / "clip_1080p30.mp4")
+    clip = textured_clip(CACHE / "clip_1080p30.mp4", CLIP_SECONDS, bit_rate=6_000_000, cell=8)
     mcaps = {}
     for role, minutes in MINUTES.items():
         task = getattr(study, f"{role}_task")

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from pipeline.rig import Rig, load_rig
 from pipeline.study import Study, load_study
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,6 +27,11 @@ def study_data_dir() -> Path:
 @pytest.fixture(scope="session")
 def study() -> Study:
     return load_study(STUDY_TOML)
+
+
+@pytest.fixture(scope="session")
+def rig(study: Study) -> Rig:
+    return load_rig(study)
 
 
 @pytest.fixture(scope="session")

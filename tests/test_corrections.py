@@ -7,7 +7,6 @@ import textwrap
 import pytest
 
 from pipeline.errors import InputError
-from pipeline.rig import load_rig
 from pipeline.video.corrections import load_corrections
 from pipeline.video.segment import segment_recording
 from tests.test_segment import FPS, canonical_script
@@ -17,11 +16,6 @@ from tests.test_segment import FPS, canonical_script
 def detections():
     script, _ = canonical_script()
     return script.detections()
-
-
-@pytest.fixture(scope="module")
-def rig(study):
-    return load_rig(study)
 
 
 def corrected(tmp_path, study, rig, detections, text: str):

@@ -21,8 +21,8 @@ from mcap_protobuf.decoder import DecoderFactory
 from pipeline.errors import InputError
 from pipeline.io.schemas import schema_dir
 from pipeline.io.tables import read_provenance, table_schema
-from pipeline.rig import Rig, load_rig
-from pipeline.study import Study, load_study
+from pipeline.rig import Rig
+from pipeline.study import Study
 from pipeline.video.detect import (
     ANNOTATIONS_TOPIC,
     DETECTIONS_TOPIC,
@@ -43,16 +43,6 @@ FPS = 30
 CAMERA = np.array([[0.95, 0.03, 22.0], [-0.02, 0.96, 18.0], [1e-5, -2e-5, 1.0]])
 
 Layout = Callable[[int], dict[int, tuple[float, float]]]
-
-
-@pytest.fixture(scope="module")
-def study() -> Study:
-    return load_study()
-
-
-@pytest.fixture(scope="module")
-def rig(study: Study) -> Rig:
-    return load_rig(study)
 
 
 def _tag_patch(tag: int, size_cm: float) -> np.ndarray:

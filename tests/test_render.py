@@ -11,18 +11,12 @@ import pandas as pd
 import pupil_apriltags
 import pytest
 
-from pipeline.rig import PlaceSignature, Rig, load_rig
+from pipeline.rig import PlaceSignature, Rig
 from pipeline.simulate.render import RenderSettings, render_recording
 from pipeline.simulate.scene import plan_recording
-from pipeline.study import load_study
 
 CANONICAL = [0, 1, 2, 3, 4, 5]
 SMALL = RenderSettings(width=320, height=240, fps=25.0)
-
-
-@pytest.fixture(scope="module")
-def rig() -> Rig:
-    return load_rig(load_study())
 
 
 def _frames(path: Path) -> tuple[list[int], list[float]]:

@@ -8,18 +8,8 @@ from typing import Any
 import pytest
 
 from pipeline.errors import InputError
-from pipeline.rig import PlaceSignature, Rig, ToolSignature, load_rig, parse_rig
-from pipeline.study import Study, load_study
-
-
-@pytest.fixture(scope="module")
-def study() -> Study:
-    return load_study()
-
-
-@pytest.fixture(scope="module")
-def rig(study: Study) -> Rig:
-    return load_rig(study)
+from pipeline.rig import PlaceSignature, Rig, ToolSignature, parse_rig
+from pipeline.study import Study
 
 
 def test_rig_loads_all_tags_and_signatures(rig: Rig) -> None:

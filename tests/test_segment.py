@@ -20,7 +20,6 @@ from mcap.reader import make_reader
 from pipeline.errors import InputError
 from pipeline.io.schemas import schema_dir
 from pipeline.io.tables import read_provenance, table_schema
-from pipeline.rig import load_rig
 from pipeline.video.ingest import ingest_recording
 from pipeline.video.segment import (
     SEGMENTS_TOPIC,
@@ -158,11 +157,6 @@ def canonical_script(sequence: Sequence[int] = (0, 1, 2, 3, 4, 5), *, hide_carry
 # --------------------------------------------------------------------------- helpers
 
 FRAME = 1.0 / FPS
-
-
-@pytest.fixture(scope="module")
-def rig(study):
-    return load_rig(study)
 
 
 def events_of(detections: pd.DataFrame, rig, task: str = "canonical"):
