@@ -55,9 +55,11 @@ def run() -> list[dict]:
         for profile in ("default", "hard"):
             fps, n = _render_fps(profile, Path(tmp) / f"{profile}.mp4")
             baseline = _blank_encode_fps(n, Path(tmp) / "blank.mp4")
-            rows.append({"name": f"render_1280x720_{profile}", "value": round(fps, 1),
-                         "unit": "frames/s", "baseline": round(baseline, 1),
-                         "ratio": round(fps / baseline, 3)})
+            base_name = f"encode blank 1280x720 frames, same x264 settings ({profile} run)"
+            rows.append({"name": base_name, "value": baseline, "unit": "frames/s"})
+            rows.append({"name": f"render + encode 1280x720, {profile} profile", "value": fps,
+                         "unit": "frames/s", "baseline": base_name, "ratio": fps / baseline,
+                         "target": ">= 60 frames/s"})
     return rows
 
 

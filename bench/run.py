@@ -36,8 +36,8 @@ def main(selected: list[str]) -> int:
         console.print(f"running {name} ...")
         for r in module.run():
             ratio = f"{r['ratio']:.1f}×" if r.get("ratio") is not None else ""
-            table.add_row(r["name"], f"{r['value']:.3g}", r["unit"], r.get("target", ""), ratio,
-                          r.get("baseline") or "")
+            table.add_row(r["name"], f"{r['value']:.3g}", r["unit"], str(r.get("target") or ""),
+                          ratio, r.get("baseline") or "")
     console.print(table)
     return 0
 
