@@ -335,11 +335,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_study_run(args: argparse.Namespace) -> int:
-    from pipeline.io.atomic import staged_directory
-    from pipeline.io.provenance import provenance
-    from pipeline.io.tables import write_table
-    from pipeline.jobs import collect_study_tables, session_folders
-    from pipeline.review import write_study_review
+    from pipeline.jobs import session_folders, write_study_outputs
 
     study = load_study(args.study)
     folders = session_folders(args.sessions)
@@ -356,15 +352,7 @@ def cmd_study_run(args: argparse.Namespace) -> int:
     if not participants:
         console.print("no session had a questionnaire: no study tables written")
         return status
-    config = _config(args)
-    tables = collect_study_tables(args.out, participants, config.methods)
-    record = provenance({f"session_{i}": path for i, path in enumerate(sessions)}, config.as_dict(),
-                        "study run")
-    study_dir = args.out / "study"
-    with staged_directory(study_dir) as staging:
-        for name, frame in tables.items():
-            write_table(frame, name, staging / f"{name}.parquet", record)
-    write_study_review(tables["predictions"], tables["weights"], study_dir / "study.rrd")
+    study_dir, tables = write_study_outputs(args.out, participants, sessions, _config(args))
     print_results(tables["summary"], tables["tests"], study.actual.n_steps)
     console.print(f"study tables: {study_dir}/ ; study review: rerun {study_dir / 'study.rrd'}")
     return status

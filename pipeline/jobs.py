@@ -303,3 +303,21 @@ def collect_study_tables(out_dir: Path, participants: list[str],
                               ignore_index=True) for name in STUDY_TABLES}
     tables["summary"], tables["tests"] = summarise_predictions(tables["predictions"], methods)
     return tables
+
+
+def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[Path],
+                        config: TransferConfig) -> tuple[Path, dict[str, pd.DataFrame]]:
+    """OUT/study/: the participants' tables joined, summary and tests over them all, and
+    study.rrd. The folder is replaced whole."""
+    from pipeline.io.atomic import staged_directory
+    from pipeline.reproduce import write_tables
+    from pipeline.review import write_study_review
+
+    tables = collect_study_tables(out_dir, participants, config.methods)
+    record = provenance({f"session_{i}": path for i, path in enumerate(sessions)}, config.as_dict(),
+                        "study run")
+    study_dir = out_dir / "study"
+    with staged_directory(study_dir) as staging:
+        write_tables(staging, tables, record)
+        write_study_review(tables["predictions"], tables["weights"], staging / "study.rrd")
+    return study_dir, tables

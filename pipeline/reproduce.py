@@ -8,6 +8,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import pandas as pd
+
 from pipeline.demonstrations import read_published_demonstrations
 from pipeline.errors import InputError
 from pipeline.io.atomic import staged_directory
@@ -62,16 +64,21 @@ def load_published_study(study: Study, inputs: StudyInputs) -> JoinedStudy:
     return join(study, questionnaire, demos)
 
 
+def write_tables(out_dir: Path, frames: dict[str, pd.DataFrame],
+                 record: dict[str, object]) -> dict[str, Path]:
+    """Write each table as `out_dir/<name>.parquet`, checked against its contract."""
+    return {name: write_table(frame, name, out_dir / f"{name}.parquet", record)
+            for name, frame in frames.items()}
+
+
 def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTables,
                        record: dict[str, object]) -> dict[str, Path]:
-    """Write every table into `out_dir` (already a staging directory)."""
-    frames = {
+    """The seven study tables of a join and its transfer."""
+    return write_tables(out_dir, {
         "ratings": joined.ratings, "explanations": joined.explanations,
         "demonstrations": joined.demonstrations, "weights": tables.weights,
         "predictions": tables.predictions, "summary": tables.summary, "tests": tables.tests,
-    }
-    return {name: write_table(frame, name, out_dir / f"{name}.parquet", record)
-            for name, frame in frames.items()}
+    }, record)
 
 
 def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
