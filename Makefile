@@ -32,7 +32,7 @@ example-study: $(STAMP)
 
 # Segmentation accuracy on simulated sessions of all 19 published participants, both profiles.
 accuracy: $(STAMP)
-	$(NO_TELEMETRY) $(BIN)/python -m pipeline.evaluate --data $${STUDY_DATA:-../shared/study-2022}
+	$(NO_TELEMETRY) $(BIN)/python -m pipeline.simulate.evaluate --data $${STUDY_DATA:-../shared/study-2022}
 
 test: $(STAMP)
 	$(BIN)/ruff check pipeline tests bench

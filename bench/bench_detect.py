@@ -23,10 +23,10 @@ if str(ROOT) not in sys.path:  # run as `python bench/bench_detect.py`
     sys.path.insert(0, str(ROOT))
 
 from bench.common import row  # noqa: E402
-from pipeline.rig import load_rig  # noqa: E402
-from pipeline.study import load_study  # noqa: E402
-from pipeline.video.detect import detect_recording, load_detector_config  # noqa: E402
-from pipeline.video.detect_video import decode_range  # noqa: E402
+from pipeline.detect.stage import detect_recording, load_detector_config  # noqa: E402
+from pipeline.detect.video import decode_range  # noqa: E402
+from pipeline.model.rig import load_rig  # noqa: E402
+from pipeline.model.study import load_study  # noqa: E402
 
 CACHE = ROOT / ".bench" / "detect"
 WIDTH, HEIGHT, FPS = 1920, 1080, 30.0
@@ -35,9 +35,9 @@ TASK, SEQUENCE = "actual", [0]  # 4 corner + 15 object tags, ~9.6 s
 _RSS_SCRIPT = """
 import json, resource, sys
 from pathlib import Path
-from pipeline.rig import load_rig
-from pipeline.study import load_study
-from pipeline.video.detect import detect_recording, load_detector_config
+from pipeline.model.rig import load_rig
+from pipeline.model.study import load_study
+from pipeline.detect.stage import detect_recording, load_detector_config
 if __name__ == "__main__":
     study = load_study(Path(sys.argv[2]))
     result = detect_recording(Path(sys.argv[1]), study, load_rig(study), sys.argv[3], "P00",
@@ -51,8 +51,8 @@ if __name__ == "__main__":
 
 def clip() -> Path:
     """The cached 1080p30 MCAP (rendered by the simulator, ingested)."""
+    from pipeline.ingest.stage import ingest_recording
     from pipeline.simulate.render import RenderSettings, render_recording
-    from pipeline.video.ingest import ingest_recording
 
     mcap = CACHE / f"{TASK}_{HEIGHT}p.mcap"
     if mcap.exists():
@@ -103,8 +103,8 @@ def straightforward(mcap: Path) -> int:
     """What one would write first: decode, convert to grey, detect on the full frame."""
     import av
 
+    from pipeline.detect.search import SafeDetector
     from pipeline.io.mcap_video import iter_video_messages
-    from pipeline.video.detect_search import SafeDetector
 
     detector = SafeDetector("tag36h11")  # pupil-apriltags' defaults (with a fixed destructor)
     decoder = av.CodecContext.create("h264", "r")

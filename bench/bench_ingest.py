@@ -19,7 +19,7 @@ if str(ROOT) not in sys.path:  # run as `python bench/bench_ingest.py`
     sys.path.insert(0, str(ROOT))
 
 from bench.common import textured_clip  # noqa: E402
-from pipeline.video.ingest import ingest_recording  # noqa: E402
+from pipeline.ingest.stage import ingest_recording  # noqa: E402
 
 CACHE = ROOT / ".bench" / "ingest"
 WIDTH, HEIGHT, FPS, SECONDS = 1920, 1080, 30, 10

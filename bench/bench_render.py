@@ -14,9 +14,9 @@ from pathlib import Path
 import av
 import numpy as np
 
-from pipeline.rig import load_rig
+from pipeline.model.rig import load_rig
+from pipeline.model.study import load_study
 from pipeline.simulate.render import RenderSettings, render_recording
-from pipeline.study import load_study
 
 SEQUENCE = [0, 3]  # a place and a tool step: carry, blur, dwell with wobble
 

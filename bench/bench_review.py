@@ -26,9 +26,9 @@ if str(ROOT) not in sys.path:  # run as `python bench/bench_review.py`
     sys.path.insert(0, str(ROOT))
 
 from bench.common import textured_clip  # noqa: E402
+from pipeline.ingest.stage import ingest_recording  # noqa: E402
 from pipeline.io.mcap_video import iter_video_messages  # noqa: E402
-from pipeline.study import Study, load_study  # noqa: E402
-from pipeline.video.ingest import ingest_recording  # noqa: E402
+from pipeline.model.study import Study, load_study  # noqa: E402
 
 CACHE = ROOT / ".bench" / "review"
 WIDTH, HEIGHT, FPS, CLIP_SECONDS = 1920, 1080, 30, 60

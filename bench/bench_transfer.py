@@ -13,10 +13,10 @@ from typing import Any
 import numpy as np
 
 from bench.common import best_time, row
-from pipeline.join import ParticipantData
+from pipeline.join.stage import ParticipantData
+from pipeline.model.study import Study, load_study
+from pipeline.model.tasks import build_task_graph
 from pipeline.simulate.study import simulate_participant, simulate_study
-from pipeline.study import Study, load_study
-from pipeline.tasks import build_task_graph
 from pipeline.transfer import reference
 from pipeline.transfer.features import state_features
 from pipeline.transfer.irl import fit_weights
@@ -35,7 +35,7 @@ def participant_for_fitting(study: Study, rng: np.random.Generator) -> Participa
     """P04 of the published study when it is here (40 iterations), else a synthetic one."""
     data_dir = study_data()
     if data_dir is not None:
-        from pipeline.reproduce import load_published_study, locate_inputs
+        from pipeline.jobs.reproduce import load_published_study, locate_inputs
 
         return load_published_study(study, locate_inputs(data_dir)).participant(study, "P04")
     person = simulate_participant(study, 1, rng)

@@ -23,10 +23,10 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
-from pipeline.errors import InputError
-from pipeline.jobs import RecordingOutcome
-from pipeline.session import Session, Simulated
-from pipeline.study import Study, default_study_path, load_study
+from pipeline.jobs.session import RecordingOutcome
+from pipeline.model.errors import InputError
+from pipeline.model.session import Session, Simulated
+from pipeline.model.study import Study, default_study_path, load_study
 from pipeline.transfer.features import FEATURE_NAMES
 from pipeline.transfer.stage import TransferConfig, TransferTables
 
@@ -167,7 +167,7 @@ def print_truth_comparison(weights: pd.DataFrame, truth_csv: Path) -> None:
 
 
 def cmd_study_reproduce(args: argparse.Namespace) -> int:
-    from pipeline.reproduce import reproduce
+    from pipeline.jobs.reproduce import reproduce
     from pipeline.transfer.stage import TransferConfig
 
     study = load_study(args.study)
@@ -234,7 +234,7 @@ def print_outcomes(session: Session, outcomes: list[RecordingOutcome]) -> None:
 
 def ingest_with_progress(args: argparse.Namespace, study: Study,
                          session: Session) -> list[RecordingOutcome]:
-    from pipeline.jobs import ingest_session
+    from pipeline.jobs.session import ingest_session
 
     with new_progress() as progress:
         outcomes = ingest_session(session, args.out, salvage=args.salvage, force=args.force,
@@ -245,7 +245,7 @@ def ingest_with_progress(args: argparse.Namespace, study: Study,
 
 def detect_with_progress(args: argparse.Namespace, study: Study,
                          session: Session) -> list[RecordingOutcome]:
-    from pipeline.jobs import detect_session
+    from pipeline.jobs.session import detect_session
 
     with new_progress() as progress:
         outcomes = detect_session(study, session, args.out, force=args.force, workers=args.workers,
@@ -256,8 +256,8 @@ def detect_with_progress(args: argparse.Namespace, study: Study,
 
 def segment_and_report(args: argparse.Namespace, study: Study,
                        session: Session) -> list[RecordingOutcome]:
-    from pipeline.jobs import output_path, segment_session
-    from pipeline.video.segment import format_quality
+    from pipeline.jobs.session import output_path, segment_session
+    from pipeline.segment.stage import format_quality
 
     outcomes = segment_session(study, session, args.out, force=args.force)
     print_outcomes(session, outcomes)
@@ -270,7 +270,7 @@ def segment_and_report(args: argparse.Namespace, study: Study,
 
 def prepare_session(path: Path, study: Study) -> Session:
     """Load a manifest; a simulated session's missing files are rendered first (first use)."""
-    from pipeline.session import load_session, require_files
+    from pipeline.model.session import load_session, require_files
 
     session = load_session(path, study, check_files=False)
     if session.missing_files() and session.simulated is not None:
@@ -311,7 +311,7 @@ def _config(args: argparse.Namespace) -> TransferConfig:
 
 def run_one(args: argparse.Namespace, study: Study, session: Session) -> int:
     """ingest -> detect -> segment -> join + transfer (with a questionnaire) -> review."""
-    from pipeline.jobs import review_session, transfer_session
+    from pipeline.jobs.session import review_session, transfer_session
 
     ingested = ingest_with_progress(args, study, session)
     if _failed(ingested):
@@ -335,7 +335,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_study_run(args: argparse.Namespace) -> int:
-    from pipeline.jobs import session_folders, write_study_outputs
+    from pipeline.jobs.session import session_folders, write_study_outputs
 
     study = load_study(args.study)
     folders = session_folders(args.sessions)
@@ -372,7 +372,7 @@ def cmd_review(args: argparse.Namespace) -> int:
             tables[name] = pd.read_parquet(path)
         path = write_study_review(tables["predictions"], tables["weights"], folder / "study.rrd")
     elif args.session is not None:
-        from pipeline.jobs import review_session
+        from pipeline.jobs.session import review_session
 
         session = prepare_session(args.session, study)
         result = review_session(study, session, args.out)
@@ -394,7 +394,7 @@ def cmd_review(args: argparse.Namespace) -> int:
 
 def print_run_summary(study: Study, session: Session, out: Path, tables: TransferTables | None,
                       review: object) -> None:
-    from pipeline.jobs import mcap_path, output_path, recording_dir
+    from pipeline.jobs.session import mcap_path, output_path, recording_dir
 
     console.rule(f"{session.participant}: summary")
     for task in session.recordings:

@@ -55,12 +55,12 @@ from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from rerun.components import LineStrip2DBatch, VideoSampleBatch
 
-from pipeline.errors import InputError
 from pipeline.io.atomic import atomic_path
 from pipeline.io.mcap_video import iter_video_messages
+from pipeline.model.errors import InputError
+from pipeline.model.study import Study, TaskSpec
+from pipeline.model.tasks import build_task_graph
 from pipeline.review_blueprint import participant_blueprint, study_blueprint
-from pipeline.study import Study, TaskSpec
-from pipeline.tasks import build_task_graph
 from pipeline.transfer.features import FEATURE_NAMES, state_features
 
 APPLICATION_ID = "assembly-study"

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.rig import Rig, load_rig
-from pipeline.study import Study, load_study
+from pipeline.model.rig import Rig, load_rig
+from pipeline.model.study import Study, load_study
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY_TOML = ROOT / "sessions" / "study.toml"

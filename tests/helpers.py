@@ -7,7 +7,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from pipeline.study import Study, parse_study
+from pipeline.model.study import Study, parse_study
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -6,7 +6,12 @@ from __future__ import annotations
 import pandas as pd
 import pytest
 
-from pipeline.evaluate import T_END_TOLERANCE_S, edit_alignment, evaluate_participant, published_sequences
+from pipeline.simulate.evaluate import (
+    T_END_TOLERANCE_S,
+    edit_alignment,
+    evaluate_participant,
+    published_sequences,
+)
 
 # A few participants per profile keep the suite within its time budget.
 SAMPLE = {"default": ["P04", "P09"], "hard": ["P05"]}
@@ -51,9 +56,9 @@ def test_hard_profile_errors_are_flagged(evaluated):
 
 
 def test_transfer_from_video_equals_transfer_from_published_sequences(study, study_data, evaluated):
-    from pipeline.jobs import transfer_session
-    from pipeline.reproduce import reproduce
-    from pipeline.session import load_session
+    from pipeline.jobs.reproduce import reproduce
+    from pipeline.jobs.session import transfer_session
+    from pipeline.model.session import load_session
     from pipeline.transfer.stage import TransferConfig
 
     _, results = evaluated

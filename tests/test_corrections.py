@@ -6,9 +6,9 @@ import textwrap
 
 import pytest
 
-from pipeline.errors import InputError
-from pipeline.video.corrections import load_corrections
-from pipeline.video.segment import segment_recording
+from pipeline.model.errors import InputError
+from pipeline.segment.corrections import load_corrections
+from pipeline.segment.stage import segment_recording
 from tests.test_segment import FPS, canonical_script
 
 

@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from pipeline.tasks import build_task_graph, is_feasible
-from pipeline.video.decode import DecodeParams, decode
+from pipeline.model.tasks import build_task_graph, is_feasible
+from pipeline.segment.decode import DecodeParams, decode
 
 P = DecodeParams()
 

@@ -18,12 +18,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
-from pipeline.errors import InputError
-from pipeline.io.schemas import schema_dir
-from pipeline.io.tables import read_provenance, table_schema
-from pipeline.rig import Rig
-from pipeline.study import Study
-from pipeline.video.detect import (
+from pipeline.detect.stage import (
     ANNOTATIONS_TOPIC,
     DETECTIONS_TOPIC,
     DetectorConfig,
@@ -33,8 +28,13 @@ from pipeline.video.detect import (
     teleports,
     write_detections,
 )
-from pipeline.video.detect_video import decode_range
-from pipeline.video.ingest import ingest_recording
+from pipeline.detect.video import decode_range
+from pipeline.ingest.stage import ingest_recording
+from pipeline.io.schemas import schema_dir
+from pipeline.io.tables import read_provenance, table_schema
+from pipeline.model.errors import InputError
+from pipeline.model.rig import Rig
+from pipeline.model.study import Study
 
 PX_PER_CM = 8.0           # of the top-down canvas
 SIZE = (960, 640)         # camera image

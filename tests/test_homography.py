@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.video.homography import (
+from pipeline.detect.homography import (
     HomographyParams,
     NotEnoughCorners,
     apply_homography,

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.demonstrations import read_published_demonstrations, read_session_demonstration
-from pipeline.errors import InputError
-from pipeline.questionnaire import IDENTIFYING_COLUMNS, parse_rating, read_questionnaire
+from pipeline.join.demonstrations import read_published_demonstrations, read_session_demonstration
+from pipeline.join.questionnaire import IDENTIFYING_COLUMNS, parse_rating, read_questionnaire
+from pipeline.model.errors import InputError
 from pipeline.simulate.study import simulate_participants, write_qualtrics_export
 
 

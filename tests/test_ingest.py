@@ -13,10 +13,10 @@ import pytest
 from mcap.reader import make_reader
 
 from pipeline import __version__
-from pipeline.errors import InputError
+from pipeline.ingest.stage import Intrinsics, ingest_recording, nal_units
 from pipeline.io.mcap_video import iter_video_messages, read_recording_metadata
 from pipeline.io.provenance import sha256_file
-from pipeline.video.ingest import Intrinsics, ingest_recording, nal_units
+from pipeline.model.errors import InputError
 from tests.video_fixtures import (
     garbage,
     pattern,
@@ -384,7 +384,7 @@ def test_rerun_convert_video_stream_decodes(videos, tmp_path, name, frames):
 def test_reordered_packets_found_mid_stream_fall_back_to_transcode(videos, tmp_path,
                                                                    monkeypatch):
     """Some muxers do not flag B-frames; PTS going backwards in decode order must catch it."""
-    import pipeline.video.ingest as ingest_module
+    import pipeline.ingest.stage as ingest_module
 
     real_plan = ingest_module._plan_file
 
@@ -402,7 +402,7 @@ def test_reordered_packets_found_mid_stream_fall_back_to_transcode(videos, tmp_p
 
 def test_parameter_sets_prepended_to_idr_lacking_them(videos):
     """Annex B sources may carry SPS/PPS only once; later IDRs must get them prepended."""
-    from pipeline.video.ingest import _ParamSets
+    from pipeline.ingest.stage import _ParamSets
 
     packets = annexb_source_packets(videos["h264_avi"])
     idrs = [data for _, data, key in packets if key and 5 in nal_types(data, hevc=False)]

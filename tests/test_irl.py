@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.join import ParticipantData
+from pipeline.join.stage import ParticipantData
+from pipeline.model.tasks import build_task_graph
 from pipeline.simulate.study import simulate_participant
-from pipeline.tasks import build_task_graph
 from pipeline.transfer import reference
 from pipeline.transfer.features import state_features
 from pipeline.transfer.irl import (
@@ -96,7 +96,7 @@ def test_fit_reports_iterations_and_convergence(canonical):
 
 
 def test_paper_method_reproduces_published_p04_weights(study, study_data):
-    from pipeline.reproduce import load_published_study, locate_inputs
+    from pipeline.jobs.reproduce import load_published_study, locate_inputs
 
     joined = load_published_study(study, locate_inputs(study_data))
     data = joined.participant(study, "P04")

@@ -8,10 +8,10 @@ import pytest
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from mcap.reader import make_reader
 
-from pipeline.errors import InputError
+from pipeline.ingest.stage import ingest_recording
 from pipeline.io.mcap_rewrite import NewChannel, protobuf_channel, rewrite_mcap, topics
 from pipeline.io.mcap_video import read_recording_metadata
-from pipeline.video.ingest import ingest_recording
+from pipeline.model.errors import InputError
 from tests.video_fixtures import write_video
 
 

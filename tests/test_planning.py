@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.tasks import build_task_graph
+from pipeline.model.tasks import build_task_graph
 from pipeline.transfer import reference
 from pipeline.transfer.features import state_features
 from pipeline.transfer.planning import best_actions, q_values, value_iteration

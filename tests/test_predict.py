@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.tasks import build_task_graph
+from pipeline.model.tasks import build_task_graph
 from pipeline.transfer.baselines import participant_rng, random_actions, random_weights
 from pipeline.transfer.features import state_features
 from pipeline.transfer.predict import predict_sequence

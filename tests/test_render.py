@@ -11,7 +11,7 @@ import pandas as pd
 import pupil_apriltags
 import pytest
 
-from pipeline.rig import PlaceSignature, Rig
+from pipeline.model.rig import PlaceSignature, Rig
 from pipeline.simulate.render import RenderSettings, render_recording
 from pipeline.simulate.scene import plan_recording
 

@@ -13,7 +13,7 @@ import pytest
 from pipeline.cli import main
 from pipeline.io.provenance import sha256_file
 from pipeline.io.tables import read_provenance, table_schema
-from pipeline.reproduce import reproduce
+from pipeline.jobs.reproduce import reproduce
 from pipeline.simulate.study import simulate_study
 from pipeline.transfer.stage import TransferConfig
 

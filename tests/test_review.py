@@ -20,14 +20,14 @@ import pytest
 from rerun.chunk import RrdReader
 
 from pipeline import review
-from pipeline.errors import InputError
+from pipeline.ingest.stage import ingest_recording
 from pipeline.io.mcap_video import iter_video_messages
-from pipeline.reproduce import reproduce
+from pipeline.jobs.reproduce import reproduce
+from pipeline.model.errors import InputError
+from pipeline.model.study import Study
 from pipeline.review import RecordingInputs, ReviewInputs, write_review, write_study_review
 from pipeline.simulate.study import simulate_study
-from pipeline.study import Study
 from pipeline.transfer.stage import TransferConfig
-from pipeline.video.ingest import ingest_recording
 from tests.video_fixtures import garbage, truncate, write_video
 
 FRAMES = {"canonical": 36, "actual": 48}

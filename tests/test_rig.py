@@ -7,9 +7,9 @@ from typing import Any
 
 import pytest
 
-from pipeline.errors import InputError
-from pipeline.rig import PlaceSignature, Rig, ToolSignature, parse_rig
-from pipeline.study import Study
+from pipeline.model.errors import InputError
+from pipeline.model.rig import PlaceSignature, Rig, ToolSignature, parse_rig
+from pipeline.model.study import Study
 
 
 def test_rig_loads_all_tags_and_signatures(rig: Rig) -> None:

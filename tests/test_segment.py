@@ -17,18 +17,18 @@ import pyarrow.parquet as pq
 import pytest
 from mcap.reader import make_reader
 
-from pipeline.errors import InputError
+from pipeline.ingest.stage import ingest_recording
 from pipeline.io.schemas import schema_dir
 from pipeline.io.tables import read_provenance, table_schema
-from pipeline.video.ingest import ingest_recording
-from pipeline.video.segment import (
+from pipeline.model.errors import InputError
+from pipeline.segment.stage import (
     SEGMENTS_TOPIC,
     build_tracks,
     detect_events,
     segment_recording,
     write_segmentation,
 )
-from pipeline.video.tracks import build_timeline
+from pipeline.segment.tracks import build_timeline
 from tests.video_fixtures import write_video
 
 FPS = 30.0

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.errors import InputError
-from pipeline.session import load_session
+from pipeline.model.errors import InputError
+from pipeline.model.session import load_session
 
 MINIMAL = """participant = "P04"
 [recordings.canonical]

@@ -7,8 +7,8 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.io.mcap_video import read_recording_metadata
-from pipeline.questionnaire import read_questionnaire
-from pipeline.session import load_session
+from pipeline.join.questionnaire import read_questionnaire
+from pipeline.model.session import load_session
 
 
 @pytest.fixture(scope="module")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pandas as pd
 
 from pipeline.cli import main
+from pipeline.ingest.stage import ingest_recording
 from pipeline.io.mcap_rewrite import rewrite_mcap
-from pipeline.video.ingest import ingest_recording
 from tests.test_segment import canonical_script
 from tests.video_fixtures import write_video
 

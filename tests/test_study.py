@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.errors import InputError
-from pipeline.study import load_study
-from pipeline.tasks import build_task_graph, is_feasible
+from pipeline.model.errors import InputError
+from pipeline.model.study import load_study
+from pipeline.model.tasks import build_task_graph, is_feasible
 from tests.helpers import ROOT
 
 THIRD_TASK = """

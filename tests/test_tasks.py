@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.tasks import NONE, build_task_graph, is_feasible
+from pipeline.model.tasks import NONE, build_task_graph, is_feasible
 from tests.helpers import TOY_TASK, study_with
 
 

@@ -19,9 +19,9 @@ from typing import Any
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from pipeline.errors import InputError
 from pipeline.io.atomic import atomic_path
 from pipeline.io.schemas import schema_dir
+from pipeline.model.errors import InputError
 
 CHUNK_BYTES = 1 << 20
 

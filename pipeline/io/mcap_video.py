@@ -1,4 +1,4 @@
-"""Reading back the video MCAPs written by `pipeline.video.ingest`."""
+"""Reading back the video MCAPs written by `pipeline.ingest.stage`."""
 
 from __future__ import annotations
 

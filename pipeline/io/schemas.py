@@ -9,7 +9,7 @@ from typing import Any
 
 import jsonschema
 
-from pipeline.errors import InputError
+from pipeline.model.errors import InputError
 
 
 def schema_dir() -> Path:

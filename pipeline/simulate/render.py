@@ -24,7 +24,7 @@ import pandas as pd
 from av.video.frame import PictureType
 
 from pipeline.io.atomic import atomic_path
-from pipeline.rig import Rig
+from pipeline.model.rig import Rig
 from pipeline.simulate.scene import HAND, SHOULDER_CM, Event, Plan, is_tool, plan_recording
 
 CANVAS_CM = (-18.0, -14.0, 138.0, 96.0)  # x0, y0, x1, y1 of the drawn world (table + floor)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from pipeline.rig import PlaceSignature, Rig, RigTask, ToolSignature
+from pipeline.model.rig import PlaceSignature, Rig, RigTask, ToolSignature
 
 HAND = -1  # entity key of the participant's (right) hand
 REST_HAND = (64.0, 104.0)  # off the table, on the participant's side

@@ -13,10 +13,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline.errors import InputError
 from pipeline.io.atomic import atomic_path, write_text_atomic
-from pipeline.rig import load_rig
-from pipeline.session import MANIFEST, Session, Simulated
+from pipeline.model.errors import InputError
+from pipeline.model.rig import load_rig
+from pipeline.model.session import MANIFEST, Session, Simulated
+from pipeline.model.study import Study
+from pipeline.model.tasks import is_feasible
 from pipeline.simulate.render import RenderSettings, render_recording
 from pipeline.simulate.study import (
     SyntheticParticipant,
@@ -25,8 +27,6 @@ from pipeline.simulate.study import (
     truth_table,
     write_qualtrics_export,
 )
-from pipeline.study import Study
-from pipeline.tasks import is_feasible
 
 QUESTIONNAIRE = "questionnaire.csv"
 TRUTH = "truth.csv"

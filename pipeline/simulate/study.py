@@ -21,9 +21,9 @@ import pandas as pd
 
 from pipeline.io.atomic import atomic_path, staged_directory
 from pipeline.io.tables import write_table
-from pipeline.reproduce import DEMO_FILES, QUESTIONNAIRE_FILE
-from pipeline.study import RATING_KINDS, Study, TaskSpec
-from pipeline.tasks import TaskGraph, build_task_graph
+from pipeline.jobs.reproduce import DEMO_FILES, QUESTIONNAIRE_FILE
+from pipeline.model.study import RATING_KINDS, Study, TaskSpec
+from pipeline.model.tasks import TaskGraph, build_task_graph
 from pipeline.transfer.features import FEATURE_NAMES, N_FEATURES, state_features
 from pipeline.transfer.planning import best_actions, value_iteration
 

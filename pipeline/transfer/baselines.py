@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from pipeline.tasks import TaskGraph
+from pipeline.model.tasks import TaskGraph
 from pipeline.transfer.features import N_FEATURES
 from pipeline.transfer.planning import best_actions
 from pipeline.transfer.predict import StepPredictions, step_q_values

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.tasks import NONE, TaskGraph
+from pipeline.model.tasks import NONE, TaskGraph
 
 FEATURE_NAMES: tuple[str, ...] = (
     "back_physical", "back_mental", "front_physical", "front_mental", "same_part", "same_tool",

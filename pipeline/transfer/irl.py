@@ -23,7 +23,7 @@ from typing import Literal
 
 import numpy as np
 
-from pipeline.tasks import TaskGraph
+from pipeline.model.tasks import TaskGraph
 from pipeline.transfer.planning import best_actions, layer_moves, padded, padded_value_iteration
 
 Method = Literal["paper", "maxent"]

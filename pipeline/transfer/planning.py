@@ -11,7 +11,7 @@ from functools import cache
 
 import numpy as np
 
-from pipeline.tasks import TaskGraph
+from pipeline.model.tasks import TaskGraph
 
 TIE_RTOL = 1e-9   # Q values this close (relative) count as tied
 TIE_ATOL = 1e-12  # floor so that ties at Q = 0 are still ties

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.tasks import TaskGraph
+from pipeline.model.tasks import TaskGraph
 from pipeline.transfer.planning import best_actions, value_iteration
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping
 
-from pipeline.study import TaskSpec
+from pipeline.model.study import TaskSpec
 
 State = tuple[tuple[int, ...], int, int]  # (counts, last, prev)
 

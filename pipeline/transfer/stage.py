@@ -7,9 +7,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from pipeline.join import JoinedStudy, ParticipantData
-from pipeline.study import Study
-from pipeline.tasks import build_task_graph
+from pipeline.join.stage import JoinedStudy, ParticipantData
+from pipeline.model.study import Study
+from pipeline.model.tasks import build_task_graph
 from pipeline.transfer.baselines import participant_rng, random_actions, random_weights
 from pipeline.transfer.features import FEATURE_NAMES, state_features
 from pipeline.transfer.irl import METHODS, FitResult, fit_weights

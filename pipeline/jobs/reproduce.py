@@ -10,14 +10,14 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline.demonstrations import read_published_demonstrations
-from pipeline.errors import InputError
 from pipeline.io.atomic import staged_directory
 from pipeline.io.provenance import provenance
 from pipeline.io.tables import write_table
-from pipeline.join import JoinedStudy, join
-from pipeline.questionnaire import read_questionnaire
-from pipeline.study import Study
+from pipeline.join.demonstrations import read_published_demonstrations
+from pipeline.join.questionnaire import read_questionnaire
+from pipeline.join.stage import JoinedStudy, join
+from pipeline.model.errors import InputError
+from pipeline.model.study import Study
 from pipeline.transfer.stage import TransferConfig, TransferTables, transfer_study
 
 # File names of the authors' release (src/data/), also written by `simulate study`.

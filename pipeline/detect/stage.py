@@ -9,7 +9,7 @@ separate processes; within a chunk, full-frame detector passes run every
 `full_frame_every` frames (sooner and more often while a tag is missing) and the
 frames in between search only crops around the tracked tags, packed into one mosaic
 per frame; a resting tag whose crop has not changed keeps its last detection
-(`pipeline.video.detect_search`).
+(`pipeline.detect.search`).
 Rejections and the homography are computed afterwards on all rows together, so
 the result does not depend on the number of workers except through the tracking
 state restarting at each chunk.
@@ -36,14 +36,7 @@ from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
 from google.protobuf.timestamp_pb2 import Timestamp
 
-from pipeline.errors import InputError
-from pipeline.io.mcap_rewrite import json_channel, protobuf_channel, rewrite_mcap
-from pipeline.io.tables import to_arrow, write_table
-from pipeline.rig import Rig
-from pipeline.study import Study
-from pipeline.video.detect_search import FLOAT_COLS, SearchStats, TagSearch, make_detector
-from pipeline.video.detect_video import decode_range, video_frame_count
-from pipeline.video.homography import (
+from pipeline.detect.homography import (
     HomographyParams,
     HomographySegment,
     NotEnoughCorners,
@@ -51,6 +44,13 @@ from pipeline.video.homography import (
     segment_index,
     to_table,
 )
+from pipeline.detect.search import FLOAT_COLS, SearchStats, TagSearch, make_detector
+from pipeline.detect.video import decode_range, video_frame_count
+from pipeline.io.mcap_rewrite import json_channel, protobuf_channel, rewrite_mcap
+from pipeline.io.tables import to_arrow, write_table
+from pipeline.model.errors import InputError
+from pipeline.model.rig import Rig
+from pipeline.model.study import Study
 
 DETECTIONS_TOPIC = "/tags/detections"
 ANNOTATIONS_TOPIC = "/tags/annotations"

@@ -13,8 +13,8 @@ from functools import cache
 
 import numpy as np
 
-from pipeline.errors import InputError
-from pipeline.study import ActionSpec, TaskSpec
+from pipeline.model.errors import InputError
+from pipeline.model.study import ActionSpec, TaskSpec
 
 NONE = -1  # "no action yet" in last/prev
 

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline.errors import InputError
-from pipeline.study import TaskSpec
-from pipeline.tasks import is_feasible
+from pipeline.model.errors import InputError
+from pipeline.model.study import TaskSpec
+from pipeline.model.tasks import is_feasible
 
 COLUMNS = ["participant", "task", "step", "action_id", "action", "source", "t_start", "t_end"]
 

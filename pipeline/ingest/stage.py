@@ -27,11 +27,11 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
 from pipeline import __version__
-from pipeline.errors import InputError
 from pipeline.io.atomic import atomic_path
 from pipeline.io.mcap_video import CALIBRATION_TOPIC, METADATA_NAME, VIDEO_TOPIC
 from pipeline.io.provenance import sha256_file
-from pipeline.session import Intrinsics
+from pipeline.model.errors import InputError
+from pipeline.model.session import Intrinsics
 
 FRAME_ID = "overhead"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")

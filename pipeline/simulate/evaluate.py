@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline.session import Simulated
-from pipeline.study import Study
+from pipeline.model.session import Simulated
+from pipeline.model.study import Study
 
 T_END_TOLERANCE_S = 0.5
 
@@ -76,7 +76,7 @@ def score_recording(actions: pd.DataFrame, truth: pd.DataFrame, participant: str
 
 
 def published_sequences(study: Study, data_dir: Path) -> dict[str, dict[str, tuple[int, ...]]]:
-    from pipeline.reproduce import load_published_study, locate_inputs
+    from pipeline.jobs.reproduce import load_published_study, locate_inputs
 
     joined = load_published_study(study, locate_inputs(data_dir))
     return {p: {study.canonical_task: joined.participant(study, p).canonical_sequence,
@@ -96,8 +96,8 @@ def evaluate_participant(study: Study, data_dir: Path, participant: str,
                          sequences: dict[str, tuple[int, ...]], work: Path, profile: str,
                          seed: int = 0, fps: float = 30.0) -> tuple[list[RecordingScore], Path]:
     """Render, ingest, detect, segment one participant; score; return the session folder."""
-    from pipeline.jobs import detect_session, ingest_session, output_path, segment_session
-    from pipeline.session import load_session
+    from pipeline.jobs.session import detect_session, ingest_session, output_path, segment_session
+    from pipeline.model.session import load_session
     from pipeline.simulate.session import render_session
     from pipeline.simulate.study import simulate_participant
 
@@ -137,7 +137,7 @@ def summarise(scores: Sequence[RecordingScore]) -> pd.DataFrame:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from pipeline.study import load_study
+    from pipeline.model.study import load_study
 
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--data", type=Path, required=True, help="published study data folder")

@@ -16,14 +16,14 @@ from typing import Any
 
 import pandas as pd
 
-from pipeline.errors import InputError
 from pipeline.io.atomic import write_text_atomic
 from pipeline.io.mcap_video import read_recording_metadata
 from pipeline.io.provenance import provenance, sha256_file
 from pipeline.io.tables import read_provenance
-from pipeline.join import JoinedStudy
-from pipeline.session import MANIFEST, Recording, Session
-from pipeline.study import Study
+from pipeline.join.stage import JoinedStudy
+from pipeline.model.errors import InputError
+from pipeline.model.session import MANIFEST, Recording, Session
+from pipeline.model.study import Study
 from pipeline.transfer.stage import TransferConfig, TransferTables
 
 Progress = Callable[[int, int | None], None]
@@ -57,7 +57,7 @@ def ingest_is_current(target: Path, recording: Recording, salvage: bool) -> bool
     """An MCAP from the same source bytes and start time needs no rework."""
     if not target.is_file() or recording.video is None:
         return False
-    from pipeline.video.ingest import source_sha256
+    from pipeline.ingest.stage import source_sha256
 
     try:
         meta = read_recording_metadata(target)
@@ -71,7 +71,7 @@ def ingest_is_current(target: Path, recording: Recording, salvage: bool) -> bool
 def ingest_session(session: Session, out_dir: Path, *, salvage: bool = False, force: bool = False,
                    progress: ProgressFactory | None = None) -> list[RecordingOutcome]:
     """Ingest every video recording; a failing recording does not stop the others."""
-    from pipeline.video.ingest import Intrinsics, ingest_recording
+    from pipeline.ingest.stage import Intrinsics, ingest_recording
 
     outcomes = []
     for task, recording in session.recordings.items():
@@ -132,8 +132,8 @@ def _video_tasks(session: Session) -> list[str]:
 
 def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool = False,
                    workers: int = 2, progress: ProgressFactory | None = None) -> list[RecordingOutcome]:
-    from pipeline.rig import load_rig
-    from pipeline.video.detect import detect_recording, load_detector_config, write_detections
+    from pipeline.detect.stage import detect_recording, load_detector_config, write_detections
+    from pipeline.model.rig import load_rig
 
     rig, config = load_rig(study), load_detector_config(study)
     outcomes = []
@@ -163,9 +163,9 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
 
 def segment_session(study: Study, session: Session, out_dir: Path, *,
                     force: bool = False) -> list[RecordingOutcome]:
-    from pipeline.rig import load_rig
-    from pipeline.video.corrections import load_corrections
-    from pipeline.video.segment import segment_recording, write_segmentation
+    from pipeline.model.rig import load_rig
+    from pipeline.segment.corrections import load_corrections
+    from pipeline.segment.stage import segment_recording, write_segmentation
 
     rig = load_rig(study)
     corrections = load_corrections(session.root, study)
@@ -203,7 +203,7 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
 
 def session_demonstrations(study: Study, session: Session, out_dir: Path) -> list[pd.DataFrame]:
     """Both tasks' demonstrations: segmented from video, or hand-annotated CSVs."""
-    from pipeline.demonstrations import COLUMNS, read_session_demonstration
+    from pipeline.join.demonstrations import COLUMNS, read_session_demonstration
 
     frames = []
     for task in (study.canonical_task, study.actual_task):
@@ -222,8 +222,8 @@ def session_demonstrations(study: Study, session: Session, out_dir: Path) -> lis
 
 
 def join_session(study: Study, session: Session, out_dir: Path) -> JoinedStudy:
-    from pipeline.join import join
-    from pipeline.questionnaire import Questionnaire, read_questionnaire
+    from pipeline.join.questionnaire import Questionnaire, read_questionnaire
+    from pipeline.join.stage import join
 
     assert session.questionnaire is not None
     full = read_questionnaire(session.questionnaire, study)
@@ -239,7 +239,7 @@ def join_session(study: Study, session: Session, out_dir: Path) -> JoinedStudy:
 def transfer_session(study: Study, session: Session, out_dir: Path,
                      config: TransferConfig) -> TransferTables:
     """Join the session's ratings and demonstrations, transfer, write the study tables' rows."""
-    from pipeline.reproduce import write_study_tables
+    from pipeline.jobs.reproduce import write_study_tables
     from pipeline.transfer.stage import transfer_study
 
     joined = join_session(study, session, out_dir)
@@ -310,7 +310,7 @@ def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[P
     """OUT/study/: the participants' tables joined, summary and tests over them all, and
     study.rrd. The folder is replaced whole."""
     from pipeline.io.atomic import staged_directory
-    from pipeline.reproduce import write_tables
+    from pipeline.jobs.reproduce import write_tables
     from pipeline.review import write_study_review
 
     tables = collect_study_tables(out_dir, participants, config.methods)

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import InputError
 from pipeline.io.schemas import validate
-from pipeline.study import Study
+from pipeline.model.errors import InputError
+from pipeline.model.study import Study
 
 MANIFEST = "session.toml"
 

@@ -39,12 +39,12 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import InputError
 from pipeline.io.schemas import validate
-from pipeline.study import Study, TaskSpec
-from pipeline.tasks import is_feasible
-from pipeline.video.decode import Step, fill_inferred
-from pipeline.video.tracks import Timeline
+from pipeline.model.errors import InputError
+from pipeline.model.study import Study, TaskSpec
+from pipeline.model.tasks import is_feasible
+from pipeline.segment.decode import Step, fill_inferred
+from pipeline.segment.tracks import Timeline
 
 FILENAME = "corrections.toml"
 META_KEYS = ("reviewer", "note")

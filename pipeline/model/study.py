@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import InputError
 from pipeline.io.schemas import validate
+from pipeline.model.errors import InputError
 
 
 @dataclass(frozen=True)

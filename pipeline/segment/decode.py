@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.tasks import TaskGraph
-from pipeline.video.tracks import Timeline
+from pipeline.model.tasks import TaskGraph
+from pipeline.segment.tracks import Timeline
 
 Candidates = Sequence[tuple[int, float]]  # (action id, confidence), best first
 

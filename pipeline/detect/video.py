@@ -16,8 +16,8 @@ import numpy as np
 from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
 from mcap.reader import make_reader
 
-from pipeline.errors import InputError
 from pipeline.io.mcap_video import VIDEO_TOPIC
+from pipeline.model.errors import InputError
 
 DECODERS = {"h264": "h264", "h265": "hevc"}
 _KEY_TYPES = {"h264": frozenset({5}), "h265": frozenset(range(16, 24))}

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pipeline.errors import InputError
 from pipeline.io.schemas import validate
-from pipeline.study import Study, TaskSpec
+from pipeline.model.errors import InputError
+from pipeline.model.study import Study, TaskSpec
 
 Point = tuple[float, float]
 

@@ -24,16 +24,16 @@ from typing import Any, NamedTuple
 import numpy as np
 import pandas as pd
 
-from pipeline.errors import InputError
 from pipeline.io.atomic import write_text_atomic
 from pipeline.io.mcap_rewrite import json_channel, rewrite_mcap
 from pipeline.io.tables import table_schema, write_table
-from pipeline.rig import PlaceSignature, Rig, RigTask, ToolSignature
-from pipeline.study import Study, TaskSpec
-from pipeline.tasks import build_task_graph, is_feasible
-from pipeline.video.corrections import Corrections, apply_corrections
-from pipeline.video.decode import Alignment, DecodeParams, Step, decode, fill_inferred
-from pipeline.video.tracks import Rest, Timeline, Track, build_timeline, build_track, true_runs
+from pipeline.model.errors import InputError
+from pipeline.model.rig import PlaceSignature, Rig, RigTask, ToolSignature
+from pipeline.model.study import Study, TaskSpec
+from pipeline.model.tasks import build_task_graph, is_feasible
+from pipeline.segment.corrections import Corrections, apply_corrections
+from pipeline.segment.decode import Alignment, DecodeParams, Step, decode, fill_inferred
+from pipeline.segment.tracks import Rest, Timeline, Track, build_timeline, build_track, true_runs
 
 SEGMENTS_TOPIC = "/segments/actions"
 SEGMENT_SCHEMA = "action_segment"

@@ -8,9 +8,9 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from pipeline.errors import InputError
-from pipeline.questionnaire import Questionnaire
-from pipeline.study import Study, TaskSpec
+from pipeline.join.questionnaire import Questionnaire
+from pipeline.model.errors import InputError
+from pipeline.model.study import Study, TaskSpec
 
 
 @dataclass(frozen=True)

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline.errors import InputError
-from pipeline.study import Study
+from pipeline.model.errors import InputError
+from pipeline.model.study import Study
 
 # Qualtrics' standard columns that identify a person or their device.
 IDENTIFYING_COLUMNS: frozenset[str] = frozenset({
