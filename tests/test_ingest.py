@@ -13,8 +13,9 @@ import pytest
 from mcap.reader import make_reader
 
 from pipeline import __version__
-from pipeline.ingest.stage import Intrinsics, ingest_recording, nal_units
-from pipeline.io.mcap_video import iter_video_messages, read_recording_metadata
+from pipeline.ingest.stage import Intrinsics, ingest_recording
+from pipeline.io.annexb import nal_units
+from pipeline.io.mcap_video import iter_decoded_messages, iter_video_messages, read_recording_metadata
 from pipeline.io.provenance import sha256_file
 from pipeline.model.errors import InputError
 from tests.video_fixtures import (
@@ -75,7 +76,7 @@ def annexb_source_packets(path: Path) -> list[tuple[int, bytes, bool]]:
 
 def nal_types(data: bytes, hevc: bool) -> set[int]:
     assert data.startswith((b"\x00\x00\x00\x01", b"\x00\x00\x01")), "not Annex B"
-    return {t for t, _ in nal_units(data, hevc=hevc)}
+    return {t for t, _ in nal_units(data, "h265" if hevc else "h264")}
 
 
 def run_rerun(*args: str) -> subprocess.CompletedProcess[str]:
@@ -254,7 +255,7 @@ def test_calibration_written_only_with_intrinsics(videos, tmp_path):
                                 task="T", intrinsics=intrinsics, start_time_ns=START_NS)
     without = ingest_recording(videos["h264_mp4"], tmp_path / "b.mcap", participant="P",
                                task="T")
-    cal = list(iter_video_messages(with_cal.path, topic="/overhead/calibration"))
+    cal = list(iter_decoded_messages(with_cal.path, "/overhead/calibration"))
     assert len(cal) == 1
     log_time, msg = cal[0]
     assert log_time == START_NS and msg.frame_id == "overhead"
@@ -402,14 +403,14 @@ def test_reordered_packets_found_mid_stream_fall_back_to_transcode(videos, tmp_p
 
 def test_parameter_sets_prepended_to_idr_lacking_them(videos):
     """Annex B sources may carry SPS/PPS only once; later IDRs must get them prepended."""
-    from pipeline.ingest.stage import _ParamSets
+    from pipeline.io.annexb import ParamSets
 
     packets = annexb_source_packets(videos["h264_avi"])
     idrs = [data for _, data, key in packets if key and 5 in nal_types(data, hevc=False)]
-    bare = b"".join(b"\x00\x00\x01" + nal for t, nal in nal_units(idrs[1], hevc=False)
+    bare = b"".join(b"\x00\x00\x01" + nal for t, nal in nal_units(idrs[1], "h264")
                     if t not in (7, 8))
     plain_i = next(data for _, data, key in packets if key and 5 not in nal_types(data, False))
-    params = _ParamSets("h264", None)
+    params = ParamSets("h264", None)
     assert params.ensure(idrs[0]) == idrs[0]          # already complete: untouched
     fixed = params.ensure(bare)
     assert fixed.endswith(bare) and {7, 8, 5} <= nal_types(fixed, hevc=False)

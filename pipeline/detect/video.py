@@ -13,15 +13,13 @@ from pathlib import Path
 import av
 import av.error
 import numpy as np
-from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
 from mcap.reader import make_reader
 
-from pipeline.io.mcap_video import VIDEO_TOPIC
+from pipeline.io.annexb import is_keyframe
+from pipeline.io.mcap_video import VIDEO_TOPIC, iter_video_messages
 from pipeline.model.errors import InputError
 
 DECODERS = {"h264": "h264", "h265": "hevc"}
-_KEY_TYPES = {"h264": frozenset({5}), "h265": frozenset(range(16, 24))}
-_VCL = {"h264": frozenset(range(1, 6)), "h265": frozenset(range(0, 32))}
 
 
 def video_frame_count(mcap_path: Path) -> int:
@@ -42,29 +40,6 @@ def video_frame_count(mcap_path: Path) -> int:
     return int(sum(counts.get(i, 0) for i in ids))
 
 
-def is_keyframe(data: bytes, codec: str) -> bool:
-    """True if the Annex B sample holds a random-access picture (IDR / IRAP)."""
-    hevc = codec == "h265"
-    pos = data.find(b"\x00\x00\x01")
-    while pos >= 0 and pos + 3 < len(data):
-        header = data[pos + 3]
-        nal = (header >> 1) & 0x3F if hevc else header & 0x1F
-        if nal in _KEY_TYPES[codec]:
-            return True
-        if nal in _VCL[codec]:
-            return False  # the first slice decides; parameter sets and SEI come before it
-        pos = data.find(b"\x00\x00\x01", pos + 3)
-    return False
-
-
-def _messages(mcap_path: Path) -> Iterator[tuple[int, CompressedVideo]]:
-    with open(mcap_path, "rb") as handle:
-        reader = make_reader(handle)
-        for _schema, _channel, message in reader.iter_messages(topics=[VIDEO_TOPIC],
-                                                               log_time_order=True):
-            yield message.log_time, CompressedVideo.FromString(message.data)
-
-
 def decode_range(mcap_path: Path, start: int = 0,
                  stop: int | None = None) -> Iterator[tuple[int, int, np.ndarray]]:
     """(frame index, log time ns, grey image) for frames [start, stop).
@@ -76,7 +51,7 @@ def decode_range(mcap_path: Path, start: int = 0,
     decoder = None
     codec = None
     times: dict[int, int] = {}
-    for index, (t_ns, message) in enumerate(_messages(mcap_path)):
+    for index, (t_ns, message) in enumerate(iter_video_messages(mcap_path)):
         if stop is not None and index >= stop:
             break
         if codec is None:

@@ -27,6 +27,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
 from pipeline import __version__
+from pipeline.io.annexb import ParamSets
 from pipeline.io.atomic import atomic_path
 from pipeline.io.mcap_video import CALIBRATION_TOPIC, METADATA_NAME, VIDEO_TOPIC
 from pipeline.io.provenance import sha256_file
@@ -40,11 +41,6 @@ TRANSCODE_CODECS = {"mjpeg"}
 PROGRESS_EVERY = 10
 MIN_CHUNK_BYTES = 32 * 1024
 MAX_CHUNK_BYTES = 8 * 1024 * 1024
-# Annex B NAL types: parameter sets that must precede every keyframe.
-H264_PARAM_SETS = (7, 8)          # SPS, PPS
-HEVC_PARAM_SETS = (32, 33, 34)    # VPS, SPS, PPS
-H264_IDR = frozenset({5})
-HEVC_IRAP = frozenset(range(16, 24))  # BLA, IDR, CRA (and reserved IRAP types)
 NS = 1_000_000_000
 _SALVAGE_NOTE = "kept the readable prefix"
 
@@ -210,7 +206,7 @@ def _remux_frames(source: Path, container: av.container.InputContainer, plan: _P
     """Demux, convert to Annex B, and ensure parameter sets precede every keyframe."""
     stream = container.streams.video[0]
     bsf = av.BitStreamFilterContext(f"{stream.codec_context.name}_mp4toannexb", stream)
-    params = _ParamSets(plan.codec, stream.codec_context.extradata)
+    params = ParamSets(plan.codec, stream.codec_context.extradata)
     time_base = stream.time_base
     first: int | None = None
     last = -math.inf
@@ -262,62 +258,6 @@ def _fail_or_warn(source: Path, where: str, message: str, salvage: bool,
     warnings.append(f"{source.name}: {where}: {message}; {_SALVAGE_NOTE}")
 
 
-class _ParamSets:
-    """Remember the latest parameter-set NAL units; prepend them to keyframes lacking them.
-
-    The mp4toannexb filter inserts them from mp4/mkv extradata, but Annex B sources
-    (e.g. AVI) carry them only once, in the extradata or the first keyframe.
-    """
-
-    def __init__(self, codec: str, extradata: bytes | None) -> None:
-        self.hevc = codec == "h265"
-        self.required = HEVC_PARAM_SETS if self.hevc else H264_PARAM_SETS
-        self.random_access = HEVC_IRAP if self.hevc else H264_IDR
-        self.latest: dict[int, bytes] = {}
-        if extradata and (extradata.startswith((b"\x00\x00\x01", b"\x00\x00\x00\x01"))):
-            self._remember(extradata)
-
-    def ensure(self, data: bytes) -> bytes:
-        """`data` with any missing parameter sets prepended, if it starts a decodable run.
-
-        Only IDR/IRAP pictures qualify: a container "keyframe" that is a plain I-slice
-        (x264 scene cut) is left untouched so that players do not seek to it.
-        """
-        types = self._remember(data)
-        if not types & self.random_access:
-            return data
-        missing = [t for t in self.required if t not in types]
-        if missing and all(t in self.latest for t in missing):
-            return b"".join(self.latest[t] for t in missing) + data
-        return data
-
-    def _remember(self, data: bytes) -> set[int]:
-        """NAL types present in `data`; parameter sets among them are kept for later."""
-        found = set()
-        for nal_type, nal in nal_units(data, hevc=self.hevc):
-            if nal_type in self.required:
-                self.latest[nal_type] = b"\x00\x00\x00\x01" + nal
-            found.add(nal_type)
-        return found
-
-
-def nal_units(data: bytes, *, hevc: bool) -> Iterator[tuple[int, bytes]]:
-    """Split Annex B bytes into (nal_type, nal_unit_without_start_code)."""
-    starts = []
-    pos = data.find(b"\x00\x00\x01")
-    while pos >= 0:
-        starts.append(pos + 3)
-        pos = data.find(b"\x00\x00\x01", pos + 3)
-    for i, start in enumerate(starts):
-        end = starts[i + 1] - 3 if i + 1 < len(starts) else len(data)
-        nal = data[start:end]
-        # A 4-byte start code leaves a trailing zero on the previous unit.
-        if i + 1 < len(starts) and nal.endswith(b"\x00"):
-            nal = nal[:-1]
-        if nal:
-            yield ((nal[0] >> 1) & 0x3F if hevc else nal[0] & 0x1F), nal
-
-
 # --------------------------------------------------------------------------- transcoding
 
 
@@ -359,7 +299,7 @@ def _encode_h264(frames: Iterator[tuple[int, av.VideoFrame]], plan: _Plan,
     keyint = max(1, round(rate))
     encoder.options = {"preset": "veryfast", "crf": "20", "bf": "0", "g": str(keyint),
                        "x264-params": f"repeat-headers=1:keyint={keyint}:bframes=0"}
-    params = _ParamSets("h264", None)
+    params = ParamSets("h264", None)
     pending: deque[int] = deque()
     # The encoder's pts are just frame numbers; real timestamps ride alongside in order,
     # which holds because there are no B-frames (output order == input order).
@@ -372,7 +312,7 @@ def _encode_h264(frames: Iterator[tuple[int, av.VideoFrame]], plan: _Plan,
 
 
 def _packets_out(packets: list[av.Packet], pending: deque[int],
-                 params: _ParamSets) -> Iterator[_Frame]:
+                 params: ParamSets) -> Iterator[_Frame]:
     for packet in packets:
         data = bytes(packet)
         yield _Frame(pending.popleft(), params.ensure(data) if packet.is_keyframe else data,

@@ -6,6 +6,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -14,9 +15,17 @@ CALIBRATION_TOPIC = "/overhead/calibration"
 METADATA_NAME = "recording"
 
 
-def iter_video_messages(mcap_path: str | Path,
-                        topic: str = VIDEO_TOPIC) -> Iterator[tuple[int, Any]]:
+def iter_video_messages(mcap_path: str | Path) -> Iterator[tuple[int, CompressedVideo]]:
     """Yield (log_time_ns, foxglove.CompressedVideo) for each frame, in log-time order."""
+    with open(mcap_path, "rb") as handle:
+        reader = make_reader(handle)
+        for _schema, _channel, message in reader.iter_messages(topics=[VIDEO_TOPIC],
+                                                               log_time_order=True):
+            yield message.log_time, CompressedVideo.FromString(message.data)
+
+
+def iter_decoded_messages(mcap_path: str | Path, topic: str) -> Iterator[tuple[int, Any]]:
+    """Yield (log_time_ns, decoded message) of any protobuf channel, e.g. the calibration."""
     with open(mcap_path, "rb") as handle:
         reader = make_reader(handle, decoder_factories=[DecoderFactory()])
         for _schema, _channel, message, decoded in reader.iter_decoded_messages(topics=[topic]):
