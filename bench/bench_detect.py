@@ -23,9 +23,8 @@ if str(ROOT) not in sys.path:  # run as `python bench/bench_detect.py`
     sys.path.insert(0, str(ROOT))
 
 from bench.common import row  # noqa: E402
-from pipeline.detect.stage import detect_recording, load_detector_config  # noqa: E402
+from pipeline.detect.stage import detect_recording  # noqa: E402
 from pipeline.detect.video import decode_range  # noqa: E402
-from pipeline.model.rig import load_rig  # noqa: E402
 from pipeline.model.study import load_study  # noqa: E402
 
 CACHE = ROOT / ".bench" / "detect"
@@ -40,8 +39,8 @@ from pipeline.model.study import load_study
 from pipeline.detect.stage import detect_recording, load_detector_config
 if __name__ == "__main__":
     study = load_study(Path(sys.argv[2]))
-    result = detect_recording(Path(sys.argv[1]), study, load_rig(study), sys.argv[3], "P00",
-                              load_detector_config(study), workers=2)
+    result = detect_recording(Path(sys.argv[1]), study, study.require_rig(), sys.argv[3], "P00",
+                              study.detector, workers=2)
     # VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec from the forking parent
     hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM"))
     print(json.dumps({"self": hwm, "frames": result.quality["frames"],
@@ -59,9 +58,9 @@ def clip() -> Path:
         return mcap
     CACHE.mkdir(parents=True, exist_ok=True)
     video = mcap.with_suffix(".mp4")
-    rig = load_rig(load_study(ROOT / "sessions" / "study.toml"))
-    render_recording(rig, TASK, SEQUENCE, video, np.random.default_rng(3),
-                     RenderSettings(WIDTH, HEIGHT, FPS))
+    rig = load_study(ROOT / "sessions" / "study.toml").require_rig()
+    render_recording(rig, TASK, SEQUENCE, out_video=video, rng=np.random.default_rng(3),
+                     settings=RenderSettings(WIDTH, HEIGHT, FPS))
     ingest_recording(video, mcap, participant="P00", task=TASK)
     return mcap
 
@@ -141,10 +140,10 @@ def peak_rss_mb(mcap: Path) -> tuple[float, float]:
 def run() -> list[dict]:
     mcap = clip()
     study = load_study(ROOT / "sessions" / "study.toml")
-    rig, config = load_rig(study), load_detector_config(study)
+    config = study.detector
 
     def fast(workers: int):
-        return lambda path: detect_recording(path, study, rig, TASK, "P00", config,
+        return lambda path: detect_recording(path, study, task=TASK, participant="P00", config=config,
                                              workers=workers).quality["frames"]
 
     decode = _rate(decode_only, mcap, repeat=2)

@@ -14,7 +14,6 @@ from pathlib import Path
 import av
 import numpy as np
 
-from pipeline.model.rig import load_rig
 from pipeline.model.study import load_study
 from pipeline.simulate.render import RenderSettings, render_recording
 
@@ -22,15 +21,15 @@ SEQUENCE = [0, 3]  # a place and a tool step: carry, blur, dwell with wobble
 
 
 def _render_fps(profile: str, out: Path) -> tuple[float, int]:
-    rig = load_rig(load_study())
+    rig = load_study().require_rig()
     frames = [0]
 
     def progress(done: int, total: int) -> None:
         frames[0] = total
 
     start = time.perf_counter()
-    render_recording(rig, "canonical", SEQUENCE, out, np.random.default_rng(1),
-                     RenderSettings(profile=profile), progress)
+    render_recording(rig, "canonical", SEQUENCE, out_video=out, rng=np.random.default_rng(1),
+                     settings=RenderSettings(profile=profile), progress=progress)
     return frames[0] / (time.perf_counter() - start), frames[0]
 
 

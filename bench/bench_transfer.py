@@ -66,11 +66,11 @@ def run() -> list[dict[str, Any]]:
     phi_a = state_features(graph, data.actual_ratings)
 
     def fit_and_predict() -> None:
-        fit = fit_weights(canonical, phi_c, data.canonical_sequence, "paper")
+        fit = fit_weights(canonical, phi_c, data.canonical_sequence, method="paper")
         predict_sequence(graph, phi_a, fit.weights, data.actual_sequence)
 
     fit_time = best_time(fit_and_predict, number=5)
-    iterations = fit_weights(canonical, phi_c, data.canonical_sequence, "paper").iterations
+    iterations = fit_weights(canonical, phi_c, data.canonical_sequence, method="paper").iterations
 
     with tempfile.TemporaryDirectory() as tmp:
         data_dir = study_data()

@@ -171,7 +171,7 @@ def cmd_study_reproduce(args: argparse.Namespace) -> int:
     from pipeline.transfer.stage import TransferConfig
 
     study = load_study(args.study)
-    result = reproduce(study, args.data, args.out, TransferConfig(trials=args.trials, seed=args.seed))
+    result = reproduce(study, args.data, args.out, config=TransferConfig(trials=args.trials, seed=args.seed))
     print_results(result.tables.summary, result.tables.tests, study.actual.n_steps)
     if args.truth:
         print_truth_comparison(result.tables.weights, args.truth)
@@ -186,7 +186,7 @@ def cmd_simulate_study(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     if args.participants < 1:
         raise InputError(None, "--participants", "expected at least 1")
-    participants = simulate_study(study, args.out, args.participants, args.seed)
+    participants = simulate_study(study, args.out, args.participants, seed=args.seed)
     console.print(f"simulated {len(participants)} participants (seed {args.seed}) into {args.out}/")
     if args.video:
         from pipeline.simulate.session import render_session
@@ -196,7 +196,7 @@ def cmd_simulate_study(args: argparse.Namespace) -> int:
         with new_progress() as progress:
             for person in participants:
                 folder = args.out / "sessions" / person.participant
-                render_session(study, folder, person, simulated, progress=progress_bars(progress))
+                render_session(study, folder, person, simulated=simulated, progress=progress_bars(progress))
                 console.print(f"rendered {folder}/")
     return 0
 
@@ -262,7 +262,7 @@ def segment_and_report(args: argparse.Namespace, study: Study,
     outcomes = segment_session(study, session, args.out, force=args.force)
     print_outcomes(session, outcomes)
     for outcome in outcomes:
-        quality = output_path(args.out, session, outcome.task, "quality.json")
+        quality = output_path(args.out, session, outcome.task, kind="quality.json")
         if quality.is_file():
             console.print(format_quality(json.loads(quality.read_text())))
     return outcomes
@@ -324,7 +324,7 @@ def run_one(args: argparse.Namespace, study: Study, session: Session) -> int:
         console.print(f"{session.participant}: no questionnaire in {session.manifest}, so no "
                       "ratings to join: stopped after segmenting (add `questionnaire = ...`).")
     else:
-        tables = transfer_session(study, session, args.out, _config(args))
+        tables = transfer_session(study, session, args.out, config=_config(args))
     review = review_session(study, session, args.out)
     print_run_summary(study, session, args.out, tables, review)
     return 0
@@ -352,7 +352,7 @@ def cmd_study_run(args: argparse.Namespace) -> int:
     if not participants:
         console.print("no session had a questionnaire: no study tables written")
         return status
-    study_dir, tables = write_study_outputs(args.out, participants, sessions, _config(args))
+    study_dir, tables = write_study_outputs(args.out, participants, sessions, config=_config(args))
     print_results(tables["summary"], tables["tests"], study.actual.n_steps)
     console.print(f"study tables: {study_dir}/ ; study review: rerun {study_dir / 'study.rrd'}")
     return status
@@ -398,7 +398,7 @@ def print_run_summary(study: Study, session: Session, out: Path, tables: Transfe
 
     console.rule(f"{session.participant}: summary")
     for task in session.recordings:
-        actions = output_path(out, session, task, "actions.parquet")
+        actions = output_path(out, session, task, kind="actions.parquet")
         if actions.is_file():
             frame = pd.read_parquet(actions)
             flagged = frame[frame["flags"].map(len) > 0]
@@ -454,7 +454,7 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
     simulated = Simulated(seed=args.seed, profile=args.profile, width=args.width,
                           height=args.height, fps=args.fps)
     with new_progress() as progress:
-        manifest = simulate_session(study, args.out, args.participant, simulated,
+        manifest = simulate_session(study, args.out, args.participant, simulated=simulated,
                                     sequences=sequences or None, progress=progress_bars(progress))
     console.print(f"simulated session written: {manifest}")
     return 0

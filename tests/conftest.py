@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.model.rig import Rig, load_rig
+from pipeline.model.rig import Rig
 from pipeline.model.study import Study, load_study
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,7 +31,7 @@ def study() -> Study:
 
 @pytest.fixture(scope="session")
 def rig(study: Study) -> Rig:
-    return load_rig(study)
+    return study.require_rig()
 
 
 @pytest.fixture(scope="session")

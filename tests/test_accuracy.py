@@ -33,7 +33,8 @@ def evaluated(study, study_data, tmp_path_factory):
     for profile, participants in SAMPLE.items():
         for participant in participants:
             results[(profile, participant)] = evaluate_participant(
-                study, study_data, participant, sequences[participant], work, profile, fps=25.0)
+                study, study_data, participant, sequences=sequences[participant], work=work,
+                profile=profile, fps=25.0)
     return sequences, results
 
 
@@ -63,12 +64,12 @@ def test_transfer_from_video_equals_transfer_from_published_sequences(study, stu
 
     _, results = evaluated
     published = reproduce(study, study_data, results[("default", "P04")][1] / "published",
-                          TransferConfig())
+                          config=TransferConfig())
     for (profile, participant), (_, folder) in results.items():
         if profile != "default":
             continue
         session = load_session(folder / "session.toml", study)
-        tables = transfer_session(study, session, folder / "out", TransferConfig())
+        tables = transfer_session(study, session, folder / "out", config=TransferConfig())
         predictions, weights = published.tables.predictions, published.tables.weights
         expected = predictions[predictions.participant == participant]
         pd.testing.assert_frame_equal(tables.predictions.reset_index(drop=True),

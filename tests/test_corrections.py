@@ -21,7 +21,7 @@ def detections():
 def corrected(tmp_path, study, rig, detections, text: str):
     (tmp_path / "corrections.toml").write_text(textwrap.dedent(text))
     corrections = load_corrections(tmp_path, study)
-    return segment_recording(detections, study, rig, "canonical", "P01", corrections=corrections)
+    return segment_recording(detections, study, task="canonical", participant="P01", corrections=corrections)
 
 
 def test_no_file_means_no_corrections(tmp_path, study):

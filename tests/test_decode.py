@@ -42,7 +42,7 @@ def test_missed_event_is_inserted_in_the_longest_gap(study):
     graph = build_task_graph(study.canonical)
     # "screw short bolt" left no event; 6 s passed between "screw long bolt" and "insert long wire"
     gaps = [2.0, 1.0, 1.0, 1.0, 6.0, 1.0]
-    result = decode(graph, events(0, 1, 2, 3, 5), P, gaps)
+    result = decode(graph, events(0, 1, 2, 3, 5), P, gaps_s=gaps)
     assert result.sequence == (0, 1, 2, 3, 4, 5)
     inferred = [k for k, s in enumerate(result.steps) if s.event is None]
     assert inferred == [4]
@@ -62,7 +62,7 @@ def test_spurious_event_is_dropped(study):
 def test_precondition_violation_drops_and_reinserts(study):
     graph = build_task_graph(study.canonical)
     # a weak "screw long bolt" before its bolt is in: keeping it is infeasible
-    result = decode(graph, events((3, 0.3), 0, 1, 2, 4, 5), P, [5.0, 1, 1, 1, 1, 1, 1])
+    result = decode(graph, events((3, 0.3), 0, 1, 2, 4, 5), P, gaps_s=[5.0, 1, 1, 1, 1, 1, 1])
     assert is_feasible(study.canonical, result.sequence)
     assert result.dropped == (0,)
     assert [s.event for s in result.steps].count(None) == 1

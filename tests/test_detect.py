@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
+import tomli_w
 from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
@@ -24,7 +25,6 @@ from pipeline.detect.stage import (
     DetectorConfig,
     DetectResult,
     detect_recording,
-    load_detector_config,
     teleports,
     write_detections,
 )
@@ -34,7 +34,8 @@ from pipeline.io.schemas import schema_dir
 from pipeline.io.tables import read_provenance, table_schema
 from pipeline.model.errors import InputError
 from pipeline.model.rig import Rig
-from pipeline.model.study import Study
+from pipeline.model.study import Study, load_study
+from tests.helpers import base_document
 
 PX_PER_CM = 8.0           # of the top-down canvas
 SIZE = (960, 640)         # camera image
@@ -110,14 +111,29 @@ def composed(rig: Rig, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def composed_result(composed: Path, study: Study, rig: Rig) -> DetectResult:
-    return detect_recording(composed, study, rig, "canonical", "P01", DetectorConfig(), workers=1)
+    return detect_recording(composed, study, task="canonical", participant="P01", config=DetectorConfig(),
+                            workers=1)
 
 
-def test_config_from_study_toml(study: Study) -> None:
-    config = load_detector_config(study)
-    assert config.quad_decimate == 2.0 and config.max_hamming == 1
-    bare = Study(**{**study.__dict__, "raw": {k: v for k, v in study.raw.items() if k != "detector"}})
-    assert load_detector_config(bare) == DetectorConfig()
+def test_config_from_study_toml(tmp_path: Path) -> None:
+    """Every [detector] key reaches the config: values that differ from every default."""
+    document = base_document()
+    changed = {"quad_decimate": 1.5, "quad_sigma": 0.8, "refine_edges": False, "decode_sharpening": 0.5,
+               "threads": 2, "full_frame_every": 12, "min_full_gap": 3, "lost_full_every": 4,
+               "roi_scale": 2.0, "roi_margin_px": 20.0, "max_motion_px": 90.0, "mosaic_width": 800,
+               "reuse_max_diff": 0.0, "min_decision_margin": 40.0, "max_hamming": 0,
+               "max_speed_cm_s": 150.0, "max_teleport_frames": 5, "inlier_px": 2.5, "bump_px": 9.0,
+               "bump_min_frames": 20, "bump_min_tags": 3}
+    defaults = DetectorConfig()
+    assert set(changed) == set(defaults.as_dict())
+    assert all(getattr(defaults, key) != value for key, value in changed.items())
+    document["detector"] = changed
+    path = tmp_path / "study.toml"
+    path.write_text(tomli_w.dumps(document))
+    assert load_study(path).detector == DetectorConfig(**changed)
+    del document["detector"]
+    path.write_text(tomli_w.dumps(document))
+    assert load_study(path).detector == defaults
 
 
 def test_positions_and_rejections_on_a_composed_clip(composed_result: DetectResult) -> None:
@@ -152,19 +168,20 @@ def test_a_chunk_decodes_from_the_previous_keyframe(composed: Path) -> None:
 def test_teleport_filter_keeps_fast_real_motion() -> None:
     t = np.arange(30) / 30.0
     moving = np.column_stack([100.0 * t, np.zeros(30)])  # 1 m/s: a hand carrying a part
-    assert not teleports(t, moving, 300.0, 3).any()
+    assert not teleports(t, moving, 300.0, max_frames=3).any()
     spike = moving.copy()
     spike[10] += [60.0, 0.0]
-    assert teleports(t, spike, 300.0, 3).tolist() == [i == 10 for i in range(30)]
+    assert teleports(t, spike, 300.0, max_frames=3).tolist() == [i == 10 for i in range(30)]
     moved = np.where(t[:, None] < 0.5, 0.0, 50.0) * np.array([1.0, 0.0])  # put down elsewhere
-    assert not teleports(t, moved, 300.0, 3)[16:].any()
+    assert not teleports(t, moved, 300.0, max_frames=3)[16:].any()
 
 
 def test_bumped_camera_end_to_end(rig: Rig, study: Study, tmp_path: Path) -> None:
     shifted = np.array([[1.0, 0.0, 14.0], [0.0, 1.0, -10.0], [0.0, 0.0, 1.0]]) @ CAMERA
     path = compose_clip(tmp_path / "bump.mcap", rig, lambda f: {10: (66.0, 36.0)}, 60,
                         camera=lambda f: CAMERA if f < 30 else shifted)
-    result = detect_recording(path, study, rig, "canonical", "P01", DetectorConfig(), workers=1)
+    result = detect_recording(path, study, task="canonical", participant="P01", config=DetectorConfig(),
+                              workers=1)
     assert [(s.start_frame, s.bumped) for s in result.homographies] == [(0, False), (30, True)]
     rows = result.detections[result.detections["tag_id"] == 10]
     assert abs(rows["table_x_cm"] - 66.0).max() < 0.5  # both sides of the bump
@@ -176,7 +193,7 @@ def test_outputs_parquet_and_mcap_channels(composed: Path, composed_result: Dete
     mcap = tmp_path / "copy.mcap"
     mcap.write_bytes(composed.read_bytes())
     parquet = tmp_path / "detections.parquet"
-    write_detections(mcap, composed_result, parquet, {"stage": "detect"})
+    write_detections(mcap, composed_result, parquet, provenance={"stage": "detect"})
     assert pq.read_schema(parquet).remove_metadata().equals(table_schema("detections").remove_metadata())
     back = pd.read_parquet(parquet)
     assert len(back) == len(composed_result.detections)
@@ -215,20 +232,20 @@ def test_no_video_channel(study: Study, rig: Rig, tmp_path: Path) -> None:
         writer.add_message(channel, 0, b"{}", 0)
         writer.finish()
     with pytest.raises(InputError, match="no /overhead/video channel; run `pipeline ingest` first"):
-        detect_recording(path, study, rig, "canonical", "P01", DetectorConfig())
+        detect_recording(path, study, task="canonical", participant="P01", config=DetectorConfig())
 
 
 def test_no_corner_tags(study: Study, rig: Rig, tmp_path: Path) -> None:
     path = compose_clip(tmp_path / "nocorners.mcap", rig, lambda f: {10: (66.0, 36.0)}, 12,
                         corners=False)
     with pytest.raises(InputError, match=r"no corner tags 0-3 seen in 12 frames: cannot compute"):
-        detect_recording(path, study, rig, "canonical", "P01", DetectorConfig(), workers=1)
+        detect_recording(path, study, task="canonical", participant="P01", config=DetectorConfig(), workers=1)
 
 
 def test_none_of_the_task_tags(study: Study, rig: Rig, tmp_path: Path) -> None:
     path = compose_clip(tmp_path / "other.mcap", rig, lambda f: {20: (68.0, 36.0)}, 12)
     with pytest.raises(InputError, match=r"none of task 'canonical' tags .* seen in 12 frames"):
-        detect_recording(path, study, rig, "canonical", "P01", DetectorConfig(), workers=1)
+        detect_recording(path, study, task="canonical", participant="P01", config=DetectorConfig(), workers=1)
 
 
 # ------------------------------------------------------------------ rendered video
@@ -240,21 +257,22 @@ def rendered(rig: Rig, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     out = tmp_path_factory.mktemp("rendered")
     video = out / "canonical.mp4"
-    render_recording(rig, "canonical", [0], video, np.random.default_rng(5),
-                     RenderSettings(width=1280, height=720, fps=30.0))
+    render_recording(rig, "canonical", [0], out_video=video, rng=np.random.default_rng(5),
+                     settings=RenderSettings(width=1280, height=720, fps=30.0))
     ingest_recording(video, out / "canonical.mcap", participant="P02", task="canonical")
     return out / "canonical.mcap"
 
 
 def test_rendered_fixed_objects_and_fast_path_agreement(rendered: Path, study: Study, rig: Rig) -> None:
     calls: list[tuple[int, int | None]] = []
-    fast = detect_recording(rendered, study, rig, "canonical", "P02", DetectorConfig(), workers=2,
+    fast = detect_recording(rendered, study, task="canonical", participant="P02", config=DetectorConfig(),
+                            workers=2,
                             progress=lambda done, total: calls.append((done, total)))
     frames = fast.quality["frames"]
     assert calls[-1] == (frames, frames) and [c[0] for c in calls] == sorted(c[0] for c in calls)
     assert fast.quality["search"]["chunks"] == 2
-    full = detect_recording(rendered, study, rig, "canonical", "P02",
-                            DetectorConfig(full_frame_every=1), workers=1)
+    full = detect_recording(rendered, study, task="canonical", participant="P02",
+                            config=DetectorConfig(full_frame_every=1), workers=1)
     assert fast.quality["search"]["roi_passes"] > fast.quality["search"]["full_frame_passes"]
     assert full.quality["search"]["roi_passes"] == 0
     ok = fast.detections[fast.detections["accepted"]]

@@ -71,7 +71,7 @@ def test_segment_from_noisy_corners_with_a_stray_sighting() -> None:
     f, i, xy = _observations(TABLE_TO_IMAGE, range(100), rng)
     # one sighting of tag 1 far away (a misdetection): not an inlier, no influence
     f, i, xy = np.append(f, 50), np.append(i, 1), np.vstack([xy, [[900.0, 700.0]]])
-    segments, inlier = estimate_segments(f, i, xy, CORNERS, 100)
+    segments, inlier = estimate_segments(f, i, xy, corners=CORNERS, n_frames=100)
     assert len(segments) == 1
     s = segments[0]
     assert (s.start_frame, s.end_frame, s.bumped) == (0, 100, False)
@@ -85,13 +85,13 @@ def test_segment_from_noisy_corners_with_a_stray_sighting() -> None:
 def test_corner_hidden_for_half_the_recording() -> None:
     rng = np.random.default_rng(3)
     f, i, xy = _observations(TABLE_TO_IMAGE, range(300), rng, hidden={2: range(0, 150)})
-    segments, _ = estimate_segments(f, i, xy, CORNERS, 300)
+    segments, _ = estimate_segments(f, i, xy, corners=CORNERS, n_frames=300)
     assert len(segments) == 1 and segments[0].corners_seen == (0, 1, 2, 3)
     assert _table_error_cm(segments[0].array, TABLE_TO_IMAGE) < 0.05
     # the hand hiding corners is not a bump either
     f, i, xy = _observations(TABLE_TO_IMAGE, range(300), rng,
                              hidden={0: range(50, 120), 1: range(60, 130), 3: range(100, 200)})
-    assert len(estimate_segments(f, i, xy, CORNERS, 300)[0]) == 1
+    assert len(estimate_segments(f, i, xy, corners=CORNERS, n_frames=300)[0]) == 1
 
 
 def test_bumped_camera_is_re_estimated_and_flagged() -> None:
@@ -100,7 +100,7 @@ def test_bumped_camera_is_re_estimated_and_flagged() -> None:
     f0, i0, xy0 = _observations(TABLE_TO_IMAGE, range(0, 200), rng)
     f1, i1, xy1 = _observations(bumped, range(200, 420), rng, hidden={3: range(200, 260)})
     f, i, xy = np.concatenate([f0, f1]), np.concatenate([i0, i1]), np.vstack([xy0, xy1])
-    segments, inlier = estimate_segments(f, i, xy, CORNERS, 420)
+    segments, inlier = estimate_segments(f, i, xy, corners=CORNERS, n_frames=420)
     assert [(s.start_frame, s.end_frame, s.bumped) for s in segments] == [(0, 200, False),
                                                                           (200, 420, True)]
     assert inlier.all()
@@ -118,8 +118,8 @@ def test_a_one_frame_jump_is_not_a_bump() -> None:
     f, i, xy = _observations(TABLE_TO_IMAGE, range(100), rng)
     glitch = (f >= 40) & (f < 45)  # all corners jump for 5 frames (< bump_min_frames)
     xy[glitch] += 30.0
-    assert find_bumps(f, i, xy, HomographyParams(bump_min_frames=10)) == []
-    segments, inlier = estimate_segments(f, i, xy, CORNERS, 100)
+    assert find_bumps(f, i, xy, params=HomographyParams(bump_min_frames=10)) == []
+    segments, inlier = estimate_segments(f, i, xy, corners=CORNERS, n_frames=100)
     assert len(segments) == 1 and not inlier[glitch].any()
 
 
@@ -130,7 +130,7 @@ def test_bump_with_too_few_corners_falls_back_to_the_moved_homography() -> None:
     f0, i0, xy0 = _observations(TABLE_TO_IMAGE, range(0, 100), rng)
     f1, i1, xy1 = _observations(bumped, range(100, 200), rng, hidden={3: range(100, 200)})
     segments, _ = estimate_segments(np.concatenate([f0, f1]), np.concatenate([i0, i1]),
-                                    np.vstack([xy0, xy1]), CORNERS, 200)
+                                    np.vstack([xy0, xy1]), corners=CORNERS, n_frames=200)
     assert len(segments) == 2 and segments[1].bumped
     assert segments[1].fallback is not None and segments[1].corners_seen == (0, 1, 2)
     assert _table_error_cm(segments[1].array, bumped) < 0.1
@@ -140,4 +140,4 @@ def test_fewer_than_four_corners_cannot_make_a_homography() -> None:
     rng = np.random.default_rng(7)
     f, i, xy = _observations(TABLE_TO_IMAGE, range(50), rng, hidden={1: range(50)})
     with pytest.raises(NotEnoughCorners):
-        estimate_segments(f, i, xy, CORNERS, 50)
+        estimate_segments(f, i, xy, corners=CORNERS, n_frames=50)

@@ -41,7 +41,7 @@ def test_soft_expectation_equals_enumeration_of_all_orders(study, canonical):
     counts = np.array([path_features(graph, phi, order) for order in orders])
     p = np.exp(counts @ weights)
     p /= p.sum()
-    np.testing.assert_allclose(expected_feature_counts(graph, phi, weights, "maxent"), p @ counts)
+    np.testing.assert_allclose(expected_feature_counts(graph, phi, weights, method="maxent"), p @ counts)
     for layer in range(graph.n_steps + 1):
         assert soft_visitation(graph, phi @ weights)[graph.layer_slice(layer)].sum() == \
             pytest.approx(1.0)
@@ -69,7 +69,7 @@ def test_greedy_expectation_splits_ties_exactly(study):
     visits = greedy_visitation(graph, phi @ weights)
     np.testing.assert_allclose(visits, greedy_by_recursion(graph, phi @ weights))
     assert 0 < visits[graph.layer_slice(1)].max() < 1  # there really were ties
-    np.testing.assert_allclose(expected_feature_counts(graph, phi, weights, "paper"), visits @ phi)
+    np.testing.assert_allclose(expected_feature_counts(graph, phi, weights, method="paper"), visits @ phi)
 
 
 def test_maxent_gradient_matches_finite_differences(canonical):
@@ -77,7 +77,7 @@ def test_maxent_gradient_matches_finite_differences(canonical):
     demo = [1, 4, 2, 0, 3, 5]
     weights = np.array([0.7, 1.1, 0.4, 1.6, 0.9, 0.3])
     gradient = demo_feature_counts(graph, phi, demo) - expected_feature_counts(
-        graph, phi, weights, "maxent")
+        graph, phi, weights, method="maxent")
     h = 1e-6
     numeric = [(log_likelihood(graph, phi, weights + h * e, demo)
                 - log_likelihood(graph, phi, weights - h * e, demo)) / (2 * h)
@@ -87,12 +87,12 @@ def test_maxent_gradient_matches_finite_differences(canonical):
 
 def test_fit_reports_iterations_and_convergence(canonical):
     graph, phi = canonical
-    fit = fit_weights(graph, phi, [0, 3, 1, 4, 2, 5], "paper")
+    fit = fit_weights(graph, phi, [0, 3, 1, 4, 2, 5], method="paper")
     assert fit.converged and 1 <= fit.iterations < 10_000
-    capped = fit_weights(graph, phi, [0, 3, 1, 4, 2, 5], "maxent", max_iter=2)
+    capped = fit_weights(graph, phi, [0, 3, 1, 4, 2, 5], method="maxent", max_iter=2)
     assert capped.iterations == 2 and not capped.converged
     with pytest.raises(ValueError, match="unknown IRL method"):
-        fit_weights(graph, phi, [0, 3, 1, 4, 2, 5], "bayes")  # type: ignore[arg-type]
+        fit_weights(graph, phi, [0, 3, 1, 4, 2, 5], method="bayes")  # type: ignore[arg-type]
 
 
 def test_paper_method_reproduces_published_p04_weights(study, study_data):
@@ -102,7 +102,7 @@ def test_paper_method_reproduces_published_p04_weights(study, study_data):
     data = joined.participant(study, "P04")
     graph = build_task_graph(study.canonical)
     fit = fit_weights(graph, state_features(graph, data.canonical_ratings),
-                      data.canonical_sequence, "paper")
+                      data.canonical_sequence, method="paper")
     published = [1.173, 1.173, 0.761, 0.761, 1.326, 0.428]
     np.testing.assert_allclose(fit.weights, published, atol=0.005)
 

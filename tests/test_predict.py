@@ -39,7 +39,7 @@ def test_random_actions_is_one_over_feasible(study):
 def test_random_weights_batch_equals_one_trial_at_a_time(study):
     graph = build_task_graph(study.actual)
     phi = state_features(graph, np.random.default_rng(1).integers(1, 8, size=(8, 2)))
-    batched = random_weights(graph, phi, ACTUAL_DEMO, participant_rng(0, "P01"), trials=20)
+    batched = random_weights(graph, phi, ACTUAL_DEMO, rng=participant_rng(0, "P01"), trials=20)
     weights = participant_rng(0, "P01").random((20, 6))
     loop = np.mean([predict_sequence(graph, phi, w, ACTUAL_DEMO).accuracy for w in weights], axis=0)
     np.testing.assert_allclose(batched.accuracy, loop)
@@ -48,8 +48,8 @@ def test_random_weights_batch_equals_one_trial_at_a_time(study):
 def test_random_weights_are_seeded_per_participant(study):
     graph = build_task_graph(study.actual)
     phi = state_features(graph, np.random.default_rng(2).integers(1, 8, size=(8, 2)))
-    a = random_weights(graph, phi, ACTUAL_DEMO, participant_rng(0, "P01"))
-    b = random_weights(graph, phi, ACTUAL_DEMO, participant_rng(0, "P01"))
-    c = random_weights(graph, phi, ACTUAL_DEMO, participant_rng(1, "P01"))
+    a = random_weights(graph, phi, ACTUAL_DEMO, rng=participant_rng(0, "P01"))
+    b = random_weights(graph, phi, ACTUAL_DEMO, rng=participant_rng(0, "P01"))
+    c = random_weights(graph, phi, ACTUAL_DEMO, rng=participant_rng(1, "P01"))
     np.testing.assert_array_equal(a.accuracy, b.accuracy)
     assert not np.array_equal(a.q_values, c.q_values)

@@ -47,7 +47,8 @@ def _images_at(path: Path, wanted: list[float]) -> list[np.ndarray]:
 def canonical(rig: Rig, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, pd.DataFrame]:
     out = tmp_path_factory.mktemp("render") / "canonical.mp4"
     settings = RenderSettings(width=640, height=360)
-    truth = render_recording(rig, "canonical", CANONICAL, out, np.random.default_rng(11), settings)
+    truth = render_recording(rig, "canonical", CANONICAL, out_video=out, rng=np.random.default_rng(11),
+                             settings=settings)
     return out, truth
 
 
@@ -55,7 +56,7 @@ def canonical(rig: Rig, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path,
 def hd(rig: Rig, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, pd.DataFrame]:
     """A one-step recording at 1280x720, the resolution tags must be detectable at."""
     out = tmp_path_factory.mktemp("render") / "hd.mp4"
-    truth = render_recording(rig, "canonical", [0], out, np.random.default_rng(4))
+    truth = render_recording(rig, "canonical", [0], out_video=out, rng=np.random.default_rng(4))
     return out, truth
 
 
@@ -65,7 +66,8 @@ def _sha(path: Path) -> str:
 
 def test_deterministic_by_seed(rig: Rig, tmp_path: Path) -> None:
     paths = [tmp_path / f"{name}.mp4" for name in ("a", "b", "c")]
-    truths = [render_recording(rig, "canonical", [1], path, np.random.default_rng(seed), SMALL)
+    truths = [render_recording(rig, "canonical", [1], out_video=path, rng=np.random.default_rng(seed),
+                               settings=SMALL)
               for path, seed in zip(paths, (5, 5, 6), strict=True)]
     assert _sha(paths[0]) == _sha(paths[1])
     pd.testing.assert_frame_equal(truths[0], truths[1])
@@ -89,7 +91,7 @@ def test_truth_rows_are_ordered_and_inside_the_video(canonical: tuple[Path, pd.D
 
 def test_truth_matches_the_object_track(rig: Rig, canonical: tuple[Path, pd.DataFrame]) -> None:
     _, truth = canonical
-    plan = plan_recording(rig, "canonical", CANONICAL, np.random.default_rng(11))
+    plan = plan_recording(rig, "canonical", CANONICAL, rng=np.random.default_rng(11))
     pd.testing.assert_frame_equal(plan.truth(), truth)
     th, task = rig.thresholds, rig.tasks["canonical"]
     for row in truth.itertuples():
@@ -156,7 +158,8 @@ def test_tags_detectable_at_rest_and_hidden_while_carried(
 def test_hard_profile_drops_frames_as_pts_gaps(rig: Rig, tmp_path: Path) -> None:
     out = tmp_path / "hard.mp4"
     settings = RenderSettings(width=320, height=240, fps=30.0, profile="hard")
-    truth = render_recording(rig, "canonical", [0, 3], out, np.random.default_rng(2), settings)
+    truth = render_recording(rig, "canonical", [0, 3], out_video=out, rng=np.random.default_rng(2),
+                             settings=settings)
     pts, times = _frames(out)
     (image,) = _images_at(out, [-1])
     with av.open(str(out)) as container:
@@ -175,10 +178,10 @@ def test_hard_profile_drops_frames_as_pts_gaps(rig: Rig, tmp_path: Path) -> None
 def test_unknown_profile_and_impossible_sequences(rig: Rig, tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     with pytest.raises(ValueError, match="profile"):
-        render_recording(rig, "canonical", [0], tmp_path / "x.mp4", rng,
-                         RenderSettings(profile="bogus"))
+        render_recording(rig, "canonical", [0], out_video=tmp_path / "x.mp4", rng=rng,
+                         settings=RenderSettings(profile="bogus"))
     with pytest.raises(ValueError, match="already placed"):
-        plan_recording(rig, "canonical", [0, 0], rng)
+        plan_recording(rig, "canonical", [0, 0], rng=rng)
     with pytest.raises(ValueError, match="not on the workbench"):
-        plan_recording(rig, "actual", [2], rng)
+        plan_recording(rig, "actual", [2], rng=rng)
     assert not (tmp_path / "x.mp4").exists()

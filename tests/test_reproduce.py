@@ -23,7 +23,7 @@ TABLES = ["ratings", "explanations", "demonstrations", "weights", "predictions",
 @pytest.fixture(scope="module")
 def published(study, study_data, tmp_path_factory):
     out = tmp_path_factory.mktemp("published") / "out"
-    return reproduce(study, study_data, out, TransferConfig())
+    return reproduce(study, study_data, out, config=TransferConfig())
 
 
 def by_method(summary: pd.DataFrame, method: str) -> pd.Series:
@@ -92,7 +92,7 @@ def test_no_identifying_values_in_any_output(published, study_data):
 
 
 def test_same_inputs_same_outputs(published, study, study_data, tmp_path):
-    again = reproduce(study, study_data, tmp_path / "again", TransferConfig())
+    again = reproduce(study, study_data, tmp_path / "again", config=TransferConfig())
     for name in TABLES:
         pd.testing.assert_frame_equal(pd.read_parquet(published.out / f"{name}.parquet"),
                                       pd.read_parquet(again.out / f"{name}.parquet"))
@@ -107,9 +107,9 @@ def synthetic(study, tmp_path):
 
 def test_rerun_replaces_output_whole(study, synthetic, tmp_path):
     out = tmp_path / "out"
-    reproduce(study, synthetic, out, TransferConfig(trials=5))
+    reproduce(study, synthetic, out, config=TransferConfig(trials=5))
     (out / "stale.txt").write_text("from an older run")
-    reproduce(study, synthetic, out, TransferConfig(trials=5))
+    reproduce(study, synthetic, out, config=TransferConfig(trials=5))
     assert sorted(p.name for p in out.iterdir()) == sorted(f"{t}.parquet" for t in TABLES)
 
 
@@ -141,7 +141,7 @@ def test_cli_bad_rating_exits_2_and_writes_nothing(synthetic, tmp_path, capsys, 
 
 def test_cli_failure_keeps_previous_output(study, synthetic, tmp_path, capsys):
     out = tmp_path / "out"
-    reproduce(study, synthetic, out, TransferConfig(trials=5))
+    reproduce(study, synthetic, out, config=TransferConfig(trials=5))
     before = pd.read_parquet(out / "weights.parquet")
     corrupt_rating(synthetic, "9")
     cli_error(capsys, "study", "reproduce", "--data", str(synthetic), "--out", str(out))

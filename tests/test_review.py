@@ -48,7 +48,7 @@ def tables(study: Study, tmp_path_factory: pytest.TempPathFactory) -> dict[str, 
     """Real predictions/weights/ratings/... of two synthetic participants."""
     root = tmp_path_factory.mktemp("study")
     simulate_study(study, root / "data", 2, seed=0)
-    result = reproduce(study, root / "data", root / "out", TransferConfig(trials=5))
+    result = reproduce(study, root / "data", root / "out", config=TransferConfig(trials=5))
     return {name: pd.read_parquet(path) for name, path in result.files.items()}
 
 

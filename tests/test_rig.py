@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 from typing import Any
 
 import pytest
@@ -10,6 +9,7 @@ import pytest
 from pipeline.model.errors import InputError
 from pipeline.model.rig import PlaceSignature, Rig, ToolSignature, parse_rig
 from pipeline.model.study import Study
+from tests.helpers import base_document
 
 
 def test_rig_loads_all_tags_and_signatures(rig: Rig) -> None:
@@ -35,7 +35,7 @@ def test_rig_loads_all_tags_and_signatures(rig: Rig) -> None:
 
 
 def _broken(study: Study, edit: Any) -> InputError:
-    document = copy.deepcopy(study.raw)
+    document = base_document()
     edit(document["rig"])
     with pytest.raises(InputError) as caught:
         parse_rig(document, study.tasks, "study.toml")
@@ -98,7 +98,7 @@ def test_schema_rejects_malformed_signatures(study: Study) -> None:
 
 
 def test_missing_rig_table(study: Study) -> None:
-    document = {k: v for k, v in study.raw.items() if k != "rig"}
+    document = {k: v for k, v in base_document().items() if k != "rig"}
     with pytest.raises(InputError) as caught:
         parse_rig(document, study.tasks)
     assert caught.value.where == "rig"

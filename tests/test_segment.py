@@ -162,11 +162,11 @@ FRAME = 1.0 / FPS
 def events_of(detections: pd.DataFrame, rig, task: str = "canonical"):
     timeline = build_timeline(detections["frame"].to_numpy(), detections["t_ns"].to_numpy())
     tracks = build_tracks(detections, timeline, rig.tasks[task].tag_ids, rig)
-    return detect_events(tracks, timeline, rig, task)
+    return detect_events(tracks, timeline, rig, task_key=task)
 
 
 def segment(detections, study, rig, task="canonical", **kwargs):
-    return segment_recording(detections, study, rig, task, "P01", **kwargs)
+    return segment_recording(detections, study, task=task, participant="P01", **kwargs)
 
 
 # --------------------------------------------------------------------------- events
@@ -323,7 +323,7 @@ def test_outputs_parquet_quality_and_mcap_channel(study, rig, tmp_path):
     mcap_path = tmp_path / "canonical.mcap"
     ingest_recording(source, mcap_path, participant="P01", task="canonical", start_time_ns=T0_NS)
     parquet, quality = tmp_path / "out" / "actions.parquet", tmp_path / "out" / "canonical.quality.json"
-    write_segmentation(mcap_path, seg, parquet, quality, {"stage": "segment"})
+    write_segmentation(mcap_path, seg, parquet, quality_path=quality, provenance={"stage": "segment"})
 
     table = pq.read_table(parquet)
     assert table.schema.names == table_schema("actions").names
@@ -343,7 +343,7 @@ def test_outputs_parquet_quality_and_mcap_channel(study, rig, tmp_path):
         assert payload["step"] == row.step and payload["action"] == row.action
         assert message.log_time == T0_NS + round(row.t_end * 1e9)
     # re-running replaces the channel instead of adding a second copy
-    write_segmentation(mcap_path, seg, parquet, quality, {"stage": "segment"})
+    write_segmentation(mcap_path, seg, parquet, quality_path=quality, provenance={"stage": "segment"})
     with mcap_path.open("rb") as handle:
         assert sum(1 for _ in make_reader(handle).iter_messages(topics=[SEGMENTS_TOPIC])) == len(truth)
 
@@ -390,7 +390,7 @@ def plan_detections(plan, rig, task: str, seed: int, noise_cm: float = 0.05) -> 
 def test_simulated_plans_segment_to_their_truth(study, rig, task, sequence):
     from pipeline.simulate.scene import plan_recording
 
-    plan = plan_recording(rig, task, sequence, np.random.default_rng(11))
+    plan = plan_recording(rig, task, sequence, rng=np.random.default_rng(11))
     truth = plan.truth()
     seg = segment(plan_detections(plan, rig, task, seed=11), study, rig, task=task)
     actions = seg.actions

@@ -105,7 +105,7 @@ def _as_matrix(h: np.ndarray) -> Matrix:
 
 
 def find_bumps(frames: np.ndarray, ids: np.ndarray, xy: np.ndarray,
-               params: HomographyParams = HomographyParams()) -> list[int]:
+               *, params: HomographyParams = HomographyParams()) -> list[int]:
     """First frames of camera segments after the first (frame indices where a bump starts).
 
     `frames`, `ids`, `xy`: corner-tag observations (any order). A frame is a bump
@@ -164,7 +164,7 @@ def _scan_segment(unique: np.ndarray, bounds: np.ndarray, ids: np.ndarray, xy: n
 
 
 def estimate_segments(frames: np.ndarray, ids: np.ndarray, xy: np.ndarray,
-                      corners: Mapping[int, tuple[float, float]], n_frames: int,
+                      *, corners: Mapping[int, tuple[float, float]], n_frames: int,
                       params: HomographyParams = HomographyParams()
                       ) -> tuple[list[HomographySegment], np.ndarray]:
     """Homography segments covering frames [0, n_frames) and an inlier flag per observation.
@@ -179,7 +179,7 @@ def estimate_segments(frames: np.ndarray, ids: np.ndarray, xy: np.ndarray,
     ids = np.asarray(ids, dtype=np.int64)
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
     known = np.isin(ids, list(corners))
-    starts = [0, *find_bumps(frames[known], ids[known], xy[known], params)]
+    starts = [0, *find_bumps(frames[known], ids[known], xy[known], params=params)]
     ends = [*starts[1:], n_frames]
     inlier = np.zeros(len(frames), dtype=bool)
     segments: list[HomographySegment] = []

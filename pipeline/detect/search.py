@@ -72,7 +72,7 @@ class SafeDetector(pupil_apriltags.Detector):
             destroy(handle)
 
 
-def make_detector(decimate: float, sigma: float, refine: bool, sharpening: float,
+def make_detector(decimate: float, sigma: float, refine: bool, *, sharpening: float,
                   threads: int) -> pupil_apriltags.Detector:
     return SafeDetector("tag36h11", nthreads=threads, quad_decimate=decimate, quad_sigma=sigma,
                         refine_edges=int(refine), decode_sharpening=sharpening)

@@ -23,7 +23,7 @@ import multiprocessing as mp
 import queue
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -48,8 +48,8 @@ from pipeline.detect.search import FLOAT_COLS, SearchStats, TagSearch, make_dete
 from pipeline.detect.video import decode_range, video_frame_count
 from pipeline.io.mcap_rewrite import json_channel, protobuf_channel, rewrite_mcap
 from pipeline.io.tables import to_arrow, write_table
+from pipeline.model.detector import DetectorConfig
 from pipeline.model.errors import InputError
-from pipeline.model.rig import Rig
 from pipeline.model.study import Study
 
 DETECTIONS_TOPIC = "/tags/detections"
@@ -59,56 +59,6 @@ PROGRESS_EVERY = 30
 REASONS = ("unknown_id", "hamming", "low_margin", "duplicate", "corner_outlier", "teleport")
 
 Progress = Callable[[int, int | None], None]
-
-
-@dataclass(frozen=True)
-class DetectorConfig:
-    """`[detector]` of study.toml; every key optional."""
-
-    quad_decimate: float = 2.0        # 4 cm tags are ~45 px at 1080p: decimation 2 still decodes
-    quad_sigma: float = 0.0
-    refine_edges: bool = True
-    decode_sharpening: float = 0.25
-    threads: int = 1                  # detector threads per worker process
-    full_frame_every: int = 30        # frames between full-frame passes
-    min_full_gap: int = 5             # a tag going missing forces a full pass this soon
-    lost_full_every: int = 10         # while any tag is missing, full passes this often
-    roi_scale: float = 1.6            # crop side in tag sides (tag + quiet zone + slack)
-    roi_margin_px: float = 16.0       # plus this on every side
-    max_motion_px: float = 120.0      # cap on the predicted motion added to a crop
-    mosaic_width: int = 1024
-    reuse_max_diff: float = 6.0       # grey levels: a resting tag's unchanged crop keeps its detection
-    min_decision_margin: float = 25.0
-    max_hamming: int = 1
-    max_speed_cm_s: float = 300.0     # a hand does not move a tag faster than this
-    max_teleport_frames: int = 3      # a jump away and back within this many sightings
-    inlier_px: float = 4.0
-    bump_px: float = 6.0
-    bump_min_frames: int = 10
-    bump_min_tags: int = 2
-
-    @property
-    def homography(self) -> HomographyParams:
-        return HomographyParams(inlier_px=self.inlier_px, bump_px=self.bump_px,
-                                bump_min_frames=self.bump_min_frames,
-                                bump_min_tags=self.bump_min_tags)
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-
-def load_detector_config(study: Study) -> DetectorConfig:
-    """The study's `[detector]` table (the schema has checked the types); defaults if absent."""
-    raw = study.raw.get("detector", {})
-    known = {f.name: f.type for f in fields(DetectorConfig)}
-    unknown = sorted(set(raw) - set(known))
-    if unknown:
-        raise InputError(study.source or "study.toml", f"detector.{unknown[0]}", "unknown key")
-    values = {}
-    for key, value in raw.items():
-        default = getattr(DetectorConfig, key)
-        values[key] = type(default)(value)
-    return DetectorConfig(**values)
 
 
 @dataclass(frozen=True)
@@ -147,8 +97,10 @@ def _detect_chunk(mcap_path: str, start: int, stop: int, config: DetectorConfig,
     """Decode and search frames [start, stop)."""
     c = config
     search = TagSearch(
-        full=make_detector(c.quad_decimate, c.quad_sigma, c.refine_edges, c.decode_sharpening, c.threads),
-        roi=make_detector(c.quad_decimate, c.quad_sigma, c.refine_edges, c.decode_sharpening, c.threads),
+        full=make_detector(c.quad_decimate, c.quad_sigma, c.refine_edges, sharpening=c.decode_sharpening,
+                           threads=c.threads),
+        roi=make_detector(c.quad_decimate, c.quad_sigma, c.refine_edges, sharpening=c.decode_sharpening,
+                          threads=c.threads),
         wanted=frozenset(wanted), full_every=c.full_frame_every, roi_scale=c.roi_scale,
         roi_margin_px=c.roi_margin_px, max_motion_px=c.max_motion_px,
         mosaic_width=c.mosaic_width, min_full_gap=c.min_full_gap, lost_full_every=c.lost_full_every,
@@ -230,7 +182,7 @@ def _run_chunks(mcap_path: Path, n_frames: int, config: DetectorConfig, wanted: 
 # --------------------------------------------------------------------------- rejection (pure)
 
 
-def classify(ids: np.ndarray, hamming: np.ndarray, margin: np.ndarray, known: set[int],
+def classify(ids: np.ndarray, hamming: np.ndarray, margin: np.ndarray, *, known: set[int],
              max_hamming: int, min_margin: float) -> np.ndarray:
     """Reject reason per detection ('' when plausible so far), first matching reason wins."""
     reason = np.full(len(ids), "", dtype=object)
@@ -241,7 +193,7 @@ def classify(ids: np.ndarray, hamming: np.ndarray, margin: np.ndarray, known: se
 
 
 def mark_duplicates(frames: np.ndarray, ids: np.ndarray, margin: np.ndarray,
-                    reason: np.ndarray) -> np.ndarray:
+                    *, reason: np.ndarray) -> np.ndarray:
     """Two sightings of one id in one frame: all but the highest-margin one are duplicates."""
     reason = reason.copy()
     ok = np.nonzero(reason == "")[0]
@@ -253,7 +205,7 @@ def mark_duplicates(frames: np.ndarray, ids: np.ndarray, margin: np.ndarray,
     return reason
 
 
-def teleports(t_s: np.ndarray, xy_cm: np.ndarray, max_speed: float, max_frames: int) -> np.ndarray:
+def teleports(t_s: np.ndarray, xy_cm: np.ndarray, max_speed: float, *, max_frames: int) -> np.ndarray:
     """Sightings of one tag (in time order) that jump away faster than `max_speed` and back.
 
     The series is cut wherever consecutive sightings imply more than `max_speed`; a run of
@@ -303,18 +255,26 @@ def _speeds(t_s: np.ndarray, xy: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- the stage
 
 
-def detect_recording(mcap_path: Path, study: Study, rig: Rig, task: str, participant: str,
-                     config: DetectorConfig, workers: int = 2,
+def homography_params(config: DetectorConfig) -> HomographyParams:
+    return HomographyParams(inlier_px=config.inlier_px, bump_px=config.bump_px,
+                            bump_min_frames=config.bump_min_frames, bump_min_tags=config.bump_min_tags)
+
+
+def detect_recording(mcap_path: Path, study: Study, *, task: str, participant: str,
+                     config: DetectorConfig | None = None, workers: int = 2,
                      progress: Progress | None = None) -> DetectResult:
-    """Detect, track and vet every tag of one recording; reads the MCAP, writes nothing."""
+    """Detect, track and vet every tag of one recording; reads the MCAP, writes nothing.
+
+    `config` defaults to the study's `[detector]` table."""
+    rig = study.require_rig()
+    config = config or study.detector
     mcap_path = Path(mcap_path)
-    if task not in rig.tasks:
-        raise InputError(study.source or "study.toml", f"rig.tasks.{task}", f"no rig for task '{task}'")
+    rig_task = rig.for_task(task)
     n_frames = video_frame_count(mcap_path)
     if n_frames == 0:
         raise InputError(mcap_path, "/overhead/video", "the video channel has no frames")
     corner_ids = set(rig.corner_ids)
-    task_ids = set(rig.tasks[task].tag_ids)
+    task_ids = set(rig_task.tag_ids)
     known = corner_ids | task_ids
     chunks = _run_chunks(mcap_path, n_frames, config, tuple(sorted(known)), max(1, workers), progress)
     times = np.concatenate([c.times for c in chunks])
@@ -326,14 +286,16 @@ def detect_recording(mcap_path: Path, study: Study, rig: Rig, task: str, partici
     del chunks  # the concatenated copies are all that is needed from here on
     n_frames = len(times)
     margin = values[:, 10]
-    reason = classify(ids, hamming, margin, known, config.max_hamming, config.min_decision_margin)
-    reason = mark_duplicates(frames, ids, margin, reason)
+    reason = classify(ids, hamming, margin, known=known, max_hamming=config.max_hamming,
+                      min_margin=config.min_decision_margin)
+    reason = mark_duplicates(frames, ids, margin, reason=reason)
 
     is_corner = np.isin(ids, sorted(corner_ids)) & (reason == "")
     corners = {c.id: c.center for c in rig.corners}
     try:
         segments, inlier = estimate_segments(frames[is_corner], ids[is_corner], values[is_corner, 0:2],
-                                             corners, n_frames, config.homography)
+                                             corners=corners, n_frames=n_frames,
+                                             params=homography_params(config))
     except NotEnoughCorners:
         seen = sorted(set(ids[is_corner].tolist()))
         lead = (f"only corner tags {seen} of {sorted(corner_ids)}" if seen
@@ -354,7 +316,7 @@ def detect_recording(mcap_path: Path, study: Study, rig: Rig, task: str, partici
     for tag in sorted(task_ids):
         rows = np.nonzero((ids == tag) & (reason == ""))[0]
         rows = rows[np.argsort(frames[rows], kind="stable")]
-        jump = teleports(t_s[rows], table[rows], config.max_speed_cm_s, config.max_teleport_frames)
+        jump = teleports(t_s[rows], table[rows], config.max_speed_cm_s, max_frames=config.max_teleport_frames)
         reason[rows[jump]] = "teleport"
 
     df = _frame(participant, task, frames, times, ids, values, hamming, table, reason)
@@ -493,7 +455,7 @@ def annotation_messages(result: DetectResult) -> Iterator[tuple[int, ImageAnnota
 
 
 def write_detections(mcap_path: Path, result: DetectResult, parquet_path: Path,
-                     provenance: dict[str, Any]) -> None:
+                     *, provenance: dict[str, Any]) -> None:
     """Both channels (and a summary record) into the MCAP, then detections.parquet; each atomic.
 
     The table is checked against its schema first, so the only failures after the MCAP
@@ -508,4 +470,4 @@ def write_detections(mcap_path: Path, result: DetectResult, parquet_path: Path,
                  add=[json_channel(DETECTIONS_TOPIC, "tag_detections", detection_messages(result)),
                       protobuf_channel(ANNOTATIONS_TOPIC, ImageAnnotations, annotation_messages(result))],
                  metadata={METADATA_NAME: summary})
-    write_table(result.detections, "detections", parquet_path, provenance)
+    write_table(result.detections, "detections", parquet_path, provenance=provenance)

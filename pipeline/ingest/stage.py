@@ -110,8 +110,9 @@ def ingest_recording(source: Path, out_path: Path, *, participant: str, task: st
     with atomic_path(out_path) as tmp:
         if source.is_dir():
             plan, frames = _image_source(source, image_fps, salvage, warnings)
-            stats = _write_mcap(tmp, plan, frames, participant, task, start_time_ns,
-                                intrinsics, warnings, progress)
+            stats = _write_mcap(tmp, plan, frames, participant=participant, task=task,
+                                start_time_ns=start_time_ns,
+                                intrinsics=intrinsics, warnings=warnings, progress=progress)
         else:
             plan, stats = _ingest_file(source, tmp, participant, task, start_time_ns,
                                        intrinsics, salvage, warnings, progress)
@@ -136,8 +137,9 @@ def _ingest_file(source: Path, tmp: Path, participant: str, task: str, start_tim
         if plan.transcode_reason is None:
             try:
                 frames = _remux_frames(source, container, plan, salvage, warnings)
-                stats = _write_mcap(tmp, plan, frames, participant, task, start_time_ns,
-                                    intrinsics, warnings, progress)
+                stats = _write_mcap(tmp, plan, frames, participant=participant, task=task,
+                                    start_time_ns=start_time_ns,
+                                    intrinsics=intrinsics, warnings=warnings, progress=progress)
                 return plan, stats
             except _NeedsTranscode as reason:
                 plan.transcode_reason = str(reason)
@@ -146,8 +148,9 @@ def _ingest_file(source: Path, tmp: Path, participant: str, task: str, start_tim
     with _open_container(source) as container:
         decoded = _decode_frames(source, container, salvage, warnings)
         frames = _encode_h264(decoded, plan)
-        stats = _write_mcap(tmp, plan, frames, participant, task, start_time_ns,
-                            intrinsics, warnings, progress)
+        stats = _write_mcap(tmp, plan, frames, participant=participant, task=task,
+                            start_time_ns=start_time_ns,
+                            intrinsics=intrinsics, warnings=warnings, progress=progress)
     return plan, stats
 
 
@@ -383,7 +386,7 @@ class _WriteStats:
     salvaged: bool
 
 
-def _write_mcap(tmp: Path, plan: _Plan, frames: Iterator[_Frame], participant: str,
+def _write_mcap(tmp: Path, plan: _Plan, frames: Iterator[_Frame], *, participant: str,
                 task: str, start_time_ns: int, intrinsics: Intrinsics | None,
                 warnings: list[str], progress: Progress | None) -> _WriteStats:
     """Stream frames into an MCAP at `tmp`, flushing a chunk about every second of video."""

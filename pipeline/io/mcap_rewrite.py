@@ -71,7 +71,7 @@ def _added(index: int, channel: NewChannel) -> Iterator[tuple[int, int, str, Any
 
 def rewrite_mcap(path: str | Path, add: Iterable[NewChannel] = (),
                  replace_topics: Iterable[str] = (),
-                 metadata: Mapping[str, Mapping[str, str]] | None = None) -> None:
+                 *, metadata: Mapping[str, Mapping[str, str]] | None = None) -> None:
     """Copy `path` with `add` merged in; topics in `replace_topics` and metadata records of the
     same names are dropped from the copy first. Atomic: on failure `path` is untouched."""
     path = Path(path)

@@ -59,7 +59,7 @@ def to_arrow(frame: pd.DataFrame, name: str) -> pa.Table:
 
 
 def write_table(frame: pd.DataFrame, name: str, path: str | Path,
-                provenance: dict[str, Any] | None = None) -> Path:
+                *, provenance: dict[str, Any] | None = None) -> Path:
     """Validate and write atomically, with provenance in the Parquet key-value metadata."""
     table = to_arrow(frame, name)
     if provenance is not None:

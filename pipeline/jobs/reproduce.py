@@ -67,12 +67,12 @@ def load_published_study(study: Study, inputs: StudyInputs) -> JoinedStudy:
 def write_tables(out_dir: Path, frames: dict[str, pd.DataFrame],
                  record: dict[str, object]) -> dict[str, Path]:
     """Write each table as `out_dir/<name>.parquet`, checked against its contract."""
-    return {name: write_table(frame, name, out_dir / f"{name}.parquet", record)
+    return {name: write_table(frame, name, out_dir / f"{name}.parquet", provenance=record)
             for name, frame in frames.items()}
 
 
 def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTables,
-                       record: dict[str, object]) -> dict[str, Path]:
+                       *, record: dict[str, object]) -> dict[str, Path]:
     """The seven study tables of a join and its transfer."""
     return write_tables(out_dir, {
         "ratings": joined.ratings, "explanations": joined.explanations,
@@ -82,7 +82,7 @@ def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTable
 
 
 def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
-              config: TransferConfig) -> ReproduceResult:
+              *, config: TransferConfig) -> ReproduceResult:
     """Compute everything first, then swap the whole output directory in at once."""
     inputs = locate_inputs(data_dir)
     joined = load_published_study(study, inputs)
@@ -96,7 +96,7 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
     record = provenance(sources, config.as_dict(), stage="study reproduce")
     out = Path(out_dir)
     with staged_directory(out) as staging:
-        write_study_tables(staging, joined, tables, record)
+        write_study_tables(staging, joined, tables, record=record)
     files = {name: out / f"{name}.parquet" for name in
              ("ratings", "explanations", "demonstrations", "weights", "predictions", "summary",
               "tests")}

@@ -48,7 +48,7 @@ def mcap_path(out_dir: Path, session: Session, task: str) -> Path:
     return recording_dir(out_dir, session) / f"{task}.mcap"
 
 
-def output_path(out_dir: Path, session: Session, task: str, kind: str) -> Path:
+def output_path(out_dir: Path, session: Session, task: str, *, kind: str) -> Path:
     """OUT/<participant>/<task>.<kind>, e.g. kind = "detections.parquet"."""
     return recording_dir(out_dir, session) / f"{task}.{kind}"
 
@@ -132,25 +132,25 @@ def _video_tasks(session: Session) -> list[str]:
 
 def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool = False,
                    workers: int = 2, progress: ProgressFactory | None = None) -> list[RecordingOutcome]:
-    from pipeline.detect.stage import detect_recording, load_detector_config, write_detections
-    from pipeline.model.rig import load_rig
+    from pipeline.detect.stage import detect_recording, write_detections
 
-    rig, config = load_rig(study), load_detector_config(study)
+    config = study.detector
     outcomes = []
     for task in _video_tasks(session):
         mcap = _require(mcap_path(out_dir, session, task), "ingest")
         source = read_recording_metadata(mcap).get("source_sha256", "")
-        target = output_path(out_dir, session, task, "detections.parquet")
+        target = output_path(out_dir, session, task, kind="detections.parquet")
         parameters = config.as_dict()
         if not force and _is_current(target, {"recording": source}, parameters):
             outcomes.append(RecordingOutcome(task, target, "up to date", stage="detect"))
             continue
-        result = detect_recording(mcap, study, rig, task, session.participant, config, workers=workers,
+        result = detect_recording(mcap, study, task=task, participant=session.participant, config=config,
+                                  workers=workers,
                                   progress=progress(f"detect {session.participant} {task}")
                                   if progress else None)
         record = provenance({"recording": (mcap, source)}, parameters, "detect")
-        write_detections(mcap, result, target, record)
-        write_text_atomic(output_path(out_dir, session, task, "detect.json"),
+        write_detections(mcap, result, target, provenance=record)
+        write_text_atomic(output_path(out_dir, session, task, kind="detect.json"),
                           json.dumps(result.quality, indent=2, sort_keys=True, default=str) + "\n")
         accepted = int(result.detections["accepted"].sum())
         outcomes.append(RecordingOutcome(
@@ -163,35 +163,34 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
 
 def segment_session(study: Study, session: Session, out_dir: Path, *,
                     force: bool = False) -> list[RecordingOutcome]:
-    from pipeline.model.rig import load_rig
     from pipeline.segment.corrections import load_corrections
     from pipeline.segment.stage import segment_recording, write_segmentation
 
-    rig = load_rig(study)
     corrections = load_corrections(session.root, study)
     outcomes = []
     for task in _video_tasks(session):
         mcap = mcap_path(out_dir, session, task)
-        detections_file = _require(output_path(out_dir, session, task, "detections.parquet"), "detect")
-        target = output_path(out_dir, session, task, "actions.parquet")
+        detections_file = _require(output_path(out_dir, session, task, kind="detections.parquet"), "detect")
+        target = output_path(out_dir, session, task, kind="actions.parquet")
         inputs = {"detections": sha256_file(detections_file)}
         parameters = {"corrections_sha256": corrections.sha256 if corrections else None}
         if not force and _is_current(target, inputs, parameters):
             outcomes.append(RecordingOutcome(task, target, "up to date", stage="segment"))
             continue
-        quality_file = output_path(out_dir, session, task, "detect.json")
+        quality_file = output_path(out_dir, session, task, kind="detect.json")
         detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
         meta = read_recording_metadata(mcap) if mcap.is_file() else {}
         t0 = int(meta["start_time_ns"]) if "start_time_ns" in meta else None
-        seg = segment_recording(pd.read_parquet(detections_file), study, rig, task, session.participant,
+        seg = segment_recording(pd.read_parquet(detections_file), study, task=task,
+                                participant=session.participant,
                                 corrections=corrections, detect_quality=detect_quality, t0_ns=t0)
         sources: dict[str, str | Path | tuple[str | Path, str]] = {
             "detections": (detections_file, inputs["detections"])}
         if corrections:
             sources["corrections"] = (corrections.path, corrections.sha256)
         write_segmentation(mcap if mcap.is_file() else None, seg, target,
-                           output_path(out_dir, session, task, "quality.json"),
-                           provenance(sources, parameters, "segment"))
+                           quality_path=output_path(out_dir, session, task, kind="quality.json"),
+                           provenance=provenance(sources, parameters, "segment"))
         flagged = int(seg.actions["flags"].map(len).gt(0).sum())
         outcomes.append(RecordingOutcome(task, target, "written",
                                          f"{len(seg.actions)} steps, {flagged} flagged", stage="segment"))
@@ -215,7 +214,7 @@ def session_demonstrations(study: Study, session: Session, out_dir: Path) -> lis
             frames.append(read_session_demonstration(recording.demonstration, study.tasks[task],
                                                      session.participant))
             continue
-        actions = pd.read_parquet(_require(output_path(out_dir, session, task, "actions.parquet"),
+        actions = pd.read_parquet(_require(output_path(out_dir, session, task, kind="actions.parquet"),
                                            "segment"))
         frames.append(actions.assign(source="video")[COLUMNS])
     return frames
@@ -237,7 +236,7 @@ def join_session(study: Study, session: Session, out_dir: Path) -> JoinedStudy:
 
 
 def transfer_session(study: Study, session: Session, out_dir: Path,
-                     config: TransferConfig) -> TransferTables:
+                     *, config: TransferConfig) -> TransferTables:
     """Join the session's ratings and demonstrations, transfer, write the study tables' rows."""
     from pipeline.jobs.reproduce import write_study_tables
     from pipeline.transfer.stage import transfer_study
@@ -250,9 +249,9 @@ def transfer_session(study: Study, session: Session, out_dir: Path,
     for task in (study.canonical_task, study.actual_task):
         rec = session.recordings[task]
         sources[f"{task}_demonstration"] = rec.demonstration or output_path(
-            out_dir, session, task, "actions.parquet")
+            out_dir, session, task, kind="actions.parquet")
     write_study_tables(recording_dir(out_dir, session), joined, tables,
-                       provenance(sources, config.as_dict(), "transfer"))
+                       record=provenance(sources, config.as_dict(), "transfer"))
     return tables
 
 
@@ -269,8 +268,8 @@ def review_inputs(study: Study, session: Session, out_dir: Path) -> Any:
         mcap = mcap_path(out_dir, session, task)
         recordings[task] = RecordingInputs(
             task, mcap if mcap.is_file() else None,
-            _table_or_none(output_path(out_dir, session, task, "detections.parquet")),
-            _table_or_none(output_path(out_dir, session, task, "actions.parquet")))
+            _table_or_none(output_path(out_dir, session, task, kind="detections.parquet")),
+            _table_or_none(output_path(out_dir, session, task, kind="actions.parquet")))
     return ReviewInputs(study, session.participant, recordings,
                         **{name: _table_or_none(folder / f"{name}.parquet") for name in
                            ("predictions", "weights", "ratings", "explanations", "demonstrations")})
@@ -306,7 +305,7 @@ def collect_study_tables(out_dir: Path, participants: list[str],
 
 
 def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[Path],
-                        config: TransferConfig) -> tuple[Path, dict[str, pd.DataFrame]]:
+                        *, config: TransferConfig) -> tuple[Path, dict[str, pd.DataFrame]]:
     """OUT/study/: the participants' tables joined, summary and tests over them all, and
     study.rrd. The folder is replaced whole."""
     from pipeline.io.atomic import staged_directory

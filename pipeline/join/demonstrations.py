@@ -30,7 +30,7 @@ def _read_rows(path: Path) -> list[list[str]]:
         raise InputError(path, None, f"not a readable CSV file: {exc}") from None
 
 
-def check_feasible(path: Path, task: TaskSpec, participant: str, sequence: Sequence[int],
+def check_feasible(path: Path, task: TaskSpec, participant: str, *, sequence: Sequence[int],
                    where: str = "") -> None:
     """Raise InputError naming participant, step, action and the unmet precondition."""
     result = is_feasible(task, sequence)
@@ -82,7 +82,7 @@ def read_published_demonstrations(path: str | Path, task: TaskSpec,
                 raise InputError(path, where, f"expected an action id 0-{task.n_actions - 1} of "
                                  f"the {task.key} task, got '{cell}'")
             sequence.append(action)
-        check_feasible(path, task, participant, sequence)
+        check_feasible(path, task, participant, sequence=sequence)
         frames.append(_table(task, participant, sequence, "published"))
     extra = max(len(row) for row in rows) - len(participants)
     if extra > 0:
@@ -104,7 +104,7 @@ def _parse_seconds(path: Path, where: str, value: str) -> float | None:
 
 
 def read_session_demonstration(path: str | Path, task: TaskSpec, participant: str,
-                               source: str = "annotation") -> pd.DataFrame:
+                               *, source: str = "annotation") -> pd.DataFrame:
     """A tidy per-session CSV: `step, action[, t_start, t_end]`."""
     path = Path(path)
     rows = _read_rows(path)
@@ -142,6 +142,6 @@ def read_session_demonstration(path: str | Path, task: TaskSpec, participant: st
     if steps != list(range(first, first + len(steps))) or first not in (0, 1):
         raise InputError(path, "column step", f"expected consecutive steps from 0 or 1, got {steps}")
     sequence = [r[1] for r in records]
-    check_feasible(path, task, participant, sequence)
+    check_feasible(path, task, participant, sequence=sequence)
     return _table(task, participant, sequence, source, [r[2] for r in records],
                   [r[3] for r in records])

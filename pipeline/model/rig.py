@@ -9,11 +9,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pipeline.io.schemas import validate
 from pipeline.model.errors import InputError
-from pipeline.model.study import Study, TaskSpec
+
+if TYPE_CHECKING:
+    from pipeline.model.study import TaskSpec
 
 Point = tuple[float, float]
 
@@ -135,17 +137,18 @@ class Rig:
     def corner_ids(self) -> tuple[int, ...]:
         return tuple(c.id for c in self.corners)
 
+    def for_task(self, key: str) -> RigTask:
+        """The rig of one task; InputError when the study declares none for it."""
+        if key not in self.tasks:
+            raise InputError(self.source or "study.toml", f"rig.tasks.{key}", f"no rig for task '{key}'")
+        return self.tasks[key]
+
     def zone_of(self, x: float, y: float) -> str | None:
         """'storage', 'workbench' or None (off both zones)."""
         for zone in (self.storage, self.workbench):
             if zone.contains(x, y):
                 return zone.name
         return None
-
-
-def load_rig(study: Study) -> Rig:
-    """The typed rig of a loaded study; InputError naming the key path if it is wrong."""
-    return parse_rig(study.raw, study.tasks, study.source or "study.toml")
 
 
 def parse_rig(document: dict[str, Any], tasks: dict[str, TaskSpec],
@@ -163,12 +166,11 @@ def parse_rig(document: dict[str, Any], tasks: dict[str, TaskSpec],
     if unknown:
         raise InputError(path, f"rig.tasks.{unknown[0]}",
                          f"unknown task '{unknown[0]}' (tasks: {sorted(tasks)})")
-    missing = sorted(set(tasks) - set(raw["tasks"]))
-    if missing:
-        raise InputError(path, "rig.tasks", f"no rig for task '{missing[0]}'")
+    # A task without a rig table is fine until a video of it is detected or segmented
+    # (hand-annotated demonstrations need none); those stages name the missing table.
     reserved = {c.id for c in corners}
     rig_tasks = {key: _parse_task(key, raw["tasks"][key], tasks[key], reserved, workbench, path)
-                 for key in tasks}
+                 for key in tasks if key in raw["tasks"]}
     return Rig(
         table_size_cm=(width, height),
         tag_family=raw["tag_family"],

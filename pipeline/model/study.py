@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from pipeline.io.schemas import validate
+from pipeline.model.detector import DetectorConfig, parse_detector
 from pipeline.model.errors import InputError
+from pipeline.model.rig import Rig, parse_rig
 
 
 @dataclass(frozen=True)
@@ -93,9 +96,17 @@ class Study:
     actual_task: str
     questionnaire: QuestionnaireSpec
     tasks: dict[str, TaskSpec]
+    rig: Rig | None = None
+    detector: DetectorConfig = DetectorConfig()
     source: Path | None = None
     sha256: str = ""
-    raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+
+    def require_rig(self) -> Rig:
+        """The recording contract, for the video stages; InputError when the study has none."""
+        if self.rig is None:
+            raise InputError(self.source or "study.toml", "rig", "missing [rig] table (the video "
+                             "stages need the recording contract)")
+        return self.rig
 
     def rating_columns(self) -> list[tuple[TaskSpec, ActionSpec, str, str]]:
         """(task, action, kind, export column) of every mapped rating; kind is
@@ -129,21 +140,13 @@ def load_study(path: str | Path | None = None) -> Study:
         document = tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(path, None, f"not valid TOML: {exc}") from None
-    study = parse_study(document, path)
-    return Study(
-        name=study.name,
-        canonical_task=study.canonical_task,
-        actual_task=study.actual_task,
-        questionnaire=study.questionnaire,
-        tasks=study.tasks,
-        source=path,
-        sha256=hashlib.sha256(data).hexdigest(),
-        raw=document,
-    )
+    return dataclasses.replace(parse_study(document, path), source=path,
+                               sha256=hashlib.sha256(data).hexdigest())
 
 
 def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> Study:
-    """Validate a parsed study document (schema first, then cross-references)."""
+    """Validate a parsed study document (schema first, then cross-references): the tasks,
+    the questionnaire mapping, the rig (when present) and the detector's parameters."""
     validate(document, "study.schema.json", path)
     tasks = {key: _parse_task(key, spec, path) for key, spec in document["tasks"].items()}
     for role in ("canonical_task", "actual_task"):
@@ -172,7 +175,8 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
         actual_task=document["actual_task"],
         questionnaire=questionnaire,
         tasks=tasks,
-        raw=document,
+        rig=parse_rig(document, tasks, path) if "rig" in document else None,
+        detector=parse_detector(document, path),
     )
 
 

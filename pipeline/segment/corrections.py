@@ -92,11 +92,11 @@ def load_corrections(session_dir: Path, study: Study) -> Corrections | None:
         raise InputError(path, None, f"cannot read corrections ({exc.strerror})") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(path, None, f"not valid TOML: {exc}") from None
-    return parse_corrections(document, study, path, hashlib.sha256(data).hexdigest())
+    return parse_corrections(document, study, path, sha256=hashlib.sha256(data).hexdigest())
 
 
 def parse_corrections(document: dict[str, Any], study: Study, path: Path,
-                      sha256: str = "") -> Corrections:
+                      *, sha256: str = "") -> Corrections:
     """Schema first, then task keys and action names against the study."""
     validate(document, "corrections.schema.json", path)
     entries: dict[str, tuple[Correction, ...]] = {}
@@ -154,7 +154,7 @@ def _entry(task: TaskSpec, index: int, item: dict[str, Any], path: Path) -> Corr
                       None if t_end is None else float(t_end), item.get("note"), was)
 
 
-def apply_corrections(steps: Sequence[Step], task: TaskSpec, entries: Sequence[Correction], path: Path,
+def apply_corrections(steps: Sequence[Step], task: TaskSpec, entries: Sequence[Correction], *, path: Path,
                       timeline: Timeline) -> list[Step]:
     """The corrected steps; InputError (naming `path` and the entry) if the result is infeasible."""
     n = len(steps)
@@ -205,7 +205,8 @@ def apply_corrections(steps: Sequence[Step], task: TaskSpec, entries: Sequence[C
         actions = [s.action if s is not None else e.action for s, e in
                    zip(out, origin, strict=True)]  # type: ignore[misc]
         end = float(timeline.t[-1]) if timeline.n_frames else 0.0
-        filled = fill_inferred(out, actions, timeline, 0.0, end, 1.0, ("corrected",))
+        filled = fill_inferred(out, actions, timeline, t_begin=0.0, t_finish=end, confidence=1.0,
+                               flags=("corrected",))
         for i, entry in pending:
             # a single given time still wins over the interpolated one
             filled[i] = _retime(replace(filled[i], corrected=True), entry, timeline, path)

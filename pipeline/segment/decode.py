@@ -95,7 +95,7 @@ def insert_costs(params: DecodeParams, gaps_s: Sequence[float]) -> np.ndarray:
 
 
 def decode(graph: TaskGraph, events: Sequence[Candidates], params: DecodeParams = DecodeParams(),
-           gaps_s: Sequence[float] | None = None) -> Alignment:
+           *, gaps_s: Sequence[float] | None = None) -> Alignment:
     """Align `events` (each a list of (action, confidence) candidates) to a complete sequence.
 
     `gaps_s[i]` (n + 1 values) is the idle time before event i (the last: after the last
@@ -184,7 +184,7 @@ def _clip(candidates: Candidates, params: DecodeParams) -> list[tuple[int, float
 
 
 def fill_inferred(steps: Sequence[Step | None], actions: Sequence[int], timeline: Timeline,
-                  t_begin: float, t_finish: float, confidence: float,
+                  *, t_begin: float, t_finish: float, confidence: float,
                   flags: tuple[str, ...] = ("inferred",)) -> list[Step]:
     """Replace None entries by steps whose times split the gap between the known neighbours."""
     out: list[Step] = []

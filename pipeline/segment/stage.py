@@ -168,7 +168,7 @@ class _Context:
         return out
 
 
-def detect_events(tracks: dict[int, Track], timeline: Timeline, rig: Rig, task_key: str) -> list[Event]:
+def detect_events(tracks: dict[int, Track], timeline: Timeline, rig: Rig, *, task_key: str) -> list[Event]:
     """Place and tool events by the rig's signatures, in time order (by t_end)."""
     ctx = _Context(rig, rig.tasks[task_key], tracks, timeline)
     events = _place_events(ctx)
@@ -307,7 +307,7 @@ def _dwells(ctx: _Context, tool: Track, targets: list[tuple[int, int]]) -> list[
 
 
 def steps_from_alignment(alignment: Alignment, events: Sequence[Event], timeline: Timeline,
-                         params: DecodeParams) -> list[Step]:
+                         *, params: DecodeParams) -> list[Step]:
     """Steps of the decoded sequence; inferred steps share the time between their neighbours."""
     steps: list[Step | None] = []
     for item in alignment.steps:
@@ -321,7 +321,8 @@ def steps_from_alignment(alignment: Alignment, events: Sequence[Event], timeline
                           event.frame_end, False, item.event))
     actions = [s.action for s in alignment.steps]
     end_time = float(timeline.t[-1]) if timeline.n_frames else 0.0
-    out = fill_inferred(steps, actions, timeline, 0.0, end_time, params.inferred_confidence)
+    out = fill_inferred(steps, actions, timeline, t_begin=0.0, t_finish=end_time,
+                        confidence=params.inferred_confidence)
     return [_flag_low(s, params.low_confidence) for s in out]
 
 
@@ -357,7 +358,7 @@ def actions_frame(steps: Sequence[Step], task: TaskSpec, participant: str) -> pd
 # --------------------------------------------------------------------------- public API
 
 
-def segment_recording(detections: pd.DataFrame, study: Study, rig: Rig, task: str, participant: str,
+def segment_recording(detections: pd.DataFrame, study: Study, *, task: str, participant: str,
                       corrections: Corrections | None = None, detect_quality: dict | None = None,
                       t0_ns: int | None = None, params: DecodeParams | None = None,
                       frame_times_ns: np.ndarray | None = None) -> Segmentation:
@@ -366,9 +367,10 @@ def segment_recording(detections: pd.DataFrame, study: Study, rig: Rig, task: st
     `frame_times_ns` (detect's `DetectResult.frame_times_ns`, one per video frame) gives the
     exact frame grid; without it, frames are those seen in the detections (gaps interpolated).
     """
+    rig = study.require_rig()
     params = params or DecodeParams()
     spec = study.tasks[task]
-    rig_task = rig.tasks[task]
+    rig_task = rig.for_task(task)
     where = f"detections of {participant}/{task}"
     missing = [c for c in REQUIRED_COLUMNS if c not in detections.columns]
     if missing:
@@ -385,32 +387,34 @@ def segment_recording(detections: pd.DataFrame, study: Study, rig: Rig, task: st
         timeline = build_timeline(detections["frame"].to_numpy(np.int64),
                                   detections["t_ns"].to_numpy(np.int64), t0_ns)
     tracks = build_tracks(detections, timeline, tag_ids, rig)
-    events = detect_events(tracks, timeline, rig, task)
+    events = detect_events(tracks, timeline, rig, task_key=task)
 
     graph = build_task_graph(spec)
     end_time = float(timeline.t[-1])
     bounds = [0.0] + [x for e in events for x in (e.t_start, e.t_end)] + [end_time]
     gaps = [bounds[2 * i + 1] - bounds[2 * i] for i in range(len(events) + 1)]
     alignment = decode(graph, [[(c.action, c.confidence) for c in e.candidates] for e in events],
-                       params, gaps)
-    steps = steps_from_alignment(alignment, events, timeline, params)
+                       params, gaps_s=gaps)
+    steps = steps_from_alignment(alignment, events, timeline, params=params)
     applied = 0
     if corrections is not None:
         entries = corrections.for_task(task)
         if entries:
-            steps = apply_corrections(steps, spec, entries, corrections.path, timeline)
+            steps = apply_corrections(steps, spec, entries, path=corrections.path, timeline=timeline)
             applied = len(entries)
     feasible = is_feasible(spec, [s.action for s in steps])
     if not feasible:  # pragma: no cover - decoding and corrections both guarantee feasibility
         raise AssertionError(f"infeasible segmentation: {feasible.reason}")
     actions = actions_frame(steps, spec, participant)
-    quality = quality_report(detections, tracks, timeline, rig_task, events, alignment, steps, spec,
-                             participant, detect_quality, corrections, applied)
+    quality = quality_report(detections, tracks, timeline, rig_task=rig_task, events=events,
+                             alignment=alignment, steps=steps, spec=spec,
+                             participant=participant, detect_quality=detect_quality,
+                             corrections=corrections, applied=applied)
     return Segmentation(actions, events, quality, timeline.t0_ns, tuple(steps))
 
 
 def quality_report(detections: pd.DataFrame, tracks: dict[int, Track], timeline: Timeline,
-                   rig_task: RigTask, events: Sequence[Event], alignment: Alignment,
+                   *, rig_task: RigTask, events: Sequence[Event], alignment: Alignment,
                    steps: Sequence[Step], spec: TaskSpec, participant: str,
                    detect_quality: dict | None, corrections: Corrections | None,
                    applied: int) -> dict[str, Any]:
@@ -491,10 +495,10 @@ def segment_messages(seg: Segmentation) -> list[tuple[int, dict[str, Any]]]:
     return sorted(out, key=lambda m: (m[0], m[1]["step"]))
 
 
-def write_segmentation(mcap_path: Path | None, seg: Segmentation, parquet_path: Path, quality_path: Path,
+def write_segmentation(mcap_path: Path | None, seg: Segmentation, parquet_path: Path, *, quality_path: Path,
                        provenance: dict) -> None:
     """actions.parquet (schema-checked), quality JSON, and the MCAP channel (if an MCAP is given)."""
-    write_table(seg.actions, "actions", parquet_path, provenance)
+    write_table(seg.actions, "actions", parquet_path, provenance=provenance)
     write_text_atomic(quality_path, json.dumps(seg.quality, indent=2, sort_keys=True, default=_jsonable)
                       + "\n")
     if mcap_path is not None:

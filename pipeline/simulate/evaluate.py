@@ -61,7 +61,7 @@ def edit_alignment(truth: Sequence[int], found: Sequence[int]) -> tuple[int, set
     return int(cost[n, m]), matched
 
 
-def score_recording(actions: pd.DataFrame, truth: pd.DataFrame, participant: str, task: str,
+def score_recording(actions: pd.DataFrame, truth: pd.DataFrame, participant: str, *, task: str,
                     profile: str) -> RecordingScore:
     found = actions.sort_values("step")
     expected = truth.sort_values("step")
@@ -84,7 +84,7 @@ def published_sequences(study: Study, data_dir: Path) -> dict[str, dict[str, tup
             for p in joined.participants}
 
 
-def session_manifest(folder: Path, participant: str, tasks: Sequence[str], questionnaire: Path) -> Path:
+def session_manifest(folder: Path, participant: str, tasks: Sequence[str], *, questionnaire: Path) -> Path:
     recordings = "".join(f'\n[recordings.{t}]\nvideo = "{t}.mp4"\n' for t in tasks)
     path = folder / "session.toml"
     path.write_text(f'participant = "{participant}"\nquestionnaire = "{questionnaire.resolve()}"\n'
@@ -93,7 +93,7 @@ def session_manifest(folder: Path, participant: str, tasks: Sequence[str], quest
 
 
 def evaluate_participant(study: Study, data_dir: Path, participant: str,
-                         sequences: dict[str, tuple[int, ...]], work: Path, profile: str,
+                         *, sequences: dict[str, tuple[int, ...]], work: Path, profile: str,
                          seed: int = 0, fps: float = 30.0) -> tuple[list[RecordingScore], Path]:
     """Render, ingest, detect, segment one participant; score; return the session folder."""
     from pipeline.jobs.session import detect_session, ingest_session, output_path, segment_session
@@ -105,17 +105,18 @@ def evaluate_participant(study: Study, data_dir: Path, participant: str,
     folder = work / profile / participant
     person = simulate_participant(study, number, np.random.default_rng([seed, number]))
     person = type(person)(participant, number, person.weights, person.ratings, sequences)
-    render_session(study, folder, person, Simulated(seed, number, profile, fps=fps),
+    render_session(study, folder, person, simulated=Simulated(seed, number, profile, fps=fps),
                    write_manifest=False)
-    manifest = session_manifest(folder, participant, list(sequences), data_dir / "survey_data.csv")
+    manifest = session_manifest(folder, participant, list(sequences),
+                                questionnaire=data_dir / "survey_data.csv")
     session = load_session(manifest, study)
     out = folder / "out"
     ingest_session(session, out)
     detect_session(study, session, out)
     segment_session(study, session, out)
     truth = pd.read_csv(folder / "truth.csv")
-    scores = [score_recording(pd.read_parquet(output_path(out, session, task, "actions.parquet")),
-                              truth[truth.task == task], participant, task, profile)
+    scores = [score_recording(pd.read_parquet(output_path(out, session, task, kind="actions.parquet")),
+                              truth[truth.task == task], participant, task=task, profile=profile)
               for task in sequences]
     return scores, folder
 
@@ -153,8 +154,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         scores = []
         for profile in args.profiles:
             for participant in chosen:
-                result, _ = evaluate_participant(study, args.data, participant, sequences[participant],
-                                                 work, profile)
+                result, _ = evaluate_participant(study, args.data, participant,
+                                                 sequences=sequences[participant],
+                                                 work=work, profile=profile)
                 scores.extend(result)
                 for s in result:
                     print(f"{profile:7s} {participant} {s.task:9s} exact={s.exact} "

@@ -60,7 +60,7 @@ PROFILES = {
 }
 
 
-def render_recording(rig: Rig, task_key: str, sequence: Sequence[int], out_video: Path,
+def render_recording(rig: Rig, task_key: str, sequence: Sequence[int], *, out_video: Path,
                      rng: np.random.Generator, settings: RenderSettings = RenderSettings(),
                      progress: Callable[[int, int], None] | None = None) -> pd.DataFrame:
     """Render `sequence` (action ids of `task_key`) to an H.264 .mp4; return the truth.
@@ -71,7 +71,7 @@ def render_recording(rig: Rig, task_key: str, sequence: Sequence[int], out_video
     the exact object tracks behind the video.
     """
     profile = _profile(settings)
-    plan = plan_recording(rig, task_key, sequence, rng, hard=settings.profile == "hard")
+    plan = plan_recording(rig, task_key, sequence, rng=rng, hard=settings.profile == "hard")
     scene = _Scene(rig, plan, settings, profile, rng)
     with atomic_path(out_video, suffix=Path(out_video).suffix or ".mp4") as tmp:
         _encode(scene, tmp, settings, progress)
@@ -79,7 +79,7 @@ def render_recording(rig: Rig, task_key: str, sequence: Sequence[int], out_video
 
 
 def frame_times(plan: Plan, settings: RenderSettings, rng: np.random.Generator,
-                drop_rate: float) -> tuple[np.ndarray, np.ndarray]:
+                *, drop_rate: float) -> tuple[np.ndarray, np.ndarray]:
     """Frame indices kept in the stream and their times (dropped frames are skipped)."""
     n = int(math.ceil(plan.duration * settings.fps))
     keep = rng.random(n) >= drop_rate
@@ -189,7 +189,7 @@ class _Scene:
                                         self.canvas.px_per_cm)
                       for e in plan.events if e.kind == "stray_tag"}
         self.noise = [_noise(settings, profile.noise_sigma, rng) for _ in range(6)]
-        self.frames = frame_times(plan, settings, rng, profile.drop_rate)
+        self.frames = frame_times(plan, settings, rng, drop_rate=profile.drop_rate)
         self.gain = _gain_curve(self.frames[1], profile, rng)
         self.noise_pick = rng.integers(0, len(self.noise), size=len(self.frames[1]))
         self._poses = {tag: plan.pose(tag, self.frames[1]) for tag in plan.paths}

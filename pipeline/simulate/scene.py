@@ -195,7 +195,7 @@ def storage_slots(rig: Rig, task: RigTask, rng: np.random.Generator) -> dict[int
 
 
 def rest_spot(rig: Rig, anchor: tuple[float, float], occupied: list[tuple[float, float]],
-              rng: np.random.Generator) -> tuple[float, float]:
+              *, rng: np.random.Generator) -> tuple[float, float]:
     """A free workbench spot within the place radius of `anchor`."""
     radius = rig.thresholds.place_radius_cm
     zone = rig.workbench
@@ -225,10 +225,10 @@ class _State:
     worked: set[int] = field(default_factory=set)
 
 
-def plan_recording(rig: Rig, task_key: str, sequence: Sequence[int], rng: np.random.Generator,
+def plan_recording(rig: Rig, task_key: str, sequence: Sequence[int], *, rng: np.random.Generator,
                    hard: bool = False) -> Plan:
     """The choreography of `sequence` (action ids) with seeded timing and layout."""
-    task = rig.tasks[task_key]
+    task = rig.for_task(task_key)
     home = storage_slots(rig, task, rng)
     paths: dict[int, Path] = {}
     state = _State(t=0.0, where={}, yaw={}, home=home)
@@ -328,7 +328,7 @@ def _place(rig: Rig, task: RigTask, sig: PlaceSignature, state: _State,
     state.t += rng.uniform(0.1, 0.25)
     t_start = state.t
     occupied = [state.where[o] for o in state.where if o != tag]
-    dest = rest_spot(rig, state.where[sig.anchor], occupied, rng)
+    dest = rest_spot(rig, state.where[sig.anchor], occupied, rng=rng)
     _carry(state, paths, tag, dest, float(rng.uniform(-25, 25)), rng)
     # The hand lets go during the last, slowest moments of the carry and slides off,
     # so the part is in view as it comes to rest (where the place signature ends).

@@ -15,7 +15,6 @@ import pandas as pd
 
 from pipeline.io.atomic import atomic_path, write_text_atomic
 from pipeline.model.errors import InputError
-from pipeline.model.rig import load_rig
 from pipeline.model.session import MANIFEST, Session, Simulated
 from pipeline.model.study import Study
 from pipeline.model.tasks import is_feasible
@@ -46,7 +45,7 @@ def manifest_text(participant: str, tasks: Sequence[str], simulated: Simulated) 
         f"fps = {simulated.fps:g}\n")
 
 
-def simulate_session(study: Study, out_dir: str | Path, user_id: int, simulated: Simulated,
+def simulate_session(study: Study, out_dir: str | Path, user_id: int, *, simulated: Simulated,
                      sequences: Mapping[str, Sequence[int]] | None = None,
                      progress: ProgressFactory | None = None, write_manifest: bool = True) -> Path:
     """Render both recordings and write truth, questionnaire and manifest into `out_dir`.
@@ -54,11 +53,12 @@ def simulate_session(study: Study, out_dir: str | Path, user_id: int, simulated:
     The participant is the one `simulate study --seed` makes with this User ID.
     """
     person = simulate_participant(study, user_id, participant_rng(simulated.seed, user_id))
-    return render_session(study, out_dir, person, simulated, sequences, progress, write_manifest)
+    return render_session(study, out_dir, person, simulated=simulated, sequences=sequences,
+                          progress=progress, write_manifest=write_manifest)
 
 
 def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipant,
-                   simulated: Simulated, sequences: Mapping[str, Sequence[int]] | None = None,
+                   *, simulated: Simulated, sequences: Mapping[str, Sequence[int]] | None = None,
                    progress: ProgressFactory | None = None, write_manifest: bool = True) -> Path:
     """Render a synthetic participant's session into `out_dir`."""
     out = Path(out_dir)
@@ -72,15 +72,15 @@ def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipa
         chosen[task] = tuple(sequence)
     person = type(person)(person.participant, person.number, person.weights, person.ratings, chosen)
 
-    rig = load_rig(study)
+    rig = study.require_rig()
     settings = RenderSettings(width=simulated.width, height=simulated.height, fps=simulated.fps,
                               profile=simulated.profile)
     out.mkdir(parents=True, exist_ok=True)
     truths = []
     for k, task in enumerate((study.canonical_task, study.actual_task), start=1):
-        truth = render_recording(rig, task, chosen[task], out / f"{task}.mp4",
-                                 np.random.default_rng([simulated.seed, person.number, k]),
-                                 settings,
+        truth = render_recording(rig, task, chosen[task], out_video=out / f"{task}.mp4",
+                                 rng=np.random.default_rng([simulated.seed, person.number, k]),
+                                 settings=settings,
                                  progress=progress(f"render {person.participant} {task}")
                                  if progress else None)
         truths.append(truth.assign(task=task))
@@ -101,5 +101,5 @@ def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipa
 def render_missing(study: Study, session: Session, progress: ProgressFactory | None = None) -> None:
     """First use of a simulated session: render its files, keeping its manifest."""
     assert session.simulated is not None
-    simulate_session(study, session.root, session.simulated.user_id, session.simulated,
+    simulate_session(study, session.root, session.simulated.user_id, simulated=session.simulated,
                      progress=progress, write_manifest=False)

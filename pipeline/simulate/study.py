@@ -59,7 +59,7 @@ class SyntheticParticipant:
 
 
 def optimal_sequence(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
-                     rng: np.random.Generator) -> tuple[int, ...]:
+                     *, rng: np.random.Generator) -> tuple[int, ...]:
     """Follow the greedy policy of `weights` from the start; ties at random."""
     reward = phi @ weights
     values = value_iteration(graph, reward)
@@ -74,7 +74,7 @@ def optimal_sequence(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
 
 
 def simulate_participant(study: Study, number: int, rng: np.random.Generator,
-                         weights: np.ndarray | None = None) -> SyntheticParticipant:
+                         *, weights: np.ndarray | None = None) -> SyntheticParticipant:
     """One participant: ratings, weights and optimal demonstrations of both tasks."""
     lo, hi = study.questionnaire.scale
     if weights is None:
@@ -87,7 +87,7 @@ def simulate_participant(study: Study, number: int, rng: np.random.Generator,
         ratings[key] = rng.integers(lo, hi + 1, size=(task.n_actions, 3))
         graph = build_task_graph(task)
         phi = state_features(graph, ratings[key][:, :2])
-        sequences[key] = optimal_sequence(graph, phi, weights, rng)
+        sequences[key] = optimal_sequence(graph, phi, weights, rng=rng)
     return SyntheticParticipant(study.questionnaire.participant_id(number), number, weights,
                                 ratings, sequences)
 
@@ -182,7 +182,7 @@ def truth_table(participants: Sequence[SyntheticParticipant]) -> pd.DataFrame:
 
 
 def simulate_study(study: Study, out_dir: str | Path, n_participants: int,
-                   seed: int) -> list[SyntheticParticipant]:
+                   *, seed: int) -> list[SyntheticParticipant]:
     """Write a synthetic study in the published layout, plus the true weights."""
     participants = simulate_participants(study, n_participants, seed)
     with staged_directory(out_dir) as staging:

@@ -29,7 +29,7 @@ def random_actions(graph: TaskGraph, sequence: Sequence[int]) -> StepPredictions
 
 
 def random_weights(graph: TaskGraph, phi: np.ndarray, sequence: Sequence[int],
-                   rng: np.random.Generator, trials: int = 100) -> StepPredictions:
+                   *, rng: np.random.Generator, trials: int = 100) -> StepPredictions:
     """Mean over `trials` weight vectors drawn from U[0, 1)^6, all in one batched sweep.
 
     `predicted` lists every action that at least one trial ranked best; the

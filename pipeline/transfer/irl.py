@@ -99,13 +99,13 @@ def log_likelihood(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
 
 
 def expected_feature_counts(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
-                            method: Method) -> np.ndarray:
+                            *, method: Method) -> np.ndarray:
     reward = phi @ weights
     visits = greedy_visitation(graph, reward) if method == "paper" else soft_visitation(graph, reward)
     return visits @ phi
 
 
-def fit_weights(graph: TaskGraph, phi: np.ndarray, sequence: Sequence[int], method: Method,
+def fit_weights(graph: TaskGraph, phi: np.ndarray, sequence: Sequence[int], *, method: Method,
                 lr0: float = 0.6, tol: float = 1e-3, max_iter: int = 10_000) -> FitResult:
     """Exponentiated gradient ascent from w0 = 1 (see module docstring)."""
     if method not in METHODS:
@@ -113,7 +113,7 @@ def fit_weights(graph: TaskGraph, phi: np.ndarray, sequence: Sequence[int], meth
     demonstrated = demo_feature_counts(graph, phi, sequence)
     weights = np.ones(phi.shape[1])
     for k in range(max_iter):
-        gradient = demonstrated - expected_feature_counts(graph, phi, weights, method)
+        gradient = demonstrated - expected_feature_counts(graph, phi, weights, method=method)
         updated = weights * np.exp(lr0 / (1.0 + k) * gradient)
         step = np.max(np.abs(updated - weights))
         weights = updated

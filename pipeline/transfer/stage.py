@@ -55,7 +55,7 @@ def transfer_participant(study: Study, data: ParticipantData,
     actual = build_task_graph(study.actual)
     phi_canonical = state_features(canonical, data.canonical_ratings)
     phi_actual = state_features(actual, data.actual_ratings)
-    fits = {m: fit_weights(canonical, phi_canonical, data.canonical_sequence, m,  # type: ignore[arg-type]
+    fits = {m: fit_weights(canonical, phi_canonical, data.canonical_sequence, method=m,  # type: ignore[arg-type]
                            lr0=config.lr0, tol=config.tol, max_iter=config.max_iter)
             for m in config.methods}
     predictions = {m: predict_sequence(actual, phi_actual, fit.weights, data.actual_sequence)
@@ -63,7 +63,7 @@ def transfer_participant(study: Study, data: ParticipantData,
     predictions["random_actions"] = random_actions(actual, data.actual_sequence)
     predictions["random_weights"] = random_weights(
         actual, phi_actual, data.actual_sequence,
-        participant_rng(config.seed, data.participant), config.trials)
+        rng=participant_rng(config.seed, data.participant), trials=config.trials)
     return ParticipantTransfer(data.participant, fits, predictions)
 
 
