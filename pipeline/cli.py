@@ -23,6 +23,7 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
+from pipeline.io.layout import ACTIONS, QUALITY, STUDY_REVIEW_FILE, TRUTH_WEIGHTS_FILE
 from pipeline.jobs.session import RecordingOutcome
 from pipeline.model.errors import InputError
 from pipeline.model.session import Session, Simulated
@@ -262,7 +263,7 @@ def segment_and_report(args: argparse.Namespace, study: Study,
     outcomes = segment_session(study, session, args.out, force=args.force)
     print_outcomes(session, outcomes)
     for outcome in outcomes:
-        quality = output_path(args.out, session, outcome.task, kind="quality.json")
+        quality = output_path(args.out, session, outcome.task, kind=QUALITY)
         if quality.is_file():
             console.print(format_quality(json.loads(quality.read_text())))
     return outcomes
@@ -370,7 +371,7 @@ def cmd_review(args: argparse.Namespace) -> int:
             if not path.is_file():
                 raise InputError(path, None, "missing: run `pipeline study run` or `study reproduce`")
             tables[name] = pd.read_parquet(path)
-        path = write_study_review(tables["predictions"], tables["weights"], folder / "study.rrd")
+        path = write_study_review(tables["predictions"], tables["weights"], folder / STUDY_REVIEW_FILE)
     elif args.session is not None:
         from pipeline.jobs.session import review_session
 
@@ -398,7 +399,7 @@ def print_run_summary(study: Study, session: Session, out: Path, tables: Transfe
 
     console.rule(f"{session.participant}: summary")
     for task in session.recordings:
-        actions = output_path(out, session, task, kind="actions.parquet")
+        actions = output_path(out, session, task, kind=ACTIONS)
         if actions.is_file():
             frame = pd.read_parquet(actions)
             flagged = frame[frame["flags"].map(len) > 0]
@@ -422,7 +423,7 @@ def print_run_summary(study: Study, session: Session, out: Path, tables: Transfe
         console.print(table)
         console.print("mean accuracy: " + ", ".join(
             f"{m} {by[m].accuracy.mean():.3f}" for m in by))
-        truth = session.root / "truth_weights.csv"
+        truth = session.root / TRUTH_WEIGHTS_FILE
         if session.simulated is not None and truth.is_file():
             print_truth_comparison(tables.weights, truth)
     folder = recording_dir(out, session)

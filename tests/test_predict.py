@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.model.tasks import build_task_graph
-from pipeline.transfer.baselines import participant_rng, random_actions, random_weights
+from pipeline.transfer.baselines import baseline_rng, random_actions, random_weights
 from pipeline.transfer.features import state_features
 from pipeline.transfer.predict import predict_sequence
 from tests.helpers import TOY_TASK, study_with
@@ -39,8 +39,8 @@ def test_random_actions_is_one_over_feasible(study):
 def test_random_weights_batch_equals_one_trial_at_a_time(study):
     graph = build_task_graph(study.actual)
     phi = state_features(graph, np.random.default_rng(1).integers(1, 8, size=(8, 2)))
-    batched = random_weights(graph, phi, ACTUAL_DEMO, rng=participant_rng(0, "P01"), trials=20)
-    weights = participant_rng(0, "P01").random((20, 6))
+    batched = random_weights(graph, phi, ACTUAL_DEMO, rng=baseline_rng(0, "P01"), trials=20)
+    weights = baseline_rng(0, "P01").random((20, 6))
     loop = np.mean([predict_sequence(graph, phi, w, ACTUAL_DEMO).accuracy for w in weights], axis=0)
     np.testing.assert_allclose(batched.accuracy, loop)
 
@@ -48,8 +48,12 @@ def test_random_weights_batch_equals_one_trial_at_a_time(study):
 def test_random_weights_are_seeded_per_participant(study):
     graph = build_task_graph(study.actual)
     phi = state_features(graph, np.random.default_rng(2).integers(1, 8, size=(8, 2)))
-    a = random_weights(graph, phi, ACTUAL_DEMO, rng=participant_rng(0, "P01"))
-    b = random_weights(graph, phi, ACTUAL_DEMO, rng=participant_rng(0, "P01"))
-    c = random_weights(graph, phi, ACTUAL_DEMO, rng=participant_rng(1, "P01"))
+    a = random_weights(graph, phi, ACTUAL_DEMO, rng=baseline_rng(0, "P01"))
+    b = random_weights(graph, phi, ACTUAL_DEMO, rng=baseline_rng(0, "P01"))
+    other_seed = random_weights(graph, phi, ACTUAL_DEMO, rng=baseline_rng(1, "P01"))
+    other_participant = random_weights(graph, phi, ACTUAL_DEMO, rng=baseline_rng(0, "P02"))
     np.testing.assert_array_equal(a.accuracy, b.accuracy)
-    assert not np.array_equal(a.q_values, c.q_values)
+    np.testing.assert_array_equal(a.q_values, b.q_values)
+    assert not np.array_equal(a.q_values, other_seed.q_values)
+    assert not np.array_equal(a.q_values, other_participant.q_values)
+

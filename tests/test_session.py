@@ -75,3 +75,19 @@ def test_bundled_example_manifest_is_valid(study):
     root = Path(__file__).resolve().parents[1] / "sessions" / "example"
     session = load_session(root, study, check_files=False)
     assert session.simulated is not None and set(session.recordings) == {"canonical", "actual"}
+
+
+def test_written_manifests_survive_quotes_and_backslashes(tmp_path: Path) -> None:
+    """TOML the pipeline writes goes through tomli-w: a path with `"` or `\\` stays a path."""
+    import tomllib
+
+    from pipeline.simulate.evaluate import session_manifest
+
+    folder = tmp_path / 'lab "A"\\2024'
+    folder.mkdir()
+    export = folder / 'survey "final".csv'
+    manifest = session_manifest(folder, "P07", ["canonical", "actual"], questionnaire=export)
+    document = tomllib.loads(manifest.read_text())
+    assert document["questionnaire"] == str(export.resolve())
+    assert document["recordings"] == {"canonical": {"video": "canonical.mp4"},
+                                      "actual": {"video": "actual.mp4"}}

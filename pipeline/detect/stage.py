@@ -46,15 +46,13 @@ from pipeline.detect.homography import (
 )
 from pipeline.detect.search import FLOAT_COLS, SearchStats, TagSearch, make_detector
 from pipeline.detect.video import decode_range, video_frame_count
+from pipeline.io.layout import ANNOTATIONS_TOPIC, DETECTIONS_METADATA, DETECTIONS_TOPIC, VIDEO_TOPIC
 from pipeline.io.mcap_rewrite import json_channel, protobuf_channel, rewrite_mcap
 from pipeline.io.tables import to_arrow, write_table
 from pipeline.model.detector import DetectorConfig
 from pipeline.model.errors import InputError
 from pipeline.model.study import Study
 
-DETECTIONS_TOPIC = "/tags/detections"
-ANNOTATIONS_TOPIC = "/tags/annotations"
-METADATA_NAME = "tag_detections"
 PROGRESS_EVERY = 30
 REASONS = ("unknown_id", "hamming", "low_margin", "duplicate", "corner_outlier", "teleport")
 
@@ -272,7 +270,7 @@ def detect_recording(mcap_path: Path, study: Study, *, task: str, participant: s
     rig_task = rig.for_task(task)
     n_frames = video_frame_count(mcap_path)
     if n_frames == 0:
-        raise InputError(mcap_path, "/overhead/video", "the video channel has no frames")
+        raise InputError(mcap_path, VIDEO_TOPIC, "the video channel has no frames")
     corner_ids = set(rig.corner_ids)
     task_ids = set(rig_task.tag_ids)
     known = corner_ids | task_ids
@@ -300,7 +298,7 @@ def detect_recording(mcap_path: Path, study: Study, *, task: str, participant: s
         seen = sorted(set(ids[is_corner].tolist()))
         lead = (f"only corner tags {seen} of {sorted(corner_ids)}" if seen
                 else f"no corner tags {_id_range(corner_ids)}")
-        raise InputError(mcap_path, "/overhead/video",
+        raise InputError(mcap_path, VIDEO_TOPIC,
                          f"{lead} seen in {n_frames} frames: cannot compute the table homography") from None
     corner_rows = np.nonzero(is_corner)[0]
     reason[corner_rows[~inlier]] = "corner_outlier"
@@ -309,7 +307,7 @@ def detect_recording(mcap_path: Path, study: Study, *, task: str, participant: s
     task_seen = np.isin(ids, sorted(task_ids)) & (reason == "")
     if not task_seen.any():
         others = sorted(set(ids[reason != "unknown_id"].tolist()) - corner_ids)
-        raise InputError(mcap_path, "/overhead/video",
+        raise InputError(mcap_path, VIDEO_TOPIC,
                          f"none of task '{task}' tags {sorted(task_ids)} seen in {n_frames} frames"
                          + (f" (saw {others})" if others else " (is this the right task?)"))
     t_s = (times[frames] - times[0]) / 1e9
@@ -469,5 +467,5 @@ def write_detections(mcap_path: Path, result: DetectResult, parquet_path: Path,
     rewrite_mcap(mcap_path,
                  add=[json_channel(DETECTIONS_TOPIC, "tag_detections", detection_messages(result)),
                       protobuf_channel(ANNOTATIONS_TOPIC, ImageAnnotations, annotation_messages(result))],
-                 metadata={METADATA_NAME: summary})
+                 metadata={DETECTIONS_METADATA: summary})
     write_table(result.detections, "detections", parquet_path, provenance=provenance)

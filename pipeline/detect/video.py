@@ -16,7 +16,8 @@ import numpy as np
 from mcap.reader import make_reader
 
 from pipeline.io.annexb import is_keyframe
-from pipeline.io.mcap_video import VIDEO_TOPIC, iter_video_messages
+from pipeline.io.layout import VIDEO_TOPIC
+from pipeline.io.mcap_video import iter_video_messages
 from pipeline.model.errors import InputError
 
 DECODERS = {"h264": "h264", "h265": "hevc"}

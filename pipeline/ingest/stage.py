@@ -29,7 +29,7 @@ from mcap_protobuf.schema import register_schema
 from pipeline import __version__
 from pipeline.io.annexb import ParamSets
 from pipeline.io.atomic import atomic_path
-from pipeline.io.mcap_video import CALIBRATION_TOPIC, METADATA_NAME, VIDEO_TOPIC
+from pipeline.io.layout import CALIBRATION_TOPIC, RECORDING_METADATA, VIDEO_TOPIC
 from pipeline.io.provenance import sha256_file
 from pipeline.model.errors import InputError
 from pipeline.model.session import Intrinsics
@@ -418,7 +418,7 @@ def _write_mcap(tmp: Path, plan: _Plan, frames: Iterator[_Frame], *, participant
         duration_s = (last_t + (last_dur or _typical_gap(gaps))) / NS
         _check_against_container(plan, count, duration_s, warnings)
         salvaged = any(_SALVAGE_NOTE in w for w in warnings)
-        writer.add_metadata(METADATA_NAME, _metadata(plan, participant, task, count,
+        writer.add_metadata(RECORDING_METADATA, _metadata(plan, participant, task, count,
                                                      duration_s, salvaged, start_time_ns))
         writer.finish()
     if progress is not None:

@@ -10,9 +10,7 @@ from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-VIDEO_TOPIC = "/overhead/video"
-CALIBRATION_TOPIC = "/overhead/calibration"
-METADATA_NAME = "recording"
+from pipeline.io.layout import RECORDING_METADATA, VIDEO_TOPIC
 
 
 def iter_video_messages(mcap_path: str | Path) -> Iterator[tuple[int, CompressedVideo]]:
@@ -32,7 +30,7 @@ def iter_decoded_messages(mcap_path: str | Path, topic: str) -> Iterator[tuple[i
             yield message.log_time, decoded
 
 
-def read_recording_metadata(mcap_path: str | Path, name: str = METADATA_NAME) -> dict[str, str]:
+def read_recording_metadata(mcap_path: str | Path, name: str = RECORDING_METADATA) -> dict[str, str]:
     """The key/value metadata record `name` (empty dict if the file has none)."""
     with open(mcap_path, "rb") as handle:
         reader = make_reader(handle)

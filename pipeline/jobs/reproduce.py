@@ -11,6 +11,7 @@ from pathlib import Path
 import pandas as pd
 
 from pipeline.io.atomic import staged_directory
+from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE, STUDY_TABLES, table_file
 from pipeline.io.provenance import provenance
 from pipeline.io.tables import write_table
 from pipeline.join.demonstrations import read_published_demonstrations
@@ -19,10 +20,6 @@ from pipeline.join.stage import JoinedStudy, join
 from pipeline.model.errors import InputError
 from pipeline.model.study import Study
 from pipeline.transfer.stage import TransferConfig, TransferTables, transfer_study
-
-# File names of the authors' release (src/data/), also written by `simulate study`.
-QUESTIONNAIRE_FILE = "survey_data.csv"
-DEMO_FILES = {"canonical": "canonical_demos.csv", "actual": "complex_demos.csv"}
 
 
 @dataclass(frozen=True)
@@ -97,7 +94,5 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
     out = Path(out_dir)
     with staged_directory(out) as staging:
         write_study_tables(staging, joined, tables, record=record)
-    files = {name: out / f"{name}.parquet" for name in
-             ("ratings", "explanations", "demonstrations", "weights", "predictions", "summary",
-              "tests")}
+    files = {name: table_file(out, name) for name in STUDY_TABLES}
     return ReproduceResult(joined, tables, out, files)

@@ -17,6 +17,18 @@ from typing import Any
 import pandas as pd
 
 from pipeline.io.atomic import write_text_atomic
+from pipeline.io.layout import (
+    ACTIONS,
+    DETECT_QUALITY,
+    DETECTIONS,
+    MCAP,
+    PARTICIPANT_TABLES,
+    QUALITY,
+    REVIEW_FILE,
+    STUDY_REVIEW_FILE,
+    participant_dir,
+    recording_file,
+)
 from pipeline.io.mcap_video import read_recording_metadata
 from pipeline.io.provenance import provenance, sha256_file
 from pipeline.io.tables import read_provenance
@@ -41,16 +53,16 @@ class RecordingOutcome:
 
 
 def recording_dir(out_dir: Path, session: Session) -> Path:
-    return out_dir / session.participant
+    return participant_dir(out_dir, session.participant)
 
 
 def mcap_path(out_dir: Path, session: Session, task: str) -> Path:
-    return recording_dir(out_dir, session) / f"{task}.mcap"
+    return recording_file(out_dir, session.participant, task, MCAP)
 
 
 def output_path(out_dir: Path, session: Session, task: str, *, kind: str) -> Path:
-    """OUT/<participant>/<task>.<kind>, e.g. kind = "detections.parquet"."""
-    return recording_dir(out_dir, session) / f"{task}.{kind}"
+    """OUT/<participant>/<task>.<kind>, e.g. kind = DETECTIONS."""
+    return recording_file(out_dir, session.participant, task, kind)
 
 
 def ingest_is_current(target: Path, recording: Recording, salvage: bool) -> bool:
@@ -139,7 +151,7 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
     for task in _video_tasks(session):
         mcap = _require(mcap_path(out_dir, session, task), "ingest")
         source = read_recording_metadata(mcap).get("source_sha256", "")
-        target = output_path(out_dir, session, task, kind="detections.parquet")
+        target = output_path(out_dir, session, task, kind=DETECTIONS)
         parameters = config.as_dict()
         if not force and _is_current(target, {"recording": source}, parameters):
             outcomes.append(RecordingOutcome(task, target, "up to date", stage="detect"))
@@ -150,7 +162,7 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
                                   if progress else None)
         record = provenance({"recording": (mcap, source)}, parameters, "detect")
         write_detections(mcap, result, target, provenance=record)
-        write_text_atomic(output_path(out_dir, session, task, kind="detect.json"),
+        write_text_atomic(output_path(out_dir, session, task, kind=DETECT_QUALITY),
                           json.dumps(result.quality, indent=2, sort_keys=True, default=str) + "\n")
         accepted = int(result.detections["accepted"].sum())
         outcomes.append(RecordingOutcome(
@@ -170,14 +182,14 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
     outcomes = []
     for task in _video_tasks(session):
         mcap = mcap_path(out_dir, session, task)
-        detections_file = _require(output_path(out_dir, session, task, kind="detections.parquet"), "detect")
-        target = output_path(out_dir, session, task, kind="actions.parquet")
+        detections_file = _require(output_path(out_dir, session, task, kind=DETECTIONS), "detect")
+        target = output_path(out_dir, session, task, kind=ACTIONS)
         inputs = {"detections": sha256_file(detections_file)}
         parameters = {"corrections_sha256": corrections.sha256 if corrections else None}
         if not force and _is_current(target, inputs, parameters):
             outcomes.append(RecordingOutcome(task, target, "up to date", stage="segment"))
             continue
-        quality_file = output_path(out_dir, session, task, kind="detect.json")
+        quality_file = output_path(out_dir, session, task, kind=DETECT_QUALITY)
         detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
         meta = read_recording_metadata(mcap) if mcap.is_file() else {}
         t0 = int(meta["start_time_ns"]) if "start_time_ns" in meta else None
@@ -189,7 +201,7 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
         if corrections:
             sources["corrections"] = (corrections.path, corrections.sha256)
         write_segmentation(mcap if mcap.is_file() else None, seg, target,
-                           quality_path=output_path(out_dir, session, task, kind="quality.json"),
+                           quality_path=output_path(out_dir, session, task, kind=QUALITY),
                            provenance=provenance(sources, parameters, "segment"))
         flagged = int(seg.actions["flags"].map(len).gt(0).sum())
         outcomes.append(RecordingOutcome(task, target, "written",
@@ -214,7 +226,7 @@ def session_demonstrations(study: Study, session: Session, out_dir: Path) -> lis
             frames.append(read_session_demonstration(recording.demonstration, study.tasks[task],
                                                      session.participant))
             continue
-        actions = pd.read_parquet(_require(output_path(out_dir, session, task, kind="actions.parquet"),
+        actions = pd.read_parquet(_require(output_path(out_dir, session, task, kind=ACTIONS),
                                            "segment"))
         frames.append(actions.assign(source="video")[COLUMNS])
     return frames
@@ -249,7 +261,7 @@ def transfer_session(study: Study, session: Session, out_dir: Path,
     for task in (study.canonical_task, study.actual_task):
         rec = session.recordings[task]
         sources[f"{task}_demonstration"] = rec.demonstration or output_path(
-            out_dir, session, task, kind="actions.parquet")
+            out_dir, session, task, kind=ACTIONS)
     write_study_tables(recording_dir(out_dir, session), joined, tables,
                        record=provenance(sources, config.as_dict(), "transfer"))
     return tables
@@ -268,8 +280,8 @@ def review_inputs(study: Study, session: Session, out_dir: Path) -> Any:
         mcap = mcap_path(out_dir, session, task)
         recordings[task] = RecordingInputs(
             task, mcap if mcap.is_file() else None,
-            _table_or_none(output_path(out_dir, session, task, kind="detections.parquet")),
-            _table_or_none(output_path(out_dir, session, task, kind="actions.parquet")))
+            _table_or_none(output_path(out_dir, session, task, kind=DETECTIONS)),
+            _table_or_none(output_path(out_dir, session, task, kind=ACTIONS)))
     return ReviewInputs(study, session.participant, recordings,
                         **{name: _table_or_none(folder / f"{name}.parquet") for name in
                            ("predictions", "weights", "ratings", "explanations", "demonstrations")})
@@ -279,13 +291,10 @@ def review_session(study: Study, session: Session, out_dir: Path) -> Any:
     from pipeline.review import write_review
 
     return write_review(review_inputs(study, session, out_dir),
-                        recording_dir(out_dir, session) / "review.rrd")
+                        recording_dir(out_dir, session) / REVIEW_FILE)
 
 
 # ---------------------------------------------------------------- the study
-
-
-STUDY_TABLES = ("ratings", "explanations", "demonstrations", "weights", "predictions")
 
 
 def session_folders(sessions_dir: Path) -> list[Path]:
@@ -299,7 +308,7 @@ def collect_study_tables(out_dir: Path, participants: list[str],
     from pipeline.transfer.stage import summarise_predictions
 
     tables = {name: pd.concat([pd.read_parquet(out_dir / p / f"{name}.parquet") for p in participants],
-                              ignore_index=True) for name in STUDY_TABLES}
+                              ignore_index=True) for name in PARTICIPANT_TABLES}
     tables["summary"], tables["tests"] = summarise_predictions(tables["predictions"], methods)
     return tables
 
@@ -318,5 +327,5 @@ def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[P
     study_dir = out_dir / "study"
     with staged_directory(study_dir) as staging:
         write_tables(staging, tables, record)
-        write_study_review(tables["predictions"], tables["weights"], staging / "study.rrd")
+        write_study_review(tables["predictions"], tables["weights"], staging / STUDY_REVIEW_FILE)
     return study_dir, tables

@@ -25,6 +25,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.io.atomic import write_text_atomic
+from pipeline.io.layout import SEGMENTS_TOPIC
 from pipeline.io.mcap_rewrite import json_channel, rewrite_mcap
 from pipeline.io.tables import table_schema, write_table
 from pipeline.model.errors import InputError
@@ -35,7 +36,6 @@ from pipeline.segment.corrections import Corrections, apply_corrections
 from pipeline.segment.decode import Alignment, DecodeParams, Step, decode, fill_inferred
 from pipeline.segment.tracks import Rest, Timeline, Track, build_timeline, build_track, true_runs
 
-SEGMENTS_TOPIC = "/segments/actions"
 SEGMENT_SCHEMA = "action_segment"
 REQUIRED_COLUMNS = ("frame", "t_ns", "tag_id", "table_x_cm", "table_y_cm", "accepted")
 NO_STORAGE_REST = 0.6  # confidence factor: the part was seen in storage but never at rest there

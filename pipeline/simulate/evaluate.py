@@ -19,9 +19,13 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import tomli_w
 
-from pipeline.model.session import Simulated
+from pipeline.io.atomic import write_text_atomic
+from pipeline.io.layout import ACTIONS
+from pipeline.model.session import MANIFEST, Simulated
 from pipeline.model.study import Study
+from pipeline.simulate.session import manifest_document
 
 T_END_TOLERANCE_S = 0.5
 
@@ -85,10 +89,9 @@ def published_sequences(study: Study, data_dir: Path) -> dict[str, dict[str, tup
 
 
 def session_manifest(folder: Path, participant: str, tasks: Sequence[str], *, questionnaire: Path) -> Path:
-    recordings = "".join(f'\n[recordings.{t}]\nvideo = "{t}.mp4"\n' for t in tasks)
-    path = folder / "session.toml"
-    path.write_text(f'participant = "{participant}"\nquestionnaire = "{questionnaire.resolve()}"\n'
-                    + recordings)
+    path = folder / MANIFEST
+    write_text_atomic(path, tomli_w.dumps(manifest_document(participant, tasks,
+                                                            questionnaire=str(questionnaire.resolve()))))
     return path
 
 
@@ -115,7 +118,7 @@ def evaluate_participant(study: Study, data_dir: Path, participant: str,
     detect_session(study, session, out)
     segment_session(study, session, out)
     truth = pd.read_csv(folder / "truth.csv")
-    scores = [score_recording(pd.read_parquet(output_path(out, session, task, kind="actions.parquet")),
+    scores = [score_recording(pd.read_parquet(output_path(out, session, task, kind=ACTIONS)),
                               truth[truth.task == task], participant, task=task, profile=profile)
               for task in sequences]
     return scores, folder

@@ -9,11 +9,14 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
+import tomli_w
 
 from pipeline.io.atomic import atomic_path, write_text_atomic
+from pipeline.io.layout import TRUTH_WEIGHTS_FILE
 from pipeline.model.errors import InputError
 from pipeline.model.session import MANIFEST, Session, Simulated
 from pipeline.model.study import Study
@@ -21,28 +24,37 @@ from pipeline.model.tasks import is_feasible
 from pipeline.simulate.render import RenderSettings, render_recording
 from pipeline.simulate.study import (
     SyntheticParticipant,
-    participant_rng,
     simulate_participant,
+    synthetic_participant_rng,
     truth_table,
     write_qualtrics_export,
 )
 
 QUESTIONNAIRE = "questionnaire.csv"
 TRUTH = "truth.csv"
-TRUTH_WEIGHTS = "truth_weights.csv"
 
 ProgressFactory = Callable[[str], Callable[[int, int | None], None]]
 
 
+def manifest_document(participant: str, tasks: Sequence[str], *, questionnaire: str | None,
+                      simulated: Simulated | None = None) -> dict[str, Any]:
+    """A session.toml as data: one video per task, named `<task>.mp4` beside the manifest."""
+    document: dict[str, Any] = {"participant": participant}
+    if questionnaire is not None:
+        document["questionnaire"] = questionnaire
+    document["recordings"] = {task: {"video": f"{task}.mp4"} for task in tasks}
+    if simulated is not None:
+        document["simulated"] = {"seed": simulated.seed, "user_id": simulated.user_id,
+                                 "profile": simulated.profile, "width": simulated.width,
+                                 "height": simulated.height, "fps": simulated.fps}
+    return document
+
+
 def manifest_text(participant: str, tasks: Sequence[str], simulated: Simulated) -> str:
-    recordings = "".join(f'\n[recordings.{task}]\nvideo = "{task}.mp4"\n' for task in tasks)
-    return (
-        "# A simulated session: the files it names are rendered on first use\n"
-        "# (`pipeline run` renders them from [simulated] when they are missing).\n"
-        f'participant = "{participant}"\nquestionnaire = "{QUESTIONNAIRE}"\n{recordings}\n'
-        f"[simulated]\nseed = {simulated.seed}\nuser_id = {simulated.user_id}\n"
-        f'profile = "{simulated.profile}"\nwidth = {simulated.width}\nheight = {simulated.height}\n'
-        f"fps = {simulated.fps:g}\n")
+    return ("# A simulated session: the files it names are rendered on first use\n"
+            "# (`pipeline run` renders them from [simulated] when they are missing).\n"
+            + tomli_w.dumps(manifest_document(participant, tasks, questionnaire=QUESTIONNAIRE,
+                                              simulated=simulated)))
 
 
 def simulate_session(study: Study, out_dir: str | Path, user_id: int, *, simulated: Simulated,
@@ -52,7 +64,7 @@ def simulate_session(study: Study, out_dir: str | Path, user_id: int, *, simulat
 
     The participant is the one `simulate study --seed` makes with this User ID.
     """
-    person = simulate_participant(study, user_id, participant_rng(simulated.seed, user_id))
+    person = simulate_participant(study, user_id, synthetic_participant_rng(simulated.seed, user_id))
     return render_session(study, out_dir, person, simulated=simulated, sequences=sequences,
                           progress=progress, write_manifest=write_manifest)
 
@@ -88,7 +100,7 @@ def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipa
     truth = truth[["task", *[c for c in truth.columns if c != "task"]]]
     with atomic_path(out / TRUTH) as tmp:
         truth.to_csv(tmp, index=False)
-    with atomic_path(out / TRUTH_WEIGHTS) as tmp:
+    with atomic_path(out / TRUTH_WEIGHTS_FILE) as tmp:
         truth_table([person]).to_csv(tmp, index=False)
     write_qualtrics_export(out / QUESTIONNAIRE, study, [person])
     manifest = out / MANIFEST

@@ -20,14 +20,13 @@ import numpy as np
 import pandas as pd
 
 from pipeline.io.atomic import atomic_path, staged_directory
+from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE, TRUTH_WEIGHTS_FILE
 from pipeline.io.tables import write_table
-from pipeline.jobs.reproduce import DEMO_FILES, QUESTIONNAIRE_FILE
 from pipeline.model.study import RATING_KINDS, Study, TaskSpec
 from pipeline.model.tasks import TaskGraph, build_task_graph
 from pipeline.transfer.features import FEATURE_NAMES, N_FEATURES, state_features
 from pipeline.transfer.planning import best_actions, value_iteration
 
-TRUTH_FILE = "truth_weights.csv"
 WEIGHT_LOW = 0.2  # synthetic weights are drawn from U[WEIGHT_LOW, 1)
 END_LABELS = {"effort": ("No effort at all", "A lot of effort"),
               "familiarity": ("Not at all familiar", "Highly familiar")}
@@ -92,13 +91,13 @@ def simulate_participant(study: Study, number: int, rng: np.random.Generator,
                                 ratings, sequences)
 
 
-def participant_rng(seed: int, number: int) -> np.random.Generator:
+def synthetic_participant_rng(seed: int, number: int) -> np.random.Generator:
     """One stream per participant: a study and a single session of it agree."""
     return np.random.default_rng([seed, number])
 
 
 def simulate_participants(study: Study, n: int, seed: int) -> list[SyntheticParticipant]:
-    return [simulate_participant(study, number, participant_rng(seed, number))
+    return [simulate_participant(study, number, synthetic_participant_rng(seed, number))
             for number in range(1, n + 1)]
 
 
@@ -191,7 +190,7 @@ def simulate_study(study: Study, out_dir: str | Path, n_participants: int,
             write_published_demos(staging / name, study.tasks[getattr(study, f"{key}_task")],
                                   participants)
         truth = truth_table(participants)
-        with atomic_path(staging / TRUTH_FILE) as tmp:
+        with atomic_path(staging / TRUTH_WEIGHTS_FILE) as tmp:
             truth.to_csv(tmp, index=False)
         write_table(truth.assign(method="truth", iterations=0, converged=True)
                     [["participant", "method", *FEATURE_NAMES, "iterations", "converged"]],

@@ -13,7 +13,7 @@ from pipeline.transfer.planning import best_actions
 from pipeline.transfer.predict import StepPredictions, step_q_values
 
 
-def participant_rng(seed: int, participant: str) -> np.random.Generator:
+def baseline_rng(seed: int, participant: str) -> np.random.Generator:
     """A generator per (seed, participant): a participant's draws do not depend on who else runs."""
     return np.random.default_rng([seed, zlib.crc32(participant.encode())])
 

@@ -10,7 +10,7 @@ import pandas as pd
 from pipeline.join.stage import JoinedStudy, ParticipantData
 from pipeline.model.study import Study
 from pipeline.model.tasks import build_task_graph
-from pipeline.transfer.baselines import participant_rng, random_actions, random_weights
+from pipeline.transfer.baselines import baseline_rng, random_actions, random_weights
 from pipeline.transfer.features import FEATURE_NAMES, state_features
 from pipeline.transfer.irl import METHODS, FitResult, fit_weights
 from pipeline.transfer.predict import StepPredictions, predict_sequence
@@ -63,7 +63,7 @@ def transfer_participant(study: Study, data: ParticipantData,
     predictions["random_actions"] = random_actions(actual, data.actual_sequence)
     predictions["random_weights"] = random_weights(
         actual, phi_actual, data.actual_sequence,
-        rng=participant_rng(config.seed, data.participant), trials=config.trials)
+        rng=baseline_rng(config.seed, data.participant), trials=config.trials)
     return ParticipantTransfer(data.participant, fits, predictions)
 
 
