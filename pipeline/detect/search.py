@@ -20,7 +20,12 @@ ALIGN = 8           # px; a multiple of the decimation (2) times the threshold b
 TILE_GAP = 16       # px of flat grey between mosaic tiles
 LOST_WIDEN_PX = 6.0  # px per frame a lost tag's crop grows (for a while)
 EDGE_PX = 3.0       # a detection touching its tile edge may be a cut-off tag: dropped
-# one row per detection: cx, cy, x0, y0, .. x3, y3, decision margin
+# One row of floats per detection, columns by name: cx, cy, x0, y0, .. x3, y3, decision margin.
+CX, CY, MARGIN = 0, 1, 10
+CENTER = slice(0, 2)
+CORNERS = slice(2, 10)
+CORNERS_X, CORNERS_Y = slice(2, 10, 2), slice(3, 10, 2)
+ALL_X, ALL_Y = slice(0, 10, 2), slice(1, 10, 2)    # centre and corners: shifted together
 FLOAT_COLS = 11
 
 
@@ -84,11 +89,11 @@ def _as_rows(detections: Iterable, offset: tuple[float, float] = (0.0, 0.0)) -> 
     hamming = np.array([d.hamming for d in dets], dtype=np.int64)
     values = np.empty((len(dets), FLOAT_COLS))
     for i, d in enumerate(dets):
-        values[i, 0:2] = d.center
-        values[i, 2:10] = np.asarray(d.corners, dtype=float).ravel()
-        values[i, 10] = d.decision_margin
-    values[:, 0:10:2] += offset[0]
-    values[:, 1:10:2] += offset[1]
+        values[i, CENTER] = d.center
+        values[i, CORNERS] = np.asarray(d.corners, dtype=float).ravel()
+        values[i, MARGIN] = d.decision_margin
+    values[:, ALL_X] += offset[0]
+    values[:, ALL_Y] += offset[1]
     return FrameDetections(ids, hamming, values)
 
 
@@ -218,7 +223,7 @@ class TagSearch:
                 gray: np.ndarray | None = None) -> None:
         gray_shape = gray.shape if gray is not None else (0, 0)
         seen = set()
-        for k in np.argsort(-found.values[:, 10], kind="stable"):
+        for k in np.argsort(-found.values[:, MARGIN], kind="stable"):
             tag = int(found.ids[k])
             if tag not in self.wanted or tag in seen:
                 continue
@@ -230,15 +235,15 @@ class TagSearch:
                 # a reused detection: keep the reference crop, so slow drift adds up and shows
                 old.last_frame, old.lost = frame, False
                 continue
-            center = values[0:2].copy()
-            corners = values[2:10].reshape(4, 2)
+            center = values[CENTER].copy()
+            corners = values[CORNERS].reshape(4, 2)
             side = float(np.mean(np.hypot(*(corners - np.roll(corners, 1, axis=0)).T)))
             velocity = np.zeros(2)
             if old is not None and 0 < frame - old.last_frame <= 2 * self.min_full_gap:
                 velocity = (center - old.center) / (frame - old.last_frame)
             row = (tag, int(found.hamming[k]), values.copy())
             box = _patch_box(center, side, gray_shape)
-            plausible = row[1] <= self.reuse_max_hamming and values[10] >= self.reuse_min_margin
+            plausible = row[1] <= self.reuse_max_hamming and values[MARGIN] >= self.reuse_min_margin
             patch = _block_means(gray, box) if gray is not None and plausible else None
             track = Track(center, side, velocity, frame, False, row, box, patch)
             if old is not None and np.hypot(*(center - old.center)) > 3 * side:
@@ -300,17 +305,17 @@ def _unmosaic(raw: FrameDetections, boxes: list[tuple[int, int, int, int]],
     keep_rows = []
     values = raw.values.copy()
     for k in range(len(raw.ids)):
-        cx, cy = values[k, 0:2]
+        cx, cy = values[k, CENTER]
         for (x0, y0, x1, y1), (ox, oy) in zip(boxes, origins, strict=True):
             w, h = x1 - x0, y1 - y0
             if ox <= cx < ox + w and oy <= cy < oy + h:
-                xs, ys = values[k, 2:10:2] - ox, values[k, 3:10:2] - oy
+                xs, ys = values[k, CORNERS_X] - ox, values[k, CORNERS_Y] - oy
                 inside = (xs.min() >= EDGE_PX and ys.min() >= EDGE_PX
                           and xs.max() <= w - 1 - EDGE_PX and ys.max() <= h - 1 - EDGE_PX)
                 # the crop touching the image border is a real border, not a cut
                 if inside or _at_image_edge(xs, ys, w, h, x0, y0):
-                    values[k, 0:10:2] += x0 - ox
-                    values[k, 1:10:2] += y0 - oy
+                    values[k, ALL_X] += x0 - ox
+                    values[k, ALL_Y] += y0 - oy
                     keep_rows.append(k)
                 break
     rows = np.array(keep_rows, dtype=np.int64)
@@ -327,7 +332,7 @@ def _dedupe(found: FrameDetections) -> FrameDetections:
     keep: list[int] = []
     for k in range(len(found.ids)):
         duplicate = any(found.ids[j] == found.ids[k]
-                        and np.hypot(*(found.values[j, 0:2] - found.values[k, 0:2])) < 2.0
+                        and np.hypot(*(found.values[j, CENTER] - found.values[k, CENTER])) < 2.0
                         for j in keep)
         if not duplicate:
             keep.append(k)

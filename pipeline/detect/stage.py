@@ -44,7 +44,17 @@ from pipeline.detect.homography import (
     segment_index,
     to_table,
 )
-from pipeline.detect.search import FLOAT_COLS, SearchStats, TagSearch, make_detector
+from pipeline.detect.search import (
+    CENTER,
+    CORNERS,
+    CX,
+    CY,
+    FLOAT_COLS,
+    MARGIN,
+    SearchStats,
+    TagSearch,
+    make_detector,
+)
 from pipeline.detect.video import decode_range, video_frame_count
 from pipeline.io.layout import ANNOTATIONS_TOPIC, DETECTIONS_METADATA, DETECTIONS_TOPIC, VIDEO_TOPIC
 from pipeline.io.mcap_rewrite import json_channel, protobuf_channel, rewrite_mcap
@@ -283,7 +293,7 @@ def detect_recording(mcap_path: Path, study: Study, *, task: str, participant: s
     stats = [c.stats for c in chunks]
     del chunks  # the concatenated copies are all that is needed from here on
     n_frames = len(times)
-    margin = values[:, 10]
+    margin = values[:, MARGIN]
     reason = classify(ids, hamming, margin, known=known, max_hamming=config.max_hamming,
                       min_margin=config.min_decision_margin)
     reason = mark_duplicates(frames, ids, margin, reason=reason)
@@ -291,7 +301,7 @@ def detect_recording(mcap_path: Path, study: Study, *, task: str, participant: s
     is_corner = np.isin(ids, sorted(corner_ids)) & (reason == "")
     corners = {c.id: c.center for c in rig.corners}
     try:
-        segments, inlier = estimate_segments(frames[is_corner], ids[is_corner], values[is_corner, 0:2],
+        segments, inlier = estimate_segments(frames[is_corner], ids[is_corner], values[is_corner, CENTER],
                                              corners=corners, n_frames=n_frames,
                                              params=homography_params(config))
     except NotEnoughCorners:
@@ -303,7 +313,7 @@ def detect_recording(mcap_path: Path, study: Study, *, task: str, participant: s
     corner_rows = np.nonzero(is_corner)[0]
     reason[corner_rows[~inlier]] = "corner_outlier"
 
-    table = to_table(segments, frames, values[:, 0:2])
+    table = to_table(segments, frames, values[:, CENTER])
     task_seen = np.isin(ids, sorted(task_ids)) & (reason == "")
     if not task_seen.any():
         others = sorted(set(ids[reason != "unknown_id"].tolist()) - corner_ids)
@@ -330,7 +340,7 @@ def _id_range(ids: set[int]) -> str:
 def _frame(participant: str, task: str, frames: np.ndarray, times: np.ndarray, ids: np.ndarray,
            values: np.ndarray, hamming: np.ndarray, table: np.ndarray,
            reason: np.ndarray) -> pd.DataFrame:
-    order = np.lexsort((values[:, 0], ids, frames))
+    order = np.lexsort((values[:, CX], ids, frames))
     accepted = reason[order] == ""
     return pd.DataFrame({
         "participant": participant,
@@ -338,10 +348,10 @@ def _frame(participant: str, task: str, frames: np.ndarray, times: np.ndarray, i
         "frame": frames[order].astype(np.int64),
         "t_ns": times[frames[order]].astype(np.int64),
         "tag_id": ids[order].astype(np.int64),
-        "cx": values[order, 0],
-        "cy": values[order, 1],
-        "corners": list(values[order, 2:10]),
-        "decision_margin": values[order, 10],
+        "cx": values[order, CX],
+        "cy": values[order, CY],
+        "corners": list(values[order, CORNERS]),
+        "decision_margin": values[order, MARGIN],
         "hamming": hamming[order].astype(np.int64),
         "table_x_cm": table[order, 0],
         "table_y_cm": table[order, 1],
