@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -23,13 +22,27 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
-from pipeline.io.layout import ACTIONS, QUALITY, STUDY_REVIEW_FILE, TRUTH_WEIGHTS_FILE
-from pipeline.jobs.session import RecordingOutcome
+from pipeline.io.layout import STUDY_REVIEW_FILE
+from pipeline.jobs import (
+    ProgressFactory,
+    RecordingOutcome,
+    RunOptions,
+    SessionRun,
+    TruthComparison,
+    compare_to_truth,
+    detect_session,
+    ingest_session,
+    prepare_session,
+    review_session,
+    review_study_tables,
+    run_session,
+    run_study,
+    segment_session,
+)
 from pipeline.model.errors import InputError
 from pipeline.model.session import Session, Simulated
 from pipeline.model.study import Study, default_study_path, load_study
-from pipeline.transfer.features import FEATURE_NAMES
-from pipeline.transfer.stage import TransferConfig, TransferTables
+from pipeline.transfer import FEATURE_NAMES, TransferConfig
 
 console = Console(highlight=False)
 
@@ -57,11 +70,17 @@ def build_parser() -> argparse.ArgumentParser:
     reproduce.add_argument("--data", type=Path, required=True,
                            help="folder with survey_data.csv, canonical_demos.csv, complex_demos.csv")
     reproduce.add_argument("--out", type=Path, required=True, help="output folder (replaced whole)")
-    reproduce.add_argument("--trials", type=int, default=100, help="random-weight trials")
-    reproduce.add_argument("--seed", type=int, default=0, help="seed of the random-weight baseline")
+    _transfer_args(reproduce)
     reproduce.add_argument("--truth", type=Path, help="true weights (CSV from `simulate study`) "
                            "to compare the learned ones with")
     _study_arg(reproduce)
+    reproduce.set_defaults(func=cmd_study_reproduce)
+
+    study_run = study.add_parser("run", help="`pipeline run` for every session folder, then the "
+                                 "study tables")
+    study_run.add_argument("sessions", type=Path, help="folder of session folders")
+    _job_args(study_run, salvage=True, workers=True, transfer=True)
+    study_run.set_defaults(func=cmd_study_run)
 
     simulate = commands.add_parser("simulate", help="synthetic data").add_subparsers(
         dest="simulate_command", required=True)
@@ -76,6 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim_study.add_argument("--width", type=int, default=1280)
     sim_study.add_argument("--height", type=int, default=720)
     _study_arg(sim_study)
+    sim_study.set_defaults(func=cmd_simulate_study)
 
     sim_session = simulate.add_parser("session", help="render one participant's overhead videos")
     sim_session.add_argument("--out", type=Path, required=True, help="session folder to write")
@@ -91,14 +111,19 @@ def build_parser() -> argparse.ArgumentParser:
                                  help=f"{task} action ids, comma-separated (default: the "
                                  "simulated participant's optimal order)")
     _study_arg(sim_session)
+    sim_session.set_defaults(func=cmd_simulate_session)
 
-    for name, text in (("ingest", "overhead videos -> MCAP"),
-                       ("detect", "AprilTags in every ingested video"),
-                       ("segment", "detections -> action sequence (applies corrections.toml)"),
-                       ("run", "the whole job for one session: ingest .. review")):
+    for name, text, func, extra in (
+            ("ingest", "overhead videos -> MCAP", cmd_ingest, {"salvage": True}),
+            ("detect", "AprilTags in every ingested video", cmd_detect, {"workers": True}),
+            ("segment", "detections -> action sequence (applies corrections.toml)", cmd_segment, {}),
+            ("run", "the whole job for one session: ingest .. review", cmd_run,
+             {"salvage": True, "workers": True, "transfer": True})):
         job = commands.add_parser(name, help=text)
         job.add_argument("session", type=Path, help="session folder or its session.toml")
-        _job_args(job)
+        _job_args(job, **extra)
+        job.set_defaults(func=func)
+
     review = commands.add_parser("review", help="Rerun recording of a session (or of the study)")
     review.add_argument("session", type=Path, nargs="?", help="session folder or its session.toml")
     review.add_argument("--study", dest="study_out", type=Path, metavar="OUT",
@@ -107,22 +132,27 @@ def build_parser() -> argparse.ArgumentParser:
     viewer = review.add_mutually_exclusive_group()
     viewer.add_argument("--open", action="store_true", help="open the native viewer")
     viewer.add_argument("--serve", action="store_true", help="serve the web viewer on 127.0.0.1")
-
-    study_run = study.add_parser("run", help="`pipeline run` for every session folder, then the "
-                                 "study tables")
-    study_run.add_argument("sessions", type=Path, help="folder of session folders")
-    _job_args(study_run)
+    review.set_defaults(func=cmd_review)
     return parser
 
 
-def _job_args(job: argparse.ArgumentParser, study_flag: str = "--study") -> None:
-    job.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
-    job.add_argument("--salvage", action="store_true",
-                     help="keep the readable prefix of a truncated or corrupt video")
-    job.add_argument("--force", action="store_true", help="redo outputs that are up to date")
-    job.add_argument("--workers", type=int, default=2, help="detection processes (default 2)")
+def _transfer_args(job: argparse.ArgumentParser) -> None:
     job.add_argument("--trials", type=int, default=100, help="random-weight trials")
     job.add_argument("--seed", type=int, default=0, help="seed of the random-weight baseline")
+
+
+def _job_args(job: argparse.ArgumentParser, *, study_flag: str = "--study", salvage: bool = False,
+              workers: bool = False, transfer: bool = False) -> None:
+    """The options a session job takes: only those its stages use."""
+    job.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
+    job.add_argument("--force", action="store_true", help="redo outputs that are up to date")
+    if salvage:
+        job.add_argument("--salvage", action="store_true",
+                         help="keep the readable prefix of a truncated or corrupt video")
+    if workers:
+        job.add_argument("--workers", type=int, default=2, help="detection processes (default 2)")
+    if transfer:
+        _transfer_args(job)
     _study_arg(job, study_flag)
 
 
@@ -146,63 +176,14 @@ def print_results(summary: pd.DataFrame, tests: pd.DataFrame, n_steps: int) -> N
                       f"t({row.df}) = {row.t:.2f}, {p}")
 
 
-def print_truth_comparison(weights: pd.DataFrame, truth_csv: Path) -> None:
-    from pipeline.transfer.features import FEATURE_NAMES
-    from pipeline.transfer.stats import cosine_to_truth
-
-    try:
-        truth = pd.read_csv(truth_csv)
-    except (OSError, pd.errors.ParserError) as exc:
-        raise InputError(truth_csv, None, f"cannot read true weights: {exc}") from None
-    missing = [c for c in ("participant", *FEATURE_NAMES) if c not in truth.columns]
-    if missing:
-        raise InputError(truth_csv, "header", f"missing columns {missing}")
+def print_truth(comparisons: list[TruthComparison]) -> None:
     console.print("How close the learned weights are to the true ones "
                   "(cosine similarity; weights matter only up to scale):")
-    for method, group in weights.groupby("method", sort=False):
-        merged = group.merge(truth, on="participant", suffixes=("", "_true"))
-        cos = cosine_to_truth(merged[list(FEATURE_NAMES)].to_numpy(),
-                              merged[[f"{f}_true" for f in FEATURE_NAMES]].to_numpy())
-        console.print(f"  {method}: mean {cos.mean():.3f}, min {cos.min():.3f} "
-                      f"over {len(cos)} participants")
+    for c in comparisons:
+        console.print(f"  {c.method}: mean {c.mean:.3f}, min {c.min:.3f} over {c.n} participants")
 
 
-def cmd_study_reproduce(args: argparse.Namespace) -> int:
-    from pipeline.jobs.reproduce import reproduce
-    from pipeline.transfer.stage import TransferConfig
-
-    study = load_study(args.study)
-    result = reproduce(study, args.data, args.out, config=TransferConfig(trials=args.trials, seed=args.seed))
-    print_results(result.tables.summary, result.tables.tests, study.actual.n_steps)
-    if args.truth:
-        print_truth_comparison(result.tables.weights, args.truth)
-    console.print(f"tables written to {result.out}/: "
-                  + ", ".join(p.name for p in result.files.values()))
-    return 0
-
-
-def cmd_simulate_study(args: argparse.Namespace) -> int:
-    from pipeline.simulate.study import simulate_study
-
-    study = load_study(args.study)
-    if args.participants < 1:
-        raise InputError(None, "--participants", "expected at least 1")
-    participants = simulate_study(study, args.out, args.participants, seed=args.seed)
-    console.print(f"simulated {len(participants)} participants (seed {args.seed}) into {args.out}/")
-    if args.video:
-        from pipeline.simulate.session import render_session
-
-        simulated = Simulated(seed=args.seed, profile=args.profile, width=args.width,
-                              height=args.height)
-        with new_progress() as progress:
-            for person in participants:
-                folder = args.out / "sessions" / person.participant
-                render_session(study, folder, person, simulated=simulated, progress=progress_bars(progress))
-                console.print(f"rendered {folder}/")
-    return 0
-
-
-def progress_bars(progress: Progress) -> Callable[[str], Callable[[int, int | None], None]]:
+def progress_bars(progress: Progress) -> ProgressFactory:
     """One rich task per recording, updated from the stage's progress callback."""
     def factory(label: str) -> Callable[[int, int | None], None]:
         task = progress.add_task(label, total=None)
@@ -225,157 +206,139 @@ def new_progress() -> Progress:
 
 
 def print_outcomes(session: Session, outcomes: list[RecordingOutcome]) -> None:
+    from pipeline.segment import format_quality
+
     for outcome in outcomes:
         mark = {"written": "[green]✓[/]", "up to date": "[green]=[/]", "no video": "·",
                 "failed": "[red]✗[/]"}[outcome.status]
         where = outcome.output if outcome.output else ""
         console.print(f"{mark} {outcome.stage} {session.participant} {outcome.task}: {outcome.status} "
                       f"{where}" + (f" ({outcome.detail})" if outcome.detail else ""))
+        if outcome.report is not None:
+            console.print(format_quality(outcome.report))
 
 
-def ingest_with_progress(args: argparse.Namespace, study: Study,
-                         session: Session) -> list[RecordingOutcome]:
-    from pipeline.jobs.session import ingest_session
-
-    with new_progress() as progress:
-        outcomes = ingest_session(session, args.out, salvage=args.salvage, force=args.force,
-                                  progress=progress_bars(progress))
-    print_outcomes(session, outcomes)
-    return outcomes
+def _options(args: argparse.Namespace) -> RunOptions:
+    return RunOptions(out=args.out, force=args.force, salvage=getattr(args, "salvage", False),
+                      workers=getattr(args, "workers", 2),
+                      transfer=TransferConfig(trials=getattr(args, "trials", 100),
+                                              seed=getattr(args, "seed", 0)))
 
 
-def detect_with_progress(args: argparse.Namespace, study: Study,
-                         session: Session) -> list[RecordingOutcome]:
-    from pipeline.jobs.session import detect_session
-
-    with new_progress() as progress:
-        outcomes = detect_session(study, session, args.out, force=args.force, workers=args.workers,
-                                  progress=progress_bars(progress))
-    print_outcomes(session, outcomes)
-    return outcomes
-
-
-def segment_and_report(args: argparse.Namespace, study: Study,
-                       session: Session) -> list[RecordingOutcome]:
-    from pipeline.jobs.session import output_path, segment_session
-    from pipeline.segment.stage import format_quality
-
-    outcomes = segment_session(study, session, args.out, force=args.force)
-    print_outcomes(session, outcomes)
-    for outcome in outcomes:
-        quality = output_path(args.out, session, outcome.task, kind=QUALITY)
-        if quality.is_file():
-            console.print(format_quality(json.loads(quality.read_text())))
-    return outcomes
-
-
-def prepare_session(path: Path, study: Study) -> Session:
-    """Load a manifest; a simulated session's missing files are rendered first (first use)."""
-    from pipeline.model.session import load_session, require_files
-
-    session = load_session(path, study, check_files=False)
-    if session.missing_files() and session.simulated is not None:
-        from pipeline.simulate.session import render_missing
-
-        console.print(f"rendering the simulated session {session.root} (first use) ...")
-        with new_progress() as progress:
-            render_missing(study, session, progress=progress_bars(progress))
-        session = load_session(path, study, check_files=False)
-    require_files(session)
-    return session
-
-
-def _failed(outcomes: list[RecordingOutcome]) -> int:
-    return 1 if any(o.status == "failed" for o in outcomes) else 0
-
-
-def _session(args: argparse.Namespace) -> tuple[Study, Session]:
+def _session(args: argparse.Namespace, progress: Progress) -> tuple[Study, Session]:
     study = load_study(args.study)
-    return study, prepare_session(args.session, study)
+    session = prepare_session(args.session, study, render_progress=progress_bars(progress),
+                              on_render=lambda s: console.print(
+                                  f"rendering the simulated session {s.root} (first use) ..."))
+    return study, session
 
 
-def cmd_ingest(args: argparse.Namespace) -> int:
-    return _failed(ingest_with_progress(args, *_session(args)))
+def _stage_command(run: Callable[..., list[RecordingOutcome]]) -> Callable[[argparse.Namespace], int]:
+    """`pipeline ingest|detect|segment`: one stage over a session's recordings."""
+    def command(args: argparse.Namespace) -> int:
+        with new_progress() as progress:
+            study, session = _session(args, progress)
+            outcomes = run(study, session, _options(args), progress_bars(progress))
+        print_outcomes(session, outcomes)
+        return 1 if any(o.status == "failed" for o in outcomes) else 0
+    return command
 
 
-def cmd_detect(args: argparse.Namespace) -> int:
-    return _failed(detect_with_progress(args, *_session(args)))
+cmd_ingest = _stage_command(lambda study, session, o, bars: ingest_session(
+    session, o.out, salvage=o.salvage, force=o.force, progress=bars))
+cmd_detect = _stage_command(lambda study, session, o, bars: detect_session(
+    study, session, o.out, force=o.force, workers=o.workers, progress=bars))
+cmd_segment = _stage_command(lambda study, session, o, bars: segment_session(
+    study, session, o.out, force=o.force))
 
 
-def cmd_segment(args: argparse.Namespace) -> int:
-    return _failed(segment_and_report(args, *_session(args)))
-
-
-def _config(args: argparse.Namespace) -> TransferConfig:
-    return TransferConfig(trials=args.trials, seed=args.seed)
-
-
-def run_one(args: argparse.Namespace, study: Study, session: Session) -> int:
-    """ingest -> detect -> segment -> join + transfer (with a questionnaire) -> review."""
-    from pipeline.jobs.session import review_session, transfer_session
-
-    ingested = ingest_with_progress(args, study, session)
-    if _failed(ingested):
-        console.print("[red]stopped: a recording could not be ingested[/]")
-        return 1
-    detect_with_progress(args, study, session)
-    segment_and_report(args, study, session)
-    tables = None
-    if session.questionnaire is None:
-        console.print(f"{session.participant}: no questionnaire in {session.manifest}, so no "
-                      "ratings to join: stopped after segmenting (add `questionnaire = ...`).")
-    else:
-        tables = transfer_session(study, session, args.out, config=_config(args))
-    review = review_session(study, session, args.out)
-    print_run_summary(study, session, args.out, tables, review)
-    return 0
+def print_run(study: Study, run: SessionRun) -> None:
+    session = run.session
+    for note in run.notes:
+        console.print(note)
+    if run.stopped:
+        console.print(f"[red]stopped: {run.stopped}[/]")
+        return
+    for warning in run.review_warnings:
+        console.print(f"[yellow]note:[/] {warning}")
+    console.rule(f"{session.participant}: summary")
+    for task, (n_steps, flagged) in run.steps.items():
+        console.print(f"{task}: {n_steps} steps found, {len(flagged)} flagged"
+                      + (f" (steps {', '.join(map(str, flagged))})" if flagged else ""))
+    if run.tables is not None:
+        weights = run.tables.weights.set_index("method")
+        console.print("weights: " + "; ".join(
+            f"{m} " + ", ".join(f"{f}={weights.loc[m, f]:.2f}" for f in FEATURE_NAMES)
+            for m in weights.index))
+        predictions = run.tables.predictions
+        methods = list(dict.fromkeys(predictions.method))
+        table = Table(title=f"{session.participant}: next-action prediction, actual task")
+        table.add_column("step", justify="right")
+        table.add_column("true action")
+        for method in methods:
+            table.add_column(METHOD_LABELS.get(method, method).replace("transferred ", ""))
+        by = {m: predictions[predictions.method == m].set_index("step") for m in methods}
+        for step in by[methods[0]].index:
+            true = int(by[methods[0]].loc[step, "true_action"])
+            table.add_row(str(step), f"{true} {study.actual.actions[true].name}",
+                          *(f"{by[m].loc[step, 'accuracy']:.2f}" for m in methods))
+        console.print(table)
+        console.print("mean accuracy: " + ", ".join(f"{m} {by[m].accuracy.mean():.3f}" for m in by))
+    if run.truth:
+        print_truth(run.truth)
+    console.print("outputs:")
+    for output in run.outputs:
+        console.print(f"  {output.path}  ({output.hint})")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    return run_one(args, *_session(args))
+    with new_progress() as progress:
+        study, session = _session(args, progress)
+        run = run_session(study, session, _options(args), progress=progress_bars(progress),
+                          on_stage=print_outcomes)
+    print_run(study, run)
+    return run.exit_code
 
 
 def cmd_study_run(args: argparse.Namespace) -> int:
-    from pipeline.jobs.session import session_folders, write_study_outputs
+    study = load_study(args.study)
+    with new_progress() as progress:
+        result = run_study(study, args.sessions, _options(args), progress=progress_bars(progress),
+                           on_stage=print_outcomes,
+                           on_session=lambda s, folder: console.rule(f"{s.participant} ({folder})"))
+    for run in result.sessions:
+        print_run(study, run)
+    if result.tables is None or result.study_dir is None:
+        console.print("no session had a questionnaire: no study tables written")
+        return result.exit_code
+    print_results(result.tables["summary"], result.tables["tests"], study.actual.n_steps)
+    console.print(f"study tables: {result.study_dir}/ ; study review: "
+                  f".venv/bin/rerun {result.study_dir / STUDY_REVIEW_FILE}")
+    return result.exit_code
+
+
+def cmd_study_reproduce(args: argparse.Namespace) -> int:
+    from pipeline.jobs import reproduce
 
     study = load_study(args.study)
-    folders = session_folders(args.sessions)
-    if not folders:
-        raise InputError(args.sessions, None, "no session folders (*/session.toml) found")
-    status, participants, sessions = 0, [], []
-    for folder in folders:
-        session = prepare_session(folder, study)
-        console.rule(f"{session.participant} ({folder})")
-        status = max(status, run_one(args, study, session))
-        if session.questionnaire is not None:
-            participants.append(session.participant)
-            sessions.append(session.manifest)
-    if not participants:
-        console.print("no session had a questionnaire: no study tables written")
-        return status
-    study_dir, tables = write_study_outputs(args.out, participants, sessions, config=_config(args))
-    print_results(tables["summary"], tables["tests"], study.actual.n_steps)
-    console.print(f"study tables: {study_dir}/ ; study review: rerun {study_dir / 'study.rrd'}")
-    return status
+    result = reproduce(study, args.data, args.out,
+                       config=TransferConfig(trials=args.trials, seed=args.seed))
+    print_results(result.tables.summary, result.tables.tests, study.actual.n_steps)
+    if args.truth:
+        print_truth(compare_to_truth(result.tables.weights, args.truth))
+    console.print(f"tables written to {result.out}/: "
+                  + ", ".join(p.name for p in result.files.values()))
+    return 0
 
 
 def cmd_review(args: argparse.Namespace) -> int:
-    from pipeline.review import open_viewer, serve, write_study_review
+    from pipeline.review import open_viewer, serve
 
-    study = load_study(args.study)
     if args.study_out is not None:
-        folder = args.study_out / "study" if (args.study_out / "study").is_dir() else args.study_out
-        tables = {}
-        for name in ("predictions", "weights"):
-            path = folder / f"{name}.parquet"
-            if not path.is_file():
-                raise InputError(path, None, "missing: run `pipeline study run` or `study reproduce`")
-            tables[name] = pd.read_parquet(path)
-        path = write_study_review(tables["predictions"], tables["weights"], folder / STUDY_REVIEW_FILE)
+        path = review_study_tables(args.study_out)
     elif args.session is not None:
-        from pipeline.jobs.session import review_session
-
-        session = prepare_session(args.session, study)
+        with new_progress() as progress:
+            study, session = _session(args, progress)
         result = review_session(study, session, args.out)
         for warning in result.warnings:
             console.print(f"[yellow]note:[/] {warning}")
@@ -393,54 +356,28 @@ def cmd_review(args: argparse.Namespace) -> int:
     return 0
 
 
-def print_run_summary(study: Study, session: Session, out: Path, tables: TransferTables | None,
-                      review: object) -> None:
-    from pipeline.jobs.session import mcap_path, output_path, recording_dir
+def cmd_simulate_study(args: argparse.Namespace) -> int:
+    from pipeline.simulate import render_session, simulate_study
 
-    console.rule(f"{session.participant}: summary")
-    for task in session.recordings:
-        actions = output_path(out, session, task, kind=ACTIONS)
-        if actions.is_file():
-            frame = pd.read_parquet(actions)
-            flagged = frame[frame["flags"].map(len) > 0]
-            console.print(f"{task}: {len(frame)} steps found, {len(flagged)} flagged"
-                          + (f" (steps {', '.join(map(str, flagged.step))})" if len(flagged) else ""))
-    if tables is not None:
-        weights = tables.weights.set_index("method")
-        console.print("weights: " + "; ".join(
-            f"{m} " + ", ".join(f"{f}={weights.loc[m, f]:.2f}" for f in FEATURE_NAMES)
-            for m in weights.index))
-        predictions = tables.predictions
-        table = Table(title=f"{session.participant}: next-action prediction, actual task")
-        for column in ("step", "true action", "paper", "maxent", "random actions", "random weights"):
-            table.add_column(column, justify="right" if column == "step" else "left")
-        by = {m: predictions[predictions.method == m].set_index("step") for m in predictions.method.unique()}
-        for step in by["paper"].index:
-            true = int(by["paper"].loc[step, "true_action"])
-            cells = [f"{by[m].loc[step, 'accuracy']:.2f}" for m in ("paper", "maxent", "random_actions",
-                                                                     "random_weights")]
-            table.add_row(str(step), f"{true} {study.actual.actions[true].name}", *cells)
-        console.print(table)
-        console.print("mean accuracy: " + ", ".join(
-            f"{m} {by[m].accuracy.mean():.3f}" for m in by))
-        truth = session.root / TRUTH_WEIGHTS_FILE
-        if session.simulated is not None and truth.is_file():
-            print_truth_comparison(tables.weights, truth)
-    folder = recording_dir(out, session)
-    console.print("outputs:")
-    for task in session.recordings:
-        mcap = mcap_path(out, session, task)
-        if mcap.is_file():
-            console.print(f"  {mcap}  (open in Foxglove, or: rerun {mcap})")
-    for path in sorted(folder.glob("*.parquet")):
-        console.print(f"  {path}  (duckdb -c \"select * from '{path}'\")")
-    review_path = getattr(review, "path", None)
-    if review_path:
-        console.print(f"  {review_path}  (rerun {review_path})")
+    study = load_study(args.study)
+    if args.participants < 1:
+        raise InputError(None, "--participants", "expected at least 1")
+    participants = simulate_study(study, args.out, args.participants, seed=args.seed)
+    console.print(f"simulated {len(participants)} participants (seed {args.seed}) into {args.out}/")
+    if args.video:
+        simulated = Simulated(seed=args.seed, profile=args.profile, width=args.width,
+                              height=args.height)
+        with new_progress() as progress:
+            for person in participants:
+                folder = args.out / "sessions" / person.participant
+                render_session(study, folder, person, simulated=simulated,
+                               progress=progress_bars(progress))
+                console.print(f"rendered {folder}/")
+    return 0
 
 
 def cmd_simulate_session(args: argparse.Namespace) -> int:
-    from pipeline.simulate.session import simulate_session
+    from pipeline.simulate import simulate_session
 
     study = load_study(args.study)
     sequences = {}
@@ -461,24 +398,10 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
     return 0
 
 
-HANDLERS = {
-    ("ingest", None): cmd_ingest,
-    ("detect", None): cmd_detect,
-    ("segment", None): cmd_segment,
-    ("review", None): cmd_review,
-    ("study", "run"): cmd_study_run,
-    ("run", None): cmd_run,
-    ("simulate", "session"): cmd_simulate_session,
-    ("study", "reproduce"): cmd_study_reproduce,
-    ("simulate", "study"): cmd_simulate_study,
-}
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    sub = getattr(args, f"{args.command}_command", None)
     try:
-        return HANDLERS[(args.command, sub)](args)
+        return args.func(args)
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

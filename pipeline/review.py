@@ -61,7 +61,7 @@ from pipeline.model.errors import InputError
 from pipeline.model.study import Study, TaskSpec
 from pipeline.model.tasks import build_task_graph
 from pipeline.review_blueprint import participant_blueprint, study_blueprint
-from pipeline.transfer.features import FEATURE_NAMES, state_features
+from pipeline.transfer import FEATURE_NAMES, state_features
 
 APPLICATION_ID = "assembly-study"
 VIDEO_TIME, FRAME, STEP = "video_time", "frame", "step"

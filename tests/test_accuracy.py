@@ -57,20 +57,24 @@ def test_hard_profile_errors_are_flagged(evaluated):
 
 
 def test_transfer_from_video_equals_transfer_from_published_sequences(study, study_data, evaluated):
-    from pipeline.jobs.reproduce import reproduce
+    """The published sequences of just these participants, transferred in memory, against the
+    whole pipeline run on their rendered videos."""
+    from pipeline.jobs.reproduce import load_published_study, locate_inputs
     from pipeline.jobs.session import transfer_session
     from pipeline.model.session import load_session
-    from pipeline.transfer.stage import TransferConfig
+    from pipeline.transfer.stage import TransferConfig, tabulate, transfer_participant
 
     _, results = evaluated
-    published = reproduce(study, study_data, results[("default", "P04")][1] / "published",
-                          config=TransferConfig())
+    joined = load_published_study(study, locate_inputs(study_data))
+    config = TransferConfig()
     for (profile, participant), (_, folder) in results.items():
         if profile != "default":
             continue
         session = load_session(folder / "session.toml", study)
-        tables = transfer_session(study, session, folder / "out", config=TransferConfig())
-        predictions, weights = published.tables.predictions, published.tables.weights
+        tables = transfer_session(study, session, folder / "out", config=config)
+        published = tabulate([transfer_participant(study, joined.participant(study, participant), config)],
+                             config)
+        predictions, weights = published.predictions, published.weights
         expected = predictions[predictions.participant == participant]
         pd.testing.assert_frame_equal(tables.predictions.reset_index(drop=True),
                                       expected.reset_index(drop=True))

@@ -9,6 +9,8 @@ from pipeline.cli import main
 from pipeline.io.mcap_video import read_recording_metadata
 from pipeline.join.questionnaire import read_questionnaire
 from pipeline.model.session import load_session
+from pipeline.model.tasks import is_feasible
+from pipeline.transfer.features import FEATURE_NAMES
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +32,7 @@ def test_session_folder_is_complete(study, session_dir):
     assert set(ratings.participant) == {"P03"}
 
 
-def test_run_goes_end_to_end_and_resumes(session_dir, tmp_path, capsys):
+def test_run_goes_end_to_end_and_resumes(study, session_dir, tmp_path, capsys):
     """At 640x360 the object tags are too small to segment well: this checks the chain and
     its resumption, tests/test_accuracy.py checks the segmentation at 1280x720."""
     out = tmp_path / "out"
@@ -40,10 +42,27 @@ def test_run_goes_end_to_end_and_resumes(session_dir, tmp_path, capsys):
         assert first.count(f"{stage} P03") == 2 and f"{stage} P03 actual: written" in first
     meta = read_recording_metadata(out / "P03" / "actual.mcap")
     assert meta["participant"] == "P03" and meta["transcoded"] == "false"
-    for name in ("predictions.parquet", "weights.parquet", "review.rrd", "actual.quality.json"):
-        assert (out / "P03" / name).is_file(), name
+    # What the run produced: complete feasible sequences, every method's predictions, weights.
+    for task, n_steps in (("canonical", 6), ("actual", 17)):
+        actions = pd.read_parquet(out / "P03" / f"{task}.actions.parquet")
+        assert len(actions) == n_steps and set(actions.participant) == {"P03"}
+        assert is_feasible(study.tasks[task], actions.action_id.tolist()).ok
+    predictions = pd.read_parquet(out / "P03" / "predictions.parquet")
+    assert predictions.groupby("method").size().to_dict() == {
+        "maxent": 17, "paper": 17, "random_actions": 17, "random_weights": 17}
+    assert predictions.accuracy.between(0, 1).all()
+    weights = pd.read_parquet(out / "P03" / "weights.parquet")
+    assert weights.method.tolist() == ["paper", "maxent"]
+    assert (weights[list(FEATURE_NAMES)].to_numpy() > 0).all()
+    assert (out / "P03" / "review.rrd").stat().st_size > (out / "P03" / "actual.mcap").stat().st_size / 2
+    def stage_outputs() -> dict[str, bytes]:  # what the up-to-date stages wrote, byte for byte
+        return {p.name: p.read_bytes() for p in (out / "P03").iterdir()
+                if p.name.split(".")[0] in ("canonical", "actual")}
+
+    before = stage_outputs()
     assert main(["run", str(session_dir), "--out", str(out)]) == 0
     assert capsys.readouterr().out.count("up to date") == 6  # ingest, detect, segment x 2
+    assert len(before) == 10 and stage_outputs() == before  # mcap, detections, detect, actions, quality
 
 
 def test_a_failing_recording_gives_exit_1(session_dir, tmp_path, capsys):

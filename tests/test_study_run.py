@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
+
 import pandas as pd
 import pytest
 
@@ -31,10 +34,18 @@ def sessions(study, tmp_path_factory):
     return root
 
 
-def test_study_run_equals_reproduce(sessions, capsys):
-    out, reproduced = sessions / "out", sessions / "reproduced"
-    assert main(["study", "run", str(sessions / "sessions"), "--out", str(out), "--trials", "10"]) == 0
-    printed = capsys.readouterr().out
+@pytest.fixture(scope="module")
+def study_run(sessions):
+    """`pipeline study run` over the sessions once: (OUT, what it printed)."""
+    out = sessions / "out"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert main(["study", "run", str(sessions / "sessions"), "--out", str(out), "--trials", "10"]) == 0
+    return out, printed.getvalue()
+
+
+def test_study_run_equals_reproduce(sessions, study_run):
+    (out, printed), reproduced = study_run, sessions / "reproduced"
     assert "stopped" not in printed and f"t({N - 1})" in printed
     assert main(["study", "reproduce", "--data", str(sessions / "data"), "--out", str(reproduced),
                  "--trials", "10"]) == 0
@@ -51,10 +62,8 @@ def test_study_run_equals_reproduce(sessions, capsys):
     assert list(weights.columns[2:8]) == list(FEATURE_NAMES) and len(weights) == 2
 
 
-def test_review_of_the_study(sessions, capsys):
-    out = sessions / "out"
-    if not (out / "study").is_dir():
-        assert main(["study", "run", str(sessions / "sessions"), "--out", str(out)]) == 0
+def test_review_of_the_study(study_run, capsys):
+    out, _ = study_run
     (out / "study" / "study.rrd").unlink()
     assert main(["review", "--study", str(out)]) == 0
     assert (out / "study" / "study.rrd").is_file()

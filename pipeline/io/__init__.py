@@ -1,1 +1,5 @@
-"""I/O at the edges: schemas, atomic writes, provenance, Parquet."""
+"""I/O at the edges: dataset names (layout), atomic writes, provenance, Arrow table contracts,
+JSON schemas, MCAP (one video reader, one rewrite) and Annex B (one NAL-unit parser).
+
+Shared by every stage; imports no stage package.
+"""

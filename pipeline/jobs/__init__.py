@@ -1,1 +1,29 @@
-"""TODO"""
+"""Jobs: orchestration only: which stage runs on which recording, where its outputs go, what
+is up to date; per session, per study, `study reproduce`. Holds no algorithm.
+"""
+
+from pipeline.jobs.reproduce import load_published_study, locate_inputs, reproduce
+from pipeline.jobs.run import (
+    RunOptions,
+    SessionRun,
+    TruthComparison,
+    compare_to_truth,
+    prepare_session,
+    review_study_tables,
+    run_session,
+    run_study,
+)
+from pipeline.jobs.session import (
+    ProgressFactory,
+    RecordingOutcome,
+    detect_session,
+    ingest_session,
+    output_path,
+    review_session,
+    segment_session,
+)
+
+__all__ = ["ProgressFactory", "RecordingOutcome", "RunOptions", "SessionRun", "TruthComparison",
+           "compare_to_truth", "detect_session", "ingest_session", "load_published_study",
+           "locate_inputs", "output_path", "prepare_session", "reproduce", "review_session",
+           "review_study_tables", "run_session", "run_study", "segment_session"]

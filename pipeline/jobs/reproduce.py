@@ -14,12 +14,10 @@ from pipeline.io.atomic import staged_directory
 from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE, STUDY_TABLES, table_file
 from pipeline.io.provenance import provenance
 from pipeline.io.tables import write_table
-from pipeline.join.demonstrations import read_published_demonstrations
-from pipeline.join.questionnaire import read_questionnaire
-from pipeline.join.stage import JoinedStudy, join
+from pipeline.join import JoinedStudy, join, read_published_demonstrations, read_questionnaire
 from pipeline.model.errors import InputError
 from pipeline.model.study import Study
-from pipeline.transfer.stage import TransferConfig, TransferTables, transfer_study
+from pipeline.transfer import TransferConfig, TransferTables, transfer_study
 
 
 @dataclass(frozen=True)

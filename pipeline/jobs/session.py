@@ -32,11 +32,11 @@ from pipeline.io.layout import (
 from pipeline.io.mcap_video import read_recording_metadata
 from pipeline.io.provenance import provenance, sha256_file
 from pipeline.io.tables import read_provenance
-from pipeline.join.stage import JoinedStudy
+from pipeline.join import JoinedStudy
 from pipeline.model.errors import InputError
 from pipeline.model.session import MANIFEST, Recording, Session
 from pipeline.model.study import Study
-from pipeline.transfer.stage import TransferConfig, TransferTables
+from pipeline.transfer import TransferConfig, TransferTables
 
 Progress = Callable[[int, int | None], None]
 ProgressFactory = Callable[[str], Progress]
@@ -50,6 +50,7 @@ class RecordingOutcome:
     detail: str = ""
     error: InputError | None = None
     stage: str = "ingest"
+    report: dict[str, Any] | None = None  # segment: the recording's quality report
 
 
 def recording_dir(out_dir: Path, session: Session) -> Path:
@@ -69,7 +70,7 @@ def ingest_is_current(target: Path, recording: Recording, salvage: bool) -> bool
     """An MCAP from the same source bytes and start time needs no rework."""
     if not target.is_file() or recording.video is None:
         return False
-    from pipeline.ingest.stage import source_sha256
+    from pipeline.ingest import source_sha256
 
     try:
         meta = read_recording_metadata(target)
@@ -83,7 +84,8 @@ def ingest_is_current(target: Path, recording: Recording, salvage: bool) -> bool
 def ingest_session(session: Session, out_dir: Path, *, salvage: bool = False, force: bool = False,
                    progress: ProgressFactory | None = None) -> list[RecordingOutcome]:
     """Ingest every video recording; a failing recording does not stop the others."""
-    from pipeline.ingest.stage import Intrinsics, ingest_recording
+    from pipeline.ingest import ingest_recording
+    from pipeline.model.session import Intrinsics
 
     outcomes = []
     for task, recording in session.recordings.items():
@@ -144,7 +146,7 @@ def _video_tasks(session: Session) -> list[str]:
 
 def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool = False,
                    workers: int = 2, progress: ProgressFactory | None = None) -> list[RecordingOutcome]:
-    from pipeline.detect.stage import detect_recording, write_detections
+    from pipeline.detect import detect_recording, write_detections
 
     config = study.detector
     outcomes = []
@@ -175,8 +177,7 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
 
 def segment_session(study: Study, session: Session, out_dir: Path, *,
                     force: bool = False) -> list[RecordingOutcome]:
-    from pipeline.segment.corrections import load_corrections
-    from pipeline.segment.stage import segment_recording, write_segmentation
+    from pipeline.segment import load_corrections, segment_recording, write_segmentation
 
     corrections = load_corrections(session.root, study)
     outcomes = []
@@ -186,8 +187,10 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
         target = output_path(out_dir, session, task, kind=ACTIONS)
         inputs = {"detections": sha256_file(detections_file)}
         parameters = {"corrections_sha256": corrections.sha256 if corrections else None}
+        quality_path = output_path(out_dir, session, task, kind=QUALITY)
         if not force and _is_current(target, inputs, parameters):
-            outcomes.append(RecordingOutcome(task, target, "up to date", stage="segment"))
+            report = json.loads(quality_path.read_text()) if quality_path.is_file() else None
+            outcomes.append(RecordingOutcome(task, target, "up to date", stage="segment", report=report))
             continue
         quality_file = output_path(out_dir, session, task, kind=DETECT_QUALITY)
         detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
@@ -201,11 +204,12 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
         if corrections:
             sources["corrections"] = (corrections.path, corrections.sha256)
         write_segmentation(mcap if mcap.is_file() else None, seg, target,
-                           quality_path=output_path(out_dir, session, task, kind=QUALITY),
+                           quality_path=quality_path,
                            provenance=provenance(sources, parameters, "segment"))
         flagged = int(seg.actions["flags"].map(len).gt(0).sum())
         outcomes.append(RecordingOutcome(task, target, "written",
-                                         f"{len(seg.actions)} steps, {flagged} flagged", stage="segment"))
+                                         f"{len(seg.actions)} steps, {flagged} flagged", stage="segment",
+                                         report=json.loads(quality_path.read_text())))
     return outcomes
 
 
@@ -214,7 +218,7 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
 
 def session_demonstrations(study: Study, session: Session, out_dir: Path) -> list[pd.DataFrame]:
     """Both tasks' demonstrations: segmented from video, or hand-annotated CSVs."""
-    from pipeline.join.demonstrations import COLUMNS, read_session_demonstration
+    from pipeline.join import DEMONSTRATION_COLUMNS, read_session_demonstration
 
     frames = []
     for task in (study.canonical_task, study.actual_task):
@@ -228,13 +232,12 @@ def session_demonstrations(study: Study, session: Session, out_dir: Path) -> lis
             continue
         actions = pd.read_parquet(_require(output_path(out_dir, session, task, kind=ACTIONS),
                                            "segment"))
-        frames.append(actions.assign(source="video")[COLUMNS])
+        frames.append(actions.assign(source="video")[DEMONSTRATION_COLUMNS])
     return frames
 
 
 def join_session(study: Study, session: Session, out_dir: Path) -> JoinedStudy:
-    from pipeline.join.questionnaire import Questionnaire, read_questionnaire
-    from pipeline.join.stage import join
+    from pipeline.join import Questionnaire, join, read_questionnaire
 
     assert session.questionnaire is not None
     full = read_questionnaire(session.questionnaire, study)
@@ -251,7 +254,7 @@ def transfer_session(study: Study, session: Session, out_dir: Path,
                      *, config: TransferConfig) -> TransferTables:
     """Join the session's ratings and demonstrations, transfer, write the study tables' rows."""
     from pipeline.jobs.reproduce import write_study_tables
-    from pipeline.transfer.stage import transfer_study
+    from pipeline.transfer import transfer_study
 
     joined = join_session(study, session, out_dir)
     tables = transfer_study(study, joined, config)
@@ -305,7 +308,7 @@ def session_folders(sessions_dir: Path) -> list[Path]:
 def collect_study_tables(out_dir: Path, participants: list[str],
                          methods: tuple[str, ...]) -> dict[str, pd.DataFrame]:
     """Concatenate the participants' tables and recompute summary and tests over them all."""
-    from pipeline.transfer.stage import summarise_predictions
+    from pipeline.transfer import summarise_predictions
 
     tables = {name: pd.concat([pd.read_parquet(out_dir / p / f"{name}.parquet") for p in participants],
                               ignore_index=True) for name in PARTICIPANT_TABLES}

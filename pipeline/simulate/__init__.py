@@ -1,1 +1,8 @@
-"""Synthetic data: simulated participants and rendered overhead sessions."""
+"""Synthetic data: simulated participants, rendered overhead sessions and the segmentation
+accuracy harness (evaluate). Writes only the session folders and study folders it is asked for.
+"""
+
+from pipeline.simulate.session import render_missing, render_session, simulate_session
+from pipeline.simulate.study import simulate_study
+
+__all__ = ["render_missing", "render_session", "simulate_session", "simulate_study"]

@@ -80,7 +80,7 @@ def score_recording(actions: pd.DataFrame, truth: pd.DataFrame, participant: str
 
 
 def published_sequences(study: Study, data_dir: Path) -> dict[str, dict[str, tuple[int, ...]]]:
-    from pipeline.jobs.reproduce import load_published_study, locate_inputs
+    from pipeline.jobs import load_published_study, locate_inputs
 
     joined = load_published_study(study, locate_inputs(data_dir))
     return {p: {study.canonical_task: joined.participant(study, p).canonical_sequence,
@@ -99,7 +99,7 @@ def evaluate_participant(study: Study, data_dir: Path, participant: str,
                          *, sequences: dict[str, tuple[int, ...]], work: Path, profile: str,
                          seed: int = 0, fps: float = 30.0) -> tuple[list[RecordingScore], Path]:
     """Render, ingest, detect, segment one participant; score; return the session folder."""
-    from pipeline.jobs.session import detect_session, ingest_session, output_path, segment_session
+    from pipeline.jobs import detect_session, ingest_session, output_path, segment_session
     from pipeline.model.session import load_session
     from pipeline.simulate.session import render_session
     from pipeline.simulate.study import simulate_participant

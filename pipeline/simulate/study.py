@@ -24,8 +24,7 @@ from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE, TRUTH_WEIGHTS_FIL
 from pipeline.io.tables import write_table
 from pipeline.model.study import RATING_KINDS, Study, TaskSpec
 from pipeline.model.tasks import TaskGraph, build_task_graph
-from pipeline.transfer.features import FEATURE_NAMES, N_FEATURES, state_features
-from pipeline.transfer.planning import best_actions, value_iteration
+from pipeline.transfer import FEATURE_NAMES, N_FEATURES, best_actions, state_features, value_iteration
 
 WEIGHT_LOW = 0.2  # synthetic weights are drawn from U[WEIGHT_LOW, 1)
 END_LABELS = {"effort": ("No effort at all", "A lot of effort"),

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from pipeline.join.stage import JoinedStudy, ParticipantData
+from pipeline.join import JoinedStudy, ParticipantData
 from pipeline.model.study import Study
 from pipeline.model.tasks import build_task_graph
 from pipeline.transfer.baselines import baseline_rng, random_actions, random_weights

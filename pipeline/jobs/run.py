@@ -1,0 +1,221 @@
+"""`pipeline run` and `pipeline study run`: the stages of a session in order, and every
+session of a study folder; what the command line prints comes back as data.
+
+The CLI passes `on_stage` to print each stage's outcomes as they happen and a progress
+factory for the bars; nothing here prints.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from pipeline.io.layout import ACTIONS, STUDY_DIR, STUDY_REVIEW_FILE, TRUTH_WEIGHTS_FILE, table_file
+from pipeline.jobs.session import (
+    ProgressFactory,
+    RecordingOutcome,
+    detect_session,
+    ingest_session,
+    mcap_path,
+    output_path,
+    recording_dir,
+    review_session,
+    segment_session,
+    session_folders,
+    transfer_session,
+    write_study_outputs,
+)
+from pipeline.model.errors import InputError
+from pipeline.model.session import Session, load_session, require_files
+from pipeline.model.study import Study
+from pipeline.transfer import FEATURE_NAMES, TransferConfig, TransferTables
+
+OnStage = Callable[[Session, list[RecordingOutcome]], None]
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    out: Path = Path("out")
+    force: bool = False
+    salvage: bool = False
+    workers: int = 2
+    transfer: TransferConfig = field(default_factory=TransferConfig)
+
+
+@dataclass(frozen=True)
+class TruthComparison:
+    """Cosine similarity of learned and true weights, per method."""
+
+    method: str
+    mean: float
+    min: float
+    n: int
+
+
+@dataclass(frozen=True)
+class Output:
+    path: Path
+    hint: str  # how to open it, as a command that runs from the project folder
+
+
+@dataclass
+class SessionRun:
+    session: Session
+    outcomes: list[RecordingOutcome] = field(default_factory=list)
+    tables: TransferTables | None = None
+    stopped: str | None = None            # why the run stopped early, if it did
+    steps: dict[str, tuple[int, list[int]]] = field(default_factory=dict)  # task -> (steps, flagged)
+    truth: list[TruthComparison] = field(default_factory=list)
+    outputs: list[Output] = field(default_factory=list)
+    review_warnings: tuple[str, ...] = ()
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def exit_code(self) -> int:
+        return 1 if self.stopped or any(o.status == "failed" for o in self.outcomes) else 0
+
+
+def prepare_session(path: Path, study: Study, *,
+                    render_progress: ProgressFactory | None = None,
+                    on_render: Callable[[Session], None] | None = None) -> Session:
+    """Load a manifest; a simulated session's missing files are rendered first (first use)."""
+    session = load_session(path, study, check_files=False)
+    if session.missing_files() and session.simulated is not None:
+        from pipeline.simulate import render_missing
+
+        if on_render:
+            on_render(session)
+        render_missing(study, session, progress=render_progress)
+        session = load_session(path, study, check_files=False)
+    require_files(session)
+    return session
+
+
+def compare_to_truth(weights: pd.DataFrame, truth_csv: Path) -> list[TruthComparison]:
+    """How close the learned weights are to the true ones (weights matter only up to scale)."""
+    from pipeline.transfer import cosine_to_truth
+
+    try:
+        truth = pd.read_csv(truth_csv)
+    except (OSError, pd.errors.ParserError, UnicodeDecodeError) as exc:
+        raise InputError(truth_csv, None, f"cannot read true weights: {exc}") from None
+    missing = [c for c in ("participant", *FEATURE_NAMES) if c not in truth.columns]
+    if missing:
+        raise InputError(truth_csv, "header", f"missing columns {missing}")
+    out = []
+    for method, group in weights.groupby("method", sort=False):
+        merged = group.merge(truth, on="participant", suffixes=("", "_true"))
+        cos = cosine_to_truth(merged[list(FEATURE_NAMES)].to_numpy(),
+                              merged[[f"{f}_true" for f in FEATURE_NAMES]].to_numpy())
+        out.append(TruthComparison(str(method), float(cos.mean()), float(cos.min()), len(cos)))
+    return out
+
+
+def run_session(study: Study, session: Session, options: RunOptions, *,
+                progress: ProgressFactory | None = None, on_stage: OnStage | None = None) -> SessionRun:
+    """ingest -> detect -> segment -> join + transfer (with a questionnaire) -> review."""
+    run = SessionRun(session)
+
+    def stage(outcomes: list[RecordingOutcome]) -> list[RecordingOutcome]:
+        run.outcomes.extend(outcomes)
+        if on_stage:
+            on_stage(session, outcomes)
+        return outcomes
+
+    out = options.out
+    ingested = stage(ingest_session(session, out, salvage=options.salvage, force=options.force,
+                                    progress=progress))
+    if any(o.status == "failed" for o in ingested):
+        run.stopped = "a recording could not be ingested"
+        return run
+    stage(detect_session(study, session, out, force=options.force, workers=options.workers,
+                         progress=progress))
+    stage(segment_session(study, session, out, force=options.force))
+    if session.questionnaire is None:
+        run.notes.append(f"{session.participant}: no questionnaire in {session.manifest}, so no ratings "
+                         "to join: stopped after segmenting (add `questionnaire = ...`).")
+    else:
+        run.tables = transfer_session(study, session, out, config=options.transfer)
+    review = review_session(study, session, out)
+    run.review_warnings = tuple(review.warnings)
+    _summarise(run, study, out, review.path)
+    return run
+
+
+def _summarise(run: SessionRun, study: Study, out: Path, review_path: Path | None) -> None:
+    session = run.session
+    for task in session.recordings:
+        actions = output_path(out, session, task, kind=ACTIONS)
+        if actions.is_file():
+            frame = pd.read_parquet(actions, columns=["step", "flags"])
+            run.steps[task] = (len(frame), [int(s) for s, f in zip(frame["step"], frame["flags"], strict=True)
+                                            if len(f)])
+    truth = session.root / TRUTH_WEIGHTS_FILE
+    if run.tables is not None and session.simulated is not None and truth.is_file():
+        run.truth = compare_to_truth(run.tables.weights, truth)
+    for task in session.recordings:
+        mcap = mcap_path(out, session, task)
+        if mcap.is_file():
+            run.outputs.append(Output(mcap, f"open in Foxglove, or: .venv/bin/rerun {mcap}"))
+    for path in sorted(recording_dir(out, session).glob("*.parquet")):
+        run.outputs.append(Output(path, f".venv/bin/pipeline query \"select * from {_view(path)}\" "
+                                        f"--out {out}"))
+    if review_path:
+        run.outputs.append(Output(review_path, f".venv/bin/rerun {review_path}"))
+
+
+def _view(path: Path) -> str:
+    """The `pipeline query` view a Parquet output belongs to (actions, detections, weights, ...)."""
+    return path.name.removesuffix(".parquet").split(".")[-1]
+
+
+@dataclass
+class StudyRun:
+    sessions: list[SessionRun]
+    study_dir: Path | None = None
+    tables: dict[str, pd.DataFrame] | None = None
+
+    @property
+    def exit_code(self) -> int:
+        return max((s.exit_code for s in self.sessions), default=0)
+
+
+def run_study(study: Study, sessions_dir: Path, options: RunOptions, *,
+              progress: ProgressFactory | None = None, on_stage: OnStage | None = None,
+              on_session: Callable[[Session, Path], None] | None = None) -> StudyRun:
+    """`run_session` for every session folder, then the study tables over those with a
+    questionnaire (OUT/study/)."""
+    folders = session_folders(sessions_dir)
+    if not folders:
+        raise InputError(sessions_dir, None, "no session folders (*/session.toml) found")
+    result = StudyRun([])
+    for folder in folders:
+        session = prepare_session(folder, study, render_progress=progress)
+        if on_session:
+            on_session(session, folder)
+        result.sessions.append(run_session(study, session, options, progress=progress,
+                                           on_stage=on_stage))
+    joined = [s.session for s in result.sessions if s.session.questionnaire is not None]
+    if joined:
+        result.study_dir, result.tables = write_study_outputs(
+            options.out, [s.participant for s in joined], [s.manifest for s in joined],
+            config=options.transfer)
+    return result
+
+
+def review_study_tables(out: Path) -> Path:
+    """Write OUT/study.rrd (or OUT/study/study.rrd) from the study tables found there."""
+    from pipeline.review import write_study_review
+
+    folder = out / STUDY_DIR if (out / STUDY_DIR).is_dir() else out
+    tables: dict[str, Any] = {}
+    for name in ("predictions", "weights"):
+        path = table_file(folder, name)
+        if not path.is_file():
+            raise InputError(path, None, "missing: run `pipeline study run` or `study reproduce`")
+        tables[name] = pd.read_parquet(path)
+    return write_study_review(tables["predictions"], tables["weights"], folder / STUDY_REVIEW_FILE)
