@@ -37,6 +37,9 @@ METHOD_LABELS = {
     "maxent": "transferred (max-ent IRL)",
     "random_actions": "random actions",
     "random_weights": "random weights",
+    "oracle": "oracle (paper IRL on the actual demo)",
+    "adaptive": "adaptive (online Bayesian update)",
+    "hindsight": "hindsight (best particle for the demo)",
 }
 
 
@@ -60,7 +63,16 @@ def build_parser() -> argparse.ArgumentParser:
     reproduce.add_argument("--seed", type=int, default=0, help="seed of the random-weight baseline")
     reproduce.add_argument("--truth", type=Path, help="true weights (CSV from `simulate study`) "
                            "to compare the learned ones with")
+    _adaptive_arg(reproduce)
     _study_arg(reproduce)
+
+    design = study.add_parser("design", help="can the canonical task teach the weights? simulated "
+                              "participants, recovered weights, for each --study")
+    design.add_argument("--study", dest="studies", type=Path, action="append",
+                        help="study declaration; repeat to compare (default: sessions/study.toml)")
+    design.add_argument("--participants", type=int, default=200, help="simulated per population")
+    design.add_argument("--seed", type=int, default=0)
+    design.add_argument("--method", choices=["paper", "maxent"], default="paper", help="IRL method")
 
     simulate = commands.add_parser("simulate", help="synthetic data").add_subparsers(
         dest="simulate_command", required=True)
@@ -111,7 +123,14 @@ def build_parser() -> argparse.ArgumentParser:
                                  "study tables")
     study_run.add_argument("sessions", type=Path, help="folder of session folders")
     _job_args(study_run)
+    _adaptive_arg(study_run)
     return parser
+
+
+def _adaptive_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--adaptive", action="store_true",
+                        help="also the `adaptive` and `hindsight` methods (hyperparameters by "
+                        "leave-one-participant-out cross-validation; doubles the transfer's time)")
 
 
 def _job_args(job: argparse.ArgumentParser, study_flag: str = "--study") -> None:
@@ -125,7 +144,9 @@ def _job_args(job: argparse.ArgumentParser, study_flag: str = "--study") -> None
     _study_arg(job, study_flag)
 
 
-def print_results(summary: pd.DataFrame, tests: pd.DataFrame, n_steps: int) -> None:
+def print_results(summary: pd.DataFrame, tests: pd.DataFrame, n_steps: int,
+                  predictions: pd.DataFrame | None = None,
+                  hyperparameters: pd.DataFrame | None = None) -> None:
     n = int(summary.n_participants.iloc[0])
     table = Table(title=f"Next-action prediction on the actual task ({n} participants, "
                   f"{n_steps} steps)")
@@ -143,6 +164,28 @@ def print_results(summary: pd.DataFrame, tests: pd.DataFrame, n_steps: int) -> N
         p = "p < 0.001" if row.p < 0.001 else f"p = {row.p:.3f}"
         console.print(f"{row.method} vs {row.baseline.replace('_', ' ')}: "
                       f"t({row.df}) = {row.t:.2f}, {p}")
+    if predictions is not None:
+        print_beyond_paper(summary, predictions, hyperparameters)
+
+
+def print_beyond_paper(summary: pd.DataFrame, predictions: pd.DataFrame,
+                       hyperparameters: pd.DataFrame | None) -> None:
+    """The gaps to `paper` per step, and where `adaptive`'s hyperparameters came from."""
+    from pipeline.transfer.stage import gap_by_step
+
+    means = summary.set_index("method").mean_accuracy
+    for method in ("oracle", "hindsight", "adaptive"):
+        if method in means.index and "paper" in means.index:
+            gap = gap_by_step(predictions, method, "paper")
+            console.print(f"{method} − paper: {means[method] - means['paper']:+.3f}; by step: "
+                          + " ".join(f"{g:+.2f}" for g in gap.gap))
+    if hyperparameters is not None and len(hyperparameters):
+        chosen = hyperparameters.groupby(["source", "temperature", "prior_width"]).size()
+        console.print("adaptive hyperparameters: " + "; ".join(
+            f"temperature {t:g}, prior width {w:g} "
+            + (f"in {n} of {len(hyperparameters)} leave-one-participant-out folds" if source == "lopo"
+               else "from study.toml (not cross-validated)")
+            for (source, t, w), n in chosen.items()))
 
 
 def print_truth_comparison(weights: pd.DataFrame, truth_csv: Path) -> None:
@@ -168,11 +211,14 @@ def print_truth_comparison(weights: pd.DataFrame, truth_csv: Path) -> None:
 
 def cmd_study_reproduce(args: argparse.Namespace) -> int:
     from pipeline.reproduce import reproduce
+    from pipeline.transfer.adaptive import AdaptiveConfig
     from pipeline.transfer.stage import TransferConfig
 
     study = load_study(args.study)
-    result = reproduce(study, args.data, args.out, TransferConfig(trials=args.trials, seed=args.seed))
-    print_results(result.tables.summary, result.tables.tests, study.actual.n_steps)
+    result = reproduce(study, args.data, args.out, TransferConfig(
+        trials=args.trials, seed=args.seed, adaptive=AdaptiveConfig() if args.adaptive else None))
+    print_results(result.tables.summary, result.tables.tests, study.actual.n_steps,
+                  result.tables.predictions, result.tables.hyperparameters)
     if args.truth:
         print_truth_comparison(result.tables.weights, args.truth)
     console.print(f"tables written to {result.out}/: "
@@ -305,8 +351,13 @@ def cmd_segment(args: argparse.Namespace) -> int:
     return _failed(segment_and_report(args, *_session(args)))
 
 
-def _config(args: argparse.Namespace) -> TransferConfig:
-    return TransferConfig(trials=args.trials, seed=args.seed)
+def _config(args: argparse.Namespace, study: Study) -> TransferConfig:
+    """A session's transfer: `adaptive` only with hyperparameters given in study.toml."""
+    from pipeline.transfer.adaptive import AdaptiveConfig, AdaptiveParams
+
+    fixed = study.adaptive
+    return TransferConfig(trials=args.trials, seed=args.seed, adaptive=None if fixed is None else
+                          AdaptiveConfig(fixed=AdaptiveParams(fixed.temperature, fixed.prior_width)))
 
 
 def run_one(args: argparse.Namespace, study: Study, session: Session) -> int:
@@ -324,7 +375,7 @@ def run_one(args: argparse.Namespace, study: Study, session: Session) -> int:
         console.print(f"{session.participant}: no questionnaire in {session.manifest}, so no "
                       "ratings to join: stopped after segmenting (add `questionnaire = ...`).")
     else:
-        tables = transfer_session(study, session, args.out, _config(args))
+        tables = transfer_session(study, session, args.out, _config(args, study))
     review = review_session(study, session, args.out)
     print_run_summary(study, session, args.out, tables, review)
     return 0
@@ -352,8 +403,14 @@ def cmd_study_run(args: argparse.Namespace) -> int:
     if not participants:
         console.print("no session had a questionnaire: no study tables written")
         return status
-    study_dir, tables = write_study_outputs(args.out, participants, sessions, _config(args))
-    print_results(tables["summary"], tables["tests"], study.actual.n_steps)
+    config = _config(args, study)
+    if args.adaptive:
+        from pipeline.transfer.adaptive import AdaptiveConfig
+
+        config = TransferConfig(trials=args.trials, seed=args.seed, adaptive=AdaptiveConfig())
+    study_dir, tables = write_study_outputs(args.out, participants, sessions, config, study)
+    print_results(tables["summary"], tables["tests"], study.actual.n_steps, tables["predictions"],
+                  tables.get("hyperparameters"))
     console.print(f"study tables: {study_dir}/ ; study review: rerun {study_dir / 'study.rrd'}")
     return status
 
@@ -411,17 +468,25 @@ def print_run_summary(study: Study, session: Session, out: Path, tables: Transfe
             for m in weights.index))
         predictions = tables.predictions
         table = Table(title=f"{session.participant}: next-action prediction, actual task")
-        for column in ("step", "true action", "paper", "maxent", "random actions", "random weights"):
-            table.add_column(column, justify="right" if column == "step" else "left")
         by = {m: predictions[predictions.method == m].set_index("step") for m in predictions.method.unique()}
+        for column in ("step", "true action", *(m.replace("_", " ") for m in by)):
+            table.add_column(column, justify="right" if column == "step" else "left")
         for step in by["paper"].index:
             true = int(by["paper"].loc[step, "true_action"])
-            cells = [f"{by[m].loc[step, 'accuracy']:.2f}" for m in ("paper", "maxent", "random_actions",
-                                                                     "random_weights")]
+            cells = [f"{by[m].loc[step, 'accuracy']:.2f}" for m in by]
             table.add_row(str(step), f"{true} {study.actual.actions[true].name}", *cells)
         console.print(table)
         console.print("mean accuracy: " + ", ".join(
             f"{m} {by[m].accuracy.mean():.3f}" for m in by))
+        if study.adaptive is None:
+            console.print("adaptive: not reported for a single session: its hyperparameters are chosen by "
+                          "leave-one-participant-out cross-validation over a study (`study reproduce "
+                          "--adaptive`, `study run --adaptive`); give [adaptive] temperature and "
+                          "prior_width in the study file to report it here")
+        else:
+            console.print(f"adaptive: hyperparameters from {study.source or 'the study file'} "
+                          f"(temperature {study.adaptive.temperature:g}, prior width "
+                          f"{study.adaptive.prior_width:g}), not cross-validated")
         truth = session.root / "truth_weights.csv"
         if session.simulated is not None and truth.is_file():
             print_truth_comparison(tables.weights, truth)
@@ -436,6 +501,21 @@ def print_run_summary(study: Study, session: Session, out: Path, tables: Transfe
     review_path = getattr(review, "path", None)
     if review_path:
         console.print(f"  {review_path}  (rerun {review_path})")
+
+
+def cmd_study_design(args: argparse.Namespace) -> int:
+    from pipeline.transfer.design import format_comparison, format_report, run_design
+
+    if args.participants < 3:
+        raise InputError(None, "--participants", "expected at least 3 (a rank correlation over them)")
+    reports = run_design(args.studies or [default_study_path()], participants=args.participants,
+                         seed=args.seed, method=args.method)
+    for report in reports:  # Markdown, not wrapped: paste it into a report as it is
+        console.print(format_report(report), markup=False, soft_wrap=True)
+        console.print()
+    console.print("Spearman ρ per feature (✓ identifiable, ρ ≥ 0.7):", markup=False, soft_wrap=True)
+    console.print(format_comparison(reports), markup=False, soft_wrap=True)
+    return 0
 
 
 def cmd_simulate_session(args: argparse.Namespace) -> int:
@@ -469,6 +549,7 @@ HANDLERS = {
     ("run", None): cmd_run,
     ("simulate", "session"): cmd_simulate_session,
     ("study", "reproduce"): cmd_study_reproduce,
+    ("study", "design"): cmd_study_design,
     ("simulate", "study"): cmd_simulate_study,
 }
 

@@ -302,18 +302,43 @@ def collect_study_tables(out_dir: Path, participants: list[str],
     tables = {name: pd.concat([pd.read_parquet(out_dir / p / f"{name}.parquet") for p in participants],
                               ignore_index=True) for name in STUDY_TABLES}
     tables["summary"], tables["tests"] = summarise_predictions(tables["predictions"], methods)
+    # `adaptive` with study.toml's hyperparameters: say so at the study level too
+    chosen = [out_dir / p / "hyperparameters.parquet" for p in participants]
+    if any(path.is_file() for path in chosen):
+        tables["hyperparameters"] = pd.concat([pd.read_parquet(path) for path in chosen if path.is_file()],
+                                              ignore_index=True)
     return tables
 
 
+def study_level_transfer(study: Study, tables: dict[str, pd.DataFrame], participants: list[str],
+                         config: TransferConfig) -> dict[str, pd.DataFrame]:
+    """The transfer again over all participants' joined tables: what `adaptive`'s
+    leave-one-participant-out cross-validation needs (it replaces the sessions' rows)."""
+    from pipeline.transfer.stage import transfer_study
+
+    joined = JoinedStudy(tuple(participants), tables["ratings"], tables["explanations"],
+                         tables["demonstrations"])
+    result = transfer_study(study, joined, config)
+    assert result.hyperparameters is not None
+    return {**tables, "weights": result.weights, "predictions": result.predictions,
+            "summary": result.summary, "tests": result.tests, "hyperparameters": result.hyperparameters}
+
+
 def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[Path],
-                        config: TransferConfig) -> tuple[Path, dict[str, pd.DataFrame]]:
+                        config: TransferConfig,
+                        study: Study | None = None) -> tuple[Path, dict[str, pd.DataFrame]]:
     """OUT/study/: the participants' tables joined, summary and tests over them all, and
-    study.rrd. The folder is replaced whole."""
+    study.rrd. The folder is replaced whole. With cross-validated `adaptive` in `config`
+    (needs `study`), the transfer is recomputed over all participants."""
     from pipeline.io.atomic import staged_directory
     from pipeline.reproduce import write_tables
     from pipeline.review import write_study_review
 
     tables = collect_study_tables(out_dir, participants, config.methods)
+    if config.adaptive is not None and config.adaptive.fixed is None:
+        if study is None:
+            raise ValueError("cross-validated `adaptive` needs the study declaration")
+        tables = study_level_transfer(study, tables, participants, config)
     record = provenance({f"session_{i}": path for i, path in enumerate(sessions)}, config.as_dict(),
                         "study run")
     study_dir = out_dir / "study"

@@ -73,12 +73,15 @@ def write_tables(out_dir: Path, frames: dict[str, pd.DataFrame],
 
 def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTables,
                        record: dict[str, object]) -> dict[str, Path]:
-    """The seven study tables of a join and its transfer."""
-    return write_tables(out_dir, {
+    """The seven study tables of a join and its transfer (eight with `adaptive`: hyperparameters)."""
+    frames = {
         "ratings": joined.ratings, "explanations": joined.explanations,
         "demonstrations": joined.demonstrations, "weights": tables.weights,
         "predictions": tables.predictions, "summary": tables.summary, "tests": tables.tests,
-    }, record)
+    }
+    if tables.hyperparameters is not None:
+        frames["hyperparameters"] = tables.hyperparameters
+    return write_tables(out_dir, frames, record)
 
 
 def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
@@ -96,8 +99,6 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
     record = provenance(sources, config.as_dict(), stage="study reproduce")
     out = Path(out_dir)
     with staged_directory(out) as staging:
-        write_study_tables(staging, joined, tables, record)
-    files = {name: out / f"{name}.parquet" for name in
-             ("ratings", "explanations", "demonstrations", "weights", "predictions", "summary",
-              "tests")}
+        written = write_study_tables(staging, joined, tables, record)
+    files = {name: out / path.name for name, path in written.items()}
     return ReproduceResult(joined, tables, out, files)

@@ -65,8 +65,11 @@ from pipeline.transfer.features import FEATURE_NAMES, state_features
 
 APPLICATION_ID = "assembly-study"
 VIDEO_TIME, FRAME, STEP = "video_time", "frame", "step"
-METHODS = ("paper", "maxent", "random_actions", "random_weights")
-WEIGHT_METHODS = ("paper", "maxent")
+# Display order; any other method present in the tables follows, by name. Every method
+# present is shown, none is required beyond the paper's four (a missing one is reported).
+METHODS = ("paper", "maxent", "random_actions", "random_weights", "oracle", "adaptive", "hindsight")
+EXPECTED_METHODS = METHODS[:4]
+
 CODECS = {"h264": rr.VideoCodec.H264, "h265": rr.VideoCodec.H265}
 ACCEPTED_RGBA = 0x20DC5AFF  # green
 REJECTED_RGBA = 0xF03C3CFF  # red
@@ -76,6 +79,12 @@ VIDEO_CHUNK_BYTES = 8 * 1024 * 1024
 VIDEO_CHUNK_SAMPLES = 600
 TAG_CHUNK_FRAMES = 1800
 _NS = 1_000_000_000
+
+
+def present_methods(values: Any) -> list[str]:
+    """The distinct methods in `values`, in display order."""
+    present = set(values)
+    return [m for m in METHODS if m in present] + sorted(present - set(METHODS))
 
 
 @dataclass(frozen=True)
@@ -174,8 +183,8 @@ def write_review(inputs: ReviewInputs, out_rrd: Path) -> ReviewResult:
 def write_study_review(predictions: pd.DataFrame, weights: pd.DataFrame, out_rrd: Path) -> Path:
     """Write `study.rrd`: accuracy per step of every participant and method, and all weights."""
     out_rrd = Path(out_rrd)
-    methods = [m for m in METHODS if m in set(predictions["method"])]
-    weight_methods = [m for m in WEIGHT_METHODS if m in set(weights["method"])]
+    methods = present_methods(predictions["method"])
+    weight_methods = present_methods(weights["method"])
     with atomic_path(out_rrd) as tmp, _recording("study", tmp) as rec:
         rec.send_recording_name("study · all participants")
         rec.send_blueprint(study_blueprint(methods, weight_methods, STEP), make_active=True,
@@ -567,7 +576,7 @@ def _q_methods(predictions: pd.DataFrame | None, participant: str) -> list[str]:
     if rows is None:
         return []
     with_q = rows[rows["q_values"].notna()]
-    return [m for m in METHODS if m in set(with_q["method"])]
+    return present_methods(with_q["method"])
 
 
 def _log_predictions(rec: rr.RecordingStream, inputs: ReviewInputs, actual_actions: pd.DataFrame | None,
@@ -578,7 +587,7 @@ def _log_predictions(rec: rr.RecordingStream, inputs: ReviewInputs, actual_actio
         return
     task = inputs.study.actual
     starts = _step_times(actual_actions, "t_start")
-    for method in METHODS:
+    for method in present_methods([*EXPECTED_METHODS, *rows["method"]]):
         method_rows = rows[rows["method"] == method].sort_values("step", kind="stable")
         if method_rows.empty:
             warnings.append(f"predictions: no '{method}' rows")
@@ -650,8 +659,6 @@ def _log_weights(rec: rr.RecordingStream, inputs: ReviewInputs, warnings: list[s
         warnings.append("weights: none for this participant yet (weight bars absent)")
         return
     for row in rows.itertuples(index=False):
-        if row.method not in WEIGHT_METHODS:
-            continue
         for i, name in enumerate(FEATURE_NAMES):
             # One entity per feature: the bar chart's legend then names every bar.
             rec.log(f"/weights/{row.method}/{name}",
@@ -702,10 +709,9 @@ def _log_canonical_features(rec: rr.RecordingStream, inputs: ReviewInputs,
                          columns=rr.Scalars.columns(scalars=phi[:, i]), strict=True)
     weights = _participant_rows(inputs.weights, inputs.participant)
     for row in [] if weights is None else weights.itertuples(index=False):
-        if row.method in WEIGHT_METHODS:
-            w = np.array([getattr(row, n) for n in FEATURE_NAMES], dtype=float)
-            rec.send_columns(f"/canonical/features/reward/{row.method}", indexes=indexes,
-                             columns=rr.Scalars.columns(scalars=phi @ w), strict=True)
+        w = np.array([getattr(row, n) for n in FEATURE_NAMES], dtype=float)
+        rec.send_columns(f"/canonical/features/reward/{row.method}", indexes=indexes,
+                         columns=rr.Scalars.columns(scalars=phi @ w), strict=True)
 
 
 # --------------------------------------------------------------------------- participant context

@@ -87,12 +87,22 @@ class QuestionnaireSpec:
 
 
 @dataclass(frozen=True)
+class AdaptiveHyperparameters:
+    """`[adaptive]`: fixed hyperparameters of the `adaptive` method for single sessions
+    (a study chooses its own by cross-validation)."""
+
+    temperature: float
+    prior_width: float
+
+
+@dataclass(frozen=True)
 class Study:
     name: str
     canonical_task: str
     actual_task: str
     questionnaire: QuestionnaireSpec
     tasks: dict[str, TaskSpec]
+    adaptive: AdaptiveHyperparameters | None = None
     source: Path | None = None
     sha256: str = ""
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
@@ -136,6 +146,7 @@ def load_study(path: str | Path | None = None) -> Study:
         actual_task=study.actual_task,
         questionnaire=study.questionnaire,
         tasks=study.tasks,
+        adaptive=study.adaptive,
         source=path,
         sha256=hashlib.sha256(data).hexdigest(),
         raw=document,
@@ -166,12 +177,15 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
     lo, hi = questionnaire.scale
     if lo >= hi:
         raise InputError(path, "questionnaire.scale", f"expected [low, high] with low < high, got {[lo, hi]}")
+    adaptive = document.get("adaptive")
     return Study(
         name=document["name"],
         canonical_task=document["canonical_task"],
         actual_task=document["actual_task"],
         questionnaire=questionnaire,
         tasks=tasks,
+        adaptive=AdaptiveHyperparameters(float(adaptive["temperature"]), float(adaptive["prior_width"]))
+        if adaptive else None,
         raw=document,
     )
 

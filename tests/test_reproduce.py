@@ -72,8 +72,8 @@ def test_tables_follow_their_contracts(published, study_data):
             study_data / "survey_data.csv")
         assert record["parameters"]["trials"] == 100 and record["version"]
     predictions = pd.read_parquet(published.out / "predictions.parquet")
-    assert len(predictions) == 19 * 17 * 4
-    assert set(predictions.method) == {"paper", "maxent", "random_actions", "random_weights"}
+    assert len(predictions) == 19 * 17 * 5
+    assert set(predictions.method) == {"paper", "maxent", "random_actions", "random_weights", "oracle"}
 
 
 def test_analysts_can_query_with_duckdb(published):
@@ -191,7 +191,7 @@ def test_cli_end_to_end_on_synthetic_study(tmp_path, capsys):
     assert "random actions" in printed and "t(5)" in printed and "cosine" in printed
     truth = pd.read_csv(data / "truth_weights.csv")
     assert len(truth) == 6 and np.all((truth.iloc[:, 1:] >= 0.2) & (truth.iloc[:, 1:] < 1))
-    assert len(pd.read_parquet(out / "weights.parquet")) == 12
+    assert len(pd.read_parquet(out / "weights.parquet")) == 6 * 3  # paper, maxent, oracle
 
 
 def test_synthetic_study_is_deterministic(study, tmp_path):

@@ -145,7 +145,8 @@ def as_ns(value: object) -> int:
 # --------------------------------------------------------------------------- participant review
 
 
-def test_entity_paths_and_warnings(written: review.ReviewResult, rrd: dict[str, list[dict]]) -> None:
+def test_entity_paths_and_warnings(written: review.ReviewResult, rrd: dict[str, list[dict]],
+                                   inputs: ReviewInputs) -> None:
     assert written.warnings == ()
     assert "/review/missing" not in rrd
     for role in ("canonical", "actual"):
@@ -153,7 +154,7 @@ def test_entity_paths_and_warnings(written: review.ReviewResult, rrd: dict[str, 
             assert f"/{role}/{suffix}" in rrd, f"/{role}/{suffix}"
     for method in ("paper", "maxent", "random_weights"):
         assert f"/predictions/{method}/q_values" in rrd
-    for method in review.METHODS:
+    for method in review.present_methods(inputs.predictions.method):  # every one, none fixed
         assert {f"/predictions/{method}/{s}" for s in ("accuracy", "row", "log")} <= set(rrd)
     assert "/predictions/random_actions/q_values" not in rrd  # it has no Q-values
     assert {f"/weights/paper/{f}" for f in review.FEATURE_NAMES} <= set(rrd)

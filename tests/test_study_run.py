@@ -48,7 +48,7 @@ def test_study_run_equals_reproduce(sessions, capsys):
     for person in ("P01", "P02", "P03"):
         assert (out / person / "review.rrd").is_file()
     weights = pd.read_parquet(out / "P01" / "weights.parquet")
-    assert list(weights.columns[2:8]) == list(FEATURE_NAMES) and len(weights) == 2
+    assert list(weights.columns[2:8]) == list(FEATURE_NAMES) and len(weights) == 3  # + oracle
 
 
 def test_review_of_the_study(sessions, capsys):

@@ -1,4 +1,13 @@
-"""The transfer stage: fit on the canonical task, predict the actual task, compare baselines."""
+"""The transfer stage: fit on the canonical task, predict the actual task, compare baselines.
+
+Beside the transferred methods and the baselines, the methods beyond the paper
+(appended after the baselines, so the paper's rows keep their places):
+`oracle` (irl on the actual demonstration itself, oracle.py), and, with
+`TransferConfig.adaptive`, `adaptive` (online Bayesian update from the
+transferred weights, adaptive.py; hyperparameters by leave-one-participant-out
+cross-validation over the study, or fixed from study.toml) and `hindsight`
+(the best of adaptive's particles over the whole demonstration).
+"""
 
 from __future__ import annotations
 
@@ -7,16 +16,24 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from pipeline.errors import InputError
 from pipeline.join import JoinedStudy, ParticipantData
 from pipeline.study import Study
 from pipeline.tasks import build_task_graph
+from pipeline.transfer import adaptive as online
 from pipeline.transfer.baselines import participant_rng, random_actions, random_weights
 from pipeline.transfer.features import FEATURE_NAMES, state_features
 from pipeline.transfer.irl import METHODS, FitResult, fit_weights
+from pipeline.transfer.oracle import accuracy_gap, fit_oracle
 from pipeline.transfer.predict import StepPredictions, predict_sequence
 from pipeline.transfer.stats import paired_test, summarise
 
 BASELINES = ("random_actions", "random_weights")
+# Methods beyond the paper, in table order; each is also tested against `paper`.
+BEYOND = ("oracle", "adaptive", "hindsight")
+REFERENCE = "paper"  # what `adaptive` starts from and what the methods beyond it are tested against
+HYPERPARAMETER_COLUMNS = ["participant", "method", "temperature", "prior_width", "source",
+                          "training_participants", "training_accuracy"]
 
 
 @dataclass(frozen=True)
@@ -27,17 +44,25 @@ class TransferConfig:
     lr0: float = 0.6
     tol: float = 1e-3
     max_iter: int = 10_000
+    oracle: bool = True
+    # None: no `adaptive`/`hindsight`. Its `fixed` set: those hyperparameters for every
+    # participant (a single session, from study.toml); unset: chosen per participant by
+    # leave-one-participant-out cross-validation over the study.
+    adaptive: online.AdaptiveConfig | None = None
 
     def as_dict(self) -> dict[str, object]:
         return {"methods": list(self.methods), "trials": self.trials, "seed": self.seed,
-                "lr0": self.lr0, "tol": self.tol, "max_iter": self.max_iter}
+                "lr0": self.lr0, "tol": self.tol, "max_iter": self.max_iter, "oracle": self.oracle,
+                "adaptive": None if self.adaptive is None else self.adaptive.as_dict()}
 
 
 @dataclass(frozen=True)
 class ParticipantTransfer:
     participant: str
     fits: dict[str, FitResult]
-    predictions: dict[str, StepPredictions]  # methods and baselines
+    predictions: dict[str, StepPredictions]  # methods, baselines, then the methods beyond
+    particles: online.ParticleSet | None = field(default=None, repr=False)
+    hyperparameters: dict[str, object] | None = None  # the row `adaptive` was scored with
 
 
 @dataclass(frozen=True)
@@ -47,6 +72,7 @@ class TransferTables:
     summary: pd.DataFrame
     tests: pd.DataFrame
     participants: list[ParticipantTransfer] = field(repr=False)
+    hyperparameters: pd.DataFrame | None = None  # with `adaptive` only
 
 
 def transfer_participant(study: Study, data: ParticipantData,
@@ -64,7 +90,57 @@ def transfer_participant(study: Study, data: ParticipantData,
     predictions["random_weights"] = random_weights(
         actual, phi_actual, data.actual_sequence,
         participant_rng(config.seed, data.participant), config.trials)
-    return ParticipantTransfer(data.participant, fits, predictions)
+    if config.oracle:
+        fits["oracle"], predictions["oracle"] = fit_oracle(
+            actual, phi_actual, data.actual_sequence, lr0=config.lr0, tol=config.tol,
+            max_iter=config.max_iter)
+    result = ParticipantTransfer(data.participant, fits, predictions)
+    if config.adaptive is None:
+        return result
+    if REFERENCE not in fits:
+        raise ValueError(f"`adaptive` starts from the `{REFERENCE}` weights: add it to the methods")
+    offsets = online.particle_offsets(per_scale=config.adaptive.per_scale,
+                                      scales=config.adaptive.scales, seed=config.seed)
+    particles = online.particle_set(actual, phi_actual, fits[REFERENCE].weights,
+                                    data.actual_sequence, offsets)
+    result = ParticipantTransfer(data.participant, fits, predictions, particles)
+    if config.adaptive.fixed is not None:
+        result = with_adaptive(result, config.adaptive.fixed,
+                               {"source": "study.toml", "training_participants": 0,
+                                "training_accuracy": None})
+    return result
+
+
+def with_adaptive(result: ParticipantTransfer, params: online.AdaptiveParams,
+                  selection: dict[str, object]) -> ParticipantTransfer:
+    """`result` plus the `adaptive` and `hindsight` methods, scored with `params`."""
+    assert result.particles is not None
+    adapted = online.adapt(result.particles, params)
+    best, best_weights, k = online.hindsight(result.particles)
+    steps = len(result.particles.true_action)
+    fits = {**result.fits,
+            "adaptive": FitResult("adaptive", adapted.weights, steps, True),
+            "hindsight": FitResult("hindsight", best_weights, len(result.particles.weights), True)}
+    predictions = {**result.predictions, "adaptive": adapted.predictions, "hindsight": best}
+    row = {"participant": result.participant, "method": "adaptive",
+           "temperature": params.temperature, "prior_width": params.prior_width, **selection}
+    return ParticipantTransfer(result.participant, fits, predictions, result.particles, row)
+
+
+def cross_validate_adaptive(results: list[ParticipantTransfer],
+                            config: online.AdaptiveConfig) -> list[ParticipantTransfer]:
+    """Score each participant's `adaptive` with the hyperparameters the others chose.
+
+    Every participant's grid scores come from their own data alone; fold p's
+    choice (lopo_select) never reads row p.
+    """
+    grid = config.grid()
+    scores = np.array([online.grid_scores(r.particles, grid) for r in results  # type: ignore[arg-type]
+                       ])
+    chosen, training = online.lopo_select(scores)
+    return [with_adaptive(r, grid[h], {"source": "lopo", "training_participants": len(results) - 1,
+                                       "training_accuracy": float(t)})
+            for r, h, t in zip(results, chosen, training, strict=True)]
 
 
 def _weights_rows(result: ParticipantTransfer) -> list[dict[str, object]]:
@@ -96,24 +172,59 @@ def tabulate(results: list[ParticipantTransfer], config: TransferConfig) -> Tran
                                columns=["participant", "method", "step", "true_action",
                                         "predicted", "accuracy", "q_values"])
     summary, tests = summarise_predictions(predictions, config.methods)
-    return TransferTables(weights, predictions, summary, tests, results)
+    hyperparameters = None
+    if config.adaptive is not None:
+        hyperparameters = pd.DataFrame([r.hyperparameters for r in results if r.hyperparameters],
+                                       columns=HYPERPARAMETER_COLUMNS)
+    return TransferTables(weights, predictions, summary, tests, results, hyperparameters)
+
+
+def _accuracy_matrix(predictions: pd.DataFrame, method: str) -> np.ndarray:
+    """(participants sorted by id, steps) accuracy of one method."""
+    return (predictions[predictions.method == method]
+            .pivot(index="participant", columns="step", values="accuracy").sort_index().to_numpy())
 
 
 def summarise_predictions(predictions: pd.DataFrame,
                           methods: tuple[str, ...] = METHODS) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """The summary and t-test tables from a predictions table (any set of participants)."""
-    everything = [*methods, *BASELINES]
-    accuracy = {m: predictions[predictions.method == m]
-                .pivot(index="participant", columns="step", values="accuracy")
-                .sort_index().to_numpy() for m in everything}
+    """The summary and t-test tables from a predictions table (any set of participants).
+
+    Rows: the methods, the baselines, then whichever methods beyond the paper are
+    present. Each of those is also tested against `paper`; `oracle_gap` is the mean
+    accuracy of `oracle` minus the row's (null without `oracle` rows).
+    """
+    present = set(predictions.method)
+    beyond = [m for m in BEYOND if m in present]
+    everything = [*methods, *BASELINES, *beyond]
+    accuracy = {m: _accuracy_matrix(predictions, m) for m in everything}
     summary = pd.DataFrame([vars(summarise(m, accuracy[m])) for m in everything])
-    tests = pd.DataFrame([vars(paired_test(m, b, accuracy[m], accuracy[b]))
-                          for m in methods for b in BASELINES],
+    oracle = summary.mean_accuracy[everything.index("oracle")] if "oracle" in beyond else np.nan
+    summary["oracle_gap"] = oracle - summary.mean_accuracy
+    references = [*BASELINES, *([REFERENCE] if REFERENCE in methods else [])]
+    pairs = [(m, b) for m in methods for b in BASELINES] + [(m, b) for m in beyond for b in references]
+    tests = pd.DataFrame([vars(paired_test(m, b, accuracy[m], accuracy[b])) for m, b in pairs],
                          columns=["method", "baseline", "t", "df", "p"])
     return summary, tests
 
 
+def gap_by_step(predictions: pd.DataFrame, upper: str = "oracle",
+                lower: str = REFERENCE) -> pd.DataFrame:
+    """Per step: mean accuracy of `upper` and `lower` over participants, and their difference."""
+    gap = accuracy_gap(_accuracy_matrix(predictions, upper), _accuracy_matrix(predictions, lower))
+    steps = sorted(predictions.step.unique())
+    return pd.DataFrame({"step": steps, upper: _accuracy_matrix(predictions, upper).mean(axis=0),
+                         lower: _accuracy_matrix(predictions, lower).mean(axis=0),
+                         "gap": gap.per_step})
+
+
 def transfer_study(study: Study, joined: JoinedStudy, config: TransferConfig) -> TransferTables:
+    """Every participant; with `adaptive` and no fixed hyperparameters, cross-validated over them."""
     results = [transfer_participant(study, joined.participant(study, p), config)
                for p in joined.participants]
+    if config.adaptive is not None and config.adaptive.fixed is None:
+        if len(results) < 3:
+            raise InputError(None, "adaptive", "its hyperparameters are chosen by leave-one-participant-"
+                             "out cross-validation, which needs at least 3 participants "
+                             f"(got {len(results)})")
+        results = cross_validate_adaptive(results, config.adaptive)
     return tabulate(results, config)
