@@ -82,12 +82,13 @@ def run() -> list[dict[str, Any]]:
                str(data_dir), "--out", str(Path(tmp) / "out")]
         start_only = best_time(lambda: subprocess.run([sys.executable, "-c", "pass"], check=True),
                                repeat=3)
-        walls = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            subprocess.run(cli, check=True, capture_output=True)
-            walls.append(time.perf_counter() - t0)
-        wall = min(walls)
+        walls: dict[str, list[float]] = {"default": [], "adaptive": []}
+        for _ in range(3):  # interleaved, so both see the same load
+            for kind, extra in (("default", []), ("adaptive", ["--adaptive"])):
+                t0 = time.perf_counter()
+                subprocess.run(cli + extra, check=True, capture_output=True)
+                walls[kind].append(time.perf_counter() - t0)
+        wall, wall_adaptive = min(walls["default"]), min(walls["adaptive"])
 
     return [
         row("naive dict value iteration, actual task", naive * 1e3, "ms/reward"),
@@ -98,8 +99,11 @@ def run() -> list[dict[str, Any]]:
         row(f"fit (paper, {iterations} iterations) + predict {data.participant}", fit_time * 1e3, "ms",
             "naive dict value iteration, actual task", naive / fit_time, "<= 10 ms"),
         row("python start-up (python -c pass)", start_only, "s"),
-        row(f"study reproduce, {label}, both methods, 100 trials", wall, "s wall",
+        row(f"study reproduce, {label}, paper, maxent, oracle, 100 trials", wall, "s wall",
             "python start-up (python -c pass)", wall / start_only, "<= 3 s"),
+        row(f"study reproduce --adaptive, {label} (+ adaptive, hindsight)", wall_adaptive, "s wall",
+            f"study reproduce, {label}, paper, maxent, oracle, 100 trials", wall_adaptive / wall,
+            "printed"),
     ]
 
 

@@ -212,8 +212,8 @@ def sessions(study, tmp_path_factory):
     return root, given
 
 
-def test_single_session_reports_adaptive_only_with_given_hyperparameters(sessions, capsys):
-    root, given = sessions
+def test_single_session_without_given_hyperparameters_says_why_no_adaptive(sessions, capsys):
+    root, _ = sessions
     session = str(root / "sessions" / "P01")
     assert main(["run", session, "--out", str(root / "plain"), "--trials", "5"]) == 0
     printed = capsys.readouterr().out
@@ -223,26 +223,23 @@ def test_single_session_reports_adaptive_only_with_given_hyperparameters(session
     assert "adaptive" not in set(plain.method) and "oracle" in set(plain.method)
     assert not (root / "plain" / "P01" / "hyperparameters.parquet").exists()
 
-    assert main(["run", session, "--out", str(root / "given"), "--trials", "5", "--study", str(given)]) == 0
-    printed = capsys.readouterr().out
-    assert f"adaptive: hyperparameters from {given}" in printed.replace("\n", "")  # a long path wraps
-    assert "not cross-validated" in printed
-    chosen = pd.read_parquet(root / "given" / "P01" / "hyperparameters.parquet")
-    assert chosen[["participant", "temperature", "prior_width", "source", "training_participants"]
-                  ].values.tolist() == [["P01", 300.0, 2.0, "study.toml", 0]]
-    assert chosen.training_accuracy.isna().all()
-    predictions = pd.read_parquet(root / "given" / "P01" / "predictions.parquet")
-    assert {"adaptive", "hindsight"} <= set(predictions.method)
-
 
 def test_study_run_cross_validates_like_study_reproduce(sessions, capsys):
-    """`study run --adaptive` replaces the sessions' study.toml hyperparameters with the
+    """Each session's `pipeline run` (inside `study run`) reports `adaptive` with the study
+    file's hyperparameters and says so; `study run --adaptive` replaces them with the
     cross-validated ones, and its tables equal `study reproduce --adaptive`'s."""
     root, given = sessions
     out, reproduced = root / "run", root / "reproduced"
     assert main(["study", "run", str(root / "sessions"), "--out", str(out), "--trials", "5",
                  "--study", str(given), "--adaptive"]) == 0
-    assert pd.read_parquet(out / "P02" / "hyperparameters.parquet").source.tolist() == ["study.toml"]
+    printed = capsys.readouterr().out
+    assert printed.replace("\n", "").count(f"adaptive: hyperparameters from {given}") == 3  # wrapped
+    assert "not cross-validated" in printed
+    chosen = pd.read_parquet(out / "P01" / "hyperparameters.parquet")
+    assert chosen[["participant", "temperature", "prior_width", "source", "training_participants"]
+                  ].values.tolist() == [["P01", 300.0, 2.0, "study.toml", 0]]
+    assert chosen.training_accuracy.isna().all()
+    assert {"adaptive", "hindsight"} <= set(pd.read_parquet(out / "P01" / "predictions.parquet").method)
     assert main(["study", "reproduce", "--data", str(root / "data"), "--out", str(reproduced),
                  "--trials", "5", "--adaptive"]) == 0
     printed = capsys.readouterr().out

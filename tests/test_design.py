@@ -54,14 +54,19 @@ def test_recovers_an_exercised_weight_and_flags_one_that_is_not(study):
     assert idle.optimal_at_top >= 0.9 and np.isinf(idle.range_high)
 
 
-def test_both_populations_and_the_variant_identifies_same_tool_better(study, capsys):
+def test_printed_reports_for_both_populations(capsys):
     assert main(["study", "design", "--study", str(ROOT / "sessions" / "study.toml"), "--study",
-                 str(VARIANT), "--participants", str(N)]) == 0
+                 str(VARIANT), "--participants", "5"]) == 0
     printed = capsys.readouterr().out
     for label in ("U[0.2, 1)^6", "U[0, 1)^6"):
-        assert printed.count(f"weights {label}") == 2  # one report per study file
-    assert "| same_tool |" in printed and "identifiable (ρ ≥ 0.7)" in printed
-    assert "accuracy on the actual task with the learned weights" in printed
+        assert printed.count(f"weights {label} · 5 simulated participants") == 2  # one per study file
+    assert printed.count("| same_tool |") == 5  # four reports and the comparison, one row each
+    assert "| feature | Spearman ρ | identifiable (ρ ≥ 0.7) |" in printed
+    assert printed.count("accuracy on the actual task with the learned weights") == 4
+    assert "canonical-two-tools.toml U[0, 1)^6 |" in printed.splitlines()[-9]  # the comparison's head
+
+
+def test_the_variant_identifies_same_tool_better(study):
     reports = design.run_design([ROOT / "sessions" / "study.toml", VARIANT], participants=N)
     published, variant = reports[:2], reports[2:]
     for p, v in zip(published, variant, strict=True):

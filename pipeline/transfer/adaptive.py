@@ -57,7 +57,7 @@ class AdaptiveConfig:
 
     temperatures: tuple[float, ...] = (30.0, 100.0, 300.0, 1000.0, 3000.0)
     prior_widths: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0, 4.0)
-    per_scale: int = 100
+    per_scale: int = 200
     scales: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0)
     fixed: AdaptiveParams | None = None
 
