@@ -116,7 +116,7 @@ def with_adaptive(result: ParticipantTransfer, params: online.AdaptiveParams,
     """`result` plus the `adaptive` and `hindsight` methods, scored with `params`."""
     assert result.particles is not None
     adapted = online.adapt(result.particles, params)
-    best, best_weights, k = online.hindsight(result.particles)
+    best, best_weights, _ = online.hindsight(result.particles)
     steps = len(result.particles.true_action)
     fits = {**result.fits,
             "adaptive": FitResult("adaptive", adapted.weights, steps, True),
@@ -135,8 +135,10 @@ def cross_validate_adaptive(results: list[ParticipantTransfer],
     choice (lopo_select) never reads row p.
     """
     grid = config.grid()
-    scores = np.array([online.grid_scores(r.particles, grid) for r in results  # type: ignore[arg-type]
-                       ])
+    particles = [r.particles for r in results]
+    if any(p is None for p in particles):
+        raise ValueError("cross-validation needs every participant's particles (TransferConfig.adaptive)")
+    scores = np.array([online.grid_scores(p, grid) for p in particles if p is not None])
     chosen, training = online.lopo_select(scores)
     return [with_adaptive(r, grid[h], {"source": "lopo", "training_participants": len(results) - 1,
                                        "training_accuracy": float(t)})
@@ -164,7 +166,7 @@ def _prediction_rows(result: ParticipantTransfer) -> list[dict[str, object]]:
 
 
 def tabulate(results: list[ParticipantTransfer], config: TransferConfig) -> TransferTables:
-    """Per-participant results -> the four study tables."""
+    """Per-participant results -> the study tables of the transfer (hyperparameters with adaptive)."""
     weights = pd.DataFrame([row for r in results for row in _weights_rows(r)],
                            columns=["participant", "method", *FEATURE_NAMES, "iterations",
                                     "converged"])
