@@ -251,8 +251,11 @@ def transfer_session(study: Study, session: Session, out_dir: Path,
         rec = session.recordings[task]
         sources[f"{task}_demonstration"] = rec.demonstration or output_path(
             out_dir, session, task, "actions.parquet")
-    write_study_tables(recording_dir(out_dir, session), joined, tables,
-                       provenance(sources, config.as_dict(), "transfer"))
+    folder = recording_dir(out_dir, session)
+    written = write_study_tables(folder, joined, tables, provenance(sources, config.as_dict(), "transfer"))
+    stale = folder / "hyperparameters.parquet"  # from an earlier run with [adaptive]
+    if "hyperparameters" not in written and stale.is_file():
+        stale.unlink()
     return tables
 
 

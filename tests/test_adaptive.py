@@ -250,3 +250,7 @@ def test_study_run_cross_validates_like_study_reproduce(sessions, capsys):
                                       check_exact=False, rtol=1e-12)
     assert set(pd.read_parquet(out / "study" / "hyperparameters.parquet").source) == {"lopo"}
     assert (out / "study" / "study.rrd").is_file()
+    # run again without [adaptive]: the session's hyperparameters table goes with its rows
+    assert main(["run", str(root / "sessions" / "P01"), "--out", str(out), "--trials", "5"]) == 0
+    assert not (out / "P01" / "hyperparameters.parquet").exists()
+    assert "adaptive" not in set(pd.read_parquet(out / "P01" / "predictions.parquet").method)
