@@ -130,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _adaptive_arg(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--adaptive", action="store_true",
                         help="also the `adaptive` and `hindsight` methods (hyperparameters by "
-                        "leave-one-participant-out cross-validation; doubles the transfer's time)")
+                        "leave-one-participant-out cross-validation; about 1.2 s more)")
 
 
 def _job_args(job: argparse.ArgumentParser, study_flag: str = "--study") -> None:
