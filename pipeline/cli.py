@@ -38,11 +38,13 @@ from pipeline.jobs import (
     run_session,
     run_study,
     segment_session,
+    session_transfer_config,
+    study_transfer_config,
 )
 from pipeline.model.errors import InputError
 from pipeline.model.session import Session, Simulated
 from pipeline.model.study import Study, default_study_path, load_study
-from pipeline.transfer import FEATURE_NAMES, TransferConfig
+from pipeline.transfer import FEATURE_NAMES
 
 console = Console(highlight=False)
 
@@ -51,6 +53,9 @@ METHOD_LABELS = {
     "maxent": "transferred (max-ent IRL)",
     "random_actions": "random actions",
     "random_weights": "random weights",
+    "oracle": "oracle (paper IRL on the actual demo)",
+    "adaptive": "adaptive (online Bayesian update)",
+    "hindsight": "hindsight (best particle for the demo)",
 }
 
 
@@ -73,6 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     _transfer_args(reproduce)
     reproduce.add_argument("--truth", type=Path, help="true weights (CSV from `simulate study`) "
                            "to compare the learned ones with")
+    _adaptive_arg(reproduce)
     _study_arg(reproduce)
     reproduce.set_defaults(func=cmd_study_reproduce)
 
@@ -80,7 +86,17 @@ def build_parser() -> argparse.ArgumentParser:
                                  "study tables")
     study_run.add_argument("sessions", type=Path, help="folder of session folders")
     _job_args(study_run, salvage=True, workers=True, transfer=True)
+    _adaptive_arg(study_run)
     study_run.set_defaults(func=cmd_study_run)
+
+    design = study.add_parser("design", help="can the canonical task teach the weights? simulated "
+                              "participants, recovered weights, for each --study")
+    design.add_argument("--study", dest="studies", type=Path, action="append",
+                        help="study declaration; repeat to compare (default: sessions/study.toml)")
+    design.add_argument("--participants", type=int, default=200, help="simulated per population")
+    design.add_argument("--seed", type=int, default=0)
+    design.add_argument("--method", choices=["paper", "maxent"], default="paper", help="IRL method")
+    design.set_defaults(func=cmd_study_design)
 
     simulate = commands.add_parser("simulate", help="synthetic data").add_subparsers(
         dest="simulate_command", required=True)
@@ -136,6 +152,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _adaptive_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--adaptive", action="store_true",
+                        help="also the `adaptive` and `hindsight` methods (hyperparameters by "
+                        "leave-one-participant-out cross-validation; about 1.2 s more)")
+
+
 def _transfer_args(job: argparse.ArgumentParser) -> None:
     job.add_argument("--trials", type=int, default=100, help="random-weight trials")
     job.add_argument("--seed", type=int, default=0, help="seed of the random-weight baseline")
@@ -156,7 +178,9 @@ def _job_args(job: argparse.ArgumentParser, *, study_flag: str = "--study", salv
     _study_arg(job, study_flag)
 
 
-def print_results(summary: pd.DataFrame, tests: pd.DataFrame, n_steps: int) -> None:
+def print_results(summary: pd.DataFrame, tests: pd.DataFrame, n_steps: int, *,
+                  predictions: pd.DataFrame | None = None,
+                  hyperparameters: pd.DataFrame | None = None) -> None:
     n = int(summary.n_participants.iloc[0])
     table = Table(title=f"Next-action prediction on the actual task ({n} participants, "
                   f"{n_steps} steps)")
@@ -174,6 +198,28 @@ def print_results(summary: pd.DataFrame, tests: pd.DataFrame, n_steps: int) -> N
         p = "p < 0.001" if row.p < 0.001 else f"p = {row.p:.3f}"
         console.print(f"{row.method} vs {row.baseline.replace('_', ' ')}: "
                       f"t({row.df}) = {row.t:.2f}, {p}")
+    if predictions is not None:
+        print_beyond_paper(summary, predictions, hyperparameters)
+
+
+def print_beyond_paper(summary: pd.DataFrame, predictions: pd.DataFrame,
+                       hyperparameters: pd.DataFrame | None) -> None:
+    """The gaps to `paper` per step, and where `adaptive`'s hyperparameters came from."""
+    from pipeline.transfer import gap_by_step
+
+    means = summary.set_index("method").mean_accuracy
+    for method in ("oracle", "hindsight", "adaptive"):
+        if method in means.index and "paper" in means.index:
+            gap = gap_by_step(predictions, method, "paper")
+            console.print(f"{method} − paper: {means[method] - means['paper']:+.3f}; by step: "
+                          + " ".join(f"{g:+.2f}" for g in gap.gap))
+    if hyperparameters is not None and len(hyperparameters):
+        chosen = hyperparameters.groupby(["source", "temperature", "prior_width"]).size()
+        console.print("adaptive hyperparameters: " + "; ".join(
+            f"temperature {t:g}, prior width {w:g} "
+            + (f"in {n} of {len(hyperparameters)} leave-one-participant-out folds" if source == "lopo"
+               else "from study.toml (not cross-validated)")
+            for (source, t, w), n in chosen.items()))
 
 
 def print_truth(comparisons: list[TruthComparison]) -> None:
@@ -218,11 +264,13 @@ def print_outcomes(session: Session, outcomes: list[RecordingOutcome]) -> None:
             console.print(format_quality(outcome.report))
 
 
-def _options(args: argparse.Namespace) -> RunOptions:
+def _options(args: argparse.Namespace, study: Study) -> RunOptions:
+    trials, seed = getattr(args, "trials", 100), getattr(args, "seed", 0)
     return RunOptions(out=args.out, force=args.force, salvage=getattr(args, "salvage", False),
                       workers=getattr(args, "workers", 2),
-                      transfer=TransferConfig(trials=getattr(args, "trials", 100),
-                                              seed=getattr(args, "seed", 0)))
+                      transfer=session_transfer_config(study, trials=trials, seed=seed),
+                      study_transfer=study_transfer_config(study, trials=trials, seed=seed,
+                                                           adaptive=getattr(args, "adaptive", False)))
 
 
 def _session(args: argparse.Namespace, progress: Progress) -> tuple[Study, Session]:
@@ -238,7 +286,7 @@ def _stage_command(run: Callable[..., list[RecordingOutcome]]) -> Callable[[argp
     def command(args: argparse.Namespace) -> int:
         with new_progress() as progress:
             study, session = _session(args, progress)
-            outcomes = run(study, session, _options(args), progress_bars(progress))
+            outcomes = run(study, session, _options(args, study), progress_bars(progress))
         print_outcomes(session, outcomes)
         return 1 if any(o.status == "failed" for o in outcomes) else 0
     return command
@@ -284,6 +332,16 @@ def print_run(study: Study, run: SessionRun) -> None:
                           *(f"{by[m].loc[step, 'accuracy']:.2f}" for m in methods))
         console.print(table)
         console.print("mean accuracy: " + ", ".join(f"{m} {by[m].accuracy.mean():.3f}" for m in by))
+        adaptive = study.adaptive
+        if adaptive is None:
+            console.print("adaptive: not reported for a single session: its hyperparameters are chosen by "
+                          "leave-one-participant-out cross-validation over a study (`study reproduce "
+                          "--adaptive`, `study run --adaptive`); give [adaptive] temperature and "
+                          "prior_width in the study file to report it here")
+        else:
+            console.print(f"adaptive: hyperparameters from {study.source or 'the study file'} "
+                          f"(temperature {adaptive.temperature:g}, prior width "
+                          f"{adaptive.prior_width:g}), not cross-validated")
     if run.truth:
         print_truth(run.truth)
     console.print("outputs:")
@@ -294,7 +352,7 @@ def print_run(study: Study, run: SessionRun) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     with new_progress() as progress:
         study, session = _session(args, progress)
-        run = run_session(study, session, _options(args), progress=progress_bars(progress),
+        run = run_session(study, session, _options(args, study), progress=progress_bars(progress),
                           on_stage=print_outcomes)
     print_run(study, run)
     return run.exit_code
@@ -303,7 +361,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_study_run(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     with new_progress() as progress:
-        result = run_study(study, args.sessions, _options(args), progress=progress_bars(progress),
+        result = run_study(study, args.sessions, _options(args, study), progress=progress_bars(progress),
                            on_stage=print_outcomes,
                            on_session=lambda s, folder: console.rule(f"{s.participant} ({folder})"))
     for run in result.sessions:
@@ -311,7 +369,9 @@ def cmd_study_run(args: argparse.Namespace) -> int:
     if result.tables is None or result.study_dir is None:
         console.print("no session had a questionnaire: no study tables written")
         return result.exit_code
-    print_results(result.tables["summary"], result.tables["tests"], study.actual.n_steps)
+    print_results(result.tables["summary"], result.tables["tests"], study.actual.n_steps,
+                  predictions=result.tables["predictions"],
+                  hyperparameters=result.tables.get("hyperparameters"))
     console.print(f"study tables: {result.study_dir}/ ; study review: "
                   f".venv/bin/rerun {result.study_dir / STUDY_REVIEW_FILE}")
     return result.exit_code
@@ -321,9 +381,10 @@ def cmd_study_reproduce(args: argparse.Namespace) -> int:
     from pipeline.jobs import reproduce
 
     study = load_study(args.study)
-    result = reproduce(study, args.data, args.out,
-                       config=TransferConfig(trials=args.trials, seed=args.seed))
-    print_results(result.tables.summary, result.tables.tests, study.actual.n_steps)
+    result = reproduce(study, args.data, args.out, config=study_transfer_config(
+        study, trials=args.trials, seed=args.seed, adaptive=args.adaptive))
+    print_results(result.tables.summary, result.tables.tests, study.actual.n_steps,
+                  predictions=result.tables.predictions, hyperparameters=result.tables.hyperparameters)
     if args.truth:
         print_truth(compare_to_truth(result.tables.weights, args.truth))
     console.print(f"tables written to {result.out}/: "
@@ -373,6 +434,22 @@ def cmd_simulate_study(args: argparse.Namespace) -> int:
                 render_session(study, folder, person, simulated=simulated,
                                progress=progress_bars(progress))
                 console.print(f"rendered {folder}/")
+    return 0
+
+
+def cmd_study_design(args: argparse.Namespace) -> int:
+    from pipeline.jobs import run_design
+    from pipeline.transfer import format_comparison, format_report
+
+    if args.participants < 3:
+        raise InputError(None, "--participants", "expected at least 3 (a rank correlation over them)")
+    reports = run_design(args.studies or [default_study_path()], participants=args.participants,
+                         seed=args.seed, method=args.method)
+    for report in reports:  # Markdown, not wrapped: paste it into a report as it is
+        console.print(format_report(report), markup=False, soft_wrap=True)
+        console.print()
+    console.print("Spearman ρ per feature (✓ identifiable, ρ ≥ 0.7):", markup=False, soft_wrap=True)
+    console.print(format_comparison(reports), markup=False, soft_wrap=True)
     return 0
 
 

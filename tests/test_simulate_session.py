@@ -49,10 +49,10 @@ def test_run_goes_end_to_end_and_resumes(study, session_dir, tmp_path, capsys):
         assert is_feasible(study.tasks[task], actions.action_id.tolist()).ok
     predictions = pd.read_parquet(out / "P03" / "predictions.parquet")
     assert predictions.groupby("method").size().to_dict() == {
-        "maxent": 17, "paper": 17, "random_actions": 17, "random_weights": 17}
+        "maxent": 17, "oracle": 17, "paper": 17, "random_actions": 17, "random_weights": 17}
     assert predictions.accuracy.between(0, 1).all()
     weights = pd.read_parquet(out / "P03" / "weights.parquet")
-    assert weights.method.tolist() == ["paper", "maxent"]
+    assert weights.method.tolist() == ["paper", "maxent", "oracle"]
     assert (weights[list(FEATURE_NAMES)].to_numpy() > 0).all()
     assert (out / "P03" / "review.rrd").stat().st_size > (out / "P03" / "actual.mcap").stat().st_size / 2
     def stage_outputs() -> dict[str, bytes]:  # what the up-to-date stages wrote, byte for byte

@@ -49,6 +49,6 @@ def participant_dir(out_dir: Path, participant: str) -> Path:
     return Path(out_dir) / participant
 
 
-def recording_file(out_dir: Path, participant: str, task: str, kind: str) -> Path:
+def recording_file(out_dir: Path, participant: str, task: str, *, kind: str) -> Path:
     """OUT/<participant>/<task>.<kind>, e.g. kind = DETECTIONS."""
     return participant_dir(out_dir, participant) / f"{task}.{kind}"

@@ -2,6 +2,7 @@
 is up to date; per session, per study, `study reproduce`. Holds no algorithm.
 """
 
+from pipeline.jobs.design import run_design
 from pipeline.jobs.reproduce import load_published_study, locate_inputs, reproduce
 from pipeline.jobs.run import (
     RunOptions,
@@ -12,6 +13,8 @@ from pipeline.jobs.run import (
     review_study_tables,
     run_session,
     run_study,
+    session_transfer_config,
+    study_transfer_config,
 )
 from pipeline.jobs.session import (
     ProgressFactory,
@@ -26,4 +29,5 @@ from pipeline.jobs.session import (
 __all__ = ["ProgressFactory", "RecordingOutcome", "RunOptions", "SessionRun", "TruthComparison",
            "compare_to_truth", "detect_session", "ingest_session", "load_published_study",
            "locate_inputs", "output_path", "prepare_session", "reproduce", "review_session",
-           "review_study_tables", "run_session", "run_study", "segment_session"]
+           "review_study_tables", "run_design", "run_session", "run_study", "segment_session",
+           "session_transfer_config", "study_transfer_config"]

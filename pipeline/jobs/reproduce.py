@@ -11,7 +11,7 @@ from pathlib import Path
 import pandas as pd
 
 from pipeline.io.atomic import staged_directory
-from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE, STUDY_TABLES, table_file
+from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE
 from pipeline.io.provenance import provenance
 from pipeline.io.tables import write_table
 from pipeline.join import JoinedStudy, join, read_published_demonstrations, read_questionnaire
@@ -68,12 +68,15 @@ def write_tables(out_dir: Path, frames: dict[str, pd.DataFrame],
 
 def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTables,
                        *, record: dict[str, object]) -> dict[str, Path]:
-    """The seven study tables of a join and its transfer."""
-    return write_tables(out_dir, {
+    """The seven study tables of a join and its transfer (eight with `adaptive`: hyperparameters)."""
+    frames = {
         "ratings": joined.ratings, "explanations": joined.explanations,
         "demonstrations": joined.demonstrations, "weights": tables.weights,
         "predictions": tables.predictions, "summary": tables.summary, "tests": tables.tests,
-    }, record)
+    }
+    if tables.hyperparameters is not None:
+        frames["hyperparameters"] = tables.hyperparameters
+    return write_tables(out_dir, frames, record=record)
 
 
 def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
@@ -91,6 +94,6 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
     record = provenance(sources, config.as_dict(), stage="study reproduce")
     out = Path(out_dir)
     with staged_directory(out) as staging:
-        write_study_tables(staging, joined, tables, record=record)
-    files = {name: table_file(out, name) for name in STUDY_TABLES}
+        written = write_study_tables(staging, joined, tables, record=record)
+    files = {name: out / path.name for name, path in written.items()}
     return ReproduceResult(joined, tables, out, files)

@@ -32,7 +32,7 @@ from pipeline.jobs.session import (
 from pipeline.model.errors import InputError
 from pipeline.model.session import Session, load_session, require_files
 from pipeline.model.study import Study
-from pipeline.transfer import FEATURE_NAMES, TransferConfig, TransferTables
+from pipeline.transfer import FEATURE_NAMES, AdaptiveConfig, AdaptiveParams, TransferConfig, TransferTables
 
 OnStage = Callable[[Session, list[RecordingOutcome]], None]
 
@@ -43,7 +43,24 @@ class RunOptions:
     force: bool = False
     salvage: bool = False
     workers: int = 2
-    transfer: TransferConfig = field(default_factory=TransferConfig)
+    transfer: TransferConfig = field(default_factory=TransferConfig)  # per session
+    study_transfer: TransferConfig | None = None  # the study tables' (default: `transfer`)
+
+
+def session_transfer_config(study: Study, *, trials: int = 100, seed: int = 0) -> TransferConfig:
+    """A session's transfer: `adaptive` only with hyperparameters given in study.toml."""
+    fixed = study.adaptive
+    return TransferConfig(trials=trials, seed=seed, adaptive=None if fixed is None else
+                          AdaptiveConfig(fixed=AdaptiveParams(fixed.temperature, fixed.prior_width)))
+
+
+def study_transfer_config(study: Study, *, trials: int = 100, seed: int = 0,
+                          adaptive: bool = False) -> TransferConfig:
+    """A study's transfer: with `adaptive`, hyperparameters by leave-one-participant-out
+    cross-validation over the study's participants."""
+    if adaptive:
+        return TransferConfig(trials=trials, seed=seed, adaptive=AdaptiveConfig())
+    return session_transfer_config(study, trials=trials, seed=seed)
 
 
 @dataclass(frozen=True)
@@ -203,7 +220,7 @@ def run_study(study: Study, sessions_dir: Path, options: RunOptions, *,
     if joined:
         result.study_dir, result.tables = write_study_outputs(
             options.out, [s.participant for s in joined], [s.manifest for s in joined],
-            config=options.transfer)
+            config=options.study_transfer or options.transfer, study=study)
     return result
 
 

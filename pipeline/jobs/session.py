@@ -28,6 +28,7 @@ from pipeline.io.layout import (
     STUDY_REVIEW_FILE,
     participant_dir,
     recording_file,
+    table_file,
 )
 from pipeline.io.mcap_video import read_recording_metadata
 from pipeline.io.provenance import provenance, sha256_file
@@ -58,12 +59,12 @@ def recording_dir(out_dir: Path, session: Session) -> Path:
 
 
 def mcap_path(out_dir: Path, session: Session, task: str) -> Path:
-    return recording_file(out_dir, session.participant, task, MCAP)
+    return recording_file(out_dir, session.participant, task, kind=MCAP)
 
 
 def output_path(out_dir: Path, session: Session, task: str, *, kind: str) -> Path:
     """OUT/<participant>/<task>.<kind>, e.g. kind = DETECTIONS."""
-    return recording_file(out_dir, session.participant, task, kind)
+    return recording_file(out_dir, session.participant, task, kind=kind)
 
 
 def ingest_is_current(target: Path, recording: Recording, salvage: bool) -> bool:
@@ -265,8 +266,12 @@ def transfer_session(study: Study, session: Session, out_dir: Path,
         rec = session.recordings[task]
         sources[f"{task}_demonstration"] = rec.demonstration or output_path(
             out_dir, session, task, kind=ACTIONS)
-    write_study_tables(recording_dir(out_dir, session), joined, tables,
-                       record=provenance(sources, config.as_dict(), "transfer"))
+    folder = recording_dir(out_dir, session)
+    written = write_study_tables(folder, joined, tables,
+                                 record=provenance(sources, config.as_dict(), "transfer"))
+    stale = table_file(folder, "hyperparameters")  # from an earlier run with [adaptive]
+    if "hyperparameters" not in written and stale.is_file():
+        stale.unlink()
     return tables
 
 
@@ -313,18 +318,43 @@ def collect_study_tables(out_dir: Path, participants: list[str],
     tables = {name: pd.concat([pd.read_parquet(out_dir / p / f"{name}.parquet") for p in participants],
                               ignore_index=True) for name in PARTICIPANT_TABLES}
     tables["summary"], tables["tests"] = summarise_predictions(tables["predictions"], methods)
+    # `adaptive` with study.toml's hyperparameters: say so at the study level too
+    chosen = [table_file(participant_dir(out_dir, p), "hyperparameters") for p in participants]
+    if any(path.is_file() for path in chosen):
+        tables["hyperparameters"] = pd.concat([pd.read_parquet(path) for path in chosen if path.is_file()],
+                                              ignore_index=True)
     return tables
 
 
+def study_level_transfer(study: Study, tables: dict[str, pd.DataFrame], participants: list[str],
+                         *, config: TransferConfig) -> dict[str, pd.DataFrame]:
+    """The transfer again over all participants' joined tables: what `adaptive`'s
+    leave-one-participant-out cross-validation needs (it replaces the sessions' rows)."""
+    from pipeline.transfer import transfer_study
+
+    joined = JoinedStudy(tuple(participants), tables["ratings"], tables["explanations"],
+                         tables["demonstrations"])
+    result = transfer_study(study, joined, config)
+    assert result.hyperparameters is not None
+    return {**tables, "weights": result.weights, "predictions": result.predictions,
+            "summary": result.summary, "tests": result.tests, "hyperparameters": result.hyperparameters}
+
+
 def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[Path],
-                        *, config: TransferConfig) -> tuple[Path, dict[str, pd.DataFrame]]:
+                        *, config: TransferConfig,
+                        study: Study | None = None) -> tuple[Path, dict[str, pd.DataFrame]]:
     """OUT/study/: the participants' tables joined, summary and tests over them all, and
-    study.rrd. The folder is replaced whole."""
+    study.rrd. The folder is replaced whole. With cross-validated `adaptive` in `config`
+    (needs `study`), the transfer is recomputed over all participants."""
     from pipeline.io.atomic import staged_directory
     from pipeline.jobs.reproduce import write_tables
     from pipeline.review import write_study_review
 
     tables = collect_study_tables(out_dir, participants, config.methods)
+    if config.adaptive is not None and config.adaptive.fixed is None:
+        if study is None:
+            raise ValueError("cross-validated `adaptive` needs the study declaration")
+        tables = study_level_transfer(study, tables, participants, config=config)
     record = provenance({f"session_{i}": path for i, path in enumerate(sessions)}, config.as_dict(),
                         "study run")
     study_dir = out_dir / "study"

@@ -90,6 +90,15 @@ class QuestionnaireSpec:
 
 
 @dataclass(frozen=True)
+class AdaptiveHyperparameters:
+    """`[adaptive]`: fixed hyperparameters of the `adaptive` method for single sessions
+    (a study chooses its own by cross-validation)."""
+
+    temperature: float
+    prior_width: float
+
+
+@dataclass(frozen=True)
 class Study:
     name: str
     canonical_task: str
@@ -98,6 +107,7 @@ class Study:
     tasks: dict[str, TaskSpec]
     rig: Rig | None = None
     detector: DetectorConfig = DetectorConfig()
+    adaptive: AdaptiveHyperparameters | None = None
     source: Path | None = None
     sha256: str = ""
 
@@ -169,6 +179,7 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
     lo, hi = questionnaire.scale
     if lo >= hi:
         raise InputError(path, "questionnaire.scale", f"expected [low, high] with low < high, got {[lo, hi]}")
+    adaptive = document.get("adaptive")
     return Study(
         name=document["name"],
         canonical_task=document["canonical_task"],
@@ -177,6 +188,8 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
         tasks=tasks,
         rig=parse_rig(document, tasks, path) if "rig" in document else None,
         detector=parse_detector(document, path),
+        adaptive=AdaptiveHyperparameters(float(adaptive["temperature"]), float(adaptive["prior_width"]))
+        if adaptive else None,
     )
 
 
