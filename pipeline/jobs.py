@@ -307,9 +307,10 @@ def collect_study_tables(out_dir: Path, participants: list[str],
 
 def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[Path],
                         config: TransferConfig) -> tuple[Path, dict[str, pd.DataFrame]]:
-    """OUT/study/: the participants' tables joined, summary and tests over them all, and
-    study.rrd. The folder is replaced whole."""
+    """OUT/study/: the participants' tables joined, summary and tests over them all, the
+    figures (OUT/study/figures/) and study.rrd. The folder is replaced whole."""
     from pipeline.io.atomic import staged_directory
+    from pipeline.report.figures import FIGURES_DIR, write_figures
     from pipeline.reproduce import write_tables
     from pipeline.review import write_study_review
 
@@ -319,5 +320,6 @@ def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[P
     study_dir = out_dir / "study"
     with staged_directory(study_dir) as staging:
         write_tables(staging, tables, record)
+        write_figures(tables, staging / FIGURES_DIR, provenance=record)
         write_study_review(tables["predictions"], tables["weights"], staging / "study.rrd")
     return study_dir, tables

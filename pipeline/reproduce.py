@@ -5,7 +5,7 @@ Reading and writing live here; the computation is `join` and `transfer_study`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pandas as pd
@@ -38,6 +38,7 @@ class ReproduceResult:
     tables: TransferTables
     out: Path
     files: dict[str, Path]
+    figures: list[Path] = field(default_factory=list)
 
 
 def locate_inputs(data_dir: str | Path) -> StudyInputs:
@@ -94,10 +95,17 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
     if study.source is not None:
         sources["study"] = study.source
     record = provenance(sources, config.as_dict(), stage="study reproduce")
+    from pipeline.report.figures import FIGURES_DIR, write_figures
+
     out = Path(out_dir)
     with staged_directory(out) as staging:
         write_study_tables(staging, joined, tables, record)
+        figures = write_figures(
+            {"predictions": tables.predictions, "weights": tables.weights,
+             "summary": tables.summary, "tests": tables.tests},
+            staging / FIGURES_DIR, provenance=record)
     files = {name: out / f"{name}.parquet" for name in
              ("ratings", "explanations", "demonstrations", "weights", "predictions", "summary",
               "tests")}
-    return ReproduceResult(joined, tables, out, files)
+    return ReproduceResult(joined, tables, out, files,
+                           [out / FIGURES_DIR / path.name for path in figures])

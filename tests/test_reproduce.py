@@ -110,7 +110,7 @@ def test_rerun_replaces_output_whole(study, synthetic, tmp_path):
     reproduce(study, synthetic, out, TransferConfig(trials=5))
     (out / "stale.txt").write_text("from an older run")
     reproduce(study, synthetic, out, TransferConfig(trials=5))
-    assert sorted(p.name for p in out.iterdir()) == sorted(f"{t}.parquet" for t in TABLES)
+    assert sorted(p.name for p in out.iterdir()) == sorted([f"{t}.parquet" for t in TABLES] + ["figures"])
 
 
 def corrupt_rating(data, value):

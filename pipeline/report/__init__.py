@@ -1,0 +1,1 @@
+"""For analysts: the study's figures and SQL over an output folder."""

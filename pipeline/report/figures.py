@@ -1,0 +1,312 @@
+"""The study's three figures, drawn from its tables alone (matplotlib, Agg canvas).
+
+`study_figures(predictions, weights, summary, tests)` is pure: tables in, one
+`StudyFigure` (a matplotlib `Figure`, its file stem and caption) per figure out.
+`write_figures(tables, folder)` saves each as PNG and SVG, atomically.
+
+Arrays, for a method m with P participants and K steps, acc[p, k] from `predictions`:
+
+1. `accuracy_per_step`: mean_k = (1/P) Σ_p acc[p, k] and a band mean_k ± SE_k,
+   SE_k = std_p(acc[p, k], ddof=1) / √P (the standard error of that step's mean over
+   participants; none when P = 1). Plotted at step k + 1 (1 = the first action).
+2. `weights`: one panel per feature; x = participant, y = that participant's learned
+   weight, one marker per method in `weights`.
+3. `participant_accuracy`: one panel per row of `tests` (method vs baseline): each
+   participant's mean over steps, (1/K) Σ_k acc[p, k], under the baseline (x = 0)
+   joined by a line to the same under the method (x = 1); the thick line joins the means.
+
+Every artist that carries data has a `gid` (`mean/<method>`, `band/<method>`,
+`weights/<feature>/<method>`, `pairs/<method>/<baseline>` (a LineCollection, one segment
+per participant in sorted order), `pair-mean/<method>/<baseline>`) so tests and notebooks
+can read the plotted values back.
+Which methods appear is decided by the tables; `labels.py` only orders and names them.
+"""
+
+from __future__ import annotations
+
+import json
+import textwrap
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from matplotlib import rc_context
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+
+from pipeline.io.atomic import atomic_path
+from pipeline.report.labels import method_label, ordered_methods
+from pipeline.transfer.features import FEATURE_NAMES
+from pipeline.transfer.stage import BASELINES
+
+FIGURES_DIR = "figures"  # beside the study tables: OUT/figures/, OUT/study/figures/
+FORMATS = ("png", "svg")
+DPI = 110
+
+FEATURE_TEXT = {
+    "back_physical": "ψ·εp (physical effort, late)",
+    "back_mental": "ψ·εm (mental effort, late)",
+    "front_physical": "(1−ψ)·εp (physical effort, early)",
+    "front_mental": "(1−ψ)·εm (mental effort, early)",
+    "same_part": "same part as the previous action",
+    "same_tool": "same tool as the previous action",
+}
+_COLOURS = {"paper": "#1f77b4", "maxent": "#2ca02c", "adaptive": "#9467bd", "oracle": "#222222",
+            "random_actions": "#8c8c8c", "random_weights": "#ff7f0e"}
+_SPARE = ("#d62728", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
+
+
+@dataclass(frozen=True)
+class StudyFigure:
+    name: str  # file stem: figures/<name>.png and .svg
+    figure: Figure
+    caption: str
+
+
+def method_colours(methods: list[str]) -> dict[str, str]:
+    spare = iter(_SPARE * (1 + len(methods) // len(_SPARE)))
+    return {m: _COLOURS.get(m) or next(spare) for m in methods}
+
+
+def accuracy_matrix(predictions: pd.DataFrame, method: str) -> pd.DataFrame:
+    """(participants, steps) accuracy of one method; rows in the table's participant order."""
+    rows = predictions[predictions.method == method]
+    order = list(dict.fromkeys(rows.participant))
+    return rows.pivot(index="participant", columns="step", values="accuracy").loc[order]
+
+
+def step_mean_and_se(predictions: pd.DataFrame, method: str) -> tuple[np.ndarray, np.ndarray,
+                                                                        np.ndarray]:
+    """steps (K,), mean over participants (K,), SE over participants (K,; NaN when P = 1)."""
+    acc = accuracy_matrix(predictions, method)
+    n = acc.count(axis=0).to_numpy()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        se = acc.std(axis=0, ddof=1).to_numpy() / np.sqrt(n)
+    return acc.columns.to_numpy(), acc.mean(axis=0).to_numpy(), se
+
+
+def _new_figure(width: float, height: float, caption: str, *, left: float, right: float,
+                top: float, bottom: float, wspace: float = 0.2, hspace: float = 0.2) -> Figure:
+    """A figure on an Agg canvas with fixed margins (inches) and `caption` in a strip below.
+
+    Fixed margins rather than constrained layout: the text is ours and known, and the
+    layout solver would cost about half of the drawing time.
+    """
+    text = textwrap.fill(caption, int(width * 15.5))
+    strip = 0.16 * (text.count("\n") + 1) + 0.2  # inches for the 8.5 pt caption lines
+    figure = Figure(figsize=(width, height), dpi=DPI)
+    FigureCanvasAgg(figure)
+    figure.subplots_adjust(left=left / width, right=1 - right / width, top=1 - top / height,
+                           bottom=(strip + bottom) / height, wspace=wspace, hspace=hspace)
+    figure.text(0.08 / width, (strip - 0.08) / height, text, fontsize=8.5, va="top", ha="left")
+    return figure
+
+
+def accuracy_per_step_figure(predictions: pd.DataFrame, summary: pd.DataFrame) -> StudyFigure:
+    methods = ordered_methods(predictions.method)
+    colours = method_colours(methods)
+    means = summary.set_index("method")["mean_accuracy"]
+    n_participants = predictions.participant.nunique()
+    band = (f"Bands: ±1 standard error over participants at each step (sample SD of the "
+            f"{n_participants} participants' accuracies at that step / √{n_participants}). "
+            if n_participants > 1 else "One participant: no standard error. ")
+    caption = (f"Mean accuracy over participants at each step of the actual task, per method. "
+               f"{band}This is not the \"SE\" the paper printed in its table (SD of the per-step "
+               "means / √steps, the summary's se_timesteps). Accuracy at a step is 1/|ties| when "
+               "the true action is among the tied best actions, else 0; dashed: baselines.")
+    figure = _new_figure(8.5, 5.6, caption, left=0.7, right=0.2, top=0.4, bottom=0.5)
+    ax = figure.add_subplot()
+    for method in methods:
+        steps, mean, se = step_mean_and_se(predictions, method)
+        x = steps + 1
+        baseline = method in BASELINES
+        label = method_label(method) + (f": mean {means[method]:.3f}" if method in means else "")
+        ax.plot(x, mean, marker="o", markersize=3.5, color=colours[method],
+                linestyle="--" if baseline else "-", label=label, gid=f"mean/{method}")
+        if np.isfinite(se).any():
+            ax.fill_between(x, mean - se, mean + se, color=colours[method], alpha=0.18,
+                            linewidth=0, gid=f"band/{method}")
+    ax.set_xlabel("step of the actual task (1 = the first action)")
+    ax.set_ylabel("next-action accuracy")
+    ax.set_ylim(0, 1.05)
+    ax.set_xticks(np.unique(predictions.step) + 1)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8.5, title="method: mean over steps and participants",
+              title_fontsize=8.5)
+    ax.set_title(f"Next-action prediction on the actual task ({n_participants} participants)")
+    return StudyFigure("accuracy_per_step", figure, caption)
+
+
+def weights_figure(weights: pd.DataFrame) -> StudyFigure:
+    methods = ordered_methods(weights.method)
+    colours = method_colours(methods)
+    participants = sorted(set(weights.participant))
+    index = {p: i for i, p in enumerate(participants)}
+    caption = ("Each participant's learned preference weight per feature (ψ = steps done / total "
+               "steps, εp and εm the participant's own physical and mental effort ratings of the "
+               "action), one marker per method, a grey line joining a participant's methods. "
+               "Both IRL methods start from w = 1 (dotted line); weights matter only up to scale "
+               "for a greedy policy.")
+    figure = _new_figure(min(14.0, max(8.0, 0.28 * len(participants) * 2 + 1.5)), 8.6, caption,
+                         left=0.75, right=0.2, top=0.9, bottom=0.5, wspace=0.04, hspace=0.42)
+    axes = figure.subplots(3, 2, sharex=True, sharey=True).ravel()
+    offsets = np.linspace(-0.18, 0.18, len(methods)) if len(methods) > 1 else np.zeros(1)
+    shift = dict(zip(methods, offsets, strict=True))
+    for ax, feature in zip(axes, FEATURE_NAMES, strict=True):
+        wide = weights.pivot(index="participant", columns="method", values=feature)
+        wide = wide.reindex(index=participants, columns=methods)
+        joins = [np.column_stack([index[p] + np.array([shift[m] for m in row.dropna().index]),
+                                  row.dropna().to_numpy()]) for p, row in wide.iterrows()]
+        ax.add_collection(LineCollection([j for j in joins if len(j) > 1], colors="#bbbbbb",
+                                         linewidths=0.8, zorder=1), autolim=False)
+        for offset, method in zip(offsets, methods, strict=True):
+            rows = weights[weights.method == method]
+            x = rows.participant.map(index).to_numpy() + offset
+            ax.scatter(x, rows[feature].to_numpy(), s=16, color=colours[method], zorder=2,
+                       label=method_label(method), gid=f"weights/{feature}/{method}")
+        ax.axhline(1.0, color="#555555", linewidth=0.7, linestyle=":")
+        ax.set_title(f"{feature}\n{FEATURE_TEXT.get(feature, '')}", fontsize=9)
+        ax.grid(alpha=0.3, axis="y")
+    for ax in axes[-2:]:
+        ax.set_xticks(range(len(participants)), participants, rotation=90, fontsize=7)
+    for ax in axes[::2]:
+        ax.set_ylabel("learned weight")
+    handles, labels = axes[0].get_legend_handles_labels()
+    figure.legend(handles, labels, loc="upper right", ncols=len(methods), fontsize=8.5)
+    figure.suptitle(f"Weights learned from the canonical demonstration ({len(participants)} "
+                    "participants)", x=0.02, ha="left")
+    return StudyFigure("weights", figure, caption)
+
+
+def comparisons(predictions: pd.DataFrame, tests: pd.DataFrame | None) -> list[tuple[str, str]]:
+    """(method, baseline) pairs: the t-tests' rows, else every method against every baseline."""
+    present = set(predictions.method)
+    if tests is not None and len(tests):
+        pairs = [(m, b) for m, b in zip(tests.method, tests.baseline, strict=True)
+                 if m in present and b in present]
+    else:
+        pairs = [(m, b) for m in ordered_methods(predictions.method) if m not in BASELINES
+                 for b in BASELINES if b in present]
+    method_rank = {m: i for i, m in enumerate(ordered_methods(m for m, _ in pairs))}
+    base_rank = {b: i for i, b in enumerate(ordered_methods(b for _, b in pairs))}
+    return sorted(dict.fromkeys(pairs), key=lambda mb: (method_rank[mb[0]], base_rank[mb[1]]))
+
+
+def participant_means(predictions: pd.DataFrame, method: str) -> pd.Series:
+    """Each participant's mean accuracy over the steps of the actual task."""
+    return accuracy_matrix(predictions, method).mean(axis=1)
+
+
+def participant_accuracy_figure(predictions: pd.DataFrame,
+                                tests: pd.DataFrame | None) -> StudyFigure:
+    pairs = comparisons(predictions, tests)
+    rows = list(dict.fromkeys(m for m, _ in pairs))
+    columns = list(dict.fromkeys(b for _, b in pairs))
+    colours = method_colours(ordered_methods(predictions.method))
+    caption = ("Each thin line is one participant: mean next-action accuracy over the actual "
+               "task's steps under the baseline (left) and under the method (right); orange, "
+               "labelled: the method did worse than the baseline for that participant. The thick "
+               "black line joins the means. These pairs are what the paired t-tests (tests "
+               "table) compare.")
+    figure = _new_figure(max(6.0, 4.0 * len(columns) + 0.6), 3.4 * max(1, len(rows)) + 1.2, caption,
+                         left=0.8, right=0.25, top=0.75, bottom=0.4, wspace=0.06, hspace=0.45)
+    grid = figure.subplots(max(1, len(rows)), max(1, len(columns)), sharey=True, squeeze=False)
+    test_rows = ({(r.method, r.baseline): r for r in tests.itertuples()}
+                 if tests is not None else {})
+    n_participants = predictions.participant.nunique()
+    for i, method in enumerate(rows):
+        for j, baseline in enumerate(columns):
+            ax = grid[i][j]
+            if (method, baseline) not in pairs:
+                ax.set_axis_off()
+                continue
+            _draw_pairs(ax, predictions, method, baseline, colours[method])
+            ax.set_title(f"{method_label(method)} vs {method_label(baseline)}\n"
+                         + _test_text(test_rows.get((method, baseline))), fontsize=9)
+            if j == 0:
+                ax.set_ylabel("participant's mean accuracy")
+    figure.suptitle(f"Per-participant mean accuracy: baseline → transferred method "
+                    f"({n_participants} participants)", x=0.02, ha="left")
+    return StudyFigure("participant_accuracy", figure, caption)
+
+
+def _test_text(row: Any) -> str:
+    if row is None or not np.isfinite(row.t):
+        return "paired t-test: undefined (fewer than 2 participants)"
+    p = "p < 0.001" if row.p < 0.001 else f"p = {row.p:.3f}"
+    return f"paired t({row.df}) = {row.t:.2f}, {p}"
+
+
+def _draw_pairs(ax: Any, predictions: pd.DataFrame, method: str, baseline: str,
+                colour: str) -> None:
+    ours, theirs = participant_means(predictions, method), participant_means(predictions, baseline)
+    both = sorted(ours.index.intersection(theirs.index))
+    a, b = theirs[both].to_numpy(), ours[both].to_numpy()
+    worse = b < a
+    colours = np.where(worse, "#dd8452", colour)
+    ax.add_collection(LineCollection([[(0, y0), (1, y1)] for y0, y1 in zip(a, b, strict=True)],
+                                     colors=colours, linewidths=1.0, alpha=0.7,
+                                     gid=f"pairs/{method}/{baseline}"))
+    ax.scatter(np.r_[np.zeros(len(a)), np.ones(len(b))], np.r_[a, b], s=9,
+               color=np.r_[colours, colours], zorder=2)
+    for y, names in _label_groups([(float(y), str(p)) for p, y, w in zip(both, b, worse, strict=True)
+                                   if w], tolerance=0.012):
+        ax.annotate(", ".join(names), (1, y), xytext=(4, 0), textcoords="offset points",
+                    fontsize=7, va="center", color="#a0522d")
+    ax.plot([0, 1], [float(a.mean()), float(b.mean())], color="black", linewidth=2.5, marker="s",
+            markersize=5, gid=f"pair-mean/{method}/{baseline}")
+    ax.set_xticks([0, 1], [method_label(baseline), method_label(method)], fontsize=8)
+    ax.set_xlim(-0.25, 1.35)
+    ax.grid(alpha=0.3, axis="y")
+
+
+def _label_groups(points: list[tuple[float, str]], *,
+                  tolerance: float) -> list[tuple[float, list[str]]]:
+    """Names whose y values lie within `tolerance` of their group's lowest share one label."""
+    groups: list[tuple[float, list[str]]] = []
+    for y, name in sorted(points):
+        if groups and y - groups[-1][0] <= tolerance:
+            groups[-1][1].append(name)
+        else:
+            groups.append((y, [name]))
+    return groups
+
+
+def study_figures(predictions: pd.DataFrame, weights: pd.DataFrame, summary: pd.DataFrame,
+                  tests: pd.DataFrame | None = None) -> list[StudyFigure]:
+    """The three figures from the study tables; nothing is read or written."""
+    return [accuracy_per_step_figure(predictions, summary), weights_figure(weights),
+            participant_accuracy_figure(predictions, tests)]
+
+
+def write_figures(tables: Mapping[str, pd.DataFrame], folder: str | Path, *,
+                  provenance: Mapping[str, Any] | None = None) -> list[Path]:
+    """Save the study figures as `folder/<name>.png` and `.svg`; returns the paths written.
+
+    `tables` needs `predictions`, `weights` and `summary` (`tests` is used when present).
+    Each file is renamed into place whole; `provenance` goes into the PNG's text chunks
+    (`pipeline.provenance`) and the SVG's `dc:source`. SVG ids are salted with a fixed
+    string and no date is written, so the same tables give the same files.
+    """
+    folder = Path(folder)
+    figures = study_figures(tables["predictions"], tables["weights"], tables["summary"],
+                            tables.get("tests"))
+    record = json.dumps(dict(provenance), sort_keys=True, default=str) if provenance else None
+    written = []
+    with rc_context({"svg.hashsalt": "assembly-pipeline", "svg.fonttype": "path"}):
+        for item in figures:
+            for fmt in FORMATS:
+                target = folder / f"{item.name}.{fmt}"
+                metadata: dict[str, str | None] = {"Title": item.name, "Description": item.caption}
+                if fmt == "svg":
+                    metadata |= {"Date": None, **({"Source": record} if record else {})}
+                elif record:
+                    metadata["pipeline.provenance"] = record
+                with atomic_path(target, suffix=f".{fmt}") as tmp:
+                    item.figure.savefig(tmp, format=fmt, dpi=DPI, metadata=metadata)
+                written.append(target)
+    return written
