@@ -111,7 +111,39 @@ def build_parser() -> argparse.ArgumentParser:
                                  "study tables")
     study_run.add_argument("sessions", type=Path, help="folder of session folders")
     _job_args(study_run)
+    _query_parser(commands)
     return parser
+
+
+def _query_parser(commands: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    query = commands.add_parser("query", help="SQL (DuckDB) over an output folder's tables")
+    query.add_argument("sql", nargs="?", help="one SELECT over the views (list them with --tables)")
+    query.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
+    query.add_argument("--tables", action="store_true", help="list the views and their columns")
+    target = query.add_mutually_exclusive_group()
+    target.add_argument("--csv", type=Path, metavar="FILE", help="write every row to FILE as CSV")
+    target.add_argument("--parquet", type=Path, metavar="FILE", help="write every row to FILE")
+
+
+def cmd_query(args: argparse.Namespace) -> int:
+    from pipeline.report import query
+
+    if args.tables:
+        console.print(query.views_table(*query.describe(args.out)))
+        return 0
+    if not args.sql:
+        raise InputError(None, "query", "give the SQL to run, or --tables to list the views")
+    result = query.run_query(args.sql, out=args.out, csv=args.csv, parquet=args.parquet)
+    if result.written is not None:
+        console.print(f"{result.total_rows} rows written to {result.written}", soft_wrap=True)
+    else:
+        console.print(query.result_table(result))
+    return 0
+
+
+def print_hint(label: str, line: str) -> None:
+    """A command to paste, on one line whatever the terminal width."""
+    console.print(f"    {label}: $ {line}", markup=False, soft_wrap=True)
 
 
 def _job_args(job: argparse.ArgumentParser, study_flag: str = "--study") -> None:
@@ -176,7 +208,12 @@ def cmd_study_reproduce(args: argparse.Namespace) -> int:
     if args.truth:
         print_truth_comparison(result.tables.weights, args.truth)
     console.print(f"tables written to {result.out}/: "
-                  + ", ".join(p.name for p in result.files.values()))
+                  + ", ".join(p.name for p in result.files.values()), soft_wrap=True)
+    console.print(f"figures written to {result.out}/figures/: "
+                  + ", ".join(p.name for p in result.figures), soft_wrap=True)
+    from pipeline.report import hints
+
+    print_hint("query", hints.command("pipeline", "query", "select * from summary", "--out", result.out))
     return 0
 
 
@@ -354,7 +391,13 @@ def cmd_study_run(args: argparse.Namespace) -> int:
         return status
     study_dir, tables = write_study_outputs(args.out, participants, sessions, _config(args))
     print_results(tables["summary"], tables["tests"], study.actual.n_steps)
-    console.print(f"study tables: {study_dir}/ ; study review: rerun {study_dir / 'study.rrd'}")
+    from pipeline.report import hints
+
+    console.print(f"study tables: {study_dir}/ ; figures: {study_dir / 'figures'}/ ; "
+                  f"study review: {study_dir / 'study.rrd'}", soft_wrap=True)
+    print_hint("query", hints.command("pipeline", "query", "select * from summary", "--out", args.out))
+    print_hint("view the review", hints.viewer(study_dir / "study.rrd",
+                                               ["--study", args.out, *_study_toml(study)]))
     return status
 
 
@@ -386,7 +429,8 @@ def cmd_review(args: argparse.Namespace) -> int:
         console.print(open_viewer(path))
     elif args.serve:
         with serve(path) as viewer:
-            console.print(f"serving {path} on 127.0.0.1 only: {viewer.url}  (Ctrl-C to stop)")
+            console.print(f"serving {path} on 127.0.0.1 only: {viewer.url}  (Ctrl-C to stop)",
+                          soft_wrap=True)
             with contextlib.suppress(KeyboardInterrupt):
                 viewer.process.wait()
     return 0
@@ -425,17 +469,33 @@ def print_run_summary(study: Study, session: Session, out: Path, tables: Transfe
         truth = session.root / "truth_weights.csv"
         if session.simulated is not None and truth.is_file():
             print_truth_comparison(tables.weights, truth)
+    from pipeline.report import hints
+
     folder = recording_dir(out, session)
     console.print("outputs:")
     for task in session.recordings:
         mcap = mcap_path(out, session, task)
         if mcap.is_file():
-            console.print(f"  {mcap}  (open in Foxglove, or: rerun {mcap})")
-    for path in sorted(folder.glob("*.parquet")):
-        console.print(f"  {path}  (duckdb -c \"select * from '{path}'\")")
+            console.print(f"  {mcap}  (open it in Foxglove)")
+    names = sorted(p.name.removesuffix(".parquet") for p in folder.glob("*.parquet"))
+    if names:
+        console.print(f"  tables in {folder}/: {', '.join(names)}")
+        for label, line in hints.participant_queries(
+                session.participant, out, {n.rsplit(".", 1)[-1] for n in names}):
+            print_hint(label, line)
     review_path = getattr(review, "path", None)
     if review_path:
-        console.print(f"  {review_path}  (rerun {review_path})")
+        console.print(f"  {review_path}")
+        print_hint("view it", hints.viewer(review_path, [session.root, "--out", out,
+                                                         *_study_toml(study)]))
+
+
+def _study_toml(study: Study) -> list[str | Path]:
+    """`--study-toml FILE` for a hint when the run did not use the default declaration."""
+    default = default_study_path()
+    if study.source is None or Path(study.source) == default:
+        return []
+    return ["--study-toml", Path(study.source)]
 
 
 def cmd_simulate_session(args: argparse.Namespace) -> int:
@@ -470,6 +530,7 @@ HANDLERS = {
     ("simulate", "session"): cmd_simulate_session,
     ("study", "reproduce"): cmd_study_reproduce,
     ("simulate", "study"): cmd_simulate_study,
+    ("query", None): cmd_query,
 }
 
 

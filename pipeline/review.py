@@ -213,9 +213,12 @@ def open_viewer(path: Path) -> str:
                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                    start_new_session=True)
         return f"opened {path} in the Rerun viewer (pid {process.pid})"
+    from pipeline.report.hints import command  # the rerun beside this interpreter, not on PATH
+
     reason = "no display (DISPLAY/WAYLAND_DISPLAY unset)" if binary else "no `rerun` binary found"
-    return (f"{reason}: open it with `rerun {path}` on a machine with a display, "
-            f"or serve the web viewer with `rerun --serve-web --bind 127.0.0.1 {path}` "
+    return (f"{reason}: open it with `{command('rerun', path, '--bind', '127.0.0.1')}` on a machine "
+            f"with a display, or serve the web viewer with "
+            f"`{command('rerun', '--serve-web', '--bind', '127.0.0.1', path)}` "
             "(set CI=1 to keep Rerun from sending usage data)")
 
 

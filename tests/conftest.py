@@ -44,3 +44,27 @@ def study_data() -> Path:
             pytest.fail(f"{reason}; under CI it is required")
         pytest.skip(reason)
     return path
+
+
+# Output folders for the analyst tools (figures, notebooks, query): built once, shared.
+
+
+@pytest.fixture(scope="session")
+def synthetic_results(study: Study, tmp_path_factory: pytest.TempPathFactory):
+    from tests.report_fixtures import synthetic_study_results
+
+    return synthetic_study_results(study, tmp_path_factory.mktemp("synthetic-study"))
+
+
+@pytest.fixture(scope="session")
+def published_results(study: Study, study_data: Path, tmp_path_factory: pytest.TempPathFactory):
+    from tests.report_fixtures import published_results
+
+    return published_results(study, study_data, tmp_path_factory.mktemp("published-study"))
+
+
+@pytest.fixture(scope="session")
+def session_run(tmp_path_factory: pytest.TempPathFactory):
+    from tests.report_fixtures import rendered_session_run
+
+    return rendered_session_run(tmp_path_factory.mktemp("session-run"))

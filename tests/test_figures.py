@@ -14,8 +14,7 @@ from PIL import Image
 
 from pipeline.report import figures as fig
 from pipeline.report.figures import study_figures, write_figures
-from pipeline.reproduce import reproduce, write_tables
-from pipeline.simulate.study import simulate_study
+from pipeline.reproduce import write_tables
 from pipeline.transfer.features import FEATURE_NAMES
 from pipeline.transfer.stage import TransferConfig, summarise_predictions
 
@@ -24,13 +23,9 @@ FILES = sorted(f"{n}.{ext}" for n in NAMES for ext in ("png", "svg"))
 
 
 @pytest.fixture(scope="module")
-def synthetic(study, tmp_path_factory):
-    """`study reproduce` of four synthetic participants (it writes the figures too)."""
-    root = tmp_path_factory.mktemp("figures")
-    simulate_study(study, root / "data", 4, seed=11)
-    result = reproduce(study, root / "data", root / "out", TransferConfig(trials=5))
-    tables = {name: pd.read_parquet(path) for name, path in result.files.items()}
-    return result, tables
+def synthetic(synthetic_results):
+    """`study reproduce` of six synthetic participants (it wrote the figures too)."""
+    return synthetic_results.result, synthetic_results.tables()
 
 
 def by_gid(figure: Figure, gid: str):
@@ -214,11 +209,9 @@ def test_study_run_outputs_have_figures(study, synthetic, tmp_path):
     assert_real_image(study_dir / "figures" / "weights.png", figures_by_name(written)["weights"].figure)
 
 
-def test_published_figures(study, study_data, tmp_path):
-    """On the published data: the paper method's first point is 11/19, its legend 0.870
-    (neither depends on the random-weight trials, so 5 of them keep this quick)."""
-    result = reproduce(study, study_data, tmp_path / "out", TransferConfig(trials=5))
-    tables = {name: pd.read_parquet(path) for name, path in result.files.items()}
+def test_published_figures(published_results):
+    """On the published data: the paper method's first point is 11/19, its legend 0.870."""
+    result, tables = published_results.result, published_results.tables()
     made = figures_by_name(tables)
     line = by_gid(made["accuracy_per_step"].figure, "mean/paper")
     assert line.get_ydata()[0] == pytest.approx(11 / 19)
