@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench accuracy lint reproduce example-study clean
+.PHONY: run test bench accuracy lint reproduce example-study notebooks clean
 
 # Rerun's SDK and CLI send anonymous usage data unless CI is set: the jobs that
 # write or read .rrd files run with CI=1. (`make test` sets it inside the suite,
@@ -29,6 +29,13 @@ run: $(STAMP)
 example-study: $(STAMP)
 	$(BIN)/pipeline simulate study --out out/example-study --seed 7
 	$(BIN)/pipeline study reproduce --data out/example-study --out out/example-study-results --truth out/example-study/truth_weights.csv
+
+# The analyst notebooks, executed on what `make run` / `make example-study` wrote:
+# copies with their outputs in out/notebooks/ (the committed ones stay clean).
+notebooks: $(STAMP)
+	mkdir -p out/notebooks
+	cp notebooks/*.ipynb out/notebooks/
+	$(BIN)/jupyter-execute --inplace out/notebooks/*.ipynb
 
 # Segmentation accuracy on simulated sessions of all 19 published participants, both profiles.
 accuracy: $(STAMP)

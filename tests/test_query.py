@@ -72,6 +72,9 @@ def study_run_layout(synthetic_results, tmp_path_factory) -> Path:
     for name in STUDY_TABLES:
         shutil.copy(synthetic_results.out / f"{name}.parquet", out / "study" / f"{name}.parquet")
     shutil.copytree(synthetic_results.out, out / "example-study-results")  # another study
+    shutil.copytree(synthetic_results.data, out / "example-study")  # not the pipeline's output
+    pq.write_table(pq.read_table(synthetic_results.out / "weights.parquet").replace_schema_metadata(),
+                   out / "example-study" / "truth_weights.parquet")  # a table without provenance
     (out / ".study.staging.x").mkdir()
     shutil.copy(synthetic_results.out / "weights.parquet", out / ".study.staging.x")
     return out

@@ -12,9 +12,12 @@ Where each view reads from, so that no row is counted twice:
   A participant folder's tables without a `participant` column (`summary`, `tests`) get
   one, from the folder name.
 
-A subfolder whose tables were written by a study job (their provenance stage starts with
-`study`, e.g. `out/example-study-results/`) is another study, not a participant: it is
-left out and listed in `Catalog.other_studies`.
+Which subfolders are participant folders is read from their tables' provenance: a folder
+with a table written by a per-session stage (`detect`, `segment`, `transfer`) and none by a
+study job. A folder holding a study job's tables (stage `study ...`, e.g.
+`out/example-study-results/`) is another study: left out, and listed in
+`Catalog.other_studies`. Any other folder (`out/example-study/`, the simulator's data) is
+not the pipeline's output and is ignored.
 
 The connection is a sandbox: only single SELECT (or EXPLAIN) statements run, DuckDB may
 read files only under OUT, and it neither installs nor loads extensions (nothing leaves
@@ -45,6 +48,7 @@ STUDY_DIR = "study"
 VIEW_ORDER = ("predictions", "weights", "summary", "tests", "ratings", "explanations",
               "demonstrations", "actions", "detections", "status")
 ALLOWED_STATEMENTS = ("SELECT", "EXPLAIN")
+PER_SESSION_STAGES = ("detect", "segment", "transfer")  # provenance stages of `pipeline run`
 BATCH_ROWS = 65_536
 
 
@@ -119,8 +123,12 @@ def _stage(path: Path) -> str:
         return ""
 
 
-def _is_study_output(folder: Path) -> bool:
-    return any(_stage(p).startswith("study") for p in _tables_in(folder))
+def _kind_of_folder(folder: Path) -> str:
+    """"participant", "study" (another study's results) or "other", by the tables' provenance."""
+    stages = {_stage(p) for p in _tables_in(folder)}
+    if any(s.startswith("study") for s in stages):
+        return "study"
+    return "participant" if stages & set(PER_SESSION_STAGES) else "other"
 
 
 def _has_participant_column(path: Path) -> bool:
@@ -141,7 +149,11 @@ def catalog(out: str | Path) -> Catalog:
     for folder in sorted(p for p in out.iterdir() if p.is_dir() and not p.name.startswith(".")):
         if folder == study_dir or not _tables_in(folder):
             continue
-        (others if _is_study_output(folder) else participants).append(folder)
+        kind = _kind_of_folder(folder)
+        if kind == "participant":
+            participants.append(folder)
+        elif kind == "study":
+            others.append(folder)
     views: dict[str, View] = {}
     if study_dir is not None:
         for path in _tables_in(study_dir):

@@ -1,0 +1,164 @@
+"""The analyst notebooks: committed clean, one parameter, executed in a fresh kernel (nbclient)."""
+
+from __future__ import annotations
+
+import ast
+import re
+from pathlib import Path
+
+import nbformat
+import pandas as pd
+import pytest
+from jupyter_client.manager import KernelManager
+from nbclient import NotebookClient
+
+from pipeline.errors import InputError
+from pipeline.evaluate import score_recording
+from pipeline.report import sessions
+
+ROOT = Path(__file__).resolve().parents[1]
+NOTEBOOKS = ROOT / "notebooks"
+# Every notebook, the command whose output folder is its default, and the fixtures it runs on.
+RUNS = {
+    "study_results.ipynb": ("example-study", ["synthetic_results", "published_results"]),
+    "segmentation_quality.ipynb": ("run", ["session_run"]),
+}
+
+
+def parameter_cell(nb: nbformat.NotebookNode) -> nbformat.NotebookNode:
+    cells = [c for c in nb.cells if "parameters" in c.metadata.get("tags", [])]
+    assert len(cells) == 1
+    return cells[0]
+
+
+def make_target_out(target: str) -> str:
+    """The folder a Makefile target writes with its last `--out`."""
+    makefile = (ROOT / "Makefile").read_text()
+    body = re.search(rf"^{re.escape(target)}:.*?\n((?:\t.*\n)+)", makefile, re.M)
+    assert body, target
+    return re.findall(r"--out (\S+)", body.group(1))[-1]
+
+
+def test_every_notebook_is_executed_by_the_suite():
+    assert sorted(p.name for p in NOTEBOOKS.glob("*.ipynb")) == sorted(RUNS)
+
+
+@pytest.mark.parametrize("name", sorted(RUNS))
+def test_committed_notebook_is_clean_with_one_parameter(name):
+    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    nbformat.validate(nb)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    for cell in code:
+        assert cell.outputs == [] and cell.execution_count is None, "strip outputs before committing"
+    cell = parameter_cell(nb)
+    assert cell is code[0]  # at the top
+    (statement,) = ast.parse(cell.source).body
+    assert isinstance(statement, ast.Assign) and statement.targets[0].id == "OUT"
+    target, _ = RUNS[name]
+    assert ast.literal_eval(statement.value) == make_target_out(target)
+
+
+def execute(name: str, out: Path) -> nbformat.NotebookNode:
+    """Run the notebook as Jupyter would (cwd notebooks/), in a fresh kernel, with OUT set."""
+    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    parameter_cell(nb).source = f"OUT = {str(out)!r}"
+    manager = KernelManager(kernel_name="python3")
+    assert manager.ip == "127.0.0.1"  # the kernel's sockets stay on loopback
+    NotebookClient(nb, km=manager, timeout=300, resources={"metadata": {"path": str(NOTEBOOKS)}}
+                   ).execute()
+    return nb
+
+
+def printed(nb: nbformat.NotebookNode) -> str:
+    return "".join(o.text for c in nb.cells if c.cell_type == "code" for o in c.outputs
+                   if o.output_type == "stream" and o.name == "stdout")
+
+
+def images(nb: nbformat.NotebookNode) -> int:
+    return sum("image/png" in o.get("data", {}) for c in nb.cells if c.cell_type == "code"
+               for o in c.outputs)
+
+
+def failing_participants(tables: dict[str, pd.DataFrame]) -> list[str]:
+    means = tables["predictions"].groupby(["participant", "method"]).accuracy.mean().unstack()
+    worse = (means["paper"] < means["random_weights"]) | (means["maxent"] < means["random_weights"])
+    return sorted(means.index[worse])
+
+
+def check_study_results(nb: nbformat.NotebookNode, tables: dict[str, pd.DataFrame]) -> str:
+    text = printed(nb)
+    for row in tables["summary"].itertuples():
+        line = next(line for line in text.splitlines() if f" {row.method} " in f" {line} "
+                    and str(row.n_participants) in line)
+        assert f"{row.mean_accuracy:.3f}" in line and f"{row.se_timesteps:.3f}" in line
+    for row in tables["tests"].itertuples():
+        assert f"t({row.df}) = {row.t:.2f}" in text
+    assert images(nb) == 3
+    failing = failing_participants(tables)
+    listed = re.findall(r"^(P\d+): paper", text, re.M)
+    assert listed == failing
+    explanations = tables["explanations"]
+    for participant in failing:
+        for answer in explanations[explanations.participant == participant].answer:
+            assert answer in text  # their own words beside their scores
+    return text
+
+
+def test_study_results_on_the_synthetic_study(synthetic_results):
+    nb = execute("study_results.ipynb", synthetic_results.out)
+    check_study_results(nb, synthetic_results.tables())
+
+
+def test_study_results_on_the_published_study(published_results):
+    nb = execute("study_results.ipynb", published_results.out)
+    text = check_study_results(nb, published_results.tables())
+    assert "t(18) = 14.22, p < 0.001" in text and " 0.870 " in text
+    assert "4 of 19 participants" in text
+
+
+def test_segmentation_quality_on_a_rendered_session(session_run):
+    nb = execute("segmentation_quality.ipynb", session_run.out)
+    text = printed(nb)
+    folder = session_run.out / session_run.participant
+    truth = pd.read_csv(session_run.session / "truth.csv")
+    for task in ("canonical", "actual"):
+        actions = pd.read_parquet(folder / f"{task}.actions.parquet")
+        flagged = int(actions["flags"].map(len).gt(0).sum())
+        assert re.search(rf"P03 +{task} +{len(actions)} +{flagged} +{int(actions.corrected.sum())} ",
+                         text), task
+        score = score_recording(actions, truth[truth.task == task], "P03", task, "")
+        assert re.search(rf"P03 +{task} +{score.steps} +{score.exact} +{score.edit_distance} ", text)
+        assert f"P03 {task}: true sequence {truth[truth.task == task].action_id.tolist()}" in text \
+            or score.exact
+    assert images(nb) == 4  # confidence, durations, visibility of each task
+    visibility = sessions.tag_visibility(session_run.out)
+    best = visibility.sort_values("visible_fraction").iloc[-1]
+    assert re.search(rf"{re.escape(best.object)} +{best.visible_fraction:.2f}", text)
+
+
+def test_output_folder_parameter_is_found_from_notebooks(tmp_path, monkeypatch):
+    project = tmp_path / "project"
+    (project / "notebooks").mkdir(parents=True)
+    (project / "pyproject.toml").write_text("")
+    monkeypatch.chdir(project / "notebooks")
+    with pytest.raises(InputError, match="output folder not found: run `make run` first"):
+        sessions.resolve_output_folder("out", made_by="make run")
+    (project / "out").mkdir()
+    assert sessions.resolve_output_folder("out", made_by="make run") == project / "out"
+    assert sessions.resolve_output_folder(project / "out", made_by="x") == project / "out"
+
+
+def test_session_summaries_without_video_are_empty(synthetic_results):
+    """A study folder has no recordings: the notebook's tables come out empty, not wrong."""
+    assert sessions.quality_reports(synthetic_results.out).empty
+    assert sessions.tag_visibility(synthetic_results.out).empty
+    assert sessions.truth_errors(synthetic_results.out).empty
+
+
+def test_truth_is_found_through_provenance(session_run, tmp_path):
+    folder = session_run.out / session_run.participant
+    assert sessions.simulator_truth(folder) == session_run.session / "truth.csv"
+    errors = sessions.truth_errors(session_run.out)
+    assert sorted(errors.task) == ["actual", "canonical"]
+    visibility = sessions.tag_visibility(session_run.out)
+    assert set(visibility.task) == {"canonical", "actual"} and visibility.visible_fraction.between(0, 1).all()
