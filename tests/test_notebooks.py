@@ -162,3 +162,24 @@ def test_truth_is_found_through_provenance(session_run, tmp_path):
     assert sorted(errors.task) == ["actual", "canonical"]
     visibility = sessions.tag_visibility(session_run.out)
     assert set(visibility.task) == {"canonical", "actual"} and visibility.visible_fraction.between(0, 1).all()
+
+
+def test_truth_behind_a_relative_session_path(tmp_path, monkeypatch, synthetic_results):
+    """`make run` records `sessions/example/session.toml` relative to the project folder;
+    the notebook runs elsewhere (notebooks/) and still finds the truth beside it."""
+    from pipeline.io.provenance import provenance
+    from pipeline.io.tables import write_table
+
+    project = tmp_path / "project"
+    (project / "sessions" / "P01").mkdir(parents=True)
+    (project / "sessions" / "P01" / "session.toml").write_text('participant = "P01"\n')
+    (project / "sessions" / "P01" / "truth.csv").write_text("task,step,action_id,t_start,t_end\n")
+    weights = synthetic_results.tables()["weights"]
+    monkeypatch.chdir(project)
+    record = provenance({"session": Path("sessions/P01/session.toml")}, {}, "transfer")
+    write_table(weights[weights.participant == "P01"], "weights",
+                project / "out" / "P01" / "weights.parquet", record)
+    (project / "notebooks").mkdir()
+    monkeypatch.chdir(project / "notebooks")
+    found = sessions.simulator_truth(project / "out" / "P01")
+    assert found is not None and found.resolve() == project / "sessions" / "P01" / "truth.csv"

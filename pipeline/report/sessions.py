@@ -77,7 +77,13 @@ def tag_visibility(out: str | Path) -> pd.DataFrame:
 
 
 def simulator_truth(folder: Path) -> Path | None:
-    """`truth.csv` of the simulated session a participant folder was made from, if any."""
+    """`truth.csv` of the simulated session a participant folder was made from, if any.
+
+    Provenance records paths as the run was given them: a relative one is relative to the
+    folder the pipeline ran in, which is unknown here, so it is tried from the current folder
+    and from each folder above the participant folder (`make run` runs in the project folder,
+    the parent of `out/`).
+    """
     for table in ("weights", "predictions"):
         path = folder / f"{table}.parquet"
         if not path.is_file():
@@ -86,8 +92,14 @@ def simulator_truth(folder: Path) -> Path | None:
             manifest = read_provenance(path).get("inputs", {}).get("session", {}).get("path")
         except Exception:  # no provenance: nothing to follow
             manifest = None
-        if manifest and (Path(manifest).parent / TRUTH_FILE).is_file():
-            return Path(manifest).parent / TRUTH_FILE
+        if not manifest:
+            continue
+        relative = Path(manifest)
+        bases = [Path()] if relative.is_absolute() else [Path.cwd(), *folder.resolve().parents]
+        for base in bases:
+            truth = base / relative.parent / TRUTH_FILE
+            if truth.is_file():
+                return truth
     return None
 
 
