@@ -387,7 +387,7 @@ def test_hints_name_the_venv_path_from_the_project_folder(tmp_path, monkeypatch,
                     f" --out {synthetic_results.out}")
     result = run_hint(line, cwd=project)
     assert result.returncode == 0, result.stderr
-    assert "│ 6 " in result.stdout.replace("│            6 │", "│ 6 │")
+    assert re.search(r"│\s+6\s+│", result.stdout)  # six participants' paper weights
     monkeypatch.setenv("PATH", f"{project / '.venv' / 'bin'}:/usr/bin:/bin")
     assert hints.program("pipeline") == ["pipeline"]  # on PATH: the bare name
     (project / ".venv" / "bin" / "pipeline").unlink()
