@@ -22,7 +22,7 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
-from pipeline.io.layout import STUDY_REVIEW_FILE
+from pipeline.io.layout import FIGURES_DIR, STUDY_REVIEW_FILE
 from pipeline.jobs import (
     ProgressFactory,
     RecordingOutcome,
@@ -39,6 +39,7 @@ from pipeline.jobs import (
     run_study,
     segment_session,
     session_transfer_config,
+    study_toml_args,
     study_transfer_config,
 )
 from pipeline.model.errors import InputError
@@ -149,6 +150,15 @@ def build_parser() -> argparse.ArgumentParser:
     viewer.add_argument("--open", action="store_true", help="open the native viewer")
     viewer.add_argument("--serve", action="store_true", help="serve the web viewer on 127.0.0.1")
     review.set_defaults(func=cmd_review)
+
+    query = commands.add_parser("query", help="SQL (DuckDB) over an output folder's tables")
+    query.add_argument("sql", nargs="?", help="one SELECT over the views (list them with --tables)")
+    query.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
+    query.add_argument("--tables", action="store_true", help="list the views and their columns")
+    target = query.add_mutually_exclusive_group()
+    target.add_argument("--csv", type=Path, metavar="FILE", help="write every row to FILE as CSV")
+    target.add_argument("--parquet", type=Path, metavar="FILE", help="write every row to FILE")
+    query.set_defaults(func=cmd_query)
     return parser
 
 
@@ -346,7 +356,14 @@ def print_run(study: Study, run: SessionRun) -> None:
         print_truth(run.truth)
     console.print("outputs:")
     for output in run.outputs:
-        console.print(f"  {output.path}  ({output.hint})")
+        console.print(f"  {output.path}" + (f"  ({output.note})" if output.note else ""), soft_wrap=True)
+        for label, line in output.hints:
+            print_hint(label, line)
+
+
+def print_hint(label: str, line: str) -> None:
+    """A command to paste, on one line whatever the terminal width."""
+    console.print(f"    {label}: $ {line}", markup=False, soft_wrap=True)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -372,8 +389,13 @@ def cmd_study_run(args: argparse.Namespace) -> int:
     print_results(result.tables["summary"], result.tables["tests"], study.actual.n_steps,
                   predictions=result.tables["predictions"],
                   hyperparameters=result.tables.get("hyperparameters"))
-    console.print(f"study tables: {result.study_dir}/ ; study review: "
-                  f".venv/bin/rerun {result.study_dir / STUDY_REVIEW_FILE}")
+    from pipeline.report import hints
+
+    console.print(f"study tables: {result.study_dir}/ ; figures: {result.study_dir / FIGURES_DIR}/ ; "
+                  f"study review: {result.study_dir / STUDY_REVIEW_FILE}", soft_wrap=True)
+    print_hint("query", hints.command("pipeline", "query", "select * from summary", "--out", args.out))
+    print_hint("view the review", hints.viewer(result.study_dir / STUDY_REVIEW_FILE,
+                                               ["--study", args.out, *study_toml_args(study)]))
     return result.exit_code
 
 
@@ -388,7 +410,12 @@ def cmd_study_reproduce(args: argparse.Namespace) -> int:
     if args.truth:
         print_truth(compare_to_truth(result.tables.weights, args.truth))
     console.print(f"tables written to {result.out}/: "
-                  + ", ".join(p.name for p in result.files.values()))
+                  + ", ".join(p.name for p in result.files.values()), soft_wrap=True)
+    console.print(f"figures written to {result.out / FIGURES_DIR}/: "
+                  + ", ".join(p.name for p in result.figures), soft_wrap=True)
+    from pipeline.report import hints
+
+    print_hint("query", hints.command("pipeline", "query", "select * from summary", "--out", result.out))
     return 0
 
 
@@ -411,7 +438,8 @@ def cmd_review(args: argparse.Namespace) -> int:
         console.print(open_viewer(path))
     elif args.serve:
         with serve(path) as viewer:
-            console.print(f"serving {path} on 127.0.0.1 only: {viewer.url}  (Ctrl-C to stop)")
+            console.print(f"serving {path} on 127.0.0.1 only: {viewer.url}  (Ctrl-C to stop)",
+                          soft_wrap=True)
             with contextlib.suppress(KeyboardInterrupt):
                 viewer.process.wait()
     return 0
@@ -437,9 +465,25 @@ def cmd_simulate_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_query(args: argparse.Namespace) -> int:
+    from pipeline.report import query
+
+    if args.tables:
+        console.print(query.views_table(*query.describe(args.out)))
+        return 0
+    if not args.sql:
+        raise InputError(None, "query", "give the SQL to run, or --tables to list the views")
+    result = query.run_query(args.sql, out=args.out, csv=args.csv, parquet=args.parquet)
+    if result.written is not None:
+        console.print(f"{result.total_rows} rows written to {result.written}", soft_wrap=True)
+    else:
+        console.print(query.result_table(result))
+    return 0
+
+
 def cmd_study_design(args: argparse.Namespace) -> int:
     from pipeline.jobs import run_design
-    from pipeline.transfer import format_comparison, format_report
+    from pipeline.simulate import format_comparison, format_report
 
     if args.participants < 3:
         raise InputError(None, "--participants", "expected at least 3 (a rank correlation over them)")

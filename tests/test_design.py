@@ -9,8 +9,8 @@ from pipeline.cli import main
 from pipeline.jobs.design import run_design
 from pipeline.model.study import load_study
 from pipeline.model.tasks import build_task_graph
-from pipeline.transfer import design
-from pipeline.transfer.design import Population
+from pipeline.simulate import design
+from pipeline.simulate.design import Population
 from tests.helpers import ROOT, TOY_TASK, study_with
 
 A, B, C = 0, 1, 2

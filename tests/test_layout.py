@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "pipeline"
-STAGES = ("ingest", "detect", "segment", "join", "transfer", "review", "jobs", "simulate")
+STAGES = ("ingest", "detect", "segment", "join", "transfer", "review", "jobs", "simulate", "report")
 SHARED = ("model", "io")
 
 

@@ -30,6 +30,7 @@ QUALITY = "quality.json"
 REVIEW_FILE = "review.rrd"
 STUDY_REVIEW_FILE = "study.rrd"
 STUDY_DIR = "study"
+FIGURES_DIR = "figures"  # beside the study tables: OUT/figures/, OUT/study/figures/
 # Tables a participant's transfer writes and a study concatenates; then recomputed over all.
 PARTICIPANT_TABLES = ("ratings", "explanations", "demonstrations", "weights", "predictions")
 SUMMARY_TABLES = ("summary", "tests")

@@ -14,6 +14,7 @@ from pipeline.jobs.run import (
     run_session,
     run_study,
     session_transfer_config,
+    study_toml_args,
     study_transfer_config,
 )
 from pipeline.jobs.session import (
@@ -30,4 +31,4 @@ __all__ = ["ProgressFactory", "RecordingOutcome", "RunOptions", "SessionRun", "T
            "compare_to_truth", "detect_session", "ingest_session", "load_published_study",
            "locate_inputs", "output_path", "prepare_session", "reproduce", "review_session",
            "review_study_tables", "run_design", "run_session", "run_study", "segment_session",
-           "session_transfer_config", "study_transfer_config"]
+           "session_transfer_config", "study_toml_args", "study_transfer_config"]

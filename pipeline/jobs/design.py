@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from pipeline.model.study import load_study
-from pipeline.transfer import DesignReport, design_report, populations
+from pipeline.simulate import DesignReport, design_report, populations
 
 
 def run_design(study_files: Sequence[str | Path], *, participants: int = 200, seed: int = 0,

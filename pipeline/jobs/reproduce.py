@@ -5,7 +5,7 @@ Reading and writing live here; the computation is `join` and `transfer_study`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pandas as pd
@@ -33,6 +33,7 @@ class ReproduceResult:
     tables: TransferTables
     out: Path
     files: dict[str, Path]
+    figures: list[Path] = field(default_factory=list)
 
 
 def locate_inputs(data_dir: str | Path) -> StudyInputs:
@@ -92,8 +93,16 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
     if study.source is not None:
         sources["study"] = study.source
     record = provenance(sources, config.as_dict(), stage="study reproduce")
+    from pipeline.io.layout import FIGURES_DIR
+    from pipeline.report import write_figures
+
     out = Path(out_dir)
     with staged_directory(out) as staging:
         written = write_study_tables(staging, joined, tables, record=record)
+        figures = write_figures(
+            {"predictions": tables.predictions, "weights": tables.weights,
+             "summary": tables.summary, "tests": tables.tests},
+            staging / FIGURES_DIR, provenance=record)
     files = {name: out / path.name for name, path in written.items()}
-    return ReproduceResult(joined, tables, out, files)
+    return ReproduceResult(joined, tables, out, files,
+                           [out / FIGURES_DIR / path.name for path in figures])

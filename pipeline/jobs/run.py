@@ -31,7 +31,7 @@ from pipeline.jobs.session import (
 )
 from pipeline.model.errors import InputError
 from pipeline.model.session import Session, load_session, require_files
-from pipeline.model.study import Study
+from pipeline.model.study import Study, default_study_path
 from pipeline.transfer import FEATURE_NAMES, AdaptiveConfig, AdaptiveParams, TransferConfig, TransferTables
 
 OnStage = Callable[[Session, list[RecordingOutcome]], None]
@@ -76,7 +76,8 @@ class TruthComparison:
 @dataclass(frozen=True)
 class Output:
     path: Path
-    hint: str  # how to open it, as a command that runs from the project folder
+    note: str = ""
+    hints: tuple[tuple[str, str], ...] = ()  # (what it shows, a command that runs as printed)
 
 
 @dataclass
@@ -174,20 +175,29 @@ def _summarise(run: SessionRun, study: Study, out: Path, review_path: Path | Non
     truth = session.root / TRUTH_WEIGHTS_FILE
     if run.tables is not None and session.simulated is not None and truth.is_file():
         run.truth = compare_to_truth(run.tables.weights, truth)
+    from pipeline.report import hints
+
     for task in session.recordings:
         mcap = mcap_path(out, session, task)
         if mcap.is_file():
-            run.outputs.append(Output(mcap, f"open in Foxglove, or: .venv/bin/rerun {mcap}"))
-    for path in sorted(recording_dir(out, session).glob("*.parquet")):
-        run.outputs.append(Output(path, f".venv/bin/pipeline query \"select * from {_view(path)}\" "
-                                        f"--out {out}"))
+            run.outputs.append(Output(mcap, "open it in Foxglove"))
+    folder = recording_dir(out, session)
+    names = sorted(p.name.removesuffix(".parquet") for p in folder.glob("*.parquet"))
+    if names:
+        views = {n.rsplit(".", 1)[-1] for n in names}
+        run.outputs.append(Output(folder, f"tables: {', '.join(names)}",
+                                  tuple(hints.participant_queries(session.participant, out, views))))
     if review_path:
-        run.outputs.append(Output(review_path, f".venv/bin/rerun {review_path}"))
+        run.outputs.append(Output(review_path, "", (("view it", hints.viewer(
+            review_path, [session.root, "--out", out, *study_toml_args(study)])),)))
 
 
-def _view(path: Path) -> str:
-    """The `pipeline query` view a Parquet output belongs to (actions, detections, weights, ...)."""
-    return path.name.removesuffix(".parquet").split(".")[-1]
+def study_toml_args(study: Study) -> list[str | Path]:
+    """`--study-toml FILE` for a hint when the run did not use the default declaration."""
+    default = default_study_path()
+    if study.source is None or Path(study.source) == default:
+        return []
+    return ["--study-toml", Path(study.source)]
 
 
 @dataclass

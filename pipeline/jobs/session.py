@@ -343,11 +343,14 @@ def study_level_transfer(study: Study, tables: dict[str, pd.DataFrame], particip
 def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[Path],
                         *, config: TransferConfig,
                         study: Study | None = None) -> tuple[Path, dict[str, pd.DataFrame]]:
-    """OUT/study/: the participants' tables joined, summary and tests over them all, and
-    study.rrd. The folder is replaced whole. With cross-validated `adaptive` in `config`
-    (needs `study`), the transfer is recomputed over all participants."""
+    """OUT/study/: the participants' tables joined, summary and tests over them all, the
+    figures (OUT/study/figures/) and study.rrd. The folder is replaced whole. With
+    cross-validated `adaptive` in `config` (needs `study`), the transfer is recomputed over
+    all participants."""
     from pipeline.io.atomic import staged_directory
+    from pipeline.io.layout import FIGURES_DIR
     from pipeline.jobs.reproduce import write_tables
+    from pipeline.report import write_figures
     from pipeline.review import write_study_review
 
     tables = collect_study_tables(out_dir, participants, config.methods)
@@ -360,5 +363,6 @@ def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[P
     study_dir = out_dir / "study"
     with staged_directory(study_dir) as staging:
         write_tables(staging, tables, record)
+        write_figures(tables, staging / FIGURES_DIR, provenance=record)
         write_study_review(tables["predictions"], tables["weights"], staging / STUDY_REVIEW_FILE)
     return study_dir, tables

@@ -3,16 +3,13 @@ IRL, prediction, baselines, statistics). Pure numpy/pandas: reads and writes no 
 """
 
 from pipeline.transfer.adaptive import AdaptiveConfig, AdaptiveParams
-from pipeline.transfer.design import (
-    DesignReport,
-    design_report,
-    format_comparison,
-    format_report,
-    populations,
-)
 from pipeline.transfer.features import FEATURE_NAMES, N_FEATURES, state_features
-from pipeline.transfer.planning import best_actions, value_iteration
+from pipeline.transfer.irl import METHODS as IRL_METHODS
+from pipeline.transfer.irl import fit_weights
+from pipeline.transfer.planning import TIE_ATOL, TIE_RTOL, best_actions, value_iteration
+from pipeline.transfer.predict import predict_sequence
 from pipeline.transfer.stage import (
+    BASELINES,
     TransferConfig,
     TransferTables,
     gap_by_step,
@@ -21,7 +18,7 @@ from pipeline.transfer.stage import (
 )
 from pipeline.transfer.stats import cosine_to_truth
 
-__all__ = ["FEATURE_NAMES", "N_FEATURES", "AdaptiveConfig", "AdaptiveParams", "DesignReport",
-           "TransferConfig", "TransferTables", "best_actions", "cosine_to_truth", "design_report",
-           "format_comparison", "format_report", "gap_by_step", "populations", "state_features",
+__all__ = ["BASELINES", "FEATURE_NAMES", "IRL_METHODS", "N_FEATURES", "TIE_ATOL", "TIE_RTOL",
+           "AdaptiveConfig", "AdaptiveParams", "TransferConfig", "TransferTables", "best_actions",
+           "cosine_to_truth", "fit_weights", "gap_by_step", "predict_sequence", "state_features",
            "summarise_predictions", "transfer_study", "value_iteration"]

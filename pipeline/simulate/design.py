@@ -33,10 +33,17 @@ import numpy as np
 
 from pipeline.model.study import Study
 from pipeline.model.tasks import TaskGraph, build_task_graph
-from pipeline.transfer.features import FEATURE_NAMES, N_FEATURES, state_features
-from pipeline.transfer.irl import METHODS, fit_weights
-from pipeline.transfer.planning import TIE_ATOL, TIE_RTOL, value_iteration
-from pipeline.transfer.predict import predict_sequence
+from pipeline.transfer import (
+    FEATURE_NAMES,
+    IRL_METHODS,
+    N_FEATURES,
+    TIE_ATOL,
+    TIE_RTOL,
+    fit_weights,
+    predict_sequence,
+    state_features,
+    value_iteration,
+)
 
 IDENTIFIABLE_RHO = 0.7
 # Multipliers of a true weight tried for the optimality range: 0, then 2^-8 .. 2^8.
@@ -182,8 +189,8 @@ def summarise_recovery(people: Sequence[SimulatedParticipant]) -> tuple[FeatureR
 def design_report(study: Study, population: Population, *, participants: int = 200, seed: int = 0,
                   method: str = "paper") -> DesignReport:
     """Simulate `participants` people of `population` on `study` and report recovery."""
-    if method not in METHODS:
-        raise ValueError(f"unknown IRL method {method!r}; expected one of {METHODS}")
+    if method not in IRL_METHODS:
+        raise ValueError(f"unknown IRL method {method!r}; expected one of {IRL_METHODS}")
     if participants < 3:
         raise ValueError("a rank correlation needs at least 3 participants")
     people = [simulate_person(study, population, np.random.default_rng([seed, i]), method=method)
