@@ -35,3 +35,21 @@ def study_with(extra_tasks: dict[str, Any] | None = None, **changes: Any) -> Stu
     document["tasks"].update(copy.deepcopy(extra_tasks or {}))
     document.update(changes)
     return parse_study(document, "test-study.toml")
+
+
+def toy_task_features() -> tuple[Any, Any]:
+    """The toy task (orders abc, acb, bac: actions a=0, b=1, c=2) with hand-made features:
+    after b: feature 0 = 2; after a, b: feature 2 = 1; after a, c: feature 1 = 1; else 0.
+    So the three orders have feature counts e2 (abc), e1 (acb) and 2 e0 (bac)."""
+    import numpy as np
+
+    from pipeline.model.tasks import build_task_graph
+
+    a, b, c = 0, 1, 2
+    graph = build_task_graph(study_with({"toy": TOY_TASK}).tasks["toy"])
+    after_a, after_b = int(graph.successor[0, a]), int(graph.successor[0, b])
+    phi = np.zeros((graph.n_states, 6))
+    phi[after_b, 0] = 2.0
+    phi[int(graph.successor[after_a, b]), 2] = 1.0
+    phi[int(graph.successor[after_a, c]), 1] = 1.0
+    return graph, phi

@@ -11,12 +11,11 @@ import pytest
 from pipeline.cli import main
 from pipeline.jobs.reproduce import load_published_study, locate_inputs
 from pipeline.join.stage import JoinedStudy
-from pipeline.model.tasks import build_task_graph
 from pipeline.simulate.study import simulate_study
 from pipeline.transfer import adaptive
 from pipeline.transfer.adaptive import AdaptiveConfig, AdaptiveParams
 from pipeline.transfer.stage import TransferConfig, transfer_study
-from tests.helpers import TOY_TASK, study_with
+from tests.helpers import toy_task_features
 
 A, B, C = 0, 1, 2  # the toy task: a, b, then c (which needs a)
 LOG4 = math.log(4.0)
@@ -27,12 +26,7 @@ def toy():
     """Hand-made features on the three-action toy task (orders abc, acb, bac):
     after b: feature 0 = 2; after a, b: feature 2 = 1; after a, c: feature 1 = 1; else 0.
     Two particles around w0 = 1: w_0 = 1/6 each, and w_1 = (1, 4, 1, 1, 1, 1) / 9."""
-    graph = build_task_graph(study_with({"toy": TOY_TASK}).tasks["toy"])
-    after_a, after_b = int(graph.successor[0, A]), int(graph.successor[0, B])
-    phi = np.zeros((graph.n_states, 6))
-    phi[after_b, 0] = 2.0
-    phi[int(graph.successor[after_a, B]), 2] = 1.0
-    phi[int(graph.successor[after_a, C]), 1] = 1.0
+    graph, phi = toy_task_features()
     offsets = np.zeros((2, 6))
     offsets[1, 1] = LOG4
     particles = adaptive.particle_set(graph, phi, np.ones(6), sequence=(A, C, B), offsets=offsets)

@@ -8,10 +8,9 @@ import pytest
 from pipeline.cli import main
 from pipeline.jobs.design import run_design
 from pipeline.model.study import load_study
-from pipeline.model.tasks import build_task_graph
 from pipeline.simulate import design
 from pipeline.simulate.design import Population
-from tests.helpers import ROOT, TOY_TASK, study_with
+from tests.helpers import ROOT, toy_task_features
 
 A, B, C = 0, 1, 2
 VARIANT = ROOT / "sessions" / "design" / "canonical-two-tools.toml"
@@ -22,12 +21,7 @@ def test_optimality_ranges_by_hand():
     """Toy task, orders abc, acb, bac, with feature counts e2, e1 and 2 e0 (hand-made
     features). The demo a, c, b is optimal iff w1 >= w2 and w1 >= 2 w0. At w = (1, 4, 1, ...):
     w0 may go from 0 to 2x, w1 from 0.5x up, w2 from 0 to 4x; w3..w5 are never exercised."""
-    graph = build_task_graph(study_with({"toy": TOY_TASK}).tasks["toy"])
-    after_a, after_b = int(graph.successor[0, A]), int(graph.successor[0, B])
-    phi = np.zeros((graph.n_states, 6))
-    phi[after_b, 0] = 2.0
-    phi[int(graph.successor[after_a, B]), 2] = 1.0
-    phi[int(graph.successor[after_a, C]), 1] = 1.0
+    graph, phi = toy_task_features()
     ranges = design.optimality_ranges(graph, phi, np.array([1.0, 4.0, 1.0, 1.0, 1.0, 1.0]), (A, C, B))
     np.testing.assert_array_equal(ranges, [[0, 2], [0.5, np.inf], [0, 4], [0, np.inf], [0, np.inf],
                                            [0, np.inf]])
