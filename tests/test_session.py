@@ -52,7 +52,8 @@ def test_options(study, tmp_path):
 
 
 @pytest.mark.parametrize("text, where, message", [
-    (MINIMAL.replace('participant = "P04"', 'participant = "P 04"'), "participant", "match"),
+    (MINIMAL.replace('participant = "P04"', 'participant = "P 04"'), "participant",
+     "'P 04': expected letters, digits"),
     (MINIMAL.replace("[recordings.actual]", "[recordings.airplane]"), "recordings.airplane",
      "unknown task 'airplane'"),
     (MINIMAL.replace('video = "actual.mp4"', 'video = "actual.mp4"\ndemonstration = "a.csv"'),

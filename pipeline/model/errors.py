@@ -20,4 +20,9 @@ class InputError(Exception):
 
     def __str__(self) -> str:
         parts = [p for p in (self.file, self.where) if p]
-        return ": ".join([*parts, self.message])
+        return ": ".join([*parts, self.message]).translate(_ONE_LINE)
+
+
+# A value quoted in a message may hold a newline (a CSV cell, a TOML string): the error
+# stays one line, with control characters written as escapes.
+_ONE_LINE = {c: repr(chr(c))[1:-1] for c in (*range(0x20), 0x7F) if c != 0x09}

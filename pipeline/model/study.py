@@ -12,6 +12,7 @@ from typing import Any
 from pipeline.io.schemas import validate
 from pipeline.model.detector import DetectorConfig, parse_detector
 from pipeline.model.errors import InputError
+from pipeline.model.names import NAME_RULE, check_name, is_name
 from pipeline.model.rig import Rig, parse_rig
 
 
@@ -148,7 +149,8 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
     """Validate a parsed study document (schema first, then cross-references): the tasks,
     the questionnaire mapping, the rig (when present) and the detector's parameters."""
     validate(document, "study.schema.json", path)
-    tasks = {key: _parse_task(key, spec, path) for key, spec in document["tasks"].items()}
+    tasks = {check_name(key, file=path, where="tasks", what="task key"): _parse_task(key, spec, path)
+             for key, spec in document["tasks"].items()}
     for role in ("canonical_task", "actual_task"):
         if document[role] not in tasks:
             raise InputError(path, role, f"unknown task '{document[role]}' (tasks: {sorted(tasks)})")
@@ -166,6 +168,7 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
         identifying_columns=tuple(q.get("identifying_columns", [])),
         explanations=tuple(explanations),
     )
+    _check_participant_format(questionnaire.participant_format, path)
     lo, hi = questionnaire.scale
     if lo >= hi:
         raise InputError(path, "questionnaire.scale", f"expected [low, high] with low < high, got {[lo, hi]}")
@@ -178,6 +181,19 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
         rig=parse_rig(document, tasks, path) if "rig" in document else None,
         detector=parse_detector(document, path),
     )
+
+
+def _check_participant_format(fmt: str, path: str | Path) -> None:
+    """Participant ids become folder names: what the format makes of a User ID must be a name."""
+    where = "questionnaire.participant_format"
+    for number in (0, 7, 123456):
+        try:
+            made = fmt.format(number)
+        except (ValueError, IndexError, KeyError, TypeError) as exc:
+            raise InputError(path, where, f"{fmt!r} cannot format a User ID: {exc}") from None
+        if not is_name(made):
+            raise InputError(path, where, f"{fmt!r} makes {made!r} of User ID {number}: expected "
+                             f"{NAME_RULE}")
 
 
 def _parse_task(key: str, spec: dict[str, Any], path: str | Path) -> TaskSpec:
