@@ -63,6 +63,37 @@ def export(tmp_path: Path, study) -> Path:
     return path
 
 
+# ------------------------------------------------------------- 2: duplicate questionnaire columns
+
+
+def test_duplicate_column_name_is_an_error_naming_both_positions(study, export):
+    rows = rows_of(export)
+    first = rows[0].index("Q7_1")
+    extra = rows[0].index("Q1") + 1  # a second Q7_1 right after Q1: every later column shifts
+    for k, row in enumerate(rows):
+        row.insert(extra, "Q7_1" if k == 0 else ("Q7_1 again" if k == 1 else "1"))
+    write_rows(export, rows)
+    with pytest.raises(InputError) as err:
+        read_questionnaire(export, study)
+    assert err.value.where == f"row 1, columns {extra + 1} and {first + 2}"
+    assert err.value.message == "duplicate column name 'Q7_1'"
+
+
+def test_repeated_question_texts_are_legitimate(study, export):
+    before = read_questionnaire(export, study)
+    rows = rows_of(export)
+    rows[1][rows[0].index("Q8_1")] = rows[1][rows[0].index("Q7_1")]  # row 2 may repeat
+    write_rows(export, rows)
+    after = read_questionnaire(export, study)
+    pd.testing.assert_frame_equal(before.ratings, after.ratings)
+
+
+def test_published_export_repeats_question_texts_and_reads(study, study_data):
+    rows = rows_of(study_data / "survey_data.csv")
+    assert len(set(rows[1])) < len(rows[1]) and len(set(rows[0])) == len(rows[0])
+    assert len(read_questionnaire(study_data / "survey_data.csv", study).participants) == 19
+
+
 # ------------------------------------------------------------- 6: names that become paths
 
 
@@ -143,3 +174,102 @@ def test_names_are_checked_by_every_schema_that_holds_them():
     session_schema = load_json_schema("session.schema.json")
     assert session_schema["properties"]["recordings"]["propertyNames"] == {"$ref": "#/$defs/name"}
     assert load_json_schema("corrections.schema.json")["propertyNames"] == {"$ref": "#/$defs/name"}
+
+
+# ------------------------------------------------------------- 9: lenient inputs
+
+
+@pytest.mark.parametrize("value", ["inf", "-inf", "nan", "NaN", "1e400", "Infinity"])
+def test_demonstration_times_must_be_finite(study, tmp_path, value):
+    path = tmp_path / "demo.csv"
+    path.write_text(f"step,action,t_start,t_end\n0,0,{value},\n")
+    with pytest.raises(InputError) as err:
+        read_session_demonstration(path, study.canonical, "P07")
+    assert err.value.where == "line 2, column t_start"
+    assert err.value.message == f"expected a finite number of seconds, got '{value}'"
+
+
+@pytest.mark.parametrize("raw", ["-4", "-0", "4.5", "²", "٣", "1e3", "four"])
+def test_participant_number_is_a_plain_non_negative_integer(study, export, raw):
+    rows = rows_of(export)
+    rows[4][rows[0].index("Q1")] = raw
+    write_rows(export, rows)
+    with pytest.raises(InputError) as err:
+        read_questionnaire(export, study)
+    assert err.value.where == "line 5, column Q1"
+    assert err.value.message == f"expected a participant number (0, 1, 2, ...), got '{raw}'"
+
+
+def test_non_ascii_digits_are_not_action_ids(study, tmp_path):
+    path = tmp_path / "demo.csv"
+    path.write_text("step,action\n²,0\n")
+    with pytest.raises(InputError, match="line 2, column step: expected an integer, got '²'"):
+        read_session_demonstration(path, study.canonical, "P07")
+    path.write_text("step,action\n0,²\n")
+    with pytest.raises(InputError, match="unknown action '²'"):
+        read_session_demonstration(path, study.canonical, "P07")
+    path.write_text("\n".join(["²"] + ["0"] * 5) + "\n")
+    with pytest.raises(InputError, match="row 1, column 1, participant P01: expected an action id"):
+        read_published_demonstrations(path, study.canonical, ["P01"])
+
+
+# ------------------------------------------------------------- 15: one participant's bad row
+
+
+@pytest.fixture()
+def shared_export(study, tmp_path: Path) -> Path:
+    """Three annotated sessions sharing one export; P02's row has a bad rating."""
+    people = simulate_study(study, tmp_path / "data", 3, seed=2)
+    for person in people:
+        folder = tmp_path / "sessions" / person.participant
+        folder.mkdir(parents=True)
+        for task in ("canonical", "actual"):
+            rows = "".join(f"{k + 1},{a}\n" for k, a in enumerate(person.sequences[task]))
+            (folder / f"{task}.csv").write_text("step,action\n" + rows)
+        (folder / "session.toml").write_text(
+            f'participant = "{person.participant}"\nquestionnaire = "../../data/survey_data.csv"\n'
+            '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
+            '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    survey = tmp_path / "data" / "survey_data.csv"
+    rows = rows_of(survey)
+    rows[4][rows[0].index("Q14_5")] = "9"
+    write_rows(survey, rows)
+    return tmp_path
+
+
+def test_a_bad_row_fails_only_its_own_participant(shared_export, capsys):
+    root = shared_export
+    out = root / "out"
+    for participant in ("P01", "P03"):
+        assert main(["run", str(root / "sessions" / participant), "--out", str(out),
+                     "--trials", "2"]) == 0
+        assert len(pd.read_parquet(out / participant / "ratings.parquet")) == 14
+    capsys.readouterr()
+    survey = root / "data" / "survey_data.csv"
+    err = one_line_error(capsys, ["run", str(root / "sessions" / "P02"), "--out", str(out),
+                                  "--trials", "2"])
+    as_named = root / "sessions" / "P02" / ".." / ".." / "data" / "survey_data.csv"
+    assert err == f"error: {as_named}: line 5, participant P02, column Q14_5: rating 9 outside 1-7"
+    assert not (out / "P02").exists()
+    err = one_line_error(capsys, ["study", "reproduce", "--data", str(root / "data"),
+                                  "--out", str(root / "reproduced"), "--trials", "2"])
+    assert err == f"error: {survey}: line 5, participant P02, column Q14_5: rating 9 outside 1-7"
+
+
+def test_a_session_run_skips_other_rows_but_not_its_own(study, export):
+    rows = rows_of(export)
+    q1 = rows[0].index("Q1")
+    rows[5][q1] = "someone"          # a row whose participant cannot be told
+    rows[4][rows[0].index("Q7_1")] = "0"  # P02's rating is out of range
+    write_rows(export, rows)
+    mine = read_questionnaire(export, study, participants={"P01"})
+    assert mine.participants == ("P01",) and set(mine.ratings.participant) == {"P01"}
+    with pytest.raises(InputError, match="line 5, participant P02, column Q7_1: rating 0"):
+        read_questionnaire(export, study, participants={"P02"})
+    with pytest.raises(InputError, match="line 5, participant P02, column Q7_1"):
+        read_questionnaire(export, study)
+    duplicated = copy.deepcopy(rows)
+    duplicated[5][q1] = "1"
+    write_rows(export, duplicated)
+    with pytest.raises(InputError, match="line 6, participant P01, column Q1: duplicated"):
+        read_questionnaire(export, study, participants={"P01"})

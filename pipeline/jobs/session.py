@@ -237,16 +237,15 @@ def session_demonstrations(study: Study, session: Session, out_dir: Path) -> lis
 
 
 def join_session(study: Study, session: Session, out_dir: Path) -> JoinedStudy:
-    from pipeline.join import Questionnaire, join, read_questionnaire
+    from pipeline.join import join, read_questionnaire
 
     assert session.questionnaire is not None
-    full = read_questionnaire(session.questionnaire, study)
-    if session.participant not in full.participants:
+    # Only this participant's row is validated: another's bad row must not stop this run.
+    mine = read_questionnaire(session.questionnaire, study, participants={session.participant})
+    if session.participant not in mine.participants:
         raise InputError(session.questionnaire, f"participant {session.participant}",
-                         f"not in the export (it has {', '.join(full.participants) or 'no one'})")
-    mine = Questionnaire(
-        (session.participant,), full.ratings[full.ratings.participant == session.participant],
-        full.explanations[full.explanations.participant == session.participant], full.source)
+                         f"not in the export (no row has it in column "
+                         f"{study.questionnaire.participant_column})")
     return join(study, mine, session_demonstrations(study, session, out_dir))
 
 

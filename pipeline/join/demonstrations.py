@@ -8,6 +8,8 @@ the questionnaire's row order. Per-session CSV: a header with `step, action`
 from __future__ import annotations
 
 import csv
+import math
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -16,6 +18,9 @@ import pandas as pd
 from pipeline.model.errors import InputError
 from pipeline.model.study import TaskSpec
 from pipeline.model.tasks import is_feasible
+
+_ID = re.compile(r"[0-9]+")  # ASCII only: str.isdigit() also takes '²', which int() refuses
+_INTEGER = re.compile(r"-?[0-9]+")
 
 COLUMNS = ["participant", "task", "step", "action_id", "action", "source", "t_start", "t_end"]
 
@@ -77,7 +82,7 @@ def read_published_demonstrations(path: str | Path, task: TaskSpec,
                 raise InputError(path, where, f"missing: expected one column per participant "
                                  f"({len(participants)}), got {len(row)}")
             cell = row[column].strip()
-            action = task.resolve_action(cell) if cell.isdigit() else None
+            action = task.resolve_action(cell) if _ID.fullmatch(cell) else None
             if action is None:
                 raise InputError(path, where, f"expected an action id 0-{task.n_actions - 1} of "
                                  f"the {task.key} task, got '{cell}'")
@@ -98,6 +103,8 @@ def _parse_seconds(path: Path, where: str, value: str) -> float | None:
         seconds = float(value)
     except ValueError:
         raise InputError(path, where, f"expected seconds, got '{value}'") from None
+    if not math.isfinite(seconds):  # float() reads inf, nan and 1e400 (= inf) too
+        raise InputError(path, where, f"expected a finite number of seconds, got '{value.strip()}'")
     if seconds < 0:
         raise InputError(path, where, f"expected seconds >= 0, got {seconds}")
     return seconds
@@ -120,7 +127,7 @@ def read_session_demonstration(path: str | Path, task: TaskSpec, participant: st
     for line, row in enumerate(rows[1:], start=2):
         cells = row + [""] * (len(header) - len(row))
         step_text = cells[col["step"]].strip()
-        if not step_text.lstrip("-").isdigit():
+        if not _INTEGER.fullmatch(step_text):
             raise InputError(path, f"line {line}, column step", f"expected an integer, got '{step_text}'")
         token = cells[col["action"]].strip()
         action = task.resolve_action(token)

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import csv
 import re
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
 
 from pipeline.model.errors import InputError
+from pipeline.model.names import check_name
 from pipeline.model.study import Study
 
 # Qualtrics' standard columns that identify a person or their device.
@@ -24,8 +26,9 @@ IDENTIFYING_COLUMNS: frozenset[str] = frozenset({
     "ResponseId",
 })
 
-_LABELLED = re.compile(r"^\s*(-?\d+(?:\.\d+)?)\s*\(.*\)\s*$")  # "7 (A lot of effort)"
-_NUMBER = re.compile(r"^\s*-?\d+(?:\.0+)?\s*$")
+_LABELLED = re.compile(r"^\s*(-?[0-9]+(?:\.[0-9]+)?)\s*\(.*\)\s*$")  # "7 (A lot of effort)"
+_NUMBER = re.compile(r"^\s*-?[0-9]+(?:\.0+)?\s*$")
+_PARTICIPANT_NUMBER = re.compile(r"[0-9]+(?:\.0+)?")  # a User ID: 4, or 4.0 as spreadsheets write it
 
 
 @dataclass(frozen=True)
@@ -44,10 +47,29 @@ def parse_rating(value: str) -> int | None:
     text = labelled.group(1) if labelled else value
     if not _NUMBER.match(text):
         return None
-    return int(float(text))
+    return int(text.strip().split(".")[0])  # not via float: 400 digits would overflow it
 
 
-def read_questionnaire(path: str | Path, study: Study) -> Questionnaire:
+def _check_unique(path: Path, header: list[str]) -> None:
+    """Duplicate export tags (Qualtrics allows them) would make a column ambiguous."""
+    first: dict[str, int] = {}
+    for i, name in enumerate(header):
+        if not name:
+            continue  # an unnamed column cannot be referred to
+        if name in first:
+            raise InputError(path, f"row 1, columns {first[name] + 1} and {i + 1}",
+                             f"duplicate column name '{name}'")
+        first[name] = i
+
+
+def read_questionnaire(path: str | Path, study: Study, *,
+                       participants: Collection[str] | None = None) -> Questionnaire:
+    """Read and validate an export; identifying columns are dropped as it is read.
+
+    `participants`: validate and keep only these participants' rows (a session run, so
+    that another participant's bad row does not stop it); None: every row (`study
+    reproduce`). The header is always checked whole.
+    """
     path = Path(path)
     q = study.questionnaire
     try:
@@ -61,9 +83,9 @@ def read_questionnaire(path: str | Path, study: Study) -> Questionnaire:
             if not any(cell.lstrip().startswith('{"ImportId"') for cell in import_ids):
                 raise InputError(path, "row 3",
                                  'expected the Qualtrics ImportId header row ({"ImportId": ...})')
+            _check_unique(path, header)  # the second row (question texts) may repeat
             drop = IDENTIFYING_COLUMNS | set(q.identifying_columns)
             keep = [i for i, name in enumerate(header) if name not in drop]
-            columns = {header[i]: i for i in keep}
             question = {header[i]: texts[i] if i < len(texts) else "" for i in keep}
             # Identifying values are never held: rows are cut to the kept columns as read.
             rows = [(reader.line_num, [row[i] if i < len(row) else "" for i in keep])
@@ -73,7 +95,7 @@ def read_questionnaire(path: str | Path, study: Study) -> Questionnaire:
     except (csv.Error, UnicodeDecodeError) as exc:
         raise InputError(path, None, f"not a readable CSV file: {exc}") from None
 
-    position = {name: k for k, name in enumerate(columns)}  # column -> index in a cut row
+    position = {header[i]: k for k, i in enumerate(keep)}  # column -> index in a cut row
     if q.participant_column not in position:
         raise InputError(path, f"column {q.participant_column}",
                          "participant id column (questionnaire.participant_column) is missing")
@@ -83,21 +105,30 @@ def read_questionnaire(path: str | Path, study: Study) -> Questionnaire:
             raise InputError(path, f"column {column}",
                              f"{kind} rating of '{action.name}' ({task.key}) is missing")
         rating_columns.append((task.key, action.id, action.name, kind, column))
+    for column, _task in q.explanations:
+        if column not in position:
+            raise InputError(path, f"column {column}", "explanation column is missing")
 
     lo, hi = q.scale
-    participants: list[str] = []
+    found: list[str] = []
     ratings: dict[tuple[str, str, int], dict[str, object]] = {}
     explanations = []
     for line, row in rows:
         raw_id = row[position[q.participant_column]].strip()
-        if not _NUMBER.match(raw_id):
+        if not _PARTICIPANT_NUMBER.fullmatch(raw_id):
+            if participants is not None:
+                continue  # not one of ours: whose row it is cannot even be told
             raise InputError(path, f"line {line}, column {q.participant_column}",
-                             f"expected a numeric participant id, got '{raw_id}'")
-        participant = q.participant_id(int(float(raw_id)))
-        if participant in participants:
+                             f"expected a participant number (0, 1, 2, ...), got '{raw_id}'")
+        participant = check_name(q.participant_id(int(raw_id.split(".")[0])), file=path,
+                                 where=f"line {line}, column {q.participant_column}",
+                                 what="participant id")
+        if participants is not None and participant not in participants:
+            continue
+        if participant in found:
             raise InputError(path, f"line {line}, participant {participant}, "
                              f"column {q.participant_column}", "duplicated participant")
-        participants.append(participant)
+        found.append(participant)
         for task_key, action_id, action_name, kind, column in rating_columns:
             value = row[position[column]].strip()
             where = f"line {line}, participant {participant}, column {column}"
@@ -113,8 +144,6 @@ def read_questionnaire(path: str | Path, study: Study) -> Questionnaire:
                 "action": action_name, "physical": None, "mental": None, "familiarity": None})
             record[kind] = rating
         for column, task_key in q.explanations:
-            if column not in position:
-                raise InputError(path, f"column {column}", "explanation column is missing")
             answer = row[position[column]].strip()
             if answer:
                 explanations.append({"participant": participant, "task": task_key,
@@ -128,4 +157,4 @@ def read_questionnaire(path: str | Path, study: Study) -> Questionnaire:
         ratings_table[column] = ratings_table[column].astype("Int64")
     explanations_table = pd.DataFrame(explanations, columns=[
         "participant", "task", "question_id", "question", "answer"])
-    return Questionnaire(tuple(participants), ratings_table, explanations_table, path)
+    return Questionnaire(tuple(found), ratings_table, explanations_table, path)

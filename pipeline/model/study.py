@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,7 +69,7 @@ class TaskSpec:
 
     def resolve_action(self, token: str | int) -> int | None:
         """An action id from its id (int or digits) or its exact name; None if unknown."""
-        if isinstance(token, int) or (isinstance(token, str) and token.strip().isdigit()):
+        if isinstance(token, int) or re.fullmatch(r"[0-9]+", token.strip()):  # ASCII digits only
             index = int(token)
             return index if 0 <= index < self.n_actions else None
         wanted = token.strip().casefold()
