@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
+import re
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any, NoReturn
 
 import pandas as pd
 from rich.console import Console
@@ -23,6 +26,7 @@ from rich.table import Table
 from rich.text import Text
 
 from pipeline.io.layout import STUDY_REVIEW_FILE
+from pipeline.io.schemas import load_json_schema
 from pipeline.jobs import (
     ProgressFactory,
     RecordingOutcome,
@@ -54,13 +58,63 @@ METHOD_LABELS = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors as the pipeline's: one line, `error: --trials: ...`, exit 2
+    (raised as InputError, so `main` prints it like any other bad input)."""
+
+    def error(self, message: str) -> NoReturn:
+        if message.startswith("argument "):  # a bad value: name the option, nothing else
+            raise InputError(None, None, message.removeprefix("argument "))
+        raise InputError(None, self.prog, f"{message} (see {self.prog} --help)")
+
+
+def _integer(lo: int, hi: int, *, even: bool = False) -> Callable[[str], int]:
+    kind = "an even integer" if even else "an integer"
+
+    def parse(text: str) -> int:
+        value = int(text) if re.fullmatch(r"-?[0-9]+", text.strip()) else None
+        if value is None or not lo <= value <= hi or (even and value % 2):
+            raise argparse.ArgumentTypeError(f"expected {kind} {lo}-{hi}, got '{text}'")
+        return value
+    return parse
+
+
+def _number(lo: float, hi: float) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not lo <= value <= hi:  # nan fails too
+            raise argparse.ArgumentTypeError(f"expected a number {lo:g}-{hi:g}, got '{text}'")
+        return value
+    return parse
+
+
+def _simulated(field: str) -> Callable[[str], Any]:
+    """An option that becomes a `[simulated]` manifest field takes that field's range."""
+    spec = load_json_schema("session.schema.json")["properties"]["simulated"]["properties"][field]
+    if spec["type"] == "integer":
+        return _integer(spec["minimum"], spec["maximum"], even=spec.get("multipleOf") == 2)
+    return _number(spec["minimum"], spec["maximum"])
+
+
+# The range of every numeric option, in one place (manifest fields have theirs in schemas/).
+TRIALS = _integer(1, 10_000)
+WORKERS = _integer(1, 64)
+PARTICIPANTS = _integer(1, 1000)
+SEED = _simulated("seed")
+USER_ID = _simulated("user_id")
+WIDTH, HEIGHT, FPS = _simulated("width"), _simulated("height"), _simulated("fps")
+
+
 def _study_arg(parser: argparse.ArgumentParser, flag: str = "--study") -> None:
     parser.add_argument(flag, dest="study", type=Path, default=default_study_path(),
                         help="study declaration (default: sessions/study.toml)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pipeline", description=__doc__)
+    parser = _Parser(prog="pipeline", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
 
     study = commands.add_parser("study", help="study-level jobs").add_subparsers(
@@ -86,26 +140,26 @@ def build_parser() -> argparse.ArgumentParser:
         dest="simulate_command", required=True)
     sim_study = simulate.add_parser("study", help="a synthetic study in the published layout")
     sim_study.add_argument("--out", type=Path, required=True)
-    sim_study.add_argument("--participants", type=int, default=12)
-    sim_study.add_argument("--seed", type=int, default=0)
+    sim_study.add_argument("--participants", type=PARTICIPANTS, default=12)
+    sim_study.add_argument("--seed", type=SEED, default=0)
     sim_study.add_argument("--video", action="store_true",
                            help="also render every participant's session (videos + manifest) "
                            "under OUT/sessions/")
     sim_study.add_argument("--profile", choices=["default", "hard"], default="default")
-    sim_study.add_argument("--width", type=int, default=1280)
-    sim_study.add_argument("--height", type=int, default=720)
+    sim_study.add_argument("--width", type=WIDTH, default=1280)
+    sim_study.add_argument("--height", type=HEIGHT, default=720)
     _study_arg(sim_study)
     sim_study.set_defaults(func=cmd_simulate_study)
 
     sim_session = simulate.add_parser("session", help="render one participant's overhead videos")
     sim_session.add_argument("--out", type=Path, required=True, help="session folder to write")
-    sim_session.add_argument("--participant", type=int, default=1,
+    sim_session.add_argument("--participant", type=USER_ID, default=1,
                              help="questionnaire User ID of the simulated participant")
-    sim_session.add_argument("--seed", type=int, default=0)
+    sim_session.add_argument("--seed", type=SEED, default=0)
     sim_session.add_argument("--profile", choices=["default", "hard"], default="default")
-    sim_session.add_argument("--width", type=int, default=1280)
-    sim_session.add_argument("--height", type=int, default=720)
-    sim_session.add_argument("--fps", type=float, default=30.0)
+    sim_session.add_argument("--width", type=WIDTH, default=1280)
+    sim_session.add_argument("--height", type=HEIGHT, default=720)
+    sim_session.add_argument("--fps", type=FPS, default=30.0)
     for task in ("canonical", "actual"):
         sim_session.add_argument(f"--{task}", metavar="IDS",
                                  help=f"{task} action ids, comma-separated (default: the "
@@ -137,8 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _transfer_args(job: argparse.ArgumentParser) -> None:
-    job.add_argument("--trials", type=int, default=100, help="random-weight trials")
-    job.add_argument("--seed", type=int, default=0, help="seed of the random-weight baseline")
+    job.add_argument("--trials", type=TRIALS, default=100, help="random-weight trials")
+    job.add_argument("--seed", type=SEED, default=0, help="seed of the random-weight baseline")
 
 
 def _job_args(job: argparse.ArgumentParser, *, study_flag: str = "--study", salvage: bool = False,
@@ -150,7 +204,7 @@ def _job_args(job: argparse.ArgumentParser, *, study_flag: str = "--study", salv
         job.add_argument("--salvage", action="store_true",
                          help="keep the readable prefix of a truncated or corrupt video")
     if workers:
-        job.add_argument("--workers", type=int, default=2, help="detection processes (default 2)")
+        job.add_argument("--workers", type=WORKERS, default=2, help="detection processes (default 2)")
     if transfer:
         _transfer_args(job)
     _study_arg(job, study_flag)
@@ -360,8 +414,6 @@ def cmd_simulate_study(args: argparse.Namespace) -> int:
     from pipeline.simulate import render_session, simulate_study
 
     study = load_study(args.study)
-    if args.participants < 1:
-        raise InputError(None, "--participants", "expected at least 1")
     participants = simulate_study(study, args.out, args.participants, seed=args.seed)
     console.print(f"simulated {len(participants)} participants (seed {args.seed}) into {args.out}/")
     if args.video:
@@ -399,8 +451,8 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
+        args = build_parser().parse_args(argv)
         return args.func(args)
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -176,6 +176,130 @@ def test_names_are_checked_by_every_schema_that_holds_them():
     assert load_json_schema("corrections.schema.json")["propertyNames"] == {"$ref": "#/$defs/name"}
 
 
+# ------------------------------------------------------------- 8: numbers have ranges
+
+
+SIMULATED = ('participant = "P01"\n[recordings.canonical]\nvideo = "c.mp4"\n'
+             "[simulated]\nseed = 1\n")
+
+
+@pytest.mark.parametrize("extra, where, message", [
+    ("width = 100000\n", "simulated.width", "maximum of 3840"),
+    ("width = 321\n", "simulated.width", "multiple of 2"),
+    ("height = 5000\n", "simulated.height", "maximum of 2160"),
+    ("fps = 0\n", "simulated.fps", "minimum of 1"),
+    ("fps = 1000\n", "simulated.fps", "maximum of 120"),
+    ("fps = nan\n", "simulated.fps", "expected a finite number, got nan"),
+    ("fps = inf\n", "simulated.fps", "expected a finite number, got inf"),
+    ("seed = 4294967296\n", "simulated.seed", "maximum of 4294967295"),
+    ("user_id = 0\n", "simulated.user_id", "minimum of 1"),
+])
+def test_simulated_fields_have_ranges(study, tmp_path, extra, where, message):
+    folder = tmp_path / "s"
+    folder.mkdir()
+    text = SIMULATED.replace("seed = 1\n", "") if extra.startswith("seed") else SIMULATED
+    (folder / "session.toml").write_text(text + extra)
+    with pytest.raises(InputError) as err:
+        load_session(folder, study, check_files=False)
+    assert err.value.where == where and message in err.value.message
+
+
+@pytest.mark.parametrize("text, where, message", [
+    ('[recordings.canonical]\nvideo = "frames"\nfps = inf\n', "recordings.canonical.fps", "finite"),
+    ('[recordings.canonical]\nvideo = "frames"\nfps = -nan\n', "recordings.canonical.fps", "finite"),
+    ('[recordings.canonical]\nvideo = "frames"\nfps = 0\n', "recordings.canonical.fps", "less than or"),
+    ('[recordings.canonical]\nvideo = "c.mp4"\nstart_time = 1969-12-31T23:59:59Z\n',
+     "recordings.canonical.start_time", "between 1970-01-01 and 2262-04-11"),
+    ('[recordings.canonical]\nvideo = "c.mp4"\nstart_time = 9999-01-01T00:00:00Z\n',
+     "recordings.canonical.start_time", "between 1970-01-01 and 2262-04-11"),
+    ('[recordings.canonical]\nvideo = "c.mp4"\n[camera]\nfx = nan\nfy = 1.0\ncx = 1.0\ncy = 1.0\n',
+     "camera.fx", "finite"),
+    ('[recordings.canonical]\nvideo = "c.mp4"\n[camera]\nfx = 0.0\nfy = 1.0\ncx = 1.0\ncy = 1.0\n',
+     "camera.fx", "less than or equal to the minimum"),
+    ('[recordings.canonical]\nvideo = "c.mp4"\n[camera]\nfx = 1.0\nfy = 1.0\ncx = -1.0\ncy = 1.0\n',
+     "camera.cx", "minimum of 0"),
+    ('[recordings.canonical]\nvideo = "c.mp4"\n[camera]\nfx = 1.0\nfy = 1.0\ncx = 1.0\ncy = 1.0\n'
+     "distortion = [0.1, inf]\n", "camera.distortion[1]", "finite"),
+])
+def test_manifest_numbers_have_ranges(study, tmp_path, text, where, message):
+    folder = tmp_path / "s"
+    folder.mkdir()
+    (folder / "session.toml").write_text('participant = "P01"\n' + text)
+    with pytest.raises(InputError) as err:
+        load_session(folder, study, check_files=False)
+    assert err.value.where == where and message in err.value.message
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("quad_sigma", math.nan, "expected a finite number, got nan"),
+    ("threads", 1000, "maximum of 64"),
+    ("mosaic_width", 10**6, "maximum of 16384"),
+])
+def test_study_numbers_have_ranges(key, value, message):
+    document = base_document()
+    document["detector"][key] = value
+    with pytest.raises(InputError) as err:
+        parse_study(document, "study.toml")
+    assert err.value.where == f"detector.{key}" and message in err.value.message
+
+
+def test_correction_times_are_finite(study):
+    document = tomllib.loads("[[canonical]]\nstep = 0\nt_start = inf\n")
+    with pytest.raises(InputError) as err:
+        parse_corrections(document, study, Path("corrections.toml"))
+    assert err.value.where == "canonical[0].t_start" and "finite" in err.value.message
+
+
+@pytest.mark.parametrize("argv, option, message", [
+    (["study", "reproduce", "--data", "D", "--out", "O", "--trials", "0"], "--trials",
+     "expected an integer 1-10000, got '0'"),
+    (["study", "reproduce", "--data", "D", "--out", "O", "--trials", "-1"], "--trials", "got '-1'"),
+    (["study", "reproduce", "--data", "D", "--out", "O", "--trials", "many"], "--trials",
+     "got 'many'"),
+    (["study", "reproduce", "--data", "D", "--out", "O", "--seed", "-1"], "--seed",
+     "expected an integer 0-4294967295, got '-1'"),
+    (["run", "S", "--out", "O", "--workers", "0"], "--workers", "expected an integer 1-64"),
+    (["run", "S", "--out", "O", "--trials", "1e3"], "--trials", "got '1e3'"),
+    (["study", "run", "S", "--out", "O", "--workers", "65"], "--workers", "got '65'"),
+    (["detect", "S", "--out", "O", "--workers", "-2"], "--workers", "got '-2'"),
+    (["simulate", "session", "--out", "O", "--fps", "0"], "--fps", "expected a number 1-120"),
+    (["simulate", "session", "--out", "O", "--fps", "nan"], "--fps", "got 'nan'"),
+    (["simulate", "session", "--out", "O", "--width", "100000"], "--width",
+     "expected an even integer 320-3840, got '100000'"),
+    (["simulate", "session", "--out", "O", "--height", "241"], "--height", "even integer 240-2160"),
+    (["simulate", "session", "--out", "O", "--participant", "0"], "--participant",
+     "expected an integer 1-999999"),
+    (["simulate", "session", "--out", "O", "--seed", "4294967296"], "--seed", "0-4294967295"),
+    (["simulate", "study", "--out", "O", "--participants", "0"], "--participants",
+     "expected an integer 1-1000, got '0'"),
+    (["simulate", "study", "--out", "O", "--participants", "1001"], "--participants", "1-1000"),
+    (["simulate", "study", "--out", "O", "--width", "0"], "--width", "even integer 320-3840"),
+    (["simulate", "session", "--out", "O", "--profile", "easy"], "--profile", "invalid choice"),
+])
+def test_cli_numbers_have_ranges(tmp_path, capsys, monkeypatch, argv, option, message):
+    monkeypatch.chdir(tmp_path)
+    err = one_line_error(capsys, argv)
+    assert err.startswith(f"error: {option}: ") and message in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_usage_errors_are_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    err = one_line_error(capsys, ["run"])
+    assert "required: session" in err and "pipeline run --help" in err
+    err = one_line_error(capsys, ["run", "S", "--colour"])
+    assert "unrecognized arguments: --colour" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_smallest_trial_count_runs(study, tmp_path, capsys):
+    simulate_study(study, tmp_path / "data", 2, seed=0)
+    assert main(["study", "reproduce", "--data", str(tmp_path / "data"), "--out",
+                 str(tmp_path / "out"), "--trials", "1"]) == 0
+    predictions = pd.read_parquet(tmp_path / "out" / "predictions.parquet")
+    assert predictions.accuracy.notna().all()
+
+
 # ------------------------------------------------------------- 9: lenient inputs
 
 

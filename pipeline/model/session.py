@@ -18,6 +18,8 @@ from pipeline.model.names import check_name
 from pipeline.model.study import Study
 
 MANIFEST = "session.toml"
+_EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.UTC)
+_LAST = dt.datetime(2262, 4, 11, tzinfo=dt.UTC)
 
 
 @dataclass(frozen=True)
@@ -95,6 +97,9 @@ def _start_time_ns(value: Any, file: Path, where: str) -> int:
                              f"2026-01-31T14:05:00Z, got '{value}'") from None
     if moment.tzinfo is None:
         raise InputError(file, where, "expected a time zone (e.g. 'Z' or '+01:00')")
+    if not _EPOCH <= moment < _LAST:  # log times are unsigned; int64 nanoseconds end in 2262
+        raise InputError(file, where, f"expected a time between 1970-01-01 and 2262-04-11, got "
+                         f"{moment.isoformat()}")
     return int(moment.timestamp()) * 1_000_000_000 + moment.microsecond * 1000
 
 
