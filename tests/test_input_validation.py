@@ -337,6 +337,79 @@ def test_non_ascii_digits_are_not_action_ids(study, tmp_path):
         read_published_demonstrations(path, study.canonical, ["P01"])
 
 
+# ------------------------------------------------------------- 14: catch what you mean
+
+
+@pytest.fixture()
+def recording(tmp_path: Path) -> Path:
+    from pipeline.ingest import ingest_recording
+
+    write_video(tmp_path / "c.mp4", frames=8)
+    return ingest_recording(tmp_path / "c.mp4", tmp_path / "out" / "c.mcap", participant="P01",
+                            task="canonical").path
+
+
+class GeneratorBug(RuntimeError):
+    pass
+
+
+def test_a_bug_in_a_new_channel_keeps_its_traceback(recording):
+    before = recording.read_bytes()
+
+    def messages():
+        yield 0, {"frame": 0}
+        raise GeneratorBug("a bug in the stage")
+
+    with pytest.raises(GeneratorBug) as info:
+        rewrite_mcap(recording, [json_channel("/test", "tag_detections", messages())])
+    assert any(frame.name == "messages" for frame in info.traceback)
+    assert recording.read_bytes() == before
+    assert sorted(p.name for p in recording.parent.iterdir()) == ["c.mcap"]
+
+
+@pytest.mark.parametrize("cut", [0.3, 0.6, 0.95])
+def test_a_damaged_mcap_is_still_an_input_error(recording, cut):
+    data = recording.read_bytes()
+    recording.write_bytes(data[: int(len(data) * cut)])
+    with pytest.raises(InputError) as err:
+        rewrite_mcap(recording, [json_channel("/test", "tag_detections", [(0, {"frame": 0})])])
+    assert err.value.file == str(recording) and "not a readable MCAP" in err.value.message
+    assert sorted(p.name for p in recording.parent.iterdir()) == ["c.mcap"]
+
+
+def test_up_to_date_checks_redo_unreadable_outputs_but_keep_bugs(recording, monkeypatch):
+    table = recording.parent / "t.parquet"
+    for content in (b"", b"not parquet", None):
+        if content is None:
+            pd.DataFrame({"a": [1]}).to_parquet(table)  # readable, but without provenance
+        else:
+            table.write_bytes(content)
+        assert not jobs_session._is_current(table, {}, {})
+    recording.with_suffix(".broken").write_bytes(b"\x89MCAP0\r\n" + b"\0" * 40)
+    from pipeline.model.session import Recording
+
+    rec = Recording("canonical", recording.parent.parent / "c.mp4", None, 0, None)
+    assert not jobs_session.ingest_is_current(recording.with_suffix(".broken"), rec, False)
+    assert jobs_session.ingest_is_current(recording, rec, False)
+
+    def bug(*args, **kwargs):
+        raise GeneratorBug("a bug in the reader")
+
+    monkeypatch.setattr(jobs_session, "read_provenance", bug)
+    with pytest.raises(GeneratorBug):
+        jobs_session._is_current(table, {}, {})
+    monkeypatch.setattr(jobs_session, "read_recording_metadata", bug)
+    with pytest.raises(GeneratorBug):
+        jobs_session.ingest_is_current(recording, rec, False)
+
+
+def test_video_reader_turns_a_damaged_mcap_into_an_input_error(recording):
+    data = recording.read_bytes()
+    recording.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match="not a readable MCAP"):
+        list(iter_video_messages(recording))
+
+
 # ------------------------------------------------------------- 15: one participant's bad row
 
 

@@ -20,8 +20,8 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from pipeline.io.atomic import atomic_path
+from pipeline.io.mcap_video import MCAP_READ_ERRORS, open_mcap, reading, unreadable
 from pipeline.io.schemas import schema_dir
-from pipeline.model.errors import InputError
 
 CHUNK_BYTES = 1 << 20
 
@@ -58,8 +58,10 @@ def protobuf_channel(topic: str, message_type: type,
                       payloads)
 
 
-def _existing(reader: Any, drop: set[str]) -> Iterator[tuple[int, int, str, Any, Any, Any]]:
-    for order, (schema, channel, message) in enumerate(reader.iter_messages(log_time_order=True)):
+def _existing(path: Path, reader: Any, drop: set[str]) -> Iterator[tuple[int, int, str, Any, Any, Any]]:
+    """The file's messages; the reader's errors become InputError (not the new channels')."""
+    messages = reading(path, reader.iter_messages(log_time_order=True))
+    for order, (schema, channel, message) in enumerate(messages):
         if channel.topic not in drop:
             yield message.log_time, 0, str(order), schema, channel, message
 
@@ -78,17 +80,14 @@ def rewrite_mcap(path: str | Path, add: Iterable[NewChannel] = (),
     add = list(add)
     drop = set(replace_topics) | {c.topic for c in add}
     metadata = dict(metadata or {})
-    try:
-        source = path.open("rb")
-    except OSError as exc:
-        raise InputError(path, None, f"cannot read MCAP ({exc.strerror})") from None
+    source = open_mcap(path)
     with source, atomic_path(path) as tmp, tmp.open("wb") as sink:
         reader = make_reader(source)
         try:
             header = reader.get_header()
             old_metadata = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
-        except Exception as exc:  # the mcap reader raises many types on corrupt files
-            raise InputError(path, None, f"not a readable MCAP file: {exc}") from None
+        except MCAP_READ_ERRORS as exc:
+            raise unreadable(path, exc) from None
         writer = Writer(sink, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         writer.start(profile=header.profile, library=header.library)
         schema_ids: dict[Any, int] = {}
@@ -99,28 +98,25 @@ def rewrite_mcap(path: str | Path, add: Iterable[NewChannel] = (),
                                          channel.schema_data)
             new_channel_ids.append(writer.register_channel(channel.topic, channel.message_encoding,
                                                            sid))
-        streams = [_existing(reader, drop)] + [_added(i, c) for i, c in enumerate(add)]
-        try:
-            for t, origin, _, a, b, c in heapq.merge(*streams, key=lambda r: (r[0], r[1])):
-                if origin:
-                    writer.add_message(new_channel_ids[origin - 1], t, c, t)
-                    continue
-                schema, channel, message = a, b, c
-                if channel.id not in channel_ids:
-                    sid = 0
-                    if schema is not None:
-                        if schema.id not in schema_ids:
-                            schema_ids[schema.id] = writer.register_schema(
-                                schema.name, schema.encoding, schema.data)
-                        sid = schema_ids[schema.id]
-                    channel_ids[channel.id] = writer.register_channel(
-                        channel.topic, channel.message_encoding, sid, dict(channel.metadata))
-                writer.add_message(channel_ids[channel.id], message.log_time, message.data,
-                                   message.publish_time, message.sequence)
-        except InputError:
-            raise
-        except Exception as exc:
-            raise InputError(path, None, f"not a readable MCAP file: {exc}") from None
+        # A damaged file raises InputError from `_existing`; an error of a new channel's
+        # messages (the stage that made them) keeps its type and traceback.
+        streams = [_existing(path, reader, drop)] + [_added(i, c) for i, c in enumerate(add)]
+        for t, origin, _, a, b, c in heapq.merge(*streams, key=lambda r: (r[0], r[1])):
+            if origin:
+                writer.add_message(new_channel_ids[origin - 1], t, c, t)
+                continue
+            schema, channel, message = a, b, c
+            if channel.id not in channel_ids:
+                sid = 0
+                if schema is not None:
+                    if schema.id not in schema_ids:
+                        schema_ids[schema.id] = writer.register_schema(
+                            schema.name, schema.encoding, schema.data)
+                    sid = schema_ids[schema.id]
+                channel_ids[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, sid, dict(channel.metadata))
+            writer.add_message(channel_ids[channel.id], message.log_time, message.data,
+                               message.publish_time, message.sequence)
         for name, record in old_metadata:
             if name not in metadata:
                 writer.add_metadata(name, record)

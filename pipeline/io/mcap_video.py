@@ -2,39 +2,83 @@
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, TypeVar
 
 from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
+from google.protobuf.message import DecodeError
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from mcap.stream_reader import CRCValidationError
 from mcap_protobuf.decoder import DecoderFactory
+from zstandard import ZstdError
 
 from pipeline.io.layout import RECORDING_METADATA, VIDEO_TOPIC
+from pipeline.model.errors import InputError
+
+# What reading a damaged or foreign MCAP raises: the mcap reader's own errors and those of
+# the record parsing, decompression and protobuf decoding under it (found by truncating and
+# overwriting bytes of real recordings). Anything else is a bug and keeps its traceback.
+MCAP_READ_ERRORS: tuple[type[Exception], ...] = (
+    McapError, CRCValidationError, ZstdError, DecodeError, struct.error, EOFError, OverflowError,
+    UnicodeDecodeError, KeyError)
+
+T = TypeVar("T")
+
+
+def unreadable(mcap_path: str | Path, exc: BaseException) -> InputError:
+    return InputError(mcap_path, None, f"not a readable MCAP file: {type(exc).__name__}: {exc}")
+
+
+def open_mcap(mcap_path: str | Path) -> IO[bytes]:
+    try:
+        return open(mcap_path, "rb")
+    except OSError as exc:
+        raise InputError(mcap_path, None, f"cannot read MCAP ({exc.strerror})") from None
+
+
+def reading(mcap_path: str | Path, records: Iterator[T]) -> Iterator[T]:
+    """`records` (from an mcap reader) with the reader's errors, and only those, as InputError:
+    what the caller does with each record runs outside the `try`."""
+    while True:
+        try:
+            record = next(records)
+        except StopIteration:
+            return
+        except MCAP_READ_ERRORS as exc:
+            raise unreadable(mcap_path, exc) from None
+        yield record
 
 
 def iter_video_messages(mcap_path: str | Path) -> Iterator[tuple[int, CompressedVideo]]:
     """Yield (log_time_ns, foxglove.CompressedVideo) for each frame, in log-time order."""
-    with open(mcap_path, "rb") as handle:
+    with open_mcap(mcap_path) as handle:
         reader = make_reader(handle)
-        for _schema, _channel, message in reader.iter_messages(topics=[VIDEO_TOPIC],
-                                                               log_time_order=True):
-            yield message.log_time, CompressedVideo.FromString(message.data)
+        for _schema, _channel, message in reading(mcap_path, reader.iter_messages(
+                topics=[VIDEO_TOPIC], log_time_order=True)):
+            try:
+                video = CompressedVideo.FromString(message.data)
+            except DecodeError as exc:
+                raise unreadable(mcap_path, exc) from None
+            yield message.log_time, video
 
 
 def iter_decoded_messages(mcap_path: str | Path, topic: str) -> Iterator[tuple[int, Any]]:
     """Yield (log_time_ns, decoded message) of any protobuf channel, e.g. the calibration."""
-    with open(mcap_path, "rb") as handle:
+    with open_mcap(mcap_path) as handle:
         reader = make_reader(handle, decoder_factories=[DecoderFactory()])
-        for _schema, _channel, message, decoded in reader.iter_decoded_messages(topics=[topic]):
+        for _schema, _channel, message, decoded in reading(
+                mcap_path, reader.iter_decoded_messages(topics=[topic])):
             yield message.log_time, decoded
 
 
 def read_recording_metadata(mcap_path: str | Path, name: str = RECORDING_METADATA) -> dict[str, str]:
     """The key/value metadata record `name` (empty dict if the file has none)."""
-    with open(mcap_path, "rb") as handle:
+    with open_mcap(mcap_path) as handle:
         reader = make_reader(handle)
-        for record in reader.iter_metadata():
+        for record in reading(mcap_path, reader.iter_metadata()):
             if record.name == name:
                 return dict(record.metadata)
     return {}

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
+import pyarrow as pa
 
 from pipeline.io.atomic import write_text_atomic
 from pipeline.io.layout import (
@@ -74,7 +75,7 @@ def ingest_is_current(target: Path, recording: Recording, salvage: bool) -> bool
 
     try:
         meta = read_recording_metadata(target)
-    except Exception:  # an unreadable old output is simply redone
+    except InputError:  # an unreadable old output is simply redone
         return False
     return (meta.get("source_sha256") == source_sha256(recording.video)
             and meta.get("start_time_ns") == str(recording.start_time_ns)
@@ -134,8 +135,8 @@ def _is_current(target: Path, inputs: dict[str, str], parameters: dict[str, Any]
         return False
     try:
         record = read_provenance(target)
-    except Exception:  # an old or foreign file is simply redone
-        return False
+    except (OSError, pa.ArrowException, KeyError, json.JSONDecodeError):
+        return False  # not Parquet, or without (readable) provenance: an old or foreign file is redone
     digests = {name: entry.get("sha256") for name, entry in record.get("inputs", {}).items()}
     return digests == inputs and record.get("parameters") == json.loads(json.dumps(parameters))
 
