@@ -19,7 +19,7 @@ import tomli_w
 
 from pipeline.cli import main
 from pipeline.io.mcap_rewrite import json_channel, rewrite_mcap
-from pipeline.io.mcap_video import iter_video_messages
+from pipeline.io.mcap_video import iter_video_messages, read_recording_metadata
 from pipeline.io.schemas import load_json_schema
 from pipeline.jobs import session as jobs_session
 from pipeline.join.demonstrations import read_published_demonstrations, read_session_demonstration
@@ -403,11 +403,14 @@ def test_up_to_date_checks_redo_unreadable_outputs_but_keep_bugs(recording, monk
         jobs_session.ingest_is_current(recording, rec, False)
 
 
-def test_video_reader_turns_a_damaged_mcap_into_an_input_error(recording):
+@pytest.mark.parametrize("damage", ["half", "empty", "text"])
+def test_video_reader_turns_a_damaged_mcap_into_an_input_error(recording, damage):
     data = recording.read_bytes()
-    recording.write_bytes(data[: len(data) // 2])
+    recording.write_bytes({"half": data[: len(data) // 2], "empty": b"", "text": b"not an MCAP"}[damage])
     with pytest.raises(InputError, match="not a readable MCAP"):
         list(iter_video_messages(recording))
+    with pytest.raises(InputError, match="not a readable MCAP"):
+        read_recording_metadata(recording)
 
 
 # ------------------------------------------------------------- 15: one participant's bad row

@@ -82,8 +82,8 @@ def rewrite_mcap(path: str | Path, add: Iterable[NewChannel] = (),
     metadata = dict(metadata or {})
     source = open_mcap(path)
     with source, atomic_path(path) as tmp, tmp.open("wb") as sink:
-        reader = make_reader(source)
         try:
+            reader = make_reader(source)
             header = reader.get_header()
             old_metadata = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
         except MCAP_READ_ERRORS as exc:

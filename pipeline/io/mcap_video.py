@@ -29,7 +29,8 @@ T = TypeVar("T")
 
 
 def unreadable(mcap_path: str | Path, exc: BaseException) -> InputError:
-    return InputError(mcap_path, None, f"not a readable MCAP file: {type(exc).__name__}: {exc}")
+    detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    return InputError(mcap_path, None, f"not a readable MCAP file ({detail})")
 
 
 def open_mcap(mcap_path: str | Path) -> IO[bytes]:
@@ -37,6 +38,14 @@ def open_mcap(mcap_path: str | Path) -> IO[bytes]:
         return open(mcap_path, "rb")
     except OSError as exc:
         raise InputError(mcap_path, None, f"cannot read MCAP ({exc.strerror})") from None
+
+
+def mcap_reader(mcap_path: str | Path, handle: IO[bytes], **options: Any) -> Any:
+    """`make_reader`, which already reads the magic: a foreign file is an InputError."""
+    try:
+        return make_reader(handle, **options)
+    except MCAP_READ_ERRORS as exc:
+        raise unreadable(mcap_path, exc) from None
 
 
 def reading(mcap_path: str | Path, records: Iterator[T]) -> Iterator[T]:
@@ -55,7 +64,7 @@ def reading(mcap_path: str | Path, records: Iterator[T]) -> Iterator[T]:
 def iter_video_messages(mcap_path: str | Path) -> Iterator[tuple[int, CompressedVideo]]:
     """Yield (log_time_ns, foxglove.CompressedVideo) for each frame, in log-time order."""
     with open_mcap(mcap_path) as handle:
-        reader = make_reader(handle)
+        reader = mcap_reader(mcap_path, handle)
         for _schema, _channel, message in reading(mcap_path, reader.iter_messages(
                 topics=[VIDEO_TOPIC], log_time_order=True)):
             try:
@@ -68,7 +77,7 @@ def iter_video_messages(mcap_path: str | Path) -> Iterator[tuple[int, Compressed
 def iter_decoded_messages(mcap_path: str | Path, topic: str) -> Iterator[tuple[int, Any]]:
     """Yield (log_time_ns, decoded message) of any protobuf channel, e.g. the calibration."""
     with open_mcap(mcap_path) as handle:
-        reader = make_reader(handle, decoder_factories=[DecoderFactory()])
+        reader = mcap_reader(mcap_path, handle, decoder_factories=[DecoderFactory()])
         for _schema, _channel, message, decoded in reading(
                 mcap_path, reader.iter_decoded_messages(topics=[topic])):
             yield message.log_time, decoded
@@ -77,7 +86,7 @@ def iter_decoded_messages(mcap_path: str | Path, topic: str) -> Iterator[tuple[i
 def read_recording_metadata(mcap_path: str | Path, name: str = RECORDING_METADATA) -> dict[str, str]:
     """The key/value metadata record `name` (empty dict if the file has none)."""
     with open_mcap(mcap_path) as handle:
-        reader = make_reader(handle)
+        reader = mcap_reader(mcap_path, handle)
         for record in reading(mcap_path, reader.iter_metadata()):
             if record.name == name:
                 return dict(record.metadata)
