@@ -473,3 +473,18 @@ def test_a_session_run_skips_other_rows_but_not_its_own(study, export):
     write_rows(export, duplicated)
     with pytest.raises(InputError, match="line 6, participant P01, column Q1: duplicated"):
         read_questionnaire(export, study, participants={"P01"})
+
+
+def test_lines_are_counted_in_the_file_not_in_rows(study, export, tmp_path):
+    """A quoted cell may span lines and blank lines are skipped: errors still name the
+    line where the row starts."""
+    rows = rows_of(export)
+    rows[3][rows[0].index("Q9")] = "first line\nsecond line"  # P01's explanation, two lines
+    rows[4][rows[0].index("Q7_1")] = "12"
+    write_rows(export, rows)
+    with pytest.raises(InputError, match="line 6, participant P02, column Q7_1: rating 12"):
+        read_questionnaire(export, study)
+    path = tmp_path / "demo.csv"
+    path.write_text('step,action,note\n0,0,"a\nlong note"\n\n1,fly,\n')
+    with pytest.raises(InputError, match="line 5, participant P07, column action: unknown action 'fly'"):
+        read_session_demonstration(path, study.canonical, "P07")

@@ -12,6 +12,7 @@ import math
 import re
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
@@ -25,14 +26,24 @@ _INTEGER = re.compile(r"-?[0-9]+")
 COLUMNS = ["participant", "task", "step", "action_id", "action", "source", "t_start", "t_end"]
 
 
-def _read_rows(path: Path) -> list[list[str]]:
+def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
+    """(file line where the row starts, cells) of every non-blank row."""
     try:
         with path.open(newline="", encoding="utf-8-sig") as handle:
-            return [row for row in csv.reader(handle) if any(cell.strip() for cell in row)]
+            return _numbered(csv.reader(handle))
     except OSError as exc:
         raise InputError(path, None, f"cannot read demonstrations ({exc.strerror})") from None
     except (csv.Error, UnicodeDecodeError) as exc:
         raise InputError(path, None, f"not a readable CSV file: {exc}") from None
+
+
+def _numbered(reader: Any) -> list[tuple[int, list[str]]]:
+    rows, start = [], 1
+    for row in reader:
+        if any(cell.strip() for cell in row):
+            rows.append((start, row))
+        start = reader.line_num + 1  # a quoted cell may span lines
+    return rows
 
 
 def check_feasible(path: Path, task: TaskSpec, participant: str, *, sequence: Sequence[int],
@@ -69,7 +80,7 @@ def read_published_demonstrations(path: str | Path, task: TaskSpec,
                                   participants: Sequence[str]) -> pd.DataFrame:
     """The authors' layout: rows = steps, columns = participants in survey row order."""
     path = Path(path)
-    rows = _read_rows(path)
+    rows = [row for _, row in _read_rows(path)]
     if len(rows) != task.n_steps:
         raise InputError(path, None, f"expected {task.n_steps} rows (steps of the {task.key} task), "
                          f"got {len(rows)}")
@@ -114,7 +125,8 @@ def read_session_demonstration(path: str | Path, task: TaskSpec, participant: st
                                *, source: str = "annotation") -> pd.DataFrame:
     """A tidy per-session CSV: `step, action[, t_start, t_end]`."""
     path = Path(path)
-    rows = _read_rows(path)
+    numbered = _read_rows(path)
+    rows = [row for _, row in numbered]
     if not rows:
         raise InputError(path, None, "empty file: expected a header 'step,action[,t_start,t_end]'")
     header = [h.strip().casefold() for h in rows[0]]
@@ -124,7 +136,7 @@ def read_session_demonstration(path: str | Path, task: TaskSpec, participant: st
                              "(expected step,action[,t_start,t_end])")
     col = {name: header.index(name) for name in header}
     records = []
-    for line, row in enumerate(rows[1:], start=2):
+    for line, row in numbered[1:]:
         cells = row + [""] * (len(header) - len(row))
         step_text = cells[col["step"]].strip()
         if not _INTEGER.fullmatch(step_text):

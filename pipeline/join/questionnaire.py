@@ -88,8 +88,11 @@ def read_questionnaire(path: str | Path, study: Study, *,
             keep = [i for i, name in enumerate(header) if name not in drop]
             question = {header[i]: texts[i] if i < len(texts) else "" for i in keep}
             # Identifying values are never held: rows are cut to the kept columns as read.
-            rows = [(reader.line_num, [row[i] if i < len(row) else "" for i in keep])
-                    for row in reader if any(cell.strip() for cell in row)]
+            rows, start = [], reader.line_num + 1
+            for row in reader:
+                if any(cell.strip() for cell in row):
+                    rows.append((start, [row[i] if i < len(row) else "" for i in keep]))
+                start = reader.line_num + 1  # the file line where the next row starts
     except OSError as exc:
         raise InputError(path, None, f"cannot read questionnaire ({exc.strerror})") from None
     except (csv.Error, UnicodeDecodeError) as exc:
