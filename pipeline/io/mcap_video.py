@@ -29,7 +29,9 @@ T = TypeVar("T")
 
 
 def unreadable(mcap_path: str | Path, exc: BaseException) -> InputError:
-    detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    name = type(exc).__name__
+    name = f"{type(exc).__module__}.{name}" if name == "error" else name  # struct.error
+    detail = f"{name}: {exc}" if str(exc) else name
     return InputError(mcap_path, None, f"not a readable MCAP file ({detail})")
 
 

@@ -129,6 +129,15 @@ def _require(path: Path, stage: str) -> Path:
     return path
 
 
+def _read_output(path: Path, stage: str) -> pd.DataFrame:
+    """An earlier stage's Parquet output; a damaged one is bad input naming the stage to redo."""
+    try:
+        return pd.read_parquet(path)
+    except (OSError, pa.ArrowException) as exc:
+        raise InputError(path, None, f"not a readable Parquet file ({exc}); redo it with "
+                         f"`pipeline {stage} SESSION --force`") from None
+
+
 def _is_current(target: Path, inputs: dict[str, str], parameters: dict[str, Any]) -> bool:
     """An output is current when its provenance names the same input digests and parameters."""
     if not target.is_file():
@@ -197,7 +206,7 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
         detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
         meta = read_recording_metadata(mcap) if mcap.is_file() else {}
         t0 = int(meta["start_time_ns"]) if "start_time_ns" in meta else None
-        seg = segment_recording(pd.read_parquet(detections_file), study, task=task,
+        seg = segment_recording(_read_output(detections_file, "detect"), study, task=task,
                                 participant=session.participant,
                                 corrections=corrections, detect_quality=detect_quality, t0_ns=t0)
         sources: dict[str, str | Path | tuple[str | Path, str]] = {
@@ -231,8 +240,8 @@ def session_demonstrations(study: Study, session: Session, out_dir: Path) -> lis
             frames.append(read_session_demonstration(recording.demonstration, study.tasks[task],
                                                      session.participant))
             continue
-        actions = pd.read_parquet(_require(output_path(out_dir, session, task, kind=ACTIONS),
-                                           "segment"))
+        actions = _read_output(_require(output_path(out_dir, session, task, kind=ACTIONS),
+                                        "segment"), "segment")
         frames.append(actions.assign(source="video")[DEMONSTRATION_COLUMNS])
     return frames
 
