@@ -1,0 +1,656 @@
+"""The bad-input matrix (issue 9, section 2): one table of cases across every input.
+
+Each case damages one input of a small, known-good world (a synthetic study in the
+published layout, an annotated session, a session with two tiny videos, an ingested
+MCAP, a session with detections), runs one command in-process through
+`pipeline.cli.main` and checks what a user is promised:
+
+- the exit code (2 bad input; 1 a recording failed and the others went on; 0 salvaged);
+- the one line saying what is wrong: `error: FILE: WHERE: WHAT` alone on stderr for exit 2,
+  else the failed recording's line in what was printed;
+- no traceback;
+- every file that was there before is byte-identical afterwards, and no file or folder
+  is left that the case does not expect (no partial output, no temporary file).
+
+Cases that another branch of issue 9 fixes are marked `xfail(strict=True)` with the
+branch: the lead flips them when merging.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import re
+import shutil
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+import tomli_w
+
+from pipeline import cli
+from pipeline.cli import main
+from pipeline.ingest import ingest_recording
+from pipeline.io.mcap_rewrite import rewrite_mcap
+from pipeline.model.study import load_study
+from pipeline.simulate.study import simulate_study
+from tests.helpers import ROOT
+from tests.test_segment import canonical_script
+from tests.video_fixtures import truncate, write_video
+
+STUDY_TOML = ROOT / "sessions" / "study.toml"
+H9A = pytest.mark.xfail(strict=True, reason="issue 9 defects 1 and 5 (output folders), fixed on branch h9a")
+H9C = pytest.mark.xfail(strict=True, reason="issue 9 defect 3, fixed on branch h9c")
+
+# ------------------------------------------------------------------ the world every case starts from
+
+MANIFEST_ANN = ('participant = "P01"\nquestionnaire = "../../data/survey_data.csv"\n'
+                '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
+                '[recordings.actual]\ndemonstration = "actual.csv"\n')
+MANIFEST_VID = ('participant = "P01"\n[recordings.canonical]\nvideo = "canonical.mp4"\n'
+                '[recordings.actual]\nvideo = "actual.mp4"\n')
+MANIFEST_ONE = 'participant = "P01"\n[recordings.canonical]\nvideo = "canonical.mp4"\n'
+
+
+def _audio_only(path: Path) -> Path:
+    with av.open(str(path), "w", format="mp4") as out:
+        stream = out.add_stream("aac", rate=16_000)
+        for i in range(12):
+            frame = av.AudioFrame.from_ndarray(np.zeros((1, 1024), np.float32), format="fltp",
+                                               layout="mono")
+            frame.sample_rate, frame.pts = 16_000, i * 1024
+            out.mux(stream.encode(frame))
+        out.mux(stream.encode(None))
+    return path
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Built once; every case works on its own copy."""
+    root = tmp_path_factory.mktemp("world")
+    shutil.copy(STUDY_TOML, root / "study.toml")
+    study = load_study(STUDY_TOML)
+    people = simulate_study(study, root / "data", 3, seed=2)
+    ann = root / "ann" / "P01"
+    ann.mkdir(parents=True)
+    for task in ("canonical", "actual"):
+        rows = "".join(f"{k + 1},{a}\n" for k, a in enumerate(people[0].sequences[task]))
+        (ann / f"{task}.csv").write_text("step,action\n" + rows)
+    (ann / "session.toml").write_text(MANIFEST_ANN)
+
+    sources = root / "sources"
+    sources.mkdir()
+    write_video(sources / "good.mp4", frames=15)
+    write_video(sources / "fast.mp4", frames=30, container_options={"movflags": "faststart"})
+    write_video(sources / "long.mp4", frames=90)  # ~0.9 MB: 64 KB in its middle hit real frames
+    _audio_only(sources / "audio.mp4")
+    write_video(sources / "mpeg4.avi", codec="mpeg4", frames=8)
+
+    vid = root / "vid" / "P01"
+    vid.mkdir(parents=True)
+    for task in ("canonical", "actual"):
+        shutil.copy(sources / "good.mp4", vid / f"{task}.mp4")
+    (vid / "session.toml").write_text(MANIFEST_VID)
+
+    later = root / "later" / "P01"
+    later.mkdir(parents=True)
+    shutil.copy(sources / "good.mp4", later / "canonical.mp4")
+    (later / "session.toml").write_text(MANIFEST_ONE)
+    ingest_recording(later / "canonical.mp4", root / "later" / "out" / "P01" / "canonical.mcap",
+                     participant="P01", task="canonical")
+
+    seg = root / "seg" / "P01"
+    seg.mkdir(parents=True)
+    shutil.copy(sources / "good.mp4", seg / "canonical.mp4")
+    (seg / "session.toml").write_text(MANIFEST_ONE)
+    (root / "seg" / "out" / "P01").mkdir(parents=True)
+    canonical_script()[0].detections().to_parquet(
+        root / "seg" / "out" / "P01" / "canonical.detections.parquet")
+    (root / "notes.txt").write_text("a user's notes, not the pipeline's\n")
+    return root
+
+
+# ------------------------------------------------------------------ editing the world
+
+
+def edit_csv(relative: str, change: Callable[[list[list[str]]], None]) -> Callable[[Path], None]:
+    def setup(root: Path) -> None:
+        path = root / relative
+        with path.open(newline="", encoding="utf-8-sig") as handle:
+            rows = list(csv.reader(handle))
+        change(rows)
+        with path.open("w", newline="") as handle:
+            csv.writer(handle).writerows(rows)
+    return setup
+
+
+SURVEY = "data/survey_data.csv"
+
+
+def survey_cell(line: int, column: str, value: str) -> Callable[[Path], None]:
+    """Set `column` of the survey's file line `line` (4 = the first participant, P01)."""
+    def change(rows: list[list[str]]) -> None:
+        rows[line - 1][rows[0].index(column)] = value
+    return edit_csv(SURVEY, change)
+
+
+def survey_drop(column: str) -> Callable[[Path], None]:
+    def change(rows: list[list[str]]) -> None:
+        k = rows[0].index(column)
+        for row in rows:
+            del row[k]
+    return edit_csv(SURVEY, change)
+
+
+def survey_duplicate_after_q1(rows: list[list[str]]) -> None:
+    """A second export tag Q7_1 right after Q1 (column 18): every later column shifts."""
+    k = rows[0].index("Q1") + 1
+    for n, row in enumerate(rows):
+        row.insert(k, ["Q7_1", "Explain", '{"ImportId":"x"}'][n] if n < 3 else "2")
+
+
+def write(relative: str, content: str | bytes) -> Callable[[Path], None]:
+    def setup(root: Path) -> None:
+        path = root / relative
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(content, bytes):
+            path.write_bytes(content)
+        else:
+            path.write_text(content)
+    return setup
+
+
+def replace(relative: str, old: str, new: str) -> Callable[[Path], None]:
+    def setup(root: Path) -> None:
+        path = root / relative
+        text = path.read_text()
+        assert old in text, (relative, old)
+        path.write_text(text.replace(old, new, 1))
+    return setup
+
+
+def delete(relative: str) -> Callable[[Path], None]:
+    return lambda root: (root / relative).unlink()
+
+
+def copy(source: str, target: str) -> Callable[[Path], None]:
+    return lambda root: shutil.copy(root / source, root / target)
+
+
+def steps(*setups: Callable[[Path], None]) -> Callable[[Path], None]:
+    def setup(root: Path) -> None:
+        for one in setups:
+            one(root)
+    return setup
+
+
+def random_bytes(size: int = 4096, seed: int = 5) -> bytes:
+    return np.random.default_rng(seed).bytes(size)
+
+
+def corrupt_middle(source: str, target: str, size: int = 64 * 1024) -> Callable[[Path], None]:
+    def setup(root: Path) -> None:
+        data = bytearray((root / source).read_bytes())
+        middle = len(data) // 2
+        data[middle: middle + size] = np.random.default_rng(3).bytes(size)
+        (root / target).write_bytes(bytes(data))
+    return setup
+
+
+def cut(relative: str, fraction: float = 0.5) -> Callable[[Path], None]:
+    return lambda root: truncate(root / relative, root / relative, fraction)
+
+
+def escaping_task_key(root: Path) -> None:
+    path = root / "study.toml"
+    document = tomllib.loads(path.read_text())
+    document["tasks"]["../../ESCAPED"] = document["tasks"].pop("canonical")
+    document["rig"]["tasks"]["../../ESCAPED"] = document["rig"]["tasks"].pop("canonical")
+    document["canonical_task"] = "../../ESCAPED"
+    path.write_text(tomli_w.dumps(document))
+
+
+def drop_video_channel(root: Path) -> None:
+    rewrite_mcap(root / "later/out/P01/canonical.mcap", replace_topics=["/overhead/video"])
+
+
+# ------------------------------------------------------------------ the commands
+
+
+def study_flag(command: str) -> tuple[str, str]:
+    return ("--study-toml" if command == "review" else "--study", "{root}/study.toml")
+
+
+def reproduce(*extra: str, out: str = "{root}/result") -> tuple[str, ...]:
+    return ("study", "reproduce", "--data", "{root}/data", "--out", out, "--trials", "2",
+            *study_flag("study"), *extra)
+
+
+def run_ann(*extra: str, out: str = "{root}/out") -> tuple[str, ...]:
+    return ("run", "{root}/ann/P01", "--out", out, "--trials", "2", *study_flag("run"), *extra)
+
+
+def stage(command: str, where: str, *extra: str, out: str | None = None) -> tuple[str, ...]:
+    return (command, f"{{root}}/{where}/P01", "--out", out or f"{{root}}/{where}/out",
+            *study_flag(command), *extra)
+
+
+def simulate_session(*extra: str) -> tuple[str, ...]:
+    return ("simulate", "session", "--out", "{root}/simulated", *study_flag("simulate"), *extra)
+
+
+@dataclass(frozen=True)
+class Case:
+    id: str
+    argv: tuple[str, ...]
+    code: int
+    file: str | None   # the line's FILE ({root}-relative), or None
+    where: str | None  # its WHERE, literally
+    what: str          # its WHAT, a regular expression
+    setup: Callable[[Path], None] | None = None
+    new: tuple[str, ...] = ()  # files the command is expected to write (exit 0 or 1)
+    marks: tuple[pytest.MarkDecorator, ...] = ()
+
+
+Q = "{root}/" + SURVEY
+QS = "{root}/ann/P01/../../" + SURVEY  # the survey as the session names it
+ANN = "{root}/ann/P01/session.toml"
+CANON_CSV = "{root}/ann/P01/canonical.csv"
+CORR = "{root}/seg/P01/corrections.toml"
+MCAP = "{root}/later/out/P01/canonical.mcap"
+VIDEO = "{root}/vid/P01/canonical.mp4"
+STUDY = "{root}/study.toml"
+ACTUAL_MCAP = ("vid/out/P01/actual.mcap",)
+BOTH_MCAPS = ("vid/out/P01/actual.mcap", "vid/out/P01/canonical.mcap")
+NAME_RULE = re.escape("expected letters, digits, '_' or '-', starting with a letter or digit, "
+                      "at most 64 characters (it becomes part of a file name)")
+e = re.escape
+
+CASES = [
+    # ---------------------------------------------------------------- questionnaire
+    Case("questionnaire-duplicate-column", reproduce(), 2, Q, "row 1, columns 19 and 20",
+         e("duplicate column name 'Q7_1'"), edit_csv(SURVEY, survey_duplicate_after_q1)),
+    Case("questionnaire-rating-above-scale", reproduce(), 2, Q, "line 5, participant P02, column Q14_5",
+         e("rating 8 outside 1-7"), survey_cell(5, "Q14_5", "8")),
+    Case("questionnaire-rating-below-scale", reproduce(), 2, Q, "line 4, participant P01, column Q7_1",
+         e("rating 0 outside 1-7"), survey_cell(4, "Q7_1", "0")),
+    Case("questionnaire-rating-text", reproduce(), 2, Q, "line 6, participant P03, column Q8_3",
+         e("expected a rating 1-7, got 'lots'"), survey_cell(6, "Q8_3", "lots")),
+    Case("questionnaire-rating-fraction", reproduce(), 2, Q, "line 4, participant P01, column Q7_1",
+         e("expected a rating 1-7, got '4.5'"), survey_cell(4, "Q7_1", "4.5")),
+    Case("questionnaire-rating-huge", reproduce(), 2, Q, "line 4, participant P01, column Q7_1",
+         e("rating " + "9" * 400 + " outside 1-7"), survey_cell(4, "Q7_1", "9" * 400)),
+    Case("questionnaire-rating-missing", reproduce(), 2, Q, "line 4, participant P01, column Q14_1",
+         e("missing physical rating of 'insert main wing'"), survey_cell(4, "Q14_1", "")),
+    Case("questionnaire-rating-with-newline", reproduce(), 2, Q, "line 4, participant P01, column Q7_1",
+         e("expected a rating 1-7, got '3\\n4'"), survey_cell(4, "Q7_1", "3\n4")),
+    Case("questionnaire-participant-negative", reproduce(), 2, Q, "line 5, column Q1",
+         e("expected a participant number (0, 1, 2, ...), got '-4'"), survey_cell(5, "Q1", "-4")),
+    Case("questionnaire-participant-text", reproduce(), 2, Q, "line 5, column Q1",
+         e("expected a participant number (0, 1, 2, ...), got 'P2'"), survey_cell(5, "Q1", "P2")),
+    Case("questionnaire-participant-duplicated", reproduce(), 2, Q, "line 6, participant P01, column Q1",
+         e("duplicated participant"), survey_cell(6, "Q1", "1")),
+    Case("questionnaire-rating-column-missing", reproduce(), 2, Q, "column Q14_5",
+         e("physical rating of 'screw propeller' (actual) is missing"), survey_drop("Q14_5")),
+    Case("questionnaire-id-column-missing", reproduce(), 2, Q, "column Q1",
+         e("participant id column (questionnaire.participant_column) is missing"), survey_drop("Q1")),
+    Case("questionnaire-explanation-column-missing", reproduce(), 2, Q, "column Q9",
+         e("explanation column is missing"), survey_drop("Q9")),
+    Case("questionnaire-no-importid-row", reproduce(), 2, Q, "row 3",
+         e('expected the Qualtrics ImportId header row ({"ImportId": ...})'),
+         edit_csv(SURVEY, lambda rows: rows.pop(2))),
+    Case("questionnaire-empty", reproduce(), 2, Q, None,
+         e("expected a Qualtrics legacy export with three header rows"), write(SURVEY, "")),
+    Case("questionnaire-binary", reproduce(), 2, Q, None, "not a readable CSV file: 'utf-8' codec .*",
+         write(SURVEY, random_bytes())),
+    Case("questionnaire-control-character", reproduce(), 2, Q, "line 4, participant P01, column Q7_1",
+         e("expected a rating 1-7, got '3\\x00'"), survey_cell(4, "Q7_1", "3\x00")),
+    Case("questionnaire-own-row-in-a-session-run", run_ann(), 2, QS, "line 4, participant P01, column Q7_1",
+         e("rating 9 outside 1-7"), survey_cell(4, "Q7_1", "9")),
+    Case("questionnaire-session-participant-absent", run_ann(), 2, QS, "participant P09",
+         e("not in the export (no row has it in column Q1)"),
+         replace("ann/P01/session.toml", '"P01"', '"P09"')),
+    Case("questionnaire-file-missing", run_ann(), 2, ANN, "questionnaire",
+         "file not found: .*survey_data.csv",
+         delete(SURVEY)),
+
+    # ---------------------------------------------------------------- demonstrations, published layout
+    Case("published-demo-missing-row", reproduce(), 2, "{root}/data/canonical_demos.csv", None,
+         e("expected 6 rows (steps of the canonical task), got 5"),
+         edit_csv("data/canonical_demos.csv", lambda rows: rows.pop())),
+    Case("published-demo-not-an-id", reproduce(), 2, "{root}/data/canonical_demos.csv",
+         "row 2, column 1, participant P01", e("expected an action id 0-5 of the canonical task, got 'x'"),
+         edit_csv("data/canonical_demos.csv", lambda rows: rows[1].__setitem__(0, "x"))),
+    Case("published-demo-superscript-digit", reproduce(), 2, "{root}/data/complex_demos.csv",
+         "row 1, column 2, participant P02", e("expected an action id 0-7 of the actual task, got '²'"),
+         edit_csv("data/complex_demos.csv", lambda rows: rows[0].__setitem__(1, "²"))),
+    Case("published-demo-id-out-of-range", reproduce(), 2, "{root}/data/canonical_demos.csv",
+         "row 1, column 3, participant P03", e("expected an action id 0-5 of the canonical task, got '9'"),
+         edit_csv("data/canonical_demos.csv", lambda rows: rows[0].__setitem__(2, "9"))),
+    Case("published-demo-infeasible", reproduce(), 2, "{root}/data/canonical_demos.csv",
+         "participant P01, step 0, action 3 'screw long bolt'", "infeasible canonical demonstration: .*",
+         edit_csv("data/canonical_demos.csv", lambda rows: [
+             row.__setitem__(0, str(a)) for row, a in zip(rows, (3, 0, 1, 4, 2, 5), strict=True)])),
+    Case("published-demo-missing-column", reproduce(), 2, "{root}/data/canonical_demos.csv",
+         "row 3, column 3, participant P03", e("missing: expected one column per participant (3), got 2"),
+         edit_csv("data/canonical_demos.csv", lambda rows: rows[2].pop())),
+    Case("published-demo-extra-column", reproduce(), 2, "{root}/data/complex_demos.csv", None,
+         e("4 columns but the questionnaire has 3 participants"),
+         edit_csv("data/complex_demos.csv", lambda rows: [row.append("0") for row in rows])),
+    Case("published-demo-file-missing", reproduce(), 2, "{root}/data/complex_demos.csv", None,
+         "missing: expected the published layout .*", delete("data/complex_demos.csv")),
+    Case("published-demo-binary", reproduce(), 2, "{root}/data/complex_demos.csv", None,
+         "not a readable CSV file: .*", write("data/complex_demos.csv", random_bytes())),
+
+    # ---------------------------------------------------------------- demonstrations, session CSV
+    Case("session-demo-t-start-inf", run_ann(), 2, CANON_CSV, "line 2, column t_start",
+         e("expected a finite number of seconds, got 'inf'"),
+         write("ann/P01/canonical.csv", "step,action,t_start\n0,0,inf\n1,1,2\n")),
+    Case("session-demo-t-start-nan", run_ann(), 2, CANON_CSV, "line 3, column t_start",
+         e("expected a finite number of seconds, got 'nan'"),
+         write("ann/P01/canonical.csv", "step,action,t_start\n0,0,1\n1,1,nan\n")),
+    Case("session-demo-t-end-overflow", run_ann(), 2, CANON_CSV, "line 2, column t_end",
+         e("expected a finite number of seconds, got '1e400'"),
+         write("ann/P01/canonical.csv", "step,action,t_start,t_end\n0,0,1,1e400\n")),
+    Case("session-demo-negative-time", run_ann(), 2, CANON_CSV, "line 2, column t_start",
+         e("expected seconds >= 0, got -1.0"),
+         write("ann/P01/canonical.csv", "step,action,t_start\n0,0,-1\n")),
+    Case("session-demo-end-before-start", run_ann(), 2, CANON_CSV, "line 2",
+         e("t_end 1.0 is before t_start 2.0"),
+         write("ann/P01/canonical.csv", "step,action,t_start,t_end\n0,0,2,1\n")),
+    Case("session-demo-unknown-action", run_ann(), 2, CANON_CSV, "line 3, participant P01, column action",
+         "unknown action 'fly' for the canonical task .*",
+         write("ann/P01/canonical.csv", "step,action\n0,0\n1,fly\n")),
+    Case("session-demo-no-step-column", run_ann(), 2, CANON_CSV, "header",
+         e("missing column 'step' (expected step,action[,t_start,t_end])"),
+         write("ann/P01/canonical.csv", "n,action\n0,0\n")),
+    Case("session-demo-step-gap", run_ann(), 2, CANON_CSV, "column step",
+         e("expected consecutive steps from 0 or 1, got [0, 2]"),
+         write("ann/P01/canonical.csv", "step,action\n0,0\n2,1\n")),
+    Case("session-demo-superscript-step", run_ann(), 2, CANON_CSV, "line 2, column step",
+         e("expected an integer, got '²'"), write("ann/P01/canonical.csv", "step,action\n²,0\n")),
+    Case("session-demo-infeasible", run_ann(), 2, CANON_CSV,
+         "participant P01, step 0, action 3 'screw long bolt'", "infeasible canonical demonstration: .*",
+         write("ann/P01/canonical.csv", "step,action\n0,3\n1,0\n2,1\n3,4\n4,2\n5,5\n")),
+    Case("session-demo-empty", run_ann(), 2, CANON_CSV, None,
+         e("empty file: expected a header 'step,action[,t_start,t_end]'"),
+         write("ann/P01/canonical.csv", "")),
+    Case("session-demo-binary", run_ann(), 2, CANON_CSV, None, "not a readable CSV file: .*",
+         write("ann/P01/canonical.csv", random_bytes())),
+
+    # ---------------------------------------------------------------- study.toml
+    Case("study-not-toml", reproduce(), 2, STUDY, None, "not valid TOML: .*",
+         write("study.toml", "name = \n")),
+    Case("study-not-utf8", reproduce(), 2, STUDY, None, "not valid TOML: .*",
+         write("study.toml", b"\xff\xfe")),
+    Case("study-missing", reproduce(), 2, STUDY, None,
+         e("cannot read study file (No such file or directory)"),
+         delete("study.toml")),
+    Case("study-escaping-task-key", stage("ingest", "vid"), 2, STUDY, "rig.tasks",
+         e("key '../../ESCAPED': ") + NAME_RULE, escaping_task_key),
+    Case("study-unknown-required-action", reproduce(), 2, STUDY, "tasks.actual.actions[4].requires[0]",
+         e("unknown action 'insert bolt'"),
+         replace("study.toml", 'action = "insert long bolt into main wing", count',
+                 'action = "insert bolt", count')),
+    Case("study-unknown-canonical-task", reproduce(), 2, STUDY, "canonical_task",
+         "unknown task 'warmup' .*", replace("study.toml", 'canonical_task = "canonical"',
+                                             'canonical_task = "warmup"')),
+    Case("study-participant-format-escapes", reproduce(), 2, STUDY, "questionnaire.participant_format",
+         e("'../P{:02d}' makes '../P00' of User ID 0: ") + NAME_RULE,
+         replace("study.toml", 'participant_format = "P{:02d}"', 'participant_format = "../P{:02d}"')),
+    Case("study-scale-reversed", reproduce(), 2, STUDY, "questionnaire.scale",
+         e("expected [low, high] with low < high, got [7, 1]"),
+         replace("study.toml", "scale = [1, 7]", "scale = [7, 1]")),
+    Case("study-detector-nan", stage("detect", "later", "--force"), 2, STUDY, "detector.quad_sigma",
+         e("expected a finite number, got nan"),
+         replace("study.toml", "quad_sigma = 0.0", "quad_sigma = nan")),
+    Case("study-detector-threads", stage("detect", "later", "--force"), 2, STUDY, "detector.threads",
+         e("1000 is greater than the maximum of 64"),
+         replace("study.toml", "threads = 1 ", "threads = 1000 ")),
+
+    # ---------------------------------------------------------------- session.toml
+    Case("session-not-toml", run_ann(), 2, ANN, None, "not valid TOML: .*",
+         write("ann/P01/session.toml", "[")),
+    Case("session-manifest-missing", ("run", "{root}/ann", *study_flag("run")), 2, "{root}/ann/session.toml",
+         None, e("cannot read session manifest (No such file or directory)")),
+    Case("session-participant-newline", run_ann(), 2, ANN, "participant", e("'P01\\n': ") + NAME_RULE,
+         replace("ann/P01/session.toml", '"P01"', '"P01\\n"')),
+    Case("session-participant-escapes", run_ann(), 2, ANN, "participant", e("'../P01': ") + NAME_RULE,
+         replace("ann/P01/session.toml", '"P01"', '"../P01"')),
+    Case("session-unknown-task", run_ann(), 2, ANN, "recordings.airplane", "unknown task 'airplane' .*",
+         replace("ann/P01/session.toml", "[recordings.actual]", "[recordings.airplane]")),
+    Case("session-video-and-demonstration", run_ann(), 2, ANN, "recordings.canonical",
+         ".* is valid under each of .*", replace("ann/P01/session.toml", 'demonstration = "canonical.csv"',
+                                                 'demonstration = "canonical.csv"\nvideo = "c.mp4"')),
+    Case("session-unknown-key", run_ann(), 2, ANN, "(top level)", "Additional properties are not allowed .*",
+         replace("ann/P01/session.toml", 'participant = "P01"', 'participant = "P01"\ncolour = true')),
+    Case("session-start-time-text", run_ann(), 2, ANN, "recordings.canonical.start_time",
+         "expected an RFC 3339 time .*", replace("ann/P01/session.toml", 'demonstration = "canonical.csv"',
+                                                 'demonstration = "canonical.csv"\nstart_time = "noon"')),
+    Case("session-start-time-before-1970", run_ann(), 2, ANN, "recordings.canonical.start_time",
+         e("expected a time between 1970-01-01 and 2262-04-11, got 1969-12-31T23:59:59+00:00"),
+         replace("ann/P01/session.toml", 'demonstration = "canonical.csv"',
+                 'demonstration = "canonical.csv"\nstart_time = 1969-12-31T23:59:59Z')),
+    Case("session-simulated-width-huge", run_ann(), 2, ANN, "simulated.width",
+         e("100000 is greater than the maximum of 3840"),
+         write("ann/P01/session.toml", MANIFEST_ANN + "[simulated]\nseed = 1\nwidth = 100000\n")),
+    Case("session-simulated-fps-zero", run_ann(), 2, ANN, "simulated.fps",
+         e("0 is less than the minimum of 1"),
+         write("ann/P01/session.toml", MANIFEST_ANN + "[simulated]\nseed = 1\nfps = 0\n")),
+    Case("session-camera-nan", run_ann(), 2, ANN, "camera.fx", e("expected a finite number, got nan"),
+         write("ann/P01/session.toml", MANIFEST_ANN + "[camera]\nfx = nan\nfy = 1.0\ncx = 1.0\ncy = 1.0\n")),
+    Case("session-image-fps-inf", stage("ingest", "vid"), 2, "{root}/vid/P01/session.toml",
+         "recordings.canonical.fps", e("expected a finite number, got inf"),
+         replace("vid/P01/session.toml", 'video = "canonical.mp4"', 'video = "canonical.mp4"\nfps = inf')),
+    Case("session-demonstration-missing", run_ann(), 2, ANN, "recordings.canonical.demonstration",
+         "file not found: .*canonical.csv", delete("ann/P01/canonical.csv")),
+    Case("session-video-missing", stage("ingest", "vid"), 2, "{root}/vid/P01/session.toml",
+         "recordings.canonical.video", "file not found: .*canonical.mp4", delete("vid/P01/canonical.mp4")),
+
+    # ---------------------------------------------------------------- corrections.toml
+    Case("corrections-not-toml", stage("segment", "seg"), 2, CORR, None, "not valid TOML: .*",
+         write("seg/P01/corrections.toml", "x = \n")),
+    Case("corrections-unknown-task", stage("segment", "seg"), 2, CORR, "airplane",
+         "unknown task 'airplane' .*",
+         write("seg/P01/corrections.toml", "[[airplane]]\nstep = 0\n")),
+    Case("corrections-escaping-key", stage("segment", "seg"), 2, CORR, "(top level)",
+         e("key '../x': ") + NAME_RULE, write("seg/P01/corrections.toml", '[["../x"]]\nstep = 0\n')),
+    Case("corrections-t-start-inf", stage("segment", "seg"), 2, CORR, "canonical[0].t_start",
+         e("expected a finite number, got inf"),
+         write("seg/P01/corrections.toml", "[[canonical]]\nstep = 0\nt_start = inf\n")),
+    Case("corrections-negative-step", stage("segment", "seg"), 2, CORR, "canonical[0].step",
+         e("-1 is less than the minimum of 0"),
+         write("seg/P01/corrections.toml", "[[canonical]]\nstep = -1\n")),
+    Case("corrections-unknown-action", stage("segment", "seg"), 2, CORR, "canonical[0].action",
+         "unknown action 'fly' for task 'canonical' .*",
+         write("seg/P01/corrections.toml", '[[canonical]]\nstep = 0\naction = "fly"\n')),
+    Case("corrections-insert-without-action", stage("segment", "seg"), 2, CORR, "canonical[0]",
+         e("'action' is a required property"),
+         write("seg/P01/corrections.toml", '[[canonical]]\nop = "insert"\nstep = 0\n')),
+    Case("corrections-step-out-of-range", stage("segment", "seg"), 2, CORR, "canonical[0].step",
+         e("step 99 is out of range: the segmentation of 'canonical' has 6 steps (0..5)"),
+         write("seg/P01/corrections.toml", "[[canonical]]\nstep = 99\naction = 1\n")),
+    Case("corrections-guard-mismatch", stage("segment", "seg"), 2, CORR, "canonical[0].was",
+         "step 0 is now 'insert long bolt into large box', not 'screw long bolt': .*",
+         write("seg/P01/corrections.toml", '[[canonical]]\nstep = 0\naction = 0\nwas = "screw long bolt"\n')),
+    Case("corrections-infeasible", stage("segment", "seg"), 2, CORR, "canonical[0]",
+         e("after corrections the 'canonical' sequence is infeasible at step 0 ('screw long bolt'): ") + ".+",
+         write("seg/P01/corrections.toml", '[[canonical]]\nstep = 0\naction = "screw long bolt"\n')),
+
+    # ---------------------------------------------------------------- videos (the other recording goes on)
+    Case("video-zero-bytes", stage("ingest", "vid"), 1, VIDEO, "container", "not a readable video .*",
+         write("vid/P01/canonical.mp4", b""), new=ACTUAL_MCAP),
+    Case("video-text-file", stage("ingest", "vid"), 1, VIDEO, "container", "not a readable video .*",
+         write("vid/P01/canonical.mp4", "this is not a video\n"), new=ACTUAL_MCAP),
+    Case("video-truncated-index-at-end", stage("ingest", "vid"), 1, VIDEO, "container",
+         "not a readable video .*", steps(copy("sources/long.mp4", "vid/P01/canonical.mp4"),
+                                          cut("vid/P01/canonical.mp4")), new=ACTUAL_MCAP),
+    Case("video-truncated-index-at-front", stage("ingest", "vid"), 1, VIDEO, None,
+         r"frame \d+: " + e("corrupt or cut-off packet"),
+         steps(copy("sources/fast.mp4", "vid/P01/canonical.mp4"), cut("vid/P01/canonical.mp4")),
+         new=ACTUAL_MCAP),
+    Case("video-truncated-index-at-front-salvaged", stage("ingest", "vid", "--salvage"), 0, None, None,
+         r"warning: canonical\.mp4: frame \d+: corrupt or cut-off packet; kept the readable prefix",
+         steps(copy("sources/fast.mp4", "vid/P01/canonical.mp4"), cut("vid/P01/canonical.mp4")),
+         new=BOTH_MCAPS),
+    Case("video-corrupt-middle", stage("ingest", "vid"), 1, VIDEO, None, ".+",
+         corrupt_middle("sources/long.mp4", "vid/P01/canonical.mp4"), new=ACTUAL_MCAP, marks=(H9C,)),
+    Case("video-corrupt-middle-salvaged", stage("ingest", "vid", "--salvage"), 0, None, None,
+         r"warning: canonical\.mp4: .+", corrupt_middle("sources/long.mp4", "vid/P01/canonical.mp4"),
+         new=BOTH_MCAPS, marks=(H9C,)),
+    Case("video-audio-only", stage("ingest", "vid"), 1, VIDEO, "container", e("no video stream found"),
+         copy("sources/audio.mp4", "vid/P01/canonical.mp4"), new=ACTUAL_MCAP),
+    Case("video-unsupported-codec", stage("ingest", "vid"), 1, VIDEO, "stream 0",
+         e("unsupported codec 'mpeg4' (expected H.264, H.265 or MJPEG)"),
+         copy("sources/mpeg4.avi", "vid/P01/canonical.mp4"), new=ACTUAL_MCAP),
+    Case("video-empty-image-folder", stage("ingest", "vid"), 1, "{root}/vid/P01/frames", None,
+         "no images found .*", steps(lambda root: (root / "vid/P01/frames").mkdir(),
+                                     replace("vid/P01/session.toml", '"canonical.mp4"', '"frames"')),
+         new=ACTUAL_MCAP),
+
+    # ---------------------------------------------------------------- MCAP and Parquet inputs to later stages
+    Case("mcap-truncated-detect", stage("detect", "later", "--force"), 2, MCAP, None,
+         r"not a readable MCAP file \(.+\)", cut("later/out/P01/canonical.mcap")),
+    Case("mcap-truncated-near-end-detect", stage("detect", "later", "--force"), 2, MCAP, None,
+         r"not a readable MCAP file \(.+\)", cut("later/out/P01/canonical.mcap", 0.97)),
+    Case("mcap-not-an-mcap-detect", stage("detect", "later", "--force"), 2, MCAP, None,
+         r"not a readable MCAP file \(InvalidMagic: .+\)",
+         write("later/out/P01/canonical.mcap", "this is not an MCAP file\n")),
+    Case("mcap-shorter-than-its-magic-detect", stage("detect", "later", "--force"), 2, MCAP, None,
+         r"not a readable MCAP file \(struct.error: .+\)", write("later/out/P01/canonical.mcap", "MCAP\n")),
+    Case("mcap-empty-detect", stage("detect", "later", "--force"), 2, MCAP, None,
+         e("not a readable MCAP file (EndOfFile)"), write("later/out/P01/canonical.mcap", b"")),
+    Case("mcap-no-video-channel-detect", stage("detect", "later", "--force"), 2, MCAP, None,
+         e("no /overhead/video channel; run `pipeline ingest` first"), drop_video_channel),
+    Case("mcap-without-tags-detect", stage("detect", "later", "--force"), 2, MCAP, None, ".*corner tags.*"),
+    Case("mcap-missing-detect", stage("detect", "later"), 2, MCAP, None,
+         e("missing: run `pipeline ingest SESSION` first"), delete("later/out/P01/canonical.mcap")),
+    Case("mcap-truncated-review", stage("review", "later"), 2, MCAP, None, r"not a readable MCAP file \(.+\)",
+         cut("later/out/P01/canonical.mcap")),
+    Case("mcap-truncated-segment", stage("segment", "later"), 2, MCAP, None,
+         r"not a readable MCAP file \(.+\)",
+         steps(copy("seg/out/P01/canonical.detections.parquet", "later/out/P01/canonical.detections.parquet"),
+               cut("later/out/P01/canonical.mcap"))),
+    Case("detections-missing-segment", stage("segment", "seg"), 2,
+         "{root}/seg/out/P01/canonical.detections.parquet", None,
+         e("missing: run `pipeline detect SESSION` first"),
+         delete("seg/out/P01/canonical.detections.parquet")),
+    Case("detections-not-parquet-segment", stage("segment", "seg"), 2,
+         "{root}/seg/out/P01/canonical.detections.parquet", None,
+         r"not a readable Parquet file \(.+\); redo it with `pipeline detect SESSION --force`",
+         write("seg/out/P01/canonical.detections.parquet", "garbage")),
+
+    # ---------------------------------------------------------------- command-line options
+    Case("option-trials-zero", reproduce("--trials", "0"), 2, None, None,
+         e("--trials: expected an integer 1-10000, got '0'")),
+    Case("option-trials-negative", run_ann("--trials", "-1"), 2, None, None,
+         e("--trials: expected an integer 1-10000, got '-1'")),
+    Case("option-seed-negative", reproduce("--seed", "-1"), 2, None, None,
+         e("--seed: expected an integer 0-4294967295, got '-1'")),
+    Case("option-workers-zero", stage("detect", "later", "--workers", "0"), 2, None, None,
+         e("--workers: expected an integer 1-64, got '0'")),
+    Case("option-fps-zero", simulate_session("--fps", "0"), 2, None, None,
+         e("--fps: expected a number 1-120, got '0'")),
+    Case("option-width-huge", simulate_session("--width", "100000"), 2, None, None,
+         e("--width: expected an even integer 320-3840, got '100000'")),
+    Case("option-participants-zero",
+         ("simulate", "study", "--out", "{root}/simulated", "--participants", "0"),
+         2, None, None, e("--participants: expected an integer 1-1000, got '0'")),
+    Case("option-profile-unknown", simulate_session("--profile", "easy"), 2, None, None,
+         e("--profile: invalid choice: 'easy' (choose from 'default', 'hard')")),
+    Case("option-unknown", reproduce("--colour"), 2, None, "pipeline",
+         e("unrecognized arguments: --colour (see pipeline --help)")),
+    Case("option-session-missing", ("run",), 2, None, "pipeline run",
+         e("the following arguments are required: session (see pipeline run --help)")),
+    Case("option-sequence-not-ids", simulate_session("--canonical", "0,x"), 2, None, "--canonical",
+         e("expected comma-separated action ids, got '0,x'")),
+    Case("option-sequence-unknown-id", simulate_session("--canonical", "0,99"), 2, None, "--canonical",
+         e("step 1: unknown action id 99")),
+    Case("option-sequence-infeasible", simulate_session("--canonical", "3,0,1,4,2,5"), 2, None, "--canonical",
+         e("step 0: 'screw long bolt' needs 'insert long bolt into large box' done (0 of 1 so far)")),
+
+    # ---------------------------------------------------------------- output paths
+    Case("out-is-a-file-detect", stage("detect", "later", out="{root}/notes.txt"), 2,
+         "{root}/notes.txt/P01/canonical.mcap", None, e("missing: run `pipeline ingest SESSION` first")),
+    # what h9a's messages will say is theirs to choose: the line names the path
+    Case("out-is-a-file-reproduce", reproduce(out="{root}/notes.txt"), 2, None, None,
+         r"\S*notes\.txt\S*: .+", marks=(H9A,)),
+    Case("out-is-the-data-reproduce", reproduce(out="{root}/data"), 2, None, None, r"\S*/data\S*: .+",
+         marks=(H9A,)),
+    Case("out-is-a-file-run", run_ann(out="{root}/notes.txt"), 2, None, None, r"\S*notes\.txt\S*: .+",
+         marks=(H9A,)),
+    Case("out-below-a-file-ingest", stage("ingest", "vid", out="{root}/notes.txt/out"), 2, None, None,
+         r"\S*notes\.txt\S*: .+", marks=(H9A,)),
+    Case("out-without-study-tables-review", ("review", "--study", "{root}/data"), 2,
+         "{root}/data/predictions.parquet", None,
+         e("missing: run `pipeline study run` or `study reproduce`")),
+]
+
+
+# ------------------------------------------------------------------ running a case
+
+
+def snapshot(root: Path) -> dict[str, str]:
+    """Every file (content digest) and folder ('dir') below `root`."""
+    return {str(p.relative_to(root)): "dir" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in root.rglob("*")}
+
+
+def allowed(new: tuple[str, ...]) -> set[str]:
+    """The expected new files and the folders that hold them."""
+    out = set(new)
+    for path in new:
+        out.update(str(parent) for parent in Path(path).parents if str(parent) != ".")
+    return out
+
+
+def expected_line(case: Case, root: Path) -> str:
+    parts = [re.escape(part.format(root=root)) for part in (case.file, case.where) if part]
+    return ": ".join([*parts, case.what])
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, id=c.id, marks=c.marks) for c in CASES])
+def test_bad_input(case: Case, world: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                   monkeypatch: pytest.MonkeyPatch) -> None:
+    root = tmp_path / "w"
+    shutil.copytree(world, root)
+    monkeypatch.setattr(cli.console, "width", 1000)  # the recording's line unwrapped, to compare it
+    if case.setup is not None:
+        case.setup(root)
+    before = snapshot(root)
+    monkeypatch.chdir(root)  # a relative default (out/, sessions/study.toml) stays inside
+
+    code = main([arg.format(root=root) for arg in case.argv])
+    captured = capsys.readouterr()
+
+    assert "Traceback" not in captured.out + captured.err
+    assert code == case.code, captured.out + captured.err
+    line = expected_line(case, root)
+    if case.code == 2:
+        assert captured.err.endswith("\n") and captured.err.count("\n") == 1, captured.err
+        assert re.fullmatch("error: " + line, captured.err.rstrip("\n")), (line, captured.err)
+    else:  # the failed (or salvaged) recording's line, as printed (rich may wrap it)
+        printed = " ".join((captured.out + captured.err).split())
+        assert re.search(" ".join(line.split()), printed), (line, printed)
+        assert "error:" not in captured.err
+    after = snapshot(root)
+    changed = sorted(p for p in before if after.get(p) != before[p])
+    assert not changed, f"pre-existing files changed or removed: {changed}"
+    stray = sorted(set(after) - set(before) - allowed(case.new))
+    assert not stray, f"left behind: {stray}"
+    assert all(p in after for p in case.new), f"missing outputs: {sorted(set(case.new) - set(after))}"
+
+
+def test_the_matrix_is_broad() -> None:
+    """At least 60 cases, over every kind of input the issue names."""
+    assert len(CASES) >= 60 and len({c.id for c in CASES}) == len(CASES)
+    kinds = {c.id.split("-")[0] for c in CASES}
+    assert {"questionnaire", "published", "session", "study", "corrections", "video", "mcap",
+            "detections", "option", "out"} <= kinds
+    videos = {c.id for c in CASES if c.id.startswith("video-")}
+    assert {"video-zero-bytes", "video-text-file", "video-truncated-index-at-end",
+            "video-truncated-index-at-front", "video-corrupt-middle", "video-audio-only"} <= videos
