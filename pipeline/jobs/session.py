@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
+import pyarrow as pa
 
 from pipeline.io.atomic import write_text_atomic
 from pipeline.io.layout import (
@@ -75,7 +76,7 @@ def ingest_is_current(target: Path, recording: Recording, salvage: bool) -> bool
 
     try:
         meta = read_recording_metadata(target)
-    except Exception:  # an unreadable old output is simply redone
+    except InputError:  # an unreadable old output is simply redone
         return False
     return (meta.get("source_sha256") == source_sha256(recording.video)
             and meta.get("start_time_ns") == str(recording.start_time_ns)
@@ -129,14 +130,23 @@ def _require(path: Path, stage: str) -> Path:
     return path
 
 
+def _read_output(path: Path, stage: str) -> pd.DataFrame:
+    """An earlier stage's Parquet output; a damaged one is bad input naming the stage to redo."""
+    try:
+        return pd.read_parquet(path)
+    except (OSError, pa.ArrowException) as exc:
+        raise InputError(path, None, f"not a readable Parquet file ({exc}); redo it with "
+                         f"`pipeline {stage} SESSION --force`") from None
+
+
 def _is_current(target: Path, inputs: dict[str, str], parameters: dict[str, Any]) -> bool:
     """An output is current when its provenance names the same input digests and parameters."""
     if not target.is_file():
         return False
     try:
         record = read_provenance(target)
-    except Exception:  # an old or foreign file is simply redone
-        return False
+    except (OSError, pa.ArrowException, KeyError, json.JSONDecodeError):
+        return False  # not Parquet, or without (readable) provenance: an old or foreign file is redone
     digests = {name: entry.get("sha256") for name, entry in record.get("inputs", {}).items()}
     return digests == inputs and record.get("parameters") == json.loads(json.dumps(parameters))
 
@@ -197,7 +207,7 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
         detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
         meta = read_recording_metadata(mcap) if mcap.is_file() else {}
         t0 = int(meta["start_time_ns"]) if "start_time_ns" in meta else None
-        seg = segment_recording(pd.read_parquet(detections_file), study, task=task,
+        seg = segment_recording(_read_output(detections_file, "detect"), study, task=task,
                                 participant=session.participant,
                                 corrections=corrections, detect_quality=detect_quality, t0_ns=t0)
         sources: dict[str, str | Path | tuple[str | Path, str]] = {
@@ -231,23 +241,22 @@ def session_demonstrations(study: Study, session: Session, out_dir: Path) -> lis
             frames.append(read_session_demonstration(recording.demonstration, study.tasks[task],
                                                      session.participant))
             continue
-        actions = pd.read_parquet(_require(output_path(out_dir, session, task, kind=ACTIONS),
-                                           "segment"))
+        actions = _read_output(_require(output_path(out_dir, session, task, kind=ACTIONS),
+                                        "segment"), "segment")
         frames.append(actions.assign(source="video")[DEMONSTRATION_COLUMNS])
     return frames
 
 
 def join_session(study: Study, session: Session, out_dir: Path) -> JoinedStudy:
-    from pipeline.join import Questionnaire, join, read_questionnaire
+    from pipeline.join import join, read_questionnaire
 
     assert session.questionnaire is not None
-    full = read_questionnaire(session.questionnaire, study)
-    if session.participant not in full.participants:
+    # Only this participant's row is validated: another's bad row must not stop this run.
+    mine = read_questionnaire(session.questionnaire, study, participants={session.participant})
+    if session.participant not in mine.participants:
         raise InputError(session.questionnaire, f"participant {session.participant}",
-                         f"not in the export (it has {', '.join(full.participants) or 'no one'})")
-    mine = Questionnaire(
-        (session.participant,), full.ratings[full.ratings.participant == session.participant],
-        full.explanations[full.explanations.participant == session.participant], full.source)
+                         f"not in the export (no row has it in column "
+                         f"{study.questionnaire.participant_column})")
     return join(study, mine, session_demonstrations(study, session, out_dir))
 
 

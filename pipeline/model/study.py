@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,6 +13,7 @@ from typing import Any
 from pipeline.io.schemas import validate
 from pipeline.model.detector import DetectorConfig, parse_detector
 from pipeline.model.errors import InputError
+from pipeline.model.names import NAME_RULE, check_name, is_name
 from pipeline.model.rig import Rig, parse_rig
 
 
@@ -67,7 +69,7 @@ class TaskSpec:
 
     def resolve_action(self, token: str | int) -> int | None:
         """An action id from its id (int or digits) or its exact name; None if unknown."""
-        if isinstance(token, int) or (isinstance(token, str) and token.strip().isdigit()):
+        if isinstance(token, int) or re.fullmatch(r"[0-9]+", token.strip()):  # ASCII digits only
             index = int(token)
             return index if 0 <= index < self.n_actions else None
         wanted = token.strip().casefold()
@@ -158,7 +160,8 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
     """Validate a parsed study document (schema first, then cross-references): the tasks,
     the questionnaire mapping, the rig (when present) and the detector's parameters."""
     validate(document, "study.schema.json", path)
-    tasks = {key: _parse_task(key, spec, path) for key, spec in document["tasks"].items()}
+    tasks = {check_name(key, file=path, where="tasks", what="task key"): _parse_task(key, spec, path)
+             for key, spec in document["tasks"].items()}
     for role in ("canonical_task", "actual_task"):
         if document[role] not in tasks:
             raise InputError(path, role, f"unknown task '{document[role]}' (tasks: {sorted(tasks)})")
@@ -176,6 +179,7 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
         identifying_columns=tuple(q.get("identifying_columns", [])),
         explanations=tuple(explanations),
     )
+    _check_participant_format(questionnaire.participant_format, path)
     lo, hi = questionnaire.scale
     if lo >= hi:
         raise InputError(path, "questionnaire.scale", f"expected [low, high] with low < high, got {[lo, hi]}")
@@ -191,6 +195,19 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
         adaptive=AdaptiveHyperparameters(float(adaptive["temperature"]), float(adaptive["prior_width"]))
         if adaptive else None,
     )
+
+
+def _check_participant_format(fmt: str, path: str | Path) -> None:
+    """Participant ids become folder names: what the format makes of a User ID must be a name."""
+    where = "questionnaire.participant_format"
+    for number in (0, 7, 123456):
+        try:
+            made = fmt.format(number)
+        except (ValueError, IndexError, KeyError, TypeError) as exc:
+            raise InputError(path, where, f"{fmt!r} cannot format a User ID: {exc}") from None
+        if not is_name(made):
+            raise InputError(path, where, f"{fmt!r} makes {made!r} of User ID {number}: expected "
+                             f"{NAME_RULE}")
 
 
 def _parse_task(key: str, spec: dict[str, Any], path: str | Path) -> TaskSpec:
