@@ -211,9 +211,10 @@ def print_outcomes(session: Session, outcomes: list[RecordingOutcome]) -> None:
     for outcome in outcomes:
         mark = {"written": "[green]✓[/]", "up to date": "[green]=[/]", "no video": "·",
                 "failed": "[red]✗[/]"}[outcome.status]
-        where = outcome.output if outcome.output else ""
-        console.print(f"{mark} {outcome.stage} {session.participant} {outcome.task}: {outcome.status} "
-                      f"{where}" + (f" ({outcome.detail})" if outcome.detail else ""))
+        where = f" {outcome.output}" if outcome.output else ""
+        # soft_wrap: one line per recording however narrow the terminal (or a pipe) is
+        console.print(f"{mark} {outcome.stage} {session.participant} {outcome.task}: {outcome.status}"
+                      f"{where}" + (f" ({outcome.detail})" if outcome.detail else ""), soft_wrap=True)
         if outcome.report is not None:
             console.print(format_quality(outcome.report))
 

@@ -27,7 +27,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
 from pipeline import __version__
-from pipeline.io.annexb import ParamSets
+from pipeline.io.annexb import ParamSets, is_keyframe
 from pipeline.io.atomic import atomic_path
 from pipeline.io.layout import CALIBRATION_TOPIC, RECORDING_METADATA, VIDEO_TOPIC
 from pipeline.io.provenance import sha256_file
@@ -42,7 +42,8 @@ PROGRESS_EVERY = 10
 MIN_CHUNK_BYTES = 32 * 1024
 MAX_CHUNK_BYTES = 8 * 1024 * 1024
 NS = 1_000_000_000
-_SALVAGE_NOTE = "kept the readable prefix"
+JUMP_FRAMES, JUMP_MIN_S = 8, 0.25  # a timestamp jump worth a warning
+_SALVAGE_NOTE = "kept the readable"
 
 Progress = Callable[[int, int | None], None]
 
@@ -89,6 +90,7 @@ class _Plan:
     bytes_per_s: float
     transcode_reason: str | None = None
     salvage: bool = False
+    damage: _Damage | None = None  # remux: what was dropped
 
 
 class _NeedsTranscode(Exception):
@@ -143,7 +145,7 @@ def _ingest_file(source: Path, tmp: Path, participant: str, task: str, start_tim
                 return plan, stats
             except _NeedsTranscode as reason:
                 plan.transcode_reason = str(reason)
-                plan.codec = "h264"
+                plan.codec, plan.damage = "h264", None
     warnings.clear()
     with _open_container(source) as container:
         decoded = _decode_frames(source, container, salvage, warnings)
@@ -206,14 +208,22 @@ def _ns(ticks: int, time_base: Fraction) -> int:
 
 def _remux_frames(source: Path, container: av.container.InputContainer, plan: _Plan,
                   salvage: bool, warnings: list[str]) -> Iterator[_Frame]:
-    """Demux, convert to Annex B, and ensure parameter sets precede every keyframe."""
+    """Demux, convert to Annex B, and ensure parameter sets precede every keyframe.
+
+    A packet the demuxer or the bitstream filter cannot read is damage: without `salvage`
+    an InputError; with it, the packet and every frame up to the next keyframe (they may
+    refer to it) are dropped and the remux resumes there. Nothing is decoded here: damage
+    that only decoding shows is left to detect, which decodes anyway.
+    """
     stream = container.streams.video[0]
-    bsf = av.BitStreamFilterContext(f"{stream.codec_context.name}_mp4toannexb", stream)
+    name = stream.codec_context.name
+    bsf = av.BitStreamFilterContext(f"{name}_mp4toannexb", stream)
     params = ParamSets(plan.codec, stream.codec_context.extradata)
     time_base = stream.time_base
+    damage = plan.damage = _Damage(source, salvage, warnings)
     first: int | None = None
     last = -math.inf
-    for index, packet in enumerate(_demux(source, container, stream, salvage, warnings)):
+    for index, packet, problem in _demux(source, container, stream, salvage, warnings):
         ticks = packet.pts if packet.pts is not None else packet.dts
         if ticks is None:
             _fail_or_warn(source, f"frame {index}", "packet without timestamp", salvage,
@@ -224,15 +234,72 @@ def _remux_frames(source: Path, container: av.container.InputContainer, plan: _P
                                   "Foxglove/Rerun")
         last = ticks
         first = ticks if first is None else first
-        for out in bsf.filter(packet):
+        t_ns = _ns(ticks - first, time_base)
+        if problem is not None:
+            damage.hit(index, t_ns, problem)
+            continue
+        try:
+            filtered = bsf.filter(packet)
+        except av.error.FFmpegError as exc:
+            damage.hit(index, t_ns, f"corrupt packet: {exc.strerror or exc}")
+            bsf = av.BitStreamFilterContext(f"{name}_mp4toannexb", stream)
+            continue
+        for out in filtered:
             data = params.ensure(bytes(out)) if out.is_keyframe else bytes(out)
+            if damage.open and not damage.resumes(index, t_ns, is_keyframe(data, plan.codec)):
+                continue
             duration = _ns(out.duration, time_base) if out.duration else None
-            yield _Frame(_ns(ticks - first, time_base), data, out.is_keyframe, duration)
+            yield _Frame(t_ns, data, out.is_keyframe, duration)
+    damage.finish()
+
+
+class _Damage:
+    """Damaged stretches of a remuxed source, as they are found (salvage) or the error."""
+
+    def __init__(self, source: Path, salvage: bool, warnings: list[str]) -> None:
+        self.source, self.salvage, self.warnings = source, salvage, warnings
+        self.ranges: list[tuple[float, float | None]] = []  # seconds from the first frame
+        self.dropped = 0
+        self.open: tuple[int, int, str] | None = None  # first frame, its t_ns, why
+
+    def hit(self, index: int, t_ns: int, problem: str) -> None:
+        where = f"frame {index} ({t_ns / NS:.3f} s)"
+        if not self.salvage:
+            raise InputError(self.source, where, f"{problem}; --salvage keeps the readable parts")
+        if self.open is None:
+            self.open = (index, t_ns, problem)
+        self.dropped += 1
+
+    def resumes(self, index: int, t_ns: int, keyframe: bool) -> bool:
+        """After damage, a frame is kept only from the next keyframe on."""
+        if not keyframe:
+            self.dropped += 1
+            return False
+        assert self.open is not None
+        first, start, problem = self.open
+        count = index - first
+        self.warnings.append(
+            f"{self.source.name}: frames {first}-{index - 1} ({start / NS:.3f}-{t_ns / NS:.3f} s) "
+            f"damaged ({problem}): dropped {count} frames, resumed at the keyframe at "
+            f"{t_ns / NS:.3f} s; {_SALVAGE_NOTE} parts")
+        self.ranges.append((start / NS, t_ns / NS))
+        self.open = None
+        return True
+
+    def finish(self) -> None:
+        if self.open is None:
+            return
+        first, start, problem = self.open
+        self.warnings.append(f"{self.source.name}: frames {first}- ({start / NS:.3f} s to the end) damaged "
+                             f"({problem}): dropped {self.dropped} frames; {_SALVAGE_NOTE} prefix")
+        self.ranges.append((start / NS, None))
+        self.open = None
 
 
 def _demux(source: Path, container: av.container.InputContainer, stream: av.VideoStream,
-           salvage: bool, warnings: list[str]) -> Iterator[av.Packet]:
-    """Packets with data; a read error or a corrupt (cut-off) packet ends the stream."""
+           salvage: bool, warnings: list[str]) -> Iterator[tuple[int, av.Packet, str | None]]:
+    """(frame index, packet, problem) for packets with data; `problem` names a corrupt or
+    cut-off packet. A read error ends the stream."""
     index = 0
     packets = container.demux(stream)
     while True:
@@ -246,11 +313,7 @@ def _demux(source: Path, container: av.container.InputContainer, stream: av.Vide
             return
         if packet.size == 0:
             continue
-        if packet.is_corrupt:
-            _fail_or_warn(source, f"frame {index}", "corrupt or cut-off packet", salvage,
-                          warnings)
-            return
-        yield packet
+        yield index, packet, "corrupt or cut-off packet" if packet.is_corrupt else None
         index += 1
 
 
@@ -258,7 +321,7 @@ def _fail_or_warn(source: Path, where: str, message: str, salvage: bool,
                   warnings: list[str]) -> None:
     if not salvage:
         raise InputError(source, where, message)
-    warnings.append(f"{source.name}: {where}: {message}; {_SALVAGE_NOTE}")
+    warnings.append(f"{source.name}: {where}: {message}; {_SALVAGE_NOTE} prefix")
 
 
 # --------------------------------------------------------------------------- transcoding
@@ -271,7 +334,10 @@ def _decode_frames(source: Path, container: av.container.InputContainer, salvage
     stream.thread_type = "AUTO"
     first: int | None = None
     index = 0
-    for packet in _demux(source, container, stream, salvage, warnings):
+    for _, packet, problem in _demux(source, container, stream, salvage, warnings):
+        if problem is not None:
+            _fail_or_warn(source, f"frame {index}", problem, salvage, warnings)
+            return
         try:
             frames = packet.decode()
         except av.error.FFmpegError as exc:
@@ -416,7 +482,9 @@ def _write_mcap(tmp: Path, plan: _Plan, frames: Iterator[_Frame], *, participant
         if count == 0:
             raise InputError(plan.source, "frame 0", "no readable video frames")
         duration_s = (last_t + (last_dur or _typical_gap(gaps))) / NS
-        _check_against_container(plan, count, duration_s, warnings)
+        warnings.extend(_jumps(plan, gaps))
+        dropped = plan.damage.dropped if plan.damage else 0
+        _check_against_container(plan, count + dropped, duration_s, warnings)
         salvaged = any(_SALVAGE_NOTE in w for w in warnings)
         writer.add_metadata(RECORDING_METADATA, _metadata(plan, participant, task, count,
                                                      duration_s, salvaged, start_time_ns))
@@ -433,6 +501,21 @@ def _chunk_bytes(plan: _Plan) -> int:
 
 def _typical_gap(gaps: list[int]) -> int:
     return int(statistics.median(gaps)) if gaps else 0
+
+
+def _jumps(plan: _Plan, gaps: list[int]) -> list[str]:
+    """Timestamp jumps of more than JUMP_FRAMES typical frame gaps (and JUMP_MIN_S), not already
+    reported as damage: some demuxers (Matroska) skip damaged blocks without an error."""
+    typical = _typical_gap(gaps)
+    dropped = plan.damage.ranges if plan.damage else []
+    out, t = [], 0
+    for gap in gaps:
+        start, t = t, t + gap
+        if gap > max(JUMP_FRAMES * typical, JUMP_MIN_S * NS) and not any(
+                abs(end * NS - t) < typical for _, end in dropped if end is not None):
+            out.append(f"{plan.source.name}: timestamps jump from {start / NS:.3f} s to {t / NS:.3f} s "
+                       f"(typical frame gap {typical / NS:.3f} s): frames missing or damaged?")
+    return out
 
 
 def _timestamp(ns: int) -> Timestamp:
@@ -486,7 +569,16 @@ def _metadata(plan: _Plan, participant: str, task: str, frames: int, duration_s:
         "transcoded": str(plan.transcode_reason is not None).lower(),
         "transcode_reason": plan.transcode_reason or "",
         "salvaged": str(salvaged).lower(), "pipeline_version": __version__,
+        **_damage_metadata(plan.damage),
     }
+
+
+def _damage_metadata(damage: _Damage | None) -> dict[str, str]:
+    """What salvage dropped: the damaged ranges (s from the first frame; null = to the end)."""
+    if damage is None or not damage.ranges:
+        return {}
+    ranges = ", ".join(f"[{a:.6f}, {'null' if b is None else f'{b:.6f}'}]" for a, b in damage.ranges)
+    return {"damaged_s": f"[{ranges}]", "dropped_frames": str(damage.dropped)}
 
 
 def _source_bytes(source: Path) -> int:
