@@ -55,7 +55,7 @@ from pipeline.detect.search import (
     TagSearch,
     make_detector,
 )
-from pipeline.detect.video import decode_range, video_frame_count
+from pipeline.detect.video import DecodeDamage, decode_range, video_frame_count
 from pipeline.io.layout import ANNOTATIONS_TOPIC, DETECTIONS_METADATA, DETECTIONS_TOPIC, VIDEO_TOPIC
 from pipeline.io.mcap_rewrite import json_channel, protobuf_channel, rewrite_mcap
 from pipeline.io.tables import to_arrow, write_table
@@ -90,6 +90,7 @@ class _Chunk:
     values: np.ndarray     # (N, FLOAT_COLS)
     times: np.ndarray      # t_ns per frame of the chunk, in order
     stats: SearchStats
+    damage: DecodeDamage = field(default_factory=DecodeDamage)  # frames decoding found damaged
 
 
 _PROGRESS_QUEUE: Any = None
@@ -116,7 +117,8 @@ def _detect_chunk(mcap_path: str, start: int, stop: int, config: DetectorConfig,
         reuse_max_hamming=c.max_hamming, reuse_min_margin=c.min_decision_margin)
     frames, ids, hamming, values, times = [], [], [], [], []
     done = 0
-    for index, t_ns, gray in decode_range(Path(mcap_path), start, stop):
+    damage = DecodeDamage()
+    for index, t_ns, gray in decode_range(Path(mcap_path), start, stop, damage=damage):
         found = search.detect(gray, index)
         frames.append(np.full(len(found.ids), index, np.int64))
         ids.append(found.ids)
@@ -139,7 +141,7 @@ def _detect_chunk(mcap_path: str, start: int, stop: int, config: DetectorConfig,
                   np.concatenate(ids) if ids else np.zeros(0, np.int64),
                   np.concatenate(hamming) if hamming else np.zeros(0, np.int64),
                   np.concatenate(values) if values else np.zeros((0, FLOAT_COLS)),
-                  np.asarray(times, dtype=np.int64), search.stats)
+                  np.asarray(times, dtype=np.int64), search.stats, damage)
 
 
 def _chunk_or_error(mcap_path: str, start: int, stop: int, config: DetectorConfig,
@@ -291,6 +293,8 @@ def detect_recording(mcap_path: Path, study: Study, *, task: str, participant: s
     hamming = np.concatenate([c.hamming for c in chunks])
     values = np.concatenate([c.values for c in chunks])
     stats = [c.stats for c in chunks]
+    damage = DecodeDamage([i for c in chunks for i in c.damage.undecodable],
+                          [i for c in chunks for i in c.damage.concealed])
     del chunks  # the concatenated copies are all that is needed from here on
     n_frames = len(times)
     margin = values[:, MARGIN]
@@ -329,6 +333,7 @@ def detect_recording(mcap_path: Path, study: Study, *, task: str, participant: s
 
     df = _frame(participant, task, frames, times, ids, values, hamming, table, reason)
     quality = _quality(df, n_frames, segments, stats, sorted(known))
+    quality["video_damage"] = damage.as_dict()
     return DetectResult(df, segments, quality, times, participant, task)
 
 

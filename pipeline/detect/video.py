@@ -8,7 +8,9 @@ messages are read but not decoded.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import av
 import av.error
@@ -17,7 +19,7 @@ from mcap.reader import make_reader
 
 from pipeline.io.annexb import is_keyframe
 from pipeline.io.layout import VIDEO_TOPIC
-from pipeline.io.mcap_video import iter_video_messages
+from pipeline.io.mcap_video import iter_video_messages, read_recording_metadata
 from pipeline.model.errors import InputError
 
 DECODERS = {"h264": "h264", "h265": "hevc"}
@@ -41,17 +43,36 @@ def video_frame_count(mcap_path: Path) -> int:
     return int(sum(counts.get(i, 0) for i in ids))
 
 
-def decode_range(mcap_path: Path, start: int = 0,
-                 stop: int | None = None) -> Iterator[tuple[int, int, np.ndarray]]:
-    """(frame index, log time ns, grey image) for frames [start, stop).
+@dataclass
+class DecodeDamage:
+    """Frames decoding showed to be damaged (ingest does not decode, so it cannot see them):
+    `undecodable` frames gave no picture (a blank one stands in), `concealed` ones came out
+    repaired by the decoder (flagged corrupt) and are searched as they are."""
+
+    undecodable: list[int] = field(default_factory=list)
+    concealed: list[int] = field(default_factory=list)
+
+    def as_dict(self, limit: int = 100) -> dict[str, Any]:
+        return {"undecodable_frames": len(self.undecodable), "concealed_frames": len(self.concealed),
+                "undecodable": self.undecodable[:limit], "concealed": self.concealed[:limit]}
+
+
+def decode_range(mcap_path: Path, start: int = 0, stop: int | None = None, *,
+                 damage: DecodeDamage | None = None) -> Iterator[tuple[int, int, np.ndarray]]:
+    """(frame index, log time ns, grey image) for frames [start, stop), one per frame.
 
     The grey image is the decoder's luma plane (a view, valid until the next frame):
-    no colour conversion, which would cost about as much as the decoding.
+    no colour conversion, which would cost about as much as the decoding. A frame the
+    decoder cannot decode comes out as a flat grey image of the video's size, so frame
+    indices and times stay aligned; it is counted in `damage`, and so are frames the
+    decoder flagged as concealed (damaged data, repaired from earlier frames).
     """
+    damage = damage if damage is not None else DecodeDamage()
     pending: list[tuple[int, bytes]] = []  # since the last keyframe, before `start`
     decoder = None
     codec = None
     times: dict[int, int] = {}
+    blank = _Blank(mcap_path)
     for index, (t_ns, message) in enumerate(iter_video_messages(mcap_path)):
         if stop is not None and index >= stop:
             break
@@ -69,32 +90,66 @@ def decode_range(mcap_path: Path, start: int = 0,
             decoder = av.CodecContext.create(DECODERS[codec], "r")
             decoder.thread_count = 1  # parallelism comes from chunks in separate processes
             for i, data in pending:
-                _decode(decoder, data, i, mcap_path)  # reference frames before the range
+                _decode(decoder, data, i)  # reference frames before the range
             pending = []
         times[index] = t_ns
-        for frame in _decode(decoder, message.data, index, mcap_path):
-            if frame.pts >= start:
-                yield frame.pts, times.pop(frame.pts), _luma(frame)
+        for frame in _decode(decoder, message.data, index):
+            yield from _frames_up_to(frame, start, times, blank, damage)
     if decoder is not None:
-        for frame in _flush(decoder, mcap_path):
-            if frame.pts >= start:
-                yield frame.pts, times.pop(frame.pts), _luma(frame)
+        for frame in _decode(decoder, None, None):
+            yield from _frames_up_to(frame, start, times, blank, damage)
+    for index in sorted(times):  # frames that never came out
+        damage.undecodable.append(index)
+        yield index, times.pop(index), blank.image(None)
 
 
-def _decode(decoder: av.CodecContext, data: bytes, index: int, path: Path) -> list[av.VideoFrame]:
-    packet = av.Packet(data)
-    packet.pts = packet.dts = index
+class _Blank:
+    """A flat grey luma image of the video's size (the last decoded frame's, or the metadata's).
+
+    Grey, not black: the search compares a resting tag's crop after matching gains, and an
+    all-zero crop matches anything at gain 0 (it would repeat the last detections)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.shape: tuple[int, int] | None = None
+
+    def image(self, like: np.ndarray | None) -> np.ndarray:
+        if like is not None:
+            self.shape = like.shape[:2]
+        if self.shape is None:
+            meta = read_recording_metadata(self.path)
+            if "width" not in meta or "height" not in meta:
+                raise InputError(self.path, VIDEO_TOPIC, "no decodable frame and no frame size in "
+                                 "the recording metadata")
+            self.shape = (int(meta["height"]), int(meta["width"]))
+        return np.full(self.shape, 128, np.uint8)
+
+
+def _frames_up_to(frame: av.VideoFrame, start: int, times: dict[int, int], blank: _Blank,
+                  damage: DecodeDamage) -> Iterator[tuple[int, int, np.ndarray]]:
+    """`frame` (if in range), preceded by a blank for every earlier frame the decoder skipped."""
+    if frame.pts < start:
+        return
+    gray = _luma(frame)
+    for index in [i for i in times if i < frame.pts]:
+        damage.undecodable.append(index)
+        yield index, times.pop(index), blank.image(gray)
+    if frame.is_corrupt:
+        damage.concealed.append(int(frame.pts))
+    blank.image(gray)
+    yield frame.pts, times.pop(frame.pts), gray
+
+
+def _decode(decoder: av.CodecContext, data: bytes | None, index: int | None) -> list[av.VideoFrame]:
+    """Decoded frames (None flushes); an undecodable packet gives none (counted by the caller)."""
+    packet = None
+    if data is not None:
+        packet = av.Packet(data)
+        packet.pts = packet.dts = index
     try:
         return decoder.decode(packet)
-    except av.error.FFmpegError as exc:
-        raise InputError(path, f"{VIDEO_TOPIC} frame {index}", f"undecodable video ({exc})") from None
-
-
-def _flush(decoder: av.CodecContext, path: Path) -> list[av.VideoFrame]:
-    try:
-        return decoder.decode(None)
-    except av.error.FFmpegError as exc:
-        raise InputError(path, VIDEO_TOPIC, f"undecodable video at the end ({exc})") from None
+    except av.error.FFmpegError:
+        return []
 
 
 def _luma(frame: av.VideoFrame) -> np.ndarray:
