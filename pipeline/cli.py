@@ -210,7 +210,7 @@ def print_outcomes(session: Session, outcomes: list[RecordingOutcome]) -> None:
 
     for outcome in outcomes:
         mark = {"written": "[green]✓[/]", "up to date": "[green]=[/]", "no video": "·",
-                "failed": "[red]✗[/]"}[outcome.status]
+                "failed": "[red]✗[/]", "not run": "[red]·[/]"}[outcome.status]
         where = f" {outcome.output}" if outcome.output else ""
         # soft_wrap: one line per recording however narrow the terminal (or a pipe) is
         console.print(f"{mark} {outcome.stage} {session.participant} {outcome.task}: {outcome.status}"
@@ -309,8 +309,11 @@ def cmd_study_run(args: argparse.Namespace) -> int:
                            on_session=lambda s, folder: console.rule(f"{s.participant} ({folder})"))
     for run in result.sessions:
         print_run(study, run)
+    for participant in result.left_out:
+        console.print(f"[red]{participant}: left out of the study tables (a recording failed)[/]",
+                      soft_wrap=True)
     if result.tables is None or result.study_dir is None:
-        console.print("no session had a questionnaire: no study tables written")
+        console.print("no session with a questionnaire went through: no study tables written")
         return result.exit_code
     print_results(result.tables["summary"], result.tables["tests"], study.actual.n_steps)
     console.print(f"study tables: {result.study_dir}/ ; study review: "

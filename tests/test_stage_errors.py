@@ -1,4 +1,5 @@
-"""Bad input to the video stages through the CLI: one line, exit code 2, no partial output."""
+"""Bad input to the video stages through the CLI: one line, exit code 2, no partial output;
+a recording a stage cannot use: one line, exit code 1 (the others go on)."""
 
 from __future__ import annotations
 
@@ -28,10 +29,19 @@ def error_of(capsys, *argv) -> str:
     return err
 
 
+def failure_of(capsys, *argv) -> str:
+    """A recording failed: exit 1, its outcome line on stdout, nothing on stderr."""
+    assert main(list(argv)) == 1
+    printed = capsys.readouterr()
+    assert printed.err == ""
+    [line] = [text for text in printed.out.splitlines() if ": failed (" in text]
+    return line
+
+
 def test_video_without_corner_tags(tmp_path, capsys):
     folder, out = session(tmp_path), tmp_path / "out"
     assert main(["ingest", str(folder), "--out", str(out)]) == 0
-    err = error_of(capsys, "detect", str(folder), "--out", str(out))
+    err = failure_of(capsys, "detect", str(folder), "--out", str(out))
     assert "canonical.mcap" in err and "corner tags" in err
     assert not (out / "P01" / "canonical.detections.parquet").exists()
 
@@ -41,7 +51,7 @@ def test_mcap_without_a_video_channel(tmp_path, capsys):
     ingest_recording(folder / "canonical.mp4", out / "P01" / "canonical.mcap", participant="P01",
                      task="canonical")
     rewrite_mcap(out / "P01" / "canonical.mcap", replace_topics=["/overhead/video"])
-    err = error_of(capsys, "detect", str(folder), "--out", str(out), "--force")
+    err = failure_of(capsys, "detect", str(folder), "--out", str(out), "--force")
     assert "/overhead/video" in err and "pipeline ingest" in err
 
 

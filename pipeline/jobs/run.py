@@ -21,6 +21,7 @@ from pipeline.jobs.session import (
     detect_session,
     ingest_session,
     mcap_path,
+    not_run,
     output_path,
     recording_dir,
     review_session,
@@ -127,17 +128,31 @@ def run_session(study: Study, session: Session, options: RunOptions, *,
         return outcomes
 
     out = options.out
+    ok = {"written", "up to date"}
+
+    def carried(outcomes: list[RecordingOutcome], tasks: list[str], later: str) -> list[str]:
+        """The recordings a later stage works on; the others get a "not run" outcome."""
+        failed = [o.task for o in outcomes if o.status not in ok and o.task in tasks]
+        why = {o.task: f"{o.stage} failed" for o in outcomes}
+        for task in failed:
+            stage(not_run([task], later, why[task]))
+        return [t for t in tasks if t not in failed]
+
     ingested = stage(ingest_session(session, out, salvage=options.salvage, force=options.force,
                                     progress=progress))
-    if any(o.status == "failed" for o in ingested):
-        run.stopped = "a recording could not be ingested"
-        return run
-    stage(detect_session(study, session, out, force=options.force, workers=options.workers,
-                         progress=progress))
-    stage(segment_session(study, session, out, force=options.force))
+    videos = [o.task for o in ingested if o.status != "no video"]
+    videos = carried(ingested, videos, "detect")
+    detected = stage(detect_session(study, session, out, force=options.force, workers=options.workers,
+                                    progress=progress, tasks=videos))
+    videos = carried(detected, videos, "segment")
+    segmented = stage(segment_session(study, session, out, force=options.force, tasks=videos))
+    videos = carried(segmented, videos, "transfer")
+    failed = sorted({o.task for o in run.outcomes if o.status in ("failed", "not run")})
     if session.questionnaire is None:
         run.notes.append(f"{session.participant}: no questionnaire in {session.manifest}, so no ratings "
                          "to join: stopped after segmenting (add `questionnaire = ...`).")
+    elif failed:
+        run.notes.append(f"{session.participant}: no transfer: {', '.join(failed)} failed (see above).")
     else:
         run.tables = transfer_session(study, session, out, config=options.transfer)
     review = review_session(study, session, out)
@@ -178,6 +193,7 @@ class StudyRun:
     sessions: list[SessionRun]
     study_dir: Path | None = None
     tables: dict[str, pd.DataFrame] | None = None
+    left_out: list[str] = field(default_factory=list)  # with a questionnaire, but no transfer
 
     @property
     def exit_code(self) -> int:
@@ -199,7 +215,9 @@ def run_study(study: Study, sessions_dir: Path, options: RunOptions, *,
             on_session(session, folder)
         result.sessions.append(run_session(study, session, options, progress=progress,
                                            on_stage=on_stage))
-    joined = [s.session for s in result.sessions if s.session.questionnaire is not None]
+    joined = [s.session for s in result.sessions if s.tables is not None]
+    result.left_out = [s.session.participant for s in result.sessions
+                       if s.tables is None and s.session.questionnaire is not None]
     if joined:
         result.study_dir, result.tables = write_study_outputs(
             options.out, [s.participant for s in joined], [s.manifest for s in joined],

@@ -9,7 +9,7 @@ stopped.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -46,7 +46,7 @@ ProgressFactory = Callable[[str], Progress]
 class RecordingOutcome:
     task: str
     output: Path | None
-    status: str  # "written" | "up to date" | "no video" | "failed"
+    status: str  # "written" | "up to date" | "no video" | "failed" | "not run"
     detail: str = ""
     error: InputError | None = None
     stage: str = "ingest"
@@ -140,50 +140,82 @@ def _is_current(target: Path, inputs: dict[str, str], parameters: dict[str, Any]
     return digests == inputs and record.get("parameters") == json.loads(json.dumps(parameters))
 
 
-def _video_tasks(session: Session) -> list[str]:
-    return [task for task, rec in session.recordings.items() if rec.video is not None]
+def _video_tasks(session: Session, tasks: Iterable[str] | None = None) -> list[str]:
+    """The session's video recordings, in manifest order (only `tasks`, when given)."""
+    wanted = None if tasks is None else set(tasks)
+    return [task for task, rec in session.recordings.items()
+            if rec.video is not None and (wanted is None or task in wanted)]
+
+
+def _failed(task: str, stage: str, exc: InputError) -> RecordingOutcome:
+    return RecordingOutcome(task, None, "failed", str(exc), exc, stage=stage)
+
+
+def _damage_note(quality: dict[str, Any]) -> str:
+    damage = quality.get("video_damage") or {}
+    bad, concealed = damage.get("undecodable_frames", 0), damage.get("concealed_frames", 0)
+    return (f"; video damage: {bad} undecodable, {concealed} concealed frame(s)"
+            if bad or concealed else "")
 
 
 def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool = False,
-                   workers: int = 2, progress: ProgressFactory | None = None) -> list[RecordingOutcome]:
+                   workers: int = 2, progress: ProgressFactory | None = None,
+                   tasks: Iterable[str] | None = None) -> list[RecordingOutcome]:
+    """Detect tags in every ingested recording (or those of `tasks`); a recording detect cannot
+    use is a failed outcome and the others go on. A missing MCAP is bad input (exit 2), found
+    before any work."""
     from pipeline.detect import detect_recording, write_detections
 
+    study.require_rig()
     config = study.detector
+    chosen = _video_tasks(session, tasks)
+    mcaps = {task: _require(mcap_path(out_dir, session, task), "ingest") for task in chosen}
     outcomes = []
-    for task in _video_tasks(session):
-        mcap = _require(mcap_path(out_dir, session, task), "ingest")
+    for task in chosen:
+        mcap = mcaps[task]
         source = read_recording_metadata(mcap).get("source_sha256", "")
         target = output_path(out_dir, session, task, kind=DETECTIONS)
         parameters = config.as_dict()
         if not force and _is_current(target, {"recording": source}, parameters):
             outcomes.append(RecordingOutcome(task, target, "up to date", stage="detect"))
             continue
-        result = detect_recording(mcap, study, task=task, participant=session.participant, config=config,
-                                  workers=workers,
-                                  progress=progress(f"detect {session.participant} {task}")
-                                  if progress else None)
+        try:
+            result = detect_recording(mcap, study, task=task, participant=session.participant, config=config,
+                                      workers=workers,
+                                      progress=progress(f"detect {session.participant} {task}")
+                                      if progress else None)
+        except InputError as exc:
+            outcomes.append(_failed(task, "detect", exc))
+            continue
         record = provenance({"recording": (mcap, source)}, parameters, "detect")
-        write_detections(mcap, result, target, provenance=record)
         write_text_atomic(output_path(out_dir, session, task, kind=DETECT_QUALITY),
                           json.dumps(result.quality, indent=2, sort_keys=True, default=str) + "\n")
+        write_detections(mcap, result, target, provenance=record)  # the table the check reads: last
         accepted = int(result.detections["accepted"].sum())
         outcomes.append(RecordingOutcome(
             task, target, "written", f"{accepted} detections kept, "
             f"{len(result.detections) - accepted} rejected, {len(result.homographies)} homography "
-            "segment(s)" + (" (camera bumped)" if len(result.homographies) > 1 else ""),
-            stage="detect"))
+            "segment(s)" + (" (camera bumped)" if len(result.homographies) > 1 else "")
+            + _damage_note(result.quality), stage="detect"))
     return outcomes
 
 
 def segment_session(study: Study, session: Session, out_dir: Path, *,
-                    force: bool = False) -> list[RecordingOutcome]:
+                    force: bool = False, tasks: Iterable[str] | None = None) -> list[RecordingOutcome]:
+    """Segment every detected recording (or those of `tasks`); a recording whose detections
+    cannot be segmented is a failed outcome and the others go on. Missing detections and
+    infeasible corrections are bad input (exit 2)."""
     from pipeline.segment import load_corrections, segment_recording, write_segmentation
 
+    study.require_rig()
     corrections = load_corrections(session.root, study)
+    chosen = _video_tasks(session, tasks)
+    inputs_of = {task: _require(output_path(out_dir, session, task, kind=DETECTIONS), "detect")
+                 for task in chosen}
     outcomes = []
-    for task in _video_tasks(session):
+    for task in chosen:
         mcap = mcap_path(out_dir, session, task)
-        detections_file = _require(output_path(out_dir, session, task, kind=DETECTIONS), "detect")
+        detections_file = inputs_of[task]
         target = output_path(out_dir, session, task, kind=ACTIONS)
         inputs = {"detections": sha256_file(detections_file)}
         parameters = {"corrections_sha256": corrections.sha256 if corrections else None}
@@ -196,9 +228,15 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
         detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
         meta = read_recording_metadata(mcap) if mcap.is_file() else {}
         t0 = int(meta["start_time_ns"]) if "start_time_ns" in meta else None
-        seg = segment_recording(pd.read_parquet(detections_file), study, task=task,
-                                participant=session.participant,
-                                corrections=corrections, detect_quality=detect_quality, t0_ns=t0)
+        try:
+            seg = segment_recording(pd.read_parquet(detections_file), study, task=task,
+                                    participant=session.participant, corrections=corrections,
+                                    detect_quality=detect_quality, t0_ns=t0)
+        except InputError as exc:
+            if corrections is not None and exc.file == str(corrections.path):
+                raise  # the lab's corrections file is bad input, not a bad recording
+            outcomes.append(_failed(task, "segment", exc))
+            continue
         sources: dict[str, str | Path | tuple[str | Path, str]] = {
             "detections": (detections_file, inputs["detections"])}
         if corrections:
@@ -211,6 +249,11 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
                                          f"{len(seg.actions)} steps, {flagged} flagged", stage="segment",
                                          report=json.loads(quality_path.read_text())))
     return outcomes
+
+
+def not_run(tasks: Iterable[str], stage: str, because: str) -> list[RecordingOutcome]:
+    """Outcomes of recordings a stage skipped because an earlier stage failed on them."""
+    return [RecordingOutcome(task, None, "not run", because, stage=stage) for task in tasks]
 
 
 # ---------------------------------------------------------------- join, transfer, review

@@ -1,0 +1,135 @@
+"""Exit codes of the session jobs (issue 9, defect 11): every stage reports per recording, a
+recording that fails in detect or segment does not stop the others, and the exit code is 1
+when any recording failed (2 stays for bad input: manifests, corrections, the study)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import shutil
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from pipeline.cli import main
+from pipeline.simulate.study import simulate_study
+from tests.test_detect import _canonical_layout, compose_clip
+from tests.test_segment import canonical_script
+from tests.video_fixtures import write_video
+
+TWO_VIDEOS = ('participant = "P01"\n[recordings.canonical]\nvideo = "canonical.mp4"\n'
+              '[recordings.actual]\nvideo = "actual.mp4"\n')
+
+
+def run(*argv: str) -> tuple[int, list[str], str]:
+    """`pipeline ARGV` in-process: (exit code, printed lines, stderr)."""
+    printed, errors = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(errors):
+        code = main(list(argv))
+    return code, printed.getvalue().splitlines(), errors.getvalue()
+
+
+def line(lines: list[str], start: str) -> str:
+    [found] = [text for text in lines if start in text]
+    return found
+
+
+@pytest.fixture(scope="module")
+def tagged_video(rig, tmp_path_factory) -> Path:
+    """An overhead clip with the rig's corner tags and some canonical-task tags."""
+    mcap = compose_clip(tmp_path_factory.mktemp("tagged") / "canonical.mcap", rig, _canonical_layout, 90)
+    return mcap.with_suffix(".mp4")
+
+
+@pytest.fixture
+def half_broken(tagged_video, tmp_path) -> Path:
+    """canonical: a clip detect and segment accept; actual: a video without any tag."""
+    folder = tmp_path / "P01"
+    folder.mkdir()
+    shutil.copy(tagged_video, folder / "canonical.mp4")
+    write_video(folder / "actual.mp4", frames=40)
+    (folder / "session.toml").write_text(TWO_VIDEOS)
+    return folder
+
+
+def test_run_goes_on_past_a_recording_detect_cannot_use(half_broken, tmp_path):
+    out = tmp_path / "out"
+    code, lines, err = run("run", str(half_broken), "--out", str(out))
+    assert code == 1 and err == ""
+    assert "ingest P01 actual: written" in line(lines, "ingest P01 actual")
+    failed = line(lines, "detect P01 actual")
+    assert "detect P01 actual: failed (" in failed and "actual.mcap" in failed and "corner tags" in failed
+    assert "segment P01 actual: not run (detect failed)" in line(lines, "segment P01 actual")
+    assert "detect P01 canonical: written" in line(lines, "detect P01 canonical")
+    assert "segment P01 canonical: written" in line(lines, "segment P01 canonical")
+    assert (out / "P01" / "canonical.actions.parquet").is_file()
+    assert not (out / "P01" / "actual.detections.parquet").exists()
+    assert (out / "P01" / "review.rrd").is_file()  # the review shows what there is
+    # Resuming: the good recording is up to date, the bad one fails again, same exit code.
+    code, lines, _ = run("run", str(half_broken), "--out", str(out))
+    assert code == 1
+    assert "segment P01 canonical: up to date" in line(lines, "segment P01 canonical")
+    assert "detect P01 actual: failed" in line(lines, "detect P01 actual")
+
+
+def test_detect_alone_reports_per_recording(half_broken, tmp_path):
+    out = tmp_path / "out"
+    assert run("ingest", str(half_broken), "--out", str(out))[0] == 0
+    code, lines, err = run("detect", str(half_broken), "--out", str(out))
+    assert code == 1 and err == ""
+    assert "detect P01 canonical: written" in line(lines, "detect P01 canonical")
+    assert "detect P01 actual: failed" in line(lines, "detect P01 actual")
+
+
+def test_segment_alone_reports_per_recording(half_broken, tmp_path):
+    out = tmp_path / "out"
+    (out / "P01").mkdir(parents=True)
+    script, _ = canonical_script()
+    script.detections().to_parquet(out / "P01" / "canonical.detections.parquet")
+    # the actual task's detections lack their table coordinates (e.g. a foreign file)
+    script.detections().drop(columns=["table_x_cm"]).to_parquet(out / "P01" / "actual.detections.parquet")
+    code, lines, err = run("segment", str(half_broken), "--out", str(out))
+    assert code == 1 and err == ""
+    assert "segment P01 canonical: written" in line(lines, "segment P01 canonical")
+    failed = line(lines, "segment P01 actual")
+    assert "segment P01 actual: failed (" in failed and "table_x_cm" in failed
+    assert not (out / "P01" / "actual.actions.parquet").exists()
+
+
+def test_missing_inputs_of_a_stage_are_bad_input_and_nothing_is_done(half_broken, tmp_path):
+    """A stage run before the one it needs: exit 2 before any work (no recording half done)."""
+    out = tmp_path / "out"
+    (out / "P01").mkdir(parents=True)
+    script, _ = canonical_script()
+    script.detections().to_parquet(out / "P01" / "canonical.detections.parquet")
+    code, lines, err = run("segment", str(half_broken), "--out", str(out))
+    assert code == 2 and "actual.detections.parquet: missing: run `pipeline detect SESSION` first" in err
+    assert not (out / "P01" / "canonical.actions.parquet").exists()
+
+
+def test_study_run_writes_the_study_over_the_sessions_that_succeeded(study, tmp_path):
+    people = simulate_study(study, tmp_path / "data", 3, seed=2)
+    sessions = tmp_path / "sessions"
+    for person in people:
+        folder = sessions / person.participant
+        folder.mkdir(parents=True)
+        for task in ("canonical", "actual"):
+            rows = "".join(f"{k + 1},{study.tasks[task].actions[a].name}\n"
+                           for k, a in enumerate(person.sequences[task]))
+            (folder / f"{task}.csv").write_text("step,action\n" + rows)
+        actual = 'demonstration = "actual.csv"'
+        if person.participant == "P02":  # its actual task is a video without tags
+            write_video(folder / "actual.mp4", frames=40)
+            actual = 'video = "actual.mp4"'
+        (folder / "session.toml").write_text(
+            f'participant = "{person.participant}"\nquestionnaire = "../../data/survey_data.csv"\n'
+            f'[recordings.canonical]\ndemonstration = "canonical.csv"\n[recordings.actual]\n{actual}\n')
+    out = tmp_path / "out"
+    code, lines, err = run("study", "run", str(sessions), "--out", str(out), "--trials", "5")
+    assert code == 1 and err == ""
+    assert "detect P02 actual: failed" in line(lines, "detect P02 actual")
+    assert any("P02" in text and "left out of the study tables" in text for text in lines)
+    weights = pd.read_parquet(out / "study" / "weights.parquet")
+    assert sorted(set(weights.participant)) == ["P01", "P03"]
+    assert not (out / "P02" / "weights.parquet").exists()
