@@ -12,16 +12,17 @@ from pipeline.io.mcap_video import iter_video_messages
 
 
 @pytest.fixture(scope="module")
-def garbled(rig, tmp_path_factory) -> tuple[Path, int, int]:
+def garbled(tagged_clip, tmp_path_factory) -> tuple[Path, int, int]:
     """A composed clip whose MCAP has one frame of pure garbage (undecodable) and one whose
     slice data ends in garbage (the decoder conceals it): (mcap, undecodable, concealed)."""
     from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
 
+    from pipeline.ingest import ingest_recording
     from pipeline.io.layout import VIDEO_TOPIC
     from pipeline.io.mcap_rewrite import protobuf_channel, rewrite_mcap
-    from tests.test_detect import _canonical_layout, compose_clip
 
-    path = compose_clip(tmp_path_factory.mktemp("garbled") / "canonical.mcap", rig, _canonical_layout, 90)
+    path = tmp_path_factory.mktemp("garbled") / "canonical.mcap"
+    ingest_recording(tagged_clip, path, participant="P01", task="canonical")
     rng = np.random.default_rng(5)
     bad, concealed = 47, 20
 

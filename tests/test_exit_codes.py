@@ -14,7 +14,6 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.simulate.study import simulate_study
-from tests.test_detect import _canonical_layout, compose_clip
 from tests.test_segment import canonical_script
 from tests.video_fixtures import write_video
 
@@ -35,19 +34,12 @@ def line(lines: list[str], start: str) -> str:
     return found
 
 
-@pytest.fixture(scope="module")
-def tagged_video(rig, tmp_path_factory) -> Path:
-    """An overhead clip with the rig's corner tags and some canonical-task tags."""
-    mcap = compose_clip(tmp_path_factory.mktemp("tagged") / "canonical.mcap", rig, _canonical_layout, 90)
-    return mcap.with_suffix(".mp4")
-
-
 @pytest.fixture
-def half_broken(tagged_video, tmp_path) -> Path:
+def half_broken(tagged_clip, tmp_path) -> Path:
     """canonical: a clip detect and segment accept; actual: a video without any tag."""
     folder = tmp_path / "P01"
     folder.mkdir()
-    shutil.copy(tagged_video, folder / "canonical.mp4")
+    shutil.copy(tagged_clip, folder / "canonical.mp4")
     write_video(folder / "actual.mp4", frames=40)
     (folder / "session.toml").write_text(TWO_VIDEOS)
     return folder

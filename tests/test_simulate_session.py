@@ -61,7 +61,7 @@ def test_run_goes_end_to_end_and_resumes(study, session_dir, tmp_path, capsys):
 
     before = stage_outputs()
     assert main(["run", str(session_dir), "--out", str(out)]) == 0
-    assert capsys.readouterr().out.count("up to date") == 6  # ingest, detect, segment x 2
+    assert capsys.readouterr().out.count("up to date") == 7  # ingest, detect, segment x 2; transfer
     assert len(before) == 10 and stage_outputs() == before  # mcap, detections, detect, actions, quality
 
 

@@ -8,6 +8,7 @@ without B-frames, because neither Foxglove nor Rerun plays B-frames.
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import re
 import statistics
@@ -16,6 +17,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
+from typing import Any
 
 import av
 import av.error
@@ -29,7 +31,7 @@ from mcap_protobuf.schema import register_schema
 from pipeline import __version__
 from pipeline.io.annexb import ParamSets, is_keyframe
 from pipeline.io.atomic import atomic_path
-from pipeline.io.layout import CALIBRATION_TOPIC, RECORDING_METADATA, VIDEO_TOPIC
+from pipeline.io.layout import CALIBRATION_TOPIC, PROVENANCE_METADATA, RECORDING_METADATA, VIDEO_TOPIC
 from pipeline.io.provenance import sha256_file
 from pipeline.model.errors import InputError
 from pipeline.model.session import Intrinsics
@@ -103,8 +105,14 @@ class _NeedsTranscode(Exception):
 def ingest_recording(source: Path, out_path: Path, *, participant: str, task: str,
                      start_time_ns: int = 0, intrinsics: Intrinsics | None = None,
                      image_fps: float = 30.0, salvage: bool = False,
+                     provenance: dict[str, Any] | None = None,
                      progress: Progress | None = None) -> IngestResult:
-    """Write one recording's overhead video (file or image folder) to `out_path` as MCAP."""
+    """Write one recording's overhead video (file or image folder) to `out_path` as MCAP.
+
+    `provenance` (what the caller's up-to-date check compares) goes into the MCAP as the
+    metadata record `provenance` ({"json": the record})."""
+    extra = ({PROVENANCE_METADATA: {"json": json.dumps(provenance, sort_keys=True)}}
+             if provenance is not None else {})
     source, out_path = Path(source), Path(out_path)
     if not source.exists():
         raise InputError(source, None, "file not found (expected a video file or image folder)")
@@ -113,11 +121,11 @@ def ingest_recording(source: Path, out_path: Path, *, participant: str, task: st
         if source.is_dir():
             plan, frames = _image_source(source, image_fps, salvage, warnings)
             stats = _write_mcap(tmp, plan, frames, participant=participant, task=task,
-                                start_time_ns=start_time_ns,
+                                start_time_ns=start_time_ns, extra=extra,
                                 intrinsics=intrinsics, warnings=warnings, progress=progress)
         else:
             plan, stats = _ingest_file(source, tmp, participant, task, start_time_ns,
-                                       intrinsics, salvage, warnings, progress)
+                                       intrinsics, salvage, warnings, progress, extra)
     return IngestResult(
         path=out_path, participant=participant, task=task, frames=stats.frames,
         duration_s=stats.duration_s, codec=plan.codec, source_codec=plan.source_codec,
@@ -131,7 +139,8 @@ def ingest_recording(source: Path, out_path: Path, *, participant: str, task: st
 
 def _ingest_file(source: Path, tmp: Path, participant: str, task: str, start_time_ns: int,
                  intrinsics: Intrinsics | None, salvage: bool, warnings: list[str],
-                 progress: Progress | None) -> tuple[_Plan, _WriteStats]:
+                 progress: Progress | None,
+                 extra: dict[str, dict[str, str]]) -> tuple[_Plan, _WriteStats]:
     """Remux if possible; fall back to one transcode when B-frames appear mid-stream."""
     with _open_container(source) as container:
         plan = _plan_file(source, container)
@@ -140,7 +149,7 @@ def _ingest_file(source: Path, tmp: Path, participant: str, task: str, start_tim
             try:
                 frames = _remux_frames(source, container, plan, salvage, warnings)
                 stats = _write_mcap(tmp, plan, frames, participant=participant, task=task,
-                                    start_time_ns=start_time_ns,
+                                    start_time_ns=start_time_ns, extra=extra,
                                     intrinsics=intrinsics, warnings=warnings, progress=progress)
                 return plan, stats
             except _NeedsTranscode as reason:
@@ -151,7 +160,7 @@ def _ingest_file(source: Path, tmp: Path, participant: str, task: str, start_tim
         decoded = _decode_frames(source, container, salvage, warnings)
         frames = _encode_h264(decoded, plan)
         stats = _write_mcap(tmp, plan, frames, participant=participant, task=task,
-                            start_time_ns=start_time_ns,
+                            start_time_ns=start_time_ns, extra=extra,
                             intrinsics=intrinsics, warnings=warnings, progress=progress)
     return plan, stats
 
@@ -454,7 +463,8 @@ class _WriteStats:
 
 def _write_mcap(tmp: Path, plan: _Plan, frames: Iterator[_Frame], *, participant: str,
                 task: str, start_time_ns: int, intrinsics: Intrinsics | None,
-                warnings: list[str], progress: Progress | None) -> _WriteStats:
+                warnings: list[str], progress: Progress | None,
+                extra: dict[str, dict[str, str]] | None = None) -> _WriteStats:
     """Stream frames into an MCAP at `tmp`, flushing a chunk about every second of video."""
     with open(tmp, "wb") as handle:
         writer = Writer(handle, chunk_size=_chunk_bytes(plan), compression=CompressionType.ZSTD)
@@ -488,6 +498,8 @@ def _write_mcap(tmp: Path, plan: _Plan, frames: Iterator[_Frame], *, participant
         salvaged = any(_SALVAGE_NOTE in w for w in warnings)
         writer.add_metadata(RECORDING_METADATA, _metadata(plan, participant, task, count,
                                                      duration_s, salvaged, start_time_ns))
+        for name, record in (extra or {}).items():
+            writer.add_metadata(name, record)
         writer.finish()
     if progress is not None:
         progress(count, plan.expected_frames)

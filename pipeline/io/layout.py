@@ -18,6 +18,7 @@ ANNOTATIONS_TOPIC = "/tags/annotations"
 SEGMENTS_TOPIC = "/segments/actions"
 RECORDING_METADATA = "recording"
 DETECTIONS_METADATA = "tag_detections"
+PROVENANCE_METADATA = "provenance"  # ingest's up-to-date key: {"json": provenance record}
 
 # Per-recording outputs: OUT/<participant>/<task>.<kind>.
 MCAP = "mcap"

@@ -27,7 +27,7 @@ from pipeline.jobs.session import (
     review_session,
     segment_session,
     session_folders,
-    transfer_session,
+    transfer_or_skip,
     write_study_outputs,
 )
 from pipeline.model.errors import InputError
@@ -154,7 +154,9 @@ def run_session(study: Study, session: Session, options: RunOptions, *,
     elif failed:
         run.notes.append(f"{session.participant}: no transfer: {', '.join(failed)} failed (see above).")
     else:
-        run.tables = transfer_session(study, session, out, config=options.transfer)
+        transferred, run.tables = transfer_or_skip(study, session, out, config=options.transfer,
+                                                   force=options.force)
+        stage([transferred])
     review = review_session(study, session, out)
     run.review_warnings = tuple(review.warnings)
     _summarise(run, study, out, review.path)

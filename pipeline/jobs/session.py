@@ -15,26 +15,42 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
+from mcap.exceptions import McapError
 
 from pipeline.io.atomic import write_text_atomic
 from pipeline.io.layout import (
     ACTIONS,
+    ANNOTATIONS_TOPIC,
     DETECT_QUALITY,
     DETECTIONS,
+    DETECTIONS_TOPIC,
     MCAP,
     PARTICIPANT_TABLES,
     QUALITY,
     REVIEW_FILE,
+    SEGMENTS_TOPIC,
     STUDY_REVIEW_FILE,
+    STUDY_TABLES,
     participant_dir,
     recording_file,
+    table_file,
 )
+from pipeline.io.mcap_rewrite import topics as mcap_topics
 from pipeline.io.mcap_video import read_recording_metadata
 from pipeline.io.provenance import provenance, sha256_file
 from pipeline.io.tables import read_provenance
+from pipeline.jobs.keys import (
+    detect_parameters,
+    ingest_key,
+    ingest_parameters,
+    matches,
+    mcap_provenance,
+    segment_parameters,
+    transfer_parameters,
+)
 from pipeline.join import JoinedStudy
 from pipeline.model.errors import InputError
-from pipeline.model.session import MANIFEST, Recording, Session
+from pipeline.model.session import MANIFEST, Session
 from pipeline.model.study import Study
 from pipeline.transfer import TransferConfig, TransferTables
 
@@ -66,46 +82,57 @@ def output_path(out_dir: Path, session: Session, task: str, *, kind: str) -> Pat
     return recording_file(out_dir, session.participant, task, kind)
 
 
-def ingest_is_current(target: Path, recording: Recording, salvage: bool) -> bool:
-    """An MCAP from the same source bytes and start time needs no rework."""
-    if not target.is_file() or recording.video is None:
+_MCAP_ERRORS = (OSError, ValueError, KeyError, McapError)  # an unreadable old output is redone
+
+
+def ingest_is_current(target: Path, record: dict[str, Any], salvage: bool) -> bool:
+    """An MCAP made from the same video with the same parameters (and, unless salvaging now,
+    not salvaged) needs no rework."""
+    if not target.is_file():
         return False
+    try:
+        made = mcap_provenance(target)
+        meta = read_recording_metadata(target)
+    except _MCAP_ERRORS:
+        return False
+    inputs = {name: entry["sha256"] for name, entry in record["inputs"].items()}
+    return matches(made, inputs, record["parameters"]) and (salvage or meta.get("salvaged") != "true")
+
+
+def _video_digest(path: Path, cache: dict[tuple[Path, int, int], str]) -> str:
+    """source_sha256, once per file and run (two clips of one video share it)."""
     from pipeline.ingest import source_sha256
 
-    try:
-        meta = read_recording_metadata(target)
-    except Exception:  # an unreadable old output is simply redone
-        return False
-    return (meta.get("source_sha256") == source_sha256(recording.video)
-            and meta.get("start_time_ns") == str(recording.start_time_ns)
-            and (salvage or meta.get("salvaged") != "true"))
+    stat = path.stat()
+    key = (path.resolve(), stat.st_size, stat.st_mtime_ns)
+    if key not in cache:
+        cache[key] = source_sha256(path)
+    return cache[key]
 
 
 def ingest_session(session: Session, out_dir: Path, *, salvage: bool = False, force: bool = False,
                    progress: ProgressFactory | None = None) -> list[RecordingOutcome]:
     """Ingest every video recording; a failing recording does not stop the others."""
     from pipeline.ingest import ingest_recording
-    from pipeline.model.session import Intrinsics
 
     outcomes = []
+    digests: dict[tuple[Path, int, int], str] = {}
     for task, recording in session.recordings.items():
         if recording.video is None:
             outcomes.append(RecordingOutcome(task, recording.demonstration, "no video",
                                              "hand-annotated demonstration"))
             continue
         target = mcap_path(out_dir, session, task)
-        if not force and ingest_is_current(target, recording, salvage):
+        record = provenance({"video": (recording.video, _video_digest(recording.video, digests))},
+                            ingest_parameters(session, task, recording), "ingest")
+        if not force and ingest_is_current(target, record, salvage):
             outcomes.append(RecordingOutcome(task, target, "up to date"))
             continue
-        camera = session.camera
         try:
             result = ingest_recording(
                 recording.video, target, participant=session.participant, task=task,
-                start_time_ns=recording.start_time_ns,
-                intrinsics=Intrinsics(camera.fx, camera.fy, camera.cx, camera.cy,
-                                      camera.distortion, camera.distortion_model)
-                if camera else None,
-                image_fps=recording.fps or 30.0, salvage=salvage,
+                start_time_ns=recording.start_time_ns, intrinsics=session.camera,
+                image_fps=recording.fps or 30.0, salvage=salvage, provenance=record,
                 progress=progress(f"{session.participant} {task}") if progress else None)
         except InputError as exc:
             outcomes.append(RecordingOutcome(task, None, "failed", str(exc), exc))
@@ -128,16 +155,25 @@ def _require(path: Path, stage: str) -> Path:
     return path
 
 
-def _is_current(target: Path, inputs: dict[str, str], parameters: dict[str, Any]) -> bool:
-    """An output is current when its provenance names the same input digests and parameters."""
+def _is_current(target: Path, inputs: dict[str, str], parameters: dict[str, Any], *,
+                mcap: Path | None = None, topics_needed: tuple[str, ...] = ()) -> bool:
+    """An output is current when its provenance names the same input digests and parameters
+    (pipeline/jobs/keys.py), and the channels the stage adds to the recording's MCAP are
+    there (`pipeline ingest --force` makes a new MCAP without them)."""
     if not target.is_file():
         return False
     try:
         record = read_provenance(target)
-    except Exception:  # an old or foreign file is simply redone
+    except (OSError, ValueError, KeyError):  # an old or foreign file is simply redone
         return False
-    digests = {name: entry.get("sha256") for name, entry in record.get("inputs", {}).items()}
-    return digests == inputs and record.get("parameters") == json.loads(json.dumps(parameters))
+    if not matches(record, inputs, parameters):
+        return False
+    if mcap is None or not topics_needed:
+        return True
+    try:
+        return set(topics_needed) <= mcap_topics(mcap)
+    except _MCAP_ERRORS:
+        return False
 
 
 def _video_tasks(session: Session, tasks: Iterable[str] | None = None) -> list[str]:
@@ -173,10 +209,11 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
     outcomes = []
     for task in chosen:
         mcap = mcaps[task]
-        source = read_recording_metadata(mcap).get("source_sha256", "")
+        source = ingest_key(mcap)
         target = output_path(out_dir, session, task, kind=DETECTIONS)
-        parameters = config.as_dict()
-        if not force and _is_current(target, {"recording": source}, parameters):
+        parameters = detect_parameters(study, task)
+        if not force and _is_current(target, {"recording": source}, parameters, mcap=mcap,
+                                     topics_needed=(DETECTIONS_TOPIC, ANNOTATIONS_TOPIC)):
             outcomes.append(RecordingOutcome(task, target, "up to date", stage="detect"))
             continue
         try:
@@ -217,14 +254,23 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
         mcap = mcap_path(out_dir, session, task)
         detections_file = inputs_of[task]
         target = output_path(out_dir, session, task, kind=ACTIONS)
-        inputs = {"detections": sha256_file(detections_file)}
-        parameters = {"corrections_sha256": corrections.sha256 if corrections else None}
+        quality_file = output_path(out_dir, session, task, kind=DETECT_QUALITY)
+        sources: dict[str, str | Path | tuple[str | Path, str]] = {
+            "detections": (detections_file, sha256_file(detections_file))}
+        if quality_file.is_file():
+            sources["detect_quality"] = (quality_file, sha256_file(quality_file))
+        if mcap.is_file():
+            sources["recording"] = (mcap, ingest_key(mcap))
+        if corrections:
+            sources["corrections"] = (corrections.path, corrections.sha256)
+        inputs = {name: value[1] for name, value in sources.items() if isinstance(value, tuple)}
+        parameters = segment_parameters(study, task, corrections.sha256 if corrections else None)
         quality_path = output_path(out_dir, session, task, kind=QUALITY)
-        if not force and _is_current(target, inputs, parameters):
+        if not force and _is_current(target, inputs, parameters, mcap=mcap if mcap.is_file() else None,
+                                     topics_needed=(SEGMENTS_TOPIC,)):
             report = json.loads(quality_path.read_text()) if quality_path.is_file() else None
             outcomes.append(RecordingOutcome(task, target, "up to date", stage="segment", report=report))
             continue
-        quality_file = output_path(out_dir, session, task, kind=DETECT_QUALITY)
         detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
         meta = read_recording_metadata(mcap) if mcap.is_file() else {}
         t0 = int(meta["start_time_ns"]) if "start_time_ns" in meta else None
@@ -237,10 +283,6 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
                 raise  # the lab's corrections file is bad input, not a bad recording
             outcomes.append(_failed(task, "segment", exc))
             continue
-        sources: dict[str, str | Path | tuple[str | Path, str]] = {
-            "detections": (detections_file, inputs["detections"])}
-        if corrections:
-            sources["corrections"] = (corrections.path, corrections.sha256)
         write_segmentation(mcap if mcap.is_file() else None, seg, target,
                            quality_path=quality_path,
                            provenance=provenance(sources, parameters, "segment"))
@@ -293,6 +335,21 @@ def join_session(study: Study, session: Session, out_dir: Path) -> JoinedStudy:
     return join(study, mine, session_demonstrations(study, session, out_dir))
 
 
+def _transfer_sources(study: Study, session: Session,
+                      out_dir: Path) -> dict[str, str | Path | tuple[str | Path, str]]:
+    """What the transfer reads, with digests: questionnaire, manifest, both demonstrations."""
+    assert session.questionnaire is not None
+    sources: dict[str, str | Path | tuple[str | Path, str]] = {}
+    for name, path in (("questionnaire", session.questionnaire), ("session", session.manifest)):
+        sources[name] = (path, sha256_file(path))
+    for task in (study.canonical_task, study.actual_task):
+        rec = session.recordings.get(task)
+        path = (rec.demonstration if rec is not None and rec.demonstration is not None
+                else output_path(out_dir, session, task, kind=ACTIONS))
+        sources[f"{task}_demonstration"] = (path, sha256_file(path)) if path.is_file() else (path, "")
+    return sources
+
+
 def transfer_session(study: Study, session: Session, out_dir: Path,
                      *, config: TransferConfig) -> TransferTables:
     """Join the session's ratings and demonstrations, transfer, write the study tables' rows."""
@@ -301,16 +358,29 @@ def transfer_session(study: Study, session: Session, out_dir: Path,
 
     joined = join_session(study, session, out_dir)
     tables = transfer_study(study, joined, config)
-    assert session.questionnaire is not None
-    sources: dict[str, str | Path | tuple[str | Path, str]] = {"questionnaire": session.questionnaire,
-                                                               "session": session.manifest}
-    for task in (study.canonical_task, study.actual_task):
-        rec = session.recordings[task]
-        sources[f"{task}_demonstration"] = rec.demonstration or output_path(
-            out_dir, session, task, kind=ACTIONS)
-    write_study_tables(recording_dir(out_dir, session), joined, tables,
-                       record=provenance(sources, config.as_dict(), "transfer"))
+    record = provenance(_transfer_sources(study, session, out_dir),
+                        transfer_parameters(study, config.as_dict()), "transfer")
+    # write_study_tables writes STUDY_TABLES in order: the last one is what the check reads
+    write_study_tables(recording_dir(out_dir, session), joined, tables, record=record)
     return tables
+
+
+def transfer_or_skip(study: Study, session: Session, out_dir: Path, *, config: TransferConfig,
+                     force: bool = False) -> tuple[RecordingOutcome, TransferTables]:
+    """`transfer_session`, unless its tables are up to date (then they are read back)."""
+    folder = recording_dir(out_dir, session)
+    last = table_file(folder, STUDY_TABLES[-1])
+    sources = _transfer_sources(study, session, out_dir)
+    inputs = {name: value[1] for name, value in sources.items() if isinstance(value, tuple)}
+    label = f"{study.canonical_task}+{study.actual_task}"
+    if not force and _is_current(last, inputs, transfer_parameters(study, config.as_dict())):
+        read = {name: pd.read_parquet(table_file(folder, name))
+                for name in ("weights", "predictions", "summary", "tests")}
+        return (RecordingOutcome(label, folder, "up to date", stage="transfer"),
+                TransferTables(participants=[], **read))
+    tables = transfer_session(study, session, out_dir, config=config)
+    return (RecordingOutcome(label, folder, "written", f"{len(STUDY_TABLES)} tables", stage="transfer"),
+            tables)
 
 
 def _table_or_none(path: Path) -> pd.DataFrame | None:

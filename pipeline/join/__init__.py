@@ -7,5 +7,11 @@ from pipeline.join.demonstrations import read_published_demonstrations, read_ses
 from pipeline.join.questionnaire import Questionnaire, read_questionnaire
 from pipeline.join.stage import JoinedStudy, ParticipantData, join
 
-__all__ = ["DEMONSTRATION_COLUMNS", "JoinedStudy", "ParticipantData", "Questionnaire", "join",
-           "read_published_demonstrations", "read_questionnaire", "read_session_demonstration"]
+# Bump when this stage's results change (ratings, explanations and demonstrations):
+# outputs made by another version are redone. The package version is not part of the
+# up-to-date key (pipeline/jobs/keys.py), so a release does not redo every output.
+ALGORITHM_VERSION = 1
+
+__all__ = ["ALGORITHM_VERSION", "DEMONSTRATION_COLUMNS", "JoinedStudy", "ParticipantData",
+           "Questionnaire", "join", "read_published_demonstrations", "read_questionnaire",
+           "read_session_demonstration"]

@@ -38,6 +38,7 @@ class Recording:
     demonstration: Path | None
     start_time_ns: int  # UTC nanoseconds since the epoch; 0 when not given
     fps: float | None  # only for image folders
+    clip: tuple[float, float] | None = None  # (in, out) seconds from the video's first frame
 
 
 @dataclass(frozen=True)

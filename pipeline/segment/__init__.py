@@ -5,5 +5,10 @@ programme, corrections.toml, quality report). Must not read video or know the ou
 from pipeline.segment.corrections import Corrections, load_corrections
 from pipeline.segment.stage import Segmentation, format_quality, segment_recording, write_segmentation
 
-__all__ = ["Corrections", "Segmentation", "format_quality", "load_corrections", "segment_recording",
-           "write_segmentation"]
+# Bump when this stage's results change (actions, quality.json and the segments channel):
+# outputs made by another version are redone. The package version is not part of the
+# up-to-date key (pipeline/jobs/keys.py), so a release does not redo every output.
+ALGORITHM_VERSION = 1
+
+__all__ = ["ALGORITHM_VERSION", "Corrections", "Segmentation", "format_quality", "load_corrections",
+           "segment_recording", "write_segmentation"]
