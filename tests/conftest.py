@@ -54,3 +54,15 @@ def tagged_clip(rig: Rig, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     return compose_clip(tmp_path_factory.mktemp("tagged") / "canonical.mcap", rig, _canonical_layout,
                         90).with_suffix(".mp4")
+
+
+@pytest.fixture(scope="session")
+def simulated_session(study: Study, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A rendered simulated session (P03, 640x360 at 10 frames/s: 44 s canonical, 111 s actual),
+    with questionnaire and truth; shared: copy what you change."""
+    from pipeline.model.session import Simulated
+    from pipeline.simulate import simulate_session
+
+    folder = tmp_path_factory.mktemp("simulated") / "P03"
+    simulate_session(study, folder, 3, simulated=Simulated(seed=5, width=640, height=360, fps=10.0))
+    return folder

@@ -29,6 +29,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
 from pipeline import __version__
+from pipeline.ingest.clip import ClipHead, HeadUndecodable
 from pipeline.io.annexb import ParamSets, is_keyframe
 from pipeline.io.atomic import atomic_path
 from pipeline.io.layout import CALIBRATION_TOPIC, PROVENANCE_METADATA, RECORDING_METADATA, VIDEO_TOPIC
@@ -93,6 +94,8 @@ class _Plan:
     transcode_reason: str | None = None
     salvage: bool = False
     damage: _Damage | None = None  # remux: what was dropped
+    clip_ns: tuple[int, int] | None = None  # [in, out) in ns from the video's first frame
+    head_transcoded: int = 0  # clip: frames re-encoded from the in-point to the next keyframe
 
 
 class _NeedsTranscode(Exception):
@@ -105,10 +108,13 @@ class _NeedsTranscode(Exception):
 def ingest_recording(source: Path, out_path: Path, *, participant: str, task: str,
                      start_time_ns: int = 0, intrinsics: Intrinsics | None = None,
                      image_fps: float = 30.0, salvage: bool = False,
+                     clip: tuple[float, float] | None = None,
                      provenance: dict[str, Any] | None = None,
                      progress: Progress | None = None) -> IngestResult:
     """Write one recording's overhead video (file or image folder) to `out_path` as MCAP.
 
+    `clip` = (in, out) seconds from the video's first frame keeps only the frames in
+    [in, out) (pipeline/ingest/clip.py); timestamps stay start_time + time in the video.
     `provenance` (what the caller's up-to-date check compares) goes into the MCAP as the
     metadata record `provenance` ({"json": the record})."""
     extra = ({PROVENANCE_METADATA: {"json": json.dumps(provenance, sort_keys=True)}}
@@ -119,13 +125,13 @@ def ingest_recording(source: Path, out_path: Path, *, participant: str, task: st
     warnings: list[str] = []
     with atomic_path(out_path) as tmp:
         if source.is_dir():
-            plan, frames = _image_source(source, image_fps, salvage, warnings)
+            plan, frames = _image_source(source, image_fps, salvage, warnings, clip)
             stats = _write_mcap(tmp, plan, frames, participant=participant, task=task,
                                 start_time_ns=start_time_ns, extra=extra,
                                 intrinsics=intrinsics, warnings=warnings, progress=progress)
         else:
             plan, stats = _ingest_file(source, tmp, participant, task, start_time_ns,
-                                       intrinsics, salvage, warnings, progress, extra)
+                                       intrinsics, salvage, warnings, progress, extra, clip)
     return IngestResult(
         path=out_path, participant=participant, task=task, frames=stats.frames,
         duration_s=stats.duration_s, codec=plan.codec, source_codec=plan.source_codec,
@@ -139,12 +145,13 @@ def ingest_recording(source: Path, out_path: Path, *, participant: str, task: st
 
 def _ingest_file(source: Path, tmp: Path, participant: str, task: str, start_time_ns: int,
                  intrinsics: Intrinsics | None, salvage: bool, warnings: list[str],
-                 progress: Progress | None,
-                 extra: dict[str, dict[str, str]]) -> tuple[_Plan, _WriteStats]:
+                 progress: Progress | None, extra: dict[str, dict[str, str]],
+                 clip: tuple[float, float] | None) -> tuple[_Plan, _WriteStats]:
     """Remux if possible; fall back to one transcode when B-frames appear mid-stream."""
     with _open_container(source) as container:
         plan = _plan_file(source, container)
         plan.salvage = salvage
+        _apply_clip(plan, clip)
         if plan.transcode_reason is None:
             try:
                 frames = _remux_frames(source, container, plan, salvage, warnings)
@@ -154,10 +161,10 @@ def _ingest_file(source: Path, tmp: Path, participant: str, task: str, start_tim
                 return plan, stats
             except _NeedsTranscode as reason:
                 plan.transcode_reason = str(reason)
-                plan.codec, plan.damage = "h264", None
+                plan.codec, plan.damage, plan.head_transcoded = "h264", None, 0
     warnings.clear()
     with _open_container(source) as container:
-        decoded = _decode_frames(source, container, salvage, warnings)
+        decoded = _in_clip(_decode_frames(source, container, salvage, warnings), plan.clip_ns)
         frames = _encode_h264(decoded, plan)
         stats = _write_mcap(tmp, plan, frames, participant=participant, task=task,
                             start_time_ns=start_time_ns, extra=extra,
@@ -201,6 +208,34 @@ def _plan_file(source: Path, container: av.container.InputContainer) -> _Plan:
                  bytes_per_s=(bitrate or 8_000_000) / 8, transcode_reason=reason)
 
 
+def _apply_clip(plan: _Plan, clip: tuple[float, float] | None) -> None:
+    """Check a clip against the video's length; what the container says now applies to it."""
+    if clip is None:
+        return
+    start, end = clip
+    length = plan.expected_duration_s
+    frame = 1 / _nominal_fps(plan)
+    if length is not None and start >= length:
+        raise InputError(plan.source, "clip", f"starts at {start:.3f} s, after the end of the video "
+                         f"({length:.3f} s)")
+    if length is not None and end > length + frame:
+        raise InputError(plan.source, "clip", f"ends at {end:.3f} s, after the end of the video "
+                         f"({length:.3f} s)")
+    plan.clip_ns = (round(start * NS), round(end * NS))
+    plan.expected_frames = None
+    plan.expected_duration_s = (min(end, length) if length is not None else end) - start
+
+
+def _in_clip(frames: Iterator[tuple[int, av.VideoFrame]],
+             clip_ns: tuple[int, int] | None) -> Iterator[tuple[int, av.VideoFrame]]:
+    """Decoded frames within [in, out) (all of them without a clip); stops at the out-point."""
+    for t_ns, frame in frames:
+        if clip_ns is not None and t_ns >= clip_ns[1]:
+            return
+        if clip_ns is None or t_ns >= clip_ns[0]:
+            yield t_ns, frame
+
+
 def _container_duration(container: av.container.InputContainer,
                         stream: av.VideoStream) -> float | None:
     if stream.duration and stream.time_base:
@@ -230,6 +265,8 @@ def _remux_frames(source: Path, container: av.container.InputContainer, plan: _P
     params = ParamSets(plan.codec, stream.codec_context.extradata)
     time_base = stream.time_base
     damage = plan.damage = _Damage(source, salvage, warnings)
+    clip_in, clip_out = plan.clip_ns or (0, math.inf)
+    head = ClipHead(plan.codec, plan.width, plan.height) if plan.clip_ns else None
     first: int | None = None
     last = -math.inf
     for index, packet, problem in _demux(source, container, stream, salvage, warnings):
@@ -244,22 +281,53 @@ def _remux_frames(source: Path, container: av.container.InputContainer, plan: _P
         last = ticks
         first = ticks if first is None else first
         t_ns = _ns(ticks - first, time_base)
-        if problem is not None:
-            damage.hit(index, t_ns, problem)
+        if t_ns >= clip_out:
+            break
+        data = None
+        if problem is None:
+            try:
+                filtered = bsf.filter(packet)
+            except av.error.FFmpegError as exc:
+                problem = f"corrupt packet: {exc.strerror or exc}"
+                bsf = av.BitStreamFilterContext(f"{name}_mp4toannexb", stream)
+            else:
+                [out] = filtered  # mp4toannexb: one packet out per packet in
+                data = params.ensure(bytes(out)) if out.is_keyframe else bytes(out)
+                duration = _ns(out.duration, time_base) if out.duration else None
+        if t_ns < clip_in:  # before the clip: only the in-point's GOP is kept, to decode its head
+            if head is not None:
+                head.before_in(data) if data is not None else head.damaged_before_in()
             continue
-        try:
-            filtered = bsf.filter(packet)
-        except av.error.FFmpegError as exc:
-            damage.hit(index, t_ns, f"corrupt packet: {exc.strerror or exc}")
-            bsf = av.BitStreamFilterContext(f"{name}_mp4toannexb", stream)
-            continue
-        for out in filtered:
-            data = params.ensure(bytes(out)) if out.is_keyframe else bytes(out)
-            if damage.open and not damage.resumes(index, t_ns, is_keyframe(data, plan.codec)):
+        if head is not None and (head.frames or (data is not None and not damage.open
+                                                 and not is_keyframe(data, plan.codec))):
+            if data is not None and not is_keyframe(data, plan.codec):
+                head.add(t_ns, data)  # from the in-point up to the next keyframe: re-encoded
                 continue
-            duration = _ns(out.duration, time_base) if out.duration else None
-            yield _Frame(t_ns, data, out.is_keyframe, duration)
+            yield from _head_frames(head, plan, damage, index - len(head.frames))
+        head = None
+        if data is None:
+            damage.hit(index, t_ns, problem or "unreadable packet")
+            continue
+        if damage.open and not damage.resumes(index, t_ns, is_keyframe(data, plan.codec)):
+            continue
+        yield _Frame(t_ns, data, is_keyframe(data, plan.codec), duration)
+    if head is not None and head.frames:
+        yield from _head_frames(head, plan, damage, index + 1 - len(head.frames))
     damage.finish()
+
+
+def _head_frames(head: ClipHead, plan: _Plan, damage: _Damage, first: int) -> Iterator[_Frame]:
+    """The clip's re-encoded first frames (`first`: the index of the first); if their GOP is
+    damaged, that is damage too."""
+    try:
+        encoded = head.encode()
+    except HeadUndecodable as exc:
+        for k, (t, _) in enumerate(head.frames):
+            damage.hit(first + k, t, str(exc))
+        return
+    plan.head_transcoded = len(encoded)
+    for t, data in encoded:
+        yield _Frame(t, data, is_keyframe(data, plan.codec))
 
 
 class _Damage:
@@ -407,8 +475,8 @@ def _nominal_fps(plan: _Plan) -> float:
 # --------------------------------------------------------------------------- image folders
 
 
-def _image_source(folder: Path, fps: float, salvage: bool,
-                  warnings: list[str]) -> tuple[_Plan, Iterator[_Frame]]:
+def _image_source(folder: Path, fps: float, salvage: bool, warnings: list[str],
+                  clip: tuple[float, float] | None) -> tuple[_Plan, Iterator[_Frame]]:
     if not (math.isfinite(fps) and fps > 0):
         raise InputError(folder, None, f"image frame rate must be positive, got {fps}")
     files = numbered_images(folder)
@@ -421,7 +489,8 @@ def _image_source(folder: Path, fps: float, salvage: bool,
                  expected_duration_s=len(files) / fps, bytes_per_s=_source_bytes(folder) /
                  max(len(files) / fps, 1e-9), transcode_reason="image sequence",
                  salvage=salvage)
-    frames = _read_images(files, width, height, fps, salvage, warnings)
+    _apply_clip(plan, clip)
+    frames = _in_clip(_read_images(files, width, height, fps, salvage, warnings), plan.clip_ns)
     return plan, _encode_h264(frames, plan, fps)
 
 
@@ -472,8 +541,9 @@ def _write_mcap(tmp: Path, plan: _Plan, frames: Iterator[_Frame], *, participant
         video = writer.register_channel(VIDEO_TOPIC, "protobuf",
                                         register_schema(writer, CompressedVideo))
         if intrinsics is not None:
-            _write_calibration(writer, intrinsics, plan, start_time_ns)
-        count, last_t, gaps, flushed_at, last_dur = 0, 0, [], 0, None
+            _write_calibration(writer, intrinsics, plan, start_time_ns + (plan.clip_ns or (0, 0))[0])
+        count, last_t, gaps, flushed_at, last_dur = 0, 0, [], -math.inf, None
+        first_t = 0
         for frame in frames:
             stamp = start_time_ns + frame.t_ns
             message = CompressedVideo(timestamp=_timestamp(stamp), frame_id=FRAME_ID,
@@ -482,6 +552,8 @@ def _write_mcap(tmp: Path, plan: _Plan, frames: Iterator[_Frame], *, participant
                                data=message.SerializeToString(), sequence=count)
             if count:
                 gaps.append(frame.t_ns - last_t)
+            else:
+                first_t = frame.t_ns
             count, last_t, last_dur = count + 1, frame.t_ns, frame.duration_ns
             # Bound what a crash can lose: close the chunk after ~1 s of video.
             if frame.t_ns - flushed_at >= NS:
@@ -491,13 +563,13 @@ def _write_mcap(tmp: Path, plan: _Plan, frames: Iterator[_Frame], *, participant
                 progress(count, plan.expected_frames)
         if count == 0:
             raise InputError(plan.source, "frame 0", "no readable video frames")
-        duration_s = (last_t + (last_dur or _typical_gap(gaps))) / NS
-        warnings.extend(_jumps(plan, gaps))
+        duration_s = (last_t - first_t + (last_dur or _typical_gap(gaps))) / NS
+        warnings.extend(_jumps(plan, first_t, gaps))
         dropped = plan.damage.dropped if plan.damage else 0
         _check_against_container(plan, count + dropped, duration_s, warnings)
         salvaged = any(_SALVAGE_NOTE in w for w in warnings)
         writer.add_metadata(RECORDING_METADATA, _metadata(plan, participant, task, count,
-                                                     duration_s, salvaged, start_time_ns))
+                                                     duration_s, salvaged, start_time_ns, first_t))
         for name, record in (extra or {}).items():
             writer.add_metadata(name, record)
         writer.finish()
@@ -515,12 +587,12 @@ def _typical_gap(gaps: list[int]) -> int:
     return int(statistics.median(gaps)) if gaps else 0
 
 
-def _jumps(plan: _Plan, gaps: list[int]) -> list[str]:
+def _jumps(plan: _Plan, first_t: int, gaps: list[int]) -> list[str]:
     """Timestamp jumps of more than JUMP_FRAMES typical frame gaps (and JUMP_MIN_S), not already
     reported as damage: some demuxers (Matroska) skip damaged blocks without an error."""
     typical = _typical_gap(gaps)
     dropped = plan.damage.ranges if plan.damage else []
-    out, t = [], 0
+    out, t = [], first_t
     for gap in gaps:
         start, t = t, t + gap
         if gap > max(JUMP_FRAMES * typical, JUMP_MIN_S * NS) and not any(
@@ -570,7 +642,7 @@ def _write_calibration(writer: Writer, intrinsics: Intrinsics, plan: _Plan,
 
 
 def _metadata(plan: _Plan, participant: str, task: str, frames: int, duration_s: float,
-              salvaged: bool, start_time_ns: int) -> dict[str, str]:
+              salvaged: bool, start_time_ns: int, first_t: int) -> dict[str, str]:
     return {
         "participant": participant, "task": task, "source_file": plan.source.name,
         "source_bytes": str(_source_bytes(plan.source)),
@@ -581,8 +653,20 @@ def _metadata(plan: _Plan, participant: str, task: str, frames: int, duration_s:
         "transcoded": str(plan.transcode_reason is not None).lower(),
         "transcode_reason": plan.transcode_reason or "",
         "salvaged": str(salvaged).lower(), "pipeline_version": __version__,
-        **_damage_metadata(plan.damage),
+        # video_time 0: the wall-clock time of the first frame written (a clip's in-point)
+        "t0_ns": str(start_time_ns + first_t),
+        **_damage_metadata(plan.damage), **_clip_metadata(plan, first_t),
     }
+
+
+def _clip_metadata(plan: _Plan, first_t: int) -> dict[str, str]:
+    """The span kept: as asked ([in, out) s from the video's first frame), the first frame's
+    time, and how many frames were re-encoded to start it on a keyframe."""
+    if plan.clip_ns is None:
+        return {}
+    start, end = plan.clip_ns
+    return {"clip_s": f"[{start / NS:.6f}, {end / NS:.6f}]", "clip_first_frame_s": f"{first_t / NS:.6f}",
+            "clip_head_transcoded": str(plan.head_transcoded)}
 
 
 def _damage_metadata(damage: _Damage | None) -> dict[str, str]:

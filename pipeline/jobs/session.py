@@ -132,7 +132,8 @@ def ingest_session(session: Session, out_dir: Path, *, salvage: bool = False, fo
             result = ingest_recording(
                 recording.video, target, participant=session.participant, task=task,
                 start_time_ns=recording.start_time_ns, intrinsics=session.camera,
-                image_fps=recording.fps or 30.0, salvage=salvage, provenance=record,
+                image_fps=recording.fps or 30.0, salvage=salvage, clip=recording.clip,
+                provenance=record,
                 progress=progress(f"{session.participant} {task}") if progress else None)
         except InputError as exc:
             outcomes.append(RecordingOutcome(task, None, "failed", str(exc), exc))
@@ -273,7 +274,7 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
             continue
         detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
         meta = read_recording_metadata(mcap) if mcap.is_file() else {}
-        t0 = int(meta["start_time_ns"]) if "start_time_ns" in meta else None
+        t0 = int(meta.get("t0_ns", meta.get("start_time_ns"))) if meta else None  # video_time 0
         try:
             seg = segment_recording(pd.read_parquet(detections_file), study, task=task,
                                     participant=session.participant, corrections=corrections,

@@ -7,6 +7,8 @@ video (file or image folder) or a hand-annotated demonstration CSV.
 from __future__ import annotations
 
 import datetime as dt
+import math
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -98,6 +100,36 @@ def _start_time_ns(value: Any, file: Path, where: str) -> int:
     return int(moment.timestamp()) * 1_000_000_000 + moment.microsecond * 1000
 
 
+_CLOCK = re.compile(r"(?:(?:(\d+):)?([0-5]?\d):)?(\d+(?:\.\d+)?)")
+
+
+def clip_seconds(value: Any, file: Path, where: str) -> float:
+    """A time from the video's start: seconds (a number) or "[[HH:]MM:]SS[.fff]"."""
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        seconds = float(value)
+    else:
+        match = _CLOCK.fullmatch(str(value))
+        if match is None:
+            raise InputError(file, where, f"expected seconds or a time such as 00:01:10.5, got {value!r}")
+        hours, minutes, rest = match.groups()
+        seconds = int(hours or 0) * 3600 + int(minutes or 0) * 60 + float(rest)
+        if minutes is not None and float(rest) >= 60:
+            raise InputError(file, where, f"seconds must be below 60 in {value!r}")
+    if not (math.isfinite(seconds) and seconds >= 0):
+        raise InputError(file, where, f"expected a time at or after the video's start, got {value!r}")
+    return seconds
+
+
+def _clip(rec: dict[str, Any], file: Path, where: str) -> tuple[float, float]:
+    if "video" not in rec:
+        raise InputError(file, f"{where}.clip", "a clip needs a `video` to cut it from")
+    start, end = (clip_seconds(v, file, f"{where}.clip[{i}]") for i, v in enumerate(rec["clip"]))
+    if end <= start:
+        raise InputError(file, f"{where}.clip", f"the out-point ({end:g} s) must come after the "
+                         f"in-point ({start:g} s)")
+    return start, end
+
+
 def load_session(session: str | Path, study: Study, check_files: bool = True) -> Session:
     """Read and validate a manifest; with `check_files`, every referenced file must exist."""
     path = manifest_path(session)
@@ -122,6 +154,7 @@ def load_session(session: str | Path, study: Study, check_files: bool = True) ->
             start_time_ns=_start_time_ns(rec["start_time"], path, f"{where}.start_time")
             if "start_time" in rec else 0,
             fps=rec.get("fps"),
+            clip=_clip(rec, path, where) if "clip" in rec else None,
         )
     camera = document.get("camera")
     simulated = document.get("simulated")
