@@ -18,7 +18,12 @@ from pipeline.transfer.stage import (
 )
 from pipeline.transfer.stats import cosine_to_truth
 
-__all__ = ["BASELINES", "FEATURE_NAMES", "IRL_METHODS", "N_FEATURES", "TIE_ATOL", "TIE_RTOL",
-           "AdaptiveConfig", "AdaptiveParams", "TransferConfig", "TransferTables", "best_actions",
+# Bump when this stage's results change (weights, predictions, summary and tests):
+# outputs made by another version are redone. The package version is not part of the
+# up-to-date key (pipeline/jobs/keys.py), so a release does not redo every output.
+ALGORITHM_VERSION = 1
+
+__all__ = ["ALGORITHM_VERSION", "BASELINES", "FEATURE_NAMES", "IRL_METHODS", "N_FEATURES", "TIE_ATOL",
+           "TIE_RTOL", "AdaptiveConfig", "AdaptiveParams", "TransferConfig", "TransferTables", "best_actions",
            "cosine_to_truth", "fit_weights", "gap_by_step", "predict_sequence", "state_features",
            "summarise_predictions", "transfer_study", "value_iteration"]
