@@ -22,7 +22,7 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
-from pipeline.io.layout import STUDY_REVIEW_FILE
+from pipeline.io.layout import SIMULATED_SESSIONS_DIR, STUDY_REVIEW_FILE
 from pipeline.jobs import (
     ProgressFactory,
     RecordingOutcome,
@@ -39,7 +39,7 @@ from pipeline.jobs import (
     run_study,
     segment_session,
 )
-from pipeline.model.errors import InputError
+from pipeline.model.errors import InputError, OutputError
 from pipeline.model.session import Session, Simulated
 from pipeline.model.study import Study, default_study_path, load_study
 from pipeline.transfer import FEATURE_NAMES, TransferConfig
@@ -69,7 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
                                  "published-layout data")
     reproduce.add_argument("--data", type=Path, required=True,
                            help="folder with survey_data.csv, canonical_demos.csv, complex_demos.csv")
-    reproduce.add_argument("--out", type=Path, required=True, help="output folder (replaced whole)")
+    reproduce.add_argument("--out", type=Path, required=True,
+                           help="output folder (replaced whole: new, empty or made by the pipeline)")
     _transfer_args(reproduce)
     reproduce.add_argument("--truth", type=Path, help="true weights (CSV from `simulate study`) "
                            "to compare the learned ones with")
@@ -106,6 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim_session.add_argument("--width", type=int, default=1280)
     sim_session.add_argument("--height", type=int, default=720)
     sim_session.add_argument("--fps", type=float, default=30.0)
+    sim_session.add_argument("--force", action="store_true",
+                             help="write into a folder the simulator did not make (its own files are "
+                             "overwritten, others kept)")
     for task in ("canonical", "actual"):
         sim_session.add_argument(f"--{task}", metavar="IDS",
                                  help=f"{task} action ids, comma-separated (default: the "
@@ -322,7 +326,8 @@ def cmd_study_reproduce(args: argparse.Namespace) -> int:
 
     study = load_study(args.study)
     result = reproduce(study, args.data, args.out,
-                       config=TransferConfig(trials=args.trials, seed=args.seed))
+                       config=TransferConfig(trials=args.trials, seed=args.seed),
+                       protect=(args.truth,) if args.truth else ())
     print_results(result.tables.summary, result.tables.tests, study.actual.n_steps)
     if args.truth:
         print_truth(compare_to_truth(result.tables.weights, args.truth))
@@ -357,22 +362,20 @@ def cmd_review(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate_study(args: argparse.Namespace) -> int:
-    from pipeline.simulate import render_session, simulate_study
+    from pipeline.simulate import simulate_study
 
     study = load_study(args.study)
     if args.participants < 1:
         raise InputError(None, "--participants", "expected at least 1")
-    participants = simulate_study(study, args.out, args.participants, seed=args.seed)
+    simulated = (Simulated(seed=args.seed, profile=args.profile, width=args.width, height=args.height)
+                 if args.video else None)
+    with new_progress() as progress:
+        participants = simulate_study(study, args.out, args.participants, seed=args.seed, video=simulated,
+                                      progress=progress_bars(progress))
     console.print(f"simulated {len(participants)} participants (seed {args.seed}) into {args.out}/")
     if args.video:
-        simulated = Simulated(seed=args.seed, profile=args.profile, width=args.width,
-                              height=args.height)
-        with new_progress() as progress:
-            for person in participants:
-                folder = args.out / "sessions" / person.participant
-                render_session(study, folder, person, simulated=simulated,
-                               progress=progress_bars(progress))
-                console.print(f"rendered {folder}/")
+        for person in participants:
+            console.print(f"rendered {args.out / SIMULATED_SESSIONS_DIR / person.participant}/")
     return 0
 
 
@@ -393,7 +396,8 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
                           height=args.height, fps=args.fps)
     with new_progress() as progress:
         manifest = simulate_session(study, args.out, args.participant, simulated=simulated,
-                                    sequences=sequences or None, progress=progress_bars(progress))
+                                    sequences=sequences or None, progress=progress_bars(progress),
+                                    force=args.force)
     console.print(f"simulated session written: {manifest}")
     return 0
 
@@ -402,7 +406,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except InputError as exc:
+    except (InputError, OutputError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 

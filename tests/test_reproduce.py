@@ -11,6 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline.cli import main
+from pipeline.io.layout import OUTPUT_MARKER
 from pipeline.io.provenance import sha256_file
 from pipeline.io.tables import read_provenance, table_schema
 from pipeline.jobs.reproduce import reproduce
@@ -106,11 +107,15 @@ def synthetic(study, tmp_path):
 
 
 def test_rerun_replaces_output_whole(study, synthetic, tmp_path):
+    """A table an older run wrote (it carries the pipeline's provenance) goes; the folder is
+    exactly the seven tables and the marker afterwards (a user's file is refused instead:
+    tests/test_outputs_guarded.py)."""
     out = tmp_path / "out"
     reproduce(study, synthetic, out, config=TransferConfig(trials=5))
-    (out / "stale.txt").write_text("from an older run")
+    shutil.copy(out / "summary.parquet", out / "summary_of_an_older_run.parquet")
     reproduce(study, synthetic, out, config=TransferConfig(trials=5))
-    assert sorted(p.name for p in out.iterdir()) == sorted(f"{t}.parquet" for t in TABLES)
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [OUTPUT_MARKER, *(f"{t}.parquet" for t in TABLES)])
 
 
 def corrupt_rating(data, value):

@@ -35,10 +35,17 @@ PARTICIPANT_TABLES = ("ratings", "explanations", "demonstrations", "weights", "p
 SUMMARY_TABLES = ("summary", "tests")
 STUDY_TABLES = PARTICIPANT_TABLES + SUMMARY_TABLES
 
+# The marker a command that replaces a folder whole leaves in it (pipeline name, version, the
+# files it wrote): such a folder may be replaced again; any other non-empty folder is refused.
+OUTPUT_MARKER = ".assembly-pipeline.json"
+# The Rerun application id of every recording the pipeline writes (review.rrd, study.rrd).
+RERUN_APPLICATION_ID = "assembly-study"
+
 # The authors' release (src/data/), also written by `simulate study`.
 QUESTIONNAIRE_FILE = "survey_data.csv"
 DEMO_FILES = {"canonical": "canonical_demos.csv", "actual": "complex_demos.csv"}
 TRUTH_WEIGHTS_FILE = "truth_weights.csv"
+SIMULATED_SESSIONS_DIR = "sessions"  # `simulate study --video`: OUT/sessions/<participant>/
 
 
 def table_file(folder: Path, table: str) -> Path:

@@ -12,6 +12,7 @@ import pandas as pd
 
 from pipeline.io.atomic import staged_directory
 from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE, STUDY_TABLES, table_file
+from pipeline.io.outputs import check_replaceable
 from pipeline.io.provenance import provenance
 from pipeline.io.tables import write_table
 from pipeline.join import JoinedStudy, join, read_published_demonstrations, read_questionnaire
@@ -76,10 +77,18 @@ def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTable
     }, record)
 
 
+COMMAND = "study reproduce"
+
+
 def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
-              *, config: TransferConfig) -> ReproduceResult:
-    """Compute everything first, then swap the whole output directory in at once."""
+              *, config: TransferConfig, protect: tuple[Path, ...] = ()) -> ReproduceResult:
+    """Compute everything first, then swap the whole output directory in at once.
+
+    `out_dir` may be replaced only when it is new, empty or the pipeline's (io/outputs.py);
+    it may not hold the data, the study declaration or anything in `protect` (e.g. --truth)."""
     inputs = locate_inputs(data_dir)
+    guarded = (Path(data_dir), study.source, *protect)
+    check_replaceable(out_dir, inputs=guarded)
     joined = load_published_study(study, inputs)
     if not joined.participants:
         raise InputError(inputs.questionnaire, None, "no participant has ratings and both demonstrations")
@@ -88,9 +97,9 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
                "actual_demos": inputs.actual_demos}
     if study.source is not None:
         sources["study"] = study.source
-    record = provenance(sources, config.as_dict(), stage="study reproduce")
+    record = provenance(sources, config.as_dict(), stage=COMMAND)
     out = Path(out_dir)
-    with staged_directory(out) as staging:
+    with staged_directory(out, command=COMMAND, inputs=guarded) as staging:
         write_study_tables(staging, joined, tables, record=record)
     files = {name: table_file(out, name) for name in STUDY_TABLES}
     return ReproduceResult(joined, tables, out, files)

@@ -15,6 +15,7 @@ from typing import Any
 import pandas as pd
 
 from pipeline.io.layout import ACTIONS, STUDY_DIR, STUDY_REVIEW_FILE, TRUTH_WEIGHTS_FILE, table_file
+from pipeline.io.outputs import check_replaceable
 from pipeline.jobs.session import (
     ProgressFactory,
     RecordingOutcome,
@@ -192,6 +193,8 @@ def run_study(study: Study, sessions_dir: Path, options: RunOptions, *,
     folders = session_folders(sessions_dir)
     if not folders:
         raise InputError(sessions_dir, None, "no session folders (*/session.toml) found")
+    # OUT/study is replaced whole at the end: refuse it now, not after every session has run.
+    check_replaceable(options.out / STUDY_DIR, inputs=[sessions_dir, study.source, *folders])
     result = StudyRun([])
     for folder in folders:
         session = prepare_session(folder, study, render_progress=progress)

@@ -25,6 +25,7 @@ from pipeline.io.layout import (
     PARTICIPANT_TABLES,
     QUALITY,
     REVIEW_FILE,
+    STUDY_DIR,
     STUDY_REVIEW_FILE,
     participant_dir,
     recording_file,
@@ -316,6 +317,9 @@ def collect_study_tables(out_dir: Path, participants: list[str],
     return tables
 
 
+STUDY_RUN = "study run"
+
+
 def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[Path],
                         *, config: TransferConfig) -> tuple[Path, dict[str, pd.DataFrame]]:
     """OUT/study/: the participants' tables joined, summary and tests over them all, and
@@ -326,9 +330,9 @@ def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[P
 
     tables = collect_study_tables(out_dir, participants, config.methods)
     record = provenance({f"session_{i}": path for i, path in enumerate(sessions)}, config.as_dict(),
-                        "study run")
-    study_dir = out_dir / "study"
-    with staged_directory(study_dir) as staging:
+                        STUDY_RUN)
+    study_dir = out_dir / STUDY_DIR
+    with staged_directory(study_dir, command=STUDY_RUN, inputs=sessions) as staging:
         write_tables(staging, tables, record)
         write_study_review(tables["predictions"], tables["weights"], staging / STUDY_REVIEW_FILE)
     return study_dir, tables

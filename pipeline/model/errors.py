@@ -1,6 +1,6 @@
-"""The one exception type for bad user input.
+"""The exception types for bad user input and for unusable output paths.
 
-The CLI turns it into a single line and exit code 2; anything else is a bug
+The CLI turns either into a single line and exit code 2; anything else is a bug
 and keeps its traceback.
 """
 
@@ -11,6 +11,22 @@ from pathlib import Path
 
 class InputError(Exception):
     """Bad input: which file, where in it, and what was expected."""
+
+    def __init__(self, file: str | Path | None, where: str | None, message: str) -> None:
+        self.file = str(file) if file is not None else None
+        self.where = where
+        self.message = message
+        super().__init__(self.__str__())
+
+    def __str__(self) -> str:
+        parts = [p for p in (self.file, self.where) if p]
+        return ": ".join([*parts, self.message])
+
+
+class OutputError(Exception):
+    """An output path the pipeline cannot or may not write: unwritable, disk full, not a folder,
+    or a folder it would have to replace but did not make. One line and exit 2, like InputError;
+    a separate type so that a stage's per-recording handling of bad input never swallows it."""
 
     def __init__(self, file: str | Path | None, where: str | None, message: str) -> None:
         self.file = str(file) if file is not None else None

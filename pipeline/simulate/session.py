@@ -15,8 +15,9 @@ import numpy as np
 import pandas as pd
 import tomli_w
 
-from pipeline.io.atomic import atomic_path, write_text_atomic
+from pipeline.io.atomic import atomic_path, staged_directory, write_text_atomic
 from pipeline.io.layout import TRUTH_WEIGHTS_FILE
+from pipeline.io.outputs import check_out_path, survey, write_marker
 from pipeline.model.errors import InputError
 from pipeline.model.session import MANIFEST, Session, Simulated
 from pipeline.model.study import Study
@@ -57,16 +58,39 @@ def manifest_text(participant: str, tasks: Sequence[str], simulated: Simulated) 
                                               simulated=simulated)))
 
 
+COMMAND = "simulate session"
+FORCE_HINT = "or --force to overwrite only the simulator's files in it"
+
+
+def session_files(study: Study) -> list[str]:
+    """The files a simulated session folder holds (what `--force` overwrites)."""
+    return [*(f"{task}.mp4" for task in (study.canonical_task, study.actual_task)), TRUTH,
+            TRUTH_WEIGHTS_FILE, QUESTIONNAIRE, MANIFEST]
+
+
 def simulate_session(study: Study, out_dir: str | Path, user_id: int, *, simulated: Simulated,
                      sequences: Mapping[str, Sequence[int]] | None = None,
-                     progress: ProgressFactory | None = None, write_manifest: bool = True) -> Path:
+                     progress: ProgressFactory | None = None, force: bool = False) -> Path:
     """Render both recordings and write truth, questionnaire and manifest into `out_dir`.
 
-    The participant is the one `simulate study --seed` makes with this User ID.
+    The participant is the one `simulate study --seed` makes with this User ID. `out_dir` is
+    replaced whole when it is new, empty or made by the pipeline (pipeline/io/outputs.py);
+    another folder is refused unless `force`, which overwrites the simulator's own files in
+    it and leaves every other file where it is.
     """
     person = simulate_participant(study, user_id, synthetic_participant_rng(simulated.seed, user_id))
-    return render_session(study, out_dir, person, simulated=simulated, sequences=sequences,
-                          progress=progress, write_manifest=write_manifest)
+    out, inputs = Path(out_dir), [study.source]
+    if force:
+        real = check_out_path(out, inputs=inputs)
+        if real.is_dir() and survey(real).foreign:
+            render_session(study, out, person, simulated=simulated, sequences=sequences,
+                           progress=progress)
+            write_marker(out, command=COMMAND, files=session_files(study))
+            return out / MANIFEST
+    with staged_directory(out, command=COMMAND, inputs=inputs, hint=FORCE_HINT) as staging:
+        render_session(study, staging, person, simulated=simulated, sequences=sequences,
+                       progress=progress)
+    return out / MANIFEST
 
 
 def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipant,
@@ -113,5 +137,7 @@ def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipa
 def render_missing(study: Study, session: Session, progress: ProgressFactory | None = None) -> None:
     """First use of a simulated session: render its files, keeping its manifest."""
     assert session.simulated is not None
-    simulate_session(study, session.root, session.simulated.user_id, simulated=session.simulated,
-                     progress=progress, write_manifest=False)
+    user_id = session.simulated.user_id
+    person = simulate_participant(study, user_id, synthetic_participant_rng(session.simulated.seed, user_id))
+    render_session(study, session.root, person, simulated=session.simulated, progress=progress,
+                   write_manifest=False)

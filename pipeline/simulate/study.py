@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import csv
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,12 +20,14 @@ import numpy as np
 import pandas as pd
 
 from pipeline.io.atomic import atomic_path, staged_directory
-from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE, TRUTH_WEIGHTS_FILE
+from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE, SIMULATED_SESSIONS_DIR, TRUTH_WEIGHTS_FILE
 from pipeline.io.tables import write_table
+from pipeline.model.session import Simulated
 from pipeline.model.study import RATING_KINDS, Study, TaskSpec
 from pipeline.model.tasks import TaskGraph, build_task_graph
 from pipeline.transfer import FEATURE_NAMES, N_FEATURES, best_actions, state_features, value_iteration
 
+ProgressFactory = Callable[[str], Callable[[int, int | None], None]]
 WEIGHT_LOW = 0.2  # synthetic weights are drawn from U[WEIGHT_LOW, 1)
 END_LABELS = {"effort": ("No effort at all", "A lot of effort"),
               "familiarity": ("Not at all familiar", "Highly familiar")}
@@ -180,10 +182,13 @@ def truth_table(participants: Sequence[SyntheticParticipant]) -> pd.DataFrame:
 
 
 def simulate_study(study: Study, out_dir: str | Path, n_participants: int,
-                   *, seed: int) -> list[SyntheticParticipant]:
-    """Write a synthetic study in the published layout, plus the true weights."""
+                   *, seed: int, video: Simulated | None = None,
+                   progress: ProgressFactory | None = None) -> list[SyntheticParticipant]:
+    """Write a synthetic study in the published layout, plus the true weights; with `video`,
+    every participant's session too (OUT/sessions/<P>/). The folder is replaced whole, when it
+    is new, empty or made by the pipeline (pipeline/io/outputs.py)."""
     participants = simulate_participants(study, n_participants, seed)
-    with staged_directory(out_dir) as staging:
+    with staged_directory(out_dir, command="simulate study", inputs=[study.source]) as staging:
         write_qualtrics_export(staging / QUESTIONNAIRE_FILE, study, participants)
         for key, name in DEMO_FILES.items():
             write_published_demos(staging / name, study.tasks[getattr(study, f"{key}_task")],
@@ -194,4 +199,10 @@ def simulate_study(study: Study, out_dir: str | Path, n_participants: int,
         write_table(truth.assign(method="truth", iterations=0, converged=True)
                     [["participant", "method", *FEATURE_NAMES, "iterations", "converged"]],
                     "weights", staging / "truth_weights.parquet")
+        if video is not None:
+            from pipeline.simulate.session import render_session
+
+            for person in participants:
+                render_session(study, staging / SIMULATED_SESSIONS_DIR / person.participant, person,
+                               simulated=video, progress=progress)
     return participants

@@ -1,0 +1,299 @@
+"""What the pipeline may replace: folders it made, and nothing else.
+
+The commands that replace a folder whole (`study reproduce`, `simulate study`,
+`simulate session`, the OUT/study folder of `study run`) stage the new folder beside the old
+one and swap it in (`staged_directory`). They leave a marker in it (`layout.OUTPUT_MARKER`:
+the pipeline's name and version, the command, and the SHA-256 of every file it wrote). An
+existing folder is replaced only when it is empty, or every file in it is either listed in its
+marker unchanged or carries the pipeline's provenance (Parquet `pipeline.provenance`, an MCAP
+written by the pipeline, a Rerun recording of its application id: outputs of versions older
+than the marker). Anything else is refused with one line naming the files and what to do; so
+is a `--out` that is a regular file, that is or holds an input, or that is or holds the current
+directory. Only the files found to be the pipeline's are removed from the old folder.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import secrets
+import shutil
+import stat
+import struct
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipeline import __version__
+from pipeline.io.atomic import (
+    HOST,
+    _fsync,
+    _mkdir,
+    current_umask,
+    output_error,
+    sweep_stale,
+    temporary_prefix,
+    write_text_atomic,
+)
+from pipeline.io.layout import OUTPUT_MARKER, RERUN_APPLICATION_ID
+from pipeline.io.provenance import sha256_file
+from pipeline.model.errors import OutputError
+
+PACKAGE = "assembly-pipeline"
+WHERE = "--out"
+
+
+@dataclass(frozen=True)
+class Existing:
+    """An existing output folder, file by file: what the pipeline wrote and what it did not."""
+
+    path: Path
+    ours: tuple[Path, ...]  # files (relative) the pipeline wrote: listed and unchanged, or with provenance
+    foreign: tuple[str, ...]    # the others, as shown to the user
+    marked: bool
+
+
+# ------------------------------------------------------------------ the marker
+
+
+def write_marker(folder: Path, *, command: str, files: Iterable[str] | None = None) -> Path:
+    """`folder/OUTPUT_MARKER`: name, version, command and the digest of each file written
+    (by default every file below `folder`)."""
+    folder = Path(folder)
+    names = sorted(files) if files is not None else sorted(
+        str(p.relative_to(folder)) for p in folder.rglob("*")
+        if p.is_file() and not p.is_symlink() and p != folder / OUTPUT_MARKER)
+    document = {"package": PACKAGE, "version": __version__, "command": command,
+                "note": f"written by {PACKAGE}: `{command}` may replace this folder whole; "
+                        "a file not listed here is never removed",
+                "files": {name: sha256_file(folder / name) for name in names}}
+    path = folder / OUTPUT_MARKER
+    write_text_atomic(path, json.dumps(document, indent=1, sort_keys=True) + "\n")
+    return path
+
+
+def read_marker(folder: Path) -> dict[str, object] | None:
+    """The folder's marker when it is one of ours, else None."""
+    try:
+        document = json.loads((Path(folder) / OUTPUT_MARKER).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(document, dict) or document.get("package") != PACKAGE \
+            or not isinstance(document.get("files"), dict):
+        return None
+    return document
+
+
+# ------------------------------------------------------------------ files with provenance
+
+
+def carries_provenance(path: Path) -> bool:
+    """A file an earlier version of the pipeline wrote, recognised by what it records."""
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".parquet":
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+
+            from pipeline.io.tables import PROVENANCE_KEY
+
+            try:
+                metadata = pq.read_schema(path).metadata or {}
+            except pa.ArrowException:
+                return False
+            record = json.loads(metadata.get(PROVENANCE_KEY, b"null"))
+            return isinstance(record, dict) and record.get("package") == PACKAGE
+        if suffix == ".mcap":
+            return _mcap_library(path).startswith(PACKAGE)
+        if suffix == ".rrd":
+            with path.open("rb") as handle:
+                if handle.read(4) != b"RRF2":
+                    return False
+            from rerun.chunk import RrdReader
+
+            try:
+                stores = RrdReader(path).recordings()
+            except (RuntimeError, ValueError):
+                return False
+            return bool(stores) and all(s.application_id == RERUN_APPLICATION_ID for s in stores)
+    except (OSError, ValueError):
+        return False
+    return False
+
+
+def _mcap_library(path: Path) -> str:
+    """The `library` field of an MCAP's header record (magic, opcode 0x01, length, profile,
+    library), or "" when the file does not start like an MCAP."""
+    with path.open("rb") as handle:
+        head = handle.read(1 << 12)
+    magic = b"\x89MCAP0\r\n"
+    if not head.startswith(magic) or head[len(magic):len(magic) + 1] != b"\x01":
+        return ""
+    at = len(magic) + 9
+    fields = []
+    for _ in range(2):  # profile, library: uint32 length + UTF-8
+        if len(head) < at + 4:
+            return ""
+        (size,) = struct.unpack_from("<I", head, at)
+        fields.append(head[at + 4:at + 4 + size].decode("utf-8", "replace"))
+        at += 4 + size
+    return fields[1]
+
+
+# ------------------------------------------------------------------ checks
+
+
+def check_out_path(target: str | Path, *, inputs: Sequence[str | Path | None] = ()) -> Path:
+    """Refuse a `--out` that is a regular file or is (or holds) an input or the current
+    directory; returns it resolved."""
+    target = Path(target)
+    if os.path.lexists(target) and not target.is_dir():
+        raise OutputError(target, WHERE, "is a file, not a folder: give the path of a folder "
+                          "(it is created if missing)")
+    real = target.resolve()
+    for item in inputs:
+        if item is None:
+            continue
+        source = Path(item).resolve()
+        if source == real or real in source.parents:
+            what = "is" if source == real else "contains"
+            raise OutputError(target, WHERE, f"{what} the input {item}, and this folder is replaced "
+                              "whole: choose a folder that holds no input")
+    cwd = Path.cwd().resolve()
+    if cwd == real or real in cwd.parents:
+        raise OutputError(target, WHERE, "is the current directory (or holds it), and this folder is "
+                          "replaced whole: choose a new folder, e.g. --out results")
+    return real
+
+
+def survey(folder: Path, *, enough: int | None = None) -> Existing:
+    """Sort the files below an existing folder into the pipeline's and the others; with
+    `enough`, stop once that many others are found (a refusal needs no more: `--out ~`)."""
+    folder = Path(folder)
+    marker = read_marker(folder)
+    listed: dict[str, str] = dict(marker["files"]) if marker else {}  # type: ignore[arg-type]
+    ours: list[Path] = []
+    foreign: list[str] = []
+
+    def walk_error(exc: OSError) -> None:
+        raise output_error(exc, Path(exc.filename or folder), "read the folder") from None
+
+    for root, dirs, files in os.walk(folder, onerror=walk_error):
+        here = Path(root)
+        for name in sorted(dirs):
+            if (here / name).is_symlink():
+                foreign.append(str((here / name).relative_to(folder)))
+        for name in sorted(files):
+            path = here / name
+            rel = str(path.relative_to(folder))
+            if path.is_symlink() or not stat.S_ISREG(path.lstat().st_mode):
+                foreign.append(rel)
+            elif rel == OUTPUT_MARKER and marker is not None:
+                ours.append(Path(rel))
+            elif (rel in listed and sha256_file(path) == listed[rel]) or carries_provenance(path):
+                ours.append(Path(rel))  # as written; or rewritten by a later stage (review --study)
+            elif rel in listed:
+                foreign.append(f"{rel} (changed since the pipeline wrote it)")
+            else:
+                foreign.append(rel)
+        if enough is not None and len(foreign) >= enough:
+            break
+    return Existing(folder, tuple(ours), tuple(foreign), marker is not None)
+
+
+def refusal(existing: Existing, *, hint: str = "") -> OutputError:
+    shown = ", ".join(existing.foreign[:3]) + (" and more" if len(existing.foreign) > 3 else "")
+    return OutputError(existing.path, WHERE, f"holds {shown}, not written by the pipeline, and this folder "
+                       "is replaced whole: choose a new or empty folder, or move those files away"
+                       + (f" ({hint})" if hint else ""))
+
+
+def check_replaceable(target: str | Path, *, inputs: Sequence[str | Path | None] = (),
+                      hint: str = "") -> Existing | None:
+    """Everything `staged_directory` checks, done before a command starts its work: the
+    existing folder (None when there is none), or an OutputError saying why not and what to do."""
+    real = check_out_path(target, inputs=inputs)
+    if not real.is_dir():
+        return None
+    existing = survey(real, enough=4)
+    if existing.foreign:
+        raise refusal(Existing(Path(target), existing.ours, existing.foreign, existing.marked), hint=hint)
+    return existing
+
+
+def remove_replaced(folder: Path) -> None:
+    """Empty a retired folder of the pipeline's files and remove it; whatever else it holds
+    (a file put there while the new folder was being made) stays where it is."""
+    for root, _, _ in os.walk(folder):  # a read-only folder of ours (its mode went to the new one)
+        with contextlib.suppress(OSError):
+            os.chmod(root, stat.S_IMODE(os.stat(root).st_mode) | stat.S_IRWXU)
+    try:
+        existing = survey(folder)
+    except OutputError:  # unreadable: leave it rather than guess
+        return
+    for rel in existing.ours:
+        with contextlib.suppress(OSError):
+            (folder / rel).unlink()
+    for root, _, _ in sorted(os.walk(folder), key=lambda w: -len(Path(w[0]).parts)):
+        with contextlib.suppress(OSError):
+            os.rmdir(root)  # only empty folders go
+
+
+# ------------------------------------------------------------------ replacing a folder whole
+
+
+@contextlib.contextmanager
+def staged_directory(target: str | Path, *, command: str, inputs: Sequence[str | Path | None] = (),
+                     hint: str = "") -> Iterator[Path]:
+    """Yield an empty staging folder beside `target`; on success it is marked and swapped in
+    for `target`, and the old folder's files (all the pipeline's: checked before and again at
+    the swap) are removed. On failure `target` is untouched and the staging folder is removed.
+    The new folder keeps the old one's permissions (or the umask's), not mkdtemp's 0700."""
+    real = check_out_path(target, inputs=inputs)
+    parent = real.parent
+    _mkdir(parent)
+    sweep_stale(real)
+    existing = check_replaceable(target, inputs=inputs, hint=hint)
+    mode = stat.S_IMODE(real.stat().st_mode) if existing is not None else 0o777 & ~current_umask()
+    try:
+        staging = Path(os.path.join(parent, temporary_prefix(real, "staging") + secrets.token_hex(4)))
+        staging.mkdir(mode=0o700)
+        os.chmod(staging, mode | stat.S_IWUSR | stat.S_IXUSR)  # writable while it is filled
+    except OSError as exc:
+        raise output_error(exc, real) from None
+    try:
+        try:
+            yield staging
+        except OutputError as exc:  # name the output's own path, not the staging folder's
+            if exc.file and exc.file.startswith(str(staging)):
+                raise OutputError(str(target) + exc.file[len(str(staging)):], exc.where,
+                                  exc.message) from None
+            raise
+        try:
+            write_marker(staging, command=command)
+            _fsync(staging, directory=True)
+            os.chmod(staging, mode)
+            if os.path.lexists(real):
+                check_replaceable(target, inputs=inputs, hint=hint)  # again, just before the swap
+                retired = parent / (temporary_prefix(real, "old") + secrets.token_hex(4))
+                os.rename(real, retired)
+                try:
+                    os.rename(staging, real)
+                except OSError:
+                    os.rename(retired, real)
+                    raise
+                _fsync(parent, directory=True)
+                remove_replaced(retired)
+            else:
+                os.rename(staging, real)
+                _fsync(parent, directory=True)
+        except OSError as exc:
+            raise output_error(exc, real) from None
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging, ignore_errors=True)
+
+
+__all__ = ["HOST", "Existing", "carries_provenance", "check_out_path", "check_replaceable", "read_marker",
+           "remove_replaced", "staged_directory", "survey", "write_marker"]

@@ -1,0 +1,514 @@
+"""Outputs are guarded: the pipeline replaces only what it made, every output-path OS error
+is one line and exit 2, stale temporaries of dead runs are swept (only theirs), and
+atomic writes are durable and thread-safe.
+
+Issue 9, defects 1, 5, 7, 10 and 16. Everything runs in-process except where a process
+has to die (a SIGKILLed writer) or lose its capabilities (root ignores permissions).
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import stat
+import subprocess
+import sys
+import textwrap
+from collections.abc import Callable
+from pathlib import Path
+
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline import __version__
+from pipeline.cli import main
+from pipeline.io import atomic
+from pipeline.io.atomic import atomic_path, staged_directory, write_text_atomic
+from pipeline.io.layout import OUTPUT_MARKER, STUDY_TABLES
+from pipeline.io.tables import write_table
+from pipeline.simulate.study import simulate_study
+from tests.video_fixtures import write_video
+
+ROOT = Path(__file__).resolve().parents[1]
+HOST = re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname())
+SMALL_SIM = ["--width", "160", "--height", "120", "--fps", "5"]  # a session renders in ~2 s
+
+
+def tree(folder: Path) -> dict[str, bytes]:
+    """Every file below `folder` (hidden ones too), byte for byte."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def hidden(folder: Path) -> list[str]:
+    """Dot-entries (temporaries, staging, retired folders) directly in `folder`."""
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+def cli_error(capsys: pytest.CaptureFixture[str], *argv: object) -> str:
+    """Run the CLI in-process: exit 2 and exactly one `error: ...` line, no traceback."""
+    assert main([str(a) for a in argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err and "Traceback" not in err, err
+    return err
+
+
+def umask() -> int:
+    return int(re.search(r"Umask:\s+([0-7]+)", Path("/proc/self/status").read_text())[1], 8)
+
+
+@pytest.fixture(scope="module")
+def data(study, tmp_path_factory) -> Path:
+    """A small synthetic study in the published layout (read only by the tests)."""
+    folder = tmp_path_factory.mktemp("guard") / "data"
+    simulate_study(study, folder, 3, seed=1)
+    return folder
+
+
+@pytest.fixture()
+def own_data(data, tmp_path) -> Path:
+    """A copy of `data` a test may watch being (wrongly) destroyed."""
+    return Path(shutil.copytree(data, tmp_path / "data"))
+
+
+def reproduce_argv(data: Path, out: Path) -> list[str]:
+    return ["study", "reproduce", "--data", str(data), "--out", str(out), "--trials", "3",
+            "--study", str(ROOT / "sessions" / "study.toml")]
+
+
+WHOLE: dict[str, Callable[[Path, Path], list[str]]] = {
+    "study reproduce": reproduce_argv,
+    "simulate study": lambda data, out: ["simulate", "study", "--out", str(out), "--participants", "2"],
+    "simulate session": lambda data, out: ["simulate", "session", "--out", str(out), *SMALL_SIM],
+}
+
+
+# --------------------------------------------------------------- 1. --out is never deleted whole
+
+
+@pytest.mark.parametrize("command", WHOLE)
+def test_a_folder_with_a_users_file_is_refused(command, data, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("my notes")
+    err = cli_error(capsys, *WHOLE[command](data, out))
+    assert f"{out}: --out:" in err and "notes.txt" in err and "not written by the pipeline" in err
+    assert tree(out) == {"notes.txt": b"my notes"} and hidden(tmp_path) == []
+
+
+@pytest.mark.parametrize("command", WHOLE)
+def test_a_regular_file_as_out_is_an_error(command, data, tmp_path, capsys):
+    out = tmp_path / "results"
+    out.write_text("a file, not a folder")
+    err = cli_error(capsys, *WHOLE[command](data, out))
+    assert "is a file, not a folder" in err
+    assert out.is_file() and out.read_text() == "a file, not a folder" and hidden(tmp_path) == []
+
+
+def test_out_equal_to_or_above_an_input_is_refused(own_data, tmp_path, capsys, monkeypatch):
+    before = tree(own_data)
+    for out in (own_data, tmp_path):
+        err = cli_error(capsys, *reproduce_argv(own_data, out))
+        assert ("is the input" if out == own_data else "contains the input") in err and str(own_data) in err
+    monkeypatch.chdir(tmp_path)  # the current directory holds the inputs
+    err = cli_error(capsys, *reproduce_argv(Path("data"), Path(".")))
+    assert "contains the input" in err or "current directory" in err
+    assert tree(own_data) == before and sorted(p.name for p in tmp_path.iterdir()) == ["data"]
+
+
+def test_the_study_declaration_is_an_input(tmp_path, capsys):
+    """`simulate study --out S --study S/study.toml` would replace the study declaration."""
+    folder = tmp_path / "decl"
+    folder.mkdir()
+    shutil.copy(ROOT / "sessions" / "study.toml", folder / "study.toml")
+    before = tree(folder)
+    err = cli_error(capsys, "simulate", "study", "--out", folder, "--study", folder / "study.toml")
+    assert "contains the input" in err and "study.toml" in err
+    assert tree(folder) == before
+
+
+def test_replaced_folders_are_marked_and_keep_normal_permissions(data, tmp_path):
+    out = tmp_path / "out"
+    assert main(reproduce_argv(data, out)) == 0
+    marker = json.loads((out / OUTPUT_MARKER).read_text())
+    assert marker["package"] == "assembly-pipeline" and marker["version"] == __version__
+    assert marker["command"] == "study reproduce"
+    assert set(marker["files"]) == {f"{t}.parquet" for t in STUDY_TABLES}
+    assert stat.S_IMODE(out.stat().st_mode) == 0o777 & ~umask()  # not mkdtemp's 0700
+    out.chmod(0o750)
+    assert main(reproduce_argv(data, out)) == 0  # its own marked folder: replaced
+    assert stat.S_IMODE(out.stat().st_mode) == 0o750
+    assert sorted(p.name for p in out.iterdir()) == sorted([OUTPUT_MARKER, *(f"{t}.parquet" for t in
+                                                                             STUDY_TABLES)])
+    assert hidden(tmp_path) == []
+
+
+def test_an_empty_folder_is_used(data, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir(mode=0o755)
+    assert main(reproduce_argv(data, out)) == 0
+    assert (out / "weights.parquet").is_file() and stat.S_IMODE(out.stat().st_mode) == 0o755
+
+
+def test_older_outputs_without_a_marker_are_still_replaced(data, tmp_path):
+    """Files that carry the pipeline's provenance are the pipeline's, marker or not."""
+    out = tmp_path / "out"
+    assert main(reproduce_argv(data, out)) == 0
+    (out / OUTPUT_MARKER).unlink()  # as an earlier version left it
+    old = pd.read_parquet(out / "summary.parquet")
+    write_table(old, "summary", out / "summary_v0.parquet",
+                provenance={"package": "assembly-pipeline", "version": "0.0.1", "stage": "study reproduce"})
+    assert main(reproduce_argv(data, out)) == 0
+    assert not (out / "summary_v0.parquet").exists() and (out / OUTPUT_MARKER).is_file()
+    # A listed table rewritten by the pipeline after the marker (as `review --study` rewrites
+    # study.rrd) is still the pipeline's.
+    write_table(old.head(1), "summary", out / "summary.parquet",
+                provenance={"package": "assembly-pipeline", "version": __version__, "stage": "later"})
+    assert main(reproduce_argv(data, out)) == 0
+
+
+def test_a_marked_folder_with_a_foreign_or_changed_file_is_refused(study, tmp_path, capsys):
+    out = tmp_path / "sim"
+    assert main(["simulate", "study", "--out", str(out), "--participants", "2"]) == 0
+    (out / "extra.txt").write_text("mine")
+    err = cli_error(capsys, "simulate", "study", "--out", out, "--participants", "2")
+    assert "extra.txt" in err
+    (out / "extra.txt").unlink()
+    edited = (out / "survey_data.csv").read_text().replace("192.0.2.1", "192.0.2.99")
+    (out / "survey_data.csv").write_text(edited)  # a user's edit of a file the simulator wrote
+    err = cli_error(capsys, "simulate", "study", "--out", out, "--participants", "2")
+    assert "survey_data.csv" in err and "changed" in err
+    assert (out / "survey_data.csv").read_text() == edited
+    (out / "survey_data.csv").unlink()
+    assert main(["simulate", "study", "--out", str(out), "--participants", "2"]) == 0
+
+
+def test_failed_reproduce_keeps_the_previous_output_and_its_marker(own_data, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(reproduce_argv(own_data, out)) == 0
+    before = tree(out)
+    (own_data / "complex_demos.csv").write_text("not,a,demo\n")
+    cli_error(capsys, *reproduce_argv(own_data, out))
+    assert tree(out) == before and hidden(tmp_path) == []
+
+
+@pytest.fixture()
+def annotated(study, tmp_path) -> Path:
+    """Two annotated sessions (CSV demonstrations, no video) below tmp_path/sessions."""
+    people = simulate_study(study, tmp_path / "export", 2, seed=4)
+    for person in people:
+        folder = tmp_path / "sessions" / person.participant
+        folder.mkdir(parents=True)
+        for task in ("canonical", "actual"):
+            rows = "".join(f"{k + 1},{study.tasks[task].actions[a].name}\n"
+                           for k, a in enumerate(person.sequences[task]))
+            (folder / f"{task}.csv").write_text("step,action\n" + rows)
+        (folder / "session.toml").write_text(
+            f'participant = "{person.participant}"\nquestionnaire = "../../export/survey_data.csv"\n'
+            '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
+            '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    return tmp_path / "sessions"
+
+
+def test_study_run_guards_its_study_folder_and_run_keeps_other_files(annotated, tmp_path, capsys):
+    out = tmp_path / "out"
+    (out / "P01").mkdir(parents=True)
+    (out / "notes.txt").write_text("beside the outputs")
+    (out / "P01" / "notes.txt").write_text("beside P01's outputs")
+    argv = ["study", "run", str(annotated), "--out", str(out), "--trials", "3"]
+    assert main(argv) == 0
+    assert (out / "study" / OUTPUT_MARKER).is_file()
+    (out / "study" / OUTPUT_MARKER).unlink()  # an earlier version's study folder: parquet + study.rrd
+    assert main(argv) == 0
+    assert sorted(p.name for p in (out / "study").iterdir()) == sorted(
+        [OUTPUT_MARKER, "study.rrd", *(f"{t}.parquet" for t in STUDY_TABLES)])
+    (out / "study" / "draft.md").write_text("my analysis")
+    weights = (out / "P01" / "weights.parquet").stat()
+    capsys.readouterr()
+    err = cli_error(capsys, *argv)
+    assert "draft.md" in err and str(out / "study") in err
+    assert (out / "study" / "draft.md").read_text() == "my analysis"
+    after = (out / "P01" / "weights.parquet").stat()
+    assert (after.st_ino, after.st_mtime_ns) == (weights.st_ino, weights.st_mtime_ns)  # refused first
+    assert main(["run", str(annotated / "P02"), "--out", str(out), "--trials", "3"]) == 0
+    assert (out / "notes.txt").read_text() == "beside the outputs"
+    assert (out / "P01" / "notes.txt").read_text() == "beside P01's outputs"
+    assert (out / "P02" / "weights.parquet").is_file()
+
+
+def test_study_run_refuses_a_study_folder_that_holds_its_sessions(annotated, tmp_path, capsys):
+    """A sessions folder named `study` and `--out` its parent: OUT/study is the sessions."""
+    sessions = annotated.rename(tmp_path / "study")
+    before = tree(sessions)
+    err = cli_error(capsys, "study", "run", sessions, "--out", tmp_path)
+    assert f"{sessions}: --out: is the input {sessions}" in err
+    assert tree(sessions) == before and not (tmp_path / "P01").exists()
+
+
+# --------------------------------------------------------------- 10. simulate session --out
+
+
+def test_simulate_session_refuses_a_folder_it_did_not_make_unless_forced(tmp_path, capsys):
+    folder = tmp_path / "P01"
+    folder.mkdir()
+    own = b'participant = "P01"  # the lab\'s own\n'
+    (folder / "session.toml").write_bytes(own)
+    (folder / "notes.txt").write_text("keep me")
+    err = cli_error(capsys, "simulate", "session", "--out", folder, *SMALL_SIM)
+    assert "session.toml" in err and "--force" in err
+    assert tree(folder) == {"notes.txt": b"keep me", "session.toml": own}
+    assert main(["simulate", "session", "--out", str(folder), *SMALL_SIM, "--force"]) == 0
+    assert "[simulated]" in (folder / "session.toml").read_text()
+    assert (folder / "notes.txt").read_text() == "keep me"  # --force overwrites only its own files
+    assert (folder / OUTPUT_MARKER).is_file()
+    (folder / "notes.txt").unlink()
+    first = tree(folder)
+    assert main(["simulate", "session", "--out", str(folder), *SMALL_SIM]) == 0  # its own: replaced
+    assert tree(folder) == first and hidden(tmp_path) == []
+
+
+# --------------------------------------------------------------- 5. OS errors on output paths
+
+CHILD = textwrap.dedent("""
+    import contextlib, io, json, sys, traceback
+    from pathlib import Path
+    locked = Path(sys.argv[1])
+    try:
+        (locked / "probe").write_text("x")
+    except PermissionError:
+        pass
+    else:
+        print(json.dumps("writable"))
+        sys.exit(0)
+    from pipeline.cli import main
+    results = []
+    for argv in json.loads(sys.argv[2]):
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            try:
+                code = main(argv)
+            except BaseException:
+                code, err = "raised", io.StringIO(traceback.format_exc())
+        results.append([argv, code, err.getvalue()])
+    print(json.dumps(results))
+""")
+
+
+def video_session(folder: Path) -> Path:
+    folder.mkdir(parents=True)
+    write_video(folder / "canonical.mp4", frames=10)
+    (folder / "session.toml").write_text('participant = "P01"\n[recordings.canonical]\n'
+                                         'video = "canonical.mp4"\n')
+    return folder
+
+
+def test_unwritable_out_is_one_line_and_exit_2(data, tmp_path):
+    """Under a process without the capabilities that let root ignore permissions."""
+    if shutil.which("setpriv") is None:
+        pytest.fail("setpriv (util-linux) is needed to drop root's capabilities")
+    session = video_session(tmp_path / "session")
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    own = tmp_path / "own"  # a read-only output of its own in a writable folder: still replaced
+    assert main(reproduce_argv(data, own)) == 0
+    own.chmod(0o555)
+    cases = [
+        ["run", str(session), "--out", str(locked / "out")],
+        ["run", str(session), "--out", str(locked)],
+        ["ingest", str(session), "--out", str(locked / "out")],
+        reproduce_argv(data, locked / "out"),
+        reproduce_argv(data, locked / "deeper" / "out"),
+        ["simulate", "study", "--out", str(locked / "out"), "--participants", "2"],
+        ["simulate", "session", "--out", str(locked / "out"), *SMALL_SIM],
+        reproduce_argv(data, own),
+    ]
+    try:
+        child = subprocess.run(
+            ["setpriv", "--bounding-set=-dac_override,-dac_read_search,-fowner", "--inh-caps=-all",
+             sys.executable, "-c", CHILD, str(locked), json.dumps(cases)],
+            capture_output=True, text=True, cwd=ROOT, timeout=300,
+            env={**os.environ, "PYTHONPATH": str(ROOT), "CI": "1"})
+    finally:
+        locked.chmod(0o755)
+    assert child.returncode == 0, child.stderr
+    results = json.loads(child.stdout)
+    assert results != "writable", "dropping capabilities did not make the folder unwritable"
+    *failing, (_, replaced, err) = results
+    assert replaced == 0 and err == "", err
+    assert stat.S_IMODE(own.stat().st_mode) == 0o555 and (own / OUTPUT_MARKER).is_file()
+    own.chmod(0o755)
+    for argv, code, err in failing:
+        assert code == 2, (argv, err)
+        line = err.strip()
+        assert line.startswith("error: ") and "\n" not in line and "Traceback" not in line, (argv, err)
+        assert str(locked) in line and "Permission denied" in line, (argv, line)
+    assert list(locked.iterdir()) == [] and hidden(tmp_path) == []
+
+
+def test_disk_full_is_one_line_and_leaves_the_old_output(data, tmp_path, capsys, monkeypatch):
+    out = tmp_path / "out"
+    assert main(reproduce_argv(data, out)) == 0
+    before = tree(out)
+    real = pq.write_table
+    calls = []
+
+    def fills_up(table, where, *args, **kwargs):
+        calls.append(where)
+        if len(calls) == 4:
+            raise OSError(errno.ENOSPC, "Error writing bytes to file. Detail: [errno 28] No space left "
+                          "on device")
+        return real(table, where, *args, **kwargs)
+
+    monkeypatch.setattr(pq, "write_table", fills_up)
+    err = cli_error(capsys, *reproduce_argv(data, out))
+    assert "No space left on device" in err and "weights.parquet" in err
+    assert tree(out) == before and hidden(tmp_path) == []
+
+
+def test_an_out_below_a_regular_file_is_one_line(data, tmp_path, capsys):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("a file")
+    session = video_session(tmp_path / "session")
+    for argv in (reproduce_argv(data, blocker / "out"), ["ingest", str(session), "--out", str(blocker)],
+                 ["simulate", "study", "--out", str(blocker / "out"), "--participants", "2"]):
+        err = cli_error(capsys, *argv)
+        assert str(blocker) in err and ("Not a directory" in err or "is a file" in err), err
+    assert blocker.read_text() == "a file" and hidden(tmp_path) == []
+
+
+# --------------------------------------------------------------- 7. stale temporaries are swept
+
+
+def dead_pid() -> int:
+    child = subprocess.Popen(["true"])
+    child.wait()
+    return child.pid
+
+
+def test_temporary_names_carry_host_and_process(tmp_path):
+    with atomic_path(tmp_path / "a.parquet") as tmp:
+        assert tmp.name.startswith(f".a.parquet.tmp-{HOST}-{os.getpid()}-")
+    with staged_directory(tmp_path / "out", command="test") as staging:
+        assert staging.name.startswith(f".out.staging-{HOST}-{os.getpid()}-")
+
+
+def test_a_write_sweeps_only_stale_temporaries_of_its_target(tmp_path):
+    sleeper = subprocess.Popen(["sleep", "60"])
+    try:
+        dead, live = dead_pid(), sleeper.pid
+        names = {
+            "dead": f".actual.mcap.tmp-{HOST}-{dead}-abcd1234.tmp",
+            "live": f".actual.mcap.tmp-{HOST}-{live}-abcd1234.tmp",
+            "other host": f".actual.mcap.tmp-elsewhere-{dead}-abcd1234.tmp",
+            "other target": f".canonical.mcap.tmp-{HOST}-{dead}-abcd1234.tmp",
+            "unknown": ".actual.mcap.k3j4h5.tmp",  # an old-style name: whose it is cannot be known
+        }
+        for name in names.values():
+            (tmp_path / name).write_text("partial")
+        write_text_atomic(tmp_path / "actual.mcap", "new")
+        left = {p.name for p in tmp_path.iterdir()}
+        assert names["dead"] not in left
+        assert left == {"actual.mcap", *(n for k, n in names.items() if k != "dead")}
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+
+
+def test_staging_sweeps_stale_staging_and_retired_folders(tmp_path):
+    dead = dead_pid()
+    stale_staging = tmp_path / f".out.staging-{HOST}-{dead}-abcd1234"
+    stale_staging.mkdir()
+    (stale_staging / "weights.parquet").write_text("half")
+    other = tmp_path / f".out.staging-elsewhere-{dead}-abcd1234"
+    other.mkdir()
+    with staged_directory(tmp_path / "out", command="test") as staging:
+        (staging / "a.txt").write_text("a")
+    assert not stale_staging.exists() and other.is_dir()
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [OUTPUT_MARKER, "a.txt"]
+
+
+def test_a_killed_swap_is_rolled_back(tmp_path):
+    """Killed between moving the old folder aside and moving the new one in: the next stage
+    start puts the old folder back (it was complete), then replaces it as usual."""
+    dead = dead_pid()
+    retired = tmp_path / f".out.old-{HOST}-{dead}-abcd1234"
+    with staged_directory(tmp_path / "out", command="test") as staging:
+        (staging / "a.txt").write_text("old")
+    (tmp_path / "out").rename(retired)
+    with staged_directory(tmp_path / "out", command="test") as staging:
+        assert (tmp_path / "out" / "a.txt").read_text() == "old"
+        (staging / "a.txt").write_text("new")
+    assert (tmp_path / "out" / "a.txt").read_text() == "new" and hidden(tmp_path) == []
+
+
+KILLED_WRITER = textwrap.dedent("""
+    import os, signal, sys
+    from pipeline.io.atomic import atomic_path
+    with atomic_path(sys.argv[1]) as tmp:
+        tmp.write_bytes(b"half a table")
+        os.kill(os.getpid(), signal.SIGKILL)
+""")
+
+
+def test_a_killed_writers_temporary_is_swept_by_the_next_write(tmp_path):
+    target = tmp_path / "P01" / "weights.parquet"
+    child = subprocess.run([sys.executable, "-c", KILLED_WRITER, str(target)], cwd=ROOT,
+                           env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert child.returncode == -signal.SIGKILL
+    (stale,) = hidden(target.parent)
+    assert stale.startswith(f".weights.parquet.tmp-{HOST}-")
+    write_text_atomic(target, "whole")
+    assert [p.name for p in target.parent.iterdir()] == ["weights.parquet"]
+
+
+# --------------------------------------------------------------- 16. durable, thread-safe atomic_path
+
+
+def test_atomic_path_leaves_the_process_umask_alone(tmp_path, monkeypatch):
+    expected = 0o666 & ~umask()
+
+    def no_umask(*args):
+        raise AssertionError("os.umask changes the mask of every thread of the process")
+
+    monkeypatch.setattr(os, "umask", no_umask)
+    write_text_atomic(tmp_path / "a.txt", "x")
+    assert stat.S_IMODE((tmp_path / "a.txt").stat().st_mode) == expected
+
+
+def test_atomic_path_syncs_the_file_then_renames_then_syncs_the_folder(tmp_path, monkeypatch):
+    events: list[tuple[str, str]] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
+        return real_fsync(fd)
+
+    def replace(src, dst, **kwargs):
+        events.append(("replace", str(dst)))
+        return real_replace(src, dst, **kwargs)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    target = tmp_path / "a.txt"
+    with atomic_path(target) as tmp:
+        tmp.write_text("durable")
+        written = str(tmp)
+    assert events == [("fsync", written), ("replace", str(target)), ("fsync", str(tmp_path))]
+
+
+def test_concurrent_atomic_writes_get_the_same_mode(tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+
+    def write(k: int) -> int:
+        write_text_atomic(tmp_path / f"{k}.txt", str(k))
+        return stat.S_IMODE((tmp_path / f"{k}.txt").stat().st_mode)
+
+    with ThreadPoolExecutor(8) as pool:
+        modes = set(pool.map(write, range(64)))
+    assert modes == {0o666 & ~umask()} and atomic.current_umask() == umask()
