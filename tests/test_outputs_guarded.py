@@ -1,8 +1,8 @@
 """Outputs are guarded: the pipeline replaces only what it made, every output-path OS error
-is one line and exit 2, stale temporaries of dead runs are swept (only theirs), and
-atomic writes are durable and thread-safe.
+is one line and exit 2, stale temporaries of dead runs are swept (only theirs), a failed
+write is never taken for an up-to-date one, and atomic writes are durable and thread-safe.
 
-Issue 9, defects 1, 5, 7, 10 and 16. Everything runs in-process except where a process
+Issue 9, defects 1, 5, 7, 10, 12 and 16. Everything runs in-process except where a process
 has to die (a SIGKILLed writer) or lose its capabilities (root ignores permissions).
 """
 
@@ -465,6 +465,94 @@ def test_a_killed_writers_temporary_is_swept_by_the_next_write(tmp_path):
     assert stale.startswith(f".weights.parquet.tmp-{HOST}-")
     write_text_atomic(target, "whole")
     assert [p.name for p in target.parent.iterdir()] == ["weights.parquet"]
+
+
+# --------------------------------------------------------------- 12. a failed write is not up to date
+
+
+def test_a_failed_mcap_rewrite_leaves_segment_to_be_redone(study, tmp_path, monkeypatch):
+    from pipeline.io.layout import SEGMENTS_TOPIC
+    from pipeline.io.mcap_rewrite import topics
+    from pipeline.io.provenance import provenance
+    from pipeline.jobs import ingest_session, segment_session
+    from pipeline.model.session import load_session
+    from pipeline.segment import stage as segment_stage
+    from tests.test_segment import canonical_script
+
+    session = load_session(video_session(tmp_path / "session"), study)
+    out = tmp_path / "out"
+    (ingested,) = ingest_session(session, out)
+    detections = out / "P01" / "canonical.detections.parquet"
+    write_table(canonical_script()[0].detections(), "detections", detections,
+                provenance=provenance({"recording": (ingested.output, "x")}, {}, "detect"))
+
+    def disk_full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(segment_stage, "rewrite_mcap", disk_full)
+    with pytest.raises(OSError):
+        segment_session(study, session, out)
+    monkeypatch.undo()
+    (outcome,) = segment_session(study, session, out)
+    assert outcome.status == "written"
+    assert SEGMENTS_TOPIC in topics(out / "P01" / "canonical.mcap")
+    (again,) = segment_session(study, session, out)
+    assert again.status == "up to date"
+
+
+def test_a_failed_detect_quality_write_leaves_detect_to_be_redone(study, tmp_path, monkeypatch):
+    """detect.json is written before detections.parquet, the file the up-to-date check reads.
+    (The detector and its MCAP writer are stand-ins: this is about the order of the commits.)"""
+    import pipeline.detect
+    from pipeline.detect import DetectResult
+    from pipeline.jobs import detect_session, ingest_session
+    from pipeline.jobs import session as jobs_session
+    from pipeline.model.session import load_session
+    from tests.test_segment import canonical_script
+
+    session = load_session(video_session(tmp_path / "session"), study)
+    out = tmp_path / "out"
+    ingest_session(session, out)
+    result = DetectResult(canonical_script()[0].detections(), [], {"frames": 10, "rejected": {}})
+    monkeypatch.setattr(pipeline.detect, "detect_recording", lambda *args, **kwargs: result)
+    monkeypatch.setattr(pipeline.detect, "write_detections", lambda mcap, result, target, provenance:
+                        write_table(result.detections, "detections", target, provenance=provenance))
+    real = jobs_session.write_text_atomic
+
+    def disk_full(*args):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(jobs_session, "write_text_atomic", disk_full)
+    with pytest.raises(OSError):
+        detect_session(study, session, out)
+    monkeypatch.setattr(jobs_session, "write_text_atomic", real)
+    (outcome,) = detect_session(study, session, out)
+    assert outcome.status == "written" and (out / "P01" / "canonical.detect.json").is_file()
+    (again,) = detect_session(study, session, out)
+    assert again.status == "up to date"
+
+
+def test_transfer_tables_are_staged_as_a_set(annotated, tmp_path, monkeypatch, capsys):
+    from pipeline.io import tables
+
+    out = tmp_path / "out"
+    argv = ["run", str(annotated / "P01"), "--out", str(out), "--trials", "3"]
+    assert main(argv) == 0
+    before = {t: (out / "P01" / f"{t}.parquet").read_bytes() for t in STUDY_TABLES}
+    real = tables.pq.write_table
+    written = []
+
+    def fails_on_the_fourth(table, where, *args, **kwargs):
+        written.append(where)
+        if len(written) == 4:
+            raise RuntimeError("a bug in the writer")
+        return real(table, where, *args, **kwargs)
+
+    monkeypatch.setattr(tables.pq, "write_table", fails_on_the_fourth)
+    with pytest.raises(RuntimeError):
+        main([*argv[:-1], "4"])  # other parameters: every table would change
+    assert {t: (out / "P01" / f"{t}.parquet").read_bytes() for t in STUDY_TABLES} == before
+    assert hidden(out / "P01") == []
 
 
 # --------------------------------------------------------------- 16. durable, thread-safe atomic_path

@@ -11,7 +11,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.io.atomic import atomic_path
+from pipeline.io.atomic import atomic_files, atomic_path, output_error
 from pipeline.io.schemas import schema_dir
 
 _TYPES: dict[str, pa.DataType] = {
@@ -58,17 +58,37 @@ def to_arrow(frame: pd.DataFrame, name: str) -> pa.Table:
     return table
 
 
+def _with_provenance(table: pa.Table, provenance: dict[str, Any] | None) -> pa.Table:
+    if provenance is None:
+        return table
+    metadata = dict(table.schema.metadata or {})
+    metadata[PROVENANCE_KEY] = json.dumps(provenance, sort_keys=True).encode()
+    return table.replace_schema_metadata(metadata)
+
+
 def write_table(frame: pd.DataFrame, name: str, path: str | Path,
                 *, provenance: dict[str, Any] | None = None) -> Path:
     """Validate and write atomically, with provenance in the Parquet key-value metadata."""
-    table = to_arrow(frame, name)
-    if provenance is not None:
-        metadata = dict(table.schema.metadata or {})
-        metadata[PROVENANCE_KEY] = json.dumps(provenance, sort_keys=True).encode()
-        table = table.replace_schema_metadata(metadata)
+    table = _with_provenance(to_arrow(frame, name), provenance)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp)
     return Path(path)
+
+
+def write_tables(folder: str | Path, frames: dict[str, pd.DataFrame],
+                 *, provenance: dict[str, Any] | None = None) -> dict[str, Path]:
+    """`folder/<name>.parquet` for each table, as a set: all are validated and written to
+    temporaries before any is renamed into place (in the order given), so a failure leaves
+    the old set."""
+    tables = {name: _with_provenance(to_arrow(frame, name), provenance) for name, frame in frames.items()}
+    paths = {name: Path(folder) / f"{name}.parquet" for name in tables}
+    with atomic_files(list(paths.values())) as temporaries:
+        for (name, table), tmp in zip(tables.items(), temporaries, strict=True):
+            try:
+                pq.write_table(table, tmp)
+            except OSError as exc:
+                raise output_error(exc, paths[name]) from None
+    return paths
 
 
 def read_provenance(path: str | Path) -> dict[str, Any]:

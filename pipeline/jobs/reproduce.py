@@ -10,11 +10,11 @@ from pathlib import Path
 
 import pandas as pd
 
+from pipeline.io import tables as table_io
 from pipeline.io.atomic import staged_directory
 from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE, STUDY_TABLES, table_file
 from pipeline.io.outputs import check_replaceable
 from pipeline.io.provenance import provenance
-from pipeline.io.tables import write_table
 from pipeline.join import JoinedStudy, join, read_published_demonstrations, read_questionnaire
 from pipeline.model.errors import InputError
 from pipeline.model.study import Study
@@ -62,9 +62,9 @@ def load_published_study(study: Study, inputs: StudyInputs) -> JoinedStudy:
 
 def write_tables(out_dir: Path, frames: dict[str, pd.DataFrame],
                  record: dict[str, object]) -> dict[str, Path]:
-    """Write each table as `out_dir/<name>.parquet`, checked against its contract."""
-    return {name: write_table(frame, name, out_dir / f"{name}.parquet", provenance=record)
-            for name, frame in frames.items()}
+    """Write each table as `out_dir/<name>.parquet`, checked against its contract; as a set:
+    a failure leaves the old set (io.tables.write_tables)."""
+    return table_io.write_tables(out_dir, frames, provenance=record)
 
 
 def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTables,

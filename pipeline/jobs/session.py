@@ -164,9 +164,9 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
                                   progress=progress(f"detect {session.participant} {task}")
                                   if progress else None)
         record = provenance({"recording": (mcap, source)}, parameters, "detect")
-        write_detections(mcap, result, target, provenance=record)
         write_text_atomic(output_path(out_dir, session, task, kind=DETECT_QUALITY),
                           json.dumps(result.quality, indent=2, sort_keys=True, default=str) + "\n")
+        write_detections(mcap, result, target, provenance=record)  # last: what _is_current reads
         accepted = int(result.detections["accepted"].sum())
         outcomes.append(RecordingOutcome(
             task, target, "written", f"{accepted} detections kept, "

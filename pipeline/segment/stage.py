@@ -27,7 +27,7 @@ import pandas as pd
 from pipeline.io.atomic import write_text_atomic
 from pipeline.io.layout import SEGMENTS_TOPIC
 from pipeline.io.mcap_rewrite import json_channel, rewrite_mcap
-from pipeline.io.tables import table_schema, write_table
+from pipeline.io.tables import table_schema, to_arrow, write_table
 from pipeline.model.errors import InputError
 from pipeline.model.rig import PlaceSignature, Rig, RigTask, ToolSignature
 from pipeline.model.study import Study, TaskSpec
@@ -497,12 +497,15 @@ def segment_messages(seg: Segmentation) -> list[tuple[int, dict[str, Any]]]:
 
 def write_segmentation(mcap_path: Path | None, seg: Segmentation, parquet_path: Path, *, quality_path: Path,
                        provenance: dict) -> None:
-    """actions.parquet (schema-checked), quality JSON, and the MCAP channel (if an MCAP is given)."""
-    write_table(seg.actions, "actions", parquet_path, provenance=provenance)
+    """Quality JSON, the MCAP channel (if an MCAP is given), then actions.parquet (schema-checked
+    first): the table the up-to-date check reads is committed last, after everything else of
+    the stage is in place, so a failure on the way is redone by the next run."""
+    to_arrow(seg.actions, "actions")
     write_text_atomic(quality_path, json.dumps(seg.quality, indent=2, sort_keys=True, default=_jsonable)
                       + "\n")
     if mcap_path is not None:
         rewrite_mcap(mcap_path, add=[json_channel(SEGMENTS_TOPIC, SEGMENT_SCHEMA, segment_messages(seg))])
+    write_table(seg.actions, "actions", parquet_path, provenance=provenance)
 
 
 def _jsonable(value: Any) -> Any:
