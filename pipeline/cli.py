@@ -25,7 +25,7 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
-from pipeline.io.layout import FIGURES_DIR, STUDY_REVIEW_FILE
+from pipeline.io.layout import FIGURES_DIR, SIMULATED_SESSIONS_DIR, STUDY_REVIEW_FILE
 from pipeline.io.schemas import load_json_schema
 from pipeline.jobs import (
     ProgressFactory,
@@ -46,7 +46,7 @@ from pipeline.jobs import (
     study_toml_args,
     study_transfer_config,
 )
-from pipeline.model.errors import InputError
+from pipeline.model.errors import InputError, OutputError
 from pipeline.model.session import Session, Simulated
 from pipeline.model.study import Study, default_study_path, load_study
 from pipeline.transfer import FEATURE_NAMES
@@ -129,7 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
                                  "published-layout data")
     reproduce.add_argument("--data", type=Path, required=True,
                            help="folder with survey_data.csv, canonical_demos.csv, complex_demos.csv")
-    reproduce.add_argument("--out", type=Path, required=True, help="output folder (replaced whole)")
+    reproduce.add_argument("--out", type=Path, required=True,
+                           help="output folder (replaced whole: new, empty or made by the pipeline)")
     _transfer_args(reproduce)
     reproduce.add_argument("--truth", type=Path, help="true weights (CSV from `simulate study`) "
                            "to compare the learned ones with")
@@ -177,6 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim_session.add_argument("--width", type=WIDTH, default=1280)
     sim_session.add_argument("--height", type=HEIGHT, default=720)
     sim_session.add_argument("--fps", type=FPS, default=30.0)
+    sim_session.add_argument("--force", action="store_true",
+                             help="write into a folder the simulator did not make (its own files are "
+                             "overwritten, others kept)")
     for task in ("canonical", "actual"):
         sim_session.add_argument(f"--{task}", metavar="IDS",
                                  help=f"{task} action ids, comma-separated (default: the "
@@ -462,7 +466,8 @@ def cmd_study_reproduce(args: argparse.Namespace) -> int:
 
     study = load_study(args.study)
     result = reproduce(study, args.data, args.out, config=study_transfer_config(
-        study, trials=args.trials, seed=args.seed, adaptive=args.adaptive))
+        study, trials=args.trials, seed=args.seed, adaptive=args.adaptive),
+        protect=(args.truth,) if args.truth else ())
     print_results(result.tables.summary, result.tables.tests, study.actual.n_steps,
                   predictions=result.tables.predictions, hyperparameters=result.tables.hyperparameters)
     if args.truth:
@@ -504,20 +509,18 @@ def cmd_review(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate_study(args: argparse.Namespace) -> int:
-    from pipeline.simulate import render_session, simulate_study
+    from pipeline.simulate import simulate_study
 
     study = load_study(args.study)
-    participants = simulate_study(study, args.out, args.participants, seed=args.seed)
+    simulated = (Simulated(seed=args.seed, profile=args.profile, width=args.width, height=args.height)
+                 if args.video else None)
+    with new_progress() as progress:
+        participants = simulate_study(study, args.out, args.participants, seed=args.seed, video=simulated,
+                                      progress=progress_bars(progress))
     console.print(f"simulated {len(participants)} participants (seed {args.seed}) into {args.out}/")
     if args.video:
-        simulated = Simulated(seed=args.seed, profile=args.profile, width=args.width,
-                              height=args.height)
-        with new_progress() as progress:
-            for person in participants:
-                folder = args.out / "sessions" / person.participant
-                render_session(study, folder, person, simulated=simulated,
-                               progress=progress_bars(progress))
-                console.print(f"rendered {folder}/")
+        for person in participants:
+            console.print(f"rendered {args.out / SIMULATED_SESSIONS_DIR / person.participant}/")
     return 0
 
 
@@ -570,7 +573,8 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
                           height=args.height, fps=args.fps)
     with new_progress() as progress:
         manifest = simulate_session(study, args.out, args.participant, simulated=simulated,
-                                    sequences=sequences or None, progress=progress_bars(progress))
+                                    sequences=sequences or None, progress=progress_bars(progress),
+                                    force=args.force)
     console.print(f"simulated session written: {manifest}")
     return 0
 
@@ -579,7 +583,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)
-    except InputError as exc:
+    except (InputError, OutputError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 

@@ -43,7 +43,6 @@ from tests.test_segment import canonical_script
 from tests.video_fixtures import truncate, write_video
 
 STUDY_TOML = ROOT / "sessions" / "study.toml"
-H9A = pytest.mark.xfail(strict=True, reason="issue 9 defects 1 and 5 (output folders), fixed on branch h9a")
 H9C = pytest.mark.xfail(strict=True, reason="issue 9 defect 3, fixed on branch h9c")
 
 # ------------------------------------------------------------------ the world every case starts from
@@ -494,8 +493,8 @@ CASES = [
          steps(copy("sources/fast.mp4", "vid/P01/canonical.mp4"), cut("vid/P01/canonical.mp4")),
          new=ACTUAL_MCAP),
     Case("video-truncated-index-at-front-salvaged", stage("ingest", "vid", "--salvage"), 0, None, None,
-         r"warning: canonical\.mp4: frames \d+- \([\d.]+ s to the end\) damaged \(corrupt or cut-off packet\): "
-         r"dropped \d+ frames; kept the readable prefix",
+         r"warning: canonical\.mp4: frames \d+- \([\d.]+ s to the end\) damaged "
+         r"\(corrupt or cut-off packet\): dropped \d+ frames; kept the readable prefix",
          steps(copy("sources/fast.mp4", "vid/P01/canonical.mp4"), cut("vid/P01/canonical.mp4")),
          new=BOTH_MCAPS),
     Case("video-corrupt-middle", stage("ingest", "vid"), 1, VIDEO, None, ".+",
@@ -579,13 +578,11 @@ CASES = [
          "{root}/notes.txt/P01/canonical.mcap", None, e("missing: run `pipeline ingest SESSION` first")),
     # what h9a's messages will say is theirs to choose: the line names the path
     Case("out-is-a-file-reproduce", reproduce(out="{root}/notes.txt"), 2, None, None,
-         r"\S*notes\.txt\S*: .+", marks=(H9A,)),
-    Case("out-is-the-data-reproduce", reproduce(out="{root}/data"), 2, None, None, r"\S*/data\S*: .+",
-         marks=(H9A,)),
-    Case("out-is-a-file-run", run_ann(out="{root}/notes.txt"), 2, None, None, r"\S*notes\.txt\S*: .+",
-         marks=(H9A,)),
+         r"\S*notes\.txt\S*: .+"),
+    Case("out-is-the-data-reproduce", reproduce(out="{root}/data"), 2, None, None, r"\S*/data\S*: .+",),
+    Case("out-is-a-file-run", run_ann(out="{root}/notes.txt"), 2, None, None, r"\S*notes\.txt\S*: .+",),
     Case("out-below-a-file-ingest", stage("ingest", "vid", out="{root}/notes.txt/out"), 2, None, None,
-         r"\S*notes\.txt\S*: .+", marks=(H9A,)),
+         r"\S*notes\.txt\S*: .+"),
     Case("out-without-study-tables-review", ("review", "--study", "{root}/data"), 2,
          "{root}/data/predictions.parquet", None,
          e("missing: run `pipeline study run` or `study reproduce`")),

@@ -10,10 +10,11 @@ from pathlib import Path
 
 import pandas as pd
 
+from pipeline.io import tables as table_io
 from pipeline.io.atomic import staged_directory
 from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE
+from pipeline.io.outputs import check_replaceable
 from pipeline.io.provenance import provenance
-from pipeline.io.tables import write_table
 from pipeline.join import JoinedStudy, join, read_published_demonstrations, read_questionnaire
 from pipeline.model.errors import InputError
 from pipeline.model.study import Study
@@ -62,9 +63,9 @@ def load_published_study(study: Study, inputs: StudyInputs) -> JoinedStudy:
 
 def write_tables(out_dir: Path, frames: dict[str, pd.DataFrame],
                  record: dict[str, object]) -> dict[str, Path]:
-    """Write each table as `out_dir/<name>.parquet`, checked against its contract."""
-    return {name: write_table(frame, name, out_dir / f"{name}.parquet", provenance=record)
-            for name, frame in frames.items()}
+    """Write each table as `out_dir/<name>.parquet`, checked against its contract; as a set:
+    a failure leaves the old set (io.tables.write_tables)."""
+    return table_io.write_tables(out_dir, frames, provenance=record)
 
 
 def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTables,
@@ -80,10 +81,18 @@ def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTable
     return write_tables(out_dir, frames, record=record)
 
 
+COMMAND = "study reproduce"
+
+
 def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
-              *, config: TransferConfig) -> ReproduceResult:
-    """Compute everything first, then swap the whole output directory in at once."""
+              *, config: TransferConfig, protect: tuple[Path, ...] = ()) -> ReproduceResult:
+    """Compute everything first, then swap the whole output directory in at once.
+
+    `out_dir` may be replaced only when it is new, empty or the pipeline's (io/outputs.py);
+    it may not hold the data, the study declaration or anything in `protect` (e.g. --truth)."""
     inputs = locate_inputs(data_dir)
+    guarded = (Path(data_dir), study.source, *protect)
+    check_replaceable(out_dir, inputs=guarded)
     joined = load_published_study(study, inputs)
     if not joined.participants:
         raise InputError(inputs.questionnaire, None, "no participant has ratings and both demonstrations")
@@ -92,12 +101,12 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
                "actual_demos": inputs.actual_demos}
     if study.source is not None:
         sources["study"] = study.source
-    record = provenance(sources, config.as_dict(), stage="study reproduce")
+    record = provenance(sources, config.as_dict(), stage=COMMAND)
     from pipeline.io.layout import FIGURES_DIR
     from pipeline.report import write_figures
 
     out = Path(out_dir)
-    with staged_directory(out) as staging:
+    with staged_directory(out, command=COMMAND, inputs=guarded) as staging:
         written = write_study_tables(staging, joined, tables, record=record)
         figures = write_figures(
             {"predictions": tables.predictions, "weights": tables.weights,

@@ -30,6 +30,7 @@ from pipeline.io.layout import (
     QUALITY,
     REVIEW_FILE,
     SEGMENTS_TOPIC,
+    STUDY_DIR,
     STUDY_REVIEW_FILE,
     STUDY_TABLES,
     participant_dir,
@@ -460,6 +461,7 @@ def study_level_transfer(study: Study, tables: dict[str, pd.DataFrame], particip
     assert result.hyperparameters is not None
     return {**tables, "weights": result.weights, "predictions": result.predictions,
             "summary": result.summary, "tests": result.tests, "hyperparameters": result.hyperparameters}
+STUDY_RUN = "study run"
 
 
 def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[Path],
@@ -481,9 +483,9 @@ def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[P
             raise ValueError("cross-validated `adaptive` needs the study declaration")
         tables = study_level_transfer(study, tables, participants, config=config)
     record = provenance({f"session_{i}": path for i, path in enumerate(sessions)}, config.as_dict(),
-                        "study run")
-    study_dir = out_dir / "study"
-    with staged_directory(study_dir) as staging:
+                        STUDY_RUN)
+    study_dir = out_dir / STUDY_DIR
+    with staged_directory(study_dir, command=STUDY_RUN, inputs=sessions) as staging:
         write_tables(staging, tables, record)
         write_figures(tables, staging / FIGURES_DIR, provenance=record)
         write_study_review(tables["predictions"], tables["weights"], staging / STUDY_REVIEW_FILE)

@@ -497,13 +497,14 @@ def segment_messages(seg: Segmentation) -> list[tuple[int, dict[str, Any]]]:
 
 def write_segmentation(mcap_path: Path | None, seg: Segmentation, parquet_path: Path, *, quality_path: Path,
                        provenance: dict) -> None:
-    """The MCAP channel (if an MCAP is given), quality JSON, then actions.parquet (schema-checked
-    first): the table the up-to-date check reads comes last, so an interrupted write is redone."""
+    """Quality JSON, the MCAP channel (if an MCAP is given), then actions.parquet (schema-checked
+    first): the table the up-to-date check reads is committed last, after everything else of
+    the stage is in place, so a failure on the way is redone by the next run."""
     to_arrow(seg.actions, "actions")
-    if mcap_path is not None:
-        rewrite_mcap(mcap_path, add=[json_channel(SEGMENTS_TOPIC, SEGMENT_SCHEMA, segment_messages(seg))])
     write_text_atomic(quality_path, json.dumps(seg.quality, indent=2, sort_keys=True, default=_jsonable)
                       + "\n")
+    if mcap_path is not None:
+        rewrite_mcap(mcap_path, add=[json_channel(SEGMENTS_TOPIC, SEGMENT_SCHEMA, segment_messages(seg))])
     write_table(seg.actions, "actions", parquet_path, provenance=provenance)
 
 
