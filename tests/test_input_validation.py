@@ -243,6 +243,20 @@ def test_study_numbers_have_ranges(key, value, message):
     assert err.value.where == f"detector.{key}" and message in err.value.message
 
 
+@pytest.mark.parametrize("key, value, where, message", [
+    ("object_tag_size_cm", 10_000.0, "rig.object_tag_size_cm", "maximum of 100"),
+    ("corner_tag_size_cm", math.inf, "rig.corner_tag_size_cm", "expected a finite number, got inf"),
+    ("table_size_cm", [120.0, 1e7], "rig.table_size_cm[1]", "maximum of 1000"),
+])
+def test_rig_sizes_have_ranges(key, value, where, message):
+    """A 100 m tag would make the simulator draw a sprite of 10^9 pixels."""
+    document = base_document()
+    document["rig"][key] = value
+    with pytest.raises(InputError) as err:
+        parse_study(document, "study.toml")
+    assert err.value.where == where and message in err.value.message
+
+
 def test_correction_times_are_finite(study):
     document = tomllib.loads("[[canonical]]\nstep = 0\nt_start = inf\n")
     with pytest.raises(InputError) as err:
