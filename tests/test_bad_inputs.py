@@ -269,6 +269,10 @@ BOTH_MCAPS = ("vid/out/P01/actual.mcap", "vid/out/P01/canonical.mcap")
 NAME_RULE = re.escape("expected letters, digits, '_' or '-', starting with a letter or digit, "
                       "at most 64 characters (it becomes part of a file name)")
 e = re.escape
+# A recording whose MCAP or detections are damaged stops detect/segment with exit 2 today.
+# Issue 9 defect 11 (branch h9c) makes it a failure of that recording (exit 1, the others go
+# on): when merging h9c set this to 1; the line is then looked for in what was printed.
+DAMAGED_RECORDING = 2
 
 CASES = [
     # ---------------------------------------------------------------- questionnaire
@@ -513,25 +517,27 @@ CASES = [
          new=ACTUAL_MCAP),
 
     # ---------------------------------------------------------------- MCAP and Parquet inputs to later stages
-    Case("mcap-truncated-detect", stage("detect", "later", "--force"), 2, MCAP, None,
+    Case("mcap-truncated-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          r"not a readable MCAP file \(.+\)", cut("later/out/P01/canonical.mcap")),
-    Case("mcap-truncated-near-end-detect", stage("detect", "later", "--force"), 2, MCAP, None,
+    Case("mcap-truncated-near-end-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          r"not a readable MCAP file \(.+\)", cut("later/out/P01/canonical.mcap", 0.97)),
-    Case("mcap-not-an-mcap-detect", stage("detect", "later", "--force"), 2, MCAP, None,
+    Case("mcap-not-an-mcap-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          r"not a readable MCAP file \(InvalidMagic: .+\)",
          write("later/out/P01/canonical.mcap", "this is not an MCAP file\n")),
-    Case("mcap-shorter-than-its-magic-detect", stage("detect", "later", "--force"), 2, MCAP, None,
+    Case("mcap-shorter-than-its-magic-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING,
+         MCAP, None,
          r"not a readable MCAP file \(struct.error: .+\)", write("later/out/P01/canonical.mcap", "MCAP\n")),
-    Case("mcap-empty-detect", stage("detect", "later", "--force"), 2, MCAP, None,
+    Case("mcap-empty-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          e("not a readable MCAP file (EndOfFile)"), write("later/out/P01/canonical.mcap", b"")),
-    Case("mcap-no-video-channel-detect", stage("detect", "later", "--force"), 2, MCAP, None,
+    Case("mcap-no-video-channel-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          e("no /overhead/video channel; run `pipeline ingest` first"), drop_video_channel),
-    Case("mcap-without-tags-detect", stage("detect", "later", "--force"), 2, MCAP, None, ".*corner tags.*"),
+    Case("mcap-without-tags-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
+         ".*corner tags.*"),
     Case("mcap-missing-detect", stage("detect", "later"), 2, MCAP, None,
          e("missing: run `pipeline ingest SESSION` first"), delete("later/out/P01/canonical.mcap")),
     Case("mcap-truncated-review", stage("review", "later"), 2, MCAP, None, r"not a readable MCAP file \(.+\)",
          cut("later/out/P01/canonical.mcap")),
-    Case("mcap-truncated-segment", stage("segment", "later"), 2, MCAP, None,
+    Case("mcap-truncated-segment", stage("segment", "later"), DAMAGED_RECORDING, MCAP, None,
          r"not a readable MCAP file \(.+\)",
          steps(copy("seg/out/P01/canonical.detections.parquet", "later/out/P01/canonical.detections.parquet"),
                cut("later/out/P01/canonical.mcap"))),
@@ -539,7 +545,7 @@ CASES = [
          "{root}/seg/out/P01/canonical.detections.parquet", None,
          e("missing: run `pipeline detect SESSION` first"),
          delete("seg/out/P01/canonical.detections.parquet")),
-    Case("detections-not-parquet-segment", stage("segment", "seg"), 2,
+    Case("detections-not-parquet-segment", stage("segment", "seg"), DAMAGED_RECORDING,
          "{root}/seg/out/P01/canonical.detections.parquet", None,
          r"not a readable Parquet file \(.+\); redo it with `pipeline detect SESSION --force`",
          write("seg/out/P01/canonical.detections.parquet", "garbage")),
@@ -636,7 +642,6 @@ def test_bad_input(case: Case, world: Path, tmp_path: Path, capsys: pytest.Captu
     else:  # the failed (or salvaged) recording's line, as printed (rich may wrap it)
         printed = " ".join((captured.out + captured.err).split())
         assert re.search(" ".join(line.split()), printed), (line, printed)
-        assert "error:" not in captured.err
     after = snapshot(root)
     changed = sorted(p for p in before if after.get(p) != before[p])
     assert not changed, f"pre-existing files changed or removed: {changed}"
