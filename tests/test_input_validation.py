@@ -243,6 +243,20 @@ def test_study_numbers_have_ranges(key, value, message):
     assert err.value.where == f"detector.{key}" and message in err.value.message
 
 
+@pytest.mark.parametrize("key, value, where, message", [
+    ("object_tag_size_cm", 10_000.0, "rig.object_tag_size_cm", "maximum of 100"),
+    ("corner_tag_size_cm", math.inf, "rig.corner_tag_size_cm", "expected a finite number, got inf"),
+    ("table_size_cm", [120.0, 1e7], "rig.table_size_cm[1]", "maximum of 1000"),
+])
+def test_rig_sizes_have_ranges(key, value, where, message):
+    """A 100 m tag would make the simulator draw a sprite of 10^9 pixels."""
+    document = base_document()
+    document["rig"][key] = value
+    with pytest.raises(InputError) as err:
+        parse_study(document, "study.toml")
+    assert err.value.where == where and message in err.value.message
+
+
 def test_correction_times_are_finite(study):
     document = tomllib.loads("[[canonical]]\nstep = 0\nt_start = inf\n")
     with pytest.raises(InputError) as err:
@@ -385,12 +399,10 @@ def test_up_to_date_checks_redo_unreadable_outputs_but_keep_bugs(recording, monk
         else:
             table.write_bytes(content)
         assert not jobs_session._is_current(table, {}, {})
-    recording.with_suffix(".broken").write_bytes(b"\x89MCAP0\r\n" + b"\0" * 40)
-    from pipeline.model.session import Recording
-
-    rec = Recording("canonical", recording.parent.parent / "c.mp4", None, 0, None)
-    assert not jobs_session.ingest_is_current(recording.with_suffix(".broken"), rec, False)
-    assert jobs_session.ingest_is_current(recording, rec, False)
+    broken = recording.with_suffix(".broken")
+    broken.write_bytes(b"\x89MCAP0\r\n" + b"\0" * 40)
+    record = {"inputs": {}, "parameters": {}}
+    assert not jobs_session.ingest_is_current(broken, record, False)
 
     def bug(*args, **kwargs):
         raise GeneratorBug("a bug in the reader")
@@ -398,9 +410,9 @@ def test_up_to_date_checks_redo_unreadable_outputs_but_keep_bugs(recording, monk
     monkeypatch.setattr(jobs_session, "read_provenance", bug)
     with pytest.raises(GeneratorBug):
         jobs_session._is_current(table, {}, {})
-    monkeypatch.setattr(jobs_session, "read_recording_metadata", bug)
+    monkeypatch.setattr(jobs_session, "mcap_provenance", bug)
     with pytest.raises(GeneratorBug):
-        jobs_session.ingest_is_current(recording, rec, False)
+        jobs_session.ingest_is_current(recording, record, False)
 
 
 @pytest.mark.parametrize("damage", ["half", "empty", "text"])

@@ -84,7 +84,7 @@ def output_path(out_dir: Path, session: Session, task: str, *, kind: str) -> Pat
     return recording_file(out_dir, session.participant, task, kind=kind)
 
 
-_MCAP_ERRORS = (OSError, ValueError, KeyError, McapError)  # an unreadable old output is redone
+_MCAP_ERRORS = (InputError, OSError, ValueError, KeyError, McapError)  # an unreadable old output is redone
 
 
 def ingest_is_current(target: Path, record: dict[str, Any], salvage: bool) -> bool:
