@@ -11,6 +11,7 @@ import pandas as pd
 import pupil_apriltags
 import pytest
 
+from pipeline.detect.search import SafeDetector
 from pipeline.model.rig import PlaceSignature, Rig
 from pipeline.simulate.render import RenderSettings, render_recording
 from pipeline.simulate.scene import plan_recording
@@ -132,7 +133,7 @@ def _check_place(plan, row, signature: PlaceSignature, rig: Rig) -> None:  # noq
 
 @pytest.fixture(scope="module")
 def detector() -> pupil_apriltags.Detector:
-    return pupil_apriltags.Detector(families="tag36h11")
+    return SafeDetector(families="tag36h11")  # pupil-apriltags' own destructor corrupts the heap
 
 
 def _ids(detector: pupil_apriltags.Detector, image: np.ndarray) -> set[int]:

@@ -54,22 +54,39 @@ class FrameDetections:
     values: np.ndarray    # (N, FLOAT_COLS) float64
 
 
-class SafeDetector(pupil_apriltags.Detector):
-    """pupil-apriltags 1.0.4 frees the tag family before the detector that still uses it
-    (an intermittent segfault when a detector is garbage collected, pupil-labs/apriltags#65);
-    free them in the right order."""
+def _free_detector(self: pupil_apriltags.Detector) -> None:
+    """Free the C detector first, then its tag families.
 
-    def __del__(self) -> None:
-        pointer = getattr(self, "tag_detector_ptr", None)
-        if pointer is None:
-            return
-        self.tag_detector_ptr = None
-        self.libc.apriltag_detector_destroy.restype = None
-        self.libc.apriltag_detector_destroy(pointer)
-        for family, handle in self.tag_families.items():
-            destroy = getattr(self.libc, f"{family}_destroy")
-            destroy.restype = None
-            destroy(handle)
+    pupil-apriltags 1.0.4's own `Detector.__del__` frees the families first (pupil-labs/apriltags#65,
+    unmerged). `apriltag_detector_destroy` then calls `quick_decode_uninit` on each freed family: it
+    reads `family->impl` and stores NULL there. `impl` is the last word of the 72-byte family struct,
+    the word where glibc keeps the freed chunk's size (`prev_size` of the next chunk) once the chunk
+    is consolidated into a bin; zeroed, the next malloc that sorts that bin aborts ("malloc():
+    mismatching next->prev_size (unsorted)"), or, consolidated before the read, `impl` is that size
+    and the free of it segfaults.
+    """
+    pointer = getattr(self, "tag_detector_ptr", None)
+    if pointer is None:
+        return
+    self.tag_detector_ptr = None
+    self.libc.apriltag_detector_destroy.restype = None
+    self.libc.apriltag_detector_destroy(pointer)
+    for family, handle in getattr(self, "tag_families", {}).items():
+        destroy = getattr(self.libc, f"{family}_destroy")
+        destroy.restype = None
+        destroy(handle)
+
+
+# For every Detector in the process, also one made with pupil_apriltags.Detector(...) directly:
+# tests/test_render.py did, and its destruction at the end of the test session corrupted the heap.
+pupil_apriltags.Detector.__del__ = _free_detector  # type: ignore[method-assign]
+
+
+class SafeDetector(pupil_apriltags.Detector):
+    """The Detector the pipeline makes; freed by `_free_detector` (as every Detector is, once this
+    module is imported)."""
+
+    __del__ = _free_detector
 
 
 def make_detector(decimate: float, sigma: float, refine: bool, *, sharpening: float,

@@ -1,0 +1,69 @@
+"""Dropping AprilTag detectors leaves the heap intact (pupil-labs/apriltags#65).
+
+pupil-apriltags' own `Detector.__del__` frees the tag family before the detector, whose
+destructor then reads and zeroes the family's last word: in a freed chunk, the word where
+glibc keeps the chunk's size. In the full suite that aborted pytest at session end
+("malloc(): mismatching next->prev_size (unsorted)") about 2 runs in 3. Here glibc's
+per-thread cache and fast bins are turned off, so every free writes that word at once and
+the library's order crashes on the first dropped detector, every time.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import sys
+
+import pytest
+
+from tests.helpers import ROOT
+
+# every free goes straight to glibc's bins: a freed chunk gets its size written into its last word
+TUNABLES = "glibc.malloc.tcache_count=0:glibc.malloc.mxfast=0"
+
+DROP = """
+import sys
+
+import numpy as np
+import pupil_apriltags
+
+if sys.argv[1] == "pipeline":
+    from pipeline.detect.search import make_detector
+image = np.random.default_rng(0).integers(0, 256, (120, 160), dtype=np.uint8)
+for _ in range(2):
+    detector = pupil_apriltags.Detector(families="tag36h11")
+    detector.detect(image)
+    del detector
+    if sys.argv[1] == "pipeline":
+        detector = make_detector(2.0, 0.0, True, sharpening=0.25, threads=2)
+        detector.detect(image)
+        del detector
+print("freed")
+"""
+
+pytestmark = pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc",
+                                reason="the heap check relies on glibc malloc tunables")
+
+
+def _drop(mode: str) -> subprocess.CompletedProcess[str]:
+    env = os.environ | {"GLIBC_TUNABLES": TUNABLES, "PYTHONPATH": str(ROOT), "PYTHONFAULTHANDLER": "1"}
+    return subprocess.run([sys.executable, "-c", DROP, mode], env=env, capture_output=True, text=True,
+                          timeout=120, check=False)
+
+
+def test_library_destructor_crashes_under_the_check() -> None:
+    """The check sees the bug: pupil-apriltags' own destructor, without the pipeline's fix."""
+    run = _drop("library")
+    assert run.returncode != 0 and "freed" not in run.stdout, (
+        "pupil-apriltags' Detector.__del__ no longer crashes: it may be fixed upstream; "
+        "then the workaround in pipeline/detect/search.py can go")
+    assert "__del__" in run.stderr  # faulthandler: it died freeing the detector
+
+
+def test_pipeline_frees_detectors_in_order() -> None:
+    """Once pipeline.detect.search is imported, every Detector (also one made with
+    pupil_apriltags.Detector directly, and make_detector's with 2 threads) frees cleanly."""
+    run = _drop("pipeline")
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.strip() == "freed"
