@@ -15,6 +15,7 @@ from PIL import Image
 from pipeline.jobs.reproduce import write_tables
 from pipeline.report import figures as fig
 from pipeline.report.figures import study_figures, write_figures
+from pipeline.transfer import BASELINES, REFERENCES
 from pipeline.transfer.features import FEATURE_NAMES
 from pipeline.transfer.stage import TransferConfig, summarise_predictions
 
@@ -39,26 +40,50 @@ def figures_by_name(tables):
     return {f.name: f for f in made}
 
 
+def gids(figure: Figure) -> set[str]:
+    return {a.get_gid() for ax in figure.axes for a in [*ax.lines, *ax.collections]} - {None}
+
+
 def test_accuracy_per_step_is_the_table_mean_with_its_standard_error(synthetic):
     _, tables = synthetic
     predictions = tables["predictions"]
     figure = figures_by_name(tables)["accuracy_per_step"]
     legend = [t.get_text() for t in figure.figure.axes[0].get_legend().get_texts()]
-    for method in ("paper", "maxent", "random_actions", "random_weights"):
+    methods = sorted(set(predictions.method))
+    assert "oracle" in methods and len(legend) == len(methods) == len(tables["summary"])
+    steps = np.sort(predictions.step.unique()) + 1
+    for method in methods:
         acc = predictions[predictions.method == method].pivot(index="participant", columns="step",
                                                              values="accuracy").to_numpy()
         mean, se = acc.mean(axis=0), acc.std(axis=0, ddof=1) / np.sqrt(acc.shape[0])
         line = by_gid(figure.figure, f"mean/{method}")
-        np.testing.assert_allclose(line.get_xdata(), np.arange(1, 18))
+        np.testing.assert_allclose(line.get_xdata(), steps)
         np.testing.assert_allclose(line.get_ydata(), mean, rtol=1e-12)
-        band = by_gid(figure.figure, f"band/{method}").get_paths()[0].vertices
-        for x, lo, hi in zip(range(1, 18), mean - se, mean + se, strict=True):
-            ys = band[np.isclose(band[:, 0], x), 1]
-            assert ys.min() == pytest.approx(lo) and ys.max() == pytest.approx(hi)
         summary_mean = tables["summary"].set_index("method").loc[method, "mean_accuracy"]
         assert any(text.endswith(f"mean {summary_mean:.3f}") for text in legend)
+        expected_style = ":" if method in REFERENCES else "--" if method in BASELINES else "-"
+        assert line.get_linestyle() == expected_style, method
+        if method in REFERENCES:  # a reference line: no band, and the caption says what it is
+            assert f"band/{method}" not in gids(figure.figure)
+            assert f"{fig.method_label(method)}, fitted on the very actual-task demonstration" \
+                in figure.caption
+            continue
+        band = by_gid(figure.figure, f"band/{method}").get_paths()[0].vertices
+        for x, lo, hi in zip(steps, mean - se, mean + se, strict=True):
+            ys = band[np.isclose(band[:, 0], x), 1]
+            assert ys.min() == pytest.approx(lo) and ys.max() == pytest.approx(hi)
     assert "±1 standard error over participants" in figure.caption
     assert "not the \"SE\" the paper printed" in figure.caption
+
+
+def test_the_legend_hides_no_data(synthetic):
+    """Below the axes: however many methods the tables bring, no curve runs under it."""
+    _, tables = synthetic
+    figure = figures_by_name(tables)["accuracy_per_step"].figure
+    renderer = figure.canvas.get_renderer()
+    ax = figure.axes[0]
+    legend, plot = ax.get_legend().get_window_extent(renderer), ax.get_window_extent(renderer)
+    assert legend.y1 < plot.y0
 
 
 def test_every_participants_weights_per_feature(synthetic):
@@ -67,12 +92,17 @@ def test_every_participants_weights_per_feature(synthetic):
     figure = figures_by_name(tables)["weights"].figure
     participants = sorted(set(weights.participant))
     assert [t.get_text() for t in figure.axes[-1].get_xticklabels()] == participants
+    methods = sorted(set(weights.method))
+    assert "oracle" in methods
     for feature in FEATURE_NAMES:
-        for method in ("paper", "maxent"):
-            points = by_gid(figure, f"weights/{feature}/{method}").get_offsets()
+        for method in methods:
+            markers = by_gid(figure, f"weights/{feature}/{method}")
+            points = markers.get_offsets()
             rows = weights[weights.method == method].set_index("participant").loc[participants]
             np.testing.assert_allclose(points[:, 1], rows[feature].to_numpy())
             assert np.array_equal(np.round(points[:, 0]).astype(int), np.arange(len(participants)))
+            hollow = tuple(markers.get_facecolor()[0]) == (1.0, 1.0, 1.0, 1.0)
+            assert hollow == (method in REFERENCES), method  # a reference's weights: hollow markers
 
 
 def test_paired_lines_join_each_participants_means(synthetic):
@@ -81,9 +111,12 @@ def test_paired_lines_join_each_participants_means(synthetic):
     figure = figures_by_name(tables)["participant_accuracy"].figure
     means = predictions.groupby(["method", "participant"]).accuracy.mean()
     titles = [ax.get_title() for ax in figure.axes if ax.axison]
-    assert len(titles) == len(tests) >= 4  # one panel per t-test, oracle and adaptive included
+    assert len(titles) == len(tests) and "oracle" in set(tests.method)  # one panel per t-test
     for row in tests.itertuples():
-        segments = by_gid(figure, f"pairs/{row.method}/{row.baseline}").get_segments()
+        pairs = by_gid(figure, f"pairs/{row.method}/{row.baseline}")
+        dashes = pairs.get_linestyle()[0][1]
+        assert (dashes is not None) == (row.method in REFERENCES)  # a reference's lines are dotted
+        segments = pairs.get_segments()
         participants = sorted(set(predictions.participant))
         assert len(segments) == len(participants)
         for segment, participant in zip(segments, participants, strict=True):
@@ -102,21 +135,51 @@ def test_methods_come_from_the_tables(synthetic):
     extra = paper.assign(method="adaptive", accuracy=np.clip(paper.accuracy + 0.05, 0, 1))
     novel = paper.assign(method="my_method", accuracy=paper.accuracy * 0.5)
     predictions = pd.concat([tables["predictions"].query("method != 'maxent'"), extra, novel])
-    summary, tests = summarise_predictions(predictions, ("paper", "adaptive", "my_method"))
-    weights = pd.concat([tables["weights"].query("method == 'paper'"),
+    summary, tests = summarise_predictions(predictions, ("paper", "my_method"))
+    weights = pd.concat([tables["weights"].query("method != 'maxent'"),
                          tables["weights"].query("method == 'paper'").assign(method="my_method")])
     made = {f.name: f.figure for f in study_figures(predictions, weights, summary, tests)}
-    gids = {a.get_gid() for f in made.values() for ax in f.axes
-            for a in [*ax.lines, *ax.collections]} - {None}
-    for method in ("paper", "adaptive", "my_method", "random_actions", "random_weights"):
-        assert f"mean/{method}" in gids
-    assert "mean/maxent" not in gids and "weights/same_part/maxent" not in gids
-    assert "weights/same_part/my_method" in gids
-    assert {g for g in gids if g.startswith("pairs/")} == {
-        f"pairs/{m}/{b}" for m in ("paper", "adaptive", "my_method")
-        for b in ("random_actions", "random_weights")}
+    drawn = set().union(*map(gids, made.values()))
+    present = set(predictions.method)
+    assert present == {"paper", "adaptive", "my_method", "oracle", *BASELINES}
+    assert {g.split("/")[1] for g in drawn if g.startswith("mean/")} == present
+    assert "weights/same_part/maxent" not in drawn
+    assert {g.split("/")[2] for g in drawn if g.startswith("weights/same_part/")} == set(weights.method)
+    # one panel per t-test row: each method against each baseline, adaptive and oracle also
+    # against paper (they are the methods beyond it)
+    assert {g for g in drawn if g.startswith("pairs/")} == {
+        f"pairs/{r.method}/{r.baseline}" for r in tests.itertuples()}
+    assert {("adaptive", "paper"), ("oracle", "paper"), ("my_method", "random_weights")} <= set(
+        zip(tests.method, tests.baseline, strict=True))
     np.testing.assert_allclose(by_gid(made["accuracy_per_step"], "mean/my_method").get_ydata(),
                                novel.groupby("step").accuracy.mean().to_numpy())
+    assert by_gid(made["accuracy_per_step"], "mean/my_method").get_linestyle() == "-"  # transferred
+
+
+def test_methods_are_shown_transferred_then_references_then_baselines():
+    from pipeline.report import method_role, ordered_methods
+
+    given = ["random_weights", "hindsight", "my_method", "oracle", "random_actions", "maxent", "paper"]
+    assert ordered_methods(given) == ["paper", "maxent", "my_method", "oracle", "hindsight",
+                                      "random_actions", "random_weights"]
+    assert [method_role(m) for m in ("adaptive", "my_method", "oracle", "hindsight", "random_weights")] \
+        == ["transferred", "transferred", "reference", "reference", "baseline"]
+
+
+def test_a_method_given_twice_is_summarised_once(synthetic):
+    """`adaptive` named among the methods and present as a method beyond them: one summary row,
+    no t-test twice; a summary that repeats a method is refused with a clear message."""
+    _, tables = synthetic
+    paper = tables["predictions"].query("method == 'paper'")
+    predictions = pd.concat([tables["predictions"], paper.assign(method="adaptive")])
+    summary, tests = summarise_predictions(predictions, ("paper", "maxent", "adaptive"))
+    assert not summary.method.duplicated().any() and set(summary.method) == set(predictions.method)
+    assert not tests[["method", "baseline"]].duplicated().any()
+    oracle = summary.set_index("method").mean_accuracy["oracle"]
+    np.testing.assert_allclose(summary.oracle_gap, oracle - summary.mean_accuracy)
+    twice = pd.concat([summary, summary[summary.method == "adaptive"]])
+    with pytest.raises(ValueError, match="summary: one row per method expected; adaptive repeated"):
+        study_figures(predictions, tables["weights"], twice, tests)
 
 
 def test_one_participant_has_no_band_and_no_test(synthetic):

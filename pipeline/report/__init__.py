@@ -3,5 +3,7 @@ an output folder) and the command hints the pipeline prints. Reads outputs; neve
 """
 
 from pipeline.report.figures import study_figures, write_figures
+from pipeline.report.labels import method_label, method_role, methods_in_role, ordered_methods
 
-__all__ = ["study_figures", "write_figures"]
+__all__ = ["method_label", "method_role", "methods_in_role", "ordered_methods", "study_figures",
+           "write_figures"]

@@ -9,8 +9,10 @@ Arrays, for a method m with P participants and K steps, acc[p, k] from `predicti
 1. `accuracy_per_step`: mean_k = (1/P) Σ_p acc[p, k] and a band mean_k ± SE_k,
    SE_k = std_p(acc[p, k], ddof=1) / √P (the standard error of that step's mean over
    participants; none when P = 1). Plotted at step k + 1 (1 = the first action).
+   A reference (`oracle`, `hindsight`: fitted on the demonstration it is scored on) is
+   a dotted line without a band, a baseline dashed, a transferred method solid.
 2. `weights`: one panel per feature; x = participant, y = that participant's learned
-   weight, one marker per method in `weights`.
+   weight, one marker per method in `weights` (hollow for a reference).
 3. `participant_accuracy`: one panel per row of `tests` (method vs baseline): each
    participant's mean over steps, (1/K) Σ_k acc[p, k], under the baseline (x = 0)
    joined by a line to the same under the method (x = 1); the thick line joins the means.
@@ -19,7 +21,7 @@ Every artist that carries data has a `gid` (`mean/<method>`, `band/<method>`,
 `weights/<feature>/<method>`, `pairs/<method>/<baseline>` (a LineCollection, one segment
 per participant in sorted order), `pair-mean/<method>/<baseline>`) so tests and notebooks
 can read the plotted values back.
-Which methods appear is decided by the tables; `labels.py` only orders and names them.
+Which methods appear is decided by the tables; `labels.py` only orders, names and groups them.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 
 from pipeline.io.atomic import atomic_path
-from pipeline.report.labels import method_label, ordered_methods
+from pipeline.report.labels import method_label, method_role, methods_in_role, ordered_methods
 from pipeline.transfer import BASELINES, FEATURE_NAMES
 
 FORMATS = ("png", "svg")
@@ -54,8 +56,17 @@ FEATURE_TEXT = {
     "same_tool": "same tool as the previous action",
 }
 _COLOURS = {"paper": "#1f77b4", "maxent": "#2ca02c", "adaptive": "#9467bd", "oracle": "#222222",
-            "random_actions": "#8c8c8c", "random_weights": "#ff7f0e"}
-_SPARE = ("#d62728", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
+            "hindsight": "#8c564b", "random_actions": "#8c8c8c", "random_weights": "#ff7f0e"}
+# Where each method's row of the weights table comes from (the weights figure's caption).
+WEIGHTS_SOURCE = {
+    "paper": "the paper IRL on the canonical demonstration",
+    "maxent": "max-ent IRL on the canonical demonstration",
+    "adaptive": "the paper weights updated step by step along the actual task (after its last step)",
+    "oracle": "the paper IRL on the actual-task demonstration",
+    "hindsight": "the particle that best predicts the whole actual-task demonstration",
+}
+_LINESTYLES = {"transferred": "-", "reference": ":", "baseline": "--"}
+_SPARE = ("#d62728", "#e377c2", "#17becf", "#bcbd22", "#7f7f00")
 
 
 @dataclass(frozen=True)
@@ -104,28 +115,52 @@ def _new_figure(width: float, height: float, caption: str, *, left: float, right
     return figure
 
 
+def _references_clause(methods: list[str]) -> str:
+    """What the references among `methods` are, for a caption (empty without any)."""
+    references = methods_in_role(methods, "reference")
+    if not references:
+        return ""
+    names = " and ".join(method_label(m) for m in references)
+    one = len(references) == 1
+    return (f"{names}, fitted on the very actual-task demonstration {'it is' if one else 'they are'} "
+            f"scored on: {'a reference' if one else 'references'} to read the transfer against, "
+            f"not {'a prediction' if one else 'predictions'}")
+
+
 def accuracy_per_step_figure(predictions: pd.DataFrame, summary: pd.DataFrame) -> StudyFigure:
     methods = ordered_methods(predictions.method)
     colours = method_colours(methods)
+    twice = summary.method[summary.method.duplicated()].tolist()
+    if twice:
+        raise ValueError(f"summary: one row per method expected; {', '.join(twice)} repeated")
     means = summary.set_index("method")["mean_accuracy"]
     n_participants = predictions.participant.nunique()
     band = (f"Bands: ±1 standard error over participants at each step (sample SD of the "
             f"{n_participants} participants' accuracies at that step / √{n_participants}). "
             if n_participants > 1 else "One participant: no standard error. ")
+    references = methods_in_role(methods, "reference")
     caption = (f"Mean accuracy over participants at each step of the actual task, per method. "
                f"{band}This is not the \"SE\" the paper printed in its table (SD of the per-step "
                "means / √steps, the summary's se_timesteps). Accuracy at a step is 1/|ties| when "
-               "the true action is among the tied best actions, else 0; dashed: baselines.")
-    figure = _new_figure(8.5, 5.6, caption, left=0.7, right=0.2, top=0.4, bottom=0.5)
+               "the true action is among the tied best actions, else 0. Solid: transferred from "
+               "the canonical task; dashed: baselines"
+               + (f"; dotted, without a band: {_references_clause(methods)}." if references else "."))
+    # The legend goes below the axes, two methods a row: inside, it would hide data.
+    legend_rows = -(-len(methods) // 2)
+    legend_height = 0.19 * (legend_rows + 1) + 0.15
+    figure = _new_figure(8.5, 5.6 + legend_height, caption, left=0.7, right=0.2, top=0.4,
+                         bottom=0.55 + legend_height)
     ax = figure.add_subplot()
     for method in methods:
         steps, mean, se = step_mean_and_se(predictions, method)
         x = steps + 1
-        baseline = method in BASELINES
+        role = method_role(method)
         label = method_label(method) + (f": mean {means[method]:.3f}" if method in means else "")
-        ax.plot(x, mean, marker="o", markersize=3.5, color=colours[method],
-                linestyle="--" if baseline else "-", label=label, gid=f"mean/{method}")
-        if np.isfinite(se).any():
+        ax.plot(x, mean, marker="o", markersize=2.5 if role == "reference" else 3.5,
+                color=colours[method], linestyle=_LINESTYLES[role],
+                linewidth=1.8 if role == "reference" else 1.5, label=label, gid=f"mean/{method}",
+                zorder=3 if role == "reference" else 2)
+        if role != "reference" and np.isfinite(se).any():
             ax.fill_between(x, mean - se, mean + se, color=colours[method], alpha=0.18,
                             linewidth=0, gid=f"band/{method}")
     ax.set_xlabel("step of the actual task (1 = the first action)")
@@ -133,8 +168,10 @@ def accuracy_per_step_figure(predictions: pd.DataFrame, summary: pd.DataFrame) -
     ax.set_ylim(0, 1.05)
     ax.set_xticks(np.unique(predictions.step) + 1)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8.5, title="method: mean over steps and participants",
-              title_fontsize=8.5)
+    legend_top = figure.subplotpars.bottom - 0.5 / figure.get_figheight()
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, legend_top), bbox_transform=figure.transFigure,
+              ncols=2, fontsize=8.5, title="method: mean over steps and participants",
+              title_fontsize=8.5, frameon=False)
     ax.set_title(f"Next-action prediction on the actual task ({n_participants} participants)")
     return StudyFigure("accuracy_per_step", figure, caption)
 
@@ -144,13 +181,21 @@ def weights_figure(weights: pd.DataFrame) -> StudyFigure:
     colours = method_colours(methods)
     participants = sorted(set(weights.participant))
     index = {p: i for i, p in enumerate(participants)}
+    sources = "; ".join(f"{m}, {WEIGHTS_SOURCE[m]}" for m in methods if m in WEIGHTS_SOURCE)
+    references = methods_in_role(methods, "reference")
     caption = ("Each participant's learned preference weight per feature (ψ = steps done / total "
                "steps, εp and εm the participant's own physical and mental effort ratings of the "
-               "action), one marker per method, a grey line joining a participant's methods. "
-               "Both IRL methods start from w = 1 (dotted line); weights matter only up to scale "
+               "action), one marker per method, a grey line joining a participant's methods"
+               + (", hollow for a reference (fitted on the actual-task demonstration)" if references
+                  else "") + (f". Weights from: {sources}" if sources else "")
+               + ". The IRL fits start from w = 1 (dotted line); weights matter only up to scale "
                "for a greedy policy.")
-    figure = _new_figure(min(14.0, max(8.0, 0.28 * len(participants) * 2 + 1.5)), 8.6, caption,
-                         left=0.75, right=0.2, top=0.9, bottom=0.5, wspace=0.04, hspace=0.42)
+    width = min(14.0, max(8.0, 0.28 * len(participants) * 2 + 1.5))
+    legend_columns = max(1, min(len(methods), int((width - 0.3) // 3.3)))
+    legend_rows = -(-len(methods) // legend_columns)
+    height = 8.3 + 0.22 * legend_rows
+    figure = _new_figure(width, height, caption, left=0.75, right=0.2, top=0.85 + 0.22 * legend_rows,
+                         bottom=0.5, wspace=0.04, hspace=0.42)
     axes = figure.subplots(3, 2, sharex=True, sharey=True).ravel()
     offsets = np.linspace(-0.18, 0.18, len(methods)) if len(methods) > 1 else np.zeros(1)
     shift = dict(zip(methods, offsets, strict=True))
@@ -164,8 +209,11 @@ def weights_figure(weights: pd.DataFrame) -> StudyFigure:
         for offset, method in zip(offsets, methods, strict=True):
             rows = weights[weights.method == method]
             x = rows.participant.map(index).to_numpy() + offset
-            ax.scatter(x, rows[feature].to_numpy(), s=16, color=colours[method], zorder=2,
-                       label=method_label(method), gid=f"weights/{feature}/{method}")
+            hollow = method_role(method) == "reference"
+            style = ({"s": 18, "facecolors": "white", "edgecolors": colours[method], "linewidths": 1.1}
+                     if hollow else {"s": 16, "color": colours[method]})
+            ax.scatter(x, rows[feature].to_numpy(), zorder=2, label=method_label(method),
+                       gid=f"weights/{feature}/{method}", **style)
         ax.axhline(1.0, color="#555555", linewidth=0.7, linestyle=":")
         ax.set_title(f"{feature}\n{FEATURE_TEXT.get(feature, '')}", fontsize=9)
         ax.grid(alpha=0.3, axis="y")
@@ -174,9 +222,11 @@ def weights_figure(weights: pd.DataFrame) -> StudyFigure:
     for ax in axes[::2]:
         ax.set_ylabel("learned weight")
     handles, labels = axes[0].get_legend_handles_labels()
-    figure.legend(handles, labels, loc="upper right", ncols=len(methods), fontsize=8.5)
-    figure.suptitle(f"Weights learned from the canonical demonstration ({len(participants)} "
-                    "participants)", x=0.02, ha="left")
+    figure.legend(handles, labels, loc="upper left", bbox_to_anchor=(0.05 / width, 1 - 0.36 / height),
+                  ncols=legend_columns, fontsize=8.5, frameon=False)
+    learned = ("Weights learned from the canonical demonstration" if not references else
+               "Learned weights per participant")
+    figure.suptitle(f"{learned} ({len(participants)} participants)", x=0.02, ha="left")
     return StudyFigure("weights", figure, caption)
 
 
@@ -190,7 +240,8 @@ def comparisons(predictions: pd.DataFrame, tests: pd.DataFrame | None) -> list[t
         pairs = [(m, b) for m in ordered_methods(predictions.method) if m not in BASELINES
                  for b in BASELINES if b in present]
     method_rank = {m: i for i, m in enumerate(ordered_methods(m for m, _ in pairs))}
-    base_rank = {b: i for i, b in enumerate(ordered_methods(b for _, b in pairs))}
+    compared = ordered_methods(b for _, b in pairs)  # baselines first, then `paper` and the like
+    base_rank = {b: i for i, b in enumerate(sorted(compared, key=lambda b: b not in BASELINES))}
     return sorted(dict.fromkeys(pairs), key=lambda mb: (method_rank[mb[0]], base_rank[mb[1]]))
 
 
@@ -209,9 +260,14 @@ def participant_accuracy_figure(predictions: pd.DataFrame,
                "task's steps under the baseline (left) and under the method (right); orange, "
                "labelled: the method did worse than the baseline for that participant. The thick "
                "black line joins the means. These pairs are what the paired t-tests (tests "
-               "table) compare.")
-    figure = _new_figure(max(6.0, 4.0 * len(columns) + 0.6), 3.4 * max(1, len(rows)) + 1.2, caption,
-                         left=0.8, right=0.25, top=0.75, bottom=0.4, wspace=0.06, hspace=0.45)
+               "table) compare."
+               + (f" Not transfer: {clause}." if (clause := _references_clause(rows)) else ""))
+    titles = {(m, b): textwrap.fill(f"{method_label(m)} vs {method_label(b)}", 46) for m, b in pairs}
+    title_lines = max((t.count("\n") + 2 for t in titles.values()), default=2)
+    row_height = 3.2 + 0.16 * title_lines
+    figure = _new_figure(max(6.0, 4.0 * len(columns) + 0.6), row_height * max(1, len(rows)) + 1.2,
+                         caption, left=0.8, right=0.25, top=0.55 + 0.16 * title_lines, bottom=0.55,
+                         wspace=0.06, hspace=(0.75 + 0.16 * title_lines) / (row_height - 0.75))
     grid = figure.subplots(max(1, len(rows)), max(1, len(columns)), sharey=True, squeeze=False)
     test_rows = ({(r.method, r.baseline): r for r in tests.itertuples()}
                  if tests is not None else {})
@@ -222,13 +278,16 @@ def participant_accuracy_figure(predictions: pd.DataFrame,
             if (method, baseline) not in pairs:
                 ax.set_axis_off()
                 continue
-            _draw_pairs(ax, predictions, method, baseline, colours[method])
-            ax.set_title(f"{method_label(method)} vs {method_label(baseline)}\n"
-                         + _test_text(test_rows.get((method, baseline))), fontsize=9)
+            _draw_pairs(ax, predictions, method, baseline, colours[method],
+                        reference=method_role(method) == "reference")
+            ax.set_title(f"{titles[method, baseline]}\n{_test_text(test_rows.get((method, baseline)))}",
+                         fontsize=9)
             if j == 0:
                 ax.set_ylabel("participant's mean accuracy")
-    figure.suptitle(f"Per-participant mean accuracy: baseline → transferred method "
-                    f"({n_participants} participants)", x=0.02, ha="left")
+    what = ("baseline → transferred method" if not methods_in_role(rows, "reference") else
+            "left → right, as the paired t-tests compare them")
+    figure.suptitle(f"Per-participant mean accuracy: {what} ({n_participants} participants)",
+                    x=0.02, ha="left")
     return StudyFigure("participant_accuracy", figure, caption)
 
 
@@ -240,7 +299,7 @@ def _test_text(row: Any) -> str:
 
 
 def _draw_pairs(ax: Any, predictions: pd.DataFrame, method: str, baseline: str,
-                colour: str) -> None:
+                colour: str, *, reference: bool = False) -> None:
     ours, theirs = participant_means(predictions, method), participant_means(predictions, baseline)
     both = sorted(ours.index.intersection(theirs.index))
     a, b = theirs[both].to_numpy(), ours[both].to_numpy()
@@ -248,6 +307,7 @@ def _draw_pairs(ax: Any, predictions: pd.DataFrame, method: str, baseline: str,
     colours = np.where(worse, "#dd8452", colour)
     ax.add_collection(LineCollection([[(0, y0), (1, y1)] for y0, y1 in zip(a, b, strict=True)],
                                      colors=colours, linewidths=1.0, alpha=0.7,
+                                     linestyles=":" if reference else "-",
                                      gid=f"pairs/{method}/{baseline}"))
     ax.scatter(np.r_[np.zeros(len(a)), np.ones(len(b))], np.r_[a, b], s=9,
                color=np.r_[colours, colours], zorder=2)
@@ -257,7 +317,7 @@ def _draw_pairs(ax: Any, predictions: pd.DataFrame, method: str, baseline: str,
                     fontsize=7, va="center", color="#a0522d")
     ax.plot([0, 1], [float(a.mean()), float(b.mean())], color="black", linewidth=2.5, marker="s",
             markersize=5, gid=f"pair-mean/{method}/{baseline}")
-    ax.set_xticks([0, 1], [method_label(baseline), method_label(method)], fontsize=8)
+    ax.set_xticks([0, 1], [textwrap.fill(method_label(m), 24) for m in (baseline, method)], fontsize=8)
     ax.set_xlim(-0.25, 1.35)
     ax.grid(alpha=0.3, axis="y")
 

@@ -10,6 +10,7 @@ from pipeline.transfer.planning import TIE_ATOL, TIE_RTOL, best_actions, value_i
 from pipeline.transfer.predict import predict_sequence
 from pipeline.transfer.stage import (
     BASELINES,
+    REFERENCES,
     TransferConfig,
     TransferTables,
     gap_by_step,
@@ -18,7 +19,7 @@ from pipeline.transfer.stage import (
 )
 from pipeline.transfer.stats import cosine_to_truth
 
-__all__ = ["BASELINES", "FEATURE_NAMES", "IRL_METHODS", "N_FEATURES", "TIE_ATOL", "TIE_RTOL",
+__all__ = ["BASELINES", "FEATURE_NAMES", "IRL_METHODS", "N_FEATURES", "REFERENCES", "TIE_ATOL", "TIE_RTOL",
            "AdaptiveConfig", "AdaptiveParams", "TransferConfig", "TransferTables", "best_actions",
            "cosine_to_truth", "fit_weights", "gap_by_step", "predict_sequence", "state_features",
            "summarise_predictions", "transfer_study", "value_iteration"]

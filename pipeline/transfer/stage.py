@@ -31,6 +31,9 @@ from pipeline.transfer.stats import paired_test, summarise
 BASELINES = ("random_actions", "random_weights")
 # Methods beyond the paper, in table order; each is also tested against `paper`.
 BEYOND = ("oracle", "adaptive", "hindsight")
+# Fitted on the very actual-task demonstration they are scored on: references (ceilings) for
+# the transfer, not predictions of it. (`adaptive` only sees the steps before the one it predicts.)
+REFERENCES = ("oracle", "hindsight")
 REFERENCE = "paper"  # what `adaptive` starts from and what the methods beyond it are tested against
 HYPERPARAMETER_COLUMNS = ["participant", "method", "temperature", "prior_width", "source",
                           "training_participants", "training_accuracy"]
@@ -192,15 +195,16 @@ def summarise_predictions(predictions: pd.DataFrame,
     """The summary and t-test tables from a predictions table (any set of participants).
 
     Rows: the methods, the baselines, then whichever methods beyond the paper are
-    present. Each of those is also tested against `paper`; `oracle_gap` is the mean
-    accuracy of `oracle` minus the row's (null without `oracle` rows).
+    present (once: one already in `methods` is not repeated). Each of those is also
+    tested against `paper`; `oracle_gap` is the mean accuracy of `oracle` minus the
+    row's (null without `oracle` rows).
     """
     present = set(predictions.method)
-    beyond = [m for m in BEYOND if m in present]
+    beyond = [m for m in BEYOND if m in present and m not in methods]
     everything = [*methods, *BASELINES, *beyond]
     accuracy = {m: _accuracy_matrix(predictions, m) for m in everything}
     summary = pd.DataFrame([vars(summarise(m, accuracy[m])) for m in everything])
-    oracle = summary.mean_accuracy[everything.index("oracle")] if "oracle" in beyond else np.nan
+    oracle = summary.mean_accuracy[everything.index("oracle")] if "oracle" in everything else np.nan
     summary["oracle_gap"] = oracle - summary.mean_accuracy
     references = [*BASELINES, *([REFERENCE] if REFERENCE in methods else [])]
     pairs = [(m, b) for m in methods for b in BASELINES] + [(m, b) for m in beyond for b in references]
