@@ -15,6 +15,7 @@ from nbclient import NotebookClient
 from pipeline.model.errors import InputError
 from pipeline.report import sessions
 from pipeline.simulate.evaluate import score_recording
+from pipeline.transfer import BASELINES, REFERENCES
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ROOT / "notebooks"
@@ -79,9 +80,21 @@ def images(nb: nbformat.NotebookNode) -> int:
                for o in c.outputs)
 
 
+def participant_means(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:
+    return tables["predictions"].groupby(["participant", "method"]).accuracy.mean().unstack()
+
+
+def transferred_methods(tables: dict[str, pd.DataFrame]) -> list[str]:
+    """What the tables predicted from the canonical demonstration: neither a baseline nor a
+    reference fitted on the actual demonstration itself."""
+    methods = [m for m in participant_means(tables).columns if m not in (*BASELINES, *REFERENCES)]
+    assert "paper" in methods and "oracle" not in methods
+    return methods
+
+
 def failing_participants(tables: dict[str, pd.DataFrame]) -> list[str]:
-    means = tables["predictions"].groupby(["participant", "method"]).accuracy.mean().unstack()
-    worse = (means["paper"] < means["random_weights"]) | (means["maxent"] < means["random_weights"])
+    means = participant_means(tables)
+    worse = means[transferred_methods(tables)].lt(means["random_weights"], axis=0).any(axis=1)
     return sorted(means.index[worse])
 
 
@@ -91,17 +104,44 @@ def check_study_results(nb: nbformat.NotebookNode, tables: dict[str, pd.DataFram
         line = next(line for line in text.splitlines() if f" {row.method} " in f" {line} "
                     and str(row.n_participants) in line)
         assert f"{row.mean_accuracy:.3f}" in line and f"{row.se_timesteps:.3f}" in line
+        assert pd.isna(row.oracle_gap) or f"{row.oracle_gap:.3f}" in line.replace("-0.000", "0.000")
     for row in tables["tests"].itertuples():
         assert f"t({row.df}) = {row.t:.2f}" in text
     assert images(nb) == 3
     failing = failing_participants(tables)
     listed = re.findall(r"^(P\d+): paper", text, re.M)
     assert listed == failing
+    means = participant_means(tables)
+    only_oracle = set(means.index[means.oracle < means.random_weights]) - set(failing)
+    assert not only_oracle & set(listed)  # the oracle ceiling falling short is not transfer failing
+    assert (f"{len(failing)} of {participant_means(tables).shape[0]} participants:" if failing
+            else "Transfer never did worse than random weights here.") in text
     explanations = tables["explanations"]
     for participant in failing:
         for answer in explanations[explanations.participant == participant].answer:
             assert answer in text  # their own words beside their scores
+    check_oracle_gap(text, tables)
     return text
+
+
+def signed(value: float) -> str:
+    return f"{round(value, 3) + 0.0:+.3f}"
+
+
+def check_oracle_gap(text: str, tables: dict[str, pd.DataFrame]) -> None:
+    """Per participant, oracle minus each transferred method; their means are the summary's gap."""
+    means = participant_means(tables)
+    section = text.split("oracle − method, mean accuracy per participant:\n", 1)[1]
+    header = section.splitlines()[0].split()
+    assert header[0] == "method"
+    columns = header[1:]  # in the notebook's display order
+    assert sorted(columns) == sorted(transferred_methods(tables))
+    for participant, row in means.iterrows():
+        cells = [signed(row["oracle"] - row[m]) for m in columns]
+        assert re.search(rf"^{participant}\s+" + r"\s+".join(map(re.escape, cells)) + r"\s*$",
+                         section, re.M), participant
+    gaps = tables["summary"].set_index("method").oracle_gap
+    assert "mean: " + ", ".join(f"{m} {signed(gaps[m])}" for m in columns) in section
 
 
 def test_study_results_on_the_synthetic_study(synthetic_results):
@@ -113,7 +153,12 @@ def test_study_results_on_the_published_study(published_results):
     nb = execute("study_results.ipynb", published_results.out)
     text = check_study_results(nb, published_results.tables())
     assert "t(18) = 14.22, p < 0.001" in text and " 0.870 " in text
-    assert "4 of 19 participants" in text
+    # the README's participants: transfer worse than random weights for P06, P17, P19 (paper)
+    # and P08, P17, P19 (maxent); the oracle's own shortfalls (P04, P11, P20) are not listed
+    tables = published_results.tables()
+    assert failing_participants(tables) == ["P06", "P08", "P17", "P19"]
+    means = participant_means(tables)
+    assert set(means.index[means.oracle < means.random_weights]) - set(failing_participants(tables))
 
 
 def test_segmentation_quality_on_a_rendered_session(session_run):
