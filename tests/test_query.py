@@ -123,14 +123,18 @@ def test_without_a_study_folder_the_participant_folders_make_the_views(study_run
     assert scalar("select count(*) from predictions", out) == len(tables["predictions"])
     assert scalar("select count(distinct participant) from weights", out) == 6
     rows = query.run_query("select participant, count(*) from summary group by 1 order by 1", out=out).rows
-    assert rows == [("P01", 4), ("P02", 4)]  # a participant column, from the folder name
+    n_methods = tables["summary"].method.nunique()
+    assert n_methods == tables["predictions"].method.nunique() > 4  # oracle beside the paper's four
+    assert rows == [("P01", n_methods), ("P02", n_methods)]  # a participant column, from the folder name
 
 
 def test_a_study_reproduce_folder_is_its_own_study_folder(synthetic_results):
     found = query.catalog(synthetic_results.out)
     assert found.study_dir == synthetic_results.out and not found.participant_dirs
     assert {v.name for v in found.views} == set(STUDY_TABLES)
-    assert scalar("select count(*) from summary", synthetic_results.out) == 4
+    summary = synthetic_results.tables()["summary"]
+    assert scalar("select count(*) from summary", synthetic_results.out) == len(summary)
+    assert scalar("select count(distinct method) from summary", synthetic_results.out) == len(summary)
 
 
 def test_cli_prints_a_table_as_a_person_reads_it(synthetic_results, capsys):
@@ -139,11 +143,13 @@ def test_cli_prints_a_table_as_a_person_reads_it(synthetic_results, capsys):
                  "order by mean desc", "--out", out]) == 0
     printed = capsys.readouterr().out
     summary = synthetic_results.tables()["summary"].sort_values("mean_accuracy", ascending=False)
+    n = len(summary)
     lines = [line for line in printed.splitlines() if "│" in line]
-    assert [line.split("│")[1].strip() for line in lines[-4:]] == summary.method.tolist()
-    assert [line.split("│")[2].strip() for line in lines[-4:]] == [
+    assert len(lines) == n  # one line a method (the header is drawn with ┃)
+    assert [line.split("│")[1].strip() for line in lines[-n:]] == summary.method.tolist()
+    assert [line.split("│")[2].strip() for line in lines[-n:]] == [
         f"{round(v, 3):.6g}" for v in summary.mean_accuracy]
-    assert "4 rows" in printed and "method" in printed and "varchar" in printed
+    assert f"{n} rows" in printed and "method" in printed and "varchar" in printed
 
 
 def test_lists_and_infinities_are_printed_readably():
@@ -264,7 +270,8 @@ def test_provenance_marks_study_outputs(tmp_path, synthetic_results):
                                                                                            "study run"))
     found = query.catalog(out)
     assert [p.name for p in found.participant_dirs] == ["P01"] and found.other_studies == (out / "old",)
-    assert scalar("select count(*) from weights", out) == 2
+    mine = int((weights.participant == "P01").sum())  # one row per method with weights
+    assert mine < len(weights) and scalar("select count(*) from weights", out) == mine
 
 
 # --------------------------------------------------------------- every printed hint runs as printed
@@ -365,7 +372,11 @@ def test_study_run_and_reproduce_hints_run(synthetic_results, tmp_path):
         result = run_hint(line)
         assert result.returncode == 0, (line, result.stderr)
         if "select * from summary" in line:
-            assert "random_weights" in result.stdout and "4 rows" in result.stdout
+            out = Path(shlex.split(line)[-1])  # the --out the hint names
+            study_folder = out / "study" if (out / "study").is_dir() else out  # study run / reproduce
+            methods = pd.read_parquet(study_folder / "summary.parquet").method
+            assert "random_weights" in result.stdout and f"{len(methods)} rows" in result.stdout
+            assert all(f"│ {m} " in result.stdout for m in methods)
     study_viewer = [h for h in serving if "--study" in h]
     assert len(study_viewer) == 1
     serve_hint(study_viewer[0])
