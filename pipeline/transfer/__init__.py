@@ -10,6 +10,7 @@ from pipeline.transfer.planning import TIE_ATOL, TIE_RTOL, best_actions, value_i
 from pipeline.transfer.predict import predict_sequence
 from pipeline.transfer.stage import (
     BASELINES,
+    REFERENCES,
     TransferConfig,
     TransferTables,
     gap_by_step,
@@ -23,7 +24,8 @@ from pipeline.transfer.stats import cosine_to_truth
 # up-to-date key (pipeline/jobs/keys.py), so a release does not redo every output.
 ALGORITHM_VERSION = 1
 
-__all__ = ["ALGORITHM_VERSION", "BASELINES", "FEATURE_NAMES", "IRL_METHODS", "N_FEATURES", "TIE_ATOL",
-           "TIE_RTOL", "AdaptiveConfig", "AdaptiveParams", "TransferConfig", "TransferTables", "best_actions",
+__all__ = ["ALGORITHM_VERSION", "BASELINES", "FEATURE_NAMES", "IRL_METHODS", "N_FEATURES", "REFERENCES",
+           "TIE_ATOL", "TIE_RTOL", "AdaptiveConfig", "AdaptiveParams", "TransferConfig", "TransferTables",
+           "best_actions",
            "cosine_to_truth", "fit_weights", "gap_by_step", "predict_sequence", "state_features",
            "summarise_predictions", "transfer_study", "value_iteration"]
