@@ -55,6 +55,7 @@ from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from rerun.components import LineStrip2DBatch, VideoSampleBatch
 
+from pipeline.io.annexb import is_keyframe
 from pipeline.io.atomic import atomic_path
 from pipeline.io.mcap_video import iter_video_messages
 from pipeline.model.errors import InputError
@@ -422,7 +423,7 @@ def _log_video(rec: rr.RecordingStream, entity: str, mcap: Path) -> _Video:
             rec.log(entity, rr.VideoStream(codec=codec), static=True, strict=True)
             t0 = log_time
         data = bytes(message.data)
-        batch.add(log_time - t0, data, _is_keyframe(data, codec))
+        batch.add(log_time - t0, data, is_keyframe(data, message.format.lower() or "h264"))
         times.append(log_time - t0)
         if batch.full:
             _send_samples(rec, entity, batch, len(times) - len(batch.data))
@@ -441,23 +442,6 @@ def _codec(name: str, mcap: Path) -> rr.VideoCodec:
         raise InputError(mcap, "/overhead/video",
                          f"unsupported video format '{name}' (expected h264 or h265)")
     return codec
-
-
-def _is_keyframe(sample: bytes, codec: rr.VideoCodec) -> bool:
-    """Whether the sample's first picture NAL is an IDR/IRAP (parameter sets and SEI come first)."""
-    at = 0
-    while (at := sample.find(b"\x00\x00\x01", at)) >= 0 and at + 3 < len(sample):
-        header = sample[at + 3]
-        if codec == rr.VideoCodec.H264:
-            kind = header & 0x1F
-            if 1 <= kind <= 5:  # coded slice: 5 is IDR
-                return kind == 5
-        else:
-            kind = (header >> 1) & 0x3F
-            if kind < 32:  # VCL NAL: 16-23 are IRAP
-                return 16 <= kind <= 23
-        at += 3
-    return False
 
 
 def _send_samples(rec: rr.RecordingStream, entity: str, batch: _Batch, first_frame: int) -> None:
