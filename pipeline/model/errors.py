@@ -9,34 +9,29 @@ from __future__ import annotations
 from pathlib import Path
 
 
-class InputError(Exception):
+class _OneLineError(Exception):
+    """A user-facing error: which file, where in it, and what is wrong or expected."""
+
+    def __init__(self, file: str | Path | None, where: str | None, message: str) -> None:
+        self.file = str(file) if file is not None else None
+        self.where = where
+        self.message = message
+        super().__init__(self.__str__())
+
+    def __str__(self) -> str:
+        parts = [p for p in (self.file, self.where) if p]
+        return ": ".join([*parts, self.message]).translate(_ONE_LINE)
+
+
+class InputError(_OneLineError):
     """Bad input: which file, where in it, and what was expected."""
 
-    def __init__(self, file: str | Path | None, where: str | None, message: str) -> None:
-        self.file = str(file) if file is not None else None
-        self.where = where
-        self.message = message
-        super().__init__(self.__str__())
 
-    def __str__(self) -> str:
-        parts = [p for p in (self.file, self.where) if p]
-        return ": ".join([*parts, self.message]).translate(_ONE_LINE)
-
-
-class OutputError(Exception):
+class OutputError(_OneLineError):
     """An output path the pipeline cannot or may not write: unwritable, disk full, not a folder,
     or a folder it would have to replace but did not make. One line and exit 2, like InputError;
-    a separate type so that a stage's per-recording handling of bad input never swallows it."""
-
-    def __init__(self, file: str | Path | None, where: str | None, message: str) -> None:
-        self.file = str(file) if file is not None else None
-        self.where = where
-        self.message = message
-        super().__init__(self.__str__())
-
-    def __str__(self) -> str:
-        parts = [p for p in (self.file, self.where) if p]
-        return ": ".join([*parts, self.message]).translate(_ONE_LINE)
+    a separate type (not an InputError) so that a stage's per-recording handling of bad input
+    never swallows it."""
 
 
 # A value quoted in a message may hold a newline (a CSV cell, a TOML string): the error
