@@ -91,6 +91,10 @@ def write_tables(folder: str | Path, frames: dict[str, pd.DataFrame],
     return paths
 
 
+# What reading a Parquet file's provenance raises when the file is unreadable, foreign or has none.
+PROVENANCE_ERRORS = (OSError, pa.ArrowException, KeyError, ValueError)
+
+
 def read_provenance(path: str | Path) -> dict[str, Any]:
     metadata = pq.read_schema(path).metadata or {}
     return json.loads(metadata[PROVENANCE_KEY])

@@ -41,7 +41,7 @@ import pyarrow.parquet as pq
 from rich.table import Table
 
 from pipeline.io.atomic import atomic_path
-from pipeline.io.tables import read_provenance
+from pipeline.io.tables import PROVENANCE_ERRORS, read_provenance
 from pipeline.model.errors import InputError
 
 STUDY_DIR = "study"
@@ -119,7 +119,7 @@ def _tables_in(folder: Path) -> list[Path]:
 def _stage(path: Path) -> str:
     try:
         return str(read_provenance(path).get("stage", ""))
-    except Exception:  # no or foreign metadata: not a study job's table
+    except PROVENANCE_ERRORS:  # no or foreign metadata: not a study job's table
         return ""
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline.io.tables import read_provenance
+from pipeline.io.tables import PROVENANCE_ERRORS, read_provenance
 from pipeline.model.errors import InputError
 from pipeline.report.query import catalog
 
@@ -90,7 +90,7 @@ def simulator_truth(folder: Path) -> Path | None:
             continue
         try:
             manifest = read_provenance(path).get("inputs", {}).get("session", {}).get("path")
-        except Exception:  # no provenance: nothing to follow
+        except PROVENANCE_ERRORS:  # no provenance: nothing to follow
             manifest = None
         if not manifest:
             continue
