@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench accuracy lint reproduce example-study clean
+.PHONY: run test bench faults accuracy lint reproduce example-study clean
 
 # Rerun's SDK and CLI send anonymous usage data unless CI is set: the jobs that
 # write or read .rrd files run with CI=1. (`make test` sets it inside the suite,
@@ -40,6 +40,11 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(NO_TELEMETRY) $(BIN)/python bench/run.py
+
+# Kill and resume: `kill -9` of `pipeline run` and `study run` at every point of the matrix in
+# tests/test_kill_resume.py, then the same command again (`make test` tries a few of them).
+faults: $(STAMP)
+	PIPELINE_FAULTS=all $(BIN)/python -m pytest -q -rx tests/test_kill_resume.py
 
 # Reproduce the published study from ../shared/study-2022 (or $$STUDY_DATA).
 reproduce: $(STAMP)

@@ -18,6 +18,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from pipeline.io.annexb import is_keyframe
+from pipeline.io.faults import checkpoint
 from pipeline.io.layout import VIDEO_TOPIC
 from pipeline.io.mcap_video import iter_video_messages, read_recording_metadata
 from pipeline.model.errors import InputError
@@ -93,6 +94,7 @@ def decode_range(mcap_path: Path, start: int = 0, stop: int | None = None, *,
                 _decode(decoder, data, i)  # reference frames before the range
             pending = []
         times[index] = t_ns
+        checkpoint("detect.frame", mcap_path.name)
         for frame in _decode(decoder, message.data, index):
             yield from _frames_up_to(frame, start, times, blank, damage)
     if decoder is not None:

@@ -32,6 +32,7 @@ from pipeline import __version__
 from pipeline.ingest.clip import ClipHead, HeadUndecodable
 from pipeline.io.annexb import ParamSets, is_keyframe
 from pipeline.io.atomic import atomic_path
+from pipeline.io.faults import checkpoint
 from pipeline.io.layout import CALIBRATION_TOPIC, PROVENANCE_METADATA, RECORDING_METADATA, VIDEO_TOPIC
 from pipeline.io.provenance import sha256_file
 from pipeline.model.errors import InputError
@@ -550,6 +551,7 @@ def _write_mcap(tmp: Path, plan: _Plan, frames: Iterator[_Frame], *, participant
                                       data=frame.data, format=plan.codec)
             writer.add_message(video, log_time=stamp, publish_time=stamp,
                                data=message.SerializeToString(), sequence=count)
+            checkpoint("ingest.frame", f"{participant}/{task}")
             if count:
                 gaps.append(frame.t_ns - last_t)
             else:

@@ -20,6 +20,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from pipeline.io.atomic import atomic_path
+from pipeline.io.faults import checkpoint
 from pipeline.io.schemas import schema_dir
 from pipeline.model.errors import InputError
 
@@ -102,6 +103,7 @@ def rewrite_mcap(path: str | Path, add: Iterable[NewChannel] = (),
         streams = [_existing(reader, drop)] + [_added(i, c) for i, c in enumerate(add)]
         try:
             for t, origin, _, a, b, c in heapq.merge(*streams, key=lambda r: (r[0], r[1])):
+                checkpoint("mcap.message", path.name)
                 if origin:
                     writer.add_message(new_channel_ids[origin - 1], t, c, t)
                     continue
