@@ -148,7 +148,7 @@ def _job_args(job: argparse.ArgumentParser, *, study_flag: str = "--study", salv
     job.add_argument("--force", action="store_true", help="redo outputs that are up to date")
     if salvage:
         job.add_argument("--salvage", action="store_true",
-                         help="keep the readable prefix of a truncated or corrupt video")
+                         help="keep the readable parts of a truncated or damaged video")
     if workers:
         job.add_argument("--workers", type=int, default=2, help="detection processes (default 2)")
     if transfer:

@@ -65,8 +65,8 @@ SELECTED = MATRIX if os.environ.get("PIPELINE_FAULTS") == "all" else DEFAULT
 
 @pytest.fixture(scope="module")
 def sessions(study, simulated_session, tmp_path_factory) -> Path:
-    """P03: the canonical task on video (the simulated one, 439 frames at 640x360), the actual
-    task annotated; P01: both tasks annotated. Both with questionnaires."""
+    """P03: the canonical task on video (the first 20 s of the simulated one: 200 frames at
+    640x360), the actual task annotated; P01: both tasks annotated. Both with questionnaires."""
     root = tmp_path_factory.mktemp("killresume") / "sessions"
     video = root / "P03"
     video.mkdir(parents=True)
@@ -76,7 +76,7 @@ def sessions(study, simulated_session, tmp_path_factory) -> Path:
     write_demonstration(video / "actual.csv", study, "actual", truth.query("task == 'actual'").action_id)
     (video / "session.toml").write_text(
         'participant = "P03"\nquestionnaire = "questionnaire.csv"\n'
-        '[recordings.canonical]\nvideo = "canonical.mp4"\n'
+        '[recordings.canonical]\nvideo = "canonical.mp4"\nclip = [0, 20]\n'
         '[recordings.actual]\ndemonstration = "actual.csv"\n')
     [person] = simulate_study(study, root.parent / "data", 1, seed=2)
     annotated = root / "P01"
