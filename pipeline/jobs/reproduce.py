@@ -68,12 +68,14 @@ def write_tables(out_dir: Path, frames: dict[str, pd.DataFrame],
 
 def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTables,
                        *, record: dict[str, object]) -> dict[str, Path]:
-    """The seven study tables of a join and its transfer."""
-    return write_tables(out_dir, {
+    """The seven study tables of a join and its transfer, in STUDY_TABLES order (a session's
+    up-to-date check reads the last one)."""
+    frames = {
         "ratings": joined.ratings, "explanations": joined.explanations,
         "demonstrations": joined.demonstrations, "weights": tables.weights,
         "predictions": tables.predictions, "summary": tables.summary, "tests": tables.tests,
-    }, record)
+    }
+    return write_tables(out_dir, {name: frames[name] for name in STUDY_TABLES}, record)
 
 
 def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
