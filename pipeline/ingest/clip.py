@@ -38,9 +38,9 @@ class ClipHead:
         self.intact = False              # the pre-roll starts at a keyframe and has no damage
         self.frames: list[tuple[int, bytes]] = []  # (t_ns, sample) from the in-point on
 
-    def before_in(self, data: bytes) -> None:
+    def before_in(self, data: bytes, keyframe: bool) -> None:
         """A frame before the in-point: kept from the last keyframe on (the decoder needs it)."""
-        if is_keyframe(data, self.codec):
+        if keyframe:
             self.preroll, self.intact = [], True
         self.preroll.append(data)
 

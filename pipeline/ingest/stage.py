@@ -258,7 +258,9 @@ def _remux_frames(source: Path, container: av.container.InputContainer, plan: _P
     A packet the demuxer or the bitstream filter cannot read is damage: without `salvage`
     an InputError; with it, the packet and every frame up to the next keyframe (they may
     refer to it) are dropped and the remux resumes there. Nothing is decoded here: damage
-    that only decoding shows is left to detect, which decodes anyway.
+    that only decoding shows is left to detect, which decodes anyway. With a clip, packets
+    before the in-point are only kept from the last keyframe on (for `ClipHead`), and the
+    stream stops at the out-point.
     """
     stream = container.streams.video[0]
     name = stream.codec_context.name
@@ -284,7 +286,7 @@ def _remux_frames(source: Path, container: av.container.InputContainer, plan: _P
         t_ns = _ns(ticks - first, time_base)
         if t_ns >= clip_out:
             break
-        data = None
+        data, key = None, False
         if problem is None:
             try:
                 filtered = bsf.filter(packet)
@@ -294,14 +296,17 @@ def _remux_frames(source: Path, container: av.container.InputContainer, plan: _P
             else:
                 [out] = filtered  # mp4toannexb: one packet out per packet in
                 data = params.ensure(bytes(out)) if out.is_keyframe else bytes(out)
+                # a random-access picture (IDR/IRAP), not just what the container flags
+                key = bool(out.is_keyframe) and is_keyframe(data, plan.codec)
                 duration = _ns(out.duration, time_base) if out.duration else None
         if t_ns < clip_in:  # before the clip: only the in-point's GOP is kept, to decode its head
-            if head is not None:
-                head.before_in(data) if data is not None else head.damaged_before_in()
+            if head is not None and data is not None:
+                head.before_in(data, key)
+            elif head is not None:
+                head.damaged_before_in()
             continue
-        if head is not None and (head.frames or (data is not None and not damage.open
-                                                 and not is_keyframe(data, plan.codec))):
-            if data is not None and not is_keyframe(data, plan.codec):
+        if head is not None and (head.frames or (data is not None and not key and not damage.open)):
+            if data is not None and not key:
                 head.add(t_ns, data)  # from the in-point up to the next keyframe: re-encoded
                 continue
             yield from _head_frames(head, plan, damage, index - len(head.frames))
@@ -309,9 +314,9 @@ def _remux_frames(source: Path, container: av.container.InputContainer, plan: _P
         if data is None:
             damage.hit(index, t_ns, problem or "unreadable packet")
             continue
-        if damage.open and not damage.resumes(index, t_ns, is_keyframe(data, plan.codec)):
+        if damage.open and not damage.resumes(index, t_ns, key):
             continue
-        yield _Frame(t_ns, data, is_keyframe(data, plan.codec), duration)
+        yield _Frame(t_ns, data, key, duration)
     if head is not None and head.frames:
         yield from _head_frames(head, plan, damage, index + 1 - len(head.frames))
     damage.finish()
