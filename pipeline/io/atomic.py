@@ -28,6 +28,7 @@ import tempfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
+from pipeline.io.faults import checkpoint
 from pipeline.model.errors import OutputError
 
 HOST = re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname()) or "host"
@@ -186,6 +187,7 @@ def atomic_files(targets: Sequence[str | Path], suffix: str = ".tmp") -> Iterato
                 raise output_error(exc, target) from None
         for target, tmp in zip(targets, temporaries, strict=True):
             try:
+                checkpoint("commit", target.name)
                 os.replace(tmp, target)
             except OSError as exc:
                 raise output_error(exc, target) from None
@@ -198,7 +200,6 @@ def atomic_files(targets: Sequence[str | Path], suffix: str = ".tmp") -> Iterato
         for tmp in temporaries:
             with contextlib.suppress(OSError):
                 tmp.unlink(missing_ok=True)
-
 
 @contextlib.contextmanager
 def atomic_path(target: str | Path, suffix: str = ".tmp") -> Iterator[Path]:

@@ -20,6 +20,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from pipeline.io.atomic import atomic_path
+from pipeline.io.faults import checkpoint
 from pipeline.io.mcap_video import MCAP_READ_ERRORS, open_mcap, reading, unreadable
 from pipeline.io.schemas import schema_dir
 
@@ -102,6 +103,7 @@ def rewrite_mcap(path: str | Path, add: Iterable[NewChannel] = (),
         # messages (the stage that made them) keeps its type and traceback.
         streams = [_existing(path, reader, drop)] + [_added(i, c) for i, c in enumerate(add)]
         for t, origin, _, a, b, c in heapq.merge(*streams, key=lambda r: (r[0], r[1])):
+            checkpoint("mcap.message", path.name)
             if origin:
                 writer.add_message(new_channel_ids[origin - 1], t, c, t)
                 continue

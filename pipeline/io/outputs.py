@@ -39,6 +39,7 @@ from pipeline.io.atomic import (
     temporary_prefix,
     write_text_atomic,
 )
+from pipeline.io.faults import checkpoint
 from pipeline.io.layout import OUTPUT_MARKER, RERUN_APPLICATION_ID
 from pipeline.io.provenance import sha256_file
 from pipeline.model.errors import OutputError
@@ -299,10 +300,12 @@ def staged_directory(target: str | Path, *, command: str, inputs: Sequence[str |
             write_marker(staging, command=command)
             _fsync(staging, directory=True)
             os.chmod(staging, mode)
+            checkpoint("commit", real.name)
             if os.path.lexists(real):
                 check_replaceable(target, inputs=inputs, hint=hint)  # again, just before the swap
                 retired = parent / (temporary_prefix(real, "old") + secrets.token_hex(4))
                 os.rename(real, retired)
+                checkpoint("swap", real.name)  # the old folder retired, the new one not yet in
                 try:
                     os.rename(staging, real)
                 except OSError:

@@ -12,7 +12,7 @@ import pandas as pd
 
 from pipeline.io import tables as table_io
 from pipeline.io.atomic import staged_directory
-from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE
+from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE, STUDY_TABLES
 from pipeline.io.outputs import check_replaceable
 from pipeline.io.provenance import provenance
 from pipeline.join import JoinedStudy, join, read_published_demonstrations, read_questionnaire
@@ -70,7 +70,8 @@ def write_tables(out_dir: Path, frames: dict[str, pd.DataFrame],
 
 def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTables,
                        *, record: dict[str, object]) -> dict[str, Path]:
-    """The seven study tables of a join and its transfer (eight with `adaptive`: hyperparameters)."""
+    """The seven study tables of a join and its transfer (eight with `adaptive`: hyperparameters),
+    in STUDY_TABLES order (a session's up-to-date check reads the last one, so it is renamed last)."""
     frames = {
         "ratings": joined.ratings, "explanations": joined.explanations,
         "demonstrations": joined.demonstrations, "weights": tables.weights,
@@ -78,7 +79,9 @@ def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTable
     }
     if tables.hyperparameters is not None:
         frames["hyperparameters"] = tables.hyperparameters
-    return write_tables(out_dir, frames, record=record)
+    order = [*STUDY_TABLES[:-1], *(["hyperparameters"] if "hyperparameters" in frames else []),
+             STUDY_TABLES[-1]]
+    return write_tables(out_dir, {name: frames[name] for name in order}, record)
 
 
 COMMAND = "study reproduce"
