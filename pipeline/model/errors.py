@@ -18,6 +18,10 @@ class InputError(Exception):
         self.message = message
         super().__init__(self.__str__())
 
+    def __reduce__(self) -> tuple[type, tuple[str | None, str | None, str]]:
+        """Picklable (a worker process or a Dask task can raise it)."""
+        return (type(self), (self.file, self.where, self.message))
+
     def __str__(self) -> str:
         parts = [p for p in (self.file, self.where) if p]
         return ": ".join([*parts, self.message])
