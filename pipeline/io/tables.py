@@ -58,6 +58,69 @@ def to_arrow(frame: pd.DataFrame, name: str) -> pa.Table:
     return table
 
 
+def check_arrow(table: pa.Table, name: str) -> pa.Table:
+    """An Arrow table cast to the declared schema: exact columns, types, no nulls where forbidden."""
+    schema = table_schema(name)
+    if table.schema.names != schema.names:
+        raise SchemaViolation(f"table '{name}': columns {table.schema.names}, expected {schema.names}")
+    try:
+        table = table.cast(schema, safe=True)
+    except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as exc:
+        raise SchemaViolation(f"table '{name}': {exc}") from exc
+    for field, column in zip(schema, table.columns, strict=True):
+        if not field.nullable and column.null_count:
+            raise SchemaViolation(f"table '{name}': column '{field.name}' has "
+                                  f"{column.null_count} null(s) but is not nullable")
+    return table
+
+
+class TableWriter:
+    """Stream a declared table into a Parquet file batch by batch, in row groups of at least
+    `rows_per_group` rows (the last one may be smaller), so a long table is never whole in
+    memory. Every batch is checked against the schema; provenance goes into the file's
+    key-value metadata as with `write_table`. Not atomic by itself: write into a path from
+    `atomic_path` and let that rename it."""
+
+    def __init__(self, name: str, path: str | Path, *, provenance: dict[str, Any] | None = None,
+                 rows_per_group: int = 65536) -> None:
+        schema = table_schema(name)
+        if provenance is not None:
+            metadata = dict(schema.metadata or {})
+            metadata[PROVENANCE_KEY] = json.dumps(provenance, sort_keys=True).encode()
+            schema = schema.with_metadata(metadata)
+        self.name, self.rows_per_group = name, rows_per_group
+        self._schema = schema
+        self._pending: list[pa.Table] = []
+        self._rows = 0
+        self._writer = pq.ParquetWriter(str(path), schema)
+
+    def write(self, batch: pa.Table) -> None:
+        batch = check_arrow(batch, self.name).replace_schema_metadata(self._schema.metadata)
+        self._pending.append(batch)
+        self._rows += batch.num_rows
+        if self._rows >= self.rows_per_group:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._pending:
+            table = pa.concat_tables(self._pending)
+            self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
+        self._pending, self._rows = [], 0
+
+    def close(self) -> None:
+        self._flush()
+        self._writer.close()
+
+    def __enter__(self) -> TableWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if exc[0] is None:
+            self.close()
+        else:
+            self._writer.close()
+
+
 def write_table(frame: pd.DataFrame, name: str, path: str | Path,
                 *, provenance: dict[str, Any] | None = None) -> Path:
     """Validate and write atomically, with provenance in the Parquet key-value metadata."""
