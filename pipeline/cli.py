@@ -405,6 +405,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: the stages have stopped their workers and removed temporaries
+        print("interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -35,6 +35,23 @@ def rig(study: Study) -> Rig:
 
 
 @pytest.fixture(scope="session")
+def rendered_canonical(rig: Rig, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A rendered canonical demonstration (1280x720, 30 fps, ~12 s), ingested for P02:
+    <tmp>/canonical.mcap beside its canonical.mp4. Shared: detect tests only read it."""
+    import numpy as np
+
+    from pipeline.ingest import ingest_recording
+    from pipeline.simulate.render import RenderSettings, render_recording
+
+    out = tmp_path_factory.mktemp("rendered")
+    video = out / "canonical.mp4"
+    render_recording(rig, "canonical", [0], out_video=video, rng=np.random.default_rng(5),
+                     settings=RenderSettings(width=1280, height=720, fps=30.0))
+    ingest_recording(video, out / "canonical.mcap", participant="P02", task="canonical")
+    return out / "canonical.mcap"
+
+
+@pytest.fixture(scope="session")
 def study_data() -> Path:
     """The published study's data; absent -> skip, except under CI where it must be there."""
     path = study_data_dir()

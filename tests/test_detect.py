@@ -19,6 +19,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
+from pipeline.detect.chunks import plan_chunks
 from pipeline.detect.stage import (
     ANNOTATIONS_TOPIC,
     DETECTIONS_TOPIC,
@@ -123,7 +124,7 @@ def test_config_from_study_toml(tmp_path: Path) -> None:
                "roi_scale": 2.0, "roi_margin_px": 20.0, "max_motion_px": 90.0, "mosaic_width": 800,
                "reuse_max_diff": 0.0, "min_decision_margin": 40.0, "max_hamming": 0,
                "max_speed_cm_s": 150.0, "max_teleport_frames": 5, "inlier_px": 2.5, "bump_px": 9.0,
-               "bump_min_frames": 20, "bump_min_tags": 3}
+               "bump_min_frames": 20, "bump_min_tags": 3, "chunk_s": 4.5}
     defaults = DetectorConfig()
     assert set(changed) == set(defaults.as_dict())
     assert all(getattr(defaults, key) != value for key, value in changed.items())
@@ -252,15 +253,8 @@ def test_none_of_the_task_tags(study: Study, rig: Rig, tmp_path: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def rendered(rig: Rig, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from pipeline.simulate.render import RenderSettings, render_recording
-
-    out = tmp_path_factory.mktemp("rendered")
-    video = out / "canonical.mp4"
-    render_recording(rig, "canonical", [0], out_video=video, rng=np.random.default_rng(5),
-                     settings=RenderSettings(width=1280, height=720, fps=30.0))
-    ingest_recording(video, out / "canonical.mcap", participant="P02", task="canonical")
-    return out / "canonical.mcap"
+def rendered(rendered_canonical: Path) -> Path:
+    return rendered_canonical
 
 
 def test_rendered_fixed_objects_and_fast_path_agreement(rendered: Path, study: Study, rig: Rig) -> None:
@@ -270,7 +264,8 @@ def test_rendered_fixed_objects_and_fast_path_agreement(rendered: Path, study: S
                             progress=lambda done, total: calls.append((done, total)))
     frames = fast.quality["frames"]
     assert calls[-1] == (frames, frames) and [c[0] for c in calls] == sorted(c[0] for c in calls)
-    assert fast.quality["search"]["chunks"] == 2
+    plan = plan_chunks(rendered, chunk_s=DetectorConfig().chunk_s)
+    assert fast.quality["search"]["chunks"] == len(plan) > 1
     full = detect_recording(rendered, study, task="canonical", participant="P02",
                             config=DetectorConfig(full_frame_every=1), workers=1)
     assert fast.quality["search"]["roi_passes"] > fast.quality["search"]["full_frame_passes"]

@@ -1,7 +1,19 @@
 """Detect: AprilTags in an ingested recording -> detections, table homography, quality
-(workers, tracking search, mosaic). Must not segment or know the output tree.
+(chunks, local workers, tracking search, mosaic). Must not segment or know the output tree.
+
+The chunk API, for running one recording's detection anywhere (local processes, Dask):
+
+    specs = plan_chunks(mcap, chunk_s=study.detector.chunk_s)         # list[ChunkSpec]
+    parts = [detect_chunk(mcap, s, study, task=task) for s in specs]  # ChunkResult each
+    result = merge_chunks(mcap, parts, study, task=task, participant=p)
+    write_detections(mcap, result, parquet, provenance=...)
+
+`detect_recording(..., workers=N)` does the first three with N local processes.
 """
 
-from pipeline.detect.stage import DetectResult, detect_recording, write_detections
+from pipeline.detect.chunks import ChunkResult, ChunkSpec, detect_chunk, plan_chunks
+from pipeline.detect.merge import DetectResult, merge_chunks
+from pipeline.detect.stage import detect_recording, write_detections
 
-__all__ = ["DetectResult", "detect_recording", "write_detections"]
+__all__ = ["ChunkResult", "ChunkSpec", "DetectResult", "detect_chunk", "detect_recording", "merge_chunks",
+           "plan_chunks", "write_detections"]

@@ -2,12 +2,15 @@
 
 Every keyframe of the ingested stream carries its parameter sets, so a range
 [start, stop) decodes from the last keyframe at or before `start`; earlier
-messages are read but not decoded.
+messages are read but not decoded. A keyframe-aligned chunk (`decode_chunk`)
+seeks straight to its first message through the MCAP's chunk index, so a
+worker reads only its own part of the file.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import av
@@ -17,7 +20,7 @@ from mcap.reader import make_reader
 
 from pipeline.io.annexb import is_keyframe
 from pipeline.io.layout import VIDEO_TOPIC
-from pipeline.io.mcap_video import iter_video_messages
+from pipeline.io.mcap_video import iter_video_messages, iter_video_window
 from pipeline.model.errors import InputError
 
 DECODERS = {"h264": "h264", "h265": "hevc"}
@@ -39,6 +42,82 @@ def video_frame_count(mcap_path: Path) -> int:
         raise InputError(mcap_path, None, "no /overhead/video channel; run `pipeline ingest` first")
     counts = summary.statistics.channel_message_counts if summary.statistics else {}
     return int(sum(counts.get(i, 0) for i in ids))
+
+
+def keyframe_index(mcap_path: Path) -> tuple[np.ndarray, np.ndarray, str]:
+    """(log time ns (F,) int64, is keyframe (F,) bool, codec) of every video frame, in order.
+
+    One pass over the file that parses no picture (~0.1 s per minute of 1080p).
+    """
+    times: list[int] = []
+    keys: list[bool] = []
+    codec = None
+    for index, (t_ns, message) in enumerate(iter_video_messages(mcap_path)):
+        if codec is None:
+            codec = _codec(mcap_path, message.format, index)
+        times.append(t_ns)
+        keys.append(is_keyframe(message.data, codec))
+    return np.asarray(times, dtype=np.int64), np.asarray(keys, dtype=bool), codec or "h264"
+
+
+@dataclass
+class ChunkFrames:
+    """Decoded frames [start, stop) of a keyframe-aligned chunk whose first frame is logged
+    at `start_ns` and whose stop frame (excluded) at `stop_ns`.
+
+    Iterate for (frame index, log time ns, grey image); afterwards `times_ns` holds the
+    log time of every frame of the chunk (decoded or not) and `undecoded` the frames the
+    decoder gave no picture for.
+    """
+
+    mcap_path: Path
+    start: int
+    stop: int
+    start_ns: int
+    stop_ns: int
+    times_ns: list[int] = field(default_factory=list)
+    undecoded: int = 0
+
+    def __iter__(self) -> Iterator[tuple[int, int, np.ndarray]]:
+        path = Path(self.mcap_path)
+        self.times_ns, self.undecoded = [], 0
+        decoder = None
+        codec = None
+        times: dict[int, int] = {}
+        decoded = 0
+        index = self.start
+        for t_ns, message in iter_video_window(path, self.start_ns, self.stop_ns):
+            if codec is None:
+                codec = _codec(path, message.format, index)
+                if self.start > 0 and not is_keyframe(message.data, codec):
+                    raise InputError(path, f"{VIDEO_TOPIC} frame {index}",
+                                     "a detection chunk does not start at a keyframe "
+                                     "(the file changed since the chunks were planned?)")
+                decoder = av.CodecContext.create(DECODERS[codec], "r")
+                decoder.thread_count = 1  # parallelism comes from chunks in separate processes
+            self.times_ns.append(t_ns)
+            times[index] = t_ns
+            for frame in _decode(decoder, message.data, index, path):
+                decoded += 1
+                yield frame.pts, times.pop(frame.pts), _luma(frame)
+            index += 1
+        if decoder is not None:
+            for frame in _flush(decoder, path):
+                decoded += 1
+                yield frame.pts, times.pop(frame.pts), _luma(frame)
+        if index != self.stop:
+            raise InputError(path, f"{VIDEO_TOPIC} frames {self.start}-{self.stop - 1}",
+                             f"expected {self.stop - self.start} frames, read {index - self.start} "
+                             "(the file changed since the chunks were planned?)")
+        self.undecoded = len(self.times_ns) - decoded
+
+
+def _codec(path: Path, name: str, index: int) -> str:
+    codec = name or "h264"
+    if codec not in DECODERS:
+        raise InputError(path, f"{VIDEO_TOPIC} frame {index}",
+                         f"unsupported video format {codec!r} (expected h264 or h265)")
+    return codec
 
 
 def decode_range(mcap_path: Path, start: int = 0,

@@ -22,6 +22,17 @@ def iter_video_messages(mcap_path: str | Path) -> Iterator[tuple[int, Compressed
             yield message.log_time, CompressedVideo.FromString(message.data)
 
 
+def iter_video_window(mcap_path: str | Path, start_ns: int,
+                      stop_ns: int) -> Iterator[tuple[int, CompressedVideo]]:
+    """The frames logged in [start_ns, stop_ns), in log-time order; the MCAP's chunk index
+    lets the reader skip (not decompress) everything before `start_ns`."""
+    with open(mcap_path, "rb") as handle:
+        reader = make_reader(handle)
+        for _schema, _channel, message in reader.iter_messages(
+                topics=[VIDEO_TOPIC], log_time_order=True, starting_at=start_ns, ending_before=stop_ns):
+            yield message.log_time, CompressedVideo.FromString(message.data)
+
+
 def iter_decoded_messages(mcap_path: str | Path, topic: str) -> Iterator[tuple[int, Any]]:
     """Yield (log_time_ns, decoded message) of any protobuf channel, e.g. the calibration."""
     with open(mcap_path, "rb") as handle:

@@ -63,15 +63,14 @@ def check_arrow(table: pa.Table, name: str) -> pa.Table:
     schema = table_schema(name)
     if table.schema.names != schema.names:
         raise SchemaViolation(f"table '{name}': columns {table.schema.names}, expected {schema.names}")
-    try:
-        table = table.cast(schema, safe=True)
-    except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as exc:
-        raise SchemaViolation(f"table '{name}': {exc}") from exc
     for field, column in zip(schema, table.columns, strict=True):
         if not field.nullable and column.null_count:
             raise SchemaViolation(f"table '{name}': column '{field.name}' has "
                                   f"{column.null_count} null(s) but is not nullable")
-    return table
+    try:
+        return table.cast(schema, safe=True)
+    except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as exc:
+        raise SchemaViolation(f"table '{name}': {exc}") from exc
 
 
 class TableWriter:

@@ -159,17 +159,20 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
             outcomes.append(RecordingOutcome(task, target, "up to date", stage="detect"))
             continue
         result = detect_recording(mcap, study, task=task, participant=session.participant, config=config,
-                                  workers=workers,
+                                  workers=workers, spill_dir=mcap.parent,  # chunk results on disk
                                   progress=progress(f"detect {session.participant} {task}")
                                   if progress else None)
-        record = provenance({"recording": (mcap, source)}, parameters, "detect")
-        write_detections(mcap, result, target, provenance=record)
-        write_text_atomic(output_path(out_dir, session, task, kind=DETECT_QUALITY),
-                          json.dumps(result.quality, indent=2, sort_keys=True, default=str) + "\n")
-        accepted = int(result.detections["accepted"].sum())
+        try:
+            record = provenance({"recording": (mcap, source)}, parameters, "detect")
+            write_detections(mcap, result, target, provenance=record)
+            write_text_atomic(output_path(out_dir, session, task, kind=DETECT_QUALITY),
+                              json.dumps(result.quality, indent=2, sort_keys=True, default=str) + "\n")
+        finally:
+            result.close()
+        accepted = result.quality["accepted"]
         outcomes.append(RecordingOutcome(
             task, target, "written", f"{accepted} detections kept, "
-            f"{len(result.detections) - accepted} rejected, {len(result.homographies)} homography "
+            f"{result.quality['detections'] - accepted} rejected, {len(result.homographies)} homography "
             "segment(s)" + (" (camera bumped)" if len(result.homographies) > 1 else ""),
             stage="detect"))
     return outcomes

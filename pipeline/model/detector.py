@@ -34,6 +34,7 @@ class DetectorConfig:
     bump_px: float = 6.0
     bump_min_frames: int = 10
     bump_min_tags: int = 2
+    chunk_s: float = 10.0             # video seconds per detection chunk (tracking restarts at each)
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -1,0 +1,177 @@
+"""Run a recording's chunks in local worker processes that never outlive the command.
+
+`run_chunks` hands chunks to `workers` forked processes one at a time (a worker
+that finishes takes the next, so uneven chunks balance out) and yields the results
+in plan order, with at most 2 x workers results held at once.
+
+Workers die with their parent: each asks the kernel for SIGKILL when the parent
+goes (Linux `PR_SET_PDEATHSIG`; elsewhere a thread watches the parent pid), so a
+`kill -9` of the command leaves no orphan blocked on a pipe. They ignore SIGINT
+(a terminal's Ctrl-C reaches the whole process group): the parent decides. While
+the workers run, SIGTERM and SIGHUP in the parent raise SystemExit (exit 128 + n);
+on that, on Ctrl-C, on any error and when the caller stops early, the parent kills
+its workers before the exception leaves `run_chunks`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import multiprocessing as mp
+import os
+import queue
+import signal
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from types import FrameType
+from typing import Any
+
+from pipeline.detect.chunks import ChunkProgress, ChunkResult, ChunkSpec
+
+Job = Callable[..., ChunkResult]          # job(spec, progress=...) -> ChunkResult
+Progress = Callable[[int, int | None], None]
+
+PR_SET_PDEATHSIG = 1
+POLL_S = 0.05
+
+_JOB: Job | None = None
+_QUEUE: Any = None
+
+
+def _die_with(parent: int) -> None:
+    """This process gets SIGKILL when `parent` exits (or exits now if it already has)."""
+    armed = False
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        armed = libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
+    if os.getppid() != parent:  # the parent died before the request took effect
+        os._exit(1)
+    if not armed:
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(0.2)
+            os._exit(1)
+        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _init_worker(parent: int, job: Job, progress_queue: Any) -> None:
+    global _JOB, _QUEUE
+    _die_with(parent)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for name in ("SIGTERM", "SIGHUP"):  # not the parent's handlers (inherited by fork)
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), signal.SIG_DFL)
+    _JOB, _QUEUE = job, progress_queue
+
+
+def _run_one(spec: ChunkSpec) -> ChunkResult:
+    assert _JOB is not None
+    return _JOB(spec, progress=_QUEUE.put)
+
+
+@contextlib.contextmanager
+def _terminating_signals() -> Iterator[None]:
+    """SIGTERM / SIGHUP raise SystemExit(128 + n) instead of ending the process on the spot,
+    so the caller's cleanup (workers, temporary files) runs. Main thread only."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum: int, frame: FrameType | None) -> None:
+        raise SystemExit(128 + signum)
+
+    names = [n for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n)]
+    previous = {n: signal.signal(getattr(signal, n), stop) for n in names}
+    try:
+        yield
+    finally:
+        for n, handler in previous.items():
+            signal.signal(getattr(signal, n), handler)
+
+
+def _kill(pool: ProcessPoolExecutor) -> None:
+    """Kill the pool's workers now (Python 3.14 has pool.kill_workers(); 3.11 does not)."""
+    killer = getattr(pool, "kill_workers", None)
+    if killer is not None:
+        killer()
+        return
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            process.kill()
+
+
+def run_chunks(job: Job, specs: Sequence[ChunkSpec], *, workers: int,
+               progress: Progress | None = None) -> Iterator[ChunkResult]:
+    """`job(spec, progress=...)` for every spec, results in plan order.
+
+    Forked workers inherit `job` (it need not pickle; only the specs and results do). With one
+    worker (or one chunk) the chunks run here, one after the other. Use as
+    `with contextlib.closing(run_chunks(...)) as results:` so stopping early also
+    stops the workers.
+    """
+    total = sum(s.frames for s in specs)
+    done = 0
+
+    def report(n: int) -> None:
+        nonlocal done
+        done += n
+        if progress is not None:
+            progress(done, total)
+
+    if workers <= 1 or len(specs) <= 1:
+        for spec in specs:
+            yield job(spec, progress=report)
+        return
+    yield from _in_processes(job, list(specs), min(workers, len(specs)), report)
+
+
+def _in_processes(job: Job, specs: list[ChunkSpec], workers: int,
+                  report: ChunkProgress) -> Iterator[ChunkResult]:
+    # fork starts a worker in milliseconds (spawn re-imports numpy, cv2, av: ~1 s per worker)
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    progress_queue = ctx.Queue()
+
+    def drain() -> None:
+        while True:
+            try:
+                report(progress_queue.get_nowait())
+            except queue.Empty:
+                return
+
+    with _terminating_signals():
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                                   initargs=(os.getpid(), job, progress_queue))
+        finished = False
+        try:
+            todo = iter(specs)
+            pending: deque[Future[ChunkResult]] = deque()
+
+            def refill() -> None:
+                while len(pending) < 2 * workers:
+                    spec = next(todo, None)
+                    if spec is None:
+                        return
+                    pending.append(pool.submit(_run_one, spec))
+
+            refill()
+            while pending:
+                ready, _ = wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
+                drain()
+                for future in ready:
+                    if future.exception() is not None:  # the first failure stops the run
+                        raise future.exception()  # type: ignore[misc]
+                while pending and pending[0].done():
+                    result = pending.popleft().result()
+                    refill()
+                    drain()
+                    yield result
+            finished = True
+        finally:
+            if not finished:
+                _kill(pool)
+            pool.shutdown(wait=True, cancel_futures=True)
+            drain()
+            progress_queue.close()

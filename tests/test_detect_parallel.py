@@ -1,0 +1,330 @@
+"""Detection in chunks: the plan, worker-count independence, the chunk API in other processes,
+spilled chunks and streamed tables, and workers that never outlive the command."""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing as mp
+import os
+import pickle
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import psutil
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
+from mcap.writer import Writer
+from mcap_protobuf.writer import Writer as ProtobufWriter
+
+from pipeline.cli import main
+from pipeline.detect import (
+    ChunkResult,
+    ChunkSpec,
+    DetectResult,
+    detect_chunk,
+    detect_recording,
+    merge_chunks,
+    plan_chunks,
+    write_detections,
+)
+from pipeline.detect.spill import SpilledChunks, sweep_stale
+from pipeline.io.layout import VIDEO_TOPIC
+from pipeline.io.tables import SchemaViolation, TableWriter, read_provenance, table_schema
+from pipeline.model.errors import InputError
+from pipeline.model.study import Study
+
+ROOT = Path(__file__).resolve().parents[1]
+IDR, P_SLICE = b"\x00\x00\x00\x01\x65\x88", b"\x00\x00\x00\x01\x41\x9a"   # NAL types 5 and 1
+CHUNK_S = 2.0   # short chunks: a 12 s clip gives several, so 2 and 3 workers share them unevenly
+
+
+def fake_video(path: Path, times_ms: list[int], keyframes: set[int]) -> Path:
+    """An MCAP whose /overhead/video samples are just a NAL header (enough to plan, not to decode)."""
+    with path.open("wb") as handle:
+        writer = ProtobufWriter(handle)
+        for i, t in enumerate(times_ms):
+            message = CompressedVideo(format="h264", data=IDR if i in keyframes else P_SLICE)
+            message.timestamp.FromNanoseconds(t * 1_000_000)
+            writer.write_message(VIDEO_TOPIC, message, log_time=t * 1_000_000, publish_time=t * 1_000_000)
+        writer.finish()
+    return path
+
+
+def _starts(specs: list[ChunkSpec]) -> list[int]:
+    return [s.start_frame for s in specs]
+
+
+def test_plan_cuts_at_the_first_keyframe_after_each_multiple_of_chunk_s(tmp_path: Path) -> None:
+    # 100 ms frames (0..4.9 s), a keyframe every 7th frame: 0, 0.7, 1.4, 2.1, 2.8, 3.5, 4.2, 4.9 s
+    times = [100 * i for i in range(50)]
+    path = fake_video(tmp_path / "v.mcap", times, set(range(0, 50, 7)))
+    specs = plan_chunks(path, chunk_s=1.0)
+    # first keyframe at or after 1 s: frame 14 (1.4 s); 2 s: 21; 3 s: 35; 4 s: 42 (4.2 s)
+    assert _starts(specs) == [0, 14, 21, 35, 42]
+    assert [(s.start_frame, s.stop_frame) for s in specs] == [(0, 14), (14, 21), (21, 35), (35, 42), (42, 50)]
+    assert [s.start_ns for s in specs] == [0, 1_400_000_000, 2_100_000_000, 3_500_000_000, 4_200_000_000]
+    assert [s.stop_ns for s in specs] == [1_400_000_000, 2_100_000_000, 3_500_000_000, 4_200_000_000,
+                                          4_900_000_001]
+    assert [s.index for s in specs] == list(range(5))
+    # longer chunks, and one chunk when the only keyframe is the first frame
+    assert _starts(plan_chunks(path, chunk_s=2.0)) == [0, 21, 42]
+    only_first = fake_video(tmp_path / "one.mcap", times, {0})
+    assert [(s.start_frame, s.stop_frame) for s in plan_chunks(only_first, chunk_s=1.0)] == [(0, 50)]
+    # a GOP longer than chunk_s: the boundaries it swallows are skipped, not doubled
+    long_gop = fake_video(tmp_path / "gop.mcap", times, {0, 35})
+    assert _starts(plan_chunks(long_gop, chunk_s=1.0)) == [0, 35]
+    # a keyframe logged at the same time as the frame before cannot start a chunk
+    tied = times[:20] + [times[19]] + times[21:]
+    assert _starts(plan_chunks(fake_video(tmp_path / "tie.mcap", tied, {0, 10, 20, 30}), chunk_s=1.0)) \
+        == [0, 10, 30]
+    spec = specs[1]
+    assert pickle.loads(pickle.dumps(spec)) == spec
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        spec.start_frame = 3  # type: ignore[misc]
+    with pytest.raises(ValueError, match="chunk_s must be positive"):
+        plan_chunks(path, chunk_s=0.0)
+
+
+def test_plan_of_an_empty_video_channel_is_an_input_error(tmp_path: Path) -> None:
+    path = tmp_path / "empty.mcap"
+    with path.open("wb") as handle:
+        writer = Writer(handle)
+        writer.start()
+        writer.register_channel(VIDEO_TOPIC, "protobuf", writer.register_schema(
+            "foxglove.CompressedVideo", "protobuf", b""))
+        writer.finish()
+    with pytest.raises(InputError, match=f"{path}: {VIDEO_TOPIC}: the video channel has no frames"):
+        plan_chunks(path)
+
+
+@pytest.fixture(scope="module")
+def config(study: Study):
+    return dataclasses.replace(study.detector, chunk_s=CHUNK_S)
+
+
+@pytest.fixture(scope="module")
+def by_workers(rendered_canonical: Path, study: Study, config) -> dict[int, DetectResult]:
+    return {w: detect_recording(rendered_canonical, study, task="canonical", participant="P02",
+                                config=config, workers=w) for w in (1, 2, 3)}
+
+
+def _same(a: DetectResult, b: DetectResult) -> None:
+    pd.testing.assert_frame_equal(a.detections, b.detections)
+    assert a.quality == b.quality
+    assert a.homographies == b.homographies
+    assert np.array_equal(a.frame_times_ns, b.frame_times_ns)
+
+
+def test_detections_are_identical_for_1_2_and_3_workers(by_workers: dict[int, DetectResult],
+                                                        rendered_canonical: Path, study: Study) -> None:
+    plan = plan_chunks(rendered_canonical, chunk_s=CHUNK_S)
+    one = by_workers[1]
+    assert len(plan) >= 5 and one.quality["search"]["chunks"] == len(plan)
+    assert one.quality["frames"] == plan[-1].stop_frame and one.quality["accepted"] > 1000
+    assert one.quality["search"]["undecoded_frames"] == 0
+    _same(one, by_workers[2])
+    _same(one, by_workers[3])
+    # the chunk length is what the result depends on: another one moves the tracking restarts
+    longer = detect_recording(rendered_canonical, study, task="canonical", participant="P02",
+                              config=dataclasses.replace(study.detector, chunk_s=5.0), workers=2)
+    assert longer.quality["search"]["chunks"] < len(plan)
+    assert longer.quality["search"] != one.quality["search"]
+
+
+def _chunk_in_daemon(args: tuple) -> None:  # pragma: no cover (runs in the child)
+    connection, mcap, spec, study, config = args
+    connection.send(detect_chunk(mcap, spec, study, task="canonical", config=config))
+    connection.close()
+
+
+def test_chunk_api_in_daemonic_processes_out_of_order(rendered_canonical: Path, study: Study, config,
+                                                      by_workers: dict[int, DetectResult]) -> None:
+    """As a Dask worker would run it: each chunk in a daemonic process (which may not start
+    processes of its own), results pickled back, arriving in any order; merged, the same."""
+    plan = plan_chunks(rendered_canonical, chunk_s=config.chunk_s)
+    ctx = mp.get_context("fork")
+    results: dict[int, ChunkResult] = {}
+    for spec in reversed(plan):
+        mine, theirs = ctx.Pipe()
+        process = ctx.Process(target=_chunk_in_daemon, daemon=True,
+                              args=((theirs, rendered_canonical, spec, study, config),))
+        process.start()
+        results[spec.index] = mine.recv()
+        process.join(timeout=60)
+        assert process.exitcode == 0
+    chunks = [pickle.loads(pickle.dumps(results[s.index])) for s in plan]
+    assert all(c.spec == s and len(c.times_ns) == s.frames for c, s in zip(chunks, plan, strict=True))
+    merged = merge_chunks(rendered_canonical, chunks, study, task="canonical", participant="P02",
+                          config=config)
+    _same(merged, by_workers[1])
+    with pytest.raises(ValueError, match="not a whole plan in order"):
+        merge_chunks(rendered_canonical, chunks[::-1], study, task="canonical", participant="P02",
+                     config=config)
+    with pytest.raises(ValueError, match="not a whole plan in order"):
+        merge_chunks(rendered_canonical, chunks[1:], study, task="canonical", participant="P02",
+                     config=config)
+
+
+def test_a_worker_error_reaches_the_caller_as_the_input_error(rendered_canonical: Path, study: Study,
+                                                              config, tmp_path: Path) -> None:
+    """A chunk whose bytes changed since the plan: the worker's InputError (pickled) is raised."""
+    plan = plan_chunks(rendered_canonical, chunk_s=config.chunk_s)
+    moved = dataclasses.replace(plan[2], start_frame=plan[2].start_frame + 1,
+                                start_ns=int(plan[2].start_ns) + 33_366_667)
+    with pytest.raises(InputError, match="does not start at a keyframe|expected"):
+        detect_chunk(rendered_canonical, moved, study, task="canonical", config=config)
+    error = InputError(rendered_canonical, "frame 3", "undecodable")
+    assert str(pickle.loads(pickle.dumps(error))) == str(error)
+
+
+def test_spilled_chunks_give_the_same_result_and_are_removed(rendered_canonical: Path, study: Study, config,
+                                                             by_workers: dict[int, DetectResult],
+                                                             tmp_path: Path) -> None:
+    result = detect_recording(rendered_canonical, study, task="canonical", participant="P02", config=config,
+                              workers=2, spill_dir=tmp_path)
+    (folder,) = tmp_path.glob(".canonical.detect-chunks.*")
+    assert len(list(folder.glob("*.npz"))) == result.quality["search"]["chunks"]
+    _same(result, by_workers[1])
+    result.close()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_only_stale_spill_folders_of_this_host_are_swept(tmp_path: Path) -> None:
+    live = SpilledChunks(tmp_path, "actual")   # this process: alive
+    dead_pid = _dead_pid()
+    host = live.path.name.split("@")[1].split(".")[0]
+    stale = tmp_path / f".actual.detect-chunks.{dead_pid}@{host}.abc123"
+    elsewhere = tmp_path / f".actual.detect-chunks.{dead_pid}@{host}x.abc123"   # another host
+    other_stem = tmp_path / f".canonical.detect-chunks.{dead_pid}@{host}.abc123"
+    user_file = tmp_path / ".actual.detect-chunks.notes"
+    for folder in (stale, elsewhere, other_stem):
+        folder.mkdir()
+    user_file.write_text("not ours")
+    assert sweep_stale(tmp_path, "actual") == [stale]
+    assert live.path.is_dir() and elsewhere.is_dir() and other_stem.is_dir() and user_file.is_file()
+    again = SpilledChunks(tmp_path, "canonical")   # a new spill sweeps first
+    assert not other_stem.exists()
+    for spill in (live, again):
+        spill.close()
+        assert not spill.path.exists()
+
+
+def _dead_pid() -> int:
+    process = subprocess.Popen([sys.executable, "-c", "pass"])
+    process.wait()
+    return process.pid
+
+
+def test_table_writer_streams_row_groups_and_checks_each_batch(tmp_path: Path,
+                                                               by_workers: dict[int, DetectResult]) -> None:
+    result = by_workers[2]
+    path = tmp_path / "d.parquet"
+    with TableWriter("detections", path, provenance={"stage": "test"}, rows_per_group=1000) as writer:
+        for table in result.tables():
+            writer.write(table)
+    parquet = pq.ParquetFile(path)
+    sizes = [parquet.metadata.row_group(i).num_rows for i in range(parquet.num_row_groups)]
+    assert len(sizes) > 2 and all(n >= 1000 for n in sizes[:-1])
+    assert sum(sizes) == result.quality["detections"]
+    assert read_provenance(path) == {"stage": "test"}
+    pd.testing.assert_frame_equal(pd.read_parquet(path), result.detections)
+    first = result.table(0)
+    bad = first.set_column(0, "participant", pa.nulls(first.num_rows, pa.string()))
+    with pytest.raises(SchemaViolation, match="'participant' has .* null"), \
+            TableWriter("detections", tmp_path / "bad.parquet") as writer:
+        writer.write(bad)
+    assert pq.read_schema(path).remove_metadata().equals(table_schema("detections").remove_metadata())
+
+
+def test_write_detections_streams_the_parquet_and_fails_before_touching_the_mcap(
+        rendered_canonical: Path, by_workers: dict[int, DetectResult], tmp_path: Path) -> None:
+    result = by_workers[3]
+    mcap = tmp_path / "canonical.mcap"
+    shutil.copy(rendered_canonical, mcap)
+    before = mcap.read_bytes()
+    broken = dataclasses.replace(result, participant=None)  # type: ignore[arg-type]
+    with pytest.raises(SchemaViolation):
+        write_detections(mcap, broken, tmp_path / "d.parquet", provenance={})
+    assert mcap.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["canonical.mcap"]
+    write_detections(mcap, result, tmp_path / "d.parquet", provenance={"stage": "detect"})
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "d.parquet"), result.detections)
+
+
+# ------------------------------------------------------------------ workers never outlive the command
+
+
+@pytest.fixture(scope="module")
+def session(rendered_canonical: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A one-recording session, ingested (OUT/P02/canonical.mcap), and a study with 1 s chunks."""
+    root = tmp_path_factory.mktemp("kill")
+    folder = root / "session"
+    folder.mkdir()
+    shutil.copy(rendered_canonical.with_suffix(".mp4"), folder / "canonical.mp4")
+    (folder / "session.toml").write_text('participant = "P02"\n'
+                                         '[recordings.canonical]\nvideo = "canonical.mp4"\n')
+    study = root / "study.toml"
+    text = (ROOT / "sessions" / "study.toml").read_text()
+    assert "\nchunk_s = 10.0" in text
+    study.write_text(text.replace("\nchunk_s = 10.0", "\nchunk_s = 1.0"))
+    out = root / "out"
+    assert main(["ingest", str(folder), "--out", str(out)]) == 0
+    return {"session": folder, "study": study, "out": out}
+
+
+def _detect(session: dict[str, Path], out: Path) -> subprocess.Popen:
+    shutil.copytree(session["out"], out)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "CI": "1"}
+    return subprocess.Popen([sys.executable, "-m", "pipeline.cli", "detect", str(session["session"]),
+                             "--out", str(out), "--study", str(session["study"]), "--workers", "2"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _workers_of(process: subprocess.Popen, timeout: float = 120.0) -> list[psutil.Process]:
+    """Poll (not sleep a fixed time) until the command has two worker processes."""
+    parent = psutil.Process(process.pid)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert process.poll() is None, f"detect ended before its workers were seen: {process.communicate()}"
+        children = [c for c in parent.children(recursive=True) if c.status() != psutil.STATUS_ZOMBIE]
+        if len(children) >= 2:
+            return children
+        time.sleep(0.02)
+    raise AssertionError("no worker processes appeared")
+
+
+def _gone(processes: list[psutil.Process], timeout: float = 15.0) -> list[psutil.Process]:
+    _gone_, alive = psutil.wait_procs(processes, timeout=timeout)
+    return [p for p in alive if p.status() != psutil.STATUS_ZOMBIE]
+
+
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM", "SIGINT"])
+def test_workers_end_with_the_command(session: dict[str, Path], tmp_path: Path, how: str) -> None:
+    out = tmp_path / "out"
+    process = _detect(session, out)
+    workers = _workers_of(process)
+    process.send_signal(getattr(signal, how))
+    code = process.wait(timeout=60)
+    assert _gone(workers) == [], f"workers outlived the command after {how}"
+    leftovers = sorted(p.name for p in (out / "P02").iterdir())
+    if how == "SIGKILL":
+        assert code == -signal.SIGKILL
+        # the next run sweeps the dead run's chunk folder and finishes
+        assert any(".detect-chunks." in name for name in leftovers)
+        assert main(["detect", str(session["session"]), "--out", str(out),
+                     "--study", str(session["study"])]) == 0
+        assert sorted(p.name for p in (out / "P02").iterdir()) == [
+            "canonical.detect.json", "canonical.detections.parquet", "canonical.mcap"]
+    else:
+        _stdout, stderr = process.communicate()
+        assert code == (143 if how == "SIGTERM" else 130), stderr
+        assert "Traceback" not in stderr
+        assert stderr.strip().splitlines()[-1:] == (["interrupted"] if how == "SIGINT" else [])
+        assert leftovers == ["canonical.mcap"], "a stopped run leaves no temporary files"
