@@ -12,9 +12,11 @@ same for any worker count.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -116,6 +118,23 @@ def known_tags(study: Study, task: str) -> tuple[set[int], set[int]]:
     return set(rig.corner_ids), set(rig.for_task(task).tag_ids)
 
 
+_DETECTORS: dict[tuple[int, str, tuple[float, float, bool, float, int]], Any] = {}
+
+
+def _detector(c: DetectorConfig, role: str) -> Any:
+    """This process's detector for `role` (making one costs ~30 ms, a chunk's search ~1.5 s).
+
+    The detector keeps no state between images. Keyed by process id: a forked worker makes
+    its own, and leaves the copies of its parent's alone (their threads, with `threads` > 1,
+    did not survive the fork, so they can be neither used nor destroyed here)."""
+    params = (c.quad_decimate, c.quad_sigma, c.refine_edges, c.decode_sharpening, c.threads)
+    key = (os.getpid(), role, params)
+    if key not in _DETECTORS:
+        _DETECTORS[key] = make_detector(c.quad_decimate, c.quad_sigma, c.refine_edges,
+                                        sharpening=c.decode_sharpening, threads=c.threads)
+    return _DETECTORS[key]
+
+
 def detect_chunk(mcap_path: str | Path, spec: ChunkSpec, study: Study, *, task: str,
                  config: DetectorConfig | None = None,
                  progress: ChunkProgress | None = None) -> ChunkResult:
@@ -127,10 +146,7 @@ def detect_chunk(mcap_path: str | Path, spec: ChunkSpec, study: Study, *, task: 
     c = config or study.detector
     corners, task_tags = known_tags(study, task)
     search = TagSearch(
-        full=make_detector(c.quad_decimate, c.quad_sigma, c.refine_edges, sharpening=c.decode_sharpening,
-                           threads=c.threads),
-        roi=make_detector(c.quad_decimate, c.quad_sigma, c.refine_edges, sharpening=c.decode_sharpening,
-                          threads=c.threads),
+        full=_detector(c, "full"), roi=_detector(c, "roi"),
         wanted=frozenset(corners | task_tags), full_every=c.full_frame_every, roi_scale=c.roi_scale,
         roi_margin_px=c.roi_margin_px, max_motion_px=c.max_motion_px,
         mosaic_width=c.mosaic_width, min_full_gap=c.min_full_gap, lost_full_every=c.lost_full_every,

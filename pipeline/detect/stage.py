@@ -20,9 +20,9 @@ rejections and the homography are computed afterwards on all rows together
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -32,7 +32,6 @@ from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.Point2_pb2 import Point2
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
-from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
 from google.protobuf.timestamp_pb2 import Timestamp
 
 from pipeline.detect.chunks import ChunkResult, ChunkSpec, detect_chunk, known_tags, plan_chunks
@@ -93,75 +92,66 @@ def _stamp(ns: int) -> dict[str, int]:
     return {"sec": int(ns // 1_000_000_000), "nsec": int(ns % 1_000_000_000)}
 
 
-@dataclass(frozen=True)
-class _Det:
-    """One detection, as plain Python values for the per-frame messages."""
-
-    id: int
-    corners: list[list[float]]
-    cx: float
-    cy: float
-    margin: float
-    hamming: int
-    table: list[float] | None
-    accepted: bool
-    reason: str | None
-
-
-def _per_frame(result: DetectResult) -> Iterator[tuple[int, int, list[_Det]]]:
-    """(frame, t_ns, detections) for every frame, chunk by chunk: column arrays turned
-    into Python values once per chunk, no per-frame DataFrames."""
-    for k in range(len(result.chunks)):
-        chunk, code = result.chunks[k], result.codes[k]
-        spec = chunk.spec
-        xy = to_table(result.homographies, chunk.frames, chunk.values[:, CENTER])
-        table = [None if np.isnan(x) else [x, y] for x, y in xy.tolist()]
-        corners = chunk.values[:, CORNERS].reshape(-1, 4, 2).round(3).tolist()
-        ids, hamming = chunk.ids.tolist(), chunk.hamming.tolist()
-        cx, cy, margin = (chunk.values[:, c].tolist() for c in (CX, CY, MARGIN))
-        reasons = [None if c == 0 else CODES[c] for c in code.tolist()]
-        bounds = np.searchsorted(chunk.frames, np.arange(spec.start_frame, spec.stop_frame + 1)).tolist()
-        for i, frame in enumerate(range(spec.start_frame, spec.stop_frame)):
-            items = [_Det(ids[r], corners[r], cx[r], cy[r], margin[r], hamming[r], table[r],
-                          reasons[r] is None, reasons[r])
-                     for r in range(bounds[i], bounds[i + 1])]
-            yield frame, int(chunk.times_ns[i]), items
-
-
-def detection_messages(result: DetectResult) -> Iterator[tuple[int, dict[str, Any]]]:
-    """One `/tags/detections` message per frame (schemas/mcap/tag_detections.schema.json)."""
-    which = segment_index(result.homographies, np.arange(len(result.frame_times_ns)))
-    for frame, t_ns, items in _per_frame(result):
-        detections = [{"id": d.id, "corners": d.corners, "center": [round(d.cx, 3), round(d.cy, 3)],
-                       "decision_margin": round(d.margin, 3), "hamming": d.hamming,
-                       "table_cm": d.table, "accepted": d.accepted, "reject_reason": d.reason}
-                      for d in items]
-        yield t_ns, {"timestamp": _stamp(t_ns), "frame": frame,
-                     "homography_segment": int(which[frame]), "detections": detections}
-
-
 _GREEN = Color(r=0.1, g=0.9, b=0.2, a=1.0)
 _RED = Color(r=1.0, g=0.2, b=0.1, a=1.0)
 _LABEL_BG = Color(r=0.0, g=0.0, b=0.0, a=0.6)
 _WHITE = Color(r=1.0, g=1.0, b=1.0, a=1.0)
+_LOOP = PointsAnnotation.Type.LINE_LOOP
+
+
+def frame_messages(result: DetectResult) -> Iterator[tuple[int, dict[str, Any], ImageAnnotations]]:
+    """(t_ns, `/tags/detections` message, foxglove.ImageAnnotations) for every frame, chunk by
+    chunk: each chunk's columns become Python values once (per-detection numpy calls cost more
+    than the messages), no per-frame DataFrames.
+
+    The JSON message follows schemas/mcap/tag_detections.schema.json; the annotations are tag
+    outlines and id labels, rejected ones in red with their reason.
+    """
+    which = segment_index(result.homographies, np.arange(len(result.frame_times_ns))).tolist()
+    for k in range(len(result.chunks)):
+        chunk, code = result.chunks[k], result.codes[k]
+        spec = chunk.spec
+        xy = to_table(result.homographies, chunk.frames, chunk.values[:, CENTER])
+        table = [None if x != x else [x, y] for x, y in xy.tolist()]  # NaN: no homography
+        corners = chunk.values[:, CORNERS].reshape(-1, 4, 2).round(3).tolist()
+        ids, hamming = chunk.ids.tolist(), chunk.hamming.tolist()
+        cx, cy = chunk.values[:, CX].tolist(), chunk.values[:, CY].tolist()
+        centers = chunk.values[:, CENTER].round(3).tolist()
+        margin = chunk.values[:, MARGIN].round(3).tolist()
+        reasons = [None if c == 0 else CODES[c] for c in code.tolist()]
+        bounds = np.searchsorted(chunk.frames, np.arange(spec.start_frame, spec.stop_frame + 1)).tolist()
+        times = chunk.times_ns.tolist()
+        for i, frame in enumerate(range(spec.start_frame, spec.stop_frame)):
+            t_ns = times[i]
+            rows = range(bounds[i], bounds[i + 1])
+            detections = [{"id": ids[r], "corners": corners[r], "center": centers[r],
+                           "decision_margin": margin[r], "hamming": hamming[r], "table_cm": table[r],
+                           "accepted": reasons[r] is None, "reject_reason": reasons[r]} for r in rows]
+            stamp = Timestamp()
+            stamp.FromNanoseconds(t_ns)
+            annotations = ImageAnnotations()
+            points, texts = annotations.points, annotations.texts
+            for r in rows:
+                accepted = reasons[r] is None
+                colour = _GREEN if accepted else _RED
+                outline = points.add(timestamp=stamp, type=_LOOP, outline_color=colour, thickness=2.0)
+                for x, y in corners[r]:
+                    outline.points.add(x=x, y=y)
+                texts.add(timestamp=stamp, position=Point2(x=cx[r], y=cy[r]),
+                          text=str(ids[r]) if accepted else f"{ids[r]} {reasons[r]}", font_size=14.0,
+                          text_color=colour if accepted else _WHITE, background_color=_LABEL_BG)
+            yield t_ns, {"timestamp": _stamp(t_ns), "frame": frame, "homography_segment": which[frame],
+                         "detections": detections}, annotations
+
+
+def detection_messages(result: DetectResult) -> Iterator[tuple[int, dict[str, Any]]]:
+    """One `/tags/detections` message per frame (schemas/mcap/tag_detections.schema.json)."""
+    return ((t, message) for t, message, _ in frame_messages(result))
 
 
 def annotation_messages(result: DetectResult) -> Iterator[tuple[int, ImageAnnotations]]:
     """One foxglove.ImageAnnotations per frame: tag outlines and id labels (rejected in red)."""
-    for _frame, t_ns, items in _per_frame(result):
-        stamp = Timestamp()
-        stamp.FromNanoseconds(t_ns)
-        message = ImageAnnotations()
-        for d in items:
-            colour = _GREEN if d.accepted else _RED
-            message.points.append(PointsAnnotation(
-                timestamp=stamp, type=PointsAnnotation.Type.LINE_LOOP,
-                points=[Point2(x=x, y=y) for x, y in d.corners], outline_color=colour, thickness=2.0))
-            message.texts.append(TextAnnotation(
-                timestamp=stamp, position=Point2(x=d.cx, y=d.cy),
-                text=str(d.id) if d.accepted else f"{d.id} {d.reason}", font_size=14.0,
-                text_color=colour if d.accepted else _WHITE, background_color=_LABEL_BG))
-        yield t_ns, message
+    return ((t, message) for t, _, message in frame_messages(result))
 
 
 def write_detections(mcap_path: str | Path, result: DetectResult, parquet_path: str | Path,
@@ -183,7 +173,11 @@ def _write_channels(mcap_path: Path, result: DetectResult) -> None:
                "frames": str(result.quality["frames"]),
                "homographies": json.dumps([s.as_dict() for s in result.homographies]),
                "rejected": json.dumps(result.quality["rejected"])}
+    # one pass makes both channels' messages; the rewrite takes them in time order, so the
+    # tee holds about one frame's
+    detections, annotations = itertools.tee(frame_messages(result), 2)
     rewrite_mcap(mcap_path,
-                 add=[json_channel(DETECTIONS_TOPIC, "tag_detections", detection_messages(result)),
-                      protobuf_channel(ANNOTATIONS_TOPIC, ImageAnnotations, annotation_messages(result))],
+                 add=[json_channel(DETECTIONS_TOPIC, "tag_detections", ((t, m) for t, m, _ in detections)),
+                      protobuf_channel(ANNOTATIONS_TOPIC, ImageAnnotations,
+                                       ((t, a) for t, _, a in annotations))],
                  metadata={DETECTIONS_METADATA: summary})
