@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
+import pyarrow.parquet as pq
 
 from pipeline.io.atomic import write_text_atomic
 from pipeline.io.layout import (
@@ -180,7 +181,7 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
 
 def segment_session(study: Study, session: Session, out_dir: Path, *,
                     force: bool = False) -> list[RecordingOutcome]:
-    from pipeline.segment import load_corrections, segment_recording, write_segmentation
+    from pipeline.segment import DETECTION_COLUMNS, load_corrections, segment_recording, write_segmentation
 
     corrections = load_corrections(session.root, study)
     outcomes = []
@@ -199,7 +200,7 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
         detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
         meta = read_recording_metadata(mcap) if mcap.is_file() else {}
         t0 = int(meta["start_time_ns"]) if "start_time_ns" in meta else None
-        seg = segment_recording(pd.read_parquet(detections_file), study, task=task,
+        seg = segment_recording(_read_columns(detections_file, DETECTION_COLUMNS), study, task=task,
                                 participant=session.participant,
                                 corrections=corrections, detect_quality=detect_quality, t0_ns=t0)
         sources: dict[str, str | Path | tuple[str | Path, str]] = {
@@ -271,6 +272,12 @@ def transfer_session(study: Study, session: Session, out_dir: Path,
     write_study_tables(recording_dir(out_dir, session), joined, tables,
                        record=provenance(sources, config.as_dict(), "transfer"))
     return tables
+
+
+def _read_columns(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
+    """Those of `columns` the file has (the reader reports the missing ones)."""
+    present = set(pq.read_schema(path).names)
+    return pd.read_parquet(path, columns=[c for c in columns if c in present])
 
 
 def _table_or_none(path: Path) -> pd.DataFrame | None:

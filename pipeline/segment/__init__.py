@@ -3,7 +3,13 @@ programme, corrections.toml, quality report). Must not read video or know the ou
 """
 
 from pipeline.segment.corrections import Corrections, load_corrections
-from pipeline.segment.stage import Segmentation, format_quality, segment_recording, write_segmentation
+from pipeline.segment.stage import (
+    DETECTION_COLUMNS,
+    Segmentation,
+    format_quality,
+    segment_recording,
+    write_segmentation,
+)
 
-__all__ = ["Corrections", "Segmentation", "format_quality", "load_corrections", "segment_recording",
-           "write_segmentation"]
+__all__ = ["DETECTION_COLUMNS", "Corrections", "Segmentation", "format_quality", "load_corrections",
+           "segment_recording", "write_segmentation"]

@@ -38,6 +38,8 @@ from pipeline.segment.tracks import Rest, Timeline, Track, build_timeline, build
 
 SEGMENT_SCHEMA = "action_segment"
 REQUIRED_COLUMNS = ("frame", "t_ns", "tag_id", "table_x_cm", "table_y_cm", "accepted")
+# what segmenting reads of detections.parquet: not the corners, the largest column in memory
+DETECTION_COLUMNS = (*REQUIRED_COLUMNS, "reject_reason")
 NO_STORAGE_REST = 0.6  # confidence factor: the part was seen in storage but never at rest there
 
 
