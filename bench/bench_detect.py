@@ -1,56 +1,69 @@
-"""Benchmark the detect stage on a ~10 s 1080p30 rendered clip with 19 tags in view.
+"""Benchmark the detect stage on rendered 1080p30 video with 19 tags in view.
 
-Rows: PyAV decode-only frames/s (the floor), the straightforward loop (decode, grey
-conversion, full-frame pupil-apriltags with defaults, one process), the fast path
-(`detect_recording`, 1 and 2 workers), ratios to the straightforward loop, and the
-peak RSS of a 2-worker detect run in a fresh process (with BENCH_DETECT_LONG=1 also on
-the clip repeated to 10 minutes). The clip is rendered once and cached under .bench/detect/.
+Rows: PyAV decode-only frames/s (the floor) and the straightforward loop (decode, grey
+conversion, full-frame pupil-apriltags with defaults, one process) on the ~9 s clip;
+the fast path (`detect_recording`) with 1 and 2 workers on the clip looped to 2
+minutes (12 chunks of 10 s: a 9 s clip is one chunk, which one worker does alone);
+the write (detections.parquet + MCAP channels); peak RSS of a whole `detect` (detect +
+write, chunks spilled as `pipeline detect` does) in a fresh process for a 10-minute
+recording and, with BENCH_DETECT_LONG=1, a 60-minute one.
+
+The machine is shared: besides wall-clock rates, every parallel row has a CPU-time
+figure that other load does not distort: frames per CPU second of the critical path
+(the main process's CPU time plus that of the busiest worker), which is what the wall
+rate would be on idle cores. Sources are rendered once and cached under .bench/detect/.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
+import psutil
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as `python bench/bench_detect.py`
     sys.path.insert(0, str(ROOT))
 
 from bench.common import row  # noqa: E402
-from pipeline.detect.stage import detect_recording  # noqa: E402
+from pipeline.detect import detect_recording, write_detections  # noqa: E402
 from pipeline.detect.video import decode_range  # noqa: E402
 from pipeline.model.study import load_study  # noqa: E402
 
 CACHE = ROOT / ".bench" / "detect"
 WIDTH, HEIGHT, FPS = 1920, 1080, 30.0
-TASK, SEQUENCE = "actual", [0]  # 4 corner + 15 object tags, ~9.6 s
+TASK, SEQUENCE = "actual", [0]  # 4 corner + 15 object tags, ~9 s
+STUDY = ROOT / "sessions" / "study.toml"
 
 _RSS_SCRIPT = """
 import json, resource, sys
 from pathlib import Path
-from pipeline.model.rig import load_rig
+from pipeline.detect import detect_recording, write_detections
 from pipeline.model.study import load_study
-from pipeline.detect.stage import detect_recording, load_detector_config
 if __name__ == "__main__":
-    study = load_study(Path(sys.argv[2]))
-    result = detect_recording(Path(sys.argv[1]), study, study.require_rig(), sys.argv[3], "P00",
-                              study.detector, workers=2)
+    mcap, study = Path(sys.argv[1]), load_study(Path(sys.argv[2]))
+    result = detect_recording(mcap, study, task=sys.argv[3], participant="P00", workers=2,
+                              spill_dir=mcap.parent)  # as `pipeline detect` runs it
+    write_detections(mcap, result, mcap.with_suffix(".detections.parquet"), provenance={})
+    result.close()
     # VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec from the forking parent
     hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM"))
-    print(json.dumps({"self": hwm, "frames": result.quality["frames"],
+    print(json.dumps({"self": hwm, "frames": result.quality["frames"], "rows": result.quality["detections"],
                       "children": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss}))
 """
 
 
 def clip() -> Path:
     """The cached 1080p30 MCAP (rendered by the simulator, ingested)."""
-    from pipeline.ingest.stage import ingest_recording
+    from pipeline.ingest import ingest_recording
     from pipeline.simulate.render import RenderSettings, render_recording
 
     mcap = CACHE / f"{TASK}_{HEIGHT}p.mcap"
@@ -58,15 +71,16 @@ def clip() -> Path:
         return mcap
     CACHE.mkdir(parents=True, exist_ok=True)
     video = mcap.with_suffix(".mp4")
-    rig = load_study(ROOT / "sessions" / "study.toml").require_rig()
+    rig = load_study(STUDY).require_rig()
     render_recording(rig, TASK, SEQUENCE, out_video=video, rng=np.random.default_rng(3),
                      settings=RenderSettings(WIDTH, HEIGHT, FPS))
     ingest_recording(video, mcap, participant="P00", task=TASK)
     return mcap
 
 
-def long_clip(minutes: float = 10.0) -> Path:
-    """The clip repeated to `minutes` (keyframe-aligned, so it decodes): for the memory bound."""
+def looped(minutes: float) -> Path:
+    """The clip repeated message by message (each repeat starts at its keyframe, so it
+    decodes) to exactly `minutes` of video."""
     from mcap.reader import make_reader
     from mcap.writer import CompressionType, Writer
 
@@ -78,19 +92,20 @@ def long_clip(minutes: float = 10.0) -> Path:
         messages = [(s, c, m) for s, c, m in make_reader(handle).iter_messages()]
     schema, channel = messages[0][0], messages[0][1]
     period = messages[-1][2].log_time - messages[0][2].log_time + round(1e9 / FPS)
-    repeats = int(np.ceil(minutes * 60 * 1e9 / period))
-    with out.open("wb") as handle:
+    total = round(minutes * 60 * FPS)
+    tmp = out.with_suffix(".tmp")
+    with tmp.open("wb") as handle:
         writer = Writer(handle, chunk_size=1 << 20, compression=CompressionType.ZSTD)
         writer.start()
         cid = writer.register_channel(channel.topic, channel.message_encoding,
                                       writer.register_schema(schema.name, schema.encoding, schema.data))
-        n = 0
-        for k in range(repeats):
-            for _s, _c, m in messages:
-                t = m.log_time + k * period
-                writer.add_message(cid, t, m.data, t, n)
-                n += 1
+        for n in range(total):
+            k, i = divmod(n, len(messages))
+            m = messages[i][2]
+            t = m.log_time + k * period
+            writer.add_message(cid, t, m.data, t, n)
         writer.finish()
+    tmp.replace(out)
     return out
 
 
@@ -128,49 +143,131 @@ def _rate(fn, mcap: Path, repeat: int = 1) -> float:
     return frames / best
 
 
-def peak_rss_mb(mcap: Path) -> tuple[float, float]:
-    """(main process, largest worker) peak RSS of a 2-worker detect run, MB."""
-    out = subprocess.run([sys.executable, "-c", _RSS_SCRIPT, str(mcap),
-                          str(ROOT / "sessions" / "study.toml"), TASK],
-                         check=True, capture_output=True, text=True, cwd=ROOT)
+class CpuWatch:
+    """CPU seconds of this process and of each child process, sampled while a call runs
+    (children are read every 50 ms until they exit: a worker's last 50 ms may be missed)."""
+
+    def __init__(self) -> None:
+        self.children: dict[int, float] = {}
+        self._stop = threading.Event()
+
+    def _poll(self) -> None:
+        me = psutil.Process()
+        while not self._stop.is_set():
+            for child in me.children(recursive=True):
+                try:
+                    times = child.cpu_times()
+                except psutil.Error:
+                    continue
+                self.children[child.pid] = times.user + times.system
+            self._stop.wait(0.05)
+
+    def __enter__(self) -> CpuWatch:
+        self._main0 = time.process_time() - self._poller_cpu()
+        self._wall0 = time.perf_counter()
+        self._thread = threading.Thread(target=self._poll, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.wall = time.perf_counter() - self._wall0
+        self._stop.set()
+        self._thread.join()
+        self.main = time.process_time() - self._main0 - self._poller_cpu()
+
+    def _poller_cpu(self) -> float:
+        thread = getattr(self, "_thread", None)
+        if thread is None or thread.native_id is None:
+            return 0.0
+        try:
+            times = psutil.Process().threads()
+        except psutil.Error:
+            return 0.0
+        return sum(t.user_time + t.system_time for t in times if t.id == thread.native_id)
+
+    @property
+    def critical(self) -> float:
+        """Main process CPU + the busiest worker's: the wall time on otherwise idle cores."""
+        return self.main + max(self.children.values(), default=0.0)
+
+    @property
+    def total(self) -> float:
+        return self.main + sum(self.children.values())
+
+
+def timed_detect(mcap: Path, study, workers: int, repeat: int = 1) -> tuple[int, CpuWatch]:
+    best: CpuWatch | None = None
+    frames = 0
+    for _ in range(repeat):
+        with CpuWatch() as watch:
+            result = detect_recording(mcap, study, task=TASK, participant="P00", workers=workers)
+        frames = result.quality["frames"]
+        if best is None or watch.critical < best.critical:
+            best = watch
+    assert best is not None
+    return frames, best
+
+
+def timed_write(mcap: Path, study) -> tuple[int, float]:
+    """CPU seconds of write_detections (Parquet + both MCAP channels) on a copy of `mcap`."""
+    with tempfile.TemporaryDirectory(dir=CACHE) as tmp:
+        copy = Path(tmp) / mcap.name
+        shutil.copy(mcap, copy)
+        result = detect_recording(copy, study, task=TASK, participant="P00", workers=2)
+        start = time.process_time()
+        write_detections(copy, result, Path(tmp) / "d.parquet", provenance={})
+        return result.quality["frames"], time.process_time() - start
+
+
+def peak_rss_mb(mcap: Path) -> tuple[float, float, int]:
+    """(main process, largest worker) peak RSS of a 2-worker `detect` in a fresh process, MB;
+    and the detections it wrote. Runs on a copy (the MCAP gets the detection channels)."""
+    with tempfile.TemporaryDirectory(dir=CACHE) as tmp:
+        copy = Path(tmp) / mcap.name
+        shutil.copy(mcap, copy)
+        out = subprocess.run([sys.executable, "-c", _RSS_SCRIPT, str(copy), str(STUDY), TASK],
+                             check=True, capture_output=True, text=True, cwd=ROOT,
+                             env={**os.environ, "PYTHONPATH": str(ROOT)})
     usage = json.loads(out.stdout.strip().splitlines()[-1])
-    return usage["self"] / 1024, usage["children"] / 1024
+    return usage["self"] / 1024, usage["children"] / 1024, usage["rows"]
 
 
 def run() -> list[dict]:
-    mcap = clip()
-    study = load_study(ROOT / "sessions" / "study.toml")
-    config = study.detector
+    short = clip()
+    two_min = looped(2.0)
+    study = load_study(STUDY)
 
-    def fast(workers: int):
-        return lambda path: detect_recording(path, study, task=TASK, participant="P00", config=config,
-                                             workers=workers).quality["frames"]
-
-    decode = _rate(decode_only, mcap, repeat=2)
-    loop = _rate(straightforward, mcap)
-    fast1 = _rate(fast(1), mcap, repeat=2)
-    fast2 = _rate(fast(2), mcap, repeat=2)
-    main_mb, worker_mb = peak_rss_mb(mcap)
+    decode = _rate(decode_only, short, repeat=2)
+    loop = _rate(straightforward, short)
+    frames, one = timed_detect(two_min, study, workers=1)
+    _frames, two = timed_detect(two_min, study, workers=2)
+    written, write_cpu = timed_write(two_min, study)
     base = "detect straightforward loop"
-    long_rows = []
-    if os.environ.get("BENCH_DETECT_LONG"):  # ~1 min more: a 10-minute recording's peak RSS
-        long_main, long_worker = peak_rss_mb(long_clip())
-        long_rows = [row("detect peak RSS 10 min, main process", long_main, "MB", target="<= 1024 MB"),
-                     row("detect peak RSS 10 min, largest worker", long_worker, "MB",
-                         target="<= 1024 MB")]
-    return [
+    rows = [
         row("detect decode only (1 process)", decode, "frames/s", base, decode / loop),
         row(base, loop, "frames/s", target="~20 frames/s"),
-        row("detect fast path, 1 worker", fast1, "frames/s", base, fast1 / loop),
-        row("detect fast path, 2 workers", fast2, "frames/s", base, fast2 / loop,
-            target=">= 150 frames/s"),
-        row("detect peak RSS, main process", main_mb, "MB", target="<= 1024 MB"),
-        row("detect peak RSS, largest worker", worker_mb, "MB", target="<= 1024 MB"),
-        *long_rows,
+        row("detect 1 worker, wall", frames / one.wall, "frames/s", base, frames / one.wall / loop),
+        row("detect 2 workers, wall", frames / two.wall, "frames/s", "detect 1 worker, wall",
+            one.wall / two.wall, target=">= 1.7x 1 worker"),
+        row("detect 1 worker, per CPU s", frames / one.critical, "frames/s", base),
+        row("detect 2 workers, per CPU s of critical path", frames / two.critical, "frames/s",
+            "detect 1 worker, per CPU s", one.critical / two.critical, target=">= 1.7x 1 worker"),
+        row("detect 2 workers: main process CPU", two.main, "s", "detect 2 workers, all CPU",
+            two.main / two.total),
+        row("detect 2 workers: all CPU / 1 worker's", two.total / one.total, "ratio"),
+        row("detect write (Parquet + MCAP channels)", written / write_cpu, "frames/CPU s",
+            "detect 1 worker, per CPU s", (written / write_cpu) / (frames / one.critical)),
     ]
+    for minutes in (10, 60) if os.environ.get("BENCH_DETECT_LONG") else (10,):
+        main_mb, worker_mb, detections = peak_rss_mb(looped(minutes))
+        rows += [row(f"detect peak RSS {minutes} min ({detections} rows), main", main_mb, "MB",
+                     target="<= 500 MB"),
+                 row(f"detect peak RSS {minutes} min, largest worker", worker_mb, "MB", target="<= 500 MB")]
+    return rows
 
 
 if __name__ == "__main__":
     for r in run():
-        ratio = f"  {r['ratio']:.1f}x {r['baseline']}" if r.get("ratio") is not None else ""
-        print(f"{r['name']:<36} {r['value']:>9.1f} {r['unit']:<9} {r.get('target', ''):<16}{ratio}")
+        ratio = f"  {r['ratio']:.2f}x {r['baseline']}" if r.get("ratio") is not None else ""
+        print(f"{r['name']:<48} {r['value']:>9.1f} {r['unit']:<12} {r.get('target', ''):<18}{ratio}",
+              flush=True)

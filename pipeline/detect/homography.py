@@ -196,9 +196,14 @@ def estimate_segments(frames: np.ndarray, ids: np.ndarray, xy: np.ndarray,
         fallback = None
         if len(medians) >= 4:
             tags = sorted(medians)
-            image_pts = xy[close]
-            table_pts = np.array([corners[int(t)] for t in ids[close]], dtype=float)
-            # least squares over every inlier sighting (equivalently, weighted medians)
+            # Least squares over every inlier sighting. The table points take one value per
+            # corner tag, so sum_i |H(t_i) - x_i|^2 = sum_c n_c |H(t_c) - mean_c|^2 + const, and
+            # with four corners a homography meets every mean exactly: fitting the four inlier
+            # means is the same fit, without an N-point problem's time and memory (an hour of
+            # video has ~400k corner sightings).
+            image_pts = np.array([xy[close & (ids == t)].mean(axis=0) if (close & (ids == t)).any()
+                                  else medians[t] for t in tags], dtype=float)
+            table_pts = np.array([corners[int(t)] for t in tags], dtype=float)
             table_to_image, _ = cv2.findHomography(table_pts, image_pts, 0)
             if table_to_image is None:
                 raise NotEnoughCorners(f"frames {start}-{end}: degenerate corner tag positions")
