@@ -3,6 +3,7 @@ spilled chunks and streamed tables, and workers that never outlive the command."
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import multiprocessing as mp
 import os
@@ -12,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +37,8 @@ from pipeline.detect import (
     plan_chunks,
     write_detections,
 )
+from pipeline.detect.pool import run_chunks
+from pipeline.detect.search import SearchStats
 from pipeline.detect.spill import SpilledChunks, sweep_stale
 from pipeline.io.layout import VIDEO_TOPIC
 from pipeline.io.tables import SchemaViolation, TableWriter, read_provenance, table_schema
@@ -173,16 +177,55 @@ def test_chunk_api_in_daemonic_processes_out_of_order(rendered_canonical: Path, 
                      config=config)
 
 
-def test_a_worker_error_reaches_the_caller_as_the_input_error(rendered_canonical: Path, study: Study,
-                                                              config, tmp_path: Path) -> None:
-    """A chunk whose bytes changed since the plan: the worker's InputError (pickled) is raised."""
+def test_chunks_in_threads_of_one_process(rendered_canonical: Path, study: Study, config,
+                                         by_workers: dict[int, DetectResult]) -> None:
+    """A Dask worker with several threads runs chunks side by side: each thread gets its own
+    detector (they are not thread-safe), and every chunk comes out as in the 1-worker run."""
+    plan = plan_chunks(rendered_canonical, chunk_s=config.chunk_s)[:4]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        chunks = list(pool.map(lambda s: detect_chunk(rendered_canonical, s, study, task="canonical",
+                                                      config=config), plan))
+    for ours, theirs in zip(chunks, by_workers[1].chunks, strict=False):
+        assert ours.spec == theirs.spec and ours.stats == theirs.stats
+        assert np.array_equal(ours.ids, theirs.ids) and np.array_equal(ours.values, theirs.values)
+
+
+def test_a_chunk_that_does_not_match_its_plan_is_an_input_error(rendered_canonical: Path, study: Study,
+                                                               config) -> None:
     plan = plan_chunks(rendered_canonical, chunk_s=config.chunk_s)
     moved = dataclasses.replace(plan[2], start_frame=plan[2].start_frame + 1,
                                 start_ns=int(plan[2].start_ns) + 33_366_667)
-    with pytest.raises(InputError, match="does not start at a keyframe|expected"):
+    with pytest.raises(InputError, match="does not start at a keyframe"):
         detect_chunk(rendered_canonical, moved, study, task="canonical", config=config)
     error = InputError(rendered_canonical, "frame 3", "undecodable")
     assert str(pickle.loads(pickle.dumps(error))) == str(error)
+
+
+def _failing_job(spec: ChunkSpec, progress) -> ChunkResult:  # runs in a worker
+    if spec.index == 2:
+        raise InputError("v.mcap", f"frame {spec.start_frame}", "undecodable video")
+    if spec.index > 2:
+        time.sleep(60)   # the run must not wait for these
+    progress(spec.frames)
+    return ChunkResult(spec, np.arange(spec.frames, dtype=np.int64), *(np.zeros(0, np.int64),) * 3,
+                       np.zeros((0, 11)), SearchStats())
+
+
+def test_the_first_worker_error_stops_the_run_and_its_workers() -> None:
+    specs = [ChunkSpec(k, 10 * k, 10 * k + 10, k, k + 1) for k in range(8)]
+    done: list[ChunkResult] = []
+    start = time.monotonic()
+    with pytest.raises(InputError, match=r"^v.mcap: frame 20: undecodable video$"), \
+            contextlib.closing(run_chunks(_failing_job, specs, workers=2)) as results:
+        done.extend(results)
+    assert time.monotonic() - start < 30
+    assert [c.spec.index for c in done] == [0, 1]
+    assert [c for c in psutil.Process().children(recursive=True) if c.status() != psutil.STATUS_ZOMBIE] == []
+    # stopping early (the caller's own error) stops the workers too
+    results = run_chunks(_failing_job, specs[:2] + specs[3:], workers=2)
+    assert next(results).spec.index == 0
+    results.close()
+    assert [c for c in psutil.Process().children(recursive=True) if c.status() != psutil.STATUS_ZOMBIE] == []
 
 
 def test_spilled_chunks_give_the_same_result_and_are_removed(rendered_canonical: Path, study: Study, config,

@@ -13,6 +13,7 @@ same for any worker count.
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -118,17 +119,18 @@ def known_tags(study: Study, task: str) -> tuple[set[int], set[int]]:
     return set(rig.corner_ids), set(rig.for_task(task).tag_ids)
 
 
-_DETECTORS: dict[tuple[int, str, tuple[float, float, bool, float, int]], Any] = {}
+_DETECTORS: dict[tuple[int, int, str, tuple[float, float, bool, float, int]], Any] = {}
 
 
 def _detector(c: DetectorConfig, role: str) -> Any:
-    """This process's detector for `role` (making one costs ~30 ms, a chunk's search ~1.5 s).
+    """This thread's detector for `role` (making one costs ~30 ms, a chunk's search ~1.5 s).
 
-    The detector keeps no state between images. Keyed by process id: a forked worker makes
-    its own, and leaves the copies of its parent's alone (their threads, with `threads` > 1,
-    did not survive the fork, so they can be neither used nor destroyed here)."""
+    The detector keeps no state between images but is not thread-safe: keyed by thread (a
+    Dask worker may run chunks in several threads) and process (a forked worker makes its
+    own, and leaves the copies of its parent's alone: their threads, with `threads` > 1, did
+    not survive the fork, so they can be neither used nor destroyed there)."""
     params = (c.quad_decimate, c.quad_sigma, c.refine_edges, c.decode_sharpening, c.threads)
-    key = (os.getpid(), role, params)
+    key = (os.getpid(), threading.get_ident(), role, params)
     if key not in _DETECTORS:
         _DETECTORS[key] = make_detector(c.quad_decimate, c.quad_sigma, c.refine_edges,
                                         sharpening=c.decode_sharpening, threads=c.threads)

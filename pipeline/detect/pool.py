@@ -158,16 +158,16 @@ def _in_processes(job: Job, specs: list[ChunkSpec], workers: int,
 
             refill()
             while pending:
-                ready, _ = wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
+                wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
                 drain()
-                for future in ready:
-                    if future.exception() is not None:  # the first failure stops the run
-                        raise future.exception()  # type: ignore[misc]
                 while pending and pending[0].done():
-                    result = pending.popleft().result()
+                    result = pending.popleft().result()   # raises the chunk's error
                     refill()
                     drain()
                     yield result
+                for future in pending:  # a failure further on stops the run now
+                    if future.done() and future.exception() is not None:
+                        raise future.exception()  # type: ignore[misc]
             finished = True
         finally:
             if not finished:
