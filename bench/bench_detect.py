@@ -8,10 +8,12 @@ the write (detections.parquet + MCAP channels); peak RSS of a whole `detect` (de
 write, chunks spilled as `pipeline detect` does) in a fresh process for a 10-minute
 recording and, with BENCH_DETECT_LONG=1, a 60-minute one.
 
-The machine is shared: besides wall-clock rates, every parallel row has a CPU-time
-figure that other load does not distort: frames per CPU second of the critical path
-(the main process's CPU time plus that of the busiest worker), which is what the wall
-rate would be on idle cores. Sources are rendered once and cached under .bench/detect/.
+The machine is shared: 1 and 2 workers run alternately (best of 2 each), and besides the
+wall-clock rates there is a figure other load does not distort: frames per CPU second of
+the critical path (the main process's CPU time plus the busiest worker's), which is the
+wall rate on idle cores as long as no worker sits idle (the "least busy worker" row: the
+share of its life it was running or waiting for a CPU). Sources are rendered once and
+cached under .bench/detect/.
 """
 
 from __future__ import annotations
@@ -145,25 +147,38 @@ def _rate(fn, mcap: Path, repeat: int = 1) -> float:
 
 class CpuWatch:
     """CPU seconds of this process and of each child process, sampled while a call runs
-    (children are read every 50 ms until they exit: a worker's last 50 ms may be missed)."""
+    (children are read every 50 ms until they exit: a worker's last 50 ms may be missed).
+
+    Per worker also its main thread's time waiting for a CPU (runnable, not running: what
+    other load costs) and its lifetime, from /proc/<pid>/schedstat: a worker that was
+    running or runnable for all of its life never waited for work.
+    """
 
     def __init__(self) -> None:
         self.children: dict[int, float] = {}
+        self.queued: dict[int, float] = {}
+        self.life: dict[int, tuple[float, float]] = {}
         self._stop = threading.Event()
 
     def _poll(self) -> None:
         me = psutil.Process()
         while not self._stop.is_set():
+            now = time.time()
             for child in me.children(recursive=True):
                 try:
                     times = child.cpu_times()
-                except psutil.Error:
+                    with open(f"/proc/{child.pid}/schedstat") as handle:
+                        _run, wait, _n = (int(v) for v in handle.read().split())
+                    born = child.create_time()
+                except (psutil.Error, OSError, ValueError):
                     continue
                 self.children[child.pid] = times.user + times.system
+                self.queued[child.pid] = wait / 1e9
+                self.life[child.pid] = (born, now)
             self._stop.wait(0.05)
 
     def __enter__(self) -> CpuWatch:
-        self._main0 = time.process_time() - self._poller_cpu()
+        self._main0 = time.process_time()
         self._wall0 = time.perf_counter()
         self._thread = threading.Thread(target=self._poll, daemon=True)
         self._thread.start()
@@ -173,17 +188,9 @@ class CpuWatch:
         self.wall = time.perf_counter() - self._wall0
         self._stop.set()
         self._thread.join()
-        self.main = time.process_time() - self._main0 - self._poller_cpu()
-
-    def _poller_cpu(self) -> float:
-        thread = getattr(self, "_thread", None)
-        if thread is None or thread.native_id is None:
-            return 0.0
-        try:
-            times = psutil.Process().threads()
-        except psutil.Error:
-            return 0.0
-        return sum(t.user_time + t.system_time for t in times if t.id == thread.native_id)
+        poller = sum(t.user_time + t.system_time for t in psutil.Process().threads()
+                     if t.id == self._thread.native_id)  # still listed: joined, not reaped
+        self.main = time.process_time() - self._main0 - poller
 
     @property
     def critical(self) -> float:
@@ -194,18 +201,32 @@ class CpuWatch:
     def total(self) -> float:
         return self.main + sum(self.children.values())
 
+    @property
+    def busy(self) -> float:
+        """Least fraction of a worker's life spent running or waiting for a CPU (1.0: it never
+        sat idle waiting for a chunk or on I/O)."""
+        fractions = [(self.children[p] + self.queued[p]) / max(b - a, 1e-9)
+                     for p, (a, b) in self.life.items()]
+        return min(fractions, default=1.0)
 
-def timed_detect(mcap: Path, study, workers: int, repeat: int = 1) -> tuple[int, CpuWatch]:
-    best: CpuWatch | None = None
+
+def timed_detect(mcap: Path, study, workers: int) -> tuple[int, CpuWatch]:
+    with CpuWatch() as watch:
+        result = detect_recording(mcap, study, task=TASK, participant="P00", workers=workers)
+    return result.quality["frames"], watch
+
+
+def alternating(mcap: Path, study, repeat: int = 2) -> tuple[int, CpuWatch, CpuWatch]:
+    """1 and 2 workers, alternately (load on a shared machine drifts): the best of each."""
+    one = two = None
     frames = 0
     for _ in range(repeat):
-        with CpuWatch() as watch:
-            result = detect_recording(mcap, study, task=TASK, participant="P00", workers=workers)
-        frames = result.quality["frames"]
-        if best is None or watch.critical < best.critical:
-            best = watch
-    assert best is not None
-    return frames, best
+        frames, a = timed_detect(mcap, study, 1)
+        _frames, b = timed_detect(mcap, study, 2)
+        one = a if one is None or a.wall < one.wall else one
+        two = b if two is None or b.wall < two.wall else two
+    assert one is not None and two is not None
+    return frames, one, two
 
 
 def timed_write(mcap: Path, study) -> tuple[int, float]:
@@ -239,22 +260,24 @@ def run() -> list[dict]:
 
     decode = _rate(decode_only, short, repeat=2)
     loop = _rate(straightforward, short)
-    frames, one = timed_detect(two_min, study, workers=1)
-    _frames, two = timed_detect(two_min, study, workers=2)
+    frames, one, two = alternating(two_min, study)
     written, write_cpu = timed_write(two_min, study)
     base = "detect straightforward loop"
     rows = [
         row("detect decode only (1 process)", decode, "frames/s", base, decode / loop),
         row(base, loop, "frames/s", target="~20 frames/s"),
         row("detect 1 worker, wall", frames / one.wall, "frames/s", base, frames / one.wall / loop),
-        row("detect 2 workers, wall", frames / two.wall, "frames/s", "detect 1 worker, wall",
-            one.wall / two.wall, target=">= 1.7x 1 worker"),
-        row("detect 1 worker, per CPU s", frames / one.critical, "frames/s", base),
+        row("detect 2 workers, wall (shared machine: noisy)", frames / two.wall, "frames/s",
+            "detect 1 worker, wall", one.wall / two.wall),
+        row("detect 1 worker, per CPU s", frames / one.critical, "frames/s", base,
+            frames / one.critical / loop),
+        row("load: 1-worker wall / its CPU time", one.wall / one.critical, "ratio", target="1 when idle"),
         row("detect 2 workers, per CPU s of critical path", frames / two.critical, "frames/s",
             "detect 1 worker, per CPU s", one.critical / two.critical, target=">= 1.7x 1 worker"),
-        row("detect 2 workers: main process CPU", two.main, "s", "detect 2 workers, all CPU",
-            two.main / two.total),
+        row("detect 2 workers: main process CPU", 100 * two.main / two.total, "% of all CPU"),
         row("detect 2 workers: all CPU / 1 worker's", two.total / one.total, "ratio"),
+        row("detect 2 workers: least busy worker", 100 * two.busy, "% of its life",
+            target="~100 (never idle)"),
         row("detect write (Parquet + MCAP channels)", written / write_cpu, "frames/CPU s",
             "detect 1 worker, per CPU s", (written / write_cpu) / (frames / one.critical)),
     ]
