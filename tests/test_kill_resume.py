@@ -32,7 +32,6 @@ from tests.kill_resume import (
 # Guarantees that other branches deliver; while one is listed here, a test that fails only for
 # its reason is marked xfail with it. Remove the entry when the branch is merged.
 AWAITING = {
-    "survivors": "12b: detect workers that exit when their parent dies",
 }
 
 MATRIX = [

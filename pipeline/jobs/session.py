@@ -16,6 +16,7 @@ from typing import Any
 
 import pandas as pd
 import pyarrow as pa
+import pyarrow.parquet as pq
 from mcap.exceptions import McapError
 
 from pipeline.io.atomic import write_text_atomic
@@ -158,10 +159,14 @@ def _require(path: Path, stage: str) -> Path:
     return path
 
 
-def _read_output(path: Path, stage: str) -> pd.DataFrame:
-    """An earlier stage's Parquet output; a damaged one is bad input naming the stage to redo."""
+def _read_output(path: Path, stage: str, *, columns: tuple[str, ...] | None = None) -> pd.DataFrame:
+    """An earlier stage's Parquet output (only those of `columns` it has, when given: the reader
+    reports missing ones); a damaged one is bad input naming the stage to redo."""
     try:
-        return pd.read_parquet(path)
+        if columns is None:
+            return pd.read_parquet(path)
+        present = set(pq.read_schema(path).names)
+        return pd.read_parquet(path, columns=[c for c in columns if c in present])
     except (OSError, pa.ArrowException) as exc:
         raise InputError(path, None, f"not a readable Parquet file ({exc}); redo it with "
                          f"`pipeline {stage} SESSION --force`") from None
@@ -230,20 +235,23 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
             continue
         try:
             result = detect_recording(mcap, study, task=task, participant=session.participant, config=config,
-                                      workers=workers,
+                                      workers=workers, spill_dir=mcap.parent,  # chunk results on disk
                                       progress=progress(f"detect {session.participant} {task}")
                                       if progress else None)
         except InputError as exc:
             outcomes.append(_failed(task, "detect", exc))
             continue
-        record = provenance({"recording": (mcap, source)}, parameters, "detect")
-        write_text_atomic(output_path(out_dir, session, task, kind=DETECT_QUALITY),
-                          json.dumps(result.quality, indent=2, sort_keys=True, default=str) + "\n")
-        write_detections(mcap, result, target, provenance=record)  # the table the check reads: last
-        accepted = int(result.detections["accepted"].sum())
+        try:
+            record = provenance({"recording": (mcap, source)}, parameters, "detect")
+            write_text_atomic(output_path(out_dir, session, task, kind=DETECT_QUALITY),
+                              json.dumps(result.quality, indent=2, sort_keys=True, default=str) + "\n")
+            write_detections(mcap, result, target, provenance=record)  # the table the check reads: last
+        finally:
+            result.close()
+        accepted = result.quality["accepted"]
         outcomes.append(RecordingOutcome(
             task, target, "written", f"{accepted} detections kept, "
-            f"{len(result.detections) - accepted} rejected, {len(result.homographies)} homography "
+            f"{result.quality['detections'] - accepted} rejected, {len(result.homographies)} homography "
             "segment(s)" + (" (camera bumped)" if len(result.homographies) > 1 else "")
             + _damage_note(result.quality), stage="detect"))
     return outcomes
@@ -254,7 +262,7 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
     """Segment every detected recording (or those of `tasks`); a recording whose detections
     cannot be segmented is a failed outcome and the others go on. Missing detections and
     infeasible corrections are bad input (exit 2)."""
-    from pipeline.segment import load_corrections, segment_recording, write_segmentation
+    from pipeline.segment import DETECTION_COLUMNS, load_corrections, segment_recording, write_segmentation
 
     study.require_rig()
     corrections = load_corrections(session.root, study)
@@ -287,7 +295,8 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
         meta = read_recording_metadata(mcap) if mcap.is_file() else {}
         t0 = int(meta.get("t0_ns", meta.get("start_time_ns"))) if meta else None  # video_time 0
         try:
-            seg = segment_recording(_read_output(detections_file, "detect"), study, task=task,
+            detections = _read_output(detections_file, "detect", columns=DETECTION_COLUMNS)
+            seg = segment_recording(detections, study, task=task,
                                     participant=session.participant, corrections=corrections,
                                     detect_quality=detect_quality, t0_ns=t0)
         except InputError as exc:
