@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,7 @@ from pipeline.io.layout import (
     QUALITY,
     REVIEW_FILE,
     STUDY_REVIEW_FILE,
+    STUDY_TABLES,
     participant_dir,
     recording_file,
 )
@@ -250,6 +251,18 @@ def join_session(study: Study, session: Session, out_dir: Path) -> JoinedStudy:
     return join(study, mine, session_demonstrations(study, session, out_dir))
 
 
+def _transfer_sources(study: Study, session: Session,
+                      out_dir: Path) -> dict[str, str | Path | tuple[str | Path, str]]:
+    assert session.questionnaire is not None
+    sources: dict[str, str | Path | tuple[str | Path, str]] = {"questionnaire": session.questionnaire,
+                                                               "session": session.manifest}
+    for task in (study.canonical_task, study.actual_task):
+        rec = session.recordings[task]
+        sources[f"{task}_demonstration"] = rec.demonstration or output_path(
+            out_dir, session, task, kind=ACTIONS)
+    return sources
+
+
 def transfer_session(study: Study, session: Session, out_dir: Path,
                      *, config: TransferConfig) -> TransferTables:
     """Join the session's ratings and demonstrations, transfer, write the study tables' rows."""
@@ -258,16 +271,47 @@ def transfer_session(study: Study, session: Session, out_dir: Path,
 
     joined = join_session(study, session, out_dir)
     tables = transfer_study(study, joined, config)
-    assert session.questionnaire is not None
-    sources: dict[str, str | Path | tuple[str | Path, str]] = {"questionnaire": session.questionnaire,
-                                                               "session": session.manifest}
-    for task in (study.canonical_task, study.actual_task):
-        rec = session.recordings[task]
-        sources[f"{task}_demonstration"] = rec.demonstration or output_path(
-            out_dir, session, task, kind=ACTIONS)
     write_study_tables(recording_dir(out_dir, session), joined, tables,
-                       record=provenance(sources, config.as_dict(), "transfer"))
+                       record=provenance(_transfer_sources(study, session, out_dir), config.as_dict(),
+                                         "transfer"))
     return tables
+
+
+def transfer_is_current(study: Study, session: Session, out_dir: Path, *, config: TransferConfig) -> bool:
+    """Every table of the session's transfer names today's input digests and parameters."""
+    try:
+        digests = {name: sha256_file(value) for name, value in
+                   _transfer_sources(study, session, out_dir).items() if isinstance(value, Path)}
+    except (OSError, KeyError):
+        return False
+    folder = recording_dir(out_dir, session)
+    return all(_is_current(folder / f"{name}.parquet", digests, config.as_dict()) for name in STUDY_TABLES)
+
+
+# ---------------------------------------------------------------- one recording
+# The study run's tasks: the session loops above, on the session restricted to one recording.
+
+
+def only_recording(session: Session, task: str) -> Session:
+    return replace(session, recordings={task: session.recordings[task]})
+
+
+def ingest_one(session: Session, task: str, out_dir: Path, *, salvage: bool = False,
+               force: bool = False) -> RecordingOutcome:
+    return ingest_session(only_recording(session, task), out_dir, salvage=salvage, force=force)[0]
+
+
+def detect_one(study: Study, session: Session, task: str, out_dir: Path, *,
+               force: bool = False) -> RecordingOutcome:
+    """One process: a Dask worker's processes are daemonic and cannot start a pool."""
+    [outcome] = detect_session(study, only_recording(session, task), out_dir, force=force, workers=1)
+    return outcome
+
+
+def segment_one(study: Study, session: Session, task: str, out_dir: Path, *,
+                force: bool = False) -> RecordingOutcome:
+    [outcome] = segment_session(study, only_recording(session, task), out_dir, force=force)
+    return outcome
 
 
 def _table_or_none(path: Path) -> pd.DataFrame | None:
