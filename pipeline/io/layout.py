@@ -34,6 +34,8 @@ STUDY_DIR = "study"
 PARTICIPANT_TABLES = ("ratings", "explanations", "demonstrations", "weights", "predictions")
 SUMMARY_TABLES = ("summary", "tests")
 STUDY_TABLES = PARTICIPANT_TABLES + SUMMARY_TABLES
+# One row per (session, recording, stage) of a study run, in OUT/study/ beside the tables.
+STUDY_STATUS = "status"
 
 # The authors' release (src/data/), also written by `simulate study`.
 QUESTIONNAIRE_FILE = "survey_data.csv"

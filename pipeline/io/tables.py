@@ -23,6 +23,7 @@ _TYPES: dict[str, pa.DataType] = {
     "list<int64>": pa.list_(pa.int64()),
     "list<float64>": pa.list_(pa.float64()),
     "list<string>": pa.list_(pa.string()),
+    "timestamp[ms, UTC]": pa.timestamp("ms", tz="UTC"),
 }
 
 PROVENANCE_KEY = b"pipeline.provenance"
