@@ -16,7 +16,9 @@ from rich.progress import (
     Progress,
     ProgressColumn,
     Task,
+    TaskID,
     TextColumn,
+    TimeElapsedColumn,
     TimeRemainingColumn,
 )
 from rich.table import Table
@@ -24,15 +26,22 @@ from rich.text import Text
 
 from pipeline.io.layout import STUDY_REVIEW_FILE
 from pipeline.jobs import (
+    RECORDING_STAGES,
+    STAGES,
+    ClusterInfo,
     ProgressFactory,
     RecordingOutcome,
     RunOptions,
     SessionRun,
+    StudyOptions,
+    StudyProgress,
+    TaskRecord,
     TruthComparison,
     compare_to_truth,
     detect_session,
     ingest_session,
     prepare_session,
+    read_status,
     review_session,
     review_study_tables,
     run_session,
@@ -76,11 +85,22 @@ def build_parser() -> argparse.ArgumentParser:
     _study_arg(reproduce)
     reproduce.set_defaults(func=cmd_study_reproduce)
 
-    study_run = study.add_parser("run", help="`pipeline run` for every session folder, then the "
-                                 "study tables")
+    study_run = study.add_parser("run", help="every session folder as one Dask task graph "
+                                 "(ingest .. review per session), then the study tables")
     study_run.add_argument("sessions", type=Path, help="folder of session folders")
-    _job_args(study_run, salvage=True, workers=True, transfer=True)
+    _job_args(study_run, salvage=True, transfer=True)
+    study_run.add_argument("--workers", type=int, default=None,
+                           help="worker processes (default: one per core; with --scheduler: wait "
+                           "until this many are connected)")
+    study_run.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                           help="run on this Dask scheduler (`dask scheduler`, `dask worker`) instead of "
+                           "a local cluster; OUT and the sessions must be on a filesystem every worker sees")
     study_run.set_defaults(func=cmd_study_run)
+
+    study_status = study.add_parser("status", help="what the last `study run` into OUT did, per "
+                                    "session, recording and stage (exit 1 when anything failed)")
+    study_status.add_argument("out", type=Path, help="the study run's output folder")
+    study_status.set_defaults(func=cmd_study_status)
 
     simulate = commands.add_parser("simulate", help="synthetic data").add_subparsers(
         dest="simulate_command", required=True)
@@ -300,21 +320,82 @@ def cmd_run(args: argparse.Namespace) -> int:
     return run.exit_code
 
 
+STATE_STYLES = {"done": "green", "up to date": "green", "failed": "bold red", "not run": "yellow"}
+
+
+class StudyDisplay:
+    """The study run's progress: tasks done of all (ETA), and per stage; failures as they come."""
+
+    def __init__(self, progress: Progress) -> None:
+        self.progress = progress
+        self.bars: dict[str, TaskID] = {}
+
+    def cluster(self, info: ClusterInfo) -> None:
+        memory = f", {info.memory_limit / 2**30:.1f} GiB each" if info.memory_limit else ""
+        kind = "local cluster" if info.local else "scheduler"
+        self.progress.console.print(
+            f"{kind} {info.scheduler}: {info.workers} worker(s), {info.threads} thread(s){memory}, "
+            f"dashboard {info.dashboard or 'off'}")
+
+    def update(self, state: StudyProgress, record: TaskRecord | None) -> None:
+        if not self.bars:
+            self.bars["all"] = self.progress.add_task("study: tasks", total=state.total)
+            for stage in STAGES:
+                if stage in state.stages:
+                    unit = "recordings" if stage in RECORDING_STAGES else "sessions"
+                    label = "  study tables" if stage == "study" else f"  {stage} ({unit})"
+                    self.bars[stage] = self.progress.add_task(label, total=state.stages[stage][1])
+        self.progress.update(self.bars["all"], completed=state.finished)
+        for stage, (done, _total) in state.stages.items():
+            self.progress.update(self.bars[stage], completed=done)
+        if record is not None and record.state == "failed":
+            self.progress.console.print(f"[red]✗[/] {record.label}: {record.error}", soft_wrap=True)
+
+
+def study_progress() -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=True)
+
+
 def cmd_study_run(args: argparse.Namespace) -> int:
     study = load_study(args.study)
-    with new_progress() as progress:
-        result = run_study(study, args.sessions, _options(args), progress=progress_bars(progress),
-                           on_stage=print_outcomes,
-                           on_session=lambda s, folder: console.rule(f"{s.participant} ({folder})"))
-    for run in result.sessions:
-        print_run(study, run)
-    if result.tables is None or result.study_dir is None:
-        console.print("no session had a questionnaire: no study tables written")
-        return result.exit_code
-    print_results(result.tables["summary"], result.tables["tests"], study.actual.n_steps)
-    console.print(f"study tables: {result.study_dir}/ ; study review: "
-                  f".venv/bin/rerun {result.study_dir / STUDY_REVIEW_FILE}")
+    options = StudyOptions(out=args.out, force=args.force, salvage=args.salvage, workers=args.workers,
+                           scheduler=args.scheduler,
+                           transfer=TransferConfig(trials=args.trials, seed=args.seed))
+    with study_progress() as progress:
+        display = StudyDisplay(progress)
+        result = run_study(study, args.sessions, options, on_cluster=display.cluster,
+                           on_task=display.update)
+    for record in result.records:
+        if record.state == "failed":
+            console.print(f"[red]✗[/] {record.label}: {record.error}", soft_wrap=True)
+    console.print(result.status.summary.line(), soft_wrap=True)
+    if result.summary is not None and result.tests is not None:
+        print_results(result.summary, result.tests, study.actual.n_steps)
+        console.print(f"study tables: {result.study_dir}/ ; study review: "
+                      f".venv/bin/rerun {result.study_dir / STUDY_REVIEW_FILE}")
+    console.print(f"status: {result.status.path} (.venv/bin/pipeline study status {args.out})")
     return result.exit_code
+
+
+def cmd_study_status(args: argparse.Namespace) -> int:
+    report = read_status(args.out)
+    table = Table(title=f"study run: {report.path}")
+    for name, justify in (("session", "left"), ("recording", "left"), ("stage", "left"),
+                          ("state", "left"), ("s", "right"), ("worker", "left")):
+        table.add_column(name, justify=justify)  # type: ignore[arg-type]
+    table.add_column("error / detail", overflow="fold")
+    for row in report.frame.itertuples():
+        who = row.participant if isinstance(row.participant, str) else row.session
+        seconds = f"{row.duration_s:.1f}" if pd.notna(row.duration_s) else ""
+        note = row.error if isinstance(row.error, str) else row.detail if isinstance(row.detail, str) else ""
+        table.add_row(who if isinstance(who, str) else "(study)",
+                      row.recording if isinstance(row.recording, str) else "", row.stage,
+                      f"[{STATE_STYLES.get(row.state, '')}]{row.state}[/]", seconds,
+                      row.worker if isinstance(row.worker, str) else "", note)
+    console.print(table)
+    console.print(report.summary.line(), soft_wrap=True)
+    return report.summary.exit_code
 
 
 def cmd_study_reproduce(args: argparse.Namespace) -> int:

@@ -11,7 +11,6 @@ from pipeline.jobs.run import (
     prepare_session,
     review_study_tables,
     run_session,
-    run_study,
 )
 from pipeline.jobs.session import (
     ProgressFactory,
@@ -22,8 +21,21 @@ from pipeline.jobs.session import (
     review_session,
     segment_session,
 )
+from pipeline.jobs.study import (
+    RECORDING_STAGES,
+    STAGES,
+    ClusterInfo,
+    StatusReport,
+    StudyOptions,
+    StudyProgress,
+    StudyRun,
+    TaskRecord,
+    read_status,
+    run_study,
+)
 
-__all__ = ["ProgressFactory", "RecordingOutcome", "RunOptions", "SessionRun", "TruthComparison",
-           "compare_to_truth", "detect_session", "ingest_session", "load_published_study",
-           "locate_inputs", "output_path", "prepare_session", "reproduce", "review_session",
+__all__ = ["RECORDING_STAGES", "STAGES", "ClusterInfo", "ProgressFactory", "RecordingOutcome", "RunOptions",
+           "SessionRun", "StatusReport", "StudyOptions", "StudyProgress", "StudyRun", "TaskRecord",
+           "TruthComparison", "compare_to_truth", "detect_session", "ingest_session", "load_published_study",
+           "locate_inputs", "output_path", "prepare_session", "read_status", "reproduce", "review_session",
            "review_study_tables", "run_session", "run_study", "segment_session"]

@@ -1,5 +1,5 @@
-"""`pipeline run` and `pipeline study run`: the stages of a session in order, and every
-session of a study folder; what the command line prints comes back as data.
+"""`pipeline run`: the stages of a session in order; what the command line prints comes
+back as data. (`pipeline study run` is `pipeline.jobs.study`.)
 
 The CLI passes `on_stage` to print each stage's outcomes as they happen and a progress
 factory for the bars; nothing here prints.
@@ -25,9 +25,7 @@ from pipeline.jobs.session import (
     recording_dir,
     review_session,
     segment_session,
-    session_folders,
     transfer_session,
-    write_study_outputs,
 )
 from pipeline.model.errors import InputError
 from pipeline.model.session import Session, load_session, require_files
@@ -171,40 +169,6 @@ def _summarise(run: SessionRun, study: Study, out: Path, review_path: Path | Non
 def _view(path: Path) -> str:
     """The `pipeline query` view a Parquet output belongs to (actions, detections, weights, ...)."""
     return path.name.removesuffix(".parquet").split(".")[-1]
-
-
-@dataclass
-class StudyRun:
-    sessions: list[SessionRun]
-    study_dir: Path | None = None
-    tables: dict[str, pd.DataFrame] | None = None
-
-    @property
-    def exit_code(self) -> int:
-        return max((s.exit_code for s in self.sessions), default=0)
-
-
-def run_study(study: Study, sessions_dir: Path, options: RunOptions, *,
-              progress: ProgressFactory | None = None, on_stage: OnStage | None = None,
-              on_session: Callable[[Session, Path], None] | None = None) -> StudyRun:
-    """`run_session` for every session folder, then the study tables over those with a
-    questionnaire (OUT/study/)."""
-    folders = session_folders(sessions_dir)
-    if not folders:
-        raise InputError(sessions_dir, None, "no session folders (*/session.toml) found")
-    result = StudyRun([])
-    for folder in folders:
-        session = prepare_session(folder, study, render_progress=progress)
-        if on_session:
-            on_session(session, folder)
-        result.sessions.append(run_session(study, session, options, progress=progress,
-                                           on_stage=on_stage))
-    joined = [s.session for s in result.sessions if s.session.questionnaire is not None]
-    if joined:
-        result.study_dir, result.tables = write_study_outputs(
-            options.out, [s.participant for s in joined], [s.manifest for s in joined],
-            config=options.transfer)
-    return result
 
 
 def review_study_tables(out: Path) -> Path:
