@@ -1,0 +1,358 @@
+"""`pipeline study run` on Dask: a LocalCluster and a separately started scheduler and worker.
+
+Five session folders: three good ones (P01 with a small rendered canonical video, P02 and P03
+with hand-annotated demonstrations only), P04 whose actual video is corrupt (its canonical one
+is fine) and P05 whose manifest is bad. The run must record both failures, finish the other
+three, give the tables a sequential `pipeline run` gives, the same whatever the scheduler or
+the worker count, bind nothing but 127.0.0.1, pick up where an interrupted run stopped and
+leave no process behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import psutil
+import pytest
+
+from pipeline.cli import main
+from pipeline.jobs import study as study_jobs
+from pipeline.jobs.reproduce import write_tables
+from pipeline.jobs.session import collect_study_tables
+from pipeline.jobs.study import SessionPlan, plan_tasks
+from pipeline.model.session import Simulated, load_session
+from pipeline.simulate.render import RenderSettings, render_recording
+from pipeline.simulate.study import simulate_study
+from pipeline.transfer import TransferConfig
+from tests.video_fixtures import garbage
+
+ROOT = Path(__file__).resolve().parents[1]
+GOOD = ("P01", "P02", "P03")
+TABLES = ("ratings", "explanations", "demonstrations", "weights", "predictions", "summary", "tests")
+LOOPBACK = ("127.0.0.1", "::1")
+
+
+def _csv(study, task: str, sequence) -> str:
+    return "step,action\n" + "".join(f"{k + 1},{study.tasks[task].actions[a].name}\n"
+                                     for k, a in enumerate(sequence))
+
+
+def _manifest(participant: str, canonical: str, actual: str) -> str:
+    def rec(task: str, kind: str) -> str:
+        return f'[recordings.{task}]\n{kind} = "{task}.{"mp4" if kind == "video" else "csv"}"\n'
+    return (f'participant = "{participant}"\nquestionnaire = "../../data/survey_data.csv"\n'
+            + rec("canonical", canonical) + rec("actual", actual))
+
+
+@pytest.fixture(scope="module")
+def sessions(study, tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("dask-study")
+    people = simulate_study(study, root / "data", 5, seed=3)
+    video = root / "canonical.mp4"  # 640x360 at 10 fps, ~40 s: ~400 frames, a few seconds to detect
+    render_recording(study.require_rig(), "canonical", people[0].sequences["canonical"], out_video=video,
+                     rng=np.random.default_rng([3, 1, 1]),
+                     settings=RenderSettings(width=640, height=360, fps=10.0))
+    kinds = {"P01": ("video", "demonstration"), "P02": ("demonstration", "demonstration"),
+             "P03": ("demonstration", "demonstration"), "P04": ("video", "video")}
+    for person in people[:4]:
+        folder = root / "sessions" / person.participant
+        folder.mkdir(parents=True)
+        canonical, actual = kinds[person.participant]
+        for task, kind in (("canonical", canonical), ("actual", actual)):
+            if kind == "demonstration":
+                (folder / f"{task}.csv").write_text(_csv(study, task, person.sequences[task]))
+        if canonical == "video":
+            shutil.copy(video, folder / "canonical.mp4")
+        if actual == "video":
+            garbage(folder / "actual.mp4")  # P04: a corrupt video
+        (folder / "session.toml").write_text(_manifest(person.participant, canonical, actual))
+    bad = root / "sessions" / "P05"
+    bad.mkdir()
+    (bad / "session.toml").write_text('participant = "P05"\n[recordings.assembly]\n'
+                                      'demonstration = "a.csv"\n')
+    return root
+
+
+def _tree() -> list[psutil.Process]:
+    me = psutil.Process()
+    return [me, *me.children(recursive=True)]
+
+
+@contextlib.contextmanager
+def listening_sockets() -> Iterator[set[tuple[str, str, int]]]:
+    """Every listening socket this process and its descendants open meanwhile: (name, ip, port)."""
+    seen: set[tuple[str, str, int]] = set()
+    stop = threading.Event()
+
+    def poll() -> None:
+        while not stop.is_set():
+            pids = {}
+            for p in _tree():
+                with contextlib.suppress(psutil.Error):
+                    pids[p.pid] = " ".join(p.cmdline()[:3])
+            for c in psutil.net_connections(kind="inet"):
+                if c.status == psutil.CONN_LISTEN and c.pid in pids:
+                    seen.add((pids[c.pid], c.laddr.ip, c.laddr.port))
+            stop.wait(0.3)
+
+    thread = threading.Thread(target=poll, daemon=True)
+    thread.start()
+    try:
+        yield seen
+    finally:
+        stop.set()
+        thread.join()
+
+
+def _study_run(sessions: Path, out: Path, *extra: str) -> tuple[int, str]:
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = main(["study", "run", str(sessions / "sessions"), "--out", str(out), "--trials", "10",
+                     *extra])
+    return code, printed.getvalue()
+
+
+@pytest.fixture(scope="module")
+def local_run(sessions):
+    out = sessions / "out-local"
+    with listening_sockets() as sockets:
+        code, printed = _study_run(sessions, out, "--workers", "2")
+    return out, code, printed, sockets
+
+
+def _status(out: Path) -> pd.DataFrame:
+    return pd.read_parquet(out / "study" / "status.parquet")
+
+
+def _row(status: pd.DataFrame, participant: str, stage: str, recording: str | None = None) -> pd.Series:
+    rows = status[(status.participant == participant) & (status.stage == stage)
+                  & ((status.recording == recording) if recording else status.recording.isna())]
+    assert len(rows) == 1, (participant, stage, recording, rows)
+    return rows.iloc[0]
+
+
+def _outputs(out: Path) -> dict[str, pd.DataFrame]:
+    """Every table a run makes: per participant, per recording, and the study's."""
+    found = {}
+    for person in GOOD:
+        for path in sorted((out / person).glob("*.parquet")):
+            found[f"{person}/{path.name}"] = pd.read_parquet(path)
+    for name in TABLES:
+        found[f"study/{name}"] = pd.read_parquet(out / "study" / f"{name}.parquet")
+    return found
+
+
+def _assert_same_tables(ours: dict[str, pd.DataFrame], theirs: dict[str, pd.DataFrame]) -> None:
+    assert sorted(ours) == sorted(theirs)
+    for name in ours:
+        pd.testing.assert_frame_equal(ours[name], theirs[name], obj=name)
+
+
+def test_the_graph_has_the_real_dependencies(study, sessions):
+    plans = [SessionPlan(p.name, p, load_session(p, study)) for p in
+             sorted((sessions / "sessions").glob("P0[1-4]"))]
+    specs, known = plan_tasks(plans)
+    needs = {s.key: s.needs for s in specs}
+    assert needs["detect/P01/canonical"] == ("ingest/P01/canonical",)
+    assert needs["segment/P01/canonical"] == ("detect/P01/canonical",)
+    assert needs["transfer/P01"] == ("segment/P01/canonical",)  # the actual task is a CSV: no video tasks
+    assert needs["transfer/P02"] == () and "ingest/P02/canonical" not in needs
+    assert needs["transfer/P04"] == ("segment/P04/canonical", "segment/P04/actual")
+    assert needs["review/P04"] == ("transfer/P04",)
+    assert needs["study"] == ("transfer/P01", "transfer/P02", "transfer/P03", "transfer/P04")
+    assert known == []
+    assert len(specs) == 3 + 6 + 4 * 2 + 1  # recordings' stages, transfer + review, study
+
+
+def test_failures_are_isolated_and_the_rest_equals_a_sequential_run(sessions, local_run, tmp_path):
+    out, code, printed, sockets = local_run
+    assert code == 1, printed
+    assert "2 worker(s)" in printed
+    status = _status(out)
+    # P04: its actual video is corrupt; its canonical recording is still processed.
+    failed = _row(status, "P04", "ingest", "actual")
+    assert failed.state == "failed" and failed.error.startswith("error: ")
+    assert "P04/actual.mp4" in failed.error
+    assert "\n" not in failed.error and failed.worker.startswith("tcp://127.0.0.1:")
+    for stage in ("detect", "segment"):
+        assert _row(status, "P04", stage, "actual").error == "ingest P04 actual failed"
+    assert _row(status, "P04", "segment", "canonical").state == "done"
+    assert {_row(status, "P04", s).state for s in ("transfer", "review")} == {"not run"}
+    # P05: a bad manifest fails its session only, at load.
+    load = status[status.session == "P05"]
+    assert load.stage.tolist() == ["load"] and load.state.tolist() == ["failed"]
+    assert "recordings.assembly: unknown task 'assembly'" in load.error.iloc[0]
+    # Everything else finished, with where and when.
+    good = status[status.participant.isin(GOOD)]
+    assert set(good.state) == {"done"} and good.duration_s.gt(0).all()
+    assert (good.end >= good.start).all() and good.worker.str.startswith("tcp://127.0.0.1:").all()
+    assert _row(status, "P01", "detect", "canonical").detail.endswith("homography segment(s)")
+    study_row = status[status.stage == "study"].iloc[0]
+    assert study_row.state == "done" and study_row.detail == "3 of 4 sessions with a questionnaire"
+    assert set(pd.read_parquet(out / "study" / "weights.parquet").participant) == set(GOOD)
+    assert "study tables over 3 of 5 sessions; left out: P04 (ingest actual failed: error: " in printed
+    assert "P05 (load failed: error: " in printed and "t(2)" in printed
+    # A sequential run of the three good sessions gives the same tables.
+    sequential = tmp_path / "sequential"
+    for person in GOOD:
+        assert main(["run", str(sessions / "sessions" / person), "--out", str(sequential),
+                     "--workers", "1", "--trials", "10"]) == 0
+    write_tables(sequential / "study", collect_study_tables(sequential, list(GOOD), TransferConfig().methods),
+                 {})
+    _assert_same_tables(_outputs(out), _outputs(sequential))
+    # Nothing listened anywhere but on loopback (scheduler, nannies, workers, HTTP endpoints).
+    assert len(sockets) >= 5, sockets
+    assert {ip for _, ip, _ in sockets} <= set(LOOPBACK), sockets
+
+
+def test_study_status_prints_the_table(local_run, capsys):
+    out = local_run[0]
+    assert main(["study", "status", str(out)]) == 1
+    printed = capsys.readouterr().out
+    lines = [line for line in printed.splitlines() if line.startswith("│ P04")]
+    assert any("actual" in line and "ingest" in line and "failed" in line for line in lines), printed
+    assert any("transfer" in line and "not run" in line for line in lines)
+    summary = printed.splitlines()[-1]
+    assert "19 tasks: 13 done, 2 failed, 4 not run. study tables over 3 of 5 sessions" in summary, summary
+
+
+def test_bad_arguments_give_one_line_and_exit_2(sessions, tmp_path, capsys, monkeypatch):
+    assert main(["study", "status", str(tmp_path)]) == 2
+    assert "status.parquet: missing: run `pipeline study run" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main(["study", "run", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
+    assert "no session folders" in capsys.readouterr().err
+    assert _study_run(sessions, tmp_path / "o", "--workers", "0")[0] == 2
+    assert "--workers: expected at least 1" in capsys.readouterr().err
+    monkeypatch.setattr(study_jobs, "CONNECT_TIMEOUT_S", 2)
+    assert _study_run(sessions, tmp_path / "o", "--scheduler", "tcp://127.0.0.1:9")[0] == 2
+    assert "--scheduler: cannot connect to tcp://127.0.0.1:9" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (str(ROOT),
+                                                                      os.environ.get("PYTHONPATH"))))}
+
+
+def _wait_for(condition, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(0.2)
+
+
+def _descendants(*processes: subprocess.Popen) -> list[psutil.Process]:
+    found = []
+    for process in processes:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            parent = psutil.Process(process.pid)
+            found += [parent, *parent.children(recursive=True)]
+    return found
+
+
+def _gone(processes: list[psutil.Process]) -> bool:
+    return not [p for p in processes if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+
+
+def test_a_separate_scheduler_and_worker_give_the_same_tables(sessions, local_run, tmp_path):
+    dask = str(Path(sys.executable).parent / "dask")
+    info = tmp_path / "scheduler.json"
+    with listening_sockets() as sockets:
+        scheduler = subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", "0",
+                                      "--dashboard-address", "127.0.0.1:0", "--scheduler-file", str(info)],
+                                     env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        worker = None
+        try:
+            _wait_for(info.is_file, 60, "the scheduler file")
+            address = json.loads(info.read_text())["address"]
+            worker = subprocess.Popen([dask, "worker", address, "--host", "127.0.0.1", "--nworkers", "1",
+                                       "--nthreads", "1", "--dashboard-address", "127.0.0.1:0"],
+                                      env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            out = tmp_path / "out"
+            code, printed = _study_run(sessions, out, "--scheduler", address, "--workers", "1")
+            assert code == 1 and f"scheduler {address}: 1 worker(s)" in printed
+            _assert_same_tables(_outputs(out), _outputs(local_run[0]))
+            assert _status(out).worker.dropna().nunique() == 1
+            # Again: every stage output is up to date (the review and the study tables are redone).
+            code, _ = _study_run(sessions, out, "--scheduler", address)
+            status = _status(out)
+            good = status[status.participant.isin(GOOD)]
+            assert set(good[good.stage != "review"].state) == {"up to date"}
+            _assert_same_tables(_outputs(out), _outputs(local_run[0]))
+            processes = _descendants(scheduler, worker)
+            assert len(processes) >= 3  # scheduler, nanny, worker
+        finally:
+            for process in (worker, scheduler):
+                if process is not None:
+                    process.terminate()
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        process.wait(timeout=30)
+                    if process.poll() is None:
+                        process.kill()
+    _wait_for(lambda: _gone(processes), 30, "the scheduler, nanny and worker to exit")
+    assert {ip for _, ip, _ in sockets} <= set(LOOPBACK), sockets
+    assert any("scheduler" in name for name, _, _ in sockets)
+
+
+def test_an_interrupted_run_picks_up_where_it_stopped(sessions, local_run, tmp_path):
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "pipeline.cli", "study", "run", str(sessions / "sessions"), "--out",
+               str(out), "--trials", "10", "--workers", "1"]
+    run = subprocess.Popen(command, env=_env(), cwd=ROOT, start_new_session=True,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        _wait_for(lambda: any(out.glob("*/canonical.detections.parquet")), 240, "the first detections")
+        processes = _descendants(run)
+        os.killpg(run.pid, signal.SIGINT)  # Ctrl-C: the whole foreground process group
+        run.wait(timeout=60)
+    finally:
+        if run.poll() is None:
+            os.killpg(run.pid, signal.SIGKILL)
+    assert run.returncode != 0
+    _wait_for(lambda: _gone(processes), 30, "the cluster's processes to exit")
+    assert not (out / "study").exists()  # nothing half-written: the study folder comes last
+    [first] = [path.parent.name for path in out.glob("*/canonical.detections.parquet")]
+    code, _ = _study_run(sessions, out, "--workers", "1")
+    assert code == 1
+    assert _row(_status(out), first, "detect", "canonical").state == "up to date"
+    _assert_same_tables(_outputs(out), _outputs(local_run[0]))
+
+
+def test_a_task_records_what_became_of_it(study, sessions, tmp_path):
+    """`run_task` as a worker runs it, in this process: render, a failed upstream, a crash."""
+    from pipeline.jobs.study import StageOptions, TaskRecord, TaskSpec, run_task
+    from pipeline.simulate.session import manifest_text
+
+    folder = tmp_path / "sim"
+    folder.mkdir()
+    (folder / "session.toml").write_text(manifest_text("P07", ("canonical", "actual"), Simulated(
+        seed=1, user_id=7, width=320, height=240, fps=2.0)))
+    session = load_session(folder, study, check_files=False)
+    options = StageOptions(tmp_path / "out", False, False, TransferConfig(trials=2))
+    render = run_task(TaskSpec("render/sim", "render", "sim", session), study, options)
+    assert render.state == "done" and render.detail.startswith("rendered 3 missing file(s)")
+    assert (folder / "actual.mp4").is_file() and not load_session(folder, study).missing_files()
+    assert render.worker is None and render.duration_s > 0  # not on a Dask worker
+    failed = TaskRecord("sim", "P07", "actual", "ingest", "failed", "error: x")
+    spec = TaskSpec("detect/sim/actual", "detect", "sim", session, "actual", ("ingest/sim/actual",))
+    blocked = run_task(spec, study, options, failed)
+    assert (blocked.state, blocked.error, blocked.start) == ("not run", "ingest P07 actual failed", None)
+    segment = TaskSpec("segment/sim/actual", "segment", "sim", session, "actual", (spec.key,))
+    assert run_task(segment, study, options, blocked).error == "ingest P07 actual failed"
+    crash = run_task(TaskSpec("review/sim", "review", "sim", None), study, options)
+    assert crash.state == "failed" and crash.error == "AssertionError: "
