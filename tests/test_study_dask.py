@@ -356,3 +356,26 @@ def test_a_task_records_what_became_of_it(study, sessions, tmp_path):
     assert run_task(segment, study, options, blocked).error == "ingest P07 actual failed"
     crash = run_task(TaskSpec("review/sim", "review", "sim", None), study, options)
     assert crash.state == "failed" and crash.error == "AssertionError: "
+
+
+def test_the_progress_display_shows_tasks_and_stages():
+    """What the live display shows mid-run, rendered as the terminal would."""
+    from rich.console import Console
+
+    from pipeline.cli import StudyDisplay, study_progress
+    from pipeline.jobs.study import StudyProgress, TaskRecord
+
+    progress = study_progress()
+    display = StudyDisplay(progress)
+    state = StudyProgress(total=8, stages={"ingest": [0, 3], "detect": [0, 3], "transfer": [0, 2]})
+    display.update(state, None)
+    for stage in ("ingest", "ingest", "detect"):
+        record = TaskRecord("P01", "P01", "canonical", stage, "done")
+        state.count(record)
+        display.update(state, record)
+    screen = Console(record=True, width=100, file=io.StringIO())
+    screen.print(progress.get_renderable())
+    text = screen.export_text()
+    assert "study: tasks" in text and "3/8" in text
+    assert any("ingest (recordings)" in line and "2/3" in line for line in text.splitlines()), text
+    assert any("transfer (sessions)" in line and "0/2" in line for line in text.splitlines()), text

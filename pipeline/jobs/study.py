@@ -27,6 +27,7 @@ import contextlib
 import datetime as dt
 import logging
 import os
+import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
@@ -113,6 +114,7 @@ class TaskRecord:
     start: dt.datetime | None = None
     end: dt.datetime | None = None
     worker: str | None = None
+    cpu_s: float | None = None      # CPU time of the worker process meanwhile
 
     @property
     def label(self) -> str:
@@ -251,9 +253,10 @@ def plan_tasks(plans: Sequence[SessionPlan]) -> tuple[list[TaskSpec], list[TaskR
             continue
         f = plan.folder
         sizes = {task: _size_mb(rec.video) for task, rec in session.recordings.items()}
+        priority = max(sizes.values(), default=0)
         first: tuple[str, ...] = ()
         if session.simulated is not None and session.missing_files():
-            specs.append(TaskSpec(f"render/{f}", "render", f, session, priority=max(sizes.values())))
+            specs.append(TaskSpec(f"render/{f}", "render", f, session, priority=priority))
             first = (specs[-1].key,)
         last = []
         for task, rec in session.recordings.items():
@@ -265,7 +268,6 @@ def plan_tasks(plans: Sequence[SessionPlan]) -> tuple[list[TaskSpec], list[TaskR
                 needs = (specs[-1].key,)
             last.append(specs[-1].key)
         ends = tuple(last) or first
-        priority = max(sizes.values(), default=0)
         if session.questionnaire is not None:
             specs.append(TaskSpec(f"transfer/{f}", "transfer", f, session, None, ends, priority))
             transfers.append(specs[-1].key)
@@ -403,14 +405,14 @@ def run_task(spec: TaskSpec, study: Study, options: StageOptions, *upstream: Tas
         if blocked is not None:
             why = blocked.error if blocked.state == NOT_RUN else f"{blocked.label} failed"
             return replace(base, error=why)
-    start = _now()
+    start, cpu = _now(), time.process_time()
     try:
         state, detail = _STAGE_FUNCTIONS[spec.stage](spec, study, options, upstream)
         error = None
     except Exception as exc:  # every failure is recorded; the other tasks go on
         state, detail, error = FAILED, None, one_line(exc)
     return replace(base, state=state, error=error, detail=detail, start=start, end=_now(),
-                   worker=_worker_address())
+                   worker=_worker_address(), cpu_s=time.process_time() - cpu)
 
 
 # --------------------------------------------------------------------------- the cluster
@@ -578,7 +580,7 @@ def _in_status_order(plans: Sequence[SessionPlan], known: Sequence[TaskRecord],
 
 
 STATUS_COLUMNS = ("session", "participant", "recording", "stage", "state", "error", "detail", "start",
-                  "end", "duration_s", "worker")
+                  "end", "duration_s", "cpu_s", "worker")
 
 
 def status_frame(records: Sequence[TaskRecord]) -> pd.DataFrame:
@@ -589,9 +591,9 @@ def status_frame(records: Sequence[TaskRecord]) -> pd.DataFrame:
         "detail": [r.detail for r in records],
         "start": pd.to_datetime([r.start for r in records], utc=True).floor("ms"),
         "end": pd.to_datetime([r.end for r in records], utc=True).floor("ms"),
-        "duration_s": [r.duration_s for r in records], "worker": [r.worker for r in records]},
-        columns=list(STATUS_COLUMNS))
-    return frame.astype({"duration_s": "float64"})
+        "duration_s": [r.duration_s for r in records], "cpu_s": [r.cpu_s for r in records],
+        "worker": [r.worker for r in records]}, columns=list(STATUS_COLUMNS))
+    return frame.astype({"duration_s": "float64", "cpu_s": "float64"})
 
 
 def write_status(out: Path, records: Sequence[TaskRecord], plans: Sequence[SessionPlan], *,
