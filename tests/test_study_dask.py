@@ -309,24 +309,46 @@ def test_a_separate_scheduler_and_worker_give_the_same_tables(sessions, local_ru
     assert any("scheduler" in name for name, _, _ in sockets)
 
 
-def test_an_interrupted_run_picks_up_where_it_stopped(sessions, local_run, tmp_path):
-    out = tmp_path / "out"
-    command = [sys.executable, "-m", "pipeline.cli", "study", "run", str(sessions / "sessions"), "--out",
-               str(out), "--trials", "10", "--workers", "1"]
-    run = subprocess.Popen(command, env=_env(), cwd=ROOT, start_new_session=True,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+def _interrupt(command: list[str], when, how: str) -> tuple[int, list[psutil.Process]]:
+    """Start `command` in its own process group, and once `when()` interrupt it: "kill" sends
+    SIGKILL to the study run's process only (no clean-up runs), "ctrl-c" SIGINT to the group."""
+    run = subprocess.Popen(command, env={**_env(), "PYTHONUNBUFFERED": "1"}, cwd=ROOT,
+                           start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                           text=True)
+    printed: list[str] = []
+    reader = threading.Thread(target=lambda: printed.extend(run.stdout or ()), daemon=True)
+    reader.start()
     try:
-        _wait_for(lambda: any(out.glob("*/canonical.detections.parquet")), 240, "the first detections")
+        _wait_for(lambda: when(printed) or run.poll() is not None, 240, "the moment to interrupt")
+        assert run.poll() is None, "".join(printed)
         processes = _descendants(run)
-        os.killpg(run.pid, signal.SIGINT)  # Ctrl-C: the whole foreground process group
+        if how == "kill":
+            run.kill()
+        else:
+            os.killpg(run.pid, signal.SIGINT)
         run.wait(timeout=60)
     finally:
         if run.poll() is None:
             os.killpg(run.pid, signal.SIGKILL)
-    assert run.returncode != 0
+    return run.returncode, processes
+
+
+def test_an_interrupted_run_picks_up_where_it_stopped(sessions, local_run, tmp_path):
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "pipeline.cli", "study", "run", str(sessions / "sessions"), "--out",
+               str(out), "--trials", "10", "--workers", "1"]
+    # killed outright once a first recording is detected: its worker exits by itself
+    code, processes = _interrupt(command, lambda _: any(out.glob("*/canonical.detections.parquet")), "kill")
+    assert code == -signal.SIGKILL and len(processes) >= 2  # the run and its worker
     _wait_for(lambda: _gone(processes), 30, "the cluster's processes to exit")
-    assert not (out / "study").exists()  # nothing half-written: the study folder comes last
     [first] = [path.parent.name for path in out.glob("*/canonical.detections.parquet")]
+    assert not (out / "study").exists()  # the study folder comes last: nothing half-written
+    # Ctrl-C as soon as the next run has its cluster: it stops, cancels and closes it
+    code, processes = _interrupt(command, lambda printed: any("local cluster" in line for line in printed),
+                                 "ctrl-c")
+    assert code != 0
+    _wait_for(lambda: _gone(processes), 30, "the cluster's processes to exit")
+    assert not (out / "study").exists()
     code, _ = _study_run(sessions, out, "--workers", "1")
     assert code == 1
     assert _row(_status(out), first, "detect", "canonical").state == "up to date"

@@ -557,7 +557,11 @@ def _collect(future: Any, spec: TaskSpec, futures: dict[str, Any]) -> TaskRecord
     upstream = [futures[k] for k in spec.needs]
     if any(f.status != "finished" for f in upstream):
         return replace(base, state=NOT_RUN, error="a task before it could not run")
-    return replace(base, error=one_line(future.exception()))
+    try:
+        exc = future.exception()
+    except BaseException as cancelled:  # a cancelled future raises instead
+        exc = cancelled
+    return replace(base, error=one_line(exc))
 
 
 def _in_status_order(plans: Sequence[SessionPlan], known: Sequence[TaskRecord],
