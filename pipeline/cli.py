@@ -170,7 +170,8 @@ def _job_args(job: argparse.ArgumentParser, *, study_flag: str = "--study", salv
         job.add_argument("--salvage", action="store_true",
                          help="keep the readable prefix of a truncated or corrupt video")
     if workers:
-        job.add_argument("--workers", type=int, default=2, help="detection processes (default 2)")
+        job.add_argument("--workers", type=int, default=2,
+                         help="worker processes (default 2; they split the detection)")
     if transfer:
         _transfer_args(job)
     _study_arg(job, study_flag)
