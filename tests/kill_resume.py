@@ -74,16 +74,25 @@ def census(trace: Path) -> list[tuple[int, str, str]]:
 
 
 def kill_count(events: list[tuple[int, str, str]], point: Point) -> int:
-    """The per-process event number to kill at."""
+    """The per-process event number to kill at (a fraction), or the run-wide number of the
+    labelled event (a study run's tasks land on any of its worker processes)."""
     mine = [(pid, label) for pid, name, label in events if name == point.point]
     if isinstance(point.pick, float):
         busiest = max(Counter(pid for pid, _ in mine).values())
         return max(1, min(busiest, round(point.pick * busiest)))
     label, _, k = point.pick.partition("#")
-    pid = mine[0][0]  # labelled points: the command's own process
-    own = [lab for p, lab in mine if p == pid]
-    hits = [n for n, lab in enumerate(own, start=1) if lab == label]
-    return hits[int(k or 1) - 1]
+    hits = [lab for _, lab in mine if lab == label]
+    assert len(hits) >= int(k or 1), f"the clean run has {len(hits)} {point.point} events of {label}"
+    return int(k or 1)
+
+
+def kill_env(events: list[tuple[int, str, str]], point: Point, counter: Path) -> dict[str, str]:
+    """The environment that kills the run at `point` (faults.py: PIPELINE_KILL_AT)."""
+    n = kill_count(events, point)
+    if isinstance(point.pick, float):
+        return {"PIPELINE_KILL_AT": f"{point.point}={n}"}
+    label = point.pick.partition("#")[0]
+    return {"PIPELINE_KILL_AT": f"{point.point}@{label}={n}", "PIPELINE_KILL_COUNTER": str(counter)}
 
 
 def session_processes(sid: int) -> list[int]:
@@ -161,6 +170,18 @@ def _rrd(path: Path, out: Path) -> dict[str, list[Any]]:
     return rows
 
 
+STATUS = Path("study", "status.parquet")
+
+
+def _status(frame: pd.DataFrame) -> pd.DataFrame:
+    """What a study run's status must keep across a resumption: the same tasks, each succeeded
+    (done by this run or up to date from the killed one), failed or not run, with the same
+    error. Times, durations and workers are the run's own."""
+    kept = frame[["session", "participant", "recording", "stage", "error"]].copy()
+    kept["state"] = frame.state.replace({"done": "succeeded", "up to date": "succeeded"})
+    return kept
+
+
 def snapshot(out: Path) -> dict[str, Any]:
     """Every output file's content (temporaries left out), comparable across output folders."""
     found: dict[str, Any] = {}
@@ -170,7 +191,10 @@ def snapshot(out: Path) -> dict[str, Any]:
             continue
         if path.suffix == ".parquet":
             provenance = json.loads((pq.read_schema(path).metadata or {})[PROVENANCE_KEY])
-            found[str(relative)] = (pd.read_parquet(path), _normal(provenance, out))
+            frame = pd.read_parquet(path)
+            if relative == STATUS:
+                frame = _status(frame)
+            found[str(relative)] = (frame, _normal(provenance, out))
         elif path.suffix == ".mcap":
             found[str(relative)] = _mcap(path, out)
         elif path.suffix == ".json":

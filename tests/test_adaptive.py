@@ -226,9 +226,11 @@ def test_study_run_cross_validates_like_study_reproduce(sessions, capsys):
     out, reproduced = root / "run", root / "reproduced"
     assert main(["study", "run", str(root / "sessions"), "--out", str(out), "--trials", "5",
                  "--study", str(given), "--adaptive"]) == 0
-    printed = capsys.readouterr().out
-    assert printed.replace("\n", "").count(f"adaptive: hyperparameters from {given}") == 3  # wrapped
-    assert "not cross-validated" in printed
+    capsys.readouterr()
+    status = pd.read_parquet(out / "study" / "status.parquet")
+    transfers = status[status.stage == "transfer"].detail.tolist()
+    assert len(transfers) == 3 and all(f"adaptive: hyperparameters from {given}" in d for d in transfers)
+    assert all("not cross-validated" in d for d in transfers)
     chosen = pd.read_parquet(out / "P01" / "hyperparameters.parquet")
     assert chosen[["participant", "temperature", "prior_width", "source", "training_participants"]
                   ].values.tolist() == [["P01", 300.0, 2.0, "study.toml", 0]]

@@ -121,7 +121,8 @@ def test_study_run_writes_the_study_over_the_sessions_that_succeeded(study, tmp_
     code, lines, err = run("study", "run", str(sessions), "--out", str(out), "--trials", "5")
     assert code == 1 and err == ""
     assert "detect P02 actual: failed" in line(lines, "detect P02 actual")
-    assert any("P02" in text and "left out of the study tables" in text for text in lines)
+    assert any("study tables over 2 of 3 sessions; left out: P02 (detect actual failed: error: " in text
+               for text in lines)
     weights = pd.read_parquet(out / "study" / "weights.parquet")
     assert sorted(set(weights.participant)) == ["P01", "P03"]
     assert not (out / "P02" / "weights.parquet").exists()

@@ -22,6 +22,7 @@ from tests.kill_resume import (
     assert_same_outputs,
     census,
     kill_count,
+    kill_env,
     leftovers,
     run,
     snapshot,
@@ -117,7 +118,7 @@ def test_kill_and_resume(point, clean_runs, tmp_path):
     argv, out, clean, events = clean_runs(point.command)
     shutil.rmtree(out)  # the same OUT as the clean run: provenance names its paths
     n = kill_count(events, point)
-    process = start(argv, tmp_path / "killed.log", PIPELINE_KILL_AT=f"{point.point}={n}")
+    process = start(argv, tmp_path / "killed.log", **kill_env(events, point, tmp_path / "kill-counter"))
     assert process.wait(timeout=900) == -signal.SIGKILL, (tmp_path / "killed.log").read_text()[-2000:]
     alive = survivors(process)
     code, log = run(argv, tmp_path / "rerun.log")

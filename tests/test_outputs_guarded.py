@@ -30,7 +30,14 @@ from pipeline import __version__
 from pipeline.cli import main
 from pipeline.io import atomic
 from pipeline.io.atomic import atomic_path, staged_directory, write_text_atomic
-from pipeline.io.layout import ANNOTATIONS_TOPIC, DETECTIONS_TOPIC, FIGURES_DIR, OUTPUT_MARKER, STUDY_TABLES
+from pipeline.io.layout import (
+    ANNOTATIONS_TOPIC,
+    DETECTIONS_TOPIC,
+    FIGURES_DIR,
+    OUTPUT_MARKER,
+    STUDY_STATUS,
+    STUDY_TABLES,
+)
 from pipeline.io.tables import write_table
 from pipeline.simulate.study import simulate_study
 from tests.video_fixtures import write_video
@@ -228,7 +235,7 @@ def test_study_run_guards_its_study_folder_and_run_keeps_other_files(annotated, 
     (out / "study" / OUTPUT_MARKER).unlink()  # an earlier version's study folder: parquet + study.rrd
     assert main(argv) == 0
     assert sorted(p.name for p in (out / "study").iterdir()) == sorted(
-        [OUTPUT_MARKER, FIGURES_DIR, "study.rrd", *(f"{t}.parquet" for t in STUDY_TABLES)])
+        [OUTPUT_MARKER, FIGURES_DIR, "study.rrd", *(f"{t}.parquet" for t in (*STUDY_TABLES, STUDY_STATUS))])
     (out / "study" / "draft.md").write_text("my analysis")
     weights = (out / "P01" / "weights.parquet").stat()
     capsys.readouterr()
@@ -505,8 +512,9 @@ def test_a_failed_mcap_rewrite_leaves_segment_to_be_redone(study, tmp_path, monk
 def test_a_failed_detect_quality_write_leaves_detect_to_be_redone(study, tmp_path, monkeypatch):
     """detect.json is written before detections.parquet, the file the up-to-date check reads.
     (The detector and its MCAP writer are stand-ins: this is about the order of the commits.)"""
+    from types import SimpleNamespace
+
     import pipeline.detect
-    from pipeline.detect import DetectResult
     from pipeline.jobs import detect_session, ingest_session
     from pipeline.jobs import session as jobs_session
     from pipeline.model.session import load_session
@@ -515,7 +523,10 @@ def test_a_failed_detect_quality_write_leaves_detect_to_be_redone(study, tmp_pat
     session = load_session(video_session(tmp_path / "session"), study)
     out = tmp_path / "out"
     ingest_session(session, out)
-    result = DetectResult(canonical_script()[0].detections(), [], {"frames": 10, "rejected": {}})
+    detections = canonical_script()[0].detections()
+    quality = {"frames": 10, "rejected": {}, "accepted": int(detections.accepted.sum()),
+               "detections": len(detections)}
+    result = SimpleNamespace(detections=detections, homographies=[], close=lambda: None, quality=quality)
     monkeypatch.setattr(pipeline.detect, "detect_recording", lambda *args, **kwargs: result)
     monkeypatch.setattr(pipeline.detect, "write_detections", lambda mcap, result, target, provenance:
                         write_table(result.detections, "detections", target, provenance=provenance))

@@ -366,7 +366,8 @@ def test_study_run_and_reproduce_hints_run(synthetic_results, tmp_path):
     hints = printed_hints(text)
     serving = [h for h in hints if h.endswith("--serve")]
     queries = [h for h in hints if " query " in h]
-    assert len(serving) == 3 and len(queries) == 2 * 2 + 2  # per session (no video): 2 queries, 1 viewer
+    # study run prints the study's outputs, not each session's (`study status` lists those)
+    assert len(serving) == 1 and len(queries) == 1 + 1
     for line in queries:
         assert_program_exists(line)
         result = run_hint(line)

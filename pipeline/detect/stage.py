@@ -53,18 +53,22 @@ __all__ = ["ANNOTATIONS_TOPIC", "DETECTIONS_TOPIC", "REASONS", "ChunkResult", "C
            "mark_duplicates", "merge_chunks", "plan_chunks", "teleports", "write_detections"]
 
 Progress = Callable[[int, int | None], None]
+# runner(job, specs, *, workers, progress) -> the chunks' results in plan order (`run_chunks`)
+ChunkRunner = Callable[..., Iterator[ChunkResult]]
 
 
 def detect_recording(mcap_path: str | Path, study: Study, *, task: str, participant: str,
                      config: DetectorConfig | None = None, workers: int = 2,
-                     progress: Progress | None = None, spill_dir: str | Path | None = None) -> DetectResult:
+                     progress: Progress | None = None, spill_dir: str | Path | None = None,
+                     runner: ChunkRunner | None = None) -> DetectResult:
     """Detect, track and vet every tag of one recording.
 
     `config` defaults to the study's `[detector]` table. The chunks of
     `plan_chunks(mcap, chunk_s=config.chunk_s)` run in `workers` local processes
     (here, one after the other, when 1); the result is the same for any `workers`.
     With `spill_dir`, chunk results go to a private folder there instead of memory;
-    call `result.close()` when done with the result.
+    call `result.close()` when done with the result. `runner` replaces the local processes
+    (`run_chunks`'s signature; a study run's submits each chunk as a Dask task).
     """
     config = config or study.detector
     mcap_path = Path(mcap_path)
@@ -74,7 +78,7 @@ def detect_recording(mcap_path: str | Path, study: Study, *, task: str, particip
     chunks: list[ChunkResult] | SpilledChunks = (
         SpilledChunks(spill_dir, mcap_path.stem) if spill_dir is not None else [])
     try:
-        results = run_chunks(job, specs, workers=max(1, workers), progress=progress)
+        results = (runner or run_chunks)(job, specs, workers=max(1, workers), progress=progress)
         with contextlib.closing(results):
             for chunk in results:
                 chunks.append(chunk)

@@ -36,6 +36,8 @@ FIGURES_DIR = "figures"  # beside the study tables: OUT/figures/, OUT/study/figu
 PARTICIPANT_TABLES = ("ratings", "explanations", "demonstrations", "weights", "predictions")
 SUMMARY_TABLES = ("summary", "tests")
 STUDY_TABLES = PARTICIPANT_TABLES + SUMMARY_TABLES
+# One row per (session, recording, stage) of a study run, in OUT/study/ beside the tables.
+STUDY_STATUS = "status"
 
 # The marker a command that replaces a folder whole leaves in it (pipeline name, version, the
 # files it wrote): such a folder may be replaced again; any other non-empty folder is refused.

@@ -1,5 +1,5 @@
-"""`pipeline run` and `pipeline study run`: the stages of a session in order, and every
-session of a study folder; what the command line prints comes back as data.
+"""`pipeline run`: the stages of a session in order; what the command line prints comes
+back as data. (`pipeline study run` is `pipeline.jobs.study`.)
 
 The CLI passes `on_stage` to print each stage's outcomes as they happen and a progress
 factory for the bars; nothing here prints.
@@ -15,7 +15,6 @@ from typing import Any
 import pandas as pd
 
 from pipeline.io.layout import ACTIONS, STUDY_DIR, STUDY_REVIEW_FILE, TRUTH_WEIGHTS_FILE, table_file
-from pipeline.io.outputs import check_replaceable
 from pipeline.jobs.session import (
     ProgressFactory,
     RecordingOutcome,
@@ -27,9 +26,7 @@ from pipeline.jobs.session import (
     recording_dir,
     review_session,
     segment_session,
-    session_folders,
     transfer_or_skip,
-    write_study_outputs,
 )
 from pipeline.model.errors import InputError
 from pipeline.model.session import Session, load_session, require_files
@@ -216,45 +213,6 @@ def study_toml_args(study: Study) -> list[str | Path]:
     if study.source is None or Path(study.source) == default:
         return []
     return ["--study-toml", Path(study.source)]
-
-
-@dataclass
-class StudyRun:
-    sessions: list[SessionRun]
-    study_dir: Path | None = None
-    tables: dict[str, pd.DataFrame] | None = None
-    left_out: list[str] = field(default_factory=list)  # with a questionnaire, but no transfer
-
-    @property
-    def exit_code(self) -> int:
-        return max((s.exit_code for s in self.sessions), default=0)
-
-
-def run_study(study: Study, sessions_dir: Path, options: RunOptions, *,
-              progress: ProgressFactory | None = None, on_stage: OnStage | None = None,
-              on_session: Callable[[Session, Path], None] | None = None) -> StudyRun:
-    """`run_session` for every session folder, then the study tables over those with a
-    questionnaire (OUT/study/)."""
-    folders = session_folders(sessions_dir)
-    if not folders:
-        raise InputError(sessions_dir, None, "no session folders (*/session.toml) found")
-    # OUT/study is replaced whole at the end: refuse it now, not after every session has run.
-    check_replaceable(options.out / STUDY_DIR, inputs=[sessions_dir, study.source, *folders])
-    result = StudyRun([])
-    for folder in folders:
-        session = prepare_session(folder, study, render_progress=progress)
-        if on_session:
-            on_session(session, folder)
-        result.sessions.append(run_session(study, session, options, progress=progress,
-                                           on_stage=on_stage))
-    joined = [s.session for s in result.sessions if s.tables is not None]
-    result.left_out = [s.session.participant for s in result.sessions
-                       if s.tables is None and s.session.questionnaire is not None]
-    if joined:
-        result.study_dir, result.tables = write_study_outputs(
-            options.out, [s.participant for s in joined], [s.manifest for s in joined],
-            config=options.study_transfer or options.transfer, study=study)
-    return result
 
 
 def review_study_tables(out: Path) -> Path:

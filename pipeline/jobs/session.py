@@ -114,13 +114,18 @@ def _video_digest(path: Path, cache: dict[tuple[Path, int, int], str]) -> str:
 
 
 def ingest_session(session: Session, out_dir: Path, *, salvage: bool = False, force: bool = False,
-                   progress: ProgressFactory | None = None) -> list[RecordingOutcome]:
-    """Ingest every video recording; a failing recording does not stop the others."""
+                   progress: ProgressFactory | None = None,
+                   tasks: Iterable[str] | None = None) -> list[RecordingOutcome]:
+    """Ingest every video recording (or those of `tasks`); a failing recording does not stop
+    the others."""
     from pipeline.ingest import ingest_recording
 
     outcomes = []
     digests: dict[tuple[Path, int, int], str] = {}
+    wanted = None if tasks is None else set(tasks)
     for task, recording in session.recordings.items():
+        if wanted is not None and task not in wanted:
+            continue
         if recording.video is None:
             outcomes.append(RecordingOutcome(task, recording.demonstration, "no video",
                                              "hand-annotated demonstration"))
@@ -213,10 +218,10 @@ def _damage_note(quality: dict[str, Any]) -> str:
 
 def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool = False,
                    workers: int = 2, progress: ProgressFactory | None = None,
-                   tasks: Iterable[str] | None = None) -> list[RecordingOutcome]:
+                   tasks: Iterable[str] | None = None, runner: Any = None) -> list[RecordingOutcome]:
     """Detect tags in every ingested recording (or those of `tasks`); a recording detect cannot
     use is a failed outcome and the others go on. A missing MCAP is bad input (exit 2), found
-    before any work."""
+    before any work. `runner` runs the chunks (default: `workers` local processes)."""
     from pipeline.detect import detect_recording, write_detections
 
     study.require_rig()
@@ -235,7 +240,8 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
             continue
         try:
             result = detect_recording(mcap, study, task=task, participant=session.participant, config=config,
-                                      workers=workers, spill_dir=mcap.parent,  # chunk results on disk
+                                      workers=workers, runner=runner,
+                                      spill_dir=mcap.parent,  # chunk results on disk
                                       progress=progress(f"detect {session.participant} {task}")
                                       if progress else None)
         except InputError as exc:
@@ -405,6 +411,32 @@ def transfer_or_skip(study: Study, session: Session, out_dir: Path, *, config: T
     tables = transfer_session(study, session, out_dir, config=config)
     return (RecordingOutcome(label, folder, "written", f"{len(STUDY_TABLES)} tables", stage="transfer"),
             tables)
+
+
+# ---------------------------------------------------------------- one recording
+# The study run's tasks: the session loops above, on one recording.
+
+
+def ingest_one(session: Session, task: str, out_dir: Path, *, salvage: bool = False,
+               force: bool = False) -> RecordingOutcome:
+    [outcome] = ingest_session(session, out_dir, salvage=salvage, force=force, tasks=[task])
+    return outcome
+
+
+def detect_one(study: Study, session: Session, task: str, out_dir: Path, *, force: bool = False,
+               runner: Any = None) -> RecordingOutcome:
+    """One recording's detection; its chunks run through `runner` (`pipeline.detect.pool.run_chunks`'s
+    signature: a Dask worker cannot start a pool, its processes are daemonic, so a study run passes
+    one that submits the chunks as Dask tasks), here one after the other without one."""
+    [outcome] = detect_session(study, session, out_dir, force=force, workers=1, tasks=[task],
+                               runner=runner)
+    return outcome
+
+
+def segment_one(study: Study, session: Session, task: str, out_dir: Path, *,
+                force: bool = False) -> RecordingOutcome:
+    [outcome] = segment_session(study, session, out_dir, force=force, tasks=[task])
+    return outcome
 
 
 def _table_or_none(path: Path) -> pd.DataFrame | None:
