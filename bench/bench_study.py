@@ -130,11 +130,23 @@ class Costs:
 
 
 def occupancy(status: pd.DataFrame) -> tuple[float, float]:
-    """(busy share of the workers over the run's task span, CPU cores the workers got)."""
+    """(busy share of the workers over the run's task span, CPU cores the workers got).
+
+    A worker is busy while any of its tasks runs: the union of their intervals, since a detect
+    task waiting for its chunk tasks overlaps them (and other tasks) on its worker."""
     ran = status[status.start.notna()]
     span = (ran.end.max() - ran.start.min()).total_seconds()
-    workers = ran.worker.nunique()
-    return float(ran.duration_s.sum() / (workers * span)), float(ran.cpu_s.sum() / span)
+    busy = 0.0
+    for _, tasks in ran.groupby("worker"):
+        end = None
+        for start, stop in sorted(zip(tasks.start, tasks.end, strict=True)):
+            if end is None or start > end:
+                busy += (stop - start).total_seconds()
+                end = stop
+            elif stop > end:
+                busy += (stop - end).total_seconds()
+                end = stop
+    return float(busy / (ran.worker.nunique() * span)), float(ran.cpu_s.sum() / span)
 
 
 def measure_costs(status: pd.DataFrame, folder: Path, out: Path) -> Costs:
@@ -166,7 +178,9 @@ def measure_costs(status: pd.DataFrame, folder: Path, out: Path) -> Costs:
 def makespan(costs: Costs, participants: int, workers: int, overhead_s: float) -> float:
     """List scheduling of the study's graph on `workers` workers, longest recordings first.
 
-    Each recording is one chain (ingest, detect, segment: it runs on one worker at a time);
+    Each recording is one chain (ingest, detect, segment: it runs on one worker at a time; the
+    detect chunks' spreading over workers is not modelled, so with fewer recordings than
+    workers this overestimates);
     a session's transfer + review wait for both of its recordings; the study tables for all.
     Every task pays `overhead_s` (one scheduler round trip)."""
     chain = {task: m * sum(costs.per_minute[s] for s in ("ingest", "detect", "segment")) + 3 * overhead_s
