@@ -117,6 +117,13 @@ def clean_runs(sessions):
 def test_kill_and_resume(point, clean_runs, tmp_path):
     argv, out, clean, events = clean_runs(point.command)
     shutil.rmtree(out)  # the same OUT as the clean run: provenance names its paths
+    if point.point == "swap":  # only a run over an existing study folder swaps it: one run first
+        code, log = run(argv, tmp_path / "first.log")
+        assert code == 0, log
+        trace = tmp_path / "census.txt"  # the census of a run over that OUT
+        code, log = run(argv, tmp_path / "second.log", PIPELINE_FAULT_TRACE=str(trace))
+        assert code == 0, log
+        events = census(trace)
     n = kill_count(events, point)
     process = start(argv, tmp_path / "killed.log", **kill_env(events, point, tmp_path / "kill-counter"))
     assert process.wait(timeout=900) == -signal.SIGKILL, (tmp_path / "killed.log").read_text()[-2000:]
