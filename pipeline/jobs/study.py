@@ -68,6 +68,9 @@ SUCCEEDED = (DONE, UP_TO_DATE)
 
 CONNECT_TIMEOUT_S = 30
 WAIT_FOR_WORKERS_S = 120
+# Chunk tasks before any stage task (whose priority is its video's size in MB): a detect task
+# that has submitted its chunks waits, holding a thread, until they are done, so they go first.
+CHUNK_PRIORITY = 2**40
 
 
 @dataclass(frozen=True)
@@ -335,7 +338,7 @@ class DaskChunks:
         token = uuid.uuid4().hex[:8]
         with worker_client() as client:
             futures = [client.submit(_chunk_task, job, spec, key=f"detect-chunk-{token}-{spec.index}",
-                                     pure=False, priority=spec.frames) for spec in specs]
+                                     pure=False, priority=CHUNK_PRIORITY + spec.frames) for spec in specs]
             try:
                 for future in futures:
                     result, worker, cpu = future.result()
