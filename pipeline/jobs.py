@@ -20,7 +20,7 @@ from pipeline.errors import InputError
 from pipeline.io.atomic import write_text_atomic
 from pipeline.io.mcap_video import read_recording_metadata
 from pipeline.io.provenance import provenance, sha256_file
-from pipeline.io.tables import read_provenance
+from pipeline.io.tables import read_provenance, write_table
 from pipeline.join import JoinedStudy
 from pipeline.session import MANIFEST, Recording, Session
 from pipeline.study import Study
@@ -251,8 +251,9 @@ def transfer_session(study: Study, session: Session, out_dir: Path,
         rec = session.recordings[task]
         sources[f"{task}_demonstration"] = rec.demonstration or output_path(
             out_dir, session, task, "actions.parquet")
-    write_study_tables(recording_dir(out_dir, session), joined, tables,
-                       provenance(sources, config.as_dict(), "transfer"))
+    record = provenance(sources, config.as_dict(), "transfer")
+    write_study_tables(recording_dir(out_dir, session), joined, tables, record)
+    write_table(tables.features, "features", recording_dir(out_dir, session) / "features.parquet", record)
     return tables
 
 

@@ -38,6 +38,9 @@ class ParticipantTransfer:
     participant: str
     fits: dict[str, FitResult]
     predictions: dict[str, StepPredictions]  # methods and baselines
+    # task key -> the demonstrated sequence (T,) and the features (T, 6) of the state each step reaches
+    sequences: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    features: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,7 @@ class TransferTables:
     summary: pd.DataFrame
     tests: pd.DataFrame
     participants: list[ParticipantTransfer] = field(repr=False)
+    features: pd.DataFrame = field(default_factory=pd.DataFrame, repr=False)  # the `features` table
 
 
 def transfer_participant(study: Study, data: ParticipantData,
@@ -64,7 +68,10 @@ def transfer_participant(study: Study, data: ParticipantData,
     predictions["random_weights"] = random_weights(
         actual, phi_actual, data.actual_sequence,
         participant_rng(config.seed, data.participant), config.trials)
-    return ParticipantTransfer(data.participant, fits, predictions)
+    sequences = {study.canonical_task: data.canonical_sequence, study.actual_task: data.actual_sequence}
+    features = {study.canonical_task: phi_canonical[canonical.path(data.canonical_sequence)[1:]],
+                study.actual_task: phi_actual[actual.path(data.actual_sequence)[1:]]}
+    return ParticipantTransfer(data.participant, fits, predictions, sequences, features)
 
 
 def _weights_rows(result: ParticipantTransfer) -> list[dict[str, object]]:
@@ -87,8 +94,14 @@ def _prediction_rows(result: ParticipantTransfer) -> list[dict[str, object]]:
     return rows
 
 
+def _feature_rows(result: ParticipantTransfer) -> list[dict[str, object]]:
+    return [{"participant": result.participant, "task": task, "step": step, "action_id": int(action),
+             **dict(zip(FEATURE_NAMES, map(float, result.features[task][step]), strict=True))}
+            for task, sequence in result.sequences.items() for step, action in enumerate(sequence)]
+
+
 def tabulate(results: list[ParticipantTransfer], config: TransferConfig) -> TransferTables:
-    """Per-participant results -> the four study tables."""
+    """Per-participant results -> the four study tables, and the `features` table."""
     weights = pd.DataFrame([row for r in results for row in _weights_rows(r)],
                            columns=["participant", "method", *FEATURE_NAMES, "iterations",
                                     "converged"])
@@ -96,7 +109,9 @@ def tabulate(results: list[ParticipantTransfer], config: TransferConfig) -> Tran
                                columns=["participant", "method", "step", "true_action",
                                         "predicted", "accuracy", "q_values"])
     summary, tests = summarise_predictions(predictions, config.methods)
-    return TransferTables(weights, predictions, summary, tests, results)
+    features = pd.DataFrame([row for r in results for row in _feature_rows(r)],
+                            columns=["participant", "task", "step", "action_id", *FEATURE_NAMES])
+    return TransferTables(weights, predictions, summary, tests, results, features)
 
 
 def summarise_predictions(predictions: pd.DataFrame,
