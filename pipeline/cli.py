@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import sys
 from collections.abc import Callable, Sequence
@@ -359,37 +358,59 @@ def cmd_study_run(args: argparse.Namespace) -> int:
 
 
 def cmd_review(args: argparse.Namespace) -> int:
-    from pipeline.review import open_viewer, serve, write_study_review
+    """Write the review (and --open it); --serve only serves what is already written."""
+    from pipeline.review import open_viewer, write_study_review
 
     study = load_study(args.study)
     if args.study_out is not None:
         folder = args.study_out / "study" if (args.study_out / "study").is_dir() else args.study_out
-        tables = {}
-        for name in ("predictions", "weights"):
-            path = folder / f"{name}.parquet"
-            if not path.is_file():
-                raise InputError(path, None, "missing: run `pipeline study run` or `study reproduce`")
-            tables[name] = pd.read_parquet(path)
-        path = write_study_review(tables["predictions"], tables["weights"], folder / "study.rrd")
+        sources = [folder / f"{name}.parquet" for name in ("predictions", "weights")]
+        path, refresh = folder / "study.rrd", f"pipeline review --study {args.study_out}"
+        if not args.serve:
+            for source in sources:
+                if not source.is_file():
+                    raise InputError(source, None, "missing: run `pipeline study run` or `study reproduce`")
+            path = write_study_review(*(pd.read_parquet(s) for s in sources), path)
     elif args.session is not None:
-        from pipeline.jobs import review_session
+        from pipeline.jobs import review_path, review_session, review_sources
+        from pipeline.session import load_session
 
-        session = prepare_session(args.session, study)
-        result = review_session(study, session, args.out)
-        for warning in result.warnings:
-            console.print(f"[yellow]note:[/] {warning}")
-        path = result.path
+        refresh = f"pipeline review {args.session} --out {args.out}"
+        if args.serve:
+            session = load_session(args.session, study, check_files=False)
+            path, sources = review_path(args.out, session), review_sources(args.out, session)
+        else:
+            result = review_session(study, prepare_session(args.session, study), args.out)
+            for warning in result.warnings:
+                console.print(f"[yellow]note:[/] {warning}")
+            path = result.path
     else:
         raise InputError(None, "review", "give a SESSION or --study OUT")
+    if args.serve:
+        return serve_review(path, sources, refresh)
     console.print(f"review written: {path}")
     if args.open:
-        console.print(open_viewer(path))
-    elif args.serve:
-        with serve(path) as viewer:
-            console.print(f"serving {path} on 127.0.0.1 only: {viewer.url}  (Ctrl-C to stop)")
-            with contextlib.suppress(KeyboardInterrupt):
-                viewer.process.wait()
+        console.print(open_viewer(path, serve_command=f"{refresh} --serve"))
     return 0
+
+
+def serve_review(path: Path, sources: list[Path], refresh: str) -> int:
+    """Serve an existing review on 127.0.0.1 until Ctrl-C or SIGTERM; never write it."""
+    from pipeline.review import serve, stale_inputs, wait_until_stopped
+
+    if not path.is_file():
+        raise InputError(path, None, f"missing: run `{refresh}` first (--serve only serves)")
+    stale = stale_inputs(path, sources)
+    if stale:
+        more = f" (and {len(stale) - 1} more)" if len(stale) > 1 else ""
+        console.print(f"[yellow]note:[/] {path} is older than {stale[0]}{more}: it does not show "
+                      f"their latest contents; refresh it with `{refresh}`", soft_wrap=True)
+    with serve(path) as viewer:
+        console.print(f"serving {path} on 127.0.0.1 only: {viewer.url}", soft_wrap=True)
+        console.print("nothing leaves this machine; Ctrl-C (or SIGTERM) stops the server", soft_wrap=True)
+        outcome = wait_until_stopped(viewer)
+    console.print(outcome)
+    return 0 if outcome.startswith("stopped") else 1
 
 
 def print_run_summary(study: Study, session: Session, out: Path, tables: TransferTables | None,

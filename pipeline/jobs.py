@@ -273,15 +273,28 @@ def review_inputs(study: Study, session: Session, out_dir: Path) -> Any:
             _table_or_none(output_path(out_dir, session, task, "detections.parquet")),
             _table_or_none(output_path(out_dir, session, task, "actions.parquet")))
     return ReviewInputs(study, session.participant, recordings,
-                        **{name: _table_or_none(folder / f"{name}.parquet") for name in
-                           ("predictions", "weights", "ratings", "explanations", "demonstrations")})
+                        **{name: _table_or_none(folder / f"{name}.parquet") for name in REVIEW_TABLES})
+
+
+REVIEW_TABLES = ("predictions", "weights", "ratings", "explanations", "features")
+
+
+def review_path(out_dir: Path, session: Session) -> Path:
+    return recording_dir(out_dir, session) / "review.rrd"
+
+
+def review_sources(out_dir: Path, session: Session) -> list[Path]:
+    """The files a session's review.rrd is made from (those that exist or may)."""
+    folder = recording_dir(out_dir, session)
+    per_task = [output_path(out_dir, session, task, kind) for task in session.recordings
+                for kind in ("mcap", "detections.parquet", "actions.parquet")]
+    return per_task + [folder / f"{name}.parquet" for name in REVIEW_TABLES]
 
 
 def review_session(study: Study, session: Session, out_dir: Path) -> Any:
     from pipeline.review import write_review
 
-    return write_review(review_inputs(study, session, out_dir),
-                        recording_dir(out_dir, session) / "review.rrd")
+    return write_review(review_inputs(study, session, out_dir), review_path(out_dir, session))
 
 
 # ---------------------------------------------------------------- the study

@@ -6,30 +6,48 @@ import os
 
 os.environ["CI"] = "1"  # Rerun sends anonymous usage data unless CI is set: before importing it
 
+import contextlib
+import shutil
+import signal
 import subprocess
+import sys
+import time
 import urllib.request
 from collections import defaultdict
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import av
 import numpy as np
 import pandas as pd
-import psutil
+import pyarrow as pa
 import pytest
+import rerun as rr
 from rerun.chunk import RrdReader
+from rerun.components import LineStrip2DBatch, VideoSampleBatch
 
-from pipeline import review
+from pipeline.cli import main
 from pipeline.errors import InputError
 from pipeline.io.mcap_video import iter_video_messages
 from pipeline.reproduce import reproduce
-from pipeline.review import RecordingInputs, ReviewInputs, write_review, write_study_review
+from pipeline.review import (
+    RecordingInputs,
+    ReviewInputs,
+    ReviewResult,
+    viewer,
+    write_review,
+    write_study_review,
+)
+from pipeline.review import recording as review
 from pipeline.simulate.study import simulate_study
 from pipeline.study import Study
+from pipeline.transfer.features import FEATURE_NAMES
 from pipeline.transfer.stage import TransferConfig
 from pipeline.video.ingest import ingest_recording
+from tests.procs import alive, descendants, listening, needs_proc
 from tests.video_fixtures import garbage, truncate, write_video
 
+ROOT = Path(__file__).resolve().parents[1]
 FRAMES = {"canonical": 36, "actual": 48}
 PARTICIPANT = "P01"
 CI_ENV = {**os.environ, "CI": "1"}
@@ -49,7 +67,8 @@ def tables(study: Study, tmp_path_factory: pytest.TempPathFactory) -> dict[str, 
     root = tmp_path_factory.mktemp("study")
     simulate_study(study, root / "data", 2, seed=0)
     result = reproduce(study, root / "data", root / "out", TransferConfig(trials=5))
-    return {name: pd.read_parquet(path) for name, path in result.files.items()}
+    tables = {name: pd.read_parquet(path) for name, path in result.files.items()}
+    return {**tables, "features": result.tables.features}
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +126,7 @@ def inputs(study: Study, mcaps: dict[str, Path], tables: dict[str, pd.DataFrame]
     return ReviewInputs(study=study, participant=PARTICIPANT, recordings=recordings,
                         predictions=tables["predictions"], weights=tables["weights"],
                         ratings=tables["ratings"], explanations=tables["explanations"],
-                        demonstrations=tables["demonstrations"])
+                        features=tables["features"])
 
 
 def review_role(study: Study, task: str) -> str:
@@ -115,7 +134,7 @@ def review_role(study: Study, task: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def written(inputs: ReviewInputs, tmp_path_factory: pytest.TempPathFactory) -> review.ReviewResult:
+def written(inputs: ReviewInputs, tmp_path_factory: pytest.TempPathFactory) -> ReviewResult:
     return write_review(inputs, tmp_path_factory.mktemp("review") / PARTICIPANT / "review.rrd")
 
 
@@ -128,7 +147,7 @@ def read_rrd(path: Path) -> dict[str, list[dict]]:
 
 
 @pytest.fixture(scope="module")
-def rrd(written: review.ReviewResult) -> dict[str, list[dict]]:
+def rrd(written: ReviewResult) -> dict[str, list[dict]]:
     return read_rrd(written.path)
 
 
@@ -145,7 +164,7 @@ def as_ns(value: object) -> int:
 # --------------------------------------------------------------------------- participant review
 
 
-def test_entity_paths_and_warnings(written: review.ReviewResult, rrd: dict[str, list[dict]]) -> None:
+def test_entity_paths_and_warnings(written: ReviewResult, rrd: dict[str, list[dict]]) -> None:
     assert written.warnings == ()
     assert "/review/missing" not in rrd
     for role in ("canonical", "actual"):
@@ -156,17 +175,17 @@ def test_entity_paths_and_warnings(written: review.ReviewResult, rrd: dict[str, 
     for method in review.METHODS:
         assert {f"/predictions/{method}/{s}" for s in ("accuracy", "row", "log")} <= set(rrd)
     assert "/predictions/random_actions/q_values" not in rrd  # it has no Q-values
-    assert {f"/weights/paper/{f}" for f in review.FEATURE_NAMES} <= set(rrd)
-    assert {f"/canonical/features/{f}" for f in review.FEATURE_NAMES} <= set(rrd)
-    assert {"/participant/ratings/canonical/table", "/participant/explanations/actual"} <= set(rrd)
+    assert {f"/weights/paper/{f}" for f in FEATURE_NAMES} <= set(rrd)
+    assert {f"/canonical/features/{f}" for f in FEATURE_NAMES} <= set(rrd)
+    assert {"/participant/ratings/canonical/table", "/participant/explanations"} <= set(rrd)
 
 
-def test_timelines(written: review.ReviewResult) -> None:
+def test_timelines(written: ReviewResult) -> None:
     timelines = {t for chunk in RrdReader(written.path).stream() for t in chunk.timeline_names}
     assert timelines == {"video_time", "frame", "step"}  # no wall-clock log_time
 
 
-def test_recording_identity(written: review.ReviewResult) -> None:
+def test_recording_identity(written: ReviewResult) -> None:
     [store] = RrdReader(written.path).recordings()
     assert (store.application_id, store.recording_id) == (review.APPLICATION_ID, PARTICIPANT)
     names = [r["RecordingInfo:name"] for r in read_rrd(written.path)["/__properties"]
@@ -174,7 +193,7 @@ def test_recording_identity(written: review.ReviewResult) -> None:
     assert names and PARTICIPANT in names[0][0]
 
 
-def test_video_samples_are_the_mcap_messages_and_decode(written: review.ReviewResult, study: Study,
+def test_video_samples_are_the_mcap_messages_and_decode(written: ReviewResult, study: Study,
                                                         rrd: dict[str, list[dict]],
                                                         mcaps: dict[str, Path]) -> None:
     for task, mcap in mcaps.items():
@@ -260,13 +279,13 @@ def tensor(cell: list[dict]) -> np.ndarray:
 def test_weights_and_features(inputs: ReviewInputs, rrd: dict[str, list[dict]]) -> None:
     weights = inputs.weights[(inputs.weights.participant == PARTICIPANT)].set_index("method")
     for method in ("paper", "maxent"):
-        for i, name in enumerate(review.FEATURE_NAMES):
+        for i, name in enumerate(FEATURE_NAMES):
             [row] = [r for r in rrd[f"/weights/{method}/{name}"] if r.get("BarChart:values")]
             assert np.allclose(tensor(row["BarChart:values"]), [weights.loc[method, name]])
             assert np.allclose(tensor(row["BarChart:abscissa"]), [i])
     canonical_steps = inputs.study.canonical.n_steps
     ends = inputs.recordings[inputs.study.canonical_task].actions.t_end
-    for name in review.FEATURE_NAMES:
+    for name in FEATURE_NAMES:
         series = temporal(rrd[f"/canonical/features/{name}"], "Scalars:scalars", "step")
         assert [s for s, _ in series] == list(range(canonical_steps))
         times = temporal(rrd[f"/canonical/features/{name}"], "Scalars:scalars", "video_time")
@@ -285,24 +304,46 @@ def test_segments_are_spans(study: Study, inputs: ReviewInputs, rrd: dict[str, l
     assert (first["step"], end0["step"]) == (0, 1)  # the step index advances at t_end
     assert as_ns(end0["video_time"]) == int(round(actions.t_end[0] * 1e9))
     assert any("corrected by a person" in t and t.startswith("start step 2 ") for t in by_text)
-    assert any("flags: low_confidence" in t for t in by_text)
+    assert any("FLAGGED low_confidence" in t and t.startswith("start step 1 ") for t in by_text)
     states = [r["StateChange:state"][0] for r in rrd["/actual/segments/action"] if r.get("StateChange:state")]
     assert states[:2] == [f"0: {actions.action[0]}", ""]
-    assert states[4].endswith("✎")
+    assert states[2] == f"1: {actions.action[1]} [low_confidence]"
+    assert states[4] == f"2: {actions.action[2]} [corrected]"
+
+
+def test_every_flagged_step_has_one_warning_and_a_marked_span(study: Study, inputs: ReviewInputs,
+                                                                rrd: dict[str, list[dict]]) -> None:
+    for task, recording in inputs.recordings.items():
+        role = review_role(study, task)
+        actions = recording.actions
+        rows = zip(actions["step"], actions["flags"], actions["corrected"], strict=True)
+        flagged = [int(k) for k, flags, corrected in rows if len(flags) or corrected]
+        logs = [r for r in rrd[f"/{role}/segments"] if r.get("TextLog:text")]
+        warnings = sorted(r["step"] for r in logs if r["TextLog:level"] == ["WARN"])
+        assert warnings == flagged and flagged  # the start line of each flagged step, nothing else
+        [config] = [r for r in rrd[f"/{role}/segments/action"] if r.get("StateConfiguration:values")]
+        labels = config["StateConfiguration:values"]
+        assert [int(label.split(":")[0]) for label in labels] == flagged
+        assert all(label.endswith("]") for label in labels)
+        colors = dict(zip(labels, config["StateConfiguration:colors"], strict=True))
+        corrected = next(label for label in labels if label.endswith("[corrected]"))
+        assert colors[corrected] == review.CORRECTED_RGBA
+        assert {c for label, c in colors.items() if label != corrected} == {review.FLAGGED_RGBA}
 
 
 def test_context_documents(inputs: ReviewInputs, rrd: dict[str, list[dict]]) -> None:
-    [doc] = [r["TextDocument:text"][0] for r in rrd["/participant/explanations/canonical"]
+    [doc] = [r["TextDocument:text"][0] for r in rrd["/participant/explanations"]
              if r.get("TextDocument:text")]
-    answers = inputs.explanations[(inputs.explanations.participant == PARTICIPANT)
-                                  & (inputs.explanations.task == inputs.study.canonical_task)]
-    assert all(a in doc for a in answers.answer)
+    answers = inputs.explanations[inputs.explanations.participant == PARTICIPANT]
+    assert set(answers.task) == {"canonical", "actual"}
+    assert all(a in doc for a in answers.answer)  # both tasks' answers in one document
+    assert doc.index("### canonical") < doc.index("### actual")
     [table] = [r["TextDocument:text"][0] for r in rrd["/participant/ratings/actual/table"]
                if r.get("TextDocument:text")]
     assert inputs.study.actual.actions[0].name in table
 
 
-def test_blueprint_is_saved(written: review.ReviewResult) -> None:
+def test_blueprint_is_saved(written: ReviewResult) -> None:
     reader = RrdReader(written.path)
     [blueprint] = reader.blueprints()
     assert blueprint.application_id == review.APPLICATION_ID
@@ -314,6 +355,111 @@ def test_blueprint_is_saved(written: review.ReviewResult) -> None:
     assert {"/actual/video", "/canonical/video", "/predictions/paper/q_values", "/predictions"} <= origins
 
 
+# --------------------------------------------------------------------------- views read back
+
+# What each view class draws (the archetypes a view needs at least one entity of).
+VIEW_KINDS = {"2D": {"VideoStream", "LineStrips2D"}, "BarChart": {"BarChart"}, "TimeSeries": {"Scalars"},
+              "TextLog": {"TextLog"}, "TextDocument": {"TextDocument"}, "StateTimeline": {"StateChange"}}
+
+
+@dataclass(frozen=True)
+class View:
+    name: str
+    kind: str
+    origin: str
+    query: tuple[str, ...]
+
+
+def saved_views(path: Path) -> list[View]:
+    """The views of the blueprint saved in an .rrd, with their queries, read back."""
+    reader = RrdReader(path)
+    [blueprint] = reader.blueprints()
+    rows = read_rrd_store(reader, blueprint)
+    views = []
+    for entity, entity_rows in rows.items():
+        if entity.count("/") != 2 or not entity.startswith("/view/"):
+            continue
+        info = {k: v for r in entity_rows for k, v in r.items() if v is not None}
+        query = [q for r in rows.get(f"{entity}/ViewContents", [])
+                 for q in (r.get("ViewContents:query") or [])]
+        views.append(View(info["ViewBlueprint:display_name"][0], info["ViewBlueprint:class_identifier"][0],
+                          info["ViewBlueprint:space_origin"][0], tuple(query)))
+    return views
+
+
+def matches(rule: str, origin: str, entity: str) -> bool:
+    """Whether one include rule of an entity-path query matches `entity` (`/**` subtrees only)."""
+    path = rule.removeprefix("+").strip().replace("$origin", origin.rstrip("/") or "/")
+    assert "*" not in path.removesuffix("/**"), f"wildcard inside a path: {rule}"
+    if path.endswith("/**"):
+        root = path.removesuffix("/**") or "/"
+        return root == "/" or entity == root or entity.startswith(root.rstrip("/") + "/")
+    return entity == path
+
+
+def data_kinds(rrd_rows: dict[str, list[dict]]) -> dict[str, set[str]]:
+    """Entity -> archetypes that have data there (a non-null component column)."""
+    return {entity: {key.split(":")[0] for r in rows for key, value in r.items()
+                     if ":" in key and value is not None}
+            for entity, rows in rrd_rows.items()}
+
+
+def check_views(path: Path) -> list[View]:
+    """Every view's query matches an entity with data it draws; a text-document view, exactly one."""
+    kinds = data_kinds(read_rrd(path))
+    views = saved_views(path)
+    assert views
+    for view in views:
+        assert view.query, view
+        assert not any(rule.lstrip().startswith("-") for rule in view.query), view  # includes only
+        shown = [e for e, k in kinds.items() if k & VIEW_KINDS[view.kind]
+                 and any(matches(rule, view.origin, e) for rule in view.query)]
+        assert shown, f"view '{view.name}' ({view.kind}, {view.query}) matches no entity with data"
+        if view.kind == "TextDocument":
+            assert len(shown) == 1, f"view '{view.name}' would get {len(shown)} documents: {shown}"
+    return views
+
+
+def test_every_view_of_the_review_shows_data(written: ReviewResult) -> None:
+    views = {v.name: v for v in check_views(written.path)}
+    # The panels the issue found empty or broken are there and hold data.
+    for name in ("running accuracy", "predictions log", "explanations", "ratings table: actual",
+                 "ratings table: canonical", "ratings: actual", "ratings: canonical", "flagged steps",
+                 "segments", "segments log", "actual video", "canonical video", "review notes"):
+        assert name in views, name
+    assert not [v for v in views.values() if v.kind == "TextDocument" and v.origin == "/review/missing"]
+
+
+def test_views_follow_what_the_recording_holds(inputs: ReviewInputs, tmp_path: Path) -> None:
+    """Without predictions, a canonical recording only and no explanations: no view for them,
+    and the rest still checks out."""
+    study = inputs.study
+    partial = replace(inputs, predictions=None, explanations=None,
+                      recordings={study.canonical_task: inputs.recordings[study.canonical_task]})
+    result = write_review(partial, tmp_path / "review.rrd")
+    views = {v.name: v for v in check_views(result.path)}
+    assert "canonical video" in views and "absent" in views
+    assert not {"actual video", "running accuracy", "predictions log", "explanations"} & set(views)
+    assert not [v for v in views.values() if v.origin.startswith("/predictions")]
+
+
+def test_study_views_show_data(tables: dict[str, pd.DataFrame], tmp_path: Path) -> None:
+    path = write_study_review(tables["predictions"], tables["weights"], tmp_path / "study.rrd")
+    views = {v.name: v for v in check_views(path)}
+    assert {"mean accuracy", "accuracy: paper", "weights: paper", "weights table"} <= set(views)
+
+
+def test_arrow_types_are_the_sdks() -> None:
+    """The Arrow types the recording declares are the ones the SDK's public API produces."""
+    assert VideoSampleBatch([np.zeros(3, np.uint8)]).as_arrow_array().type == review.VIDEO_SAMPLE_TYPE
+    strips = LineStrip2DBatch([[[0.0, 1.0], [2.0, 3.0]]]).as_arrow_array()
+    assert strips.type == review.LINE_STRIP2D_TYPE
+    columns = rr.LineStrips2D.columns(strips=pa.ListArray.from_arrays(
+        pa.array([0, 2], pa.int32()), pa.FixedSizeListArray.from_arrays(
+            pa.array([0, 1, 2, 3], pa.float32()), type=review.POINT2D_TYPE), type=review.LINE_STRIP2D_TYPE))
+    assert len(list(columns)) == 1
+
+
 def read_rrd_store(reader: RrdReader, store: object) -> dict[str, list[dict]]:
     rows: dict[str, list[dict]] = defaultdict(list)
     for chunk in reader.stream(store=store):
@@ -321,8 +467,8 @@ def read_rrd_store(reader: RrdReader, store: object) -> dict[str, list[dict]]:
     return rows
 
 
-def test_rrd_verify_passes(written: review.ReviewResult) -> None:
-    rerun = review.rerun_binary()
+def test_rrd_verify_passes(written: ReviewResult) -> None:
+    rerun = viewer.rerun_binary()
     assert rerun is not None
     done = subprocess.run([rerun, "rrd", "verify", str(written.path)], env=CI_ENV,
                           capture_output=True, text=True, timeout=60)
@@ -332,7 +478,7 @@ def test_rrd_verify_passes(written: review.ReviewResult) -> None:
     assert "error" not in output.replace("without error", "").lower()
 
 
-def test_size_is_the_video_plus_a_little(written: review.ReviewResult, mcaps: dict[str, Path]) -> None:
+def test_size_is_the_video_plus_a_little(written: ReviewResult, mcaps: dict[str, Path]) -> None:
     video = sum(len(m.data) for mcap in mcaps.values() for _, m in iter_video_messages(mcap))
     assert written.bytes == written.path.stat().st_size
     assert written.bytes <= 1.2 * (video + 1_000_000)
@@ -381,7 +527,7 @@ def test_corrupt_mcap_is_input_error_and_nothing_written(inputs: ReviewInputs, t
     assert not out.exists() and list(out.parent.iterdir()) == []  # no partial or temporary file
 
 
-def test_rewrite_replaces_atomically(inputs: ReviewInputs, written: review.ReviewResult,
+def test_rewrite_replaces_atomically(inputs: ReviewInputs, written: ReviewResult,
                                      tmp_path: Path) -> None:
     out = tmp_path / "review.rrd"
     out.write_bytes(b"old")
@@ -421,9 +567,9 @@ def test_study_review(tables: dict[str, pd.DataFrame], tmp_path: Path) -> None:
 def test_open_viewer_without_display_says_how(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    monkeypatch.setattr(review.sys, "platform", "linux")
-    message = review.open_viewer(Path("out/P04/review.rrd"))
-    assert "rerun out/P04/review.rrd" in message and "--serve-web" in message
+    monkeypatch.setattr(viewer.sys, "platform", "linux")
+    message = viewer.open_viewer(Path("out/P04/review.rrd"), serve_command="pipeline review S --serve")
+    assert "rerun out/P04/review.rrd" in message and "`pipeline review S --serve`" in message
 
 
 def test_open_viewer_spawns_with_display(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -432,25 +578,145 @@ def test_open_viewer_spawns_with_display(monkeypatch: pytest.MonkeyPatch) -> Non
     class FakePopen:
         pid = 4242
 
-        def __init__(self, command: list[str], **_kwargs: object) -> None:
-            calls.append(command)
+        def __init__(self, command: list[str], **kwargs: object) -> None:
+            calls.append((command, kwargs["env"]["CI"]))  # type: ignore[index]
 
     monkeypatch.setenv("DISPLAY", ":0")
-    monkeypatch.setattr(review, "rerun_binary", lambda: "/usr/bin/rerun")
-    monkeypatch.setattr(review.subprocess, "Popen", FakePopen)
-    message = review.open_viewer(Path("out/P04/review.rrd"))
-    assert calls == [["/usr/bin/rerun", "out/P04/review.rrd"]] and "4242" in message
+    monkeypatch.delenv("CI", raising=False)
+    monkeypatch.setattr(viewer, "rerun_binary", lambda: "/usr/bin/rerun")
+    monkeypatch.setattr(viewer.subprocess, "Popen", FakePopen)
+    message = viewer.open_viewer(Path("out/P04/review.rrd"))
+    assert calls == [(["/usr/bin/rerun", "out/P04/review.rrd"], "1")] and "4242" in message
 
 
-def test_serve_binds_loopback_only(written: review.ReviewResult) -> None:
-    with review.serve(written.path, env=CI_ENV, timeout=30) as served:
+def test_loopback_page_drops_external_links_and_guards_fetch() -> None:
+    html = ('<html><head>\n<link rel="preconnect" href="https://fonts.googleapis.com" />\n'
+            '<link\n  href="https://fonts.googleapis.com/css2?family=Inter" rel="stylesheet" />\n'
+            '<link rel="icon" href="favicon.ico" /></head><body><script src="re_viewer.js"></script>'
+            '</body></html>')
+    page = viewer.loopback_page(html)
+    assert "googleapis" not in page and 'href="favicon.ico"' in page
+    assert page.index("window.fetch = ") < page.index("re_viewer.js")  # the guard runs first
+
+
+@needs_proc
+def test_serve_binds_loopback_only_and_passes_rerun_files(written: ReviewResult) -> None:
+    with viewer.serve(written.path, timeout=30) as served:
         assert served.url.startswith("http://127.0.0.1:")
-        with urllib.request.urlopen(served.url.split("?")[0], timeout=10) as response:
-            assert response.status == 200
-        server = psutil.Process(served.process.pid)
-        processes = [server, *server.children(recursive=True)]  # `rerun` may be a wrapper script
-        listening = [c for p in processes for c in p.net_connections(kind="inet")
-                     if c.status == psutil.CONN_LISTEN]
-        assert listening and all(c.laddr.ip == "127.0.0.1" for c in listening)
+        assert "rerun%2Bhttp%3A%2F%2F127.0.0.1%3A" in served.url  # the recording over loopback too
+        with urllib.request.urlopen(served.url, timeout=10) as response:
+            page = response.read().decode()
+            assert response.status == 200 and response.headers["Content-Security-Policy"] == viewer.CSP
+        assert viewer.FETCH_GUARD in page and "fonts.googleapis.com" not in page
+        rerun_origin = served.rerun_url.split("?")[0].rstrip("/")
+        ours = urllib.request.urlopen(served.url.split("?")[0] + "re_viewer.js", timeout=10).read()
+        theirs = urllib.request.urlopen(rerun_origin + "/re_viewer.js", timeout=10).read()
+        assert ours == theirs and len(ours) > 1000
+        server = [served.process.pid, *descendants(served.process.pid)]
+        sockets = listening(server) + listening([os.getpid()])  # Rerun's ports and our page's
+        assert len(sockets) >= 3 and all(s.startswith("127.0.0.1:") for s in sockets), sockets
     assert served.process.poll() is not None
-    assert not [p for p in processes if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+    assert not [pid for pid in server if alive(pid)]
+
+
+# --------------------------------------------------------------------------- pipeline review --serve
+
+
+@pytest.fixture
+def served_session(written: ReviewResult, tmp_path: Path) -> tuple[Path, Path]:
+    """A session folder (its videos need not exist to serve) and an out/ with its review."""
+    session = tmp_path / "sessions" / PARTICIPANT
+    session.mkdir(parents=True)
+    (session / "session.toml").write_text(
+        f'participant = "{PARTICIPANT}"\n[recordings.canonical]\nvideo = "canonical.mp4"\n'
+        '[recordings.actual]\nvideo = "actual.mp4"\n')
+    out = tmp_path / "out"
+    (out / PARTICIPANT).mkdir(parents=True)
+    shutil.copy2(written.path, out / PARTICIPANT / "review.rrd")
+    return session, out
+
+
+def start_serving(session: Path, out: Path) -> tuple[subprocess.Popen[str], str, list[str]]:
+    """`pipeline review SESSION --serve` in its own process group; returns it, its URL, its lines."""
+    command = [sys.executable, "-m", "pipeline.cli", "review", str(session), "--out", str(out), "--serve"]
+    process = subprocess.Popen(command, cwd=ROOT, env={**CI_ENV, "PYTHONPATH": str(ROOT)}, text=True,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    lines: list[str] = []
+    assert process.stdout is not None
+    for line in process.stdout:
+        lines.append(line)
+        if "127.0.0.1 only: " in line:
+            return process, line.split("only: ", 1)[1].split()[0], lines
+    process.wait(timeout=10)
+    raise AssertionError("no URL printed: " + "".join(lines))
+
+
+@needs_proc
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT])
+def test_serve_only_serves_and_stops_everything(served_session: tuple[Path, Path], stop: int) -> None:
+    session, out = served_session
+    rrd = out / PARTICIPANT / "review.rrd"
+    before = (rrd.read_bytes(), rrd.stat().st_mtime_ns)
+    newer = out / PARTICIPANT / "predictions.parquet"
+    newer.write_bytes(b"newer than the review")
+    os.utime(newer, ns=(before[1] + 10**9, before[1] + 10**9))
+    process, url, lines = start_serving(session, out)
+    try:
+        printed = "".join(lines)
+        assert f"{rrd} is older than {newer}" in printed
+        assert f"`pipeline review {session} --out {out}`" in printed  # the command that refreshes it
+        with urllib.request.urlopen(url, timeout=10) as response:
+            assert response.status == 200
+        started = descendants(process.pid)
+        assert started  # Rerun's server
+        sockets = listening([process.pid, *started])
+        assert len(sockets) >= 3 and all(s.startswith("127.0.0.1:") for s in sockets), sockets
+        process.send_signal(stop)
+        assert process.wait(timeout=20) == 0
+        assert "stopped" in process.stdout.read()  # type: ignore[union-attr]
+        assert not [pid for pid in started if alive(pid)]
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
+    assert (rrd.read_bytes(), rrd.stat().st_mtime_ns) == before  # served, never rewritten
+
+
+@needs_proc
+def test_killed_cli_takes_its_server_along(served_session: tuple[Path, Path]) -> None:
+    process, _url, _lines = start_serving(*served_session)
+    started = descendants(process.pid)
+    try:
+        assert started
+        process.kill()  # SIGKILL: no handler runs; the kernel tells the server (PR_SET_PDEATHSIG)
+        process.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while [p for p in started if alive(p)] and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [pid for pid in started if alive(pid)]
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
+
+
+def test_serve_without_a_review_says_what_to_run(served_session: tuple[Path, Path],
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    session, out = served_session
+    (out / PARTICIPANT / "review.rrd").unlink()
+    assert main(["review", str(session), "--out", str(out), "--serve"]) == 2
+    err = capsys.readouterr().err
+    rrd = out / PARTICIPANT / "review.rrd"
+    assert err.startswith(f"error: {rrd}: missing: run `pipeline review {session} --out {out}` first")
+    assert list((out / PARTICIPANT).iterdir()) == []  # nothing written
+
+
+def test_open_without_display_says_how_and_exits_0(tables: dict[str, pd.DataFrame], tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    for name in ("predictions", "weights"):
+        tables[name].to_parquet(tmp_path / f"{name}.parquet")
+    assert main(["review", "--study", str(tmp_path), "--open"]) == 0
+    printed = capsys.readouterr().out
+    assert "no display" in printed and f"rerun {tmp_path / 'study.rrd'}" in printed.replace("\n", "")
+    assert f"pipeline review --study {tmp_path} --serve" in printed.replace("\n", "")

@@ -1,12 +1,12 @@
-"""Rerun review recordings: one `review.rrd` per participant and a `study.rrd`.
+"""What a review recording holds: one `review.rrd` per participant and a `study.rrd`.
 
 Entity layout of a participant's recording (application id `assembly-study`, recording
 id = participant):
 
     /{canonical,actual}/video              VideoStream: the MCAP's H.264 samples, as they are
     /{canonical,actual}/video/tags         LineStrips2D: tag outlines + id labels (rejected red)
-    /{canonical,actual}/segments           TextLog at each step's start and end
-    /{canonical,actual}/segments/action    StateChange: the step's label as a span
+    /{canonical,actual}/segments           TextLog at each step's start (WARN when flagged) and end
+    /{canonical,actual}/segments/action    StateChange: the step's label (and flags) as a span
     /{canonical,actual}/segments/confidence, steps_done   Scalars
     /canonical/features/{feature}          Scalars: the canonical demonstration's features
     /canonical/features/reward/{method}    Scalars: its reward under the learned weights
@@ -14,8 +14,10 @@ id = participant):
     /predictions/{method}/accuracy         Scalars: running accuracy
     /predictions/{method}/row, log         AnyValues (true, predicted, correct) and TextLog
     /weights/{method}/{feature}            BarChart: one named bar per feature
-    /participant/ratings/{role}/...        BarCharts per rating kind, Markdown table
-    /participant/explanations/{role}       TextDocument: the free-text answers
+    /weights/table                         TextDocument: the weights as a table
+    /participant/ratings/{role}/{kind}     BarCharts per rating kind
+    /participant/ratings/{role}/table      TextDocument: the ratings as a table
+    /participant/explanations              TextDocument: every free-text answer
     /review/notes, /review/missing         TextDocuments: what is here, what is absent
 
 Timelines: `video_time` (duration from each recording's first frame: the reference of
@@ -25,23 +27,16 @@ frame index. `step` counts steps done: a step's start entry is at `step = k`, it
 at `k + 1`; predictions for step k sit at `step = k` and, when the actual task is
 segmented, at that step's start on `video_time` too, so the Q-value bars follow the video.
 
-Rerun's SDK and CLI send anonymous usage data unless the environment variable `CI` is
-set (or analytics are turned off with `rerun analytics disable`); this module leaves that
-choice to the user: run `CI=1 pipeline ...` to opt out.
+Every entity logged is noted in a `Contents`, and the layout saved into the file is built
+from it (`blueprint.py`), so no view points at something the recording does not hold.
+The canonical features come from the transfer stage's `features` table; nothing here
+recomputes the method.
 """
 
 from __future__ import annotations
 
 import contextlib
-import os
-import queue
-import shutil
-import signal
 import struct
-import subprocess
-import sys
-import threading
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,29 +48,40 @@ import pyarrow as pa
 import rerun as rr
 from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
-from rerun.components import LineStrip2DBatch, VideoSampleBatch
 
 from pipeline.errors import InputError
 from pipeline.io.atomic import atomic_path
 from pipeline.io.mcap_video import iter_video_messages
-from pipeline.review_blueprint import participant_blueprint, study_blueprint
 from pipeline.study import Study, TaskSpec
-from pipeline.tasks import build_task_graph
-from pipeline.transfer.features import FEATURE_NAMES, state_features
+from pipeline.transfer.features import FEATURE_NAMES
 
 APPLICATION_ID = "assembly-study"
 VIDEO_TIME, FRAME, STEP = "video_time", "frame", "step"
 METHODS = ("paper", "maxent", "random_actions", "random_weights")
 WEIGHT_METHODS = ("paper", "maxent")
+ROLES = ("actual", "canonical")  # the actual task is the one predicted: it comes first
 CODECS = {"h264": rr.VideoCodec.H264, "h265": rr.VideoCodec.H265}
 ACCEPTED_RGBA = 0x20DC5AFF  # green
 REJECTED_RGBA = 0xF03C3CFF  # red
 CORRECTED_RGBA = 0xFFB020FF  # amber: a person edited this step
+FLAGGED_RGBA = 0xF0C040FF   # yellow: the segmentation is unsure of this step
+PLAIN_RGBA = 0xE0E0E0FF
+END_RGBA = 0x909090FF
 # Bounded chunks keep memory flat on long recordings and let the viewer load lazily.
 VIDEO_CHUNK_BYTES = 8 * 1024 * 1024
 VIDEO_CHUNK_SAMPLES = 600
 TAG_CHUNK_FRAMES = 1800
 _NS = 1_000_000_000
+
+# The Arrow types of Rerun's VideoSample (bytes) and LineStrip2D (list of [x, y]) components,
+# declared here: tests/test_review.py checks them against what the SDK's public API produces.
+VIDEO_SAMPLE_TYPE = pa.list_(pa.field("item", pa.uint8(), nullable=False))
+POINT2D_TYPE = pa.list_(pa.field("item", pa.float32(), nullable=False), 2)
+LINE_STRIP2D_TYPE = pa.list_(pa.field("item", POINT2D_TYPE, nullable=False))
+
+# Archetype kinds a `Contents` records (the names Rerun gives them in a chunk's columns).
+VIDEO, LINES, TEXT_LOG, STATE = "VideoStream", "LineStrips2D", "TextLog", "StateChange"
+SCALARS, BARS, DOCUMENT, VALUES = "Scalars", "BarChart", "TextDocument", "AnyValues"
 
 
 @dataclass(frozen=True)
@@ -99,7 +105,27 @@ class ReviewInputs:
     weights: pd.DataFrame | None = None
     ratings: pd.DataFrame | None = None
     explanations: pd.DataFrame | None = None
-    demonstrations: pd.DataFrame | None = None
+    features: pd.DataFrame | None = None  # the transfer stage's `features` table
+
+
+@dataclass
+class Contents:
+    """What a recording holds: entity path -> the archetype logged there, in logging order;
+    `titles` names the documents; `flagged` counts flagged steps per role."""
+
+    entities: dict[str, str] = field(default_factory=dict)
+    titles: dict[str, str] = field(default_factory=dict)
+    flagged: dict[str, int] = field(default_factory=dict)
+
+    def add(self, path: str, kind: str, title: str | None = None) -> None:
+        self.entities[path] = kind
+        if title is not None:
+            self.titles[path] = title
+
+    def paths(self, kind: str, under: str = "/") -> list[str]:
+        """Entities of `kind` at `under` or below it."""
+        prefix = under.rstrip("/") + "/"
+        return [p for p, k in self.entities.items() if k == kind and (p == under or p.startswith(prefix))]
 
 
 @dataclass(frozen=True)
@@ -108,6 +134,7 @@ class ReviewResult:
     warnings: tuple[str, ...]
     video_samples: dict[str, int]  # task key -> samples logged
     bytes: int
+    contents: Contents = field(default_factory=Contents, repr=False)
 
 
 @dataclass
@@ -136,20 +163,39 @@ class _Batch:
         return self.size >= VIDEO_CHUNK_BYTES or len(self.data) >= VIDEO_CHUNK_SAMPLES
 
 
+class _Log:
+    """A RecordingStream that notes every entity it writes into a `Contents`."""
+
+    def __init__(self, rec: rr.RecordingStream) -> None:
+        self.rec = rec
+        self.contents = Contents()
+
+    def log(self, entity: str, archetype: Any, kind: str, *, static: bool = False,
+            title: str | None = None) -> None:
+        self.rec.log(entity, archetype, static=static, strict=True)
+        self.contents.add(entity, kind, title)
+
+    def columns(self, entity: str, indexes: list[rr.TimeColumn], columns: Any, kind: str) -> None:
+        self.rec.send_columns(entity, indexes=indexes, columns=columns, strict=True)
+        self.contents.add(entity, kind)
+
+
 # --------------------------------------------------------------------------- public API
 
 
 def write_review(inputs: ReviewInputs, out_rrd: Path) -> ReviewResult:
-    """Write one participant's review recording atomically; missing parts become warnings."""
+    """Write one participant's review recording atomically; missing parts become warnings.
+
+    The layout saved with it is built from what was logged."""
+    from pipeline.review.blueprint import participant_blueprint
+
     out_rrd = Path(out_rrd)
     warnings: list[str] = []
     samples: dict[str, int] = {}
     study = inputs.study
-    q_methods = _q_methods(inputs.predictions, inputs.participant)
     with atomic_path(out_rrd) as tmp, _recording(inputs.participant, tmp) as rec:
+        log = _Log(rec)
         rec.send_recording_name(f"{study.name} · {inputs.participant} · review")
-        rec.send_blueprint(participant_blueprint(q_methods, VIDEO_TIME), make_active=True,
-                           make_default=True)
         _send_properties(rec, inputs)
         actions: dict[str, pd.DataFrame | None] = {"canonical": None, "actual": None}
         for task in sorted(set(inputs.recordings) - set(study.tasks)):
@@ -160,168 +206,37 @@ def write_review(inputs: ReviewInputs, out_rrd: Path) -> ReviewResult:
             if recording is None:
                 warnings.append(f"{role}: no recording for task '{task}' (video, tags and segments absent)")
                 continue
-            samples[task] = _log_recording(rec, role, recording, warnings)
+            samples[task] = _log_recording(log, role, recording, warnings)
             actions[role] = recording.actions
-        _log_predictions(rec, inputs, actions["actual"], warnings)
-        _log_weights(rec, inputs, warnings)
-        _log_canonical_features(rec, inputs, actions["canonical"], warnings)
-        _log_ratings(rec, inputs, warnings)
-        _log_explanations(rec, inputs, warnings)
-        _log_notes(rec, inputs, warnings)
-    return ReviewResult(out_rrd, tuple(warnings), samples, out_rrd.stat().st_size)
+        _log_predictions(log, inputs, actions["actual"], warnings)
+        _log_weights(log, inputs, warnings)
+        _log_canonical_features(log, inputs, actions["canonical"], warnings)
+        _log_ratings(log, inputs, warnings)
+        _log_explanations(log, inputs, warnings)
+        _log_notes(log, inputs, warnings)
+        rec.send_blueprint(participant_blueprint(log.contents, VIDEO_TIME), make_active=True,
+                           make_default=True)
+    return ReviewResult(out_rrd, tuple(warnings), samples, out_rrd.stat().st_size, log.contents)
 
 
 def write_study_review(predictions: pd.DataFrame, weights: pd.DataFrame, out_rrd: Path) -> Path:
     """Write `study.rrd`: accuracy per step of every participant and method, and all weights."""
+    from pipeline.review.blueprint import study_blueprint
+
     out_rrd = Path(out_rrd)
     methods = [m for m in METHODS if m in set(predictions["method"])]
     weight_methods = [m for m in WEIGHT_METHODS if m in set(weights["method"])]
     with atomic_path(out_rrd) as tmp, _recording("study", tmp) as rec:
+        log = _Log(rec)
         rec.send_recording_name("study · all participants")
-        rec.send_blueprint(study_blueprint(methods, weight_methods, STEP), make_active=True,
-                           make_default=True)
         for method in methods:
-            _log_study_accuracy(rec, method, predictions[predictions["method"] == method])
+            _log_study_accuracy(log, method, predictions[predictions["method"] == method])
         for method in weight_methods:
-            _log_study_weights(rec, method, weights[weights["method"] == method])
-        rec.log("/tables/weights", rr.TextDocument(_weights_markdown(weights), media_type="text/markdown"),
-                static=True, strict=True)
+            _log_study_weights(log, method, weights[weights["method"] == method])
+        log.log("/tables/weights", rr.TextDocument(_weights_markdown(weights), media_type="text/markdown"),
+                DOCUMENT, static=True, title="weights table")
+        rec.send_blueprint(study_blueprint(log.contents, STEP), make_active=True, make_default=True)
     return out_rrd
-
-
-# --------------------------------------------------------------------------- viewer helpers
-
-
-def rerun_binary() -> str | None:
-    """The `rerun` CLI beside this interpreter (same version as the SDK that wrote the file),
-    else the one on PATH."""
-    beside = Path(sys.executable).parent / "rerun"
-    return str(beside) if beside.exists() else shutil.which("rerun")
-
-
-def has_display() -> bool:
-    if sys.platform in ("darwin", "win32"):
-        return True
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
-def open_viewer(path: Path) -> str:
-    """Spawn the native viewer on `path` if there is one and a display; else say how to open it."""
-    binary = rerun_binary()
-    if binary and has_display():
-        process = subprocess.Popen([binary, str(path)], stdin=subprocess.DEVNULL,
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                   start_new_session=True)
-        return f"opened {path} in the Rerun viewer (pid {process.pid})"
-    reason = "no display (DISPLAY/WAYLAND_DISPLAY unset)" if binary else "no `rerun` binary found"
-    return (f"{reason}: open it with `rerun {path}` on a machine with a display, "
-            f"or serve the web viewer with `rerun --serve-web --bind 127.0.0.1 {path}` "
-            "(set CI=1 to keep Rerun from sending usage data)")
-
-
-@dataclass
-class ServedViewer:
-    """A web viewer serving one file on loopback; stop() it (or use it as a context manager)."""
-
-    url: str
-    process: subprocess.Popen[str]
-
-    def stop(self, timeout: float = 5.0) -> None:
-        """End the server's own process group (the `rerun` wrapper script and the viewer it runs)."""
-        _signal_group(self.process, signal.SIGTERM)
-        if not _wait_group(self.process, timeout):
-            _signal_group(self.process, getattr(signal, "SIGKILL", signal.SIGTERM))
-            _wait_group(self.process, timeout)
-
-    def __enter__(self) -> ServedViewer:
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.stop()
-
-
-def serve(path: Path, *, web_port: int = 0, grpc_port: int = 0, timeout: float = 20.0,
-          env: dict[str, str] | None = None) -> ServedViewer:
-    """Serve `path` in the web viewer on 127.0.0.1 only; returns once the URL is known.
-
-    Port 0 picks free ports. The caller owns the server: `stop()` it when done.
-    """
-    binary = rerun_binary()
-    if binary is None:
-        raise InputError(None, None, "no `rerun` binary found (install rerun-sdk)")
-    if not Path(path).is_file():
-        raise InputError(path, None, "recording not found")
-    command = [binary, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port),
-               "--port", str(grpc_port), str(path)]
-    # A new session: the `rerun` on PATH may be a wrapper script that runs the real binary as a
-    # child, so stop() must end the whole group, not just the wrapper.
-    process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
-    lines: queue.Queue[str] = queue.Queue()
-    threading.Thread(target=_drain, args=(process.stderr, lines), daemon=True).start()
-    try:
-        url = _wait_for_url(process, lines, timeout)
-    except BaseException:
-        ServedViewer("", process).stop()
-        raise
-    return ServedViewer(url, process)
-
-
-def _signal_group(process: subprocess.Popen[str], sig: int) -> None:
-    """Signal the group `serve` created for this server (its pid is the group id)."""
-    if hasattr(os, "killpg"):
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(process.pid, sig)
-    else:
-        process.send_signal(sig)
-
-
-def _wait_group(process: subprocess.Popen[str], timeout: float) -> bool:
-    """Wait until the wrapper is reaped and no process of its group is left."""
-    deadline = _now() + timeout
-    while _now() < deadline:
-        if process.poll() is not None and not _group_alive(process.pid):
-            return True
-        time.sleep(0.05)
-    return False
-
-
-def _group_alive(pgid: int) -> bool:
-    if not hasattr(os, "killpg"):
-        return False
-    try:
-        os.killpg(pgid, 0)
-    except (ProcessLookupError, PermissionError):
-        return False
-    return True
-
-
-def _drain(stream: Any, lines: queue.Queue[str]) -> None:
-    """Keep reading the server's log so its pipe never fills and blocks it."""
-    for line in stream:
-        lines.put(line)
-
-
-def _wait_for_url(process: subprocess.Popen[str], lines: queue.Queue[str], timeout: float) -> str:
-    marker = "connect at "
-    seen: list[str] = []
-    deadline = _now() + timeout
-    while _now() < deadline:
-        try:
-            line = lines.get(timeout=0.2)
-        except queue.Empty:
-            if process.poll() is not None:
-                break
-            continue
-        seen.append(line)
-        if marker in line:
-            return line.split(marker, 1)[1].split()[0]
-    tail = "".join(seen[-5:]).strip()
-    raise InputError(None, None, f"the Rerun web viewer did not start within {timeout:.0f} s: {tail}")
-
-
-def _now() -> float:
-    return time.monotonic()
 
 
 # --------------------------------------------------------------------------- the stream
@@ -346,7 +261,7 @@ def _role(study: Study, task: str) -> str:
     return "canonical" if task == study.canonical_task else "actual"
 
 
-def _duration(ns: np.ndarray) -> rr.TimeColumn:
+def _duration(ns: Any) -> rr.TimeColumn:
     return rr.TimeColumn(VIDEO_TIME, duration=np.asarray(ns, dtype=np.int64).astype("timedelta64[ns]"))
 
 
@@ -361,31 +276,30 @@ def _send_properties(rec: rr.RecordingStream, inputs: ReviewInputs) -> None:
         actual_task=study.actual_task, study_sha256=study.sha256 or "unknown"))
 
 
+def _empty(frame: pd.DataFrame | None) -> bool:
+    return frame is None or frame.empty
+
+
 # --------------------------------------------------------------------------- one recording
 
 
-def _log_recording(rec: rr.RecordingStream, role: str, recording: RecordingInputs,
-                   warnings: list[str]) -> int:
+def _log_recording(log: _Log, role: str, recording: RecordingInputs, warnings: list[str]) -> int:
     """Video, tags and segments of one task; returns the video samples logged."""
     video = None
     if recording.mcap is None or not Path(recording.mcap).exists():
         where = "" if recording.mcap is None else f" ({recording.mcap} not found)"
         warnings.append(f"{role}: no video MCAP{where}")
     else:
-        video = _log_video(rec, f"/{role}/video", Path(recording.mcap))
+        video = _log_video(log, f"/{role}/video", Path(recording.mcap))
     if _empty(recording.detections):
         warnings.append(f"{role}: no detections (tag overlays absent)")
     else:
-        _log_tags(rec, f"/{role}/video/tags", recording.detections, video, role, warnings)
+        _log_tags(log, f"/{role}/video/tags", recording.detections, video, role, warnings)
     if _empty(recording.actions):
         warnings.append(f"{role}: no actions (segments absent)")
     else:
-        _log_segments(rec, f"/{role}/segments", recording.actions)
+        _log_segments(log, role, recording.actions)
     return video.samples if video else 0
-
-
-def _empty(frame: pd.DataFrame | None) -> bool:
-    return frame is None or frame.empty
 
 
 def _video_messages(mcap: Path) -> Iterator[tuple[int, Any]]:
@@ -396,7 +310,7 @@ def _video_messages(mcap: Path) -> Iterator[tuple[int, Any]]:
         raise InputError(mcap, None, f"not a readable video MCAP ({type(exc).__name__}: {exc})") from None
 
 
-def _log_video(rec: rr.RecordingStream, entity: str, mcap: Path) -> _Video:
+def _log_video(log: _Log, entity: str, mcap: Path) -> _Video:
     """Log every video message as one VideoStream sample, in bounded send_columns batches."""
     times: list[int] = []
     batch = _Batch()
@@ -405,19 +319,19 @@ def _log_video(rec: rr.RecordingStream, entity: str, mcap: Path) -> _Video:
     for log_time, message in _video_messages(mcap):
         if codec is None:
             codec = _codec(message.format, mcap)
-            rec.log(entity, rr.VideoStream(codec=codec), static=True, strict=True)
+            log.log(entity, rr.VideoStream(codec=codec), VIDEO, static=True)
             t0 = log_time
         data = bytes(message.data)
         batch.add(log_time - t0, data, _is_keyframe(data, codec))
         times.append(log_time - t0)
         if batch.full:
-            _send_samples(rec, entity, batch, len(times) - len(batch.data))
+            _send_samples(log, entity, batch, len(times) - len(batch.data))
             batch = _Batch()
     if codec is None:
         raise InputError(mcap, None,
                          "no video messages (expected foxglove.CompressedVideo on /overhead/video)")
     if batch.data:
-        _send_samples(rec, entity, batch, len(times) - len(batch.data))
+        _send_samples(log, entity, batch, len(times) - len(batch.data))
     return _Video(np.asarray(times, dtype=np.int64), len(times))
 
 
@@ -446,21 +360,21 @@ def _is_keyframe(sample: bytes, codec: rr.VideoCodec) -> bool:
     return False
 
 
-def _send_samples(rec: rr.RecordingStream, entity: str, batch: _Batch, first_frame: int) -> None:
+def _send_samples(log: _Log, entity: str, batch: _Batch, first_frame: int) -> None:
     # Build the Arrow list<uint8> directly from the bytes: no per-sample Python conversion.
     lengths = np.fromiter((len(d) for d in batch.data), dtype=np.int32, count=len(batch.data))
     offsets = np.concatenate(([0], np.cumsum(lengths, dtype=np.int32))).astype(np.int32)
     values = pa.array(np.frombuffer(b"".join(batch.data), dtype=np.uint8))
-    samples = pa.ListArray.from_arrays(pa.array(offsets), values, type=VideoSampleBatch._ARROW_DATATYPE)
+    samples = pa.ListArray.from_arrays(pa.array(offsets), values, type=VIDEO_SAMPLE_TYPE)
     frames = np.arange(first_frame, first_frame + len(batch.data))
-    rec.send_columns(entity, indexes=[_duration(batch.times), rr.TimeColumn(FRAME, sequence=frames)],
-                     columns=rr.VideoStream.columns(sample=samples, is_keyframe=batch.keys), strict=True)
+    log.columns(entity, [_duration(batch.times), rr.TimeColumn(FRAME, sequence=frames)],
+                rr.VideoStream.columns(sample=samples, is_keyframe=batch.keys), VIDEO)
 
 
 # --------------------------------------------------------------------------- tags
 
 
-def _log_tags(rec: rr.RecordingStream, entity: str, detections: pd.DataFrame, video: _Video | None,
+def _log_tags(log: _Log, entity: str, detections: pd.DataFrame, video: _Video | None,
               role: str, warnings: list[str]) -> None:
     """One row per video frame (empty where nothing was seen, so stale outlines clear)."""
     det = detections.sort_values(["frame", "tag_id"], kind="stable")
@@ -481,24 +395,23 @@ def _log_tags(rec: rr.RecordingStream, entity: str, detections: pd.DataFrame, vi
     accepted = det["accepted"].to_numpy(dtype=bool)
     colors = np.where(accepted, ACCEPTED_RGBA, REJECTED_RGBA).astype(np.uint32)
     labels = _tag_labels(det, accepted)
-    rec.log(entity, rr.LineStrips2D.from_fields(show_labels=True, radii=-1.5), static=True, strict=True)
+    log.log(entity, rr.LineStrips2D.from_fields(show_labels=True, radii=-1.5), LINES, static=True)
     ends = np.concatenate(([0], np.cumsum(counts)))
     for lo in range(0, len(frame_index), TAG_CHUNK_FRAMES):
         hi = min(lo + TAG_CHUNK_FRAMES, len(frame_index))
         a, b = int(ends[lo]), int(ends[hi])
         columns = rr.LineStrips2D.columns(strips=strips[a:b], colors=colors[a:b], labels=labels[a:b])
         indexes = [_duration(times[lo:hi]), rr.TimeColumn(FRAME, sequence=frame_index[lo:hi])]
-        rec.send_columns(entity, indexes=indexes, columns=columns.partition(counts[lo:hi]), strict=True)
+        log.columns(entity, indexes, columns.partition(counts[lo:hi]), LINES)
 
 
 def _strips(corners: pd.Series) -> pa.Array:
     """Closed 5-point outlines as Arrow list<[f32; 2]>, built in one piece."""
     xy = np.stack(corners.to_numpy()).astype(np.float32).reshape(-1, 4, 2)
     closed = np.concatenate([xy, xy[:, :1]], axis=1).reshape(-1)
-    point_type = LineStrip2DBatch._ARROW_DATATYPE.value_type
-    points = pa.FixedSizeListArray.from_arrays(pa.array(closed), type=point_type)
+    points = pa.FixedSizeListArray.from_arrays(pa.array(closed), type=POINT2D_TYPE)
     offsets = pa.array(np.arange(0, 5 * len(xy) + 1, 5, dtype=np.int32))
-    return pa.ListArray.from_arrays(offsets, points, type=LineStrip2DBatch._ARROW_DATATYPE)
+    return pa.ListArray.from_arrays(offsets, points, type=LINE_STRIP2D_TYPE)
 
 
 def _tag_labels(det: pd.DataFrame, accepted: np.ndarray) -> pa.Array:
@@ -511,8 +424,19 @@ def _tag_labels(det: pd.DataFrame, accepted: np.ndarray) -> pa.Array:
 # --------------------------------------------------------------------------- segments
 
 
-def _log_segments(rec: rr.RecordingStream, entity: str, actions: pd.DataFrame) -> None:
-    """Each step as a span: log lines at start and end, a StateChange lane, confidence."""
+def _flags(row: Any) -> list[str]:
+    return [str(f) for f in (row.flags if row.flags is not None else [])]
+
+
+def step_label(step: int, action: str, flags: list[str]) -> str:
+    """A span's label: the step, its action and, when flagged, the flags (corrected included)."""
+    return f"{step}: {action}" + (f" [{', '.join(flags)}]" if flags else "")
+
+
+def _log_segments(log: _Log, role: str, actions: pd.DataFrame) -> None:
+    """Each step as a span: log lines at start (WARN when flagged) and end, a StateChange
+    lane labelled and coloured by its flags, confidence."""
+    entity = f"/{role}/segments"
     steps = actions.sort_values("step", kind="stable").reset_index(drop=True)
     k = steps["step"].to_numpy(dtype=np.int64)
     start, end = _seconds_ns(steps["t_start"]), _seconds_ns(steps["t_end"])
@@ -520,33 +444,41 @@ def _log_segments(rec: rr.RecordingStream, entity: str, actions: pd.DataFrame) -
     times = np.stack([start, end], axis=1).reshape(-1)
     step_index = np.stack([k, k + 1], axis=1).reshape(-1)
     texts, levels, colors, states = [], [], [], []
+    labels, label_colors = [], []
     for row in steps.itertuples(index=False):
-        flags = [str(f) for f in (row.flags if row.flags is not None else [])]
         corrected = bool(row.corrected)
+        flags = _flags(row)
+        if corrected and "corrected" not in flags:
+            flags.append("corrected")
+        label = step_label(row.step, row.action, flags)
         note = _segment_note(row.confidence, flags, corrected)
-        label = f"{row.step}: {row.action}" + (" ✎" if corrected else "")
         texts += [f"start step {row.step} · {row.action} (id {row.action_id}) · {note}",
                   f"end step {row.step} · {row.action}"]
-        level = "WARN" if corrected or flags else "INFO"
-        levels += [level, "INFO"]
-        color = CORRECTED_RGBA if corrected else (0xE0E0E0FF if not flags else 0xF0C040FF)
-        colors += [color, 0x909090FF]
+        levels += ["WARN" if flags else "INFO", "INFO"]
+        color = CORRECTED_RGBA if corrected else (FLAGGED_RGBA if flags else PLAIN_RGBA)
+        colors += [color, END_RGBA]
         states += [label, ""]
+        if flags:
+            labels.append(label)
+            label_colors.append(color)
+    log.contents.flagged[role] = len(labels)
     indexes = [_duration(times), rr.TimeColumn(STEP, sequence=step_index)]
-    rec.send_columns(entity, indexes=indexes, strict=True, columns=rr.TextLog.columns(
-        text=texts, level=levels, color=np.asarray(colors, dtype=np.uint32)))
-    rec.send_columns(f"{entity}/action", indexes=indexes, strict=True,
-                     columns=rr.StateChange.columns(state=states))
-    rec.send_columns(f"{entity}/confidence", indexes=[_duration(start), rr.TimeColumn(STEP, sequence=k)],
-                     columns=rr.Scalars.columns(scalars=steps["confidence"].to_numpy(float)), strict=True)
-    rec.send_columns(f"{entity}/steps_done", indexes=[_duration(end), rr.TimeColumn(STEP, sequence=k + 1)],
-                     columns=rr.Scalars.columns(scalars=(k + 1).astype(float)), strict=True)
+    log.columns(entity, indexes, rr.TextLog.columns(
+        text=texts, level=levels, color=np.asarray(colors, dtype=np.uint32)), TEXT_LOG)
+    log.columns(f"{entity}/action", indexes, rr.StateChange.columns(state=states), STATE)
+    if labels:  # flagged spans stand out in the state lane too
+        log.rec.log(f"{entity}/action", rr.StateConfiguration(
+            values=labels, colors=np.asarray(label_colors, dtype=np.uint32)), static=True, strict=True)
+    log.columns(f"{entity}/confidence", [_duration(start), rr.TimeColumn(STEP, sequence=k)],
+                rr.Scalars.columns(scalars=steps["confidence"].to_numpy(float)), SCALARS)
+    log.columns(f"{entity}/steps_done", [_duration(end), rr.TimeColumn(STEP, sequence=k + 1)],
+                rr.Scalars.columns(scalars=(k + 1).astype(float)), SCALARS)
 
 
 def _segment_note(confidence: float, flags: list[str], corrected: bool) -> str:
     parts = [f"confidence {float(confidence):.2f}"]
     if flags:
-        parts.append("flags: " + ", ".join(flags))
+        parts.insert(0, "FLAGGED " + ", ".join(flags))
     if corrected:
         parts.append("corrected by a person")
     return " · ".join(parts)
@@ -562,15 +494,7 @@ def _participant_rows(frame: pd.DataFrame | None, participant: str) -> pd.DataFr
     return None if rows.empty else rows
 
 
-def _q_methods(predictions: pd.DataFrame | None, participant: str) -> list[str]:
-    rows = _participant_rows(predictions, participant)
-    if rows is None:
-        return []
-    with_q = rows[rows["q_values"].notna()]
-    return [m for m in METHODS if m in set(with_q["method"])]
-
-
-def _log_predictions(rec: rr.RecordingStream, inputs: ReviewInputs, actual_actions: pd.DataFrame | None,
+def _log_predictions(log: _Log, inputs: ReviewInputs, actual_actions: pd.DataFrame | None,
                      warnings: list[str]) -> None:
     rows = _participant_rows(inputs.predictions, inputs.participant)
     if rows is None:
@@ -583,7 +507,7 @@ def _log_predictions(rec: rr.RecordingStream, inputs: ReviewInputs, actual_actio
         if method_rows.empty:
             warnings.append(f"predictions: no '{method}' rows")
             continue
-        _log_method(rec, f"/predictions/{method}", method_rows, task, starts)
+        _log_method(log, f"/predictions/{method}", method_rows, task, starts)
 
 
 def _step_times(actions: pd.DataFrame | None, column: str) -> dict[int, int]:
@@ -593,7 +517,7 @@ def _step_times(actions: pd.DataFrame | None, column: str) -> dict[int, int]:
     return dict(zip(actions["step"].astype(int), _seconds_ns(actions[column]).tolist(), strict=True))
 
 
-def _log_method(rec: rr.RecordingStream, entity: str, rows: pd.DataFrame, task: TaskSpec,
+def _log_method(log: _Log, entity: str, rows: pd.DataFrame, task: TaskSpec,
                 starts: dict[int, int]) -> None:
     steps = rows["step"].to_numpy(dtype=np.int64)
     on_video = bool(starts) and all(int(s) in starts for s in steps)
@@ -605,16 +529,15 @@ def _log_method(rec: rr.RecordingStream, entity: str, rows: pd.DataFrame, task: 
     correct = [int(t) in p for t, p in zip(true, predicted, strict=True)]
     accuracy = rows["accuracy"].to_numpy(dtype=float)
     running = np.cumsum(accuracy) / np.arange(1, len(accuracy) + 1)
-    rec.send_columns(f"{entity}/accuracy", indexes=indexes, strict=True,
-                     columns=rr.Scalars.columns(scalars=running))
-    rec.send_columns(f"{entity}/row", indexes=indexes, strict=True, columns=rr.AnyValues.columns(
+    log.columns(f"{entity}/accuracy", indexes, rr.Scalars.columns(scalars=running), SCALARS)
+    log.columns(f"{entity}/row", indexes, rr.AnyValues.columns(
         true_action=true, true_action_name=[task.actions[t].name for t in true], predicted=predicted,
-        correct=correct, accuracy=accuracy, running_accuracy=running))
-    rec.send_columns(f"{entity}/log", indexes=indexes, strict=True, columns=rr.TextLog.columns(
+        correct=correct, accuracy=accuracy, running_accuracy=running), VALUES)
+    log.columns(f"{entity}/log", indexes, rr.TextLog.columns(
         text=[_prediction_line(task, s, t, p, c, a, r)
               for s, t, p, c, a, r in zip(steps, true, predicted, correct, accuracy, running, strict=True)],
-        level=["INFO" if c else "WARN" for c in correct]))
-    _log_q_values(rec, f"{entity}/q_values", rows, steps, starts if on_video else {})
+        level=["INFO" if c else "WARN" for c in correct]), TEXT_LOG)
+    _log_q_values(log, f"{entity}/q_values", rows, steps, starts if on_video else {})
 
 
 def _prediction_line(task: TaskSpec, step: int, true: int, predicted: list[int], correct: bool,
@@ -625,7 +548,7 @@ def _prediction_line(task: TaskSpec, step: int, true: int, predicted: list[int],
             f"(accuracy {accuracy:.2f}, running {running:.2f})")
 
 
-def _log_q_values(rec: rr.RecordingStream, entity: str, rows: pd.DataFrame, steps: np.ndarray,
+def _log_q_values(log: _Log, entity: str, rows: pd.DataFrame, steps: np.ndarray,
                   starts: dict[int, int]) -> None:
     """Bars of the feasible actions only (abscissa = action id); the count varies by step,
     which send_columns cannot batch for BarChart, hence one log call per step (~20)."""
@@ -634,17 +557,17 @@ def _log_q_values(rec: rr.RecordingStream, entity: str, rows: pd.DataFrame, step
             continue  # random_actions has no Q-values
         q = np.asarray(q, dtype=float)
         feasible = np.flatnonzero(np.isfinite(q))
-        rec.set_time(STEP, sequence=int(step))
+        log.rec.set_time(STEP, sequence=int(step))
         if starts:
-            rec.set_time(VIDEO_TIME, duration=np.timedelta64(starts[int(step)], "ns"))
-        rec.log(entity, rr.BarChart(q[feasible], abscissa=feasible.astype(np.float64)), strict=True)
-    rec.reset_time()
+            log.rec.set_time(VIDEO_TIME, duration=np.timedelta64(starts[int(step)], "ns"))
+        log.log(entity, rr.BarChart(q[feasible], abscissa=feasible.astype(np.float64)), BARS)
+    log.rec.reset_time()
 
 
 # --------------------------------------------------------------------------- weights, features
 
 
-def _log_weights(rec: rr.RecordingStream, inputs: ReviewInputs, warnings: list[str]) -> None:
+def _log_weights(log: _Log, inputs: ReviewInputs, warnings: list[str]) -> None:
     rows = _participant_rows(inputs.weights, inputs.participant)
     if rows is None:
         warnings.append("weights: none for this participant yet (weight bars absent)")
@@ -654,10 +577,10 @@ def _log_weights(rec: rr.RecordingStream, inputs: ReviewInputs, warnings: list[s
             continue
         for i, name in enumerate(FEATURE_NAMES):
             # One entity per feature: the bar chart's legend then names every bar.
-            rec.log(f"/weights/{row.method}/{name}",
-                    rr.BarChart([float(getattr(row, name))], abscissa=[float(i)]), static=True, strict=True)
-    rec.log("/weights/table", rr.TextDocument(_weights_markdown(rows), media_type="text/markdown"),
-            static=True, strict=True)
+            log.log(f"/weights/{row.method}/{name}",
+                    rr.BarChart([float(getattr(row, name))], abscissa=[float(i)]), BARS, static=True)
+    log.log("/weights/table", rr.TextDocument(_weights_markdown(rows), media_type="text/markdown"),
+            DOCUMENT, static=True, title="weights table")
 
 
 def _weights_markdown(weights: pd.DataFrame) -> str:
@@ -669,49 +592,38 @@ def _weights_markdown(weights: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def _log_canonical_features(rec: rr.RecordingStream, inputs: ReviewInputs,
-                            canonical_actions: pd.DataFrame | None, warnings: list[str]) -> None:
-    """The six features of each state the canonical demonstration visits, step by step
-    (and, when the canonical video is segmented, at each step's end on video_time)."""
+def _log_canonical_features(log: _Log, inputs: ReviewInputs, canonical_actions: pd.DataFrame | None,
+                            warnings: list[str]) -> None:
+    """The six features of each state the canonical demonstration visits (the transfer stage's
+    `features` table), step by step and, when the canonical video is segmented, at each step's
+    end on video_time; with the learned weights, the reward of each state."""
     study = inputs.study
-    demo = _participant_rows(inputs.demonstrations, inputs.participant)
-    ratings = _participant_rows(inputs.ratings, inputs.participant)
-    demo = None if demo is None else demo[demo["task"] == study.canonical_task].sort_values("step")
-    ratings = None if ratings is None else ratings[ratings["task"] == study.canonical_task]
-    if _empty(demo) or _empty(ratings):
-        warnings.append("canonical features: need the canonical demonstration and ratings (absent)")
+    rows = _participant_rows(inputs.features, inputs.participant)
+    rows = None if rows is None else rows[rows["task"] == study.canonical_task].sort_values("step")
+    if _empty(rows):
+        warnings.append("canonical features: no `features` rows for this participant yet (absent)")
         return
-    graph = build_task_graph(study.canonical)
-    table = ratings.set_index("action_id").reindex(range(study.canonical.n_actions))
-    if table[["physical", "mental"]].isna().any().any():
-        warnings.append("canonical features: ratings incomplete (absent)")
-        return
-    try:
-        path = graph.path(demo["action_id"].astype(int).tolist())
-    except ValueError as exc:
-        warnings.append(f"canonical features: demonstration infeasible ({exc}) (absent)")
-        return
-    phi = state_features(graph, table[["physical", "mental"]].to_numpy(float))[path[1:]]
-    steps = demo["step"].to_numpy(dtype=np.int64)
+    assert rows is not None
+    phi = rows[list(FEATURE_NAMES)].to_numpy(dtype=float)
+    steps = rows["step"].to_numpy(dtype=np.int64)
     indexes = [rr.TimeColumn(STEP, sequence=steps)]
     ends = _step_times(canonical_actions, "t_end")
     if ends and all(int(s) in ends for s in steps):
         indexes.append(_duration([ends[int(s)] for s in steps]))
     for i, name in enumerate(FEATURE_NAMES):
-        rec.send_columns(f"/canonical/features/{name}", indexes=indexes,
-                         columns=rr.Scalars.columns(scalars=phi[:, i]), strict=True)
+        log.columns(f"/canonical/features/{name}", indexes, rr.Scalars.columns(scalars=phi[:, i]), SCALARS)
     weights = _participant_rows(inputs.weights, inputs.participant)
     for row in [] if weights is None else weights.itertuples(index=False):
         if row.method in WEIGHT_METHODS:
             w = np.array([getattr(row, n) for n in FEATURE_NAMES], dtype=float)
-            rec.send_columns(f"/canonical/features/reward/{row.method}", indexes=indexes,
-                             columns=rr.Scalars.columns(scalars=phi @ w), strict=True)
+            log.columns(f"/canonical/features/reward/{row.method}", indexes,
+                        rr.Scalars.columns(scalars=phi @ w), SCALARS)
 
 
 # --------------------------------------------------------------------------- participant context
 
 
-def _log_ratings(rec: rr.RecordingStream, inputs: ReviewInputs, warnings: list[str]) -> None:
+def _log_ratings(log: _Log, inputs: ReviewInputs, warnings: list[str]) -> None:
     rows = _participant_rows(inputs.ratings, inputs.participant)
     if rows is None:
         warnings.append("ratings: none for this participant (effort ratings absent)")
@@ -727,12 +639,12 @@ def _log_ratings(rec: rr.RecordingStream, inputs: ReviewInputs, warnings: list[s
             values = task_rows[kind].to_numpy(dtype=float, na_value=np.nan)
             if np.isnan(values).all():
                 continue
-            rec.log(f"/participant/ratings/{role}/{kind}",
+            log.log(f"/participant/ratings/{role}/{kind}",
                     rr.BarChart(np.nan_to_num(values), abscissa=ids + offset, widths=np.full(len(ids), 0.25)),
-                    static=True, strict=True)
-        rec.log(f"/participant/ratings/{role}/table",
+                    BARS, static=True)
+        log.log(f"/participant/ratings/{role}/table",
                 rr.TextDocument(_ratings_markdown(task, task_rows), media_type="text/markdown"),
-                static=True, strict=True)
+                DOCUMENT, static=True, title=f"ratings table: {role}")
 
 
 def _ratings_markdown(task: str, rows: pd.DataFrame) -> str:
@@ -744,58 +656,65 @@ def _ratings_markdown(task: str, rows: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def _log_explanations(rec: rr.RecordingStream, inputs: ReviewInputs, warnings: list[str]) -> None:
+def _log_explanations(log: _Log, inputs: ReviewInputs, warnings: list[str]) -> None:
+    """Every free-text answer in one document (a text-document view shows exactly one)."""
     rows = _participant_rows(inputs.explanations, inputs.participant)
     if rows is None:
         warnings.append("explanations: none for this participant (free-text answers absent)")
         return
-    for task, task_rows in rows.groupby("task", sort=True):
-        role = _role(inputs.study, str(task))
-        text = "\n\n".join(f"**{r.question_id}** · {r.question}\n\n> {r.answer}"
-                           for r in task_rows.itertuples(index=False))
-        rec.log(f"/participant/explanations/{role}",
-                rr.TextDocument(f"### Explanations: {task}\n\n{text}", media_type="text/markdown"),
-                static=True, strict=True)
+    order = {inputs.study.canonical_task: 0, inputs.study.actual_task: 1}
+    sections = []
+    for task, task_rows in sorted(rows.groupby("task", sort=True), key=lambda g: order.get(str(g[0]), 2)):
+        answers = "\n\n".join(f"**{r.question_id}** · {r.question}\n\n> {r.answer}"
+                              for r in task_rows.itertuples(index=False))
+        sections.append(f"### {task}\n\n{answers}")
+    log.log("/participant/explanations",
+            rr.TextDocument("## Explanations\n\n" + "\n\n".join(sections), media_type="text/markdown"),
+            DOCUMENT, static=True, title="explanations")
 
 
-def _log_notes(rec: rr.RecordingStream, inputs: ReviewInputs, warnings: list[str]) -> None:
+def _log_notes(log: _Log, inputs: ReviewInputs, warnings: list[str]) -> None:
     """What this recording holds, and (when anything is) a list of what is absent."""
     study = inputs.study
     notes = (f"### {inputs.participant} · {study.name}\n\n"
              f"Canonical task `{study.canonical_task}` under `/canonical`, actual task "
              f"`{study.actual_task}` under `/actual`. Scrub `video_time` (seconds from each "
              "recording's first frame); `step` counts steps done. Green outlines: accepted tags; "
-             "red: rejected. ✎ marks steps a person corrected.")
-    rec.log("/review/notes", rr.TextDocument(notes, media_type="text/markdown"), static=True, strict=True)
+             "red: rejected. A step in [brackets] is flagged: `corrected` by a person (amber), or "
+             "unsure (`inferred`, `changed`, `low_confidence`; yellow); the `flagged steps` log "
+             "lists them.")
+    log.log("/review/notes", rr.TextDocument(notes, media_type="text/markdown"), DOCUMENT, static=True,
+            title="review notes")
     if warnings:
         missing = "### Absent from this review\n\n" + "\n".join(f"- {w}" for w in warnings)
-        rec.log("/review/missing", rr.TextDocument(missing, media_type="text/markdown"), static=True,
-                strict=True)
+        log.log("/review/missing", rr.TextDocument(missing, media_type="text/markdown"), DOCUMENT,
+                static=True, title="absent")
 
 
 # --------------------------------------------------------------------------- study level
 
 
-def _log_study_accuracy(rec: rr.RecordingStream, method: str, rows: pd.DataFrame) -> None:
+def _log_study_accuracy(log: _Log, method: str, rows: pd.DataFrame) -> None:
     for participant, p_rows in rows.groupby("participant", sort=True):
         p_rows = p_rows.sort_values("step", kind="stable")
-        rec.send_columns(f"/accuracy/{method}/{participant}",
-                         indexes=[rr.TimeColumn(STEP, sequence=p_rows["step"].to_numpy(dtype=np.int64))],
-                         columns=rr.Scalars.columns(scalars=p_rows["accuracy"].to_numpy(float)), strict=True)
+        log.columns(f"/accuracy/{method}/{participant}",
+                    [rr.TimeColumn(STEP, sequence=p_rows["step"].to_numpy(dtype=np.int64))],
+                    rr.Scalars.columns(scalars=p_rows["accuracy"].to_numpy(float)), SCALARS)
     mean = rows.groupby("step", sort=True)["accuracy"].mean()
-    rec.send_columns(f"/accuracy/{method}/mean",
-                     indexes=[rr.TimeColumn(STEP, sequence=mean.index.to_numpy(dtype=np.int64))],
-                     columns=rr.Scalars.columns(scalars=mean.to_numpy(float)), strict=True)
+    log.columns(f"/accuracy/{method}/mean",
+                [rr.TimeColumn(STEP, sequence=mean.index.to_numpy(dtype=np.int64))],
+                rr.Scalars.columns(scalars=mean.to_numpy(float)), SCALARS)
 
 
-def _log_study_weights(rec: rr.RecordingStream, method: str, rows: pd.DataFrame) -> None:
+def _log_study_weights(log: _Log, method: str, rows: pd.DataFrame) -> None:
     """Grouped bars: participant i at x = i, its six features side by side, one entity each."""
     rows = rows.sort_values("participant", kind="stable")
     x = np.arange(len(rows), dtype=float)
     width = 1.0 / (len(FEATURE_NAMES) + 1)
     for i, name in enumerate(FEATURE_NAMES):
-        rec.log(f"/weights/{method}/{name}",
+        log.log(f"/weights/{method}/{name}",
                 rr.BarChart(rows[name].to_numpy(float), abscissa=x + i * width,
-                            widths=np.full(len(rows), width)), static=True, strict=True)
+                            widths=np.full(len(rows), width)), BARS, static=True)
     key = ", ".join(f"{i}: {p}" for i, p in enumerate(rows["participant"]))
-    rec.log(f"/weights/{method}/participants", rr.TextDocument(f"x axis: {key}"), static=True, strict=True)
+    log.log(f"/tables/participants/{method}", rr.TextDocument(f"x axis of the '{method}' weight bars: {key}"),
+            DOCUMENT, static=True, title=f"x axis: {method}")
