@@ -106,6 +106,22 @@ def build_parser() -> argparse.ArgumentParser:
     viewer.add_argument("--open", action="store_true", help="open the native viewer")
     viewer.add_argument("--serve", action="store_true", help="serve the web viewer on 127.0.0.1")
 
+    correct = commands.add_parser("correct", help="correct one step of a segmentation "
+                                  "(writes the session's corrections.toml)")
+    correct.add_argument("session", type=Path, help="session folder or its session.toml")
+    correct.add_argument("--task", required=True, help="task key (canonical, actual)")
+    correct.add_argument("--step", type=int, required=True,
+                         help="the step as the actions table and the review number it")
+    edit = correct.add_mutually_exclusive_group()
+    edit.add_argument("--insert", action="store_true",
+                      help="insert --action before --step (the number of steps appends)")
+    edit.add_argument("--delete", action="store_true", help="delete the step")
+    correct.add_argument("--action", help="the step's action: name (as in study.toml) or id")
+    correct.add_argument("--t-start", dest="t_start", type=float, help="seconds from the first frame")
+    correct.add_argument("--t-end", dest="t_end", type=float, help="seconds from the first frame")
+    correct.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
+    _study_arg(correct)
+
     study_run = study.add_parser("run", help="`pipeline run` for every session folder, then the "
                                  "study tables")
     study_run.add_argument("sessions", type=Path, help="folder of session folders")
@@ -413,6 +429,34 @@ def serve_review(path: Path, sources: list[Path], refresh: str) -> int:
     return 0 if outcome.startswith("stopped") else 1
 
 
+def cmd_correct(args: argparse.Namespace) -> int:
+    from pipeline.jobs import correct_session
+    from pipeline.session import load_session
+    from pipeline.video.corrections import Change
+
+    study = load_study(args.study)
+    session = load_session(args.session, study, check_files=False)
+    change = Change.from_options(args.task, args.step, action=args.action, insert=args.insert,
+                                 delete=args.delete, t_start=args.t_start, t_end=args.t_end)
+    edited = correct_session(study, session, args.out, change)
+    console.print(f"{edited.path}: {edited.summary}", soft_wrap=True)
+    if not edited.table_current:
+        console.print(f"[yellow]note:[/] the actions table of '{args.task}' does not show {edited.path.name} "
+                      "as it was yet: steps were numbered as the file gives them", soft_wrap=True)
+    if edited.renumbered or not edited.table_current:
+        console.print(f"'{args.task}' as {edited.path.name} now gives it (the step numbers to use next):")
+        console.print("\n".join(edited.numbered()), soft_wrap=True, markup=False)
+    refresh = f"pipeline run {args.session} --out {args.out}"
+    if edited.pending:
+        console.print(f"[yellow]note:[/] the '{args.task}' sequence is not feasible yet, {edited.pending}. "
+                      f"Correct the steps it depends on (`pipeline correct` again), then refresh with "
+                      f"`{refresh}`", soft_wrap=True)
+    else:
+        console.print(f"refresh the outputs with `{refresh}` (segment, transfer and review are redone; "
+                      "ingest and detect are up to date)", soft_wrap=True)
+    return 0
+
+
 def print_run_summary(study: Study, session: Session, out: Path, tables: TransferTables | None,
                       review: object) -> None:
     from pipeline.jobs import mcap_path, output_path, recording_dir
@@ -486,6 +530,7 @@ HANDLERS = {
     ("detect", None): cmd_detect,
     ("segment", None): cmd_segment,
     ("review", None): cmd_review,
+    ("correct", None): cmd_correct,
     ("study", "run"): cmd_study_run,
     ("run", None): cmd_run,
     ("simulate", "session"): cmd_simulate_session,

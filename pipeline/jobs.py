@@ -8,6 +8,7 @@ stopped.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -126,6 +127,14 @@ def _is_current(target: Path, inputs: dict[str, str], parameters: dict[str, Any]
     return digests == inputs and record.get("parameters") == json.loads(json.dumps(parameters))
 
 
+def _parameters(output: Path) -> dict[str, Any]:
+    """The parameters an output's provenance records ({} for an old or foreign file)."""
+    try:
+        return dict(read_provenance(output).get("parameters", {}))
+    except Exception:
+        return {}
+
+
 def _video_tasks(session: Session) -> list[str]:
     return [task for task, rec in session.recordings.items() if rec.video is not None]
 
@@ -161,6 +170,16 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
     return outcomes
 
 
+def _segment_context(out_dir: Path, session: Session, task: str) -> tuple[dict | None, int | None]:
+    """What segmenting a recording needs besides its detections: detect's quality report and
+    the recording's start time."""
+    quality_file = output_path(out_dir, session, task, "detect.json")
+    detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
+    mcap = mcap_path(out_dir, session, task)
+    meta = read_recording_metadata(mcap) if mcap.is_file() else {}
+    return detect_quality, int(meta["start_time_ns"]) if "start_time_ns" in meta else None
+
+
 def segment_session(study: Study, session: Session, out_dir: Path, *,
                     force: bool = False) -> list[RecordingOutcome]:
     from pipeline.rig import load_rig
@@ -179,10 +198,7 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
         if not force and _is_current(target, inputs, parameters):
             outcomes.append(RecordingOutcome(task, target, "up to date", stage="segment"))
             continue
-        quality_file = output_path(out_dir, session, task, "detect.json")
-        detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
-        meta = read_recording_metadata(mcap) if mcap.is_file() else {}
-        t0 = int(meta["start_time_ns"]) if "start_time_ns" in meta else None
+        detect_quality, t0 = _segment_context(out_dir, session, task)
         seg = segment_recording(pd.read_parquet(detections_file), study, rig, task, session.participant,
                                 corrections=corrections, detect_quality=detect_quality, t0_ns=t0)
         sources: dict[str, str | Path | tuple[str | Path, str]] = {
@@ -196,6 +212,49 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
         outcomes.append(RecordingOutcome(task, target, "written",
                                          f"{len(seg.actions)} steps, {flagged} flagged", stage="segment"))
     return outcomes
+
+
+def correct_session(study: Study, session: Session, out_dir: Path, change: Any) -> Any:
+    """`pipeline correct`: write one reviewer's change into the session's corrections.toml.
+
+    Numbers steps as OUT/<P>/<task>.actions.parquet shows them and checks the change
+    against the automatic segmentation of the same detections (re-derived here, without
+    corrections). Writes only corrections.toml (atomically); returns the Edited."""
+    from pipeline.rig import load_rig
+    from pipeline.video.corrections import FILENAME, edit_corrections
+    from pipeline.video.segment import recording_timeline, segment_recording
+
+    if change.task not in study.tasks:
+        raise InputError(None, "--task", f"unknown task '{change.task}' (tasks: {', '.join(study.tasks)})")
+    recording = session.recordings.get(change.task)
+    if recording is None:
+        raise InputError(session.manifest, "recordings", f"no '{change.task}' recording in this session")
+    if recording.video is None:
+        raise InputError(recording.demonstration, None, "a hand-annotated demonstration: correct it in "
+                         "that file (corrections.toml fixes segmentations of video)")
+    detections_file = _require(output_path(out_dir, session, change.task, "detections.parquet"), "detect")
+    actions_file = _require(output_path(out_dir, session, change.task, "actions.parquet"), "segment")
+    detections = pd.read_parquet(detections_file)
+    detect_quality, t0 = _segment_context(out_dir, session, change.task)
+    auto = segment_recording(detections, study, load_rig(study), change.task, session.participant,
+                             detect_quality=detect_quality, t0_ns=t0)
+    path = session.root / FILENAME
+    try:
+        data = path.read_bytes() if path.is_file() else None
+        text = data.decode("utf-8") if data is not None else None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(path, None, f"cannot read corrections ({exc})") from None
+    # The table shows the file as it is when it was segmented with these very bytes.
+    made_with = _parameters(actions_file).get("corrections_sha256")
+    current = made_with == (hashlib.sha256(data).hexdigest() if data is not None else None)
+    edited = edit_corrections(text, path, study, change, auto.steps, recording_timeline(detections, t0),
+                              pd.read_parquet(actions_file), table_current=current, actions_file=actions_file,
+                              segment_command=f"pipeline segment {session.root} --out {out_dir}")
+    try:
+        write_text_atomic(path, edited.text)
+    except OSError as exc:
+        raise InputError(path, None, f"cannot write corrections ({exc.strerror or exc})") from None
+    return edited
 
 
 # ---------------------------------------------------------------- join, transfer, review

@@ -44,3 +44,50 @@ def study_data() -> Path:
             pytest.fail(f"{reason}; under CI it is required")
         pytest.skip(reason)
     return path
+
+
+# A rendered session run end to end once per suite: the review, `pipeline correct` and the
+# browser test share it (960x540 at 8 fps is the smallest rendering that segments well).
+SIMULATED_ACTUAL = "0,2,2,2,2,1,3,5,6,6,6,6,4,4,4,4,7"
+
+
+@pytest.fixture(scope="session")
+def simulated_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(session folder, out folder) of simulated participant P03 after `pipeline run`."""
+    from tests.helpers import run_cli
+
+    root = tmp_path_factory.mktemp("simulated-run")
+    session, out = root / "P03", root / "out"
+    run_cli("simulate", "session", "--out", session, "--participant", "3", "--seed", "5",
+            "--width", "960", "--height", "540", "--fps", "8", "--actual", SIMULATED_ACTUAL)
+    run_cli("run", session, "--out", out, "--trials", "10")
+    return session, out
+
+
+@pytest.fixture(scope="session")
+def corrected_run(simulated_run: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """The loop on a copy of the rendered session: segment (done by `simulated_run`) -> correct
+    three steps as a reviewer would (times of the inferred step 14; swap steps 7 and 8) -> rerun."""
+    import shutil
+
+    import pandas as pd
+
+    from tests.helpers import run_cli
+
+    session, out = simulated_run
+    root = tmp_path_factory.mktemp("corrected")
+    shutil.copytree(session, root / "P03")
+    shutil.copytree(out, root / "out")
+    session, out = root / "P03", root / "out"
+    before = {name: pd.read_parquet(out / "P03" / f"{name}.parquet")
+              for name in ("actual.actions", "demonstrations", "predictions")}
+    printed = [
+        run_cli("correct", session, "--out", out, "--task", "actual", "--step", "14",
+                "--t-start", "85.9", "--t-end", "89.1"),
+        run_cli("correct", session, "--out", out, "--task", "actual", "--step", "7",
+                "--action", "screw propeller"),
+        run_cli("correct", session, "--out", out, "--task", "actual", "--step", "8",
+                "--action", "screw long bolt into tail wing"),
+    ]
+    rerun = run_cli("run", session, "--out", out, "--trials", "10")
+    return {"session": session, "out": out, "before": before, "printed": printed, "rerun": rerun}

@@ -35,3 +35,18 @@ def study_with(extra_tasks: dict[str, Any] | None = None, **changes: Any) -> Stu
     document["tasks"].update(copy.deepcopy(extra_tasks or {}))
     document.update(changes)
     return parse_study(document, "test-study.toml")
+
+
+def run_cli(*args: object) -> str:
+    """`pipeline ARGS` in this process; returns what it printed; fails the test unless exit 0."""
+    import contextlib
+    import io
+
+    from pipeline.cli import main
+
+    printed, errors = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(errors):
+        code = main([str(a) for a in args])
+    command = " ".join(map(str, args))
+    assert code == 0, f"pipeline {command} -> {code}: {errors.getvalue()}{printed.getvalue()}"
+    return printed.getvalue()

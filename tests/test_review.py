@@ -138,11 +138,14 @@ def written(inputs: ReviewInputs, tmp_path_factory: pytest.TempPathFactory) -> R
     return write_review(inputs, tmp_path_factory.mktemp("review") / PARTICIPANT / "review.rrd")
 
 
-def read_rrd(path: Path) -> dict[str, list[dict]]:
-    """Entity path -> rows (dicts of column -> value) of every chunk of the recording."""
+def read_rrd(path: Path, only: tuple[str, ...] | None = None) -> dict[str, list[dict]]:
+    """Entity path -> rows (dicts of column -> value) of every chunk of the recording
+    (of the entities at or below the paths `only` names)."""
     rows: dict[str, list[dict]] = defaultdict(list)
     for chunk in RrdReader(path).stream():
-        rows[chunk.entity_path].extend(chunk.to_record_batch().to_pylist())
+        entity = chunk.entity_path
+        if only is None or any(entity == p or entity.startswith(p.rstrip("/") + "/") for p in only):
+            rows[entity].extend(chunk.to_record_batch().to_pylist())
     return rows
 
 

@@ -357,6 +357,16 @@ def actions_frame(steps: Sequence[Step], task: TaskSpec, participant: str) -> pd
 # --------------------------------------------------------------------------- public API
 
 
+def recording_timeline(detections: pd.DataFrame, t0_ns: int | None = None,
+                       frame_times_ns: np.ndarray | None = None) -> Timeline:
+    """The frame grid a segmentation (and its corrections) is timed on."""
+    if frame_times_ns is not None and len(frame_times_ns):
+        times = np.asarray(frame_times_ns, dtype=np.int64)
+        return build_timeline(np.arange(times.size), times, t0_ns)
+    return build_timeline(detections["frame"].to_numpy(np.int64),
+                          detections["t_ns"].to_numpy(np.int64), t0_ns)
+
+
 def segment_recording(detections: pd.DataFrame, study: Study, rig: Rig, task: str, participant: str,
                       corrections: Corrections | None = None, detect_quality: dict | None = None,
                       t0_ns: int | None = None, params: DecodeParams | None = None,
@@ -378,12 +388,7 @@ def segment_recording(detections: pd.DataFrame, study: Study, rig: Rig, task: st
     if not usable.any():
         raise InputError(None, where, f"none of the task's tags {sorted(tag_ids)} was detected "
                                       "(wrong task, or no table homography?)")
-    if frame_times_ns is not None and len(frame_times_ns):
-        times = np.asarray(frame_times_ns, dtype=np.int64)
-        timeline = build_timeline(np.arange(times.size), times, t0_ns)
-    else:
-        timeline = build_timeline(detections["frame"].to_numpy(np.int64),
-                                  detections["t_ns"].to_numpy(np.int64), t0_ns)
+    timeline = recording_timeline(detections, t0_ns, frame_times_ns)
     tracks = build_tracks(detections, timeline, tag_ids, rig)
     events = detect_events(tracks, timeline, rig, task)
 
