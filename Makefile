@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench accuracy lint reproduce example-study clean
+.PHONY: run test bench accuracy lint reproduce example-study clean system-deps
 
 # Rerun's SDK and CLI send anonymous usage data unless CI is set: the jobs that
 # write or read .rrd files run with CI=1. (`make test` sets it inside the suite,
@@ -38,6 +38,11 @@ test: $(STAMP)
 	$(BIN)/ruff check pipeline tests bench
 	$(BIN)/python -m pytest -q
 
+# System packages some tests need (Debian's chromium for the review's browser test); without
+# them those tests skip, except under CI, where .ci/run installs them first.
+system-deps:
+	.ci/install-system-deps
+
 bench: $(STAMP)
 	$(NO_TELEMETRY) $(BIN)/python bench/run.py
 
@@ -49,4 +54,4 @@ lint: $(STAMP)
 	$(BIN)/ruff check pipeline tests bench
 
 clean:
-	rm -rf out .pytest_cache
+	rm -rf out .pytest_cache .artifacts
