@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 
@@ -51,21 +52,27 @@ def study_data() -> Path:
 SIMULATED_ACTUAL = "0,2,2,2,2,1,3,5,6,6,6,6,4,4,4,4,7"
 
 
+class SimulatedRun(NamedTuple):
+    session: Path  # the session folder (manifest, videos, questionnaire, truth)
+    out: Path      # the --out folder after `pipeline run`
+    printed: str   # what that run printed
+
+
 @pytest.fixture(scope="session")
-def simulated_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """(session folder, out folder) of simulated participant P03 after `pipeline run`."""
+def simulated_run(tmp_path_factory: pytest.TempPathFactory) -> SimulatedRun:
+    """Simulated participant P03 rendered and run end to end (`pipeline run`). Shared: tests
+    that change it work on a copy."""
     from tests.helpers import run_cli
 
     root = tmp_path_factory.mktemp("simulated-run")
     session, out = root / "P03", root / "out"
     run_cli("simulate", "session", "--out", session, "--participant", "3", "--seed", "5",
             "--width", "960", "--height", "540", "--fps", "8", "--actual", SIMULATED_ACTUAL)
-    run_cli("run", session, "--out", out, "--trials", "10")
-    return session, out
+    return SimulatedRun(session, out, run_cli("run", session, "--out", out, "--trials", "10"))
 
 
 @pytest.fixture(scope="session")
-def corrected_run(simulated_run: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> dict:
+def corrected_run(simulated_run: SimulatedRun, tmp_path_factory: pytest.TempPathFactory) -> dict:
     """The loop on a copy of the rendered session: segment (done by `simulated_run`) -> correct
     three steps as a reviewer would (times of the inferred step 14; swap steps 7 and 8) -> rerun."""
     import shutil
@@ -74,7 +81,7 @@ def corrected_run(simulated_run: tuple[Path, Path], tmp_path_factory: pytest.Tem
 
     from tests.helpers import run_cli
 
-    session, out = simulated_run
+    session, out, _ = simulated_run
     root = tmp_path_factory.mktemp("corrected")
     shutil.copytree(session, root / "P03")
     shutil.copytree(out, root / "out")

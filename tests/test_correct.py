@@ -18,6 +18,7 @@ from pipeline.errors import InputError
 from pipeline.study import Study
 from pipeline.video.corrections import Change, Edited, edit_corrections, load_corrections, parse_corrections
 from pipeline.video.segment import recording_timeline, segment_recording
+from tests.conftest import SimulatedRun
 from tests.test_review import read_rrd
 from tests.test_segment import canonical_script
 
@@ -222,9 +223,9 @@ def test_options_that_make_no_change(options, where) -> None:
 # --------------------------------------------------------------------------- the command and the loop
 
 
-def session_copy(simulated_run: tuple[Path, Path], tmp_path: Path) -> tuple[Path, Path]:
+def session_copy(simulated_run: SimulatedRun, tmp_path: Path) -> tuple[Path, Path]:
     """A session folder (manifest only) and an out/ with what correcting needs (no videos)."""
-    session, out = simulated_run
+    session, out, _ = simulated_run
     copy, copy_out = tmp_path / "P03", tmp_path / "out" / "P03"
     copy.mkdir()
     copy_out.mkdir(parents=True)

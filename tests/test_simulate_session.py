@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import pandas as pd
 import pytest
 
@@ -12,12 +14,9 @@ from pipeline.session import load_session
 
 
 @pytest.fixture(scope="module")
-def session_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim") / "P03"
-    assert main(["simulate", "session", "--out", str(out), "--participant", "3", "--seed", "5",
-                 "--width", "640", "--height", "360", "--actual",
-                 "0,2,2,2,2,4,4,4,4,1,3,5,6,6,6,6,7"]) == 0
-    return out
+def session_dir(simulated_run):
+    """The suite's shared rendered session (conftest.simulated_run: P03, seed 5, 960x540 at 8 fps)."""
+    return simulated_run.session
 
 
 def test_session_folder_is_complete(study, session_dir):
@@ -30,18 +29,24 @@ def test_session_folder_is_complete(study, session_dir):
     assert set(ratings.participant) == {"P03"}
 
 
-def test_run_goes_end_to_end_and_resumes(session_dir, tmp_path, capsys):
-    """At 640x360 the object tags are too small to segment well: this checks the chain and
-    its resumption, tests/test_accuracy.py checks the segmentation at 1280x720."""
+def test_run_goes_end_to_end_and_resumes(simulated_run, tmp_path, capsys):
+    """The shared session's first run (conftest.simulated_run), then a second one on a copy."""
+    session_dir, first = simulated_run.session, simulated_run.printed
     out = tmp_path / "out"
-    assert main(["run", str(session_dir), "--out", str(out)]) == 0
-    first = capsys.readouterr().out
+    shutil.copytree(simulated_run.out, out)
     for stage in ("ingest", "detect", "segment"):
         assert first.count(f"{stage} P03") == 2 and f"{stage} P03 actual: written" in first
     meta = read_recording_metadata(out / "P03" / "actual.mcap")
     assert meta["participant"] == "P03" and meta["transcoded"] == "false"
     for name in ("predictions.parquet", "weights.parquet", "review.rrd", "actual.quality.json"):
         assert (out / "P03" / name).is_file(), name
+    # What the run found: at 960x540 both sequences are the simulator's truth.
+    truth = pd.read_csv(session_dir / "truth.csv")
+    for task in ("canonical", "actual"):
+        found = pd.read_parquet(out / "P03" / f"{task}.actions.parquet").action_id.tolist()
+        assert found == truth.query(f"task == '{task}'").action_id.tolist(), task
+    demonstrations = pd.read_parquet(out / "P03" / "demonstrations.parquet")
+    assert set(demonstrations.source) == {"video"} and len(demonstrations) == 6 + 17
     assert main(["run", str(session_dir), "--out", str(out)]) == 0
     assert capsys.readouterr().out.count("up to date") == 6  # ingest, detect, segment x 2
 
