@@ -130,7 +130,7 @@ def run() -> list[dict]:
         recordings[task] = RecordingInputs(task, mcap, detections,
                                            synthetic_actions(study, task, "P99", duration))
     inputs = ReviewInputs(study=study, participant="P99", recordings=recordings, predictions=None,
-                          weights=None, ratings=None, explanations=None, demonstrations=None)
+                          weights=None, ratings=None, explanations=None, features=None)
     messages, video_bytes, read_s = read_messages_only(mcaps)
     with tempfile.TemporaryDirectory(dir=CACHE) as tmp:
         start = time.perf_counter()

@@ -655,7 +655,7 @@ def start_serving(session: Path, out: Path) -> tuple[subprocess.Popen[str], str,
 
 
 @needs_proc
-@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
 def test_serve_only_serves_and_stops_everything(served_session: tuple[Path, Path], stop: int) -> None:
     session, out = served_session
     rrd = out / PARTICIPANT / "review.rrd"
