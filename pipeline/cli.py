@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
 import re
 import sys
@@ -34,20 +33,24 @@ from pipeline.jobs import (
     SessionRun,
     TruthComparison,
     compare_to_truth,
+    correct_session,
     detect_session,
     ingest_session,
     prepare_session,
+    review_path,
     review_session,
+    review_sources,
     review_study_tables,
     run_session,
     run_study,
     segment_session,
     session_transfer_config,
+    study_review_files,
     study_toml_args,
     study_transfer_config,
 )
 from pipeline.model.errors import InputError, OutputError
-from pipeline.model.session import Session, Simulated
+from pipeline.model.session import Session, Simulated, load_session
 from pipeline.model.study import Study, default_study_path, load_study
 from pipeline.transfer import FEATURE_NAMES
 
@@ -217,6 +220,23 @@ def build_parser() -> argparse.ArgumentParser:
     target.add_argument("--csv", type=Path, metavar="FILE", help="write every row to FILE as CSV")
     target.add_argument("--parquet", type=Path, metavar="FILE", help="write every row to FILE")
     query.set_defaults(func=cmd_query)
+
+    correct = commands.add_parser("correct", help="correct one step of a segmentation "
+                                  "(writes the session's corrections.toml)")
+    correct.add_argument("session", type=Path, help="session folder or its session.toml")
+    correct.add_argument("--task", required=True, help="task key (canonical, actual)")
+    correct.add_argument("--step", type=int, required=True,
+                         help="the step as the actions table and the review number it")
+    edit = correct.add_mutually_exclusive_group()
+    edit.add_argument("--insert", action="store_true",
+                      help="insert --action before --step (the number of steps appends)")
+    edit.add_argument("--delete", action="store_true", help="delete the step")
+    correct.add_argument("--action", help="the step's action: name (as in study.toml) or id")
+    correct.add_argument("--t-start", dest="t_start", type=float, help="seconds from the first frame")
+    correct.add_argument("--t-end", dest="t_end", type=float, help="seconds from the first frame")
+    correct.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
+    _study_arg(correct)
+    correct.set_defaults(func=cmd_correct)
     return parser
 
 
@@ -483,28 +503,87 @@ def cmd_study_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_review(args: argparse.Namespace) -> int:
-    from pipeline.review import open_viewer, serve
+    from pipeline.report import hints
+    from pipeline.review import open_viewer
 
     if args.study_out is not None:
-        path = review_study_tables(args.study_out)
+        path, sources = study_review_files(args.study_out)
+        refresh = hints.command("pipeline", "review", "--study", args.study_out)
+        if not args.serve:
+            path = review_study_tables(args.study_out)
     elif args.session is not None:
-        with new_progress() as progress:
-            study, session = _session(args, progress)
-        result = review_session(study, session, args.out)
-        for warning in result.warnings:
-            console.print(f"[yellow]note:[/] {warning}")
-        path = result.path
+        study = load_study(args.study)
+        refresh = hints.command("pipeline", "review", args.session, "--out", args.out,
+                                *study_toml_args(study))
+        if args.serve:
+            session = load_session(args.session, study, check_files=False)
+            path, sources = review_path(args.out, session), review_sources(args.out, session)
+        else:
+            with new_progress() as progress:
+                study, session = _session(args, progress)
+            result = review_session(study, session, args.out)
+            for warning in result.warnings:
+                console.print(f"[yellow]note:[/] {warning}")
+            path = result.path
     else:
         raise InputError(None, "review", "give a SESSION or --study OUT")
-    console.print(f"review written: {path}")
+    if args.serve:
+        return serve_review(path, sources, refresh)
+    console.print(f"review written: {path}", soft_wrap=True)
     if args.open:
-        console.print(open_viewer(path))
-    elif args.serve:
-        with serve(path) as viewer:
-            console.print(f"serving {path} on 127.0.0.1 only: {viewer.url}  (Ctrl-C to stop)",
-                          soft_wrap=True)
-            with contextlib.suppress(KeyboardInterrupt):
-                viewer.process.wait()
+        console.print(open_viewer(path, serve_command=f"{refresh} --serve"), soft_wrap=True)
+    return 0
+
+
+def serve_review(path: Path, sources: list[Path], refresh: str) -> int:
+    """Serve an existing review on 127.0.0.1 until Ctrl-C or SIGTERM; never write it."""
+    from pipeline.review import serve, stale_inputs, wait_until_stopped
+
+    if not path.is_file():
+        raise InputError(path, None, f"missing: run `{refresh}` first (--serve only serves)")
+    stale = stale_inputs(path, sources)
+    if stale:
+        more = f" (and {len(stale) - 1} more)" if len(stale) > 1 else ""
+        console.print(f"[yellow]note:[/] {path} is older than {stale[0]}{more}: it does not show "
+                      f"their latest contents; refresh it with `{refresh}`", soft_wrap=True)
+    with serve(path) as viewer:
+        console.print(f"serving {path} on 127.0.0.1 only: {viewer.url}", soft_wrap=True)
+        console.print("nothing leaves this machine; Ctrl-C (or SIGTERM) stops the server", soft_wrap=True)
+        outcome = wait_until_stopped(viewer)
+    console.print(outcome)
+    return 0 if outcome.startswith("stopped") else 1
+
+
+def _study_flag(study: Study, flag: str) -> list[str | Path]:
+    """`flag FILE` for a printed command when the run did not use the default declaration."""
+    return [flag, *study_toml_args(study)[1:]] if study_toml_args(study) else []
+
+
+def cmd_correct(args: argparse.Namespace) -> int:
+    from pipeline.report import hints
+    from pipeline.segment import Change
+
+    study = load_study(args.study)
+    change = Change.from_options(args.task, args.step, action=args.action, insert=args.insert,
+                                 delete=args.delete, t_start=args.t_start, t_end=args.t_end)
+    edited = correct_session(study, args.session, args.out, change, segment_command=hints.command(
+        "pipeline", "segment", args.session, "--out", args.out, *_study_flag(study, "--study")))
+    console.print(f"{edited.path}: {edited.summary}", soft_wrap=True)
+    if not edited.table_current:
+        console.print(f"[yellow]note:[/] the actions table of '{args.task}' does not show {edited.path.name} "
+                      "as it was yet: steps were numbered as the file gives them", soft_wrap=True)
+    if edited.renumbered or not edited.table_current:
+        console.print(f"'{args.task}' as {edited.path.name} now gives it (the step numbers to use next):")
+        console.print("\n".join(edited.numbered()), soft_wrap=True, markup=False)
+    refresh = hints.command("pipeline", "run", args.session, "--out", args.out,
+                            *_study_flag(study, "--study"))
+    if edited.pending:
+        console.print(f"[yellow]note:[/] the '{args.task}' sequence is not feasible yet, {edited.pending}. "
+                      f"Correct the steps it depends on (`pipeline correct` again), then refresh with "
+                      f"`{refresh}`", soft_wrap=True)
+    else:
+        console.print(f"refresh the outputs with `{refresh}` (segment, transfer and review are redone; "
+                      "ingest and detect are up to date)", soft_wrap=True)
     return 0
 
 

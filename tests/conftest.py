@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 
@@ -68,6 +69,8 @@ def session_run(tmp_path_factory: pytest.TempPathFactory):
     from tests.report_fixtures import rendered_session_run
 
     return rendered_session_run(tmp_path_factory.mktemp("session-run"))
+
+
 @pytest.fixture(scope="session")
 def tagged_clip(rig: Rig, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 90-frame overhead clip (mp4) with the rig's corner tags and canonical-task tags that
@@ -88,3 +91,56 @@ def simulated_session(study: Study, tmp_path_factory: pytest.TempPathFactory) ->
     folder = tmp_path_factory.mktemp("simulated") / "P03"
     simulate_session(study, folder, 3, simulated=Simulated(seed=5, width=640, height=360, fps=10.0))
     return folder
+
+
+# A rendered session run end to end once per suite: the review, `pipeline correct` and the
+# browser test share it (960x540 at 8 fps is the smallest rendering that segments well).
+SIMULATED_ACTUAL = "0,2,2,2,2,1,3,5,6,6,6,6,4,4,4,4,7"
+
+
+class SimulatedRun(NamedTuple):
+    session: Path  # the session folder (manifest, videos, questionnaire, truth)
+    out: Path      # the --out folder after `pipeline run`
+    printed: str   # what that run printed
+
+
+@pytest.fixture(scope="session")
+def simulated_run(tmp_path_factory: pytest.TempPathFactory) -> SimulatedRun:
+    """Simulated participant P03 rendered and run end to end (`pipeline run`). Shared: tests
+    that change it work on a copy."""
+    from tests.helpers import run_cli
+
+    root = tmp_path_factory.mktemp("simulated-run")
+    session, out = root / "P03", root / "out"
+    run_cli("simulate", "session", "--out", session, "--participant", "3", "--seed", "5",
+            "--width", "960", "--height", "540", "--fps", "8", "--actual", SIMULATED_ACTUAL)
+    return SimulatedRun(session, out, run_cli("run", session, "--out", out, "--trials", "10"))
+
+
+@pytest.fixture(scope="session")
+def corrected_run(simulated_run: SimulatedRun, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """The loop on a copy of the rendered session: segment (done by `simulated_run`) -> correct
+    three steps as a reviewer would (times of the inferred step 14; swap steps 7 and 8) -> rerun."""
+    import shutil
+
+    import pandas as pd
+
+    from tests.helpers import run_cli
+
+    session, out, _ = simulated_run
+    root = tmp_path_factory.mktemp("corrected")
+    shutil.copytree(session, root / "P03")
+    shutil.copytree(out, root / "out")
+    session, out = root / "P03", root / "out"
+    before = {name: pd.read_parquet(out / "P03" / f"{name}.parquet")
+              for name in ("actual.actions", "demonstrations", "predictions")}
+    printed = [
+        run_cli("correct", session, "--out", out, "--task", "actual", "--step", "14",
+                "--t-start", "85.9", "--t-end", "89.1"),
+        run_cli("correct", session, "--out", out, "--task", "actual", "--step", "7",
+                "--action", "screw propeller"),
+        run_cli("correct", session, "--out", out, "--task", "actual", "--step", "8",
+                "--action", "screw long bolt into tail wing"),
+    ]
+    rerun = run_cli("run", session, "--out", out, "--trials", "10")
+    return {"session": session, "out": out, "before": before, "printed": printed, "rerun": rerun}

@@ -53,3 +53,18 @@ def toy_task_features() -> tuple[Any, Any]:
     phi[int(graph.successor[after_a, b]), 2] = 1.0
     phi[int(graph.successor[after_a, c]), 1] = 1.0
     return graph, phi
+
+
+def run_cli(*args: object) -> str:
+    """`pipeline ARGS` in this process; returns what it printed; fails the test unless exit 0."""
+    import contextlib
+    import io
+
+    from pipeline.cli import main
+
+    printed, errors = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(errors):
+        code = main([str(a) for a in args])
+    command = " ".join(map(str, args))
+    assert code == 0, f"pipeline {command} -> {code}: {errors.getvalue()}{printed.getvalue()}"
+    return printed.getvalue()

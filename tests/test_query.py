@@ -424,18 +424,19 @@ def test_hint_quoting_survives_the_shell(argv):
 
 
 def test_review_open_without_a_display_names_installed_commands(monkeypatch):
-    """`pipeline review --open` on a headless machine says how: with commands that exist.
-    (Not run here: the native viewer needs a display, and `--serve-web` as printed binds
-    Rerun's fixed default ports, which a parallel test run may hold.)"""
+    """`pipeline review --open` on a headless machine says how: with commands that exist, the
+    native viewer's bound to loopback, the other `pipeline review --serve` (which binds
+    127.0.0.1 itself; tests/test_review.py serves). (The native viewer is not run here: it needs
+    a display.)"""
     from pipeline import review
 
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     monkeypatch.setenv("PATH", "/usr/bin:/bin")
     message = review.open_viewer(Path("out/P04/review.rrd"))
-    commands = re.findall(r"`([^`]+)`", message)
-    assert len(commands) == 2
-    for line in commands:
+    native, served = re.findall(r"`([^`]+)`", message)
+    for line in (native, served):
         assert_program_exists(line)
-        words = shlex.split(line)
-        assert words[words.index("--bind") + 1] == "127.0.0.1" and "out/P04/review.rrd" in words
+    words = shlex.split(native)
+    assert words[words.index("--bind") + 1] == "127.0.0.1" and "out/P04/review.rrd" in words
+    assert shlex.split(served)[-3:] == ["review", "SESSION", "--serve"]

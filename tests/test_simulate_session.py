@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import pandas as pd
 import pytest
 
@@ -14,12 +16,9 @@ from pipeline.transfer.features import FEATURE_NAMES
 
 
 @pytest.fixture(scope="module")
-def session_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim") / "P03"
-    assert main(["simulate", "session", "--out", str(out), "--participant", "3", "--seed", "5",
-                 "--width", "640", "--height", "360", "--actual",
-                 "0,2,2,2,2,4,4,4,4,1,3,5,6,6,6,6,7"]) == 0
-    return out
+def session_dir(simulated_run):
+    """The suite's shared rendered session (conftest.simulated_run: P03, seed 5, 960x540 at 8 fps)."""
+    return simulated_run.session
 
 
 def test_session_folder_is_complete(study, session_dir):
@@ -32,21 +31,25 @@ def test_session_folder_is_complete(study, session_dir):
     assert set(ratings.participant) == {"P03"}
 
 
-def test_run_goes_end_to_end_and_resumes(study, session_dir, tmp_path, capsys):
-    """At 640x360 the object tags are too small to segment well: this checks the chain and
-    its resumption, tests/test_accuracy.py checks the segmentation at 1280x720."""
+def test_run_goes_end_to_end_and_resumes(study, simulated_run, tmp_path, capsys):
+    """The shared session's first run (conftest.simulated_run), then a second one on a copy."""
+    session_dir, first = simulated_run.session, simulated_run.printed
     out = tmp_path / "out"
-    assert main(["run", str(session_dir), "--out", str(out)]) == 0
-    first = capsys.readouterr().out
+    shutil.copytree(simulated_run.out, out)
     for stage in ("ingest", "detect", "segment"):
         assert first.count(f"{stage} P03") == 2 and f"{stage} P03 actual: written" in first
     meta = read_recording_metadata(out / "P03" / "actual.mcap")
     assert meta["participant"] == "P03" and meta["transcoded"] == "false"
-    # What the run produced: complete feasible sequences, every method's predictions, weights.
+    # What the run produced: at 960x540 both sequences are the simulator's truth (feasible),
+    # every method's predictions and weights, the features table and the review.
+    truth = pd.read_csv(session_dir / "truth.csv")
     for task, n_steps in (("canonical", 6), ("actual", 17)):
         actions = pd.read_parquet(out / "P03" / f"{task}.actions.parquet")
         assert len(actions) == n_steps and set(actions.participant) == {"P03"}
+        assert actions.action_id.tolist() == truth.query(f"task == '{task}'").action_id.tolist(), task
         assert is_feasible(study.tasks[task], actions.action_id.tolist()).ok
+    demonstrations = pd.read_parquet(out / "P03" / "demonstrations.parquet")
+    assert set(demonstrations.source) == {"video"} and len(demonstrations) == 6 + 17
     predictions = pd.read_parquet(out / "P03" / "predictions.parquet")
     assert predictions.groupby("method").size().to_dict() == {
         "maxent": 17, "oracle": 17, "paper": 17, "random_actions": 17, "random_weights": 17}
@@ -54,13 +57,14 @@ def test_run_goes_end_to_end_and_resumes(study, session_dir, tmp_path, capsys):
     weights = pd.read_parquet(out / "P03" / "weights.parquet")
     assert weights.method.tolist() == ["paper", "maxent", "oracle"]
     assert (weights[list(FEATURE_NAMES)].to_numpy() > 0).all()
+    assert len(pd.read_parquet(out / "P03" / "features.parquet")) == 6 + 17
     assert (out / "P03" / "review.rrd").stat().st_size > (out / "P03" / "actual.mcap").stat().st_size / 2
     def stage_outputs() -> dict[str, bytes]:  # what the up-to-date stages wrote, byte for byte
         return {p.name: p.read_bytes() for p in (out / "P03").iterdir()
                 if p.name.split(".")[0] in ("canonical", "actual")}
 
     before = stage_outputs()
-    assert main(["run", str(session_dir), "--out", str(out)]) == 0
+    assert main(["run", str(session_dir), "--out", str(out), "--trials", "10"]) == 0  # as the first run
     assert capsys.readouterr().out.count("up to date") == 7  # ingest, detect, segment x 2; transfer
     assert len(before) == 10 and stage_outputs() == before  # mcap, detections, detect, actions, quality
 

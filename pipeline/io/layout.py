@@ -36,6 +36,8 @@ FIGURES_DIR = "figures"  # beside the study tables: OUT/figures/, OUT/study/figu
 PARTICIPANT_TABLES = ("ratings", "explanations", "demonstrations", "weights", "predictions")
 SUMMARY_TABLES = ("summary", "tests")
 STUDY_TABLES = PARTICIPANT_TABLES + SUMMARY_TABLES
+# Per participant only (not concatenated into the study): the features of each demonstrated state.
+FEATURES_TABLE = "features"
 
 # The marker a command that replaces a folder whole leaves in it (pipeline name, version, the
 # files it wrote): such a folder may be replaced again; any other non-empty folder is refused.

@@ -25,6 +25,7 @@ from pipeline.io.layout import (
     DETECT_QUALITY,
     DETECTIONS,
     DETECTIONS_TOPIC,
+    FEATURES_TABLE,
     MCAP,
     PARTICIPANT_TABLES,
     QUALITY,
@@ -40,7 +41,7 @@ from pipeline.io.layout import (
 from pipeline.io.mcap_rewrite import topics as mcap_topics
 from pipeline.io.mcap_video import read_recording_metadata
 from pipeline.io.provenance import provenance, sha256_file
-from pipeline.io.tables import read_provenance
+from pipeline.io.tables import read_provenance, write_table
 from pipeline.jobs.keys import (
     detect_parameters,
     ingest_key,
@@ -249,6 +250,16 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
     return outcomes
 
 
+def segment_context(out_dir: Path, session: Session, task: str) -> tuple[dict | None, int | None]:
+    """What segmenting a recording needs besides its detections: detect's quality report and
+    the time of the recording's first frame (video_time 0)."""
+    quality_file = output_path(out_dir, session, task, kind=DETECT_QUALITY)
+    detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
+    mcap = mcap_path(out_dir, session, task)
+    meta = read_recording_metadata(mcap) if mcap.is_file() else {}
+    return detect_quality, int(meta.get("t0_ns", meta.get("start_time_ns"))) if meta else None
+
+
 def segment_session(study: Study, session: Session, out_dir: Path, *,
                     force: bool = False, tasks: Iterable[str] | None = None) -> list[RecordingOutcome]:
     """Segment every detected recording (or those of `tasks`); a recording whose detections
@@ -283,9 +294,7 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
             report = json.loads(quality_path.read_text()) if quality_path.is_file() else None
             outcomes.append(RecordingOutcome(task, target, "up to date", stage="segment", report=report))
             continue
-        detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
-        meta = read_recording_metadata(mcap) if mcap.is_file() else {}
-        t0 = int(meta.get("t0_ns", meta.get("start_time_ns"))) if meta else None  # video_time 0
+        detect_quality, t0 = segment_context(out_dir, session, task)
         try:
             seg = segment_recording(_read_output(detections_file, "detect"), study, task=task,
                                     participant=session.participant, corrections=corrections,
@@ -372,6 +381,8 @@ def transfer_session(study: Study, session: Session, out_dir: Path,
     record = provenance(_transfer_sources(study, session, out_dir),
                         transfer_parameters(study, config.as_dict()), "transfer")
     folder = recording_dir(out_dir, session)
+    # Before the study tables: the last of those is what the up-to-date check reads.
+    write_table(tables.features, FEATURES_TABLE, table_file(folder, FEATURES_TABLE), provenance=record)
     # write_study_tables writes STUDY_TABLES in order: the last one is what the check reads
     written = write_study_tables(folder, joined, tables, record=record)
     stale = table_file(folder, "hyperparameters")  # from an earlier run with [adaptive]
@@ -388,7 +399,8 @@ def transfer_or_skip(study: Study, session: Session, out_dir: Path, *, config: T
     sources = _transfer_sources(study, session, out_dir)
     inputs = {name: value[1] for name, value in sources.items() if isinstance(value, tuple)}
     label = f"{study.canonical_task}+{study.actual_task}"
-    if not force and _is_current(last, inputs, transfer_parameters(study, config.as_dict())):
+    if (not force and table_file(folder, FEATURES_TABLE).is_file()
+            and _is_current(last, inputs, transfer_parameters(study, config.as_dict()))):
         read = {name: pd.read_parquet(table_file(folder, name))
                 for name in ("weights", "predictions", "summary", "tests")}
         return (RecordingOutcome(label, folder, "up to date", stage="transfer"),
@@ -414,15 +426,28 @@ def review_inputs(study: Study, session: Session, out_dir: Path) -> Any:
             _table_or_none(output_path(out_dir, session, task, kind=DETECTIONS)),
             _table_or_none(output_path(out_dir, session, task, kind=ACTIONS)))
     return ReviewInputs(study, session.participant, recordings,
-                        **{name: _table_or_none(folder / f"{name}.parquet") for name in
-                           ("predictions", "weights", "ratings", "explanations", "demonstrations")})
+                        **{name: _table_or_none(table_file(folder, name)) for name in REVIEW_TABLES})
+
+
+# The tables a participant's review shows (beside each recording's MCAP, detections, actions).
+REVIEW_TABLES = ("predictions", "weights", "ratings", "explanations", FEATURES_TABLE)
+
+
+def review_path(out_dir: Path, session: Session) -> Path:
+    return recording_dir(out_dir, session) / REVIEW_FILE
+
+
+def review_sources(out_dir: Path, session: Session) -> list[Path]:
+    """The files a session's review.rrd is made from (those that exist or may)."""
+    per_task = [output_path(out_dir, session, task, kind=kind) for task in session.recordings
+                for kind in (MCAP, DETECTIONS, ACTIONS)]
+    return per_task + [table_file(recording_dir(out_dir, session), name) for name in REVIEW_TABLES]
 
 
 def review_session(study: Study, session: Session, out_dir: Path) -> Any:
     from pipeline.review import write_review
 
-    return write_review(review_inputs(study, session, out_dir),
-                        recording_dir(out_dir, session) / REVIEW_FILE)
+    return write_review(review_inputs(study, session, out_dir), review_path(out_dir, session))
 
 
 # ---------------------------------------------------------------- the study

@@ -2,13 +2,21 @@
 programme, corrections.toml, quality report). Must not read video or know the output tree.
 """
 
-from pipeline.segment.corrections import Corrections, load_corrections
-from pipeline.segment.stage import Segmentation, format_quality, segment_recording, write_segmentation
+from pipeline.segment.corrections import FILENAME as CORRECTIONS_FILE
+from pipeline.segment.corrections import Change, Corrections, Edited, edit_corrections, load_corrections
+from pipeline.segment.stage import (
+    Segmentation,
+    format_quality,
+    recording_timeline,
+    segment_recording,
+    write_segmentation,
+)
 
 # Bump when this stage's results change (actions, quality.json and the segments channel):
 # outputs made by another version are redone. The package version is not part of the
 # up-to-date key (pipeline/jobs/keys.py), so a release does not redo every output.
 ALGORITHM_VERSION = 1
 
-__all__ = ["ALGORITHM_VERSION", "Corrections", "Segmentation", "format_quality", "load_corrections",
+__all__ = ["ALGORITHM_VERSION", "CORRECTIONS_FILE", "Change", "Corrections", "Edited", "Segmentation",
+           "edit_corrections", "format_quality", "load_corrections", "recording_timeline",
            "segment_recording", "write_segmentation"]

@@ -11,7 +11,7 @@ cross-validation over the study, or fixed from study.toml) and `hindsight`
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
@@ -66,6 +66,9 @@ class ParticipantTransfer:
     predictions: dict[str, StepPredictions]  # methods, baselines, then the methods beyond
     particles: online.ParticleSet | None = field(default=None, repr=False)
     hyperparameters: dict[str, object] | None = None  # the row `adaptive` was scored with
+    # task key -> the demonstrated sequence (T,) and the features (T, 6) of the state each step reaches
+    sequences: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    features: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,7 @@ class TransferTables:
     tests: pd.DataFrame
     participants: list[ParticipantTransfer] = field(repr=False)
     hyperparameters: pd.DataFrame | None = None  # with `adaptive` only
+    features: pd.DataFrame = field(default_factory=pd.DataFrame, repr=False)  # the `features` table
 
 
 def transfer_participant(study: Study, data: ParticipantData,
@@ -97,7 +101,10 @@ def transfer_participant(study: Study, data: ParticipantData,
         fits["oracle"], predictions["oracle"] = fit_oracle(
             actual, phi_actual, data.actual_sequence, lr0=config.lr0, tol=config.tol,
             max_iter=config.max_iter)
-    result = ParticipantTransfer(data.participant, fits, predictions)
+    sequences = {study.canonical_task: data.canonical_sequence, study.actual_task: data.actual_sequence}
+    features = {study.canonical_task: phi_canonical[canonical.path(data.canonical_sequence)[1:]],
+                study.actual_task: phi_actual[actual.path(data.actual_sequence)[1:]]}
+    result = ParticipantTransfer(data.participant, fits, predictions, sequences=sequences, features=features)
     if config.adaptive is None:
         return result
     if REFERENCE not in fits:
@@ -106,7 +113,7 @@ def transfer_participant(study: Study, data: ParticipantData,
                                       scales=config.adaptive.scales, seed=config.seed)
     particles = online.particle_set(actual, phi_actual, fits[REFERENCE].weights,
                                     sequence=data.actual_sequence, offsets=offsets)
-    result = ParticipantTransfer(data.participant, fits, predictions, particles)
+    result = replace(result, particles=particles)
     if config.adaptive.fixed is not None:
         result = with_adaptive(result, config.adaptive.fixed,
                                {"source": "study.toml", "training_participants": 0,
@@ -127,7 +134,7 @@ def with_adaptive(result: ParticipantTransfer, params: online.AdaptiveParams,
     predictions = {**result.predictions, "adaptive": adapted.predictions, "hindsight": best}
     row = {"participant": result.participant, "method": "adaptive",
            "temperature": params.temperature, "prior_width": params.prior_width, **selection}
-    return ParticipantTransfer(result.participant, fits, predictions, result.particles, row)
+    return replace(result, fits=fits, predictions=predictions, hyperparameters=row)
 
 
 def cross_validate_adaptive(results: list[ParticipantTransfer],
@@ -168,8 +175,15 @@ def _prediction_rows(result: ParticipantTransfer) -> list[dict[str, object]]:
     return rows
 
 
+def _feature_rows(result: ParticipantTransfer) -> list[dict[str, object]]:
+    return [{"participant": result.participant, "task": task, "step": step, "action_id": int(action),
+             **dict(zip(FEATURE_NAMES, map(float, result.features[task][step]), strict=True))}
+            for task, sequence in result.sequences.items() for step, action in enumerate(sequence)]
+
+
 def tabulate(results: list[ParticipantTransfer], config: TransferConfig) -> TransferTables:
-    """Per-participant results -> the study tables of the transfer (hyperparameters with adaptive)."""
+    """Per-participant results -> the study tables of the transfer (hyperparameters with adaptive),
+    and the `features` table."""
     weights = pd.DataFrame([row for r in results for row in _weights_rows(r)],
                            columns=["participant", "method", *FEATURE_NAMES, "iterations",
                                     "converged"])
@@ -181,7 +195,9 @@ def tabulate(results: list[ParticipantTransfer], config: TransferConfig) -> Tran
     if config.adaptive is not None:
         hyperparameters = pd.DataFrame([r.hyperparameters for r in results if r.hyperparameters],
                                        columns=HYPERPARAMETER_COLUMNS)
-    return TransferTables(weights, predictions, summary, tests, results, hyperparameters)
+    features = pd.DataFrame([row for r in results for row in _feature_rows(r)],
+                            columns=["participant", "task", "step", "action_id", *FEATURE_NAMES])
+    return TransferTables(weights, predictions, summary, tests, results, hyperparameters, features)
 
 
 def _accuracy_matrix(predictions: pd.DataFrame, method: str) -> np.ndarray:
