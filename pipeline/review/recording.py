@@ -51,12 +51,13 @@ from mcap.exceptions import McapError
 
 from pipeline.io.annexb import is_keyframe
 from pipeline.io.atomic import atomic_path
+from pipeline.io.layout import RERUN_APPLICATION_ID
 from pipeline.io.mcap_video import iter_video_messages
 from pipeline.model.errors import InputError
 from pipeline.model.study import Study, TaskSpec
 from pipeline.transfer import FEATURE_NAMES
 
-APPLICATION_ID = "assembly-study"
+APPLICATION_ID = RERUN_APPLICATION_ID  # what the output guard recognises as the pipeline's
 VIDEO_TIME, FRAME, STEP = "video_time", "frame", "step"
 # Display order; any other method present in the tables follows, by name. Every method
 # present is shown, none is required beyond the paper's four (a missing one is reported).
