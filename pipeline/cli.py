@@ -537,7 +537,7 @@ def cmd_review(args: argparse.Namespace) -> int:
 
 def serve_review(path: Path, sources: list[Path], refresh: str) -> int:
     """Serve an existing review on 127.0.0.1 until Ctrl-C or SIGTERM; never write it."""
-    from pipeline.review import serve, stale_inputs, wait_until_stopped
+    from pipeline.review import ServedViewer, serve_until_stopped, stale_inputs
 
     if not path.is_file():
         raise InputError(path, None, f"missing: run `{refresh}` first (--serve only serves)")
@@ -546,10 +546,11 @@ def serve_review(path: Path, sources: list[Path], refresh: str) -> int:
         more = f" (and {len(stale) - 1} more)" if len(stale) > 1 else ""
         console.print(f"[yellow]note:[/] {path} is older than {stale[0]}{more}: it does not show "
                       f"their latest contents; refresh it with `{refresh}`", soft_wrap=True)
-    with serve(path) as viewer:
+    def ready(viewer: ServedViewer) -> None:
         console.print(f"serving {path} on 127.0.0.1 only: {viewer.url}", soft_wrap=True)
         console.print("nothing leaves this machine; Ctrl-C (or SIGTERM) stops the server", soft_wrap=True)
-        outcome = wait_until_stopped(viewer)
+
+    outcome = serve_until_stopped(path, on_ready=ready)
     console.print(outcome)
     return 0 if outcome.startswith("stopped") else 1
 

@@ -717,6 +717,22 @@ def test_serve_only_serves_and_stops_everything(served_session: tuple[Path, Path
 
 
 @needs_proc
+def test_ctrl_c_the_moment_the_url_is_out_stops_cleanly(served_session: tuple[Path, Path]) -> None:
+    """The signal handlers are in place before the server starts: Ctrl-C sent as soon as the
+    URL is printed (as a person or a script may) is a clean stop, not a traceback."""
+    process, _url, _lines = start_serving(*served_session)
+    started = descendants(process.pid)
+    try:
+        os.killpg(process.pid, signal.SIGINT)  # what Ctrl-C in the terminal sends: the whole group
+        assert process.wait(timeout=30) == 0
+        assert "stopped (SIGINT)" in process.stdout.read()  # type: ignore[union-attr]
+        assert started and not [pid for pid in started if alive(pid)]
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
+
+
+@needs_proc
 def test_killed_cli_takes_its_server_along(served_session: tuple[Path, Path]) -> None:
     process, _url, _lines = start_serving(*served_session)
     started = descendants(process.pid)

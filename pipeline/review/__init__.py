@@ -21,12 +21,12 @@ from pipeline.review.viewer import (
     open_viewer,
     rerun_binary,
     serve,
+    serve_until_stopped,
     stale_inputs,
-    wait_until_stopped,
 )
 
 __all__ = [
     "APPLICATION_ID", "METHODS", "Contents", "RecordingInputs", "ReviewInputs", "ReviewResult",
-    "ServedViewer", "has_display", "open_viewer", "rerun_binary", "serve", "stale_inputs",
-    "wait_until_stopped", "write_review", "write_study_review",
+    "ServedViewer", "has_display", "open_viewer", "rerun_binary", "serve", "serve_until_stopped",
+    "stale_inputs", "write_review", "write_study_review",
 ]

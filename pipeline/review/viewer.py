@@ -15,7 +15,7 @@ leaves loopback:
 
 Every other file is passed through from Rerun's server. The `rerun` processes get `CI=1`,
 which turns the native CLI's usage data off. Stop the server with `ServedViewer.stop()` (or
-use it as a context manager); `wait_until_stopped` waits for Ctrl-C or SIGTERM.
+use it as a context manager); `serve_until_stopped` serves until Ctrl-C or SIGTERM.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import threading
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -186,10 +186,14 @@ def serve(path: Path, *, port: int = 0, timeout: float = 30.0,
     return served
 
 
-def wait_until_stopped(served: ServedViewer) -> str:
-    """Block until Ctrl-C, SIGTERM or SIGHUP (or the server ends by itself); then stop it.
+def serve_until_stopped(path: Path, *, on_ready: Callable[[ServedViewer], None]) -> str:
+    """Serve `path` (as `serve`) until Ctrl-C, SIGTERM or SIGHUP, or until the server ends by
+    itself; then stop it and every process it started. `on_ready` gets the served viewer once
+    its URL is known (to print it).
 
-    Returns what happened. Call from the main thread (signal handlers live there)."""
+    The signal handlers are in place before the server starts, so a signal sent as soon as the
+    URL is out still stops it cleanly. Returns what happened. Call from the main thread
+    (signal handlers live there)."""
     stop = threading.Event()
     caught: list[int] = []
 
@@ -199,14 +203,17 @@ def wait_until_stopped(served: ServedViewer) -> str:
 
     wanted = [s for s in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, s)]
     previous = {name: signal.signal(getattr(signal, name), handler) for name in wanted}
+    code = None
     try:
-        while not stop.is_set() and served.process.poll() is None:
-            stop.wait(0.2)
+        with serve(path) as served:
+            if not stop.is_set():
+                on_ready(served)
+            while not stop.is_set() and served.process.poll() is None:
+                stop.wait(0.2)
+            code = served.process.poll()
     finally:
         for name, old in previous.items():
             signal.signal(getattr(signal, name), old)
-        code = served.process.poll()
-        served.stop()
     if caught:
         return f"stopped ({signal.Signals(caught[0]).name})"
     return f"the Rerun server exited by itself (code {code})"
