@@ -268,11 +268,9 @@ BOTH_MCAPS = ("vid/out/P01/actual.mcap", "vid/out/P01/canonical.mcap")
 NAME_RULE = re.escape("expected letters, digits, '_' or '-', starting with a letter or digit, "
                       "at most 64 characters (it becomes part of a file name)")
 e = re.escape
-# A recording whose MCAP or detections are damaged stops detect/segment with exit 2 today.
-# Issue 9 defect 11 (branch h9c) makes it a failure of that recording (exit 1, the others go
-# on): when merging h9c set this to 1; the line is then looked for in what was printed.
-UNREADABLE_OUTPUT = 2  # known gap: an unreadable MCAP still stops the stage (exit 2), see README
-DAMAGED_RECORDING = 1  # a bad recording in detect or segment fails that recording; the others go on
+# A damaged recording (an unreadable MCAP too) fails that recording in detect and segment: exit 1,
+# the others go on. Review, which reads one file, stops with exit 2.
+DAMAGED_RECORDING = 1
 
 CASES = [
     # ---------------------------------------------------------------- questionnaire
@@ -518,17 +516,17 @@ CASES = [
                replace("vid/P01/session.toml", '"canonical.mp4"', '"frames"'))),
 
     # ---------------------------------------------------------------- MCAP and Parquet inputs to later stages
-    Case("mcap-truncated-detect", stage("detect", "later", "--force"), UNREADABLE_OUTPUT, MCAP, None,
+    Case("mcap-truncated-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          r"not a readable MCAP file \(.+\)", cut("later/out/P01/canonical.mcap")),
-    Case("mcap-truncated-near-end-detect", stage("detect", "later", "--force"), UNREADABLE_OUTPUT, MCAP, None,
+    Case("mcap-truncated-near-end-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          r"not a readable MCAP file \(.+\)", cut("later/out/P01/canonical.mcap", 0.97)),
-    Case("mcap-not-an-mcap-detect", stage("detect", "later", "--force"), UNREADABLE_OUTPUT, MCAP, None,
+    Case("mcap-not-an-mcap-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          r"not a readable MCAP file \(InvalidMagic: .+\)",
          write("later/out/P01/canonical.mcap", "this is not an MCAP file\n")),
-    Case("mcap-shorter-than-its-magic-detect", stage("detect", "later", "--force"), UNREADABLE_OUTPUT,
+    Case("mcap-shorter-than-its-magic-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING,
          MCAP, None,
          r"not a readable MCAP file \(struct.error: .+\)", write("later/out/P01/canonical.mcap", "MCAP\n")),
-    Case("mcap-empty-detect", stage("detect", "later", "--force"), UNREADABLE_OUTPUT, MCAP, None,
+    Case("mcap-empty-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          e("not a readable MCAP file (EndOfFile)"), write("later/out/P01/canonical.mcap", b"")),
     Case("mcap-no-video-channel-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          e("no /overhead/video channel; run `pipeline ingest` first"), drop_video_channel),
@@ -538,7 +536,7 @@ CASES = [
          e("missing: run `pipeline ingest SESSION` first"), delete("later/out/P01/canonical.mcap")),
     Case("mcap-truncated-review", stage("review", "later"), 2, MCAP, None, r"not a readable MCAP file \(.+\)",
          cut("later/out/P01/canonical.mcap")),
-    Case("mcap-truncated-segment", stage("segment", "later"), UNREADABLE_OUTPUT, MCAP, None,
+    Case("mcap-truncated-segment", stage("segment", "later"), DAMAGED_RECORDING, MCAP, None,
          r"not a readable MCAP file \(.+\)",
          steps(copy("seg/out/P01/canonical.detections.parquet", "later/out/P01/canonical.detections.parquet"),
                cut("later/out/P01/canonical.mcap"))),

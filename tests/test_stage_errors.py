@@ -3,6 +3,8 @@ a recording a stage cannot use: one line, exit code 1 (the others go on)."""
 
 from __future__ import annotations
 
+import shutil
+
 import pandas as pd
 
 from pipeline.cli import main
@@ -69,3 +71,21 @@ def test_infeasible_corrections(study, tmp_path, capsys):
     assert main(["segment", str(folder), "--out", str(out)]) == 0
     actions = pd.read_parquet(out / "P01" / "canonical.actions.parquet")
     assert actions.loc[5, "corrected"] and "corrected" in actions.loc[5, "flags"]
+
+
+def test_an_unreadable_mcap_fails_its_recording_and_detect_goes_on(tagged_clip, tmp_path, capsys):
+    folder, out = tmp_path / "P01", tmp_path / "out"
+    folder.mkdir()
+    for task in ("canonical", "actual"):
+        shutil.copy(tagged_clip, folder / f"{task}.mp4")
+    (folder / "session.toml").write_text(MANIFEST + '[recordings.actual]\nvideo = "actual.mp4"\n')
+    assert main(["ingest", str(folder), "--out", str(out)]) == 0
+    damaged = out / "P01" / "actual.mcap"
+    data = damaged.read_bytes()
+    damaged.write_bytes(data[: len(data) // 2])  # as a copy cut short would leave it
+    capsys.readouterr()
+    line = failure_of(capsys, "detect", str(folder), "--out", str(out))
+    assert "detect P01 actual: failed" in line and "actual.mcap" in line and "not a readable MCAP" in line
+    assert (out / "P01" / "canonical.detections.parquet").is_file()
+    assert not (out / "P01" / "actual.detections.parquet").exists()
+    assert damaged.read_bytes() == data[: len(data) // 2]  # the damaged input is left as it was

@@ -221,7 +221,11 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
     outcomes = []
     for task in chosen:
         mcap = mcaps[task]
-        source = ingest_key(mcap)
+        try:
+            source = ingest_key(mcap)
+        except InputError as exc:  # an unreadable MCAP fails this recording; the others go on
+            outcomes.append(_failed(task, "detect", exc))
+            continue
         target = output_path(out_dir, session, task, kind=DETECTIONS)
         parameters = detect_parameters(study, task)
         if not force and _is_current(target, {"recording": source}, parameters, mcap=mcap,
@@ -271,8 +275,13 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
             "detections": (detections_file, sha256_file(detections_file))}
         if quality_file.is_file():
             sources["detect_quality"] = (quality_file, sha256_file(quality_file))
-        if mcap.is_file():
-            sources["recording"] = (mcap, ingest_key(mcap))
+        try:
+            if mcap.is_file():
+                sources["recording"] = (mcap, ingest_key(mcap))
+            meta = read_recording_metadata(mcap) if mcap.is_file() else {}
+        except InputError as exc:  # an unreadable MCAP fails this recording; the others go on
+            outcomes.append(_failed(task, "segment", exc))
+            continue
         if corrections:
             sources["corrections"] = (corrections.path, corrections.sha256)
         inputs = {name: value[1] for name, value in sources.items() if isinstance(value, tuple)}
@@ -284,7 +293,6 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
             outcomes.append(RecordingOutcome(task, target, "up to date", stage="segment", report=report))
             continue
         detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
-        meta = read_recording_metadata(mcap) if mcap.is_file() else {}
         t0 = int(meta.get("t0_ns", meta.get("start_time_ns"))) if meta else None  # video_time 0
         try:
             seg = segment_recording(_read_output(detections_file, "detect"), study, task=task,
