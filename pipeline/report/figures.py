@@ -355,7 +355,7 @@ def write_figures(tables: Mapping[str, pd.DataFrame], folder: str | Path, *,
                             tables.get("tests"))
     record = json.dumps(dict(provenance), sort_keys=True, default=str) if provenance else None
     written = []
-    with rc_context({"svg.hashsalt": "assembly-pipeline", "svg.fonttype": "path"}):
+    with rc_context({"svg.hashsalt": "assembly-pipeline", "svg.fonttype": "none"}):
         for item in figures:
             for fmt in FORMATS:
                 target = folder / f"{item.name}.{fmt}"
