@@ -271,6 +271,8 @@ e = re.escape
 # A damaged recording (an unreadable MCAP too) fails that recording in detect and segment: exit 1,
 # the others go on. Review, which reads one file, stops with exit 2.
 DAMAGED_RECORDING = 1
+# The command to run is printed as it can be run: the session folder and --out named.
+RUN_INGEST_FIRST = r"missing: run `pipeline ingest \S+/P01 --out \S+` first"
 
 CASES = [
     # ---------------------------------------------------------------- questionnaire
@@ -533,7 +535,7 @@ CASES = [
     Case("mcap-without-tags-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          ".*corner tags.*"),
     Case("mcap-missing-detect", stage("detect", "later"), 2, MCAP, None,
-         e("missing: run `pipeline ingest SESSION` first"), delete("later/out/P01/canonical.mcap")),
+         RUN_INGEST_FIRST, delete("later/out/P01/canonical.mcap")),
     Case("mcap-truncated-review", stage("review", "later"), 2, MCAP, None, r"not a readable MCAP file \(.+\)",
          cut("later/out/P01/canonical.mcap")),
     Case("mcap-truncated-segment", stage("segment", "later"), DAMAGED_RECORDING, MCAP, None,
@@ -542,11 +544,11 @@ CASES = [
                cut("later/out/P01/canonical.mcap"))),
     Case("detections-missing-segment", stage("segment", "seg"), 2,
          "{root}/seg/out/P01/canonical.detections.parquet", None,
-         e("missing: run `pipeline detect SESSION` first"),
+         r"missing: run `pipeline detect \S+/P01 --out \S+/out` first",
          delete("seg/out/P01/canonical.detections.parquet")),
     Case("detections-not-parquet-segment", stage("segment", "seg"), DAMAGED_RECORDING,
          "{root}/seg/out/P01/canonical.detections.parquet", None,
-         r"not a readable Parquet file \(.+\); redo it with `pipeline detect SESSION --force`",
+         r"not a readable Parquet file \(.+\); redo it with `pipeline detect \S+/P01 --out \S+/out --force`",
          write("seg/out/P01/canonical.detections.parquet", "garbage")),
 
     # ---------------------------------------------------------------- command-line options
@@ -580,7 +582,7 @@ CASES = [
 
     # ---------------------------------------------------------------- output paths
     Case("out-is-a-file-detect", stage("detect", "later", out="{root}/notes.txt"), 2,
-         "{root}/notes.txt/P01/canonical.mcap", None, e("missing: run `pipeline ingest SESSION` first")),
+         "{root}/notes.txt/P01/canonical.mcap", None, RUN_INGEST_FIRST),
     # what h9a's messages will say is theirs to choose: the line names the path
     Case("out-is-a-file-reproduce", reproduce(out="{root}/notes.txt"), 2, None, None,
          r"\S*notes\.txt\S*: .+"),

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import shlex
 import shutil
 from pathlib import Path
 
@@ -96,7 +97,8 @@ def test_missing_inputs_of_a_stage_are_bad_input_and_nothing_is_done(half_broken
     script, _ = canonical_script()
     script.detections().to_parquet(out / "P01" / "canonical.detections.parquet")
     code, lines, err = run("segment", str(half_broken), "--out", str(out))
-    assert code == 2 and "actual.detections.parquet: missing: run `pipeline detect SESSION` first" in err
+    command = shlex.join(["pipeline", "detect", str(half_broken), "--out", str(out)])
+    assert code == 2 and f"actual.detections.parquet: missing: run `{command}` first" in err
     assert not (out / "P01" / "canonical.actions.parquet").exists()
 
 

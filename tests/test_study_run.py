@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import shlex
 
 import pandas as pd
 import pytest
@@ -91,4 +92,6 @@ def test_missing_stage_output_names_the_command(study, sessions, tmp_path, capsy
     (folder / "session.toml").write_text(
         'participant = "P05"\n[recordings.canonical]\nvideo = "canonical.mp4"\n')
     assert main(["segment", str(folder), "--out", str(tmp_path / "out")]) == 2
-    assert "run `pipeline detect SESSION` first" in capsys.readouterr().err
+    printed = capsys.readouterr().err
+    command = printed.split("run `", 1)[1].split("` first", 1)[0]  # runnable as printed:
+    assert shlex.split(command) == ["pipeline", "detect", str(folder), "--out", str(tmp_path / "out")]

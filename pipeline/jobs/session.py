@@ -9,6 +9,7 @@ stopped.
 from __future__ import annotations
 
 import json
+import shlex
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -152,19 +153,25 @@ def ingest_session(session: Session, out_dir: Path, *, salvage: bool = False, fo
 # ---------------------------------------------------------------- detect and segment
 
 
-def _require(path: Path, stage: str) -> Path:
+def redo_command(stage: str, session: Session, out_dir: Path, *, force: bool = False) -> str:
+    """The command that (re)makes `stage`'s outputs of `session`, runnable as printed."""
+    parts = ["pipeline", stage, str(session.root), "--out", str(out_dir), *(["--force"] if force else [])]
+    return "`" + shlex.join(parts) + "`"
+
+
+def _require(path: Path, stage: str, session: Session, out_dir: Path) -> Path:
     if not path.is_file():
-        raise InputError(path, None, f"missing: run `pipeline {stage} SESSION` first")
+        raise InputError(path, None, f"missing: run {redo_command(stage, session, out_dir)} first")
     return path
 
 
-def _read_output(path: Path, stage: str) -> pd.DataFrame:
+def _read_output(path: Path, stage: str, session: Session, out_dir: Path) -> pd.DataFrame:
     """An earlier stage's Parquet output; a damaged one is bad input naming the stage to redo."""
     try:
         return pd.read_parquet(path)
     except (OSError, pa.ArrowException) as exc:
         raise InputError(path, None, f"not a readable Parquet file ({exc}); redo it with "
-                         f"`pipeline {stage} SESSION --force`") from None
+                         f"{redo_command(stage, session, out_dir, force=True)}") from None
 
 
 def _is_current(target: Path, inputs: dict[str, str], parameters: dict[str, Any], *,
@@ -217,7 +224,7 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
     study.require_rig()
     config = study.detector
     chosen = _video_tasks(session, tasks)
-    mcaps = {task: _require(mcap_path(out_dir, session, task), "ingest") for task in chosen}
+    mcaps = {task: _require(mcap_path(out_dir, session, task), "ingest", session, out_dir) for task in chosen}
     outcomes = []
     for task in chosen:
         mcap = mcaps[task]
@@ -263,7 +270,8 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
     study.require_rig()
     corrections = load_corrections(session.root, study)
     chosen = _video_tasks(session, tasks)
-    inputs_of = {task: _require(output_path(out_dir, session, task, kind=DETECTIONS), "detect")
+    inputs_of = {task: _require(output_path(out_dir, session, task, kind=DETECTIONS), "detect", session,
+                                  out_dir)
                  for task in chosen}
     outcomes = []
     for task in chosen:
@@ -295,7 +303,8 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
         detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
         t0 = int(meta.get("t0_ns", meta.get("start_time_ns"))) if meta else None  # video_time 0
         try:
-            seg = segment_recording(_read_output(detections_file, "detect"), study, task=task,
+            detections = _read_output(detections_file, "detect", session, out_dir)
+            seg = segment_recording(detections, study, task=task,
                                     participant=session.participant, corrections=corrections,
                                     detect_quality=detect_quality, t0_ns=t0)
         except InputError as exc:
@@ -335,8 +344,8 @@ def session_demonstrations(study: Study, session: Session, out_dir: Path) -> lis
             frames.append(read_session_demonstration(recording.demonstration, study.tasks[task],
                                                      session.participant))
             continue
-        actions = _read_output(_require(output_path(out_dir, session, task, kind=ACTIONS),
-                                        "segment"), "segment")
+        actions = _read_output(_require(output_path(out_dir, session, task, kind=ACTIONS), "segment",
+                                        session, out_dir), "segment", session, out_dir)
         frames.append(actions.assign(source="video")[DEMONSTRATION_COLUMNS])
     return frames
 
