@@ -56,7 +56,6 @@ MATRIX = [
     Point("study", "commit", "tests.parquet#3"),
     Point("study", "commit", "study.rrd"),
     Point("study", "commit", "study"),
-    Point("study", "swap", "study"),  # the old study folder retired, the new one not yet in
 ]
 DEFAULT = [Point("run", "detect.frame", 0.5), Point("run", "commit", "canonical.actions.parquet"),
            Point("study", "commit", "study")]
@@ -129,3 +128,25 @@ def test_kill_and_resume(point, clean_runs, tmp_path):
         if found and reason in AWAITING:
             pytest.xfail(f"{reason} {found}: awaiting {AWAITING[reason]}")
         assert not found, f"{reason} after kill at {point.point}={n}: {found}"
+
+
+def test_killed_between_retiring_the_old_folder_and_renaming_the_new_one_in(study, tmp_path):
+    """`study reproduce` over its own earlier output, killed at the one moment the output
+    folder is not there (the old one renamed aside, the new one not yet in): the old results
+    wait beside it under a hidden name, and the next run puts them back before replacing them."""
+    data = tmp_path / "data"
+    simulate_study(study, data, 3, seed=4)
+    out = tmp_path / "results"
+    argv = ["study", "reproduce", "--data", str(data), "--out", str(out), "--trials", "5"]
+    code, log = run(argv, tmp_path / "clean.log")
+    assert code == 0, log
+    clean = snapshot(out)
+    process = start(argv, tmp_path / "killed.log", PIPELINE_KILL_AT="swap=1")
+    assert process.wait(timeout=300) == -signal.SIGKILL, (tmp_path / "killed.log").read_text()[-2000:]
+    assert not out.exists()
+    [retired] = [p for p in tmp_path.iterdir() if p.name.startswith(".results.old-")]
+    assert_same_outputs(snapshot(retired), clean)  # nothing lost: the old results, whole
+    code, log = run(argv, tmp_path / "rerun.log")
+    assert code == 0, log
+    assert_same_outputs(snapshot(out), clean)
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
