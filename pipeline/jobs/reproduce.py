@@ -88,8 +88,10 @@ COMMAND = "study reproduce"
 
 
 def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
-              *, config: TransferConfig, protect: tuple[Path, ...] = ()) -> ReproduceResult:
-    """Compute everything first, then swap the whole output directory in at once.
+              *, config: TransferConfig, protect: tuple[Path, ...] = (),
+              workers: int = 1) -> ReproduceResult:
+    """Compute everything first (participants and figures over `workers` processes), then swap
+    the whole output directory in at once.
 
     `out_dir` may be replaced only when it is new, empty or the pipeline's (io/outputs.py);
     it may not hold the data, the study declaration or anything in `protect` (e.g. --truth)."""
@@ -99,7 +101,7 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
     joined = load_published_study(study, inputs)
     if not joined.participants:
         raise InputError(inputs.questionnaire, None, "no participant has ratings and both demonstrations")
-    tables = transfer_study(study, joined, config)
+    tables = transfer_study(study, joined, config, workers=workers)
     sources = {"questionnaire": inputs.questionnaire, "canonical_demos": inputs.canonical_demos,
                "actual_demos": inputs.actual_demos}
     if study.source is not None:
@@ -114,7 +116,7 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
         figures = write_figures(
             {"predictions": tables.predictions, "weights": tables.weights,
              "summary": tables.summary, "tests": tables.tests},
-            staging / FIGURES_DIR, provenance=record)
+            staging / FIGURES_DIR, provenance=record, workers=workers)
     files = {name: out / path.name for name, path in written.items()}
     return ReproduceResult(joined, tables, out, files,
                            [out / FIGURES_DIR / path.name for path in figures])

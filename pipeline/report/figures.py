@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import json
 import textwrap
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +41,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 
 from pipeline.io.atomic import atomic_path
+from pipeline.io.processes import process_map
 from pipeline.report.labels import method_label, method_role, methods_in_role, ordered_methods
 from pipeline.transfer import BASELINES, FEATURE_NAMES
 
@@ -334,16 +335,45 @@ def _label_groups(points: list[tuple[float, str]], *,
     return groups
 
 
+# What each figure is drawn from; the costliest first, so that parallel workers finish together.
+FIGURE_BUILDERS: dict[str, Callable[[Mapping[str, pd.DataFrame]], StudyFigure]] = {
+    "weights": lambda t: weights_figure(t["weights"]),
+    "participant_accuracy": lambda t: participant_accuracy_figure(t["predictions"], t.get("tests")),
+    "accuracy_per_step": lambda t: accuracy_per_step_figure(t["predictions"], t["summary"]),
+}
+FIGURE_ORDER = ("accuracy_per_step", "weights", "participant_accuracy")
+
+
 def study_figures(predictions: pd.DataFrame, weights: pd.DataFrame, summary: pd.DataFrame,
                   tests: pd.DataFrame | None = None) -> list[StudyFigure]:
     """The three figures from the study tables; nothing is read or written."""
-    return [accuracy_per_step_figure(predictions, summary), weights_figure(weights),
-            participant_accuracy_figure(predictions, tests)]
+    tables = {"predictions": predictions, "weights": weights, "summary": summary, "tests": tests}
+    return [FIGURE_BUILDERS[name](tables) for name in FIGURE_ORDER]
+
+
+def _save_figure(job: tuple[str, Mapping[str, pd.DataFrame], Path, str | None]) -> list[Path]:
+    """Draw one figure and write it in every format (in a worker process, or not)."""
+    name, tables, folder, record = job
+    item = FIGURE_BUILDERS[name](tables)
+    written = []
+    with rc_context({"svg.hashsalt": "assembly-pipeline", "svg.fonttype": "none"}):
+        for fmt in FORMATS:
+            target = folder / f"{item.name}.{fmt}"
+            metadata: dict[str, str | None] = {"Title": item.name, "Description": item.caption}
+            if fmt == "svg":
+                metadata |= {"Date": None, **({"Source": record} if record else {})}
+            elif record:
+                metadata["pipeline.provenance"] = record
+            with atomic_path(target, suffix=f".{fmt}") as tmp:
+                item.figure.savefig(tmp, format=fmt, dpi=DPI, metadata=metadata)
+            written.append(target)
+    return written
 
 
 def write_figures(tables: Mapping[str, pd.DataFrame], folder: str | Path, *,
-                  provenance: Mapping[str, Any] | None = None) -> list[Path]:
-    """Save the study figures as `folder/<name>.png` and `.svg`; returns the paths written.
+                  provenance: Mapping[str, Any] | None = None, workers: int = 1) -> list[Path]:
+    """Save the study figures as `folder/<name>.png` and `.svg` (one figure per worker process
+    at a time); returns the paths written, in FIGURE_ORDER.
 
     `tables` needs `predictions`, `weights` and `summary` (`tests` is used when present).
     Each file is renamed into place whole; `provenance` goes into the PNG's text chunks
@@ -351,20 +381,9 @@ def write_figures(tables: Mapping[str, pd.DataFrame], folder: str | Path, *,
     string and no date is written, so the same tables give the same files.
     """
     folder = Path(folder)
-    figures = study_figures(tables["predictions"], tables["weights"], tables["summary"],
-                            tables.get("tests"))
     record = json.dumps(dict(provenance), sort_keys=True, default=str) if provenance else None
-    written = []
-    with rc_context({"svg.hashsalt": "assembly-pipeline", "svg.fonttype": "none"}):
-        for item in figures:
-            for fmt in FORMATS:
-                target = folder / f"{item.name}.{fmt}"
-                metadata: dict[str, str | None] = {"Title": item.name, "Description": item.caption}
-                if fmt == "svg":
-                    metadata |= {"Date": None, **({"Source": record} if record else {})}
-                elif record:
-                    metadata["pipeline.provenance"] = record
-                with atomic_path(target, suffix=f".{fmt}") as tmp:
-                    item.figure.savefig(tmp, format=fmt, dpi=DPI, metadata=metadata)
-                written.append(target)
-    return written
+    needed = {"predictions", "weights", "summary", "tests"}
+    shared = {name: table for name, table in tables.items() if name in needed}
+    jobs = [(name, shared, folder, record) for name in FIGURE_BUILDERS]
+    written = dict(zip(FIGURE_BUILDERS, process_map(_save_figure, jobs, workers=workers), strict=True))
+    return [path for name in FIGURE_ORDER for path in written[name]]

@@ -12,10 +12,12 @@ cross-validation over the study, or fixed from study.toml) and `hindsight`
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import pandas as pd
 
+from pipeline.io.processes import process_map
 from pipeline.join import JoinedStudy, ParticipantData
 from pipeline.model.errors import InputError
 from pipeline.model.study import Study
@@ -223,10 +225,12 @@ def gap_by_step(predictions: pd.DataFrame, upper: str = "oracle",
                          "gap": gap.per_step})
 
 
-def transfer_study(study: Study, joined: JoinedStudy, config: TransferConfig) -> TransferTables:
-    """Every participant; with `adaptive` and no fixed hyperparameters, cross-validated over them."""
-    results = [transfer_participant(study, joined.participant(study, p), config)
-               for p in joined.participants]
+def transfer_study(study: Study, joined: JoinedStudy, config: TransferConfig, *,
+                   workers: int = 1) -> TransferTables:
+    """Every participant (over `workers` processes; the same tables whatever their number);
+    with `adaptive` and no fixed hyperparameters, cross-validated over them."""
+    data = [joined.participant(study, p) for p in joined.participants]
+    results = process_map(partial(transfer_participant, study, config=config), data, workers=workers)
     if config.adaptive is not None and config.adaptive.fixed is None:
         if len(results) < 3:
             raise InputError(None, "adaptive", "its hyperparameters are chosen by leave-one-participant-"

@@ -1,0 +1,76 @@
+"""Worker processes that never outlive the command, and an ordered map over them.
+
+Every process the pipeline forks asks the kernel for SIGKILL when its parent goes (Linux
+`PR_SET_PDEATHSIG`; elsewhere a thread watches the parent pid), so a `kill -9` of the
+command leaves no orphan; and ignores SIGINT (a terminal's Ctrl-C reaches the whole process
+group: the parent decides).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import multiprocessing as mp
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
+from typing import TypeVar
+
+PR_SET_PDEATHSIG = 1
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def die_with(parent: int) -> None:
+    """This process gets SIGKILL when `parent` exits (or exits now if it already has)."""
+    armed = False
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        armed = libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
+    if os.getppid() != parent:  # the parent died before the request took effect
+        os._exit(1)
+    if not armed:
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(0.2)
+            os._exit(1)
+        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def init_worker(parent: int) -> None:
+    """What every worker process does first: die with `parent`, leave Ctrl-C to it, and drop
+    the parent's SIGTERM/SIGHUP handlers (inherited by fork)."""
+    die_with(parent)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for name in ("SIGTERM", "SIGHUP"):
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), signal.SIG_DFL)
+
+
+def can_fork_workers() -> bool:
+    """False inside a daemonic process (a Dask or multiprocessing worker): it cannot have
+    children, so work runs in the process itself."""
+    return not mp.current_process().daemon and "fork" in mp.get_all_start_methods()
+
+
+def process_map(function: Callable[[T], R], items: Iterable[T], *, workers: int) -> list[R]:
+    """`[function(item) for item in items]`, in order, over up to `workers` forked processes.
+
+    `function` and the items must pickle; results are the same whatever `workers` is (the
+    function must not depend on which process runs it). One worker, one item, or a process that
+    cannot fork: no process is started.
+    """
+    items = list(items)
+    workers = min(workers, len(items))
+    if workers <= 1 or not can_fork_workers():
+        return [function(item) for item in items]
+    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=init_worker,
+                               initargs=(os.getpid(),))
+    try:
+        return list(pool.map(function, items))
+    finally:  # on an error, the items not started are dropped, not run
+        pool.shutdown(wait=True, cancel_futures=True)

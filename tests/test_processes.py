@@ -1,0 +1,119 @@
+"""pipeline.io.processes: an ordered map over forked workers that never outlive the command,
+and the two users of it in `study reproduce` (participants, figures) giving the same outputs
+whatever the worker count."""
+
+from __future__ import annotations
+
+import hashlib
+import multiprocessing as mp
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from pipeline.io.processes import process_map
+from pipeline.report import write_figures
+from pipeline.transfer import TransferConfig, transfer_study
+from tests.helpers import ROOT
+
+
+def _pid_and_square(x: int) -> tuple[int, int]:
+    return os.getpid(), x * x
+
+
+def _fail_on_three(x: int) -> int:
+    if x == 3:
+        raise ValueError(f"item {x}")
+    return x
+
+
+def test_results_come_back_in_order_from_other_processes() -> None:
+    results = process_map(_pid_and_square, range(12), workers=2)
+    assert [square for _, square in results] == [x * x for x in range(12)]
+    assert os.getpid() not in {pid for pid, _ in results}
+
+
+def test_one_worker_or_one_item_runs_here() -> None:
+    assert {pid for pid, _ in process_map(_pid_and_square, range(4), workers=1)} == {os.getpid()}
+    assert process_map(_pid_and_square, [5], workers=2) == [(os.getpid(), 25)]
+
+
+def test_an_error_in_a_worker_reaches_the_caller() -> None:
+    with pytest.raises(ValueError, match="item 3"):
+        process_map(_fail_on_three, range(6), workers=2)
+
+
+def _map_in_a_daemon(queue: mp.Queue) -> None:
+    queue.put({pid for pid, _ in process_map(_pid_and_square, range(4), workers=2)} == {os.getpid()})
+
+
+def test_a_daemonic_process_maps_in_itself() -> None:
+    """Inside a Dask or multiprocessing worker (daemonic: it may not have children)."""
+    context = mp.get_context("fork")
+    queue = context.Queue()
+    daemon = context.Process(target=_map_in_a_daemon, args=(queue,), daemon=True)
+    daemon.start()
+    assert queue.get(timeout=60) is True
+    daemon.join(timeout=60)
+    assert daemon.exitcode == 0
+
+
+SLEEPERS = """
+import os, sys, time
+from pipeline.io.processes import process_map
+
+def sleep(x):
+    print(os.getpid(), flush=True)
+    time.sleep(120)
+
+process_map(sleep, range(2), workers=2)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads process states from /proc")
+def test_workers_die_with_a_killed_parent(tmp_path: Path) -> None:
+    env = os.environ | {"PYTHONPATH": str(ROOT)}
+    parent = subprocess.Popen([sys.executable, "-c", SLEEPERS], env=env, stdout=subprocess.PIPE, text=True)
+    assert parent.stdout is not None
+    workers = [int(parent.stdout.readline()) for _ in range(2)]
+    assert all(_alive(pid) for pid in workers)
+    parent.send_signal(signal.SIGKILL)
+    parent.wait(timeout=30)
+    deadline = time.monotonic() + 10
+    while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(_alive(pid) for pid in workers)
+
+
+def test_transfer_tables_do_not_depend_on_the_worker_count(study, published_results) -> None:
+    joined = published_results.result.joined
+    config = TransferConfig(trials=5)
+    one, two = (transfer_study(study, joined, config, workers=n) for n in (1, 2))
+    for name in ("weights", "predictions", "summary", "tests"):
+        pd.testing.assert_frame_equal(getattr(one, name), getattr(two, name), obj=name)
+
+
+def test_figures_do_not_depend_on_the_worker_count(published_results, tmp_path: Path) -> None:
+    tables = {name: getattr(published_results.result.tables, name)
+              for name in ("predictions", "weights", "summary", "tests")}
+    digests = {}
+    for workers in (1, 2):
+        paths = write_figures(tables, tmp_path / str(workers), provenance={"run": 1}, workers=workers)
+        digests[workers] = [(p.name, hashlib.sha256(p.read_bytes()).hexdigest()) for p in paths]
+    assert digests[1] == digests[2]
+    assert [name for name, _ in digests[1]] == [f"{figure}.{fmt}" for figure in
+                                                ("accuracy_per_step", "weights", "participant_accuracy")
+                                                for fmt in ("png", "svg")]
