@@ -49,9 +49,11 @@ def correct_session(study: Study, session_path: Path, out_dir: Path, change: Any
     if recording.video is None:
         raise InputError(recording.demonstration, None, "a hand-annotated demonstration: correct it in "
                          "that file (corrections.toml fixes segmentations of video)")
-    detections_file = _require(output_path(out_dir, session, change.task, kind=DETECTIONS), "detect")
-    actions_file = _require(output_path(out_dir, session, change.task, kind=ACTIONS), "segment")
-    detections = _read_output(detections_file, "detect")
+    detections_file = _require(output_path(out_dir, session, change.task, kind=DETECTIONS), "detect",
+                               session, out_dir)
+    actions_file = _require(output_path(out_dir, session, change.task, kind=ACTIONS), "segment",
+                            session, out_dir)
+    detections = _read_output(detections_file, "detect", session, out_dir)
     detect_quality, t0 = segment_context(out_dir, session, change.task)
     auto = segment_recording(detections, study, task=change.task, participant=session.participant,
                              detect_quality=detect_quality, t0_ns=t0)
@@ -65,7 +67,7 @@ def correct_session(study: Study, session_path: Path, out_dir: Path, change: Any
     made_with = _parameters(actions_file).get("corrections_sha256")
     current = made_with == (hashlib.sha256(data).hexdigest() if data is not None else None)
     edited = edit_corrections(text, path, study, change, auto.steps, recording_timeline(detections, t0),
-                              _read_output(actions_file, "segment"), table_current=current,
+                              _read_output(actions_file, "segment", session, out_dir), table_current=current,
                               actions_file=actions_file, segment_command=segment_command)
     try:
         write_text_atomic(path, edited.text)

@@ -9,6 +9,7 @@ stopped.
 from __future__ import annotations
 
 import json
+import shlex
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -153,19 +154,25 @@ def ingest_session(session: Session, out_dir: Path, *, salvage: bool = False, fo
 # ---------------------------------------------------------------- detect and segment
 
 
-def _require(path: Path, stage: str) -> Path:
+def redo_command(stage: str, session: Session, out_dir: Path, *, force: bool = False) -> str:
+    """The command that (re)makes `stage`'s outputs of `session`, runnable as printed."""
+    parts = ["pipeline", stage, str(session.root), "--out", str(out_dir), *(["--force"] if force else [])]
+    return "`" + shlex.join(parts) + "`"
+
+
+def _require(path: Path, stage: str, session: Session, out_dir: Path) -> Path:
     if not path.is_file():
-        raise InputError(path, None, f"missing: run `pipeline {stage} SESSION` first")
+        raise InputError(path, None, f"missing: run {redo_command(stage, session, out_dir)} first")
     return path
 
 
-def _read_output(path: Path, stage: str) -> pd.DataFrame:
+def _read_output(path: Path, stage: str, session: Session, out_dir: Path) -> pd.DataFrame:
     """An earlier stage's Parquet output; a damaged one is bad input naming the stage to redo."""
     try:
         return pd.read_parquet(path)
     except (OSError, pa.ArrowException) as exc:
         raise InputError(path, None, f"not a readable Parquet file ({exc}); redo it with "
-                         f"`pipeline {stage} SESSION --force`") from None
+                         f"{redo_command(stage, session, out_dir, force=True)}") from None
 
 
 def _is_current(target: Path, inputs: dict[str, str], parameters: dict[str, Any], *,
@@ -218,11 +225,15 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
     study.require_rig()
     config = study.detector
     chosen = _video_tasks(session, tasks)
-    mcaps = {task: _require(mcap_path(out_dir, session, task), "ingest") for task in chosen}
+    mcaps = {task: _require(mcap_path(out_dir, session, task), "ingest", session, out_dir) for task in chosen}
     outcomes = []
     for task in chosen:
         mcap = mcaps[task]
-        source = ingest_key(mcap)
+        try:
+            source = ingest_key(mcap)
+        except InputError as exc:  # an unreadable MCAP fails this recording; the others go on
+            outcomes.append(_failed(task, "detect", exc))
+            continue
         target = output_path(out_dir, session, task, kind=DETECTIONS)
         parameters = detect_parameters(study, task)
         if not force and _is_current(target, {"recording": source}, parameters, mcap=mcap,
@@ -250,13 +261,16 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
     return outcomes
 
 
-def segment_context(out_dir: Path, session: Session, task: str) -> tuple[dict | None, int | None]:
+def segment_context(out_dir: Path, session: Session, task: str,
+                    meta: dict[str, str] | None = None) -> tuple[dict | None, int | None]:
     """What segmenting a recording needs besides its detections: detect's quality report and
-    the time of the recording's first frame (video_time 0)."""
+    the time of the recording's first frame (video_time 0), from the MCAP's metadata `meta`
+    (read here when not given)."""
     quality_file = output_path(out_dir, session, task, kind=DETECT_QUALITY)
     detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
-    mcap = mcap_path(out_dir, session, task)
-    meta = read_recording_metadata(mcap) if mcap.is_file() else {}
+    if meta is None:
+        mcap = mcap_path(out_dir, session, task)
+        meta = read_recording_metadata(mcap) if mcap.is_file() else {}
     return detect_quality, int(meta.get("t0_ns", meta.get("start_time_ns"))) if meta else None
 
 
@@ -270,7 +284,8 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
     study.require_rig()
     corrections = load_corrections(session.root, study)
     chosen = _video_tasks(session, tasks)
-    inputs_of = {task: _require(output_path(out_dir, session, task, kind=DETECTIONS), "detect")
+    inputs_of = {task: _require(output_path(out_dir, session, task, kind=DETECTIONS), "detect", session,
+                                  out_dir)
                  for task in chosen}
     outcomes = []
     for task in chosen:
@@ -282,8 +297,13 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
             "detections": (detections_file, sha256_file(detections_file))}
         if quality_file.is_file():
             sources["detect_quality"] = (quality_file, sha256_file(quality_file))
-        if mcap.is_file():
-            sources["recording"] = (mcap, ingest_key(mcap))
+        try:
+            if mcap.is_file():
+                sources["recording"] = (mcap, ingest_key(mcap))
+            meta = read_recording_metadata(mcap) if mcap.is_file() else {}
+        except InputError as exc:  # an unreadable MCAP fails this recording; the others go on
+            outcomes.append(_failed(task, "segment", exc))
+            continue
         if corrections:
             sources["corrections"] = (corrections.path, corrections.sha256)
         inputs = {name: value[1] for name, value in sources.items() if isinstance(value, tuple)}
@@ -294,9 +314,10 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
             report = json.loads(quality_path.read_text()) if quality_path.is_file() else None
             outcomes.append(RecordingOutcome(task, target, "up to date", stage="segment", report=report))
             continue
-        detect_quality, t0 = segment_context(out_dir, session, task)
+        detect_quality, t0 = segment_context(out_dir, session, task, meta)
         try:
-            seg = segment_recording(_read_output(detections_file, "detect"), study, task=task,
+            detections = _read_output(detections_file, "detect", session, out_dir)
+            seg = segment_recording(detections, study, task=task,
                                     participant=session.participant, corrections=corrections,
                                     detect_quality=detect_quality, t0_ns=t0)
         except InputError as exc:
@@ -336,8 +357,8 @@ def session_demonstrations(study: Study, session: Session, out_dir: Path) -> lis
             frames.append(read_session_demonstration(recording.demonstration, study.tasks[task],
                                                      session.participant))
             continue
-        actions = _read_output(_require(output_path(out_dir, session, task, kind=ACTIONS),
-                                        "segment"), "segment")
+        actions = _read_output(_require(output_path(out_dir, session, task, kind=ACTIONS), "segment",
+                                        session, out_dir), "segment", session, out_dir)
         frames.append(actions.assign(source="video")[DEMONSTRATION_COLUMNS])
     return frames
 
