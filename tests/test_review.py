@@ -733,6 +733,37 @@ def test_ctrl_c_the_moment_the_url_is_out_stops_cleanly(served_session: tuple[Pa
 
 
 @needs_proc
+def test_study_serve_only_serves(tables: dict[str, pd.DataFrame], tmp_path: Path) -> None:
+    """`pipeline review --study OUT --serve` serves OUT/study/study.rrd as it is: older than
+    its tables it says so and how to refresh it, and the file stays byte for byte."""
+    folder = tmp_path / "out" / "study"
+    folder.mkdir(parents=True)
+    rrd = write_study_review(tables["predictions"], tables["weights"], folder / "study.rrd")
+    before = (rrd.read_bytes(), rrd.stat().st_mtime_ns)
+    for name in ("predictions", "weights"):
+        tables[name].to_parquet(folder / f"{name}.parquet")
+        os.utime(folder / f"{name}.parquet", ns=(before[1] + 10**9, before[1] + 10**9))
+    command = [sys.executable, "-m", "pipeline.cli", "review", "--study", str(tmp_path / "out"), "--serve"]
+    process = subprocess.Popen(command, cwd=ROOT, env={**CI_ENV, "PYTHONPATH": str(ROOT)}, text=True,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        lines = []
+        for line in process.stdout:  # type: ignore[union-attr]
+            lines.append(line)
+            if "127.0.0.1 only: " in line:
+                break
+        printed = "".join(lines)
+        assert f"{rrd} is older than {folder / 'predictions.parquet'} (and 1 more)" in printed, printed
+        assert f"`{hints.command('pipeline', 'review', '--study', tmp_path / 'out')}`" in printed
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 0
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
+    assert (rrd.read_bytes(), rrd.stat().st_mtime_ns) == before
+
+
+@needs_proc
 def test_killed_cli_takes_its_server_along(served_session: tuple[Path, Path]) -> None:
     process, _url, _lines = start_serving(*served_session)
     started = descendants(process.pid)
