@@ -43,6 +43,7 @@ from pipeline.review import (
 )
 from pipeline.review import recording as review
 from pipeline.simulate.study import simulate_study
+from pipeline.transfer import AdaptiveConfig
 from pipeline.transfer.features import FEATURE_NAMES
 from pipeline.transfer.stage import TransferConfig
 from tests.procs import alive, descendants, listening, needs_proc
@@ -472,6 +473,23 @@ def test_views_follow_the_methods_logged(inputs: ReviewInputs, tables: dict[str,
     for method in ("oracle", "adaptive", "zz_new", "random_actions"):
         assert f"accuracy: {method}" in views, method
     assert {"weights: oracle", "weights: adaptive", "weights: zz_new"} <= views
+
+
+def test_views_of_an_adaptive_study(study: Study, inputs: ReviewInputs, tmp_path: Path) -> None:
+    """`study reproduce --adaptive` tables (adaptive and hindsight, cross-validated over three
+    participants, few particles): both recordings show every method and pass the check."""
+    simulate_study(study, tmp_path / "data", 3, seed=3)
+    config = TransferConfig(trials=2, adaptive=AdaptiveConfig(per_scale=5))
+    tables = reproduce(study, tmp_path / "data", tmp_path / "out", config=config).tables
+    methods = set(tables.predictions.method)
+    assert {"oracle", "adaptive", "hindsight"} <= methods
+    study_views = {v.name for v in check_views(write_study_review(tables.predictions, tables.weights,
+                                                                  tmp_path / "study.rrd"))}
+    assert {f"accuracy: {m}" for m in methods} <= study_views
+    assert {f"weights: {m}" for m in set(tables.weights.method)} <= study_views
+    mine = replace(inputs, participant="P01", predictions=tables.predictions, weights=tables.weights)
+    views = {v.name for v in check_views(write_review(mine, tmp_path / "review.rrd").path)}
+    assert {f"Q-values: {m}" for m in methods - {"random_actions"}} <= views
 
 
 def test_study_views_show_data(tables: dict[str, pd.DataFrame], tmp_path: Path) -> None:
