@@ -272,7 +272,7 @@ e = re.escape
 # the others go on. Review, which reads one file, stops with exit 2.
 DAMAGED_RECORDING = 1
 # The command to run is printed as it can be run: the session folder and --out named.
-RUN_INGEST_FIRST = r"missing: run `pipeline ingest \S+/P01 --out \S+` first"
+RUN_INGEST_FIRST = r"missing: run `\S*pipeline\S* ingest \S+/P01 --out \S+` first"
 
 CASES = [
     # ---------------------------------------------------------------- questionnaire
@@ -544,11 +544,12 @@ CASES = [
                cut("later/out/P01/canonical.mcap"))),
     Case("detections-missing-segment", stage("segment", "seg"), 2,
          "{root}/seg/out/P01/canonical.detections.parquet", None,
-         r"missing: run `pipeline detect \S+/P01 --out \S+/out` first",
+         r"missing: run `\S*pipeline\S* detect \S+/P01 --out \S+/out` first",
          delete("seg/out/P01/canonical.detections.parquet")),
     Case("detections-not-parquet-segment", stage("segment", "seg"), DAMAGED_RECORDING,
          "{root}/seg/out/P01/canonical.detections.parquet", None,
-         r"not a readable Parquet file \(.+\); redo it with `pipeline detect \S+/P01 --out \S+/out --force`",
+         r"not a readable Parquet file \(.+\); redo it with "
+         r"`\S*pipeline\S* detect \S+/P01 --out \S+/out --force`",
          write("seg/out/P01/canonical.detections.parquet", "garbage")),
 
     # ---------------------------------------------------------------- command-line options

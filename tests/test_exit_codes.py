@@ -97,8 +97,9 @@ def test_missing_inputs_of_a_stage_are_bad_input_and_nothing_is_done(half_broken
     script, _ = canonical_script()
     script.detections().to_parquet(out / "P01" / "canonical.detections.parquet")
     code, lines, err = run("segment", str(half_broken), "--out", str(out))
-    command = shlex.join(["pipeline", "detect", str(half_broken), "--out", str(out)])
-    assert code == 2 and f"actual.detections.parquet: missing: run `{command}` first" in err
+    assert code == 2 and "actual.detections.parquet: missing: run `" in err
+    command = err.split("run `", 1)[1].split("` first", 1)[0]  # runnable as printed:
+    assert shlex.split(command)[-4:] == ["detect", str(half_broken), "--out", str(out)]
     assert not (out / "P01" / "canonical.actions.parquet").exists()
 
 

@@ -9,7 +9,6 @@ stopped.
 from __future__ import annotations
 
 import json
-import shlex
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -156,8 +155,10 @@ def ingest_session(session: Session, out_dir: Path, *, salvage: bool = False, fo
 
 def redo_command(stage: str, session: Session, out_dir: Path, *, force: bool = False) -> str:
     """The command that (re)makes `stage`'s outputs of `session`, runnable as printed."""
-    parts = ["pipeline", stage, str(session.root), "--out", str(out_dir), *(["--force"] if force else [])]
-    return "`" + shlex.join(parts) + "`"
+    from pipeline.report.hints import command
+
+    words = command("pipeline", stage, session.root, "--out", out_dir, *(["--force"] if force else []))
+    return f"`{words}`"
 
 
 def _require(path: Path, stage: str, session: Session, out_dir: Path) -> Path:
