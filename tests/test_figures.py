@@ -14,7 +14,7 @@ from PIL import Image
 
 from pipeline.jobs.reproduce import write_tables
 from pipeline.report import figures as fig
-from pipeline.report.figures import study_figures, write_figures
+from pipeline.report.figures import FIGURE_BUILDERS, study_figures, write_figures
 from pipeline.transfer import BASELINES, REFERENCES
 from pipeline.transfer.features import FEATURE_NAMES
 from pipeline.transfer.stage import TransferConfig, summarise_predictions
@@ -240,7 +240,8 @@ def test_a_failed_write_leaves_no_partial_file(synthetic, tmp_path, monkeypatch)
     with pytest.raises(OSError, match="disk full"):
         write_figures(tables, tmp_path)
     names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == ["accuracy_per_step.png", "accuracy_per_step.svg"]  # whole files only
+    first = next(iter(FIGURE_BUILDERS))  # drawn first (the costliest), then the next one fails
+    assert names == [f"{first}.png", f"{first}.svg"]  # whole files only
 
 
 def test_study_reproduce_writes_the_figures(synthetic):
