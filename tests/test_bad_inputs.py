@@ -268,11 +268,11 @@ BOTH_MCAPS = ("vid/out/P01/actual.mcap", "vid/out/P01/canonical.mcap")
 NAME_RULE = re.escape("expected letters, digits, '_' or '-', starting with a letter or digit, "
                       "at most 64 characters (it becomes part of a file name)")
 e = re.escape
-# A recording whose MCAP or detections are damaged stops detect/segment with exit 2 today.
-# Issue 9 defect 11 (branch h9c) makes it a failure of that recording (exit 1, the others go
-# on): when merging h9c set this to 1; the line is then looked for in what was printed.
-UNREADABLE_OUTPUT = 2  # known gap: an unreadable MCAP still stops the stage (exit 2), see README
-DAMAGED_RECORDING = 1  # a bad recording in detect or segment fails that recording; the others go on
+# A damaged recording (an unreadable MCAP too) fails that recording in detect and segment: exit 1,
+# the others go on. Review, which reads one file, stops with exit 2.
+DAMAGED_RECORDING = 1
+# The command to run is printed as it can be run: the session folder and --out named.
+RUN_INGEST_FIRST = r"missing: run `\S*pipeline\S* ingest \S+/P01 --out \S+` first"
 
 CASES = [
     # ---------------------------------------------------------------- questionnaire
@@ -518,37 +518,38 @@ CASES = [
                replace("vid/P01/session.toml", '"canonical.mp4"', '"frames"'))),
 
     # ---------------------------------------------------------------- MCAP and Parquet inputs to later stages
-    Case("mcap-truncated-detect", stage("detect", "later", "--force"), UNREADABLE_OUTPUT, MCAP, None,
+    Case("mcap-truncated-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          r"not a readable MCAP file \(.+\)", cut("later/out/P01/canonical.mcap")),
-    Case("mcap-truncated-near-end-detect", stage("detect", "later", "--force"), UNREADABLE_OUTPUT, MCAP, None,
+    Case("mcap-truncated-near-end-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          r"not a readable MCAP file \(.+\)", cut("later/out/P01/canonical.mcap", 0.97)),
-    Case("mcap-not-an-mcap-detect", stage("detect", "later", "--force"), UNREADABLE_OUTPUT, MCAP, None,
+    Case("mcap-not-an-mcap-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          r"not a readable MCAP file \(InvalidMagic: .+\)",
          write("later/out/P01/canonical.mcap", "this is not an MCAP file\n")),
-    Case("mcap-shorter-than-its-magic-detect", stage("detect", "later", "--force"), UNREADABLE_OUTPUT,
+    Case("mcap-shorter-than-its-magic-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING,
          MCAP, None,
          r"not a readable MCAP file \(struct.error: .+\)", write("later/out/P01/canonical.mcap", "MCAP\n")),
-    Case("mcap-empty-detect", stage("detect", "later", "--force"), UNREADABLE_OUTPUT, MCAP, None,
+    Case("mcap-empty-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          e("not a readable MCAP file (EndOfFile)"), write("later/out/P01/canonical.mcap", b"")),
     Case("mcap-no-video-channel-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          e("no /overhead/video channel; run `pipeline ingest` first"), drop_video_channel),
     Case("mcap-without-tags-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP, None,
          ".*corner tags.*"),
     Case("mcap-missing-detect", stage("detect", "later"), 2, MCAP, None,
-         e("missing: run `pipeline ingest SESSION` first"), delete("later/out/P01/canonical.mcap")),
+         RUN_INGEST_FIRST, delete("later/out/P01/canonical.mcap")),
     Case("mcap-truncated-review", stage("review", "later"), 2, MCAP, None, r"not a readable MCAP file \(.+\)",
          cut("later/out/P01/canonical.mcap")),
-    Case("mcap-truncated-segment", stage("segment", "later"), UNREADABLE_OUTPUT, MCAP, None,
+    Case("mcap-truncated-segment", stage("segment", "later"), DAMAGED_RECORDING, MCAP, None,
          r"not a readable MCAP file \(.+\)",
          steps(copy("seg/out/P01/canonical.detections.parquet", "later/out/P01/canonical.detections.parquet"),
                cut("later/out/P01/canonical.mcap"))),
     Case("detections-missing-segment", stage("segment", "seg"), 2,
          "{root}/seg/out/P01/canonical.detections.parquet", None,
-         e("missing: run `pipeline detect SESSION` first"),
+         r"missing: run `\S*pipeline\S* detect \S+/P01 --out \S+/out` first",
          delete("seg/out/P01/canonical.detections.parquet")),
     Case("detections-not-parquet-segment", stage("segment", "seg"), DAMAGED_RECORDING,
          "{root}/seg/out/P01/canonical.detections.parquet", None,
-         r"not a readable Parquet file \(.+\); redo it with `pipeline detect SESSION --force`",
+         r"not a readable Parquet file \(.+\); redo it with "
+         r"`\S*pipeline\S* detect \S+/P01 --out \S+/out --force`",
          write("seg/out/P01/canonical.detections.parquet", "garbage")),
 
     # ---------------------------------------------------------------- command-line options
@@ -582,7 +583,7 @@ CASES = [
 
     # ---------------------------------------------------------------- output paths
     Case("out-is-a-file-detect", stage("detect", "later", out="{root}/notes.txt"), 2,
-         "{root}/notes.txt/P01/canonical.mcap", None, e("missing: run `pipeline ingest SESSION` first")),
+         "{root}/notes.txt/P01/canonical.mcap", None, RUN_INGEST_FIRST),
     # what h9a's messages will say is theirs to choose: the line names the path
     Case("out-is-a-file-reproduce", reproduce(out="{root}/notes.txt"), 2, None, None,
          r"\S*notes\.txt\S*: .+"),

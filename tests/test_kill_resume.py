@@ -43,7 +43,8 @@ MATRIX = [
     *(Point("run", "mcap.message", f) for f in (0.25, 0.75)),
     *(Point("run", "commit", label) for label in (
         "canonical.mcap#1", "canonical.detect.json", "canonical.mcap#2", "canonical.detections.parquet",
-        "canonical.mcap#3", "canonical.quality.json", "canonical.actions.parquet", "ratings.parquet",
+        "canonical.mcap#3", "canonical.quality.json", "canonical.actions.parquet", "features.parquet",
+        "ratings.parquet",
         "explanations.parquet", "demonstrations.parquet", "weights.parquet", "predictions.parquet",
         "summary.parquet", "tests.parquet", "review.rrd")),
     # study run: inside a session, then the study folder (its tables, study.rrd, the swap)
@@ -56,7 +57,6 @@ MATRIX = [
     Point("study", "commit", "tests.parquet#3"),
     Point("study", "commit", "study.rrd"),
     Point("study", "commit", "study"),
-    Point("study", "swap", "study"),  # the old study folder retired, the new one not yet in
 ]
 DEFAULT = [Point("run", "detect.frame", 0.5), Point("run", "commit", "canonical.actions.parquet"),
            Point("study", "commit", "study")]
@@ -117,13 +117,6 @@ def clean_runs(sessions):
 def test_kill_and_resume(point, clean_runs, tmp_path):
     argv, out, clean, events = clean_runs(point.command)
     shutil.rmtree(out)  # the same OUT as the clean run: provenance names its paths
-    if point.point == "swap":  # only a run over an existing study folder swaps it: one run first
-        code, log = run(argv, tmp_path / "first.log")
-        assert code == 0, log
-        trace = tmp_path / "census.txt"  # the census of a run over that OUT
-        code, log = run(argv, tmp_path / "second.log", PIPELINE_FAULT_TRACE=str(trace))
-        assert code == 0, log
-        events = census(trace)
     n = kill_count(events, point)
     process = start(argv, tmp_path / "killed.log", **kill_env(events, point, tmp_path / "kill-counter"))
     assert process.wait(timeout=900) == -signal.SIGKILL, (tmp_path / "killed.log").read_text()[-2000:]
@@ -136,3 +129,25 @@ def test_kill_and_resume(point, clean_runs, tmp_path):
         if found and reason in AWAITING:
             pytest.xfail(f"{reason} {found}: awaiting {AWAITING[reason]}")
         assert not found, f"{reason} after kill at {point.point}={n}: {found}"
+
+
+def test_killed_between_retiring_the_old_folder_and_renaming_the_new_one_in(study, tmp_path):
+    """`study reproduce` over its own earlier output, killed at the one moment the output
+    folder is not there (the old one renamed aside, the new one not yet in): the old results
+    wait beside it under a hidden name, and the next run puts them back before replacing them."""
+    data = tmp_path / "data"
+    simulate_study(study, data, 3, seed=4)
+    out = tmp_path / "results"
+    argv = ["study", "reproduce", "--data", str(data), "--out", str(out), "--trials", "5"]
+    code, log = run(argv, tmp_path / "clean.log")
+    assert code == 0, log
+    clean = snapshot(out)
+    process = start(argv, tmp_path / "killed.log", PIPELINE_KILL_AT="swap=1")
+    assert process.wait(timeout=300) == -signal.SIGKILL, (tmp_path / "killed.log").read_text()[-2000:]
+    assert not out.exists()
+    [retired] = [p for p in tmp_path.iterdir() if p.name.startswith(".results.old-")]
+    assert_same_outputs(snapshot(retired), clean)  # nothing lost: the old results, whole
+    code, log = run(argv, tmp_path / "rerun.log")
+    assert code == 0, log
+    assert_same_outputs(snapshot(out), clean)
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []

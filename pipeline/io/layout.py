@@ -38,6 +38,8 @@ SUMMARY_TABLES = ("summary", "tests")
 STUDY_TABLES = PARTICIPANT_TABLES + SUMMARY_TABLES
 # One row per (session, recording, stage) of a study run, in OUT/study/ beside the tables.
 STUDY_STATUS = "status"
+# Per participant only (not concatenated into the study): the features of each demonstrated state.
+FEATURES_TABLE = "features"
 
 # The marker a command that replaces a folder whole leaves in it (pipeline name, version, the
 # files it wrote): such a folder may be replaced again; any other non-empty folder is refused.

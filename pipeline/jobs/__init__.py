@@ -2,6 +2,7 @@
 is up to date; per session, per study, `study reproduce`. Holds no algorithm.
 """
 
+from pipeline.jobs.correct import correct_session
 from pipeline.jobs.design import run_design
 from pipeline.jobs.reproduce import load_published_study, locate_inputs, reproduce
 from pipeline.jobs.run import (
@@ -13,6 +14,7 @@ from pipeline.jobs.run import (
     review_study_tables,
     run_session,
     session_transfer_config,
+    study_review_files,
     study_toml_args,
     study_transfer_config,
 )
@@ -22,7 +24,9 @@ from pipeline.jobs.session import (
     detect_session,
     ingest_session,
     output_path,
+    review_path,
     review_session,
+    review_sources,
     segment_session,
 )
 from pipeline.jobs.study import (
@@ -40,7 +44,8 @@ from pipeline.jobs.study import (
 
 __all__ = ["RECORDING_STAGES", "STAGES", "ClusterInfo", "ProgressFactory", "RecordingOutcome", "RunOptions",
            "SessionRun", "StatusReport", "StudyOptions", "StudyProgress", "StudyRun", "TaskRecord",
-           "TruthComparison", "compare_to_truth", "detect_session", "ingest_session", "load_published_study",
-           "locate_inputs", "output_path", "prepare_session", "read_status", "reproduce", "review_session",
-           "review_study_tables", "run_design", "run_session", "run_study", "segment_session",
-           "session_transfer_config", "study_toml_args", "study_transfer_config"]
+           "TruthComparison", "compare_to_truth", "correct_session", "detect_session", "ingest_session",
+           "load_published_study", "locate_inputs", "output_path", "prepare_session", "read_status",
+           "reproduce", "review_path", "review_session", "review_sources", "review_study_tables",
+           "run_design", "run_session", "run_study", "segment_session", "session_transfer_config",
+           "study_review_files", "study_toml_args", "study_transfer_config"]

@@ -215,15 +215,20 @@ def study_toml_args(study: Study) -> list[str | Path]:
     return ["--study-toml", Path(study.source)]
 
 
+def study_review_files(out: Path) -> tuple[Path, list[Path]]:
+    """OUT/study.rrd (or OUT/study/study.rrd) and the study tables it is made from."""
+    folder = out / STUDY_DIR if (out / STUDY_DIR).is_dir() else out
+    return folder / STUDY_REVIEW_FILE, [table_file(folder, name) for name in ("predictions", "weights")]
+
+
 def review_study_tables(out: Path) -> Path:
     """Write OUT/study.rrd (or OUT/study/study.rrd) from the study tables found there."""
     from pipeline.review import write_study_review
 
-    folder = out / STUDY_DIR if (out / STUDY_DIR).is_dir() else out
+    target, sources = study_review_files(out)
     tables: dict[str, Any] = {}
-    for name in ("predictions", "weights"):
-        path = table_file(folder, name)
+    for path in sources:
         if not path.is_file():
             raise InputError(path, None, "missing: run `pipeline study run` or `study reproduce`")
-        tables[name] = pd.read_parquet(path)
-    return write_study_review(tables["predictions"], tables["weights"], folder / STUDY_REVIEW_FILE)
+        tables[path.stem] = pd.read_parquet(path)
+    return write_study_review(tables["predictions"], tables["weights"], target)

@@ -26,6 +26,7 @@ from pipeline.io.layout import (
     DETECT_QUALITY,
     DETECTIONS,
     DETECTIONS_TOPIC,
+    FEATURES_TABLE,
     MCAP,
     PARTICIPANT_TABLES,
     QUALITY,
@@ -41,7 +42,7 @@ from pipeline.io.layout import (
 from pipeline.io.mcap_rewrite import topics as mcap_topics
 from pipeline.io.mcap_video import read_recording_metadata
 from pipeline.io.provenance import provenance, sha256_file
-from pipeline.io.tables import read_provenance
+from pipeline.io.tables import read_provenance, write_table
 from pipeline.jobs.keys import (
     detect_parameters,
     ingest_key,
@@ -158,13 +159,22 @@ def ingest_session(session: Session, out_dir: Path, *, salvage: bool = False, fo
 # ---------------------------------------------------------------- detect and segment
 
 
-def _require(path: Path, stage: str) -> Path:
+def redo_command(stage: str, session: Session, out_dir: Path, *, force: bool = False) -> str:
+    """The command that (re)makes `stage`'s outputs of `session`, runnable as printed."""
+    from pipeline.report import hints
+
+    words = hints.command("pipeline", stage, session.root, "--out", out_dir, *(["--force"] if force else []))
+    return f"`{words}`"
+
+
+def _require(path: Path, stage: str, session: Session, out_dir: Path) -> Path:
     if not path.is_file():
-        raise InputError(path, None, f"missing: run `pipeline {stage} SESSION` first")
+        raise InputError(path, None, f"missing: run {redo_command(stage, session, out_dir)} first")
     return path
 
 
-def _read_output(path: Path, stage: str, *, columns: tuple[str, ...] | None = None) -> pd.DataFrame:
+def _read_output(path: Path, stage: str, session: Session, out_dir: Path, *,
+                 columns: tuple[str, ...] | None = None) -> pd.DataFrame:
     """An earlier stage's Parquet output (only those of `columns` it has, when given: the reader
     reports missing ones); a damaged one is bad input naming the stage to redo."""
     try:
@@ -174,7 +184,7 @@ def _read_output(path: Path, stage: str, *, columns: tuple[str, ...] | None = No
         return pd.read_parquet(path, columns=[c for c in columns if c in present])
     except (OSError, pa.ArrowException) as exc:
         raise InputError(path, None, f"not a readable Parquet file ({exc}); redo it with "
-                         f"`pipeline {stage} SESSION --force`") from None
+                         f"{redo_command(stage, session, out_dir, force=True)}") from None
 
 
 def _is_current(target: Path, inputs: dict[str, str], parameters: dict[str, Any], *,
@@ -227,11 +237,15 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
     study.require_rig()
     config = study.detector
     chosen = _video_tasks(session, tasks)
-    mcaps = {task: _require(mcap_path(out_dir, session, task), "ingest") for task in chosen}
+    mcaps = {task: _require(mcap_path(out_dir, session, task), "ingest", session, out_dir) for task in chosen}
     outcomes = []
     for task in chosen:
         mcap = mcaps[task]
-        source = ingest_key(mcap)
+        try:
+            source = ingest_key(mcap)
+        except InputError as exc:  # an unreadable MCAP fails this recording; the others go on
+            outcomes.append(_failed(task, "detect", exc))
+            continue
         target = output_path(out_dir, session, task, kind=DETECTIONS)
         parameters = detect_parameters(study, task)
         if not force and _is_current(target, {"recording": source}, parameters, mcap=mcap,
@@ -263,6 +277,19 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
     return outcomes
 
 
+def segment_context(out_dir: Path, session: Session, task: str,
+                    meta: dict[str, str] | None = None) -> tuple[dict | None, int | None]:
+    """What segmenting a recording needs besides its detections: detect's quality report and
+    the time of the recording's first frame (video_time 0), from the MCAP's metadata `meta`
+    (read here when not given)."""
+    quality_file = output_path(out_dir, session, task, kind=DETECT_QUALITY)
+    detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
+    if meta is None:
+        mcap = mcap_path(out_dir, session, task)
+        meta = read_recording_metadata(mcap) if mcap.is_file() else {}
+    return detect_quality, int(meta.get("t0_ns", meta.get("start_time_ns"))) if meta else None
+
+
 def segment_session(study: Study, session: Session, out_dir: Path, *,
                     force: bool = False, tasks: Iterable[str] | None = None) -> list[RecordingOutcome]:
     """Segment every detected recording (or those of `tasks`); a recording whose detections
@@ -273,7 +300,8 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
     study.require_rig()
     corrections = load_corrections(session.root, study)
     chosen = _video_tasks(session, tasks)
-    inputs_of = {task: _require(output_path(out_dir, session, task, kind=DETECTIONS), "detect")
+    inputs_of = {task: _require(output_path(out_dir, session, task, kind=DETECTIONS), "detect", session,
+                                  out_dir)
                  for task in chosen}
     outcomes = []
     for task in chosen:
@@ -285,8 +313,13 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
             "detections": (detections_file, sha256_file(detections_file))}
         if quality_file.is_file():
             sources["detect_quality"] = (quality_file, sha256_file(quality_file))
-        if mcap.is_file():
-            sources["recording"] = (mcap, ingest_key(mcap))
+        try:
+            if mcap.is_file():
+                sources["recording"] = (mcap, ingest_key(mcap))
+            meta = read_recording_metadata(mcap) if mcap.is_file() else {}
+        except InputError as exc:  # an unreadable MCAP fails this recording; the others go on
+            outcomes.append(_failed(task, "segment", exc))
+            continue
         if corrections:
             sources["corrections"] = (corrections.path, corrections.sha256)
         inputs = {name: value[1] for name, value in sources.items() if isinstance(value, tuple)}
@@ -297,11 +330,10 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
             report = json.loads(quality_path.read_text()) if quality_path.is_file() else None
             outcomes.append(RecordingOutcome(task, target, "up to date", stage="segment", report=report))
             continue
-        detect_quality = json.loads(quality_file.read_text()) if quality_file.is_file() else None
-        meta = read_recording_metadata(mcap) if mcap.is_file() else {}
-        t0 = int(meta.get("t0_ns", meta.get("start_time_ns"))) if meta else None  # video_time 0
+        detect_quality, t0 = segment_context(out_dir, session, task, meta)
         try:
-            detections = _read_output(detections_file, "detect", columns=DETECTION_COLUMNS)
+            detections = _read_output(detections_file, "detect", session, out_dir,
+                                      columns=DETECTION_COLUMNS)
             seg = segment_recording(detections, study, task=task,
                                     participant=session.participant, corrections=corrections,
                                     detect_quality=detect_quality, t0_ns=t0)
@@ -342,8 +374,8 @@ def session_demonstrations(study: Study, session: Session, out_dir: Path) -> lis
             frames.append(read_session_demonstration(recording.demonstration, study.tasks[task],
                                                      session.participant))
             continue
-        actions = _read_output(_require(output_path(out_dir, session, task, kind=ACTIONS),
-                                        "segment"), "segment")
+        actions = _read_output(_require(output_path(out_dir, session, task, kind=ACTIONS), "segment",
+                                        session, out_dir), "segment", session, out_dir)
         frames.append(actions.assign(source="video")[DEMONSTRATION_COLUMNS])
     return frames
 
@@ -387,6 +419,8 @@ def transfer_session(study: Study, session: Session, out_dir: Path,
     record = provenance(_transfer_sources(study, session, out_dir),
                         transfer_parameters(study, config.as_dict()), "transfer")
     folder = recording_dir(out_dir, session)
+    # Before the study tables: the last of those is what the up-to-date check reads.
+    write_table(tables.features, FEATURES_TABLE, table_file(folder, FEATURES_TABLE), provenance=record)
     # write_study_tables writes STUDY_TABLES in order: the last one is what the check reads
     written = write_study_tables(folder, joined, tables, record=record)
     stale = table_file(folder, "hyperparameters")  # from an earlier run with [adaptive]
@@ -403,7 +437,8 @@ def transfer_or_skip(study: Study, session: Session, out_dir: Path, *, config: T
     sources = _transfer_sources(study, session, out_dir)
     inputs = {name: value[1] for name, value in sources.items() if isinstance(value, tuple)}
     label = f"{study.canonical_task}+{study.actual_task}"
-    if not force and _is_current(last, inputs, transfer_parameters(study, config.as_dict())):
+    if (not force and table_file(folder, FEATURES_TABLE).is_file()
+            and _is_current(last, inputs, transfer_parameters(study, config.as_dict()))):
         read = {name: pd.read_parquet(table_file(folder, name))
                 for name in ("weights", "predictions", "summary", "tests")}
         return (RecordingOutcome(label, folder, "up to date", stage="transfer"),
@@ -455,15 +490,28 @@ def review_inputs(study: Study, session: Session, out_dir: Path) -> Any:
             _table_or_none(output_path(out_dir, session, task, kind=DETECTIONS)),
             _table_or_none(output_path(out_dir, session, task, kind=ACTIONS)))
     return ReviewInputs(study, session.participant, recordings,
-                        **{name: _table_or_none(folder / f"{name}.parquet") for name in
-                           ("predictions", "weights", "ratings", "explanations", "demonstrations")})
+                        **{name: _table_or_none(table_file(folder, name)) for name in REVIEW_TABLES})
+
+
+# The tables a participant's review shows (beside each recording's MCAP, detections, actions).
+REVIEW_TABLES = ("predictions", "weights", "ratings", "explanations", FEATURES_TABLE)
+
+
+def review_path(out_dir: Path, session: Session) -> Path:
+    return recording_dir(out_dir, session) / REVIEW_FILE
+
+
+def review_sources(out_dir: Path, session: Session) -> list[Path]:
+    """The files a session's review.rrd is made from (those that exist or may)."""
+    per_task = [output_path(out_dir, session, task, kind=kind) for task in session.recordings
+                for kind in (MCAP, DETECTIONS, ACTIONS)]
+    return per_task + [table_file(recording_dir(out_dir, session), name) for name in REVIEW_TABLES]
 
 
 def review_session(study: Study, session: Session, out_dir: Path) -> Any:
     from pipeline.review import write_review
 
-    return write_review(review_inputs(study, session, out_dir),
-                        recording_dir(out_dir, session) / REVIEW_FILE)
+    return write_review(review_inputs(study, session, out_dir), review_path(out_dir, session))
 
 
 # ---------------------------------------------------------------- the study

@@ -2,11 +2,13 @@
 programme, corrections.toml, quality report). Must not read video or know the output tree.
 """
 
-from pipeline.segment.corrections import Corrections, load_corrections
+from pipeline.segment.corrections import FILENAME as CORRECTIONS_FILE
+from pipeline.segment.corrections import Change, Corrections, Edited, edit_corrections, load_corrections
 from pipeline.segment.stage import (
     DETECTION_COLUMNS,
     Segmentation,
     format_quality,
+    recording_timeline,
     segment_recording,
     write_segmentation,
 )
@@ -16,5 +18,6 @@ from pipeline.segment.stage import (
 # up-to-date key (pipeline/jobs/keys.py), so a release does not redo every output.
 ALGORITHM_VERSION = 1
 
-__all__ = ["ALGORITHM_VERSION", "DETECTION_COLUMNS", "Corrections", "Segmentation", "format_quality",
-           "load_corrections", "segment_recording", "write_segmentation"]
+__all__ = ["ALGORITHM_VERSION", "CORRECTIONS_FILE", "DETECTION_COLUMNS", "Change", "Corrections", "Edited",
+           "Segmentation", "edit_corrections", "format_quality", "load_corrections", "recording_timeline",
+           "segment_recording", "write_segmentation"]
