@@ -36,7 +36,7 @@ import numpy as np
 import pytest
 import websockets
 
-from pipeline.review.viewer import _die_with_parent
+from pipeline.io.processes import die_with_parent_preexec
 from tests.conftest import UNDER_CI
 from tests.procs import alive, descendants, needs_proc
 
@@ -257,7 +257,8 @@ def test_review_in_a_real_browser(chromium: str, corrected_run: dict, tmp_path: 
     browser_lines: queue.Queue[str] = queue.Queue()
     command = [sys.executable, "-m", "pipeline.cli", "review", str(session), "--out", str(out), "--serve"]
     server = subprocess.Popen(command, cwd=ROOT, env=env, text=True, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent())
+                              stderr=subprocess.STDOUT, start_new_session=True,
+                              preexec_fn=die_with_parent_preexec())
     browser = None
     seen: list[str] = []
     try:
@@ -270,7 +271,7 @@ def test_review_in_a_real_browser(chromium: str, corrected_run: dict, tmp_path: 
              "--remote-debugging-address=127.0.0.1", "--remote-debugging-port=0",
              f"--window-size={WIDTH},{HEIGHT}", "about:blank"],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-            start_new_session=True, preexec_fn=_die_with_parent())
+            start_new_session=True, preexec_fn=die_with_parent_preexec())
         threading.Thread(target=drain, args=(browser.stderr, browser_lines), daemon=True).start()
         listening = first_match(browser_lines, r"DevTools listening on ws://127\.0\.0\.1:(\d+)/", 60, [])
         port = int(listening.group(1))

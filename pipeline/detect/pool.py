@@ -4,10 +4,8 @@
 that finishes takes the next, so uneven chunks balance out) and yields the results
 in plan order, with at most 2 x workers results held at once.
 
-Workers die with their parent: each asks the kernel for SIGKILL when the parent
-goes (Linux `PR_SET_PDEATHSIG`; elsewhere a thread watches the parent pid), so a
-`kill -9` of the command leaves no orphan blocked on a pipe. They ignore SIGINT
-(a terminal's Ctrl-C reaches the whole process group): the parent decides. While
+Workers die with their parent and leave Ctrl-C to it (pipeline/io/processes.py), so a
+`kill -9` of the command leaves no orphan blocked on a pipe. While
 the workers run, SIGTERM and SIGHUP in the parent raise SystemExit (exit 128 + n);
 on that, on Ctrl-C, on any error and when the caller stops early, the parent kills
 its workers before the exception leaves `run_chunks`.
@@ -16,13 +14,11 @@ its workers before the exception leaves `run_chunks`.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import multiprocessing as mp
 import os
 import queue
 import signal
 import threading
-import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -30,40 +26,20 @@ from types import FrameType
 from typing import Any
 
 from pipeline.detect.chunks import ChunkProgress, ChunkResult, ChunkSpec
+from pipeline.io.processes import init_worker
 
 Job = Callable[..., ChunkResult]          # job(spec, progress=...) -> ChunkResult
 Progress = Callable[[int, int | None], None]
 
-PR_SET_PDEATHSIG = 1
 POLL_S = 0.05
 
 _JOB: Job | None = None
 _QUEUE: Any = None
 
 
-def _die_with(parent: int) -> None:
-    """This process gets SIGKILL when `parent` exits (or exits now if it already has)."""
-    armed = False
-    with contextlib.suppress(OSError, AttributeError):
-        libc = ctypes.CDLL(None, use_errno=True)
-        armed = libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
-    if os.getppid() != parent:  # the parent died before the request took effect
-        os._exit(1)
-    if not armed:
-        def watch() -> None:
-            while os.getppid() == parent:
-                time.sleep(0.2)
-            os._exit(1)
-        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
 def _init_worker(parent: int, job: Job, progress_queue: Any) -> None:
     global _JOB, _QUEUE
-    _die_with(parent)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    for name in ("SIGTERM", "SIGHUP"):  # not the parent's handlers (inherited by fork)
-        if hasattr(signal, name):
-            signal.signal(getattr(signal, name), signal.SIG_DFL)
+    init_worker(parent)
     _JOB, _QUEUE = job, progress_queue
 
 

@@ -1,4 +1,4 @@
-"""Worker processes that never outlive the command, and an ordered map over them.
+"""Worker processes (and programs started) that never outlive the command; an ordered map.
 
 Every process the pipeline forks asks the kernel for SIGKILL when its parent goes (Linux
 `PR_SET_PDEATHSIG`; elsewhere a thread watches the parent pid), so a `kill -9` of the
@@ -13,6 +13,7 @@ import ctypes
 import multiprocessing as mp
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -39,6 +40,22 @@ def die_with(parent: int) -> None:
                 time.sleep(0.2)
             os._exit(1)
         threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def die_with_parent_preexec(sig: int = signal.SIGTERM) -> Callable[[], None] | None:
+    """A `subprocess.Popen` preexec_fn: Linux sends the child `sig` when this process dies
+    (None elsewhere). For programs the pipeline starts (the Rerun server, a browser)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl  # resolved here, before the fork
+    except (OSError, AttributeError):
+        return None
+
+    def preexec() -> None:
+        prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+
+    return preexec
 
 
 def init_worker(parent: int) -> None:

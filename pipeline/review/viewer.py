@@ -21,7 +21,6 @@ use it as a context manager); `serve_until_stopped` serves until Ctrl-C or SIGTE
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import os
 import queue
 import re
@@ -40,6 +39,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote, urlsplit
 
+from pipeline.io.processes import die_with_parent_preexec
 from pipeline.model.errors import InputError
 
 LOOPBACK = "127.0.0.1"
@@ -168,7 +168,7 @@ def serve(path: Path, *, port: int = 0, timeout: float = 30.0,
     # stop if this process dies without stopping it.
     process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                stderr=subprocess.PIPE, text=True, env=rerun_env(env),
-                               start_new_session=True, preexec_fn=_die_with_parent())
+                               start_new_session=True, preexec_fn=die_with_parent_preexec())
     lines: queue.Queue[str] = queue.Queue()
     threading.Thread(target=_drain, args=(process.stderr, lines), daemon=True).start()
     served = ServedViewer("", process)
@@ -217,23 +217,6 @@ def serve_until_stopped(path: Path, *, on_ready: Callable[[ServedViewer], None])
     if caught:
         return f"stopped ({signal.Signals(caught[0]).name})"
     return f"the Rerun server exited by itself (code {code})"
-
-
-def _die_with_parent() -> Any:
-    """A preexec_fn asking Linux to SIGTERM the child when this process dies (else None)."""
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)  # resolved here, before the fork
-        prctl = libc.prctl
-    except (OSError, AttributeError):
-        return None
-    pr_set_pdeathsig = 1
-
-    def preexec() -> None:
-        prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
-
-    return preexec
 
 
 def _signal_group(process: subprocess.Popen[str], sig: int) -> None:
