@@ -13,8 +13,9 @@ from pipeline.simulate.evaluate import (
     published_sequences,
 )
 
-# A few participants per profile keep the suite within its time budget.
-SAMPLE = {"default": ["P04", "P09"], "hard": ["P05"]}
+# One participant per profile keeps the suite within its time budget (each renders, ingests and
+# detects about 4 minutes of 1280x720 video); `make accuracy` runs all 19.
+SAMPLE = {"default": ["P04"], "hard": ["P05"]}
 
 
 def test_edit_alignment_by_hand():

@@ -214,18 +214,23 @@ def _failing_job(spec: ChunkSpec, progress) -> ChunkResult:  # runs in a worker
 def test_the_first_worker_error_stops_the_run_and_its_workers() -> None:
     specs = [ChunkSpec(k, 10 * k, 10 * k + 10, k, k + 1) for k in range(8)]
     done: list[ChunkResult] = []
+    before = set(_live_children())  # what earlier tests left running (e.g. a resource tracker)
     start = time.monotonic()
     with pytest.raises(InputError, match=r"^v.mcap: frame 20: undecodable video$"), \
             contextlib.closing(run_chunks(_failing_job, specs, workers=2)) as results:
         done.extend(results)
     assert time.monotonic() - start < 30
     assert [c.spec.index for c in done] == [0, 1]
-    assert [c for c in psutil.Process().children(recursive=True) if c.status() != psutil.STATUS_ZOMBIE] == []
+    assert set(_live_children()) - before == set()
     # stopping early (the caller's own error) stops the workers too
     results = run_chunks(_failing_job, specs[:2] + specs[3:], workers=2)
     assert next(results).spec.index == 0
     results.close()
-    assert [c for c in psutil.Process().children(recursive=True) if c.status() != psutil.STATUS_ZOMBIE] == []
+    assert set(_live_children()) - before == set()
+
+
+def _live_children() -> list[psutil.Process]:
+    return [c for c in psutil.Process().children(recursive=True) if c.status() != psutil.STATUS_ZOMBIE]
 
 
 def test_spilled_chunks_give_the_same_result_and_are_removed(rendered_canonical: Path, study: Study, config,

@@ -68,7 +68,7 @@ import os, sys, time
 from pipeline.io.processes import process_map
 
 def sleep(x):
-    print(os.getpid(), flush=True)
+    os.write(1, f"{os.getpid()}\\n".encode())  # one write: the two workers' lines cannot interleave
     time.sleep(120)
 
 process_map(sleep, range(2), workers=2)
