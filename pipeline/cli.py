@@ -147,6 +147,9 @@ def build_parser() -> argparse.ArgumentParser:
     reproduce.add_argument("--truth", type=Path, help="true weights (CSV from `simulate study`) "
                            "to compare the learned ones with")
     _adaptive_arg(reproduce)
+    reproduce.add_argument("--workers", type=WORKERS, default=None,
+                           help="worker processes for the participants and the figures (default: one "
+                           "per core; the same outputs whatever their number)")
     _study_arg(reproduce)
     reproduce.set_defaults(func=cmd_study_reproduce)
 
@@ -566,7 +569,7 @@ def cmd_study_reproduce(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     result = reproduce(study, args.data, args.out, config=study_transfer_config(
         study, trials=args.trials, seed=args.seed, adaptive=args.adaptive),
-        protect=(args.truth,) if args.truth else ())
+        protect=(args.truth,) if args.truth else (), workers=args.workers)
     print_results(result.tables.summary, result.tables.tests, study.actual.n_steps,
                   predictions=result.tables.predictions, hyperparameters=result.tables.hyperparameters)
     if args.truth:

@@ -68,6 +68,14 @@ def init_worker(parent: int) -> None:
             signal.signal(getattr(signal, name), signal.SIG_DFL)
 
 
+def machine_workers() -> int:
+    """One worker process per core this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def can_fork_workers() -> bool:
     """False inside a daemonic process (a Dask or multiprocessing worker): it cannot have
     children, so work runs in the process itself."""

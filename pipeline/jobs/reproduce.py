@@ -14,6 +14,7 @@ from pipeline.io import tables as table_io
 from pipeline.io.atomic import staged_directory
 from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE, STUDY_TABLES
 from pipeline.io.outputs import check_replaceable
+from pipeline.io.processes import machine_workers
 from pipeline.io.provenance import provenance
 from pipeline.join import JoinedStudy, join, read_published_demonstrations, read_questionnaire
 from pipeline.model.errors import InputError
@@ -89,9 +90,9 @@ COMMAND = "study reproduce"
 
 def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
               *, config: TransferConfig, protect: tuple[Path, ...] = (),
-              workers: int = 1) -> ReproduceResult:
-    """Compute everything first (participants and figures over `workers` processes), then swap
-    the whole output directory in at once.
+              workers: int | None = 1) -> ReproduceResult:
+    """Compute everything first (participants and figures over `workers` processes; None: one
+    per core), then swap the whole output directory in at once.
 
     `out_dir` may be replaced only when it is new, empty or the pipeline's (io/outputs.py);
     it may not hold the data, the study declaration or anything in `protect` (e.g. --truth)."""
@@ -101,6 +102,7 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
     joined = load_published_study(study, inputs)
     if not joined.participants:
         raise InputError(inputs.questionnaire, None, "no participant has ratings and both demonstrations")
+    workers = machine_workers() if workers is None else workers
     tables = transfer_study(study, joined, config, workers=workers)
     sources = {"questionnaire": inputs.questionnaire, "canonical_demos": inputs.canonical_demos,
                "actual_demos": inputs.actual_demos}

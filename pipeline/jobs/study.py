@@ -29,7 +29,6 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import logging
-import os
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
@@ -42,6 +41,7 @@ import pandas as pd
 from pipeline import __version__
 from pipeline.io.layout import STUDY_DIR, STUDY_STATUS, STUDY_TABLES, table_file
 from pipeline.io.outputs import check_replaceable, staged_directory
+from pipeline.io.processes import machine_workers
 from pipeline.io.provenance import provenance
 from pipeline.io.tables import write_table
 from pipeline.jobs.session import (
@@ -484,14 +484,6 @@ def run_task(spec: TaskSpec, study: Study, options: StageOptions, *upstream: Tas
 
 
 # --------------------------------------------------------------------------- the cluster
-
-
-def machine_workers() -> int:
-    """One worker process per core this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 def _package_version() -> str:
