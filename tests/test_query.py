@@ -339,6 +339,14 @@ def test_every_hint_pipeline_run_prints_runs(session_run):
     serve_hint(viewer)
 
 
+def test_the_transfer_line_counts_the_tables_it_wrote(session_run):
+    folder = session_run.out / session_run.participant
+    tables = [p for p in folder.glob("*.parquet") if p.name.count(".") == 1]  # not <task>.<kind>.parquet
+    label = f"transfer {session_run.participant}"
+    [line] = [text for text in session_run.printed.splitlines() if label in text]
+    assert f"({len(tables)} tables)" in line, (line, sorted(p.name for p in tables))
+
+
 def test_study_run_and_reproduce_hints_run(synthetic_results, tmp_path):
     """Annotated sessions (no video) of two synthetic participants through `study run`."""
     data = synthetic_results.data

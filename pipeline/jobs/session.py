@@ -444,7 +444,8 @@ def transfer_or_skip(study: Study, session: Session, out_dir: Path, *, config: T
         return (RecordingOutcome(label, folder, "up to date", stage="transfer"),
                 TransferTables(participants=[], **read))
     tables = transfer_session(study, session, out_dir, config=config)
-    return (RecordingOutcome(label, folder, "written", f"{len(STUDY_TABLES)} tables", stage="transfer"),
+    count = len(STUDY_TABLES) + 1 + (tables.hyperparameters is not None)  # + features (+ hyperparameters)
+    return (RecordingOutcome(label, folder, "written", f"{count} tables", stage="transfer"),
             tables)
 
 
