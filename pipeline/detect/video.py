@@ -22,7 +22,13 @@ from mcap.reader import make_reader
 from pipeline.io.annexb import is_keyframe
 from pipeline.io.faults import checkpoint
 from pipeline.io.layout import VIDEO_TOPIC
-from pipeline.io.mcap_video import iter_video_messages, iter_video_window, read_recording_metadata
+from pipeline.io.mcap_video import (
+    MCAP_READ_ERRORS,
+    iter_video_messages,
+    iter_video_window,
+    read_recording_metadata,
+    unreadable,
+)
 from pipeline.model.errors import InputError
 
 DECODERS = {"h264": "h264", "h265": "hevc"}
@@ -35,8 +41,8 @@ def video_frame_count(mcap_path: Path) -> int:
             summary = make_reader(handle).get_summary()
     except OSError as exc:
         raise InputError(mcap_path, None, f"cannot read MCAP ({exc.strerror})") from None
-    except Exception as exc:  # the mcap reader raises many types on corrupt files
-        raise InputError(mcap_path, None, f"not a readable MCAP file: {exc}") from None
+    except MCAP_READ_ERRORS as exc:  # what the mcap reader raises on corrupt files, and only that
+        raise unreadable(mcap_path, exc) from None
     if summary is None:
         raise InputError(mcap_path, None, "MCAP has no summary (not finished writing?)")
     ids = [c.id for c in summary.channels.values() if c.topic == VIDEO_TOPIC]
