@@ -58,8 +58,9 @@ MATRIX = [
     Point("study", "commit", "study.rrd"),
     Point("study", "commit", "study"),
 ]
-DEFAULT = [Point("run", "detect.frame", 0.5), Point("run", "commit", "canonical.actions.parquet"),
-           Point("study", "commit", "study")]
+# `study run` killed outright and resumed is also in tests/test_study_dask.py; its points here (a
+# Dask cluster each, ~30 s) run in `make faults`.
+DEFAULT = [Point("run", "detect.frame", 0.5), Point("run", "commit", "canonical.actions.parquet")]
 SELECTED = MATRIX if os.environ.get("PIPELINE_FAULTS") == "all" else DEFAULT
 
 
