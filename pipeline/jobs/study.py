@@ -475,7 +475,10 @@ def run_task(spec: TaskSpec, study: Study, options: StageOptions, *upstream: Tas
     try:
         state, detail, *chunks_cpu = _STAGE_FUNCTIONS[spec.stage](spec, study, options, upstream)
         error = None
-    except Exception as exc:  # every failure is recorded; the other tasks go on
+    # A task's failure, bad input or a bug of ours, must not stop the other sessions (issue 12):
+    # it is recorded, not hidden: its status row names the type (not "error:" as bad input is)
+    # and the study run exits 1.
+    except Exception as exc:
         state, detail, error, chunks_cpu = FAILED, None, one_line(exc), []
     used = (time.thread_time() - thread_cpu + sum(chunks_cpu) if chunks_cpu
             else time.process_time() - cpu)
