@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import os
+
+# OpenBLAS reads this once, when numpy loads (pandas below imports it). The pipeline's matrices
+# are small and it runs its own worker processes, which BLAS threads only contend with: on 2
+# cores `study reproduce`'s transfer takes 0.85 s instead of 1.3 s. A value the user set is kept.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import math
 import re
