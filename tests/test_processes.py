@@ -48,6 +48,36 @@ def test_an_error_in_a_worker_reaches_the_caller() -> None:
         process_map(_fail_on_three, range(6), workers=2)
 
 
+def _wait_for(flag: Path) -> bool:
+    """True once `flag` exists (within 30 s): a worker that can only finish after `meanwhile`."""
+    deadline = time.monotonic() + 30
+    while not flag.exists():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def test_meanwhile_runs_here_once_while_the_workers_compute(tmp_path: Path) -> None:
+    flag, calls = tmp_path / "meanwhile-ran", []
+
+    def meanwhile() -> None:
+        calls.append((os.getpid(), len(mp.active_children())))
+        flag.touch()
+
+    # Every worker waits for what `meanwhile` does: the map returns only if it ran in the
+    # meantime, not after them.
+    assert process_map(_wait_for, [flag, flag], workers=2, meanwhile=meanwhile) == [True, True]
+    assert calls == [(os.getpid(), 2)]  # here, once, with both workers already forked
+
+
+def test_meanwhile_without_workers_runs_before_the_items(tmp_path: Path) -> None:
+    flag = tmp_path / "meanwhile-ran"
+    assert process_map(_wait_for, [flag], workers=2, meanwhile=flag.touch) == [True]
+    assert process_map(_pid_and_square, [2, 3], workers=1, meanwhile=lambda: None) == [
+        (os.getpid(), 4), (os.getpid(), 9)]
+
+
 def _map_in_a_daemon(queue: mp.Queue) -> None:
     queue.put({pid for pid, _ in process_map(_pid_and_square, range(4), workers=2)} == {os.getpid()})
 

@@ -82,20 +82,30 @@ def can_fork_workers() -> bool:
     return not mp.current_process().daemon and "fork" in mp.get_all_start_methods()
 
 
-def process_map(function: Callable[[T], R], items: Iterable[T], *, workers: int) -> list[R]:
+def process_map(function: Callable[[T], R], items: Iterable[T], *, workers: int,
+                meanwhile: Callable[[], object] | None = None) -> list[R]:
     """`[function(item) for item in items]`, in order, over up to `workers` forked processes.
 
     `function` and the items must pickle; results are the same whatever `workers` is (the
     function must not depend on which process runs it). One worker, one item, or a process that
     cannot fork: no process is started.
+    `meanwhile` (e.g. importing what the caller needs next) runs once in this process: after
+    every worker has been forked, while they compute; without workers, before the items.
     """
     items = list(items)
     workers = min(workers, len(items))
     if workers <= 1 or not can_fork_workers():
+        if meanwhile is not None:
+            meanwhile()
         return [function(item) for item in items]
     pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=init_worker,
                                initargs=(os.getpid(),))
     try:
-        return list(pool.map(function, items))
+        # A fork pool starts all its workers at the first submission (map submits every item),
+        # so nothing `meanwhile` imports or holds is forked into them half-done.
+        results = pool.map(function, items)
+        if meanwhile is not None:
+            meanwhile()
+        return list(results)
     finally:  # on an error, the items not started are dropped, not run
         pool.shutdown(wait=True, cancel_futures=True)

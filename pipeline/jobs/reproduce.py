@@ -6,6 +6,7 @@ Reading and writing live here; the computation is `join` and `transfer_study`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from importlib import import_module
 from pathlib import Path
 
 import pandas as pd
@@ -103,7 +104,9 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
     if not joined.participants:
         raise InputError(inputs.questionnaire, None, "no participant has ratings and both demonstrations")
     workers = machine_workers() if workers is None else workers
-    tables = transfer_study(study, joined, config, workers=workers)
+    # matplotlib's import (~0.3 s) is paid while the workers compute, not after them.
+    tables = transfer_study(study, joined, config, workers=workers,
+                            meanwhile=lambda: import_module("pipeline.report.figures"))
     sources = {"questionnaire": inputs.questionnaire, "canonical_demos": inputs.canonical_demos,
                "actual_demos": inputs.actual_demos}
     if study.source is not None:

@@ -11,6 +11,7 @@ cross-validation over the study, or fixed from study.toml) and `hindsight`
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from functools import partial
 
@@ -242,11 +243,13 @@ def gap_by_step(predictions: pd.DataFrame, upper: str = "oracle",
 
 
 def transfer_study(study: Study, joined: JoinedStudy, config: TransferConfig, *,
-                   workers: int = 1) -> TransferTables:
+                   workers: int = 1, meanwhile: Callable[[], object] | None = None) -> TransferTables:
     """Every participant (over `workers` processes; the same tables whatever their number);
-    with `adaptive` and no fixed hyperparameters, cross-validated over them."""
+    with `adaptive` and no fixed hyperparameters, cross-validated over them. `meanwhile` runs
+    in this process while the workers compute (io/processes.process_map)."""
     data = [joined.participant(study, p) for p in joined.participants]
-    results = process_map(partial(transfer_participant, study, config=config), data, workers=workers)
+    results = process_map(partial(transfer_participant, study, config=config), data,
+                          workers=workers, meanwhile=meanwhile)
     if config.adaptive is not None and config.adaptive.fixed is None:
         if len(results) < 3:
             raise InputError(None, "adaptive", "its hyperparameters are chosen by leave-one-participant-"
