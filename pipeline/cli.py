@@ -10,6 +10,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
+import gc
 import math
 import re
 import sys
@@ -760,5 +761,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
+def run() -> NoReturn:
+    """The `pipeline` command: `main()`, then exit without the interpreter's final collections.
+
+    Everything still on the heap at exit (pandas, SciPy, matplotlib) is reachable, so those
+    passes free nothing the exit would not, and cost ~0.2 s per command. Frozen objects are
+    still finalized by reference counting; Python never promised `__del__` at exit to the rest.
+    """
+    code = main()
+    gc.freeze()
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()
