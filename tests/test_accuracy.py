@@ -13,9 +13,11 @@ from pipeline.simulate.evaluate import (
     published_sequences,
 )
 
-# One participant per profile keeps the suite within its time budget (each renders, ingests and
-# detects about 4 minutes of 1280x720 video); `make accuracy` runs all 19.
-SAMPLE = {"default": ["P04"], "hard": ["P05"]}
+# Rendering dominates (about 50 s per participant at 25 fps), so the suite samples: the default
+# profile on P04's canonical recording (36 s of video), the hard profile on both of P05's
+# recordings (140 s), which also carry the transfer check; `make accuracy` runs all 19, both
+# tasks, both profiles.
+SAMPLE = {("default", "P04"): ("canonical",), ("hard", "P05"): ("canonical", "actual")}
 
 
 def test_edit_alignment_by_hand():
@@ -31,11 +33,10 @@ def evaluated(study, study_data, tmp_path_factory):
     sequences = published_sequences(study, study_data)
     work = tmp_path_factory.mktemp("accuracy")
     results = {}
-    for profile, participants in SAMPLE.items():
-        for participant in participants:
-            results[(profile, participant)] = evaluate_participant(
-                study, study_data, participant, sequences=sequences[participant], work=work,
-                profile=profile, fps=25.0)
+    for (profile, participant), tasks in SAMPLE.items():
+        results[(profile, participant)] = evaluate_participant(
+            study, study_data, participant, work=work, profile=profile, fps=25.0,
+            sequences={task: sequences[participant][task] for task in tasks})
     return sequences, results
 
 
@@ -58,8 +59,8 @@ def test_hard_profile_errors_are_flagged(evaluated):
 
 
 def test_transfer_from_video_equals_transfer_from_published_sequences(study, study_data, evaluated):
-    """The published sequences of just these participants, transferred in memory, against the
-    whole pipeline run on their rendered videos."""
+    """The published sequences of the participant rendered with both tasks, transferred in
+    memory, against the whole pipeline run on its rendered videos."""
     from pipeline.jobs.reproduce import load_published_study, locate_inputs
     from pipeline.jobs.session import transfer_session
     from pipeline.model.session import load_session
@@ -68,9 +69,13 @@ def test_transfer_from_video_equals_transfer_from_published_sequences(study, stu
     _, results = evaluated
     joined = load_published_study(study, locate_inputs(study_data))
     config = TransferConfig()
-    for (profile, participant), (_, folder) in results.items():
-        if profile != "default":
-            continue
+    both = [key for key, tasks in SAMPLE.items() if set(tasks) == set(study.tasks)]
+    assert both, "the sample renders no participant with both tasks"
+    for profile, participant in both:
+        scores, folder = results[(profile, participant)]
+        # The transfer needs both sequences right; with them right, hard-profile timing errors
+        # cannot reach it (it reads only the order of the steps).
+        assert all(score.exact for score in scores), [score.wrong_steps for score in scores]
         session = load_session(folder / "session.toml", study)
         tables = transfer_session(study, session, folder / "out", config=config)
         published = tabulate([transfer_participant(study, joined.participant(study, participant), config)],

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import shutil
 
 import pandas as pd
@@ -105,3 +106,30 @@ def test_study_video_sessions_match_the_study(study, tmp_path):
     published = pd.read_csv(out / "canonical_demos.csv", header=None)
     assert truth.query("task == 'canonical'").action_id.tolist() == published[0].tolist()
     assert session.simulated.user_id == 1 and session.simulated.seed == 4
+
+
+def test_a_session_of_one_task_renders_the_same_video(study, tmp_path):
+    """The suite's accuracy sample renders one participant's canonical task only: a task
+    rendered alone gets the video and truth it has in the whole session (the actual task,
+    rendered second in a whole session, is the case a renumbering would break)."""
+    import numpy as np
+
+    from pipeline.model.session import Simulated
+    from pipeline.simulate.session import render_session
+    from pipeline.simulate.study import simulate_participant
+
+    person = simulate_participant(study, 2, np.random.default_rng([0, 2]))
+    alone = type(person)(person.participant, person.number, person.weights, person.ratings,
+                         {"actual": person.sequences["actual"]})
+    simulated = Simulated(0, 2, "default", width=320, height=240, fps=4.0)
+    render_session(study, tmp_path / "both", person, simulated=simulated)
+    render_session(study, tmp_path / "one", alone, simulated=simulated)
+    assert not (tmp_path / "one" / "canonical.mp4").exists()
+    def digest(path):  # a failing comparison of whole videos would make pytest diff megabytes
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+
+    assert digest(tmp_path / "one" / "actual.mp4") == digest(tmp_path / "both" / "actual.mp4")
+    both = pd.read_csv(tmp_path / "both" / "truth.csv")
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "one" / "truth.csv"),
+                                  both[both.task == "actual"].reset_index(drop=True))
+    assert load_session(tmp_path / "one" / "session.toml", study).recordings.keys() == {"actual"}

@@ -96,7 +96,8 @@ def simulate_session(study: Study, out_dir: str | Path, user_id: int, *, simulat
 def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipant,
                    *, simulated: Simulated, sequences: Mapping[str, Sequence[int]] | None = None,
                    progress: ProgressFactory | None = None, write_manifest: bool = True) -> Path:
-    """Render a synthetic participant's session into `out_dir`."""
+    """Render a synthetic participant's session into `out_dir`: a recording per task the
+    participant has a sequence for (each the same video whichever others are rendered)."""
     out = Path(out_dir)
     simulated = Simulated(simulated.seed, person.number, simulated.profile, simulated.width,
                           simulated.height, simulated.fps)
@@ -112,8 +113,10 @@ def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipa
     settings = RenderSettings(width=simulated.width, height=simulated.height, fps=simulated.fps,
                               profile=simulated.profile)
     out.mkdir(parents=True, exist_ok=True)
-    truths = []
+    truths, tasks = [], [t for t in (study.canonical_task, study.actual_task) if t in chosen]
     for k, task in enumerate((study.canonical_task, study.actual_task), start=1):
+        if task not in chosen:
+            continue
         truth = render_recording(rig, task, chosen[task], out_video=out / f"{task}.mp4",
                                  rng=np.random.default_rng([simulated.seed, person.number, k]),
                                  settings=settings,
@@ -130,7 +133,7 @@ def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipa
     manifest = out / MANIFEST
     if write_manifest:
         write_text_atomic(manifest, manifest_text(
-            person.participant, (study.canonical_task, study.actual_task), simulated))
+            person.participant, tuple(tasks), simulated))
     return manifest
 
 
