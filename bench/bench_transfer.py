@@ -82,13 +82,14 @@ def run() -> list[dict[str, Any]]:
                str(data_dir), "--out", str(Path(tmp) / "out")]
         start_only = best_time(lambda: subprocess.run([sys.executable, "-c", "pass"], check=True),
                                repeat=3)
-        walls: dict[str, list[float]] = {"default": [], "adaptive": []}
-        for _ in range(3):  # interleaved, so both see the same load
-            for kind, extra in (("default", []), ("adaptive", ["--adaptive"])):
+        runs = {"default": [], "adaptive": ["--adaptive"], "one worker": ["--workers", "1"]}
+        walls: dict[str, list[float]] = {kind: [] for kind in runs}
+        for _ in range(3):  # interleaved, so all see the same load
+            for kind, extra in runs.items():
                 t0 = time.perf_counter()
                 subprocess.run(cli + extra, check=True, capture_output=True)
                 walls[kind].append(time.perf_counter() - t0)
-        wall, wall_adaptive = min(walls["default"]), min(walls["adaptive"])
+        wall, wall_adaptive, wall_one = (min(walls[kind]) for kind in runs)
 
     return [
         row("naive dict value iteration, actual task", naive * 1e3, "ms/reward"),
@@ -99,8 +100,10 @@ def run() -> list[dict[str, Any]]:
         row(f"fit (paper, {iterations} iterations) + predict {data.participant}", fit_time * 1e3, "ms",
             "naive dict value iteration, actual task", naive / fit_time, "<= 10 ms"),
         row("python start-up (python -c pass)", start_only, "s"),
+        row(f"study reproduce --workers 1, {label}", wall_one, "s wall",
+            "python start-up (python -c pass)", wall_one / start_only, "printed"),
         row(f"study reproduce, {label}, paper, maxent, oracle, 100 trials", wall, "s wall",
-            "python start-up (python -c pass)", wall / start_only, "<= 3 s"),
+            f"study reproduce --workers 1, {label}", wall_one / wall, "<= 3 s"),
         row(f"study reproduce --adaptive, {label} (+ adaptive, hindsight)", wall_adaptive, "s wall",
             f"study reproduce, {label}, paper, maxent, oracle, 100 trials", wall_adaptive / wall,
             "printed"),
