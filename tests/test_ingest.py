@@ -18,6 +18,7 @@ from pipeline.io.annexb import nal_units
 from pipeline.io.mcap_video import iter_decoded_messages, iter_video_messages, read_recording_metadata
 from pipeline.io.provenance import sha256_file
 from pipeline.model.errors import InputError
+from pipeline.review.viewer import rerun_binary
 from tests.video_fixtures import (
     garbage,
     pattern,
@@ -27,7 +28,6 @@ from tests.video_fixtures import (
     write_video,
 )
 
-RERUN = Path(__file__).resolve().parents[1] / ".venv" / "bin" / "rerun"
 START_NS = 1_700_000_000_123_456_789
 FRAMES = 72
 
@@ -80,8 +80,11 @@ def nal_types(data: bytes, hevc: bool) -> set[int]:
 
 
 def run_rerun(*args: str) -> subprocess.CompletedProcess[str]:
+    """The installed SDK's `rerun` (whichever environment runs the suite, not only `.venv`)."""
+    binary = rerun_binary()
+    assert binary is not None, "rerun-sdk installs a `rerun` executable"
     env = {**os.environ, "CI": "1"}  # CI=1 keeps Rerun's analytics off
-    return subprocess.run([str(RERUN), *args], capture_output=True, text=True, env=env,
+    return subprocess.run([binary, *args], capture_output=True, text=True, env=env,
                           timeout=60, check=False)
 
 
