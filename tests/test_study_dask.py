@@ -183,6 +183,7 @@ def test_failures_are_isolated_and_the_rest_equals_a_sequential_run(study, sessi
     assert failed.state == "failed" and failed.error.startswith("error: ")
     assert "P04/actual.mp4" in failed.error
     assert "\n" not in failed.error and failed.worker.startswith("tcp://127.0.0.1:")
+    assert pd.isna(failed.detail)  # bad input: the one line says it all, no traceback
     for stage in ("detect", "segment"):
         assert _row(status, "P04", stage, "actual").error == "ingest P04 actual failed"
     assert _row(status, "P04", "segment", "canonical").state == "done"
@@ -378,6 +379,9 @@ def test_a_task_records_what_became_of_it(study, sessions, tmp_path):
     assert run_task(segment, study, options, blocked).error == "ingest P07 actual failed"
     crash = run_task(TaskSpec("review/sim", "review", "sim", None), study, options)
     assert crash.state == "failed" and crash.error == "AssertionError: "
+    # a bug's traceback is kept for whoever debugs it (bad input's one line is enough)
+    assert crash.detail.startswith("Traceback") and "in _session" in crash.detail
+    assert crash.detail.rstrip().endswith("AssertionError")
 
 
 def test_the_progress_display_shows_tasks_and_stages():

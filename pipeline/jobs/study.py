@@ -30,6 +30,7 @@ import contextlib
 import datetime as dt
 import logging
 import time
+import traceback
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
@@ -476,10 +477,12 @@ def run_task(spec: TaskSpec, study: Study, options: StageOptions, *upstream: Tas
         state, detail, *chunks_cpu = _STAGE_FUNCTIONS[spec.stage](spec, study, options, upstream)
         error = None
     # A task's failure, bad input or a bug of ours, must not stop the other sessions (issue 12):
-    # it is recorded, not hidden: its status row names the type (not "error:" as bad input is)
-    # and the study run exits 1.
+    # it is recorded, not hidden: its status row names the type (not "error:" as bad input is),
+    # a bug's row keeps its traceback in `detail`, and the study run exits 1.
     except Exception as exc:
-        state, detail, error, chunks_cpu = FAILED, None, one_line(exc), []
+        state, error, chunks_cpu = FAILED, one_line(exc), []
+        detail = None if isinstance(exc, InputError | _Failed) else "".join(
+            traceback.format_exception(exc)).rstrip()
     used = (time.thread_time() - thread_cpu + sum(chunks_cpu) if chunks_cpu
             else time.process_time() - cpu)
     return replace(base, state=state, error=error, detail=detail, start=start, end=_now(),
