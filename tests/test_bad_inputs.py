@@ -413,8 +413,10 @@ CASES = [
          e("expected a finite number, got nan"),
          replace("study.toml", "quad_sigma = 0.0", "quad_sigma = nan")),
     Case("study-detector-threads", stage("detect", "later", "--force"), 2, STUDY, "detector.threads",
-         e("1000 is greater than the maximum of 64"),
-         replace("study.toml", "threads = 1 ", "threads = 1000 ")),
+         e("2: expected 1 (pupil-apriltags 1.0.4's thread pool can crash the process on a detector's "
+           "first frame, AprilRobotics/apriltag#70; detection runs in parallel over processes instead: "
+           "--workers)"),
+         replace("study.toml", "threads = 1 ", "threads = 2 ")),
 
     # ---------------------------------------------------------------- session.toml
     Case("session-not-toml", run_ann(), 2, ANN, None, "not valid TOML: .*",

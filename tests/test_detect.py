@@ -117,16 +117,17 @@ def composed_result(composed: Path, study: Study, rig: Rig) -> DetectResult:
 
 
 def test_config_from_study_toml(tmp_path: Path) -> None:
-    """Every [detector] key reaches the config: values that differ from every default."""
+    """Every [detector] key reaches the config: values that differ from every default (but
+    `threads`, whose one accepted value is its default: tests/test_input_validation.py)."""
     document = base_document()
     changed = {"quad_decimate": 1.5, "quad_sigma": 0.8, "refine_edges": False, "decode_sharpening": 0.5,
-               "threads": 2, "full_frame_every": 12, "min_full_gap": 3, "lost_full_every": 4,
+               "full_frame_every": 12, "min_full_gap": 3, "lost_full_every": 4,
                "roi_scale": 2.0, "roi_margin_px": 20.0, "max_motion_px": 90.0, "mosaic_width": 800,
                "reuse_max_diff": 0.0, "min_decision_margin": 40.0, "max_hamming": 0,
                "max_speed_cm_s": 150.0, "max_teleport_frames": 5, "inlier_px": 2.5, "bump_px": 9.0,
                "bump_min_frames": 20, "bump_min_tags": 3, "chunk_s": 4.5}
     defaults = DetectorConfig()
-    assert set(changed) == set(defaults.as_dict())
+    assert set(changed) | {"threads"} == set(defaults.as_dict())
     assert all(getattr(defaults, key) != value for key, value in changed.items())
     document["detector"] = changed
     path = tmp_path / "study.toml"

@@ -37,7 +37,7 @@ for _ in range(2):
     detector.detect(image)
     del detector
     if sys.argv[1] == "pipeline":
-        detector = make_detector(2.0, 0.0, True, sharpening=0.25, threads=2)
+        detector = make_detector(2.0, 0.0, True, sharpening=0.25, threads=1)
         detector.detect(image)
         del detector
 print("freed")
@@ -108,7 +108,7 @@ def test_pipeline_destructor_frees_the_detector_first() -> None:
 
 def test_pipeline_frees_detectors_in_order() -> None:
     """Once pipeline.detect.search is imported, every Detector (also one made with
-    pupil_apriltags.Detector directly, and make_detector's with 2 threads) frees cleanly."""
+    pupil_apriltags.Detector directly, and make_detector's) frees cleanly."""
     run = _drop("pipeline")
     assert run.returncode == 0, run.stderr[-2000:]
     assert run.stdout.strip() == "freed"

@@ -232,7 +232,7 @@ def test_manifest_numbers_have_ranges(study, tmp_path, text, where, message):
 
 @pytest.mark.parametrize("key, value, message", [
     ("quad_sigma", math.nan, "expected a finite number, got nan"),
-    ("threads", 1000, "maximum of 64"),
+    ("threads", 2, "2: expected 1 (pupil-apriltags 1.0.4's thread pool can crash the process"),
     ("mosaic_width", 10**6, "maximum of 16384"),
 ])
 def test_study_numbers_have_ranges(key, value, message):

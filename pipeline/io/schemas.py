@@ -52,8 +52,8 @@ def _non_finite(value: Any, path: tuple[Any, ...] = ()) -> tuple[tuple[Any, ...]
 
 
 def _message(err: jsonschema.ValidationError) -> str:
-    """jsonschema's message, except that a pattern is explained by its description."""
-    if err.validator == "pattern" and isinstance(err.schema, dict) and "description" in err.schema:
+    """jsonschema's message, except that a pattern or a fixed value is explained by its description."""
+    if err.validator in ("pattern", "const") and isinstance(err.schema, dict) and "description" in err.schema:
         what = "key " if "propertyNames" in err.schema_path else ""
         return f"{what}{err.instance!r}: expected {err.schema['description']}"
     return err.message

@@ -17,7 +17,7 @@ class DetectorConfig:
     quad_sigma: float = 0.0
     refine_edges: bool = True
     decode_sharpening: float = 0.25
-    threads: int = 1                  # detector threads per worker process
+    threads: int = 1                  # only 1: the library's thread pool races (schemas/study.schema.json)
     full_frame_every: int = 30        # frames between full-frame passes
     min_full_gap: int = 5             # a tag going missing forces a full pass this soon
     lost_full_every: int = 10         # while any tag is missing, full passes this often
