@@ -16,6 +16,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 import psutil
@@ -38,7 +39,7 @@ from pipeline.detect import (
     write_detections,
 )
 from pipeline.detect.pool import run_chunks
-from pipeline.detect.search import SearchStats
+from pipeline.detect.search import SearchStats, TagSearch, make_detector
 from pipeline.detect.spill import SpilledChunks, sweep_stale
 from pipeline.io.layout import VIDEO_TOPIC
 from pipeline.io.tables import SchemaViolation, TableWriter, read_provenance, table_schema
@@ -376,3 +377,45 @@ def test_workers_end_with_the_command(session: dict[str, Path], tmp_path: Path, 
         assert "Traceback" not in stderr
         assert stderr.strip().splitlines()[-1:] == (["interrupted"] if how == "SIGINT" else [])
         assert leftovers == ["canonical.mcap"], "a stopped run leaves no temporary files"
+
+
+def _tag_frames(hidden: range, frames: int) -> list[np.ndarray]:
+    """Frames with tags 1 and 2 always in view and tag 3 covered during `hidden`."""
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    base = np.full((360, 480), 150, np.uint8)
+    covered = base.copy()
+    for tag, (x, y) in {1: (60, 60), 2: (300, 60), 3: (180, 220)}.items():
+        marker = cv2.resize(cv2.aruco.generateImageMarker(dictionary, tag, 8), (64, 64),
+                            interpolation=cv2.INTER_NEAREST)
+        patch = cv2.copyMakeBorder(np.where(marker > 127, 235, 25).astype(np.uint8), 8, 8, 8, 8,
+                                   cv2.BORDER_CONSTANT, value=235)
+        base[y:y + 80, x:x + 80] = patch
+        if tag != 3:
+            covered[y:y + 80, x:x + 80] = patch
+    return [covered if f in hidden else base for f in range(frames)]
+
+
+def _first_sighting(start: int, images: list[np.ndarray], after: int, **config: int) -> int:
+    """The first frame >= `after` in which a search begun at frame `start` sees tag 3."""
+    detector = make_detector(2.0, 0.0, True, sharpening=0.25, threads=1)
+    search = TagSearch(full=detector, roi=detector, wanted=frozenset({1, 2, 3}), **config)
+    for frame in range(start, len(images)):
+        found = search.detect(images[frame], frame)
+        if frame >= after and 3 in found.ids:
+            return frame
+    raise AssertionError("tag 3 never seen again")
+
+
+def test_a_tag_hidden_when_a_chunk_starts_is_looked_for_as_a_lost_one() -> None:
+    """A chunk's search starts without tracks, so a part covered by the hand at its start is
+    not a lost tag but an unknown one. It must still get a full pass every `lost_full_every`
+    frames (not only every `full_every`): that gap once made step ends up to 1 s late."""
+    config = {"full_every": 30, "lost_full_every": 10, "min_full_gap": 5}
+    reappears = 47
+    images = _tag_frames(range(20, reappears), 70)
+    whole = _first_sighting(0, images, reappears, **config)
+    chunk = _first_sighting(30, images, reappears, **config)   # a chunk starting while it is covered
+    assert whole == reappears   # a lost tag's crop stays where it was last seen
+    # the chunk's full passes come at 30 (its first frame), 40, 50: tag 3 at 50, not at 60
+    assert reappears <= chunk < reappears + config["lost_full_every"]
+    assert chunk == 50

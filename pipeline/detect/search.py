@@ -167,8 +167,7 @@ class TagSearch:
         self.stats.frames += 1
         full = (self._since_full >= self.full_every or not self.tracks
                 or (self._need_full and self._since_full >= self.min_full_gap)
-                or (self._since_full >= self.lost_full_every
-                    and any(t.lost for t in self.tracks.values())))
+                or (self._since_full >= self.lost_full_every and self._missing()))
         if full:
             found = _as_rows(self.full.detect(gray))
             self.stats.full_passes += 1
@@ -179,6 +178,11 @@ class TagSearch:
         self._since_full += 1
         self._update(found, frame, full, gray)
         return found
+
+    def _missing(self) -> bool:
+        """A wanted tag is lost, or not seen yet: a chunk starts without tracks, and a tag
+        hidden at its start must be looked for as often as one that went missing in it."""
+        return len(self.tracks) < len(self.wanted) or any(t.lost for t in self.tracks.values())
 
     def _roi_pass(self, gray: np.ndarray, frame: int) -> FrameDetections:
         height, width = gray.shape
