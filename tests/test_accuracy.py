@@ -3,6 +3,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import pandas as pd
 import pytest
 
@@ -18,6 +21,14 @@ from pipeline.simulate.evaluate import (
 # recordings (140 s), which also carry the transfer check; `make accuracy` runs all 19, both
 # tasks, both profiles.
 SAMPLE = {("default", "P04"): ("canonical",), ("hard", "P05"): ("canonical", "actual")}
+
+
+def test_make_accuracy_runs_without_a_warning():
+    """`make accuracy` runs `python -m pipeline.simulate.evaluate`: the package must not import
+    that module first (runpy's RuntimeWarning about unpredictable behaviour)."""
+    run = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-m", "pipeline.simulate.evaluate",
+                          "--help"], capture_output=True, text=True, timeout=120, check=False)
+    assert run.returncode == 0 and "RuntimeWarning" not in run.stderr, run.stderr
 
 
 def test_edit_alignment_by_hand():
