@@ -221,12 +221,27 @@ def test_the_first_worker_error_stops_the_run_and_its_workers() -> None:
             contextlib.closing(run_chunks(_failing_job, specs, workers=2)) as results:
         done.extend(results)
     assert time.monotonic() - start < 30
-    assert [c.spec.index for c in done] == [0, 1]
+    # chunks 0 and 1 may or may not have come back before chunk 2 failed; none after it did
+    assert [c.spec.index for c in done] in ([], [0], [0, 1])
     assert set(_live_children()) - before == set()
     # stopping early (the caller's own error) stops the workers too
     results = run_chunks(_failing_job, specs[:2] + specs[3:], workers=2)
     assert next(results).spec.index == 0
     results.close()
+    assert set(_live_children()) - before == set()
+
+
+def test_ctrl_c_while_the_workers_start_stops_the_run_cleanly(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The signal waits until the pool is up, then stops the run like any Ctrl-C: no traceback
+    of the pool's own, no worker left."""
+    from tests.test_processes import interrupt_pool_start
+
+    specs = [ChunkSpec(k, 10 * k, 10 * k + 10, k, k + 1) for k in range(4)]
+    before = set(_live_children())
+    interrupt_pool_start(monkeypatch)
+    with pytest.raises(KeyboardInterrupt), \
+            contextlib.closing(run_chunks(_failing_job, specs, workers=2)) as results:
+        list(results)
     assert set(_live_children()) - before == set()
 
 

@@ -10,13 +10,16 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import process as futures_process
 from pathlib import Path
 
 import pandas as pd
+import psutil
 import pytest
 
-from pipeline.io.processes import process_map
+from pipeline.io.processes import process_map, signals_held
 from pipeline.report import write_figures
 from pipeline.transfer import TransferConfig, transfer_study
 from tests.helpers import ROOT
@@ -46,6 +49,50 @@ def test_one_worker_or_one_item_runs_here() -> None:
 def test_an_error_in_a_worker_reaches_the_caller() -> None:
     with pytest.raises(ValueError, match="item 3"):
         process_map(_fail_on_three, range(6), workers=2)
+
+
+def _signal_handlers(_: int) -> tuple[object, object]:
+    return signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+
+
+def test_a_signal_waits_out_the_hold_and_then_arrives() -> None:
+    """Also with another thread about, to which the kernel may hand the signal."""
+    reached = False
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait, daemon=True)
+    other.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with signals_held():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)          # handled now, it would interrupt this sleep
+                reached = True
+            pytest.fail("the held SIGINT never arrived")
+    finally:
+        stop.set()
+    assert reached
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def interrupt_pool_start(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C lands while a process pool starts its manager thread: the moment at which an
+    unprotected pool can no longer be shut down ("cannot join thread before it is started")."""
+    def start(self: threading.Thread) -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        threading.Thread.start(self)
+
+    monkeypatch.setattr(futures_process._ExecutorManagerThread, "start", start, raising=False)
+
+
+def test_ctrl_c_while_the_workers_start_stops_the_map_cleanly(monkeypatch: pytest.MonkeyPatch) -> None:
+    interrupt_pool_start(monkeypatch)
+    with pytest.raises(KeyboardInterrupt):
+        process_map(_pid_and_square, range(4), workers=2)
+    assert [c for c in psutil.Process().children() if c.status() != psutil.STATUS_ZOMBIE] == []
+    monkeypatch.undo()
+    # and workers do not keep the hold: SIGTERM still ends them, Ctrl-C is the parent's
+    handlers = process_map(_signal_handlers, range(2), workers=2)
+    assert handlers == [(signal.SIG_IGN, signal.SIG_DFL)] * 2
 
 
 def _wait_for(flag: Path) -> bool:

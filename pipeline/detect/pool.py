@@ -26,7 +26,7 @@ from types import FrameType
 from typing import Any
 
 from pipeline.detect.chunks import ChunkProgress, ChunkResult, ChunkSpec
-from pipeline.io.processes import init_worker
+from pipeline.io.processes import init_worker, signals_held
 
 Job = Callable[..., ChunkResult]          # job(spec, progress=...) -> ChunkResult
 Progress = Callable[[int, int | None], None]
@@ -132,7 +132,8 @@ def _in_processes(job: Job, specs: list[ChunkSpec], workers: int,
                         return
                     pending.append(pool.submit(_run_one, spec))
 
-            refill()
+            with signals_held():   # the first submission forks the workers
+                refill()
             while pending:
                 wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
                 drain()

@@ -16,7 +16,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from typing import TypeVar
 
@@ -58,9 +58,36 @@ def die_with_parent_preexec(sig: int = signal.SIGTERM) -> Callable[[], None] | N
     return preexec
 
 
+HELD_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+@contextlib.contextmanager
+def signals_held() -> Iterator[None]:
+    """Ctrl-C, SIGTERM and SIGHUP received inside the block are acted on when it ends.
+
+    Around a pool's first submission, which forks its workers and starts its manager thread:
+    interrupted inside that, the pool can be neither used nor shut down ("cannot join thread
+    before it is started"), and the command ended with a traceback instead of its exit code.
+    The handlers are swapped, not the signal mask: a mask is per thread, and the kernel hands
+    a process's signal to any thread not blocking it (a progress display's, say). Main thread
+    only (elsewhere nothing is held)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = {number: signal.signal(number, lambda n, _frame: caught.append(n)) for number in HELD_SIGNALS}
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+        for number in dict.fromkeys(caught):
+            signal.raise_signal(number)   # now handled as it would have been
+
+
 def init_worker(parent: int) -> None:
     """What every worker process does first: die with `parent`, leave Ctrl-C to it, and drop
-    the parent's SIGTERM/SIGHUP handlers (inherited by fork)."""
+    the parent's SIGTERM/SIGHUP handlers (inherited by fork, as are `signals_held`'s)."""
     die_with(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     for name in ("SIGTERM", "SIGHUP"):
@@ -103,7 +130,8 @@ def process_map(function: Callable[[T], R], items: Iterable[T], *, workers: int,
     try:
         # A fork pool starts all its workers at the first submission (map submits every item),
         # so nothing `meanwhile` imports or holds is forked into them half-done.
-        results = pool.map(function, items)
+        with signals_held():
+            results = pool.map(function, items)
         if meanwhile is not None:
             meanwhile()
         return list(results)
