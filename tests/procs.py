@@ -1,4 +1,4 @@
-"""Processes and sockets as Linux shows them in /proc (the test extra installs no psutil)."""
+"""Processes and sockets as Linux shows them in /proc."""
 
 from __future__ import annotations
 

@@ -16,13 +16,13 @@ from concurrent.futures import process as futures_process
 from pathlib import Path
 
 import pandas as pd
-import psutil
 import pytest
 
 from pipeline.io.processes import process_map, signals_held
 from pipeline.report import write_figures
 from pipeline.transfer import TransferConfig, transfer_study
 from tests.helpers import ROOT
+from tests.procs import alive, descendants, needs_proc
 
 
 def _pid_and_square(x: int) -> tuple[int, int]:
@@ -84,11 +84,17 @@ def interrupt_pool_start(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(futures_process._ExecutorManagerThread, "start", start, raising=False)
 
 
+def _live_children() -> set[int]:
+    return {pid for pid in descendants(os.getpid()) if alive(pid)}
+
+
+@needs_proc
 def test_ctrl_c_while_the_workers_start_stops_the_map_cleanly(monkeypatch: pytest.MonkeyPatch) -> None:
+    before = _live_children()   # what earlier tests left running (e.g. a resource tracker)
     interrupt_pool_start(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         process_map(_pid_and_square, range(4), workers=2)
-    assert [c for c in psutil.Process().children() if c.status() != psutil.STATUS_ZOMBIE] == []
+    assert _live_children() - before == set()
     monkeypatch.undo()
     # and workers do not keep the hold: SIGTERM still ends them, Ctrl-C is the parent's
     handlers = process_map(_signal_handlers, range(2), workers=2)
