@@ -127,8 +127,7 @@ def _detector(c: DetectorConfig, role: str) -> Any:
 
     The detector keeps no state between images but is not thread-safe: keyed by thread (a
     Dask worker may run chunks in several threads) and process (a forked worker makes its
-    own, and leaves the copies of its parent's alone: their threads, with `threads` > 1, did
-    not survive the fork, so they can be neither used nor destroyed there)."""
+    own, and leaves the copies of its parent's alone)."""
     params = (c.quad_decimate, c.quad_sigma, c.refine_edges, c.decode_sharpening, c.threads)
     key = (os.getpid(), threading.get_ident(), role, params)
     if key not in _DETECTORS:
