@@ -35,6 +35,7 @@ from rich.table import Table
 from rich.text import Text
 
 from pipeline.io.layout import FIGURES_DIR, SIMULATED_SESSIONS_DIR, STUDY_REVIEW_FILE
+from pipeline.io.processes import interrupts_kept
 from pipeline.io.schemas import load_json_schema
 from pipeline.jobs import (
     RECORDING_STAGES,
@@ -752,7 +753,8 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        return args.func(args)
+        with interrupts_kept():   # a Ctrl-C swallowed by a finalizer still stops the command
+            return args.func(args)
     except (InputError, OutputError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

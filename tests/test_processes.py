@@ -4,6 +4,7 @@ whatever the worker count."""
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import multiprocessing as mp
 import os
@@ -18,7 +19,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from pipeline.io.processes import process_map, signals_held
+from pipeline import cli
+from pipeline.io.processes import interrupts_kept, process_map, signals_held
 from pipeline.report import write_figures
 from pipeline.transfer import TransferConfig, transfer_study
 from tests.helpers import ROOT
@@ -99,6 +101,45 @@ def test_ctrl_c_while_the_workers_start_stops_the_map_cleanly(monkeypatch: pytes
     # and workers do not keep the hold: SIGTERM still ends them, Ctrl-C is the parent's
     handlers = process_map(_signal_handlers, range(2), workers=2)
     assert handlers == [(signal.SIG_IGN, signal.SIG_DFL)] * 2
+
+
+class _InterruptedFinalizer:
+    """Ctrl-C lands while this object is being finalized: the KeyboardInterrupt is raised
+    inside `__del__`, where Python prints it ("Exception ignored in") and drops it."""
+
+    def __del__(self) -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(10_000):   # the handler runs here, inside __del__
+            pass
+
+
+def test_a_ctrl_c_a_finalizer_swallowed_is_delivered_again() -> None:
+    start = time.monotonic()
+    with pytest.raises(KeyboardInterrupt), interrupts_kept():
+        _InterruptedFinalizer()   # dropped at once
+        time.sleep(5)             # the delivery again interrupts this
+    assert time.monotonic() - start < 2
+
+
+def test_a_swallowed_ctrl_c_arrives_at_the_latest_when_the_block_ends() -> None:
+    with pytest.raises(KeyboardInterrupt), interrupts_kept():
+        _InterruptedFinalizer()
+    time.sleep(0.3)   # and only once: the timer, firing now, finds nothing left to deliver
+
+
+def test_the_command_exits_130_when_a_finalizer_swallowed_ctrl_c(monkeypatch: pytest.MonkeyPatch,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    def command(_args: argparse.Namespace) -> int:
+        _InterruptedFinalizer()
+        time.sleep(5)
+        return 0
+
+    parser = argparse.ArgumentParser()
+    parser.set_defaults(func=command)
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    assert cli.main([]) == 130
+    err = capsys.readouterr().err
+    assert err.strip().splitlines()[-1:] == ["interrupted"] and "Exception ignored" not in err
 
 
 def _wait_for(flag: Path) -> bool:

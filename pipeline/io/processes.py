@@ -18,7 +18,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
-from typing import TypeVar
+from typing import Any, TypeVar
 
 PR_SET_PDEATHSIG = 1
 
@@ -83,6 +83,66 @@ def signals_held() -> Iterator[None]:
             signal.signal(number, handler)
         for number in dict.fromkeys(caught):
             signal.raise_signal(number)   # now handled as it would have been
+
+
+REDELIVER_S = 0.05   # by then the main thread is out of the finalizer that swallowed a signal
+
+
+def _signal_of(exc: BaseException) -> int | None:
+    """The signal a swallowed exception stood for: Ctrl-C's KeyboardInterrupt, or the
+    SystemExit(128 + n) of a termination handler (pipeline/detect/pool.py)."""
+    if isinstance(exc, KeyboardInterrupt):
+        return signal.SIGINT
+    if isinstance(exc, SystemExit) and isinstance(exc.code, int) and exc.code - 128 in HELD_SIGNALS:
+        return exc.code - 128
+    return None
+
+
+@contextlib.contextmanager
+def interrupts_kept() -> Iterator[None]:
+    """A Ctrl-C (or SIGTERM, SIGHUP) that a finalizer swallowed is delivered again.
+
+    Raised inside `__del__` or a weakref callback, a KeyboardInterrupt cannot leave it: Python
+    prints "Exception ignored in ..." and goes on, and the command ran to its end and exited 0.
+    Here it is not printed; the signal is sent to the main thread again REDELIVER_S later (a
+    timer thread), or raised when the block ends, whichever comes first. Main thread only
+    (elsewhere nothing changes; without `pthread_kill`, only the block's end delivers)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = sys.unraisablehook
+    main_thread = threading.get_ident()
+    lock = threading.Lock()
+    undelivered: list[int] = []   # swallowed, not delivered again yet
+
+    def deliver() -> None:
+        with lock:
+            if not undelivered:
+                return
+            number = undelivered.pop(0)
+        signal.pthread_kill(main_thread, number)   # a real signal: it also ends a blocking call
+
+    def hook(unraisable: Any) -> None:
+        number = _signal_of(unraisable.exc_value)
+        if number is None:
+            previous(unraisable)
+            return
+        with lock:
+            undelivered.append(number)
+        if hasattr(signal, "pthread_kill"):
+            timer = threading.Timer(REDELIVER_S, deliver)
+            timer.daemon = True
+            timer.start()
+
+    sys.unraisablehook = hook
+    try:
+        yield
+    finally:
+        sys.unraisablehook = previous
+        with lock:
+            left, undelivered[:] = list(undelivered), []
+        if left:
+            signal.raise_signal(left[0])
 
 
 def init_worker(parent: int) -> None:
