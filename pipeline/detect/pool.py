@@ -17,7 +17,6 @@ import contextlib
 import multiprocessing as mp
 import os
 import queue
-import signal
 import threading
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
@@ -26,7 +25,7 @@ from types import FrameType
 from typing import Any
 
 from pipeline.detect.chunks import ChunkProgress, ChunkResult, ChunkSpec
-from pipeline.io.processes import init_worker, signals_held
+from pipeline.io.processes import TERMINATING_SIGNALS, handlers_set, init_worker, signals_held
 
 Job = Callable[..., ChunkResult]          # job(spec, progress=...) -> ChunkResult
 Progress = Callable[[int, int | None], None]
@@ -59,13 +58,8 @@ def _terminating_signals() -> Iterator[None]:
     def stop(signum: int, frame: FrameType | None) -> None:
         raise SystemExit(128 + signum)
 
-    names = [n for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n)]
-    previous = {n: signal.signal(getattr(signal, n), stop) for n in names}
-    try:
+    with handlers_set(TERMINATING_SIGNALS, stop):
         yield
-    finally:
-        for n, handler in previous.items():
-            signal.signal(getattr(signal, n), handler)
 
 
 def _kill(pool: ProcessPoolExecutor) -> None:

@@ -59,6 +59,21 @@ def die_with_parent_preexec(sig: int = signal.SIGTERM) -> Callable[[], None] | N
 
 
 HELD_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+TERMINATING_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+SignalHandler = Callable[[int, Any], object]
+
+
+@contextlib.contextmanager
+def handlers_set(numbers: Iterable[int], handler: SignalHandler) -> Iterator[None]:
+    """`handler` for each signal of `numbers` inside the block; the previous ones restored
+    after. Main thread only (Python's rule for signal.signal)."""
+    previous = {number: signal.signal(number, handler) for number in numbers}
+    try:
+        yield
+    finally:
+        for number, old in previous.items():
+            signal.signal(number, old)
 
 
 @contextlib.contextmanager
@@ -75,12 +90,10 @@ def signals_held() -> Iterator[None]:
         yield
         return
     caught: list[int] = []
-    previous = {number: signal.signal(number, lambda n, _frame: caught.append(n)) for number in HELD_SIGNALS}
     try:
-        yield
+        with handlers_set(HELD_SIGNALS, lambda n, _frame: caught.append(n)):
+            yield
     finally:
-        for number, handler in previous.items():
-            signal.signal(number, handler)
         for number in dict.fromkeys(caught):
             signal.raise_signal(number)   # now handled as it would have been
 

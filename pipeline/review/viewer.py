@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote, urlsplit
 
-from pipeline.io.processes import die_with_parent_preexec
+from pipeline.io.processes import HELD_SIGNALS, die_with_parent_preexec, handlers_set
 from pipeline.model.errors import InputError
 
 LOOPBACK = "127.0.0.1"
@@ -201,19 +201,12 @@ def serve_until_stopped(path: Path, *, on_ready: Callable[[ServedViewer], None])
         caught.append(signum)
         stop.set()
 
-    wanted = [s for s in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, s)]
-    previous = {name: signal.signal(getattr(signal, name), handler) for name in wanted}
-    code = None
-    try:
-        with serve(path) as served:
-            if not stop.is_set():
-                on_ready(served)
-            while not stop.is_set() and served.process.poll() is None:
-                stop.wait(0.2)
-            code = served.process.poll()
-    finally:
-        for name, old in previous.items():
-            signal.signal(getattr(signal, name), old)
+    with handlers_set(HELD_SIGNALS, handler), serve(path) as served:
+        if not stop.is_set():
+            on_ready(served)
+        while not stop.is_set() and served.process.poll() is None:
+            stop.wait(0.2)
+        code = served.process.poll()
     if caught:
         return f"stopped ({signal.Signals(caught[0]).name})"
     return f"the Rerun server exited by itself (code {code})"
