@@ -596,6 +596,13 @@ CASES = [
     Case("out-without-study-tables-review", ("review", "--study", "{root}/data"), 2,
          "{root}/data/predictions.parquet", None,
          e("missing: run `pipeline study run` or `study reproduce`")),
+    # ---- issue 17: writes
+    # ---- issue 17: ownership
+    # ---- issue 17: serve
+    # ---- issue 17: inputs
+    # ---- issue 17: signals
+    # ---- issue 17: one line
+    # ---- issue 17 cases end
 ]
 
 
