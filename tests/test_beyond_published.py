@@ -65,7 +65,7 @@ def test_oracle_is_the_paper_irl_on_the_actual_demonstration(study, study_data, 
     np.testing.assert_array_equal(rows.accuracy, again.accuracy)
     summary = tables["summary"].set_index("method")
     np.testing.assert_allclose(summary.oracle_gap, summary.mean_accuracy["oracle"] - summary.mean_accuracy)
-    # the README's finding: fitted on the actual demo itself, the paper IRL does no better
+    # docs/beyond-the-paper.md's finding: fitted on the actual demo itself, the paper IRL does no better
     assert abs(summary.oracle_gap["paper"]) < 0.01
 
 

@@ -153,7 +153,7 @@ def test_study_results_on_the_published_study(published_results):
     nb = execute("study_results.ipynb", published_results.out)
     text = check_study_results(nb, published_results.tables())
     assert "t(18) = 14.22, p < 0.001" in text and " 0.870 " in text
-    # the README's participants: transfer worse than random weights for P06, P17, P19 (paper)
+    # docs/published-study.md's participants: transfer worse than random weights for P06, P17, P19 (paper)
     # and P08, P17, P19 (maxent); the oracle's own shortfalls (P04, P11, P20) are not listed
     tables = published_results.tables()
     assert failing_participants(tables) == ["P06", "P08", "P17", "P19"]
