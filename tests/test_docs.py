@@ -106,8 +106,7 @@ def test_the_checks_see_what_they_check() -> None:
     assert {"run", "study", "query"} <= set(_commands(build_parser()))
 
 
-@pytest.mark.parametrize("page", PAGES, ids=_id)
-def test_every_relative_link_resolves(page: Path) -> None:
+def _broken_links(page: Path) -> list[str]:
     broken = []
     for match in LINK.finditer(_prose(page.read_text())):
         target = match.group(1)
@@ -116,18 +115,15 @@ def test_every_relative_link_resolves(page: Path) -> None:
         path, _, anchor = target.partition("#")
         file = (page.parent / path).resolve() if path else page
         if not file.exists():
-            shown = file.relative_to(ROOT) if file.is_relative_to(ROOT) else file
-            broken.append(f"{target}: no file {shown}")
+            broken.append(f"{target}: no file {file}")
         elif anchor and file.suffix == ".md" and anchor not in _anchors(file):
-            broken.append(f"{target}: no heading with the anchor #{anchor} in {_id(file)}")
-    assert not broken, f"{_id(page)}: " + "; ".join(broken)
+            broken.append(f"{target}: no heading with the anchor #{anchor} in {file}")
+    return broken
 
 
-@pytest.mark.parametrize("page", PAGES, ids=_id)
-def test_every_quoted_make_target_exists(page: Path) -> None:
-    targets = _make_targets()
+def _missing_make_targets(text: str, targets: set[str]) -> list[str]:
     missing = []
-    for piece in _quoted(page.read_text()):
+    for piece in _quoted(text):
         for match in MAKE.finditer(piece):
             for word in match.group(1).split():
                 if word.startswith("#"):
@@ -137,14 +133,12 @@ def test_every_quoted_make_target_exists(page: Path) -> None:
                 if word not in targets:
                     missing.append(f"make {word}")
                 break   # the first target is the one the text means
-    assert not missing, f"{_id(page)} quotes targets the Makefile does not have: {missing}"
+    return missing
 
 
-@pytest.mark.parametrize("page", PAGES, ids=_id)
-def test_every_quoted_pipeline_command_exists(page: Path) -> None:
-    commands = _commands(build_parser())
+def _missing_commands(text: str, commands: dict[str, argparse.ArgumentParser]) -> list[str]:
     missing = []
-    for piece in _quoted(page.read_text()):
+    for piece in _quoted(text):
         for match in PIPELINE.finditer(piece):
             words = match.group(1).split()
             name = words[0]
@@ -157,4 +151,35 @@ def test_every_quoted_pipeline_command_exists(page: Path) -> None:
             if subcommands and len(words) > 1 and re.fullmatch(r"[a-z][a-z-]*", words[1]) \
                     and words[1] not in subcommands:
                 missing.append(f"pipeline {name} {words[1]}")
+    return missing
+
+
+def test_the_checks_catch_a_mistake(tmp_path: Path) -> None:
+    (tmp_path / "other.md").write_text("# Other page\n\n## Its part\n")
+    page = tmp_path / "page.md"
+    page.write_text("# Here\n\n[ok](other.md#its-part), [ok](#here), [gone](missing.md), "
+                    "[bad anchor](other.md#no-such-part), [web](https://example.org/x.md).\n\n"
+                    "```sh\nmake run\nmake nothing-like-this\n.venv/bin/pipeline study run s/ --out o/\n"
+                    "pipeline study rerun s/\npipeline frobnicate\n```\n")
+    assert [b.split(":")[0] for b in _broken_links(page)] == ["missing.md", "other.md#no-such-part"]
+    assert _missing_make_targets(page.read_text(), _make_targets()) == ["make nothing-like-this"]
+    assert _missing_commands(page.read_text(), _commands(build_parser())) == \
+        ["pipeline study rerun", "pipeline frobnicate"]
+
+
+@pytest.mark.parametrize("page", PAGES, ids=_id)
+def test_every_relative_link_resolves(page: Path) -> None:
+    broken = _broken_links(page)
+    assert not broken, f"{_id(page)}: " + "; ".join(broken)
+
+
+@pytest.mark.parametrize("page", PAGES, ids=_id)
+def test_every_quoted_make_target_exists(page: Path) -> None:
+    missing = _missing_make_targets(page.read_text(), _make_targets())
+    assert not missing, f"{_id(page)} quotes targets the Makefile does not have: {missing}"
+
+
+@pytest.mark.parametrize("page", PAGES, ids=_id)
+def test_every_quoted_pipeline_command_exists(page: Path) -> None:
+    missing = _missing_commands(page.read_text(), _commands(build_parser()))
     assert not missing, f"{_id(page)} quotes commands the CLI does not have: {missing}"
