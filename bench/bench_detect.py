@@ -266,7 +266,8 @@ def run() -> list[dict]:
     rows = [
         row("detect decode only (1 process)", decode, "frames/s", base, decode / loop),
         row(base, loop, "frames/s", target="~20 frames/s"),
-        row("detect 1 worker, wall", frames / one.wall, "frames/s", base, frames / one.wall / loop),
+        row("detect 1 worker, wall", frames / one.wall, "frames/s", base, frames / one.wall / loop,
+            target=">= 150 frames/s"),
         row("detect 2 workers, wall (shared machine: noisy)", frames / two.wall, "frames/s",
             "detect 1 worker, wall", one.wall / two.wall),
         row("detect 1 worker, per CPU s", frames / one.critical, "frames/s", base,

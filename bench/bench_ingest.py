@@ -61,7 +61,7 @@ def run() -> list[dict]:
         {"name": "ingest.decode_only_fps", "value": frames / decode_s, "unit": "frames/s"},
         {"name": "ingest.decode_only_x_realtime", "value": decode_x, "unit": "x"},
         {"name": "ingest.remux_x_realtime", "value": remux_x, "unit": "x",
-         "baseline": "ingest.decode_only_x_realtime", "ratio": remux_x / decode_x},
+         "baseline": "ingest.decode_only_x_realtime", "ratio": remux_x / decode_x, "target": ">= 50x"},
         {"name": "ingest.remux_fps", "value": remux.frames / remux_s, "unit": "frames/s"},
         {"name": "ingest.transcode_fps", "value": transcode.frames / transcode_s,
          "unit": "frames/s", "baseline": "ingest.decode_only_fps",
@@ -69,7 +69,7 @@ def run() -> list[dict]:
         {"name": "ingest.transcode_x_realtime", "value": transcode_x, "unit": "x",
          "baseline": "ingest.decode_only_x_realtime", "ratio": transcode_x / decode_x},
         {"name": "ingest.mcap_size_ratio", "value": remux.mcap_bytes / remux.source_bytes,
-         "unit": "mcap/source"},
+         "unit": "mcap/source", "target": "<= 1.05"},
         {"name": "ingest.source_mbit_s", "value": plain.stat().st_size * 8 / duration / 1e6,
          "unit": "Mbit/s"},
     ]

@@ -219,9 +219,9 @@ def projection(costs: Costs, overhead_s: float) -> list[dict[str, Any]]:
         total = max(compute, io_s)
         bound = "filesystem-bound" if io_s > compute else "compute-bound"
         rows.append(row(f"projection: {PARTICIPANTS} participants ({video_h:.1f} h of {WIDTH}x{HEIGHT} "
-                        f"video), {workers} worker(s)", total / 3600, "h",
-                        baseline=f"{bound}; compute {compute / 3600:.2f} h, shared-FS I/O "
-                                 f"{io_s / 3600:.2f} h at {FS_BANDWIDTH_MB_S:.0f} MB/s"))
+                        f"video), {workers} worker(s)", total / 60, "min",
+                        baseline=f"{bound}; compute {compute / 60:.2g} min, shared-FS I/O "
+                                 f"{io_s / 60:.2g} min at {FS_BANDWIDTH_MB_S:.0f} MB/s"))
     return rows
 
 

@@ -21,13 +21,21 @@ import numpy as np
 import pandas as pd
 import tomli_w
 
+from pipeline.io import doc_blocks
 from pipeline.io.atomic import write_text_atomic
 from pipeline.io.layout import ACTIONS
+from pipeline.model.errors import InputError, OutputError
 from pipeline.model.session import MANIFEST, Simulated
 from pipeline.model.study import Study
 from pipeline.simulate.session import manifest_document
 
 T_END_TOLERANCE_S = 0.5
+PROFILES = ("default", "hard")
+BLOCK = "make accuracy"
+# The checkout's page; an installed package has none (then a run only prints, unless --page).
+PAGE = Path(__file__).resolve().parents[2] / "docs" / "performance.md"
+COLUMNS = ("profile", "recordings", "exact sequences", "steps right (edit distance)", "wrong steps",
+           "wrong and unflagged", "max t_end error (s)")
 
 
 @dataclass(frozen=True)
@@ -140,18 +148,59 @@ def summarise(scores: Sequence[RecordingScore]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def accuracy_block(summary: pd.DataFrame, run: doc_blocks.RunInfo) -> str:
+    """The page's block: the run, then one row per profile (`summarise`)."""
+    rows = [[f"`{r['profile']}`", str(r["recordings"]), str(r["exact sequences"]),
+             f"{doc_blocks.number(100 * r['steps right (edit distance)'])} %", str(r["wrong steps"]),
+             str(r["wrong and unflagged"]), f"{r['max t_end error (s)']:.2f}"]
+            for r in summary.to_dict("records")]
+    return "\n".join([*run.lines(), "", *doc_blocks.markdown_table(COLUMNS, rows)]) + "\n"
+
+
+def parse_accuracy_block(body: str, *, page: str | Path = "page") -> tuple[doc_blocks.RunInfo, pd.DataFrame]:
+    """What `accuracy_block` wrote, read back (InputError for anything else)."""
+    run, _, table = body.strip("\n").partition("\n\n")
+    columns, rows = doc_blocks.parse_table(table.splitlines(), page=page)
+    if tuple(columns) != COLUMNS:
+        raise InputError(page, BLOCK, f"columns {columns}, expected {list(COLUMNS)}")
+    try:
+        records = [{"profile": profile.strip("`"), "recordings": int(n), "exact sequences": int(exact),
+                    "steps right (edit distance)": doc_blocks.parse_number(right.removesuffix(" %")) / 100,
+                    "wrong steps": int(wrong), "wrong and unflagged": int(unflagged),
+                    "max t_end error (s)": float(t_end)}
+                   for profile, n, exact, right, wrong, unflagged, t_end in rows]
+    except ValueError as exc:
+        raise InputError(page, BLOCK, f"not a number: {exc}") from None
+    return doc_blocks.parse_run(run.splitlines(), page=page), pd.DataFrame(records, columns=list(COLUMNS))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from pipeline.model.study import load_study
 
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--data", type=Path, required=True, help="published study data folder")
-    parser.add_argument("--profiles", nargs="+", default=["default", "hard"])
+    parser.add_argument("--profiles", nargs="+", default=list(PROFILES))
     parser.add_argument("--participants", nargs="*", help="default: all")
     parser.add_argument("--work", type=Path, help="keep the rendered sessions here")
+    parser.add_argument("--no-write", action="store_true", help="print only; leave the page as it is")
+    parser.add_argument("--page", type=Path, help=f"the page whose `{BLOCK}` block a whole run rewrites "
+                                                  "(default: docs/performance.md of this checkout)")
     args = parser.parse_args(argv)
     study = load_study()
-    sequences = published_sequences(study, args.data)
+    page = None if args.no_write else args.page or (PAGE if PAGE.is_file() else None)
+    try:
+        if page is not None:  # refused now rather than after 40 minutes of rendering
+            doc_blocks.read_page(page, BLOCK)
+        sequences = published_sequences(study, args.data)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     chosen = args.participants or list(sequences)
+    whole = set(chosen) == set(sequences) and sorted(args.profiles) == sorted(PROFILES)
+    command = doc_blocks.command_line(["python", "-m", "pipeline.simulate.evaluate"], argv,
+                                      make_target="accuracy", settings=("STUDY_DATA",))
+    start, at_start = doc_blocks.now(), doc_blocks.machine()
     with tempfile.TemporaryDirectory() as tmp:
         work = args.work or Path(tmp)
         scores = []
@@ -166,7 +215,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                           f"edit={s.edit_distance} wrong={list(s.wrong_steps)} "
                           f"unflagged={list(s.unflagged_wrong)} max|dt_end|={s.max_t_end_error_s:.2f}s",
                           flush=True)
-    print(summarise(scores).to_string(index=False))
+    summary = summarise(scores)
+    print(summary.to_string(index=False))
+    if page is None:
+        return 0
+    if not whole:
+        print(f"{page} not written: a run of some participants or profiles")
+        return 0
+    run = doc_blocks.RunInfo(doc_blocks.date_range(start, doc_blocks.now()), at_start, command)
+    try:
+        doc_blocks.write_block(page, BLOCK, accuracy_block(summary, run))
+    except (InputError, OutputError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote the accuracy table into {page}")
     return 0
 
 
