@@ -31,7 +31,7 @@ def end_marker(name: str) -> str:
 
 def _marker_line(text: str, marker: str, page: str | Path) -> int:
     """Offset of the one line that is exactly `marker`; InputError if none or several."""
-    lines = [m.start() for m in re.finditer(rf"^{re.escape(marker)}[ \t]*$", text, re.MULTILINE)]
+    lines = [m.start() for m in re.finditer(rf"^{re.escape(marker)}[ \t]*\r?$", text, re.MULTILINE)]
     if not lines:
         raise InputError(page, None, f"no line `{marker}`: the generated block needs its begin and "
                                      "end markers, each on a line of its own")
@@ -68,7 +68,8 @@ def replace_block(text: str, name: str, body: str, *, page: str | Path = "page")
 def read_page(page: Path, name: str) -> str:
     """The page's text, checked to hold the block once (call before a long run: fail early)."""
     try:
-        text = page.read_text(encoding="utf-8")
+        with page.open(encoding="utf-8", newline="") as handle:  # newline="": CRLF lines stay CRLF
+            text = handle.read()
     except OSError as exc:
         raise InputError(page, None, f"cannot read the page ({exc.strerror})") from None
     _span(text, name, page)
