@@ -628,10 +628,11 @@ def cmd_review(args: argparse.Namespace) -> int:
 
 def serve_review(path: Path, sources: list[Path], refresh: str) -> int:
     """Serve an existing review on 127.0.0.1 until Ctrl-C or SIGTERM; never write it."""
-    from pipeline.review import ServedViewer, serve_until_stopped, stale_inputs
+    from pipeline.review import ServedViewer, check_recording, serve_until_stopped, stale_inputs
 
-    if not path.is_file():
+    if not os.path.lexists(path):
         raise InputError(path, None, f"missing: run `{refresh}` first (--serve only serves)")
+    check_recording(path)
     stale = stale_inputs(path, sources)
     if stale:
         more = f" (and {len(stale) - 1} more)" if len(stale) > 1 else ""
@@ -639,11 +640,11 @@ def serve_review(path: Path, sources: list[Path], refresh: str) -> int:
                       f"their latest contents; refresh it with `{refresh}`", soft_wrap=True)
     def ready(viewer: ServedViewer) -> None:
         console.print(f"serving {path} on 127.0.0.1 only: {viewer.url}", soft_wrap=True)
-        console.print("nothing leaves this machine; Ctrl-C (or SIGTERM) stops the server", soft_wrap=True)
+        console.print("nothing leaves this machine, and only this URL (its secret) opens it; "
+                      "Ctrl-C (or SIGTERM) stops the server", soft_wrap=True)
 
-    outcome = serve_until_stopped(path, on_ready=ready)
-    console.print(outcome)
-    return 0 if outcome.startswith("stopped") else 1
+    console.print(serve_until_stopped(path, on_ready=ready))
+    return 0
 
 
 def _study_flag(study: Study, flag: str) -> list[str | Path]:

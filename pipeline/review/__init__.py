@@ -17,6 +17,7 @@ from pipeline.review.recording import (
 )
 from pipeline.review.viewer import (
     ServedViewer,
+    check_recording,
     has_display,
     open_viewer,
     rerun_binary,
@@ -27,6 +28,6 @@ from pipeline.review.viewer import (
 
 __all__ = [
     "APPLICATION_ID", "METHODS", "Contents", "RecordingInputs", "ReviewInputs", "ReviewResult",
-    "ServedViewer", "has_display", "open_viewer", "rerun_binary", "serve", "serve_until_stopped",
-    "stale_inputs", "write_review", "write_study_review",
+    "ServedViewer", "check_recording", "has_display", "open_viewer", "rerun_binary", "serve",
+    "serve_until_stopped", "stale_inputs", "write_review", "write_study_review",
 ]

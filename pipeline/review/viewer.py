@@ -1,9 +1,17 @@
 """Viewer processes: the native viewer (`--open`) and the web viewer served on loopback (`--serve`).
 
-`serve` starts Rerun's own server (`rerun --serve-web`: the viewer's files over HTTP and the
-recording over gRPC, both bound to 127.0.0.1) and, in front of it, a small page server on
-127.0.0.1 that hands out Rerun's page with three changes, so that nothing the browser does
-leaves loopback:
+`serve` opens exactly one port: a page server of ours on 127.0.0.1 that answers only a
+request carrying the per-serve secret (a random token, the first segment of every path:
+`/TOKEN/...`, compared in constant time) and a `Host` of 127.0.0.1 or localhost with its own
+port (else 421: a DNS-rebinding page is refused). Under the token it serves Rerun's web
+viewer app and the one `.rrd` (`/TOKEN/review.rrd`), which the viewer loads over HTTP
+(`?url=`). Rerun 0.41's own servers check neither a token nor `Host` (its gRPC port hands the
+whole recording to any local user), so none of them stays open: the viewer app's files are
+taken once, at start, from a short-lived `rerun --serve-web` given an HTTP URL (with a URL it
+starts no gRPC server; its one port serves only the app, never data, and it is stopped before
+the URL is printed), and kept in memory.
+
+The page is Rerun's with three changes, so that nothing the browser does leaves loopback:
 
 - the Google Fonts links are removed (the viewer draws its own fonts);
 - a script wraps `window.fetch` before the viewer loads: a request to any host other than
@@ -11,21 +19,24 @@ leaves loopback:
   has no switch for its usage data (`CI` only reaches the native processes): it posts events
   to https://tel.rerun.io/api/pog (PostHog) and asks https://api.github.com for the latest
   release; both stop here;
-- a Content-Security-Policy header limits everything else the page may load to loopback.
+- a Content-Security-Policy header limits everything else the page may load to its own origin.
 
-Every other file is passed through from Rerun's server. The `rerun` processes get `CI=1`,
-which turns the native CLI's usage data off. Stop the server with `ServedViewer.stop()` (or
-use it as a context manager); `serve_until_stopped` serves until Ctrl-C or SIGTERM.
+The `rerun` process gets `CI=1`, which turns the native CLI's usage data off. Stop the
+server with `ServedViewer.stop()` (or use it as a context manager); `serve_until_stopped`
+serves until Ctrl-C, SIGTERM or SIGHUP.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hmac
 import os
 import queue
 import re
+import secrets
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import threading
@@ -34,6 +45,7 @@ import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
@@ -44,8 +56,13 @@ from pipeline.model.errors import InputError
 
 LOOPBACK = "127.0.0.1"
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
-PASSED_HEADERS = ("content-type", "content-length", "content-encoding", "rerun-final-length",
-                  "last-modified", "etag")
+SERVED_HOSTS = ("127.0.0.1", "localhost")  # what a browser on this machine sends as Host (we bind IPv4)
+# The viewer app's files in Rerun 0.41's web server (`re_web_viewer_server`); the first three
+# are needed, the icons and the service worker only if it has them.
+APP_FILES = ("index.html", "re_viewer.js", "re_viewer_bg.wasm", "favicon.ico", "apple-touch-icon.png",
+             "sw.js")
+NEEDED_APP_FILES = APP_FILES[:3]
+RRD_MAGIC = b"RRF2"
 _CHUNK = 1 << 20
 
 # Runs before the viewer: requests to anything but loopback are answered here, never sent.
@@ -65,8 +82,8 @@ FETCH_GUARD = """<script>
 })();
 </script>
 """
-CSP = ("default-src 'self' 'unsafe-inline' 'unsafe-eval' 'wasm-unsafe-eval' blob: data: "
-       "http://127.0.0.1:* http://localhost:*")
+# Everything the viewer needs comes from this one origin; no other port, not even on loopback.
+CSP = "default-src 'self' 'unsafe-inline' 'unsafe-eval' 'wasm-unsafe-eval' blob: data:"
 
 
 # --------------------------------------------------------------------------- the rerun binary
@@ -120,28 +137,34 @@ def stale_inputs(output: Path, inputs: Iterable[Path]) -> list[Path]:
     return [p for p in inputs if Path(p).is_file() and Path(p).stat().st_mtime_ns > made]
 
 
+
+
 # --------------------------------------------------------------------------- serving
 
 
 @dataclass
 class ServedViewer:
-    """A web viewer serving one file on loopback; stop() it (or use it as a context manager)."""
+    """A web viewer serving one file on loopback; stop() it (or use it as a context manager).
+
+    `url` carries the secret: whoever has it can see the recording."""
 
     url: str
-    process: subprocess.Popen[str]  # Rerun's server (its own process group)
     page: ThreadingHTTPServer | None = None
-    rerun_url: str = ""  # Rerun's own page, behind ours
+    path: Path | None = None
 
-    def stop(self, timeout: float = 5.0) -> None:
-        """Close the page server, then end the Rerun server's whole process group."""
+    @property
+    def port(self) -> int:
+        return urlsplit(self.url).port or 0
+
+    def serving(self) -> bool:
+        return self.page is not None
+
+    def stop(self) -> None:
+        """Close the page server's port (a download under way ends with the process)."""
         if self.page is not None:
             self.page.shutdown()
             self.page.server_close()
             self.page = None
-        _signal_group(self.process, signal.SIGTERM)
-        if not _wait_group(self.process, timeout):
-            _signal_group(self.process, getattr(signal, "SIGKILL", signal.SIGTERM))
-            _wait_group(self.process, timeout)
 
     def __enter__(self) -> ServedViewer:
         return self
@@ -152,46 +175,44 @@ class ServedViewer:
 
 def serve(path: Path, *, port: int = 0, timeout: float = 30.0,
           env: dict[str, str] | None = None) -> ServedViewer:
-    """Serve `path` to a browser on 127.0.0.1 only; returns once the URL is known.
+    """Serve `path` to a browser on 127.0.0.1 only, under a fresh secret; returns once the
+    URL is known. Port 0 picks a free port. The caller owns the server: `stop()` it when
+    done. It never writes: `path` is only read."""
+    path = Path(path)
+    check_recording(path)
+    app = viewer_app(timeout=timeout, env=env)
+    secret = secrets.token_urlsafe(32)
+    page = start_page_server(app, path, secret=secret, port=port)
+    origin = f"http://{LOOPBACK}:{page.server_address[1]}"
+    data = quote(f"{origin}/{secret}/{quote(path.name)}", safe="")
+    url = f"{origin}/{secret}/?url={data}&hide_welcome_screen&persist=0&notebook=0"
+    return ServedViewer(url, page, path)
 
-    Port 0 picks a free port (for the page; Rerun's ports are always picked free). The caller
-    owns the server: `stop()` it when done. It never writes: `path` is only read.
-    """
-    binary = rerun_binary()
-    if binary is None:
-        raise InputError(None, None, "no `rerun` binary found (install rerun-sdk)")
-    if not Path(path).is_file():
-        raise InputError(path, None, "recording not found")
-    command = [binary, "--serve-web", "--bind", LOOPBACK, "--web-viewer-port", "0", "--port", "0",
-               str(path)]
-    # A new session, so stop() can end the whole group; and on Linux the server is told to
-    # stop if this process dies without stopping it.
-    process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE, text=True, env=rerun_env(env),
-                               start_new_session=True, preexec_fn=die_with_parent_preexec())
-    lines: queue.Queue[str] = queue.Queue()
-    threading.Thread(target=_drain, args=(process.stderr, lines), daemon=True).start()
-    served = ServedViewer("", process)
+
+def check_recording(path: Path) -> None:
+    """A regular file that starts like an .rrd (never opened if it is a FIFO or a device)."""
     try:
-        rerun_url = _wait_for_url(process, lines, timeout)
-        upstream, grpc_port = _parse_rerun_url(rerun_url)
-        page = _start_page(upstream, port)
-        served.page, served.rerun_url = page, rerun_url
-        grpc = quote(f"rerun+http://{LOOPBACK}:{grpc_port}/proxy", safe="")
-        served.url = (f"http://{LOOPBACK}:{page.server_address[1]}/?url={grpc}"
-                      "&hide_welcome_screen&persist=0&notebook=0")
-    except BaseException:
-        served.stop()
-        raise
-    return served
+        info = path.stat()
+    except FileNotFoundError:
+        raise InputError(path, None, "recording not found") from None
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read it ({exc.strerror})") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise InputError(path, None, "not a regular file (a folder, FIFO or device is not served)")
+    try:
+        with path.open("rb") as handle:
+            head = handle.read(len(RRD_MAGIC))
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read it ({exc.strerror})") from None
+    if head != RRD_MAGIC:
+        raise InputError(path, None, "not a Rerun recording (it does not start with RRF2)")
 
 
 def serve_until_stopped(path: Path, *, on_ready: Callable[[ServedViewer], None]) -> str:
-    """Serve `path` (as `serve`) until Ctrl-C, SIGTERM or SIGHUP, or until the server ends by
-    itself; then stop it and every process it started. `on_ready` gets the served viewer once
-    its URL is known (to print it).
+    """Serve `path` (as `serve`) until Ctrl-C, SIGTERM or SIGHUP; then stop it. `on_ready`
+    gets the served viewer once its URL is known (to print it).
 
-    The signal handlers are in place before the server starts, so a signal sent as soon as the
+    The signal handlers are in place before anything starts, so a signal sent as soon as the
     URL is out still stops it cleanly. Returns what happened. Call from the main thread
     (signal handlers live there)."""
     stop = threading.Event()
@@ -204,16 +225,71 @@ def serve_until_stopped(path: Path, *, on_ready: Callable[[ServedViewer], None])
     with handlers_set(HELD_SIGNALS, handler), serve(path) as served:
         if not stop.is_set():
             on_ready(served)
-        while not stop.is_set() and served.process.poll() is None:
+        while not stop.is_set():
             stop.wait(0.2)
-        code = served.process.poll()
-    if caught:
-        return f"stopped ({signal.Signals(caught[0]).name})"
-    return f"the Rerun server exited by itself (code {code})"
+    return f"stopped ({signal.Signals(caught[0]).name})"
+
+
+# --------------------------------------------------------------------------- the viewer app
+
+
+@dataclass(frozen=True)
+class AppFile:
+    content_type: str
+    body: bytes
+
+
+def viewer_app(*, timeout: float = 30.0, env: dict[str, str] | None = None) -> dict[str, AppFile]:
+    """The web viewer app's files, from a `rerun --serve-web` that lives only while they are
+    read. It is given an HTTP URL, so it starts no gRPC server: its one port (127.0.0.1)
+    serves the app, never data."""
+    binary = rerun_binary()
+    if binary is None:
+        raise InputError(None, None, "no `rerun` binary found (install rerun-sdk)")
+    # Nothing fetches this URL (the browser would, from the page Rerun prints, which we do not use).
+    command = [binary, "--serve-web", "--bind", LOOPBACK, "--web-viewer-port", "0",
+               f"http://{LOOPBACK}:9/unused.rrd"]
+    # A new session, so the whole group can be ended; and on Linux it is told to stop if
+    # this process dies before it is stopped.
+    process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True, env=rerun_env(env),
+                               start_new_session=True, preexec_fn=die_with_parent_preexec())
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=_drain, args=(process.stderr, lines), daemon=True).start()
+    try:
+        origin = _app_origin(_wait_for_url(process, lines, timeout))
+        return _read_app(origin)
+    finally:
+        _stop_group(process)
+
+
+def _read_app(origin: str) -> dict[str, AppFile]:
+    opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))  # loopback: never a proxy
+    app: dict[str, AppFile] = {}
+    for name in APP_FILES:
+        try:
+            with opener.open(f"{origin}/{name}", timeout=60) as response:
+                app[name] = AppFile(response.headers.get("content-type", "application/octet-stream"),
+                                    response.read())
+        except urllib.error.HTTPError:
+            if name in NEEDED_APP_FILES:
+                raise InputError(None, None, f"the Rerun web viewer has no {name}") from None
+        except OSError as exc:
+            raise InputError(None, None, f"the Rerun web viewer did not serve {name} ({exc})") from None
+    app["index.html"] = AppFile("text/html; charset=utf-8",
+                                loopback_page(app["index.html"].body.decode("utf-8")).encode("utf-8"))
+    return app
+
+
+def _stop_group(process: subprocess.Popen[str], timeout: float = 5.0) -> None:
+    """End the process group `viewer_app` created (its pid is the group id) and reap it."""
+    _signal_group(process, signal.SIGTERM)
+    if not _wait_group(process, timeout):
+        _signal_group(process, getattr(signal, "SIGKILL", signal.SIGTERM))
+        _wait_group(process, timeout)
 
 
 def _signal_group(process: subprocess.Popen[str], sig: int) -> None:
-    """Signal the group `serve` created for this server (its pid is the group id)."""
     if hasattr(os, "killpg"):
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(process.pid, sig)
@@ -265,14 +341,12 @@ def _wait_for_url(process: subprocess.Popen[str], lines: queue.Queue[str], timeo
     raise InputError(None, None, f"the Rerun web viewer did not start within {timeout:.0f} s: {tail}")
 
 
-def _parse_rerun_url(url: str) -> tuple[str, int]:
-    """Rerun's page origin and its gRPC port, from the URL it prints
-    (`http://127.0.0.1:W?url=rerun%2Bhttp%3A%2F%2Flocalhost%3AG%2Fproxy`)."""
+def _app_origin(url: str) -> str:
+    """The origin of the page Rerun prints (`http://127.0.0.1:W?url=...`)."""
     parts = urlsplit(url)
-    match = re.search(r"%3A(\d+)%2Fproxy|:(\d+)/proxy", parts.query)
-    if parts.hostname not in LOOPBACK_HOSTS or parts.port is None or match is None:
+    if parts.scheme != "http" or parts.hostname not in LOOPBACK_HOSTS or parts.port is None:
         raise InputError(None, None, f"unexpected URL from the Rerun server: {url}")
-    return f"http://{LOOPBACK}:{parts.port}", int(match.group(1) or match.group(2))
+    return f"http://{LOOPBACK}:{parts.port}"
 
 
 # --------------------------------------------------------------------------- the page server
@@ -287,52 +361,106 @@ def loopback_page(html: str) -> str:
     return html[:at] + "\n" + FETCH_GUARD + html[at:]
 
 
-def _start_page(upstream: str, port: int) -> ThreadingHTTPServer:
-    with urllib.request.urlopen(f"{upstream}/", timeout=10) as response:
-        page = loopback_page(response.read().decode("utf-8")).encode("utf-8")
+class PageServer(ThreadingHTTPServer):
+    daemon_threads = True
+    request_queue_size = 32  # a browser opens several connections at once
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        """One line, never a traceback: a request we did not foresee is the client's problem."""
+        kind, error = sys.exc_info()[:2]
+        name = kind.__name__ if kind else "error"
+        sys.stderr.write(f"review page server: a request from {client_address[0]} failed ({name}: {error})\n")
+
+
+def start_page_server(app: dict[str, AppFile], path: Path, *, secret: str,
+                      port: int = 0) -> ThreadingHTTPServer:
+    """Serve `app` and the recording at `path` on 127.0.0.1, to requests for `/SECRET/...`
+    with a Host of this server (127.0.0.1 or localhost and its port) only."""
+    key = secret.encode("ascii")
+    rrd_name = quote(path.name)
+    hosts: set[str] = set()
 
     class Handler(BaseHTTPRequestHandler):
+        timeout = 60  # an idle or stalled connection does not hold a thread forever
+
         def do_GET(self) -> None:  # noqa: N802 (http.server's name)
-            if urlsplit(self.path).path in ("/", "/index.html"):
-                self.send_response(200)
-                self.send_header("Content-Type", "text/html; charset=utf-8")
-                self.send_header("Content-Length", str(len(page)))
+            self._answer(body=True)
+
+        def do_HEAD(self) -> None:  # noqa: N802
+            self._answer(body=False)
+
+        def _answer(self, *, body: bool) -> None:
+            named = self.headers.get_all("Host") or []
+            if len(named) != 1 or named[0].strip().lower() not in hosts:
+                self.send_error(HTTPStatus.MISDIRECTED_REQUEST, "not this server's Host")
+                return
+            target = self.path.split("?", 1)[0].split("#", 1)[0]
+            if not target.startswith("/"):  # `*`, an absolute URL: not a file of ours
+                self.send_error(HTTPStatus.BAD_REQUEST, "expected a path")
+                return
+            first, slash, rest = target[1:].partition("/")
+            if not hmac.compare_digest(first.encode("utf-8", "surrogateescape"), key):
+                self.send_error(HTTPStatus.FORBIDDEN)
+                return
+            if not slash:  # `/SECRET`: the page's relative links need the slash
+                self.send_response(HTTPStatus.MOVED_PERMANENTLY)
+                self.send_header("Location", f"/{secret}/" + self.path[len(target):])
+                self.send_header("Content-Length", "0")
+                self.end_headers()
+                return
+            if rest == rrd_name:
+                self._send_recording(body=body)
+                return
+            file = app.get(rest or "index.html")
+            if file is None:
+                self.send_error(HTTPStatus.NOT_FOUND)
+                return
+            self.send_response(HTTPStatus.OK)
+            self.send_header("Content-Type", file.content_type)
+            self.send_header("Content-Length", str(len(file.body)))
+            self.send_header("rerun-final-length", str(len(file.body)))  # the page's load progress
+            self._common_headers()
+            self.end_headers()
+            if body:
+                with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+                    self.wfile.write(file.body)
+
+        def _send_recording(self, *, body: bool) -> None:
+            # Opened anew for each request (a refreshed review is seen on reload); never a
+            # FIFO or a device put there since (O_NONBLOCK: opening one does not wait).
+            try:
+                fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+            except OSError:
+                self.send_error(HTTPStatus.NOT_FOUND, "the recording is gone")
+                return
+            with os.fdopen(fd, "rb") as handle:
+                info = os.fstat(fd)
+                if not stat.S_ISREG(info.st_mode):
+                    self.send_error(HTTPStatus.NOT_FOUND, "the recording is not a regular file")
+                    return
+                self.send_response(HTTPStatus.OK)
+                self.send_header("Content-Type", "application/octet-stream")
+                self.send_header("Content-Length", str(info.st_size))
                 self._common_headers()
                 self.end_headers()
-                self.wfile.write(page)
-                return
-            self._pass_through()
+                if body:
+                    with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+                        left = info.st_size
+                        while left > 0 and (block := handle.read(min(_CHUNK, left))):
+                            self.wfile.write(block)
+                            left -= len(block)
 
         def _common_headers(self) -> None:
             self.send_header("Content-Security-Policy", CSP)
             self.send_header("Cache-Control", "no-store")
-
-        def _pass_through(self) -> None:
-            try:
-                upstream_response = urllib.request.urlopen(upstream + self.path, timeout=30)
-            except urllib.error.HTTPError as exc:
-                upstream_response = exc
-            except OSError:
-                self.send_error(502, "the Rerun server is not answering")
-                return
-            with upstream_response as response:
-                self.send_response(response.status)
-                for name in PASSED_HEADERS:
-                    if response.headers.get(name):
-                        self.send_header(name, response.headers[name])
-                self._common_headers()
-                if not response.headers.get("content-length"):
-                    self.send_header("Connection", "close")
-                    self.close_connection = True
-                self.end_headers()
-                with contextlib.suppress(BrokenPipeError, ConnectionResetError):
-                    while block := response.read(_CHUNK):
-                        self.wfile.write(block)
+            self.send_header("Referrer-Policy", "no-referrer")  # the secret is in the URL
+            self.send_header("X-Content-Type-Options", "nosniff")
 
         def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 (http.server's name)
             pass
 
-    server = ThreadingHTTPServer((LOOPBACK, port), Handler)
-    server.daemon_threads = True
+    server = PageServer((LOOPBACK, port), Handler)
+    bound = server.server_address[1]
+    hosts.update(f"{name}:{bound}" for name in SERVED_HOSTS)
     threading.Thread(target=server.serve_forever, name="review page server", daemon=True).start()
     return server
