@@ -390,6 +390,9 @@ def start_page_server(app: dict[str, AppFile], path: Path, *, secret: str,
             self._answer(body=False)
 
         def _answer(self, *, body: bool) -> None:
+            if self.headers.defects:  # e.g. a line that is no header: what else it meant is unknown
+                self.send_error(HTTPStatus.BAD_REQUEST, "malformed headers")
+                return
             named = self.headers.get_all("Host") or []
             if len(named) != 1 or named[0].strip().lower() not in hosts:
                 self.send_error(HTTPStatus.MISDIRECTED_REQUEST, "not this server's Host")
