@@ -11,11 +11,11 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 import urllib.request
 from collections import defaultdict
 from dataclasses import dataclass, replace
 from pathlib import Path
+from urllib.parse import quote, urlsplit
 
 import av
 import numpy as np
@@ -652,23 +652,29 @@ def test_loopback_page_drops_external_links_and_guards_fetch() -> None:
 
 
 @needs_proc
-def test_serve_binds_loopback_only_and_passes_rerun_files(written: ReviewResult) -> None:
+def test_serve_binds_loopback_only_and_serves_the_viewer_app(written: ReviewResult) -> None:
     with viewer.serve(written.path, timeout=30) as served:
-        assert served.url.startswith("http://127.0.0.1:")
-        assert "rerun%2Bhttp%3A%2F%2F127.0.0.1%3A" in served.url  # the recording over loopback too
+        assert served.url.startswith(f"http://127.0.0.1:{served.port}/")
+        secret = served.url.split("/")[3]
+        data = f"http://127.0.0.1:{served.port}/{secret}/review.rrd"
+        assert f"?url={quote(data, safe='')}&" in served.url  # the recording from the same server
         with urllib.request.urlopen(served.url, timeout=10) as response:
             page = response.read().decode()
             assert response.status == 200 and response.headers["Content-Security-Policy"] == viewer.CSP
         assert viewer.FETCH_GUARD in page and "fonts.googleapis.com" not in page
-        rerun_origin = served.rerun_url.split("?")[0].rstrip("/")
-        ours = urllib.request.urlopen(served.url.split("?")[0] + "re_viewer.js", timeout=10).read()
-        theirs = urllib.request.urlopen(rerun_origin + "/re_viewer.js", timeout=10).read()
-        assert ours == theirs and len(ours) > 1000
-        server = [served.process.pid, *descendants(served.process.pid)]
-        sockets = listening(server) + listening([os.getpid()])  # Rerun's ports and our page's
-        assert len(sockets) >= 3 and all(s.startswith("127.0.0.1:") for s in sockets), sockets
-    assert served.process.poll() is not None
-    assert not [pid for pid in server if alive(pid)]
+        assert "re_viewer.js" in page
+        base = f"http://127.0.0.1:{served.port}/{secret}/"
+        script = urllib.request.urlopen(base + "re_viewer.js", timeout=10).read()
+        assert b"wasm_bindgen" in script and len(script) > 1000
+        with urllib.request.urlopen(base + "re_viewer_bg.wasm", timeout=30) as response:
+            wasm = response.read()
+            assert wasm.startswith(b"\0asm") and response.headers["rerun-final-length"] == str(len(wasm))
+        assert urllib.request.urlopen(data, timeout=10).read() == written.path.read_bytes()
+        # One port, ours, on loopback; no other process (Rerun's was stopped once the app was read).
+        assert listening([os.getpid()]) == [f"127.0.0.1:{served.port}"]
+        assert not [pid for pid in descendants(os.getpid()) if alive(pid)]
+    with pytest.raises(OSError):
+        urllib.request.urlopen(served.url, timeout=10)  # stopped: the port is closed
 
 
 # --------------------------------------------------------------------------- pipeline review --serve
@@ -720,14 +726,11 @@ def test_serve_only_serves_and_stops_everything(served_session: tuple[Path, Path
         assert f"`{refresh}`" in printed  # the command that refreshes it
         with urllib.request.urlopen(url, timeout=10) as response:
             assert response.status == 200
-        started = descendants(process.pid)
-        assert started  # Rerun's server
-        sockets = listening([process.pid, *started])
-        assert len(sockets) >= 3 and all(s.startswith("127.0.0.1:") for s in sockets), sockets
+        assert descendants(process.pid) == []  # Rerun's process lived only while its app was read
+        assert listening([process.pid]) == [f"127.0.0.1:{urlsplit(url).port}"]  # one port, ours
         process.send_signal(stop)
         assert process.wait(timeout=20) == 0
         assert "stopped" in process.stdout.read()  # type: ignore[union-attr]
-        assert not [pid for pid in started if alive(pid)]
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(process.pid, signal.SIGKILL)
@@ -739,12 +742,10 @@ def test_ctrl_c_the_moment_the_url_is_out_stops_cleanly(served_session: tuple[Pa
     """The signal handlers are in place before the server starts: Ctrl-C sent as soon as the
     URL is printed (as a person or a script may) is a clean stop, not a traceback."""
     process, _url, _lines = start_serving(*served_session)
-    started = descendants(process.pid)
     try:
         os.killpg(process.pid, signal.SIGINT)  # what Ctrl-C in the terminal sends: the whole group
         assert process.wait(timeout=30) == 0
         assert "stopped (SIGINT)" in process.stdout.read()  # type: ignore[union-attr]
-        assert started and not [pid for pid in started if alive(pid)]
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(process.pid, signal.SIGKILL)
@@ -782,17 +783,19 @@ def test_study_serve_only_serves(tables: dict[str, pd.DataFrame], tmp_path: Path
 
 
 @needs_proc
-def test_killed_cli_takes_its_server_along(served_session: tuple[Path, Path]) -> None:
-    process, _url, _lines = start_serving(*served_session)
-    started = descendants(process.pid)
+def test_killed_cli_leaves_no_port_open(served_session: tuple[Path, Path]) -> None:
+    """A `kill -9` of the command while it serves: nothing of its group is left, so no port.
+    (Rerun's process, killed with the command while the app is read: tests/test_review_serving.py,
+    test_the_rerun_process_serves_only_the_app_briefly_and_dies_with_the_command.)"""
+    process, url, _lines = start_serving(*served_session)
     try:
-        assert started
-        process.kill()  # SIGKILL: no handler runs; the kernel tells the server (PR_SET_PDEATHSIG)
+        assert descendants(process.pid) == []
+        process.kill()  # SIGKILL: no handler runs
         process.wait(timeout=10)
-        deadline = time.monotonic() + 10
-        while [p for p in started if alive(p)] and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not [pid for pid in started if alive(pid)]
+        with pytest.raises(ProcessLookupError):
+            os.killpg(process.pid, 0)  # its session's group (start_new_session): empty
+        with pytest.raises(OSError):
+            urllib.request.urlopen(url, timeout=10)
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(process.pid, signal.SIGKILL)
