@@ -265,6 +265,9 @@ VIDEO = "{root}/vid/P01/canonical.mp4"
 STUDY = "{root}/study.toml"
 ACTUAL_MCAP = ("vid/out/P01/actual.mcap",)
 BOTH_MCAPS = ("vid/out/P01/actual.mcap", "vid/out/P01/canonical.mcap")
+SERVED_RRD = "{root}/vid/out/P01/review.rrd"
+NOT_SERVED = re.escape("not a regular file (a folder, FIFO or device is not served)")
+NOT_RRD = re.escape("not a Rerun recording (it does not start with RRF2)")
 NAME_RULE = re.escape("expected letters, digits, '_' or '-', starting with a letter or digit, "
                       "at most 64 characters (it becomes part of a file name)")
 e = re.escape
@@ -599,6 +602,17 @@ CASES = [
     # ---- issue 17: writes
     # ---- issue 17: ownership
     # ---- issue 17: serve
+    # `--serve` only reads what it serves: anything but a readable .rrd is refused before a port opens
+    Case("serve-review-is-a-folder", stage("review", "vid", "--serve"), 2, SERVED_RRD, None,
+         NOT_SERVED, setup=lambda root: (root / "vid/out/P01/review.rrd").mkdir(parents=True)),
+    Case("serve-review-not-a-recording", stage("review", "vid", "--serve"), 2, SERVED_RRD, None,
+         NOT_RRD, setup=write("vid/out/P01/review.rrd", "a user's notes, not a recording\n")),
+    Case("serve-review-empty", stage("review", "vid", "--serve"), 2, SERVED_RRD, None, NOT_RRD,
+         setup=write("vid/out/P01/review.rrd", b"")),
+    Case("serve-review-an-mcap", stage("review", "later", "--serve"), 2, "{root}/later/out/P01/review.rrd",
+         None, NOT_RRD, setup=copy("later/out/P01/canonical.mcap", "later/out/P01/review.rrd")),
+    Case("serve-study-review-not-a-recording", ("review", "--study", "{root}/st", "--serve"), 2,
+         "{root}/st/study/study.rrd", None, NOT_RRD, setup=write("st/study/study.rrd", random_bytes())),
     # ---- issue 17: inputs
     # ---- issue 17: signals
     # ---- issue 17: one line
