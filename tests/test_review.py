@@ -15,7 +15,7 @@ import urllib.request
 from collections import defaultdict
 from dataclasses import dataclass, replace
 from pathlib import Path
-from urllib.parse import quote, urlsplit
+from urllib.parse import urlsplit
 
 import av
 import numpy as np
@@ -649,6 +649,11 @@ def test_loopback_page_drops_external_links_and_guards_fetch() -> None:
     page = viewer.loopback_page(html)
     assert "googleapis" not in page and 'href="favicon.ico"' in page
     assert page.index("window.fetch = ") < page.index("re_viewer.js")  # the guard runs first
+    loading = viewer.loopback_page(html, "review.rrd")
+    assert loading.index("window.fetch = ") < loading.index('const name = "review.rrd";') < loading.index(
+        "re_viewer.js")  # the loader is in place before the viewer sets window._handle
+    odd = viewer.loopback_page(html, "a</script><script>alert(1)</script>.rrd")
+    assert odd.count("</script>") == loading.count("</script>")  # a name cannot end the script
 
 
 @needs_proc
@@ -656,12 +661,13 @@ def test_serve_binds_loopback_only_and_serves_the_viewer_app(written: ReviewResu
     with viewer.serve(written.path, timeout=30) as served:
         assert served.url.startswith(f"http://127.0.0.1:{served.port}/")
         secret = served.url.split("/")[3]
-        data = f"http://127.0.0.1:{served.port}/{secret}/review.rrd"
-        assert f"?url={quote(data, safe='')}&" in served.url  # the recording from the same server
+        data = f"http://127.0.0.1:{served.port}/{secret}/{written.path.name}"
         with urllib.request.urlopen(served.url, timeout=10) as response:
             page = response.read().decode()
             assert response.status == 200 and response.headers["Content-Security-Policy"] == viewer.CSP
         assert viewer.FETCH_GUARD in page and "fonts.googleapis.com" not in page
+        # the page loads the recording from beside itself (under the secret), after the guard
+        assert page.index(viewer.FETCH_GUARD) < page.index(viewer.recording_loader(written.path.name))
         assert "re_viewer.js" in page
         base = f"http://127.0.0.1:{served.port}/{secret}/"
         script = urllib.request.urlopen(base + "re_viewer.js", timeout=10).read()

@@ -26,7 +26,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from urllib.parse import unquote, urlsplit
+from urllib.parse import urlsplit
 
 import pytest
 import rerun as rr
@@ -107,7 +107,7 @@ class Serving:
         parts = urlsplit(self.url)
         self.port = parts.port
         self.secret = parts.path.strip("/")
-        self.data_url = unquote(parts.query.split("url=", 1)[1].split("&", 1)[0])
+        self.data_url = f"http://127.0.0.1:{self.port}/{self.secret}/review.rrd"  # what the page fetches
 
     @staticmethod
     def _drain(stream: object, put: object) -> None:
@@ -322,11 +322,12 @@ def test_malformed_requests_get_an_error_never_a_traceback(serving: Serving) -> 
 def test_an_unforeseen_failure_is_one_line_in_the_log(recording: Path,
                                                       capfd: pytest.CaptureFixture[str]) -> None:
     """Whatever goes wrong inside a request is one line in the log, not a traceback."""
-    broken = {"index.html": viewer.AppFile("text/html", None)}  # type: ignore[arg-type]
+    broken = {"index.html": viewer.AppFile("text/html", b"<html><head></head></html>"),
+              "re_viewer.js": viewer.AppFile("text/javascript", None)}  # type: ignore[arg-type]
     server = viewer.start_page_server(broken, recording, secret="s3cret")
     try:
         port = server.server_address[1]
-        get(port, "/s3cret/", f"127.0.0.1:{port}")
+        get(port, "/s3cret/re_viewer.js", f"127.0.0.1:{port}")
         deadline = time.monotonic() + 20
         err = ""
         while "review page server:" not in err and time.monotonic() < deadline:

@@ -4,14 +4,20 @@
 request carrying the per-serve secret (a random token, the first segment of every path:
 `/TOKEN/...`, compared in constant time) and a `Host` of 127.0.0.1 or localhost with its own
 port (else 421: a DNS-rebinding page is refused). Under the token it serves Rerun's web
-viewer app and the one `.rrd` (`/TOKEN/review.rrd`), which the viewer loads over HTTP
-(`?url=`). Rerun 0.41's own servers check neither a token nor `Host` (its gRPC port hands the
+viewer app and the one `.rrd` (`/TOKEN/review.rrd`), which the page fetches from there and
+hands to the viewer. Rerun 0.41's own servers check neither a token nor `Host` (its gRPC port hands the
 whole recording to any local user), so none of them stays open: the viewer app's files are
 taken once, at start, from a short-lived `rerun --serve-web` given an HTTP URL (with a URL it
 starts no gRPC server; its one port serves only the app, never data, and it is stopped before
 the URL is printed), and kept in memory.
 
-The page is Rerun's with three changes, so that nothing the browser does leaves loopback:
+The page is Rerun's with four changes; the last three keep everything the browser does on
+loopback:
+
+- once the viewer has started, a script fetches the recording (relative to the page, so under
+  the token) and gives it to the viewer as a JS channel (`open_channel`,
+  `send_rrd_to_channel`): the viewer then follows it to its end, as it did over gRPC (an
+  `?url=` of an .rrd over HTTP would play it from the start instead);
 
 - the Google Fonts links are removed (the viewer draws its own fonts);
 - a script wraps `window.fetch` before the viewer loads: a request to any host other than
@@ -30,6 +36,7 @@ from __future__ import annotations
 
 import contextlib
 import hmac
+import json
 import os
 import queue
 import re
@@ -49,7 +56,7 @@ from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote, urlsplit
+from urllib.parse import unquote, urlsplit
 
 from pipeline.io.processes import HELD_SIGNALS, die_with_parent_preexec, handlers_set
 from pipeline.model.errors import InputError
@@ -83,6 +90,33 @@ FETCH_GUARD = """<script>
 </script>
 """
 # Everything the viewer needs comes from this one origin; no other port, not even on loopback.
+# Rerun's page sets window._handle once the viewer runs: then the recording is fetched (relative
+# to the page: under the secret) and sent as a JS channel, which the viewer follows to its end.
+RECORDING_LOADER = """<script>
+/* pipeline review: load the recording into the viewer once it has started */
+(() => {
+  const name = NAME;
+  let started;
+  Object.defineProperty(window, "_handle", {
+    configurable: true,
+    get: () => started,
+    set: (handle) => {
+      started = handle;
+      fetch(new URL(encodeURIComponent(name), window.location.href))
+        .then((response) => {
+          if (!response.ok) throw new Error(response.status + " " + response.statusText);
+          return response.arrayBuffer();
+        })
+        .then((data) => {
+          handle.open_channel("pipeline-review", name);
+          handle.send_rrd_to_channel("pipeline-review", new Uint8Array(data));
+        })
+        .catch((error) => console.error("pipeline review: could not load " + name + ": " + error));
+    },
+  });
+})();
+</script>
+"""
 CSP = "default-src 'self' 'unsafe-inline' 'unsafe-eval' 'wasm-unsafe-eval' blob: data:"
 
 
@@ -156,9 +190,6 @@ class ServedViewer:
     def port(self) -> int:
         return urlsplit(self.url).port or 0
 
-    def serving(self) -> bool:
-        return self.page is not None
-
     def stop(self) -> None:
         """Close the page server's port (a download under way ends with the process)."""
         if self.page is not None:
@@ -184,8 +215,7 @@ def serve(path: Path, *, port: int = 0, timeout: float = 30.0,
     secret = secrets.token_urlsafe(32)
     page = start_page_server(app, path, secret=secret, port=port)
     origin = f"http://{LOOPBACK}:{page.server_address[1]}"
-    data = quote(f"{origin}/{secret}/{quote(path.name)}", safe="")
-    url = f"{origin}/{secret}/?url={data}&hide_welcome_screen&persist=0&notebook=0"
+    url = f"{origin}/{secret}/?hide_welcome_screen&persist=0&notebook=0"
     return ServedViewer(url, page, path)
 
 
@@ -276,8 +306,6 @@ def _read_app(origin: str) -> dict[str, AppFile]:
                 raise InputError(None, None, f"the Rerun web viewer has no {name}") from None
         except OSError as exc:
             raise InputError(None, None, f"the Rerun web viewer did not serve {name} ({exc})") from None
-    app["index.html"] = AppFile("text/html; charset=utf-8",
-                                loopback_page(app["index.html"].body.decode("utf-8")).encode("utf-8"))
     return app
 
 
@@ -352,13 +380,22 @@ def _app_origin(url: str) -> str:
 # --------------------------------------------------------------------------- the page server
 
 
-def loopback_page(html: str) -> str:
-    """Rerun's page without external links, with the fetch guard before anything else runs."""
+def loopback_page(html: str, recording: str | None = None) -> str:
+    """Rerun's page without external links, with the fetch guard before anything else runs
+    (and, given the recording's file name, the script that loads it)."""
     html = re.sub(r"<link\b[^>]*\bhref=\"https?://(?!127\.0\.0\.1|localhost)[^\"]*\"[^>]*>", "", html,
                   flags=re.S)
     head = re.search(r"<head[^>]*>", html)
     at = head.end() if head else 0
-    return html[:at] + "\n" + FETCH_GUARD + html[at:]
+    loader = "" if recording is None else recording_loader(recording)
+    return html[:at] + "\n" + FETCH_GUARD + loader + html[at:]
+
+
+def recording_loader(name: str) -> str:
+    """The script that hands the recording to the viewer once Rerun's page has started it
+    (the page sets `window._handle` then)."""
+    literal = json.dumps(name).replace("<", "\\u003c")  # no `</script>` inside the script
+    return RECORDING_LOADER.replace("NAME", literal)
 
 
 class PageServer(ThreadingHTTPServer):
@@ -377,7 +414,9 @@ def start_page_server(app: dict[str, AppFile], path: Path, *, secret: str,
     """Serve `app` and the recording at `path` on 127.0.0.1, to requests for `/SECRET/...`
     with a Host of this server (127.0.0.1 or localhost and its port) only."""
     key = secret.encode("ascii")
-    rrd_name = quote(path.name)
+    page = AppFile("text/html; charset=utf-8",
+                   loopback_page(app["index.html"].body.decode("utf-8"), path.name).encode("utf-8"))
+    files = {**app, "index.html": page}
     hosts: set[str] = set()
 
     class Handler(BaseHTTPRequestHandler):
@@ -411,10 +450,10 @@ def start_page_server(app: dict[str, AppFile], path: Path, *, secret: str,
                 self.send_header("Content-Length", "0")
                 self.end_headers()
                 return
-            if rest == rrd_name:
+            if unquote(rest) == path.name:
                 self._send_recording(body=body)
                 return
-            file = app.get(rest or "index.html")
+            file = files.get(rest or "index.html")
             if file is None:
                 self.send_error(HTTPStatus.NOT_FOUND)
                 return
