@@ -2,14 +2,14 @@
 
 `serve` opens exactly one port: a page server of ours on 127.0.0.1 that answers only a
 request carrying the per-serve secret (a random token, the first segment of every path:
-`/TOKEN/...`, compared in constant time) and a `Host` of 127.0.0.1 or localhost with its own
-port (else 421: a DNS-rebinding page is refused). Under the token it serves Rerun's web
-viewer app and the one `.rrd` (`/TOKEN/review.rrd`), which the page fetches from there and
-hands to the viewer. Rerun 0.41's own servers check neither a token nor `Host` (its gRPC port hands the
-whole recording to any local user), so none of them stays open: the viewer app's files are
-taken once, at start, from a short-lived `rerun --serve-web` given an HTTP URL (with a URL it
-starts no gRPC server; its one port serves only the app, never data, and it is stopped before
-the URL is printed), and kept in memory.
+`/TOKEN/...`, compared in constant time; else 403) and a `Host` of 127.0.0.1 or localhost
+with its own port (else 421: a DNS-rebinding page is refused). Under the token it serves
+Rerun's web viewer app and the one `.rrd` (`/TOKEN/review.rrd`). Rerun 0.41's own servers
+check neither a token nor `Host` (its gRPC port hands the whole recording to any local user),
+so none of them stays open: the viewer app's files are taken once, at start, from a
+short-lived `rerun --serve-web` given an HTTP URL (with a URL it starts no gRPC server; its
+one port serves only the app, never data, and it is stopped before the URL is printed), and
+kept in memory.
 
 The page is Rerun's with four changes; the last three keep everything the browser does on
 loopback:
@@ -18,7 +18,6 @@ loopback:
   the token) and gives it to the viewer as a JS channel (`open_channel`,
   `send_rrd_to_channel`): the viewer then follows it to its end, as it did over gRPC (an
   `?url=` of an .rrd over HTTP would play it from the start instead);
-
 - the Google Fonts links are removed (the viewer draws its own fonts);
 - a script wraps `window.fetch` before the viewer loads: a request to any host other than
   127.0.0.1 / localhost is answered locally with 403 and never sent. Rerun 0.41's web viewer
@@ -171,8 +170,6 @@ def stale_inputs(output: Path, inputs: Iterable[Path]) -> list[Path]:
     return [p for p in inputs if Path(p).is_file() and Path(p).stat().st_mtime_ns > made]
 
 
-
-
 # --------------------------------------------------------------------------- serving
 
 
@@ -229,8 +226,8 @@ def check_recording(path: Path) -> None:
         raise InputError(path, None, f"cannot read it ({exc.strerror})") from None
     if not stat.S_ISREG(info.st_mode):
         raise InputError(path, None, "not a regular file (a folder, FIFO or device is not served)")
-    try:
-        with path.open("rb") as handle:
+    try:  # O_NONBLOCK: should a FIFO have been put there since, opening it does not wait
+        with os.fdopen(os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)), "rb") as handle:
             head = handle.read(len(RRD_MAGIC))
     except OSError as exc:
         raise InputError(path, None, f"cannot read it ({exc.strerror})") from None
