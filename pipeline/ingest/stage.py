@@ -36,6 +36,7 @@ from pipeline.io.faults import checkpoint
 from pipeline.io.layout import CALIBRATION_TOPIC, PROVENANCE_METADATA, RECORDING_METADATA, VIDEO_TOPIC
 from pipeline.io.provenance import sha256_file
 from pipeline.model.errors import InputError
+from pipeline.model.inputs import require_regular
 from pipeline.model.session import Intrinsics
 
 FRAME_ID = "overhead"
@@ -97,6 +98,17 @@ class _Plan:
     damage: _Damage | None = None  # remux: what was dropped
     clip_ns: tuple[int, int] | None = None  # [in, out) in ns from the video's first frame
     head_transcoded: int = 0  # clip: frames re-encoded from the in-point to the next keyframe
+    image_gaps: list[tuple[int, int]] | None = None  # image folder: missing frame numbers
+    restamped: list[_Restamp] | None = None  # frames whose timestamps went back or repeated
+
+
+@dataclass(frozen=True)
+class _Restamp:
+    """A run of frames (write order, inclusive) re-stamped between their neighbours' times."""
+
+    first: int
+    last: int
+    back_s: float  # how far the first of them went back (0: a repeated timestamp)
 
 
 class _NeedsTranscode(Exception):
@@ -123,6 +135,7 @@ def ingest_recording(source: Path, out_path: Path, *, participant: str, task: st
     source, out_path = Path(source), Path(out_path)
     if not source.exists():
         raise InputError(source, None, "file not found (expected a video file or image folder)")
+    require_regular(source, folder_ok=True)  # FFmpeg would block on a FIFO, read /dev/zero forever
     warnings: list[str] = []
     with atomic_path(out_path) as tmp:
         if source.is_dir():
@@ -279,8 +292,8 @@ def _remux_frames(source: Path, container: av.container.InputContainer, plan: _P
                           warnings)
             return
         if ticks < last:
-            raise _NeedsTranscode("packets are reordered (B-frames), not playable in "
-                                  "Foxglove/Rerun")
+            raise _NeedsTranscode("packets are reordered (B-frames, or timestamps that go back), "
+                                  "not playable in Foxglove/Rerun")
         last = ticks
         first = ticks if first is None else first
         t_ns = _ns(ticks - first, time_base)
@@ -485,24 +498,41 @@ def _image_source(folder: Path, fps: float, salvage: bool, warnings: list[str],
                   clip: tuple[float, float] | None) -> tuple[_Plan, Iterator[_Frame]]:
     if not (math.isfinite(fps) and fps > 0):
         raise InputError(folder, None, f"image frame rate must be positive, got {fps}")
-    files = numbered_images(folder)
+    numbered = numbered_image_frames(folder)
+    files = [path for _, path in numbered]
     first = cv2.imread(str(files[0]), cv2.IMREAD_COLOR)
     if first is None:
         raise InputError(files[0], "frame 0", "unreadable image (expected png/jpg)")
     height, width = first.shape[:2]
+    # The number gives the time (frame n at (n - first) / fps): a gap keeps the later frames
+    # where they were taken, and is reported, rather than pulling them early.
+    span = numbered[-1][0] - numbered[0][0] + 1
+    gaps = image_gaps([n for n, _ in numbered])
+    if gaps:
+        missing = sum(b - a + 1 for a, b in gaps)
+        warnings.append(f"{folder.name}: {missing} frame{'s' * (missing != 1)} missing "
+                        f"({_frame_ranges(gaps)}): later frames keep their times (frame n at n / fps)")
     plan = _Plan(source=folder, source_codec=f"images/{files[0].suffix.lower().lstrip('.')}",
                  codec="h264", width=width, height=height, expected_frames=len(files),
-                 expected_duration_s=len(files) / fps, bytes_per_s=_source_bytes(folder) /
-                 max(len(files) / fps, 1e-9), transcode_reason="image sequence",
-                 salvage=salvage)
+                 expected_duration_s=span / fps, bytes_per_s=_source_bytes(folder) /
+                 max(span / fps, 1e-9), transcode_reason="image sequence",
+                 salvage=salvage, image_gaps=gaps)
     _apply_clip(plan, clip)
-    frames = _in_clip(_read_images(files, width, height, fps, salvage, warnings), plan.clip_ns)
+    frames = _in_clip(_read_images(numbered, width, height, fps, salvage, warnings), plan.clip_ns)
     return plan, _encode_h264(frames, plan, fps)
 
 
 def numbered_images(folder: Path) -> list[Path]:
     """png/jpg files in `folder`, sorted by the last number in the name (frame_2 < frame_10)."""
-    images = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+    return [path for _, path in numbered_image_frames(folder)]
+
+
+def numbered_image_frames(folder: Path) -> list[tuple[int, Path]]:
+    """(frame number, path) of the png/jpg files in `folder`, by number; the number is the last
+    one in the name, and two images with one number are refused (they would share a time)."""
+    images = [p for p in folder.iterdir() if not p.is_dir() and p.suffix.lower() in IMAGE_SUFFIXES]
+    for path in images:
+        require_regular(path)  # a FIFO named frame7.png is refused, not skipped or waited on
     if not images:
         raise InputError(folder, None, "no images found (expected numbered .png/.jpg files)")
     keyed = []
@@ -511,19 +541,33 @@ def numbered_images(folder: Path) -> list[Path]:
         if not numbers:
             raise InputError(path, None, "image name has no frame number")
         keyed.append((int(numbers[-1]), path.name, path))
-    return [path for *_, path in sorted(keyed)]
+    keyed.sort()
+    for (n, a, _), (m, b, _) in zip(keyed, keyed[1:], strict=False):
+        if n == m:
+            raise InputError(folder, f"frame {n}", f"two images have this frame number ({a}, {b})")
+    return [(n, path) for n, _, path in keyed]
 
 
-def _read_images(files: list[Path], width: int, height: int, fps: float, salvage: bool,
-                 warnings: list[str]) -> Iterator[tuple[int, av.VideoFrame]]:
-    for index, path in enumerate(files):
+def image_gaps(numbers: list[int]) -> list[tuple[int, int]]:
+    """Missing frame numbers between the first and the last, as inclusive (first, last) ranges."""
+    return [(a + 1, b - 1) for a, b in zip(numbers, numbers[1:], strict=False) if b - a > 1]
+
+
+def _frame_ranges(ranges: list[tuple[int, int]]) -> str:
+    return ", ".join(f"frame {a}" if a == b else f"frames {a}-{b}" for a, b in ranges)
+
+
+def _read_images(numbered: list[tuple[int, Path]], width: int, height: int, fps: float,
+                 salvage: bool, warnings: list[str]) -> Iterator[tuple[int, av.VideoFrame]]:
+    origin = numbered[0][0]
+    for number, path in numbered:
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None or bgr.shape[:2] != (height, width):
             problem = ("unreadable image" if bgr is None
                        else f"image is {bgr.shape[1]}x{bgr.shape[0]}, expected {width}x{height}")
-            _fail_or_warn(path, f"frame {index}", problem, salvage, warnings)
+            _fail_or_warn(path, f"frame {number - origin}", problem, salvage, warnings)
             return
-        yield round(index * NS / fps), av.VideoFrame.from_ndarray(bgr, format="bgr24")
+        yield round((number - origin) * NS / fps), av.VideoFrame.from_ndarray(bgr, format="bgr24")
 
 
 # --------------------------------------------------------------------------- MCAP writing
@@ -541,6 +585,7 @@ def _write_mcap(tmp: Path, plan: _Plan, frames: Iterator[_Frame], *, participant
                 warnings: list[str], progress: Progress | None,
                 extra: dict[str, dict[str, str]] | None = None) -> _WriteStats:
     """Stream frames into an MCAP at `tmp`, flushing a chunk about every second of video."""
+    frames = _in_order(frames, plan, warnings)
     with open(tmp, "wb") as handle:
         writer = Writer(handle, chunk_size=_chunk_bytes(plan), compression=CompressionType.ZSTD)
         writer.start(profile="", library=f"assembly-pipeline {__version__}")
@@ -585,6 +630,84 @@ def _write_mcap(tmp: Path, plan: _Plan, frames: Iterator[_Frame], *, participant
     return _WriteStats(count, duration_s, salvaged)
 
 
+MAX_HELD_FRAMES = 600  # how long a run of backward timestamps may be and still be repaired
+
+
+def _in_order(frames: Iterator[_Frame], plan: _Plan, warnings: list[str]) -> Iterator[_Frame]:
+    """Frames (in the order they are presented) with strictly increasing times.
+
+    A frame whose time is not after the last one written (a timestamp that went back, or
+    repeated), and a lone frame stamped later than the frame after it, is held and re-stamped
+    evenly between the frames around it once time moves on: frames 40-49 stamped 1.2 s early
+    come back to where 39 and 50 put them. A run whose neighbours leave less than half a
+    frame gap for each of its frames (a forward jump, not a backward one) cannot be placed
+    honestly, and neither can one longer than MAX_HELD_FRAMES: an InputError naming the frame.
+    Each repair is a warning and the `restamped_frames` metadata."""
+    plan.restamped = []
+    held: list[tuple[int, _Frame]] = []  # (index, frame) waiting for time to move past them
+    recent: deque[int] = deque(maxlen=32)  # the last in-order frame gaps
+    nominal = round(NS / _nominal_fps(plan))
+    last: int | None = None  # time of the last frame written
+    ahead: tuple[int, _Frame] | None = None  # one frame of lookahead (a lone frame stamped late)
+
+    def typical() -> int:
+        return int(statistics.median(recent)) if recent else nominal
+
+    def release(until: int | None) -> Iterator[_Frame]:
+        """The held run, spread evenly from `last` to `until` (None: the end, a typical gap apart)."""
+        assert last is not None
+        step = typical() if until is None else (until - last) / (len(held) + 1)
+        first, frame = held[0]
+        if step < typical() / 2:
+            raise InputError(plan.source, f"frame {first} ({frame.t_ns / NS:.3f} s)",
+                             f"timestamps go back {max(0, last - frame.t_ns) / NS:.3f} s after "
+                             f"{last / NS:.3f} s and leave no room to re-stamp {len(held)} frames "
+                             f"in order (the video's timestamps are damaged)")
+        plan.restamped.append(_Restamp(first, held[-1][0], (last - frame.t_ns) / NS))
+        for k, (_, one) in enumerate(held, start=1):
+            one.t_ns = last + round(k * step)
+            yield one
+        held.clear()
+
+    def place(index: int, frame: _Frame) -> Iterator[_Frame]:
+        nonlocal last
+        if last is not None and frame.t_ns <= last:
+            held.append((index, frame))
+            if len(held) > MAX_HELD_FRAMES:
+                first, one = held[0]
+                raise InputError(plan.source, f"frame {first} ({one.t_ns / NS:.3f} s)",
+                                 f"timestamps go back {(last - one.t_ns) / NS:.3f} s and stay "
+                                 f"behind for more than {MAX_HELD_FRAMES} frames")
+            return
+        if held:
+            yield from release(frame.t_ns)
+        elif last is not None:
+            recent.append(frame.t_ns - last)
+        last = frame.t_ns
+        yield frame
+
+    for index, frame in enumerate(frames):
+        if ahead is not None:
+            before, candidate = ahead
+            if (last is not None and not held and last < frame.t_ns < candidate.t_ns
+                    and candidate.t_ns - last > 2 * typical()):
+                held.append(ahead)  # a lone frame stamped too late: placed between its neighbours
+            else:
+                yield from place(before, candidate)
+        ahead = (index, frame)
+    if ahead is not None:
+        yield from place(*ahead)
+    if held:
+        yield from release(None)
+    if plan.restamped:
+        for run in plan.restamped:
+            span = f"frame {run.first}" if run.first == run.last else f"frames {run.first}-{run.last}"
+            how = (f"went back {run.back_s:.3f} s" if run.back_s > 0
+                   else "repeated" if run.back_s == 0 else f"ran {-run.back_s:.3f} s ahead")
+            warnings.append(f"{plan.source.name}: {span}: timestamps {how}; re-stamped in order "
+                            f"between the frames around them")
+
+
 def _chunk_bytes(plan: _Plan) -> int:
     """About one second of video per chunk (the time-based flush is the primary bound)."""
     return int(min(MAX_CHUNK_BYTES, max(MIN_CHUNK_BYTES, plan.bytes_per_s)))
@@ -597,6 +720,8 @@ def _typical_gap(gaps: list[int]) -> int:
 def _jumps(plan: _Plan, first_t: int, gaps: list[int]) -> list[str]:
     """Timestamp jumps of more than JUMP_FRAMES typical frame gaps (and JUMP_MIN_S), not already
     reported as damage: some demuxers (Matroska) skip damaged blocks without an error."""
+    if plan.image_gaps is not None:
+        return []  # an image folder's gaps are known by number, and reported as such
     typical = _typical_gap(gaps)
     dropped = plan.damage.ranges if plan.damage else []
     out, t = [], first_t
@@ -663,6 +788,11 @@ def _metadata(plan: _Plan, participant: str, task: str, frames: int, duration_s:
         # video_time 0: the wall-clock time of the first frame written (a clip's in-point)
         "t0_ns": str(start_time_ns + first_t),
         **_damage_metadata(plan.damage), **_clip_metadata(plan, first_t),
+        # image folder: frame numbers with no image, [first, last] inclusive
+        **({"missing_frames": json.dumps([list(g) for g in plan.image_gaps])} if plan.image_gaps else {}),
+        # frames (write order, [first, last]) whose timestamps went back or repeated, re-stamped
+        **({"restamped_frames": json.dumps([[r.first, r.last] for r in plan.restamped])}
+           if plan.restamped else {}),
     }
 
 

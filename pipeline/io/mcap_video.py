@@ -17,6 +17,7 @@ from zstandard import ZstdError
 
 from pipeline.io.layout import RECORDING_METADATA, VIDEO_TOPIC
 from pipeline.model.errors import InputError
+from pipeline.model.inputs import open_regular
 
 # What reading a damaged or foreign MCAP raises: the mcap reader's own errors and those of
 # the record parsing, decompression and protobuf decoding under it (found by truncating and
@@ -37,7 +38,7 @@ def unreadable(mcap_path: str | Path, exc: BaseException) -> InputError:
 
 def open_mcap(mcap_path: str | Path) -> IO[bytes]:
     try:
-        return open(mcap_path, "rb")
+        return open_regular(mcap_path)
     except OSError as exc:
         raise InputError(mcap_path, None, f"cannot read MCAP ({exc.strerror})") from None
 

@@ -10,11 +10,13 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import __version__
+from pipeline.model.inputs import open_regular
 
 
 def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    """A FIFO or device is an InputError at once (it would block or never end)."""
     digest = hashlib.sha256()
-    with open(path, "rb") as handle:
+    with open_regular(path) as handle:
         while block := handle.read(chunk):
             digest.update(block)
     return digest.hexdigest()

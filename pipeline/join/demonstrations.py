@@ -17,6 +17,7 @@ from typing import Any
 import pandas as pd
 
 from pipeline.model.errors import InputError
+from pipeline.model.inputs import open_regular_text
 from pipeline.model.study import TaskSpec
 from pipeline.model.tasks import is_feasible
 
@@ -29,7 +30,7 @@ COLUMNS = ["participant", "task", "step", "action_id", "action", "source", "t_st
 def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
     """(file line where the row starts, cells) of every non-blank row."""
     try:
-        with path.open(newline="", encoding="utf-8-sig") as handle:
+        with open_regular_text(path, newline="", encoding="utf-8-sig") as handle:
             return _numbered(csv.reader(handle))
     except OSError as exc:
         raise InputError(path, None, f"cannot read demonstrations ({exc.strerror})") from None

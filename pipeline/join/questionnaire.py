@@ -16,6 +16,7 @@ from pathlib import Path
 import pandas as pd
 
 from pipeline.model.errors import InputError
+from pipeline.model.inputs import open_regular_text
 from pipeline.model.names import check_name
 from pipeline.model.study import Study
 
@@ -73,7 +74,7 @@ def read_questionnaire(path: str | Path, study: Study, *,
     path = Path(path)
     q = study.questionnaire
     try:
-        with path.open(newline="", encoding="utf-8-sig") as handle:
+        with open_regular_text(path, newline="", encoding="utf-8-sig") as handle:
             reader = csv.reader(handle)
             header = next(reader, None)
             texts = next(reader, None)

@@ -16,6 +16,7 @@ from typing import Any
 
 from pipeline.io.schemas import validate
 from pipeline.model.errors import InputError
+from pipeline.model.inputs import not_regular, read_regular
 from pipeline.model.names import check_name
 from pipeline.model.study import Study
 
@@ -140,7 +141,7 @@ def load_session(session: str | Path, study: Study, check_files: bool = True) ->
     """Read and validate a manifest; with `check_files`, every referenced file must exist."""
     path = manifest_path(session)
     try:
-        document = tomllib.loads(path.read_text(encoding="utf-8"))
+        document = tomllib.loads(read_regular(path).decode("utf-8"))
     except OSError as exc:
         raise InputError(path, None, f"cannot read session manifest ({exc.strerror})") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
@@ -182,6 +183,15 @@ def load_session(session: str | Path, study: Study, check_files: bool = True) ->
 def require_files(session: Session) -> None:
     for key, missing in session.missing_files():
         raise InputError(session.manifest, key, f"file not found: {missing}")
+    # A FIFO or device would block or never end when read: refused here, before any stage.
+    named = [(f"recordings.{task}.{kind}", path, kind == "video")
+             for task, rec in session.recordings.items()
+             for kind, path in (("video", rec.video), ("demonstration", rec.demonstration))]
+    named.append(("questionnaire", session.questionnaire, False))
+    for key, path, folder_ok in named:
+        problem = not_regular(path, folder_ok=folder_ok) if path is not None else None
+        if problem is not None:
+            raise InputError(session.manifest, key, f"{problem}: {path}")
 
 
 def _jsonable(value: Any) -> Any:

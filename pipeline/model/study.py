@@ -13,6 +13,7 @@ from typing import Any
 from pipeline.io.schemas import validate
 from pipeline.model.detector import DetectorConfig, parse_detector
 from pipeline.model.errors import InputError
+from pipeline.model.inputs import read_regular
 from pipeline.model.names import NAME_RULE, check_name, is_name
 from pipeline.model.rig import Rig, parse_rig
 
@@ -145,7 +146,7 @@ def load_study(path: str | Path | None = None) -> Study:
     """Read and validate a study declaration; raises InputError naming the key."""
     path = Path(path) if path is not None else default_study_path()
     try:
-        data = path.read_bytes()
+        data = read_regular(path)
     except OSError as exc:
         raise InputError(path, None, f"cannot read study file ({exc.strerror})") from None
     try:

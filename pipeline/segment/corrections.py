@@ -53,6 +53,7 @@ import tomlkit.items
 
 from pipeline.io.schemas import validate
 from pipeline.model.errors import InputError
+from pipeline.model.inputs import read_regular
 from pipeline.model.study import Study, TaskSpec
 from pipeline.model.tasks import Feasibility, is_feasible
 from pipeline.segment.decode import Step, fill_inferred
@@ -95,10 +96,10 @@ class Corrections:
 def load_corrections(session_dir: Path, study: Study) -> Corrections | None:
     """The session's corrections.toml, validated against the study; None when there is none."""
     path = Path(session_dir) / FILENAME
-    if not path.is_file():
+    if not path.exists():
         return None
     try:
-        data = path.read_bytes()
+        data = read_regular(path)  # a FIFO here is refused, not taken for "no corrections"
         document = tomllib.loads(data.decode("utf-8"))
     except OSError as exc:
         raise InputError(path, None, f"cannot read corrections ({exc.strerror})") from None
