@@ -108,7 +108,8 @@ class _Restamp:
 
     first: int
     last: int
-    back_s: float  # how far the first of them went back (0: a repeated timestamp)
+    offset_s: float  # the first one's stamp minus its new time (< 0: it was early)
+    repeated: bool  # the first one repeated the time of the frame before
 
 
 class _NeedsTranscode(Exception):
@@ -663,9 +664,11 @@ def _in_order(frames: Iterator[_Frame], plan: _Plan, warnings: list[str]) -> Ite
                              f"timestamps go back {max(0, last - frame.t_ns) / NS:.3f} s after "
                              f"{last / NS:.3f} s and leave no room to re-stamp {len(held)} frames "
                              f"in order (the video's timestamps are damaged)")
-        plan.restamped.append(_Restamp(first, held[-1][0], (last - frame.t_ns) / NS))
+        stamped = frame.t_ns
         for k, (_, one) in enumerate(held, start=1):
             one.t_ns = last + round(k * step)
+        plan.restamped.append(_Restamp(first, held[-1][0], (stamped - frame.t_ns) / NS, stamped == last))
+        for _, one in held:
             yield one
         held.clear()
 
@@ -702,10 +705,10 @@ def _in_order(frames: Iterator[_Frame], plan: _Plan, warnings: list[str]) -> Ite
     if plan.restamped:
         for run in plan.restamped:
             span = f"frame {run.first}" if run.first == run.last else f"frames {run.first}-{run.last}"
-            how = (f"went back {run.back_s:.3f} s" if run.back_s > 0
-                   else "repeated" if run.back_s == 0 else f"ran {-run.back_s:.3f} s ahead")
-            warnings.append(f"{plan.source.name}: {span}: timestamps {how}; re-stamped in order "
-                            f"between the frames around them")
+            how = ("repeated the frame before's" if run.repeated
+                   else f"{abs(run.offset_s):.3f} s {'early' if run.offset_s < 0 else 'late'}")
+            warnings.append(f"{plan.source.name}: {span}: timestamps out of order ({how}); "
+                            f"re-stamped in order between the frames around them")
 
 
 def _chunk_bytes(plan: _Plan) -> int:
