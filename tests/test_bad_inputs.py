@@ -19,15 +19,20 @@ branch: the lead flips them when merging.
 from __future__ import annotations
 
 import csv
+import errno
 import hashlib
+import os
 import re
 import shutil
+import socket
+import threading
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import av
+import cv2
 import numpy as np
 import pytest
 import tomli_w
@@ -40,7 +45,8 @@ from pipeline.model.study import load_study
 from pipeline.simulate.study import simulate_study
 from tests.helpers import ROOT
 from tests.test_segment import canonical_script
-from tests.video_fixtures import truncate, write_video
+from tests.test_timestamps_in_order import stamps, write_mkv
+from tests.video_fixtures import pattern, truncate, write_video
 
 STUDY_TOML = ROOT / "sessions" / "study.toml"
 H9C = pytest.mark.xfail(strict=True, reason="issue 9 defect 3, fixed on branch h9c")
@@ -213,6 +219,61 @@ def escaping_task_key(root: Path) -> None:
     path.write_text(tomli_w.dumps(document))
 
 
+def fifo(relative: str) -> Callable[[Path], None]:
+    """Replace `relative` with a FIFO. A reader that opens it would block forever: a watchdog
+    polls for one (opening the write end succeeds only while a reader has it open) and lets it
+    go with an empty read, so that a regression fails the case instead of hanging the suite."""
+    def setup(root: Path) -> None:
+        path = root / relative
+        path.unlink(missing_ok=True)
+        os.mkfifo(path)
+        threading.Thread(target=_release_readers, args=(path,), daemon=True).start()
+    return setup
+
+
+def _release_readers(path: Path, polls: int = 3000) -> None:
+    for _ in range(polls):  # about 5 minutes, then the thread ends
+        try:
+            os.close(os.open(path, os.O_WRONLY | os.O_NONBLOCK))
+        except OSError as exc:
+            if exc.errno != errno.ENXIO:  # ENXIO: nobody reading; anything else: the FIFO is gone
+                return
+        threading.Event().wait(0.1)
+
+
+def unix_socket(relative: str) -> Callable[[Path], None]:
+    def setup(root: Path) -> None:
+        path = root / relative
+        path.unlink(missing_ok=True)
+        with socket.socket(socket.AF_UNIX) as server:
+            server.bind(str(path))  # the socket file stays after the socket is closed
+    return setup
+
+
+def image_folder(relative: str, numbers: list[int] | range, fps: int = 25) -> Callable[[Path], None]:
+    """Numbered images `frame0000.png`... at `relative` (a session's folder), named in its manifest."""
+    def setup(root: Path) -> None:
+        folder = root / relative
+        folder.mkdir(parents=True)
+        for n in numbers:
+            bgr = cv2.cvtColor(pattern(n, noise=8), cv2.COLOR_RGB2BGR)
+            cv2.imwrite(str(folder / f"frame{n:04d}.png"), bgr)
+        manifest = folder.parent / "session.toml"
+        manifest.write_text(manifest.read_text().replace('video = "canonical.mp4"',
+                                                         f'video = "{folder.name}"\nfps = {fps}', 1))
+    return setup
+
+
+def mkv_with_stamps(relative: str, shift_ms: dict[int, int]) -> Callable[[Path], None]:
+    """A Matroska file whose packets carry shifted stamps (frame: ms), named in the manifest."""
+    def setup(root: Path) -> None:
+        path = root / relative
+        write_mkv(path, stamps(shift_ms))
+        manifest = path.parent / "session.toml"
+        manifest.write_text(manifest.read_text().replace('"canonical.mp4"', f'"{path.name}"', 1))
+    return setup
+
+
 def drop_video_channel(root: Path) -> None:
     rewrite_mcap(root / "later/out/P01/canonical.mcap", replace_topics=["/overhead/video"])
 
@@ -262,6 +323,7 @@ CANON_CSV = "{root}/ann/P01/canonical.csv"
 CORR = "{root}/seg/P01/corrections.toml"
 MCAP = "{root}/later/out/P01/canonical.mcap"
 VIDEO = "{root}/vid/P01/canonical.mp4"
+VID_MANIFEST = "{root}/vid/P01/session.toml"
 STUDY = "{root}/study.toml"
 ACTUAL_MCAP = ("vid/out/P01/actual.mcap",)
 BOTH_MCAPS = ("vid/out/P01/actual.mcap", "vid/out/P01/canonical.mcap")
@@ -600,6 +662,47 @@ CASES = [
     # ---- issue 17: ownership
     # ---- issue 17: serve
     # ---- issue 17: inputs
+    # Only regular files (or an image folder) are read: a FIFO, socket or device is refused at once.
+    Case("video-fifo", stage("ingest", "vid"), 2, VID_MANIFEST, "recordings.canonical.video",
+         e("not a regular file (a FIFO): ") + r"\S+/vid/P01/canonical\.mp4", fifo("vid/P01/canonical.mp4")),
+    Case("video-device", stage("ingest", "vid"), 2, VID_MANIFEST, "recordings.canonical.video",
+         e("not a regular file (a character device): /dev/null"),
+         replace("vid/P01/session.toml", '"canonical.mp4"', '"/dev/null"')),
+    Case("video-socket", stage("ingest", "vid"), 2, VID_MANIFEST, "recordings.canonical.video",
+         e("not a regular file (a socket): ") + r"\S+/canonical\.mp4", unix_socket("vid/P01/canonical.mp4")),
+    Case("video-fifo-in-image-folder", stage("ingest", "vid"), 2, "{root}/vid/P01/frames/frame0004.png", None,
+         e("not a regular file (a FIFO)"),
+         steps(image_folder("vid/P01/frames", range(8)), fifo("vid/P01/frames/frame0004.png"))),
+    Case("video-image-folder-number-twice", stage("ingest", "vid"), 2, "{root}/vid/P01/frames", "frame 3",
+         e("two images have this frame number (frame0003.png, frame3.png)"),
+         steps(image_folder("vid/P01/frames", range(8)),
+               copy("vid/P01/frames/frame0003.png", "vid/P01/frames/frame3.png"))),
+    Case("video-image-folder-gap", stage("ingest", "vid"), 0, None, None,
+         e("warning: frames: 3 frames missing (frames 10-12): later frames keep their times "
+           "(frame n at n / fps)"),
+         image_folder("vid/P01/frames", [n for n in range(30) if not 10 <= n <= 12]), new=BOTH_MCAPS),
+    Case("video-timestamps-go-back", stage("ingest", "vid"), 0, None, None,
+         e("warning: canonical.mkv: frames 40-49: timestamps out of order (1.200 s early); re-stamped "
+           "in order between the frames around them"),
+         mkv_with_stamps("vid/P01/canonical.mkv", {i: -1200 for i in range(40, 50)}), new=BOTH_MCAPS),
+    Case("video-timestamps-jump-ahead", stage("ingest", "vid"), 1, "{root}/vid/P01/canonical.mkv",
+         "frame 50 (1.667 s)", r"timestamps go back 1\.16\d s after 2\.83\d s and leave no room to "
+         r"re-stamp 36 frames in order \(the video's timestamps are damaged\)",
+         mkv_with_stamps("vid/P01/canonical.mkv", {i: 1200 for i in range(40, 50)}), new=ACTUAL_MCAP),
+    Case("questionnaire-fifo", reproduce(), 2, Q, None, e("not a regular file (a FIFO)"), fifo(SURVEY)),
+    Case("questionnaire-fifo-in-a-session-run", run_ann(), 2, ANN, "questionnaire",
+         e("not a regular file (a FIFO): ") + r"\S+/survey_data\.csv", fifo(SURVEY)),
+    Case("published-demo-fifo", reproduce(), 2, "{root}/data/complex_demos.csv", None,
+         e("not a regular file (a FIFO)"), fifo("data/complex_demos.csv")),
+    Case("session-demo-fifo", run_ann(), 2, ANN, "recordings.canonical.demonstration",
+         e("not a regular file (a FIFO): ") + r"\S+/canonical\.csv", fifo("ann/P01/canonical.csv")),
+    Case("session-manifest-fifo", run_ann(), 2, ANN, None, e("not a regular file (a FIFO)"),
+         fifo("ann/P01/session.toml")),
+    Case("study-fifo", reproduce(), 2, STUDY, None, e("not a regular file (a FIFO)"), fifo("study.toml")),
+    Case("study-device", reproduce()[:-2] + ("--study", "/dev/null"), 2, "/dev/null", None,
+         e("not a regular file (a character device)")),
+    Case("corrections-fifo", stage("segment", "seg"), 2, CORR, None, e("not a regular file (a FIFO)"),
+         fifo("seg/P01/corrections.toml")),
     # ---- issue 17: signals
     # ---- issue 17: one line
     # ---- issue 17 cases end
@@ -610,9 +713,9 @@ CASES = [
 
 
 def snapshot(root: Path) -> dict[str, str]:
-    """Every file (content digest) and folder ('dir') below `root`."""
-    return {str(p.relative_to(root)): "dir" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in root.rglob("*")}
+    """Every file (content digest), folder ('dir') and FIFO or socket ('special', never opened)."""
+    return {str(p.relative_to(root)): "dir" if p.is_dir() else "special" if not p.is_file()
+            else hashlib.sha256(p.read_bytes()).hexdigest() for p in root.rglob("*")}
 
 
 def allowed(new: tuple[str, ...]) -> set[str]:

@@ -19,6 +19,7 @@ from pipeline.io.processes import machine_workers
 from pipeline.io.provenance import provenance
 from pipeline.join import JoinedStudy, join, read_published_demonstrations, read_questionnaire
 from pipeline.model.errors import InputError
+from pipeline.model.inputs import require_regular
 from pipeline.model.study import Study
 from pipeline.transfer import TransferConfig, TransferTables, transfer_study
 
@@ -46,6 +47,7 @@ def locate_inputs(data_dir: str | Path) -> StudyInputs:
     inputs = StudyInputs(data_dir / QUESTIONNAIRE_FILE, data_dir / DEMO_FILES["canonical"],
                          data_dir / DEMO_FILES["actual"])
     for path in (inputs.questionnaire, inputs.canonical_demos, inputs.actual_demos):
+        require_regular(path)  # a FIFO or device is refused as such, not called missing
         if not path.is_file():
             raise InputError(path, None, "missing: expected the published layout "
                              f"({QUESTIONNAIRE_FILE}, {', '.join(DEMO_FILES.values())})")

@@ -54,6 +54,7 @@ from pipeline.jobs.keys import (
 )
 from pipeline.join import JoinedStudy
 from pipeline.model.errors import InputError
+from pipeline.model.inputs import require_regular
 from pipeline.model.session import MANIFEST, Session
 from pipeline.model.study import Study
 from pipeline.transfer import TransferConfig, TransferTables
@@ -168,6 +169,7 @@ def redo_command(stage: str, session: Session, out_dir: Path, *, force: bool = F
 
 
 def _require(path: Path, stage: str, session: Session, out_dir: Path) -> Path:
+    require_regular(path)  # a FIFO where an earlier stage's output should be is not "missing"
     if not path.is_file():
         raise InputError(path, None, f"missing: run {redo_command(stage, session, out_dir)} first")
     return path
