@@ -512,7 +512,8 @@ def _image_source(folder: Path, fps: float, salvage: bool, warnings: list[str],
     if gaps:
         missing = sum(b - a + 1 for a, b in gaps)
         warnings.append(f"{folder.name}: {missing} frame{'s' * (missing != 1)} missing "
-                        f"({_frame_ranges(gaps)}): later frames keep their times (frame n at n / fps)")
+                        f"({_frame_ranges(gaps)}): later frames keep their times (frame n at "
+                        f"{'n' if not numbered[0][0] else f'(n - {numbered[0][0]})'} / fps)")
     plan = _Plan(source=folder, source_codec=f"images/{files[0].suffix.lower().lstrip('.')}",
                  codec="h264", width=width, height=height, expected_frames=len(files),
                  expected_duration_s=span / fps, bytes_per_s=_source_bytes(folder) /
