@@ -703,6 +703,11 @@ CASES = [
          e("not a regular file (a character device)")),
     Case("corrections-fifo", stage("segment", "seg"), 2, CORR, None, e("not a regular file (a FIFO)"),
          fifo("seg/P01/corrections.toml")),
+    Case("mcap-fifo-detect", stage("detect", "later", "--force"), 2, MCAP, None,
+         e("not a regular file (a FIFO)"), fifo("later/out/P01/canonical.mcap")),
+    Case("detections-fifo-segment", stage("segment", "seg"), 2,
+         "{root}/seg/out/P01/canonical.detections.parquet", None, e("not a regular file (a FIFO)"),
+         fifo("seg/out/P01/canonical.detections.parquet")),
     # ---- issue 17: signals
     # ---- issue 17: one line
     # ---- issue 17 cases end
