@@ -5,6 +5,7 @@ cannot be placed honestly is refused with its frame number."""
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 from fractions import Fraction
@@ -22,6 +23,12 @@ from pipeline.model.errors import InputError
 from tests.video_fixtures import HEIGHT, WIDTH, pattern
 
 FRAMES, FPS = 100, 30
+
+
+@functools.cache
+def source_frames() -> list[np.ndarray]:
+    """The RGB pictures of frames 0..FRAMES-1 (made once: every test encodes them)."""
+    return [pattern(i) for i in range(FRAMES)]
 
 
 def true_ms(i: int) -> int:
@@ -47,7 +54,7 @@ def write_mkv(path: Path, stamps_ms: list[int]) -> Path:
                 out.mux(packet)
 
         for i in range(len(stamps_ms)):
-            frame = av.VideoFrame.from_ndarray(pattern(i), format="rgb24")
+            frame = av.VideoFrame.from_ndarray(source_frames()[i], format="rgb24")
             frame.pts = i
             mux(stream.encode(frame))
         mux(stream.encode(None))
@@ -66,8 +73,8 @@ def decoded_in_place(mcap: Path) -> tuple[int, DecodeDamage]:
     """(frames decoded, damage), and each decoded picture is the source frame of its index."""
     damage = DecodeDamage()
     grays = [gray.astype(np.float32).ravel() for _, _, gray in decode_range(mcap, 0, None, damage=damage)]
-    sources = np.stack([cv2.cvtColor(pattern(i), cv2.COLOR_RGB2GRAY).astype(np.float32).ravel()
-                        for i in range(FRAMES)])
+    sources = np.stack([cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32).ravel()
+                        for rgb in source_frames()])
     decoded = np.stack(grays)
     distance = ((decoded ** 2).sum(1)[:, None] + (sources ** 2).sum(1)[None, :]
                 - 2 * decoded @ sources.T)
