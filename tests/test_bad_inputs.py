@@ -231,8 +231,8 @@ def fifo(relative: str) -> Callable[[Path], None]:
     return setup
 
 
-def _release_readers(path: Path, polls: int = 3000) -> None:
-    for _ in range(polls):  # about 5 minutes, then the thread ends
+def _release_readers(path: Path, polls: int = 600) -> None:
+    for _ in range(polls):  # about a minute (a case takes a second), then the thread ends
         try:
             os.close(os.open(path, os.O_WRONLY | os.O_NONBLOCK))
         except OSError as exc:
