@@ -45,8 +45,7 @@ from pipeline.model.study import load_study
 from pipeline.simulate.study import simulate_study
 from tests.helpers import ROOT
 from tests.test_segment import canonical_script
-from tests.test_timestamps_in_order import stamps, write_mkv
-from tests.video_fixtures import pattern, truncate, write_video
+from tests.video_fixtures import pattern, stamps, truncate, write_mkv, write_video
 
 STUDY_TOML = ROOT / "sessions" / "study.toml"
 H9C = pytest.mark.xfail(strict=True, reason="issue 9 defect 3, fixed on branch h9c")

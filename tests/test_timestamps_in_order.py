@@ -5,13 +5,10 @@ cannot be placed honestly is refused with its frame number."""
 
 from __future__ import annotations
 
-import functools
 import json
 import re
-from fractions import Fraction
 from pathlib import Path
 
-import av
 import cv2
 import numpy as np
 import pytest
@@ -20,49 +17,7 @@ from pipeline.detect.video import DecodeDamage, decode_range
 from pipeline.ingest import ingest_recording
 from pipeline.io.mcap_video import iter_video_messages, read_recording_metadata
 from pipeline.model.errors import InputError
-from tests.video_fixtures import HEIGHT, WIDTH, pattern
-
-FRAMES, FPS = 100, 30
-
-
-@functools.cache
-def source_frames() -> list[np.ndarray]:
-    """The RGB pictures of frames 0..FRAMES-1 (made once: every test encodes them)."""
-    return [pattern(i) for i in range(FRAMES)]
-
-
-def true_ms(i: int) -> int:
-    return round(i * 1000 / FPS)
-
-
-def write_mkv(path: Path, stamps_ms: list[int]) -> Path:
-    """A Matroska file whose packets carry `stamps_ms` as they are (no B-frames), as a camera
-    with a glitching clock writes them: the muxer keeps them, out of order or repeated."""
-    with av.open(str(path), "w") as out:
-        stream = out.add_stream("libx264", rate=FPS)
-        stream.width, stream.height, stream.pix_fmt = WIDTH, HEIGHT, "yuv420p"
-        stream.options = {"bf": "0", "g": str(FPS), "preset": "veryfast", "crf": "23"}
-        written = 0
-
-        def mux(packets: list[av.Packet]) -> None:
-            nonlocal written
-            for packet in packets:
-                # dts: the smallest stamp still to come, which never decreases (the muxer needs that)
-                packet.pts, packet.dts = stamps_ms[written], min(stamps_ms[written:])
-                packet.time_base = Fraction(1, 1000)
-                written += 1
-                out.mux(packet)
-
-        for i in range(len(stamps_ms)):
-            frame = av.VideoFrame.from_ndarray(source_frames()[i], format="rgb24")
-            frame.pts = i
-            mux(stream.encode(frame))
-        mux(stream.encode(None))
-    return path
-
-
-def stamps(shift_ms: dict[int, int]) -> list[int]:
-    return [true_ms(i) + shift_ms.get(i, 0) for i in range(FRAMES)]
+from tests.video_fixtures import FRAMES, source_frames, stamps, true_ms, write_mkv
 
 
 def written_times(mcap: Path) -> list[int]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from fractions import Fraction
 from pathlib import Path
@@ -95,3 +96,47 @@ def vfr_pts(frames: int, time_base: Fraction = Fraction(1, 90_000)) -> list[int]
         pts.append(round(t / time_base))
         t += gap
     return pts
+
+
+# A Matroska source whose packets carry given timestamps (a camera with a glitching clock).
+FRAMES, FPS = 100, 30
+
+
+@functools.cache
+def source_frames() -> list[np.ndarray]:
+    """The RGB pictures of frames 0..FRAMES-1 (made once: every test encodes them)."""
+    return [pattern(i) for i in range(FRAMES)]
+
+
+def true_ms(i: int) -> int:
+    return round(i * 1000 / FPS)
+
+
+def write_mkv(path: Path, stamps_ms: list[int]) -> Path:
+    """A Matroska file whose packets carry `stamps_ms` as they are (no B-frames), as a camera
+    with a glitching clock writes them: the muxer keeps them, out of order or repeated."""
+    with av.open(str(path), "w") as out:
+        stream = out.add_stream("libx264", rate=FPS)
+        stream.width, stream.height, stream.pix_fmt = WIDTH, HEIGHT, "yuv420p"
+        stream.options = {"bf": "0", "g": str(FPS), "preset": "veryfast", "crf": "23"}
+        written = 0
+
+        def mux(packets: list[av.Packet]) -> None:
+            nonlocal written
+            for packet in packets:
+                # dts: the smallest stamp still to come, which never decreases (the muxer needs that)
+                packet.pts, packet.dts = stamps_ms[written], min(stamps_ms[written:])
+                packet.time_base = Fraction(1, 1000)
+                written += 1
+                out.mux(packet)
+
+        for i in range(len(stamps_ms)):
+            frame = av.VideoFrame.from_ndarray(source_frames()[i], format="rgb24")
+            frame.pts = i
+            mux(stream.encode(frame))
+        mux(stream.encode(None))
+    return path
+
+
+def stamps(shift_ms: dict[int, int]) -> list[int]:
+    return [true_ms(i) + shift_ms.get(i, 0) for i in range(FRAMES)]
