@@ -249,8 +249,12 @@ def build_parser() -> argparse.ArgumentParser:
     query.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
     query.add_argument("--tables", action="store_true", help="list the views and their columns")
     target = query.add_mutually_exclusive_group()
-    target.add_argument("--csv", type=Path, metavar="FILE", help="write every row to FILE as CSV")
-    target.add_argument("--parquet", type=Path, metavar="FILE", help="write every row to FILE")
+    target.add_argument("--csv", type=Path, metavar="FILE", help="write every row to FILE as CSV "
+                        "(- for standard output)")
+    target.add_argument("--parquet", type=Path, metavar="FILE", help="write every row to FILE "
+                        "(- for standard output, when it is not a terminal)")
+    query.add_argument("--force", action="store_true", help="replace an existing FILE that is not "
+                       "an earlier export of this command")
     query.set_defaults(func=cmd_query)
 
     correct = commands.add_parser("correct", help="correct one step of a segmentation "
@@ -703,8 +707,10 @@ def cmd_query(args: argparse.Namespace) -> int:
         return 0
     if not args.sql:
         raise InputError(None, "query", "give the SQL to run, or --tables to list the views")
-    result = query.run_query(args.sql, out=args.out, csv=args.csv, parquet=args.parquet)
-    if result.written is not None:
+    result = query.run_query(args.sql, out=args.out, csv=args.csv, parquet=args.parquet, force=args.force)
+    if result.written is not None and str(result.written) == "-":  # stdout holds the rows
+        print(f"{result.total_rows} rows written to standard output", file=sys.stderr)
+    elif result.written is not None:
         console.print(f"{result.total_rows} rows written to {result.written}", soft_wrap=True)
     else:
         console.print(query.result_table(result))

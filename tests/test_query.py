@@ -181,7 +181,8 @@ def test_csv_and_parquet_hold_every_row(study_run_layout, tmp_path, capsys, monk
     csv = pd.read_csv(tmp_path / "p.csv")
     assert len(csv) == len(expected) and csv.accuracy.tolist() == pytest.approx(expected.accuracy.tolist())
     assert csv.predicted.tolist() == ["[" + ", ".join(map(str, p)) + "]" for p in expected.predicted]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.csv", "p.parquet"]  # no temporaries
+    # no temporaries; the CSV export's record of what it wrote beside it (pipeline/report/exports.py)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".p.csv.query.json", "p.csv", "p.parquet"]
 
 
 def cli_error(capsys, *argv: str) -> str:

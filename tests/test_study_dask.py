@@ -344,12 +344,14 @@ def test_an_interrupted_run_picks_up_where_it_stopped(sessions, local_run, tmp_p
     _wait_for(lambda: _gone(processes), 30, "the cluster's processes to exit")
     [first] = [path.parent.name for path in out.glob("*/canonical.detections.parquet")]
     assert not (out / "study").exists()  # the study folder comes last: nothing half-written
+    assert len(list((out / ".scratch").iterdir())) == 1  # the killed run's Dask scratch, in --out
     # Ctrl-C as soon as the next run has its cluster: it stops, cancels and closes it
     code, processes = _interrupt(command, lambda printed: any("local cluster" in line for line in printed),
                                  "ctrl-c")
     assert code != 0
     _wait_for(lambda: _gone(processes), 30, "the cluster's processes to exit")
     assert not (out / "study").exists()
+    assert not (out / ".scratch").exists()  # the killed run's swept, its own removed
     code, _ = _study_run(sessions, out, "--workers", "1")
     assert code == 1
     assert _row(_status(out), first, "detect", "canonical").state == "up to date"

@@ -13,7 +13,9 @@ process's, and names not in this form are never touched, so concurrent runs (and
 other machines sharing the folder) never remove each other's files.
 
 Every OS error on the output path (permission, disk full, not a folder, read-only) becomes
-an `OutputError`: one line, exit 2.
+an `OutputError`: one line, exit 2. So does a target that is a symlink, FIFO, socket or
+device (`refuse_special`): a rename would replace it, and what it stands for (another user's
+link, a pipe someone reads, /dev/stdout) is not the pipeline's to replace. It is left as it was.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import os
 import re
 import shutil
 import socket
+import stat
 import tempfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -78,6 +81,33 @@ def output_error(exc: OSError, path: Path, action: str = "write") -> OutputError
         reason = "is a file, not a folder"
     return OutputError(path, None, f"cannot {action}: {reason} (check that --out is a folder you can "
                        "write to, on a disk with free space)")
+
+
+def special_kind(path: str | Path) -> str | None:
+    """'a symlink', 'a FIFO', 'a socket' or 'a device' when `path` is one (not followed), else None."""
+    try:
+        mode = os.lstat(path).st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    except OSError as exc:
+        raise output_error(exc, Path(path)) from None
+    if stat.S_ISLNK(mode):
+        return "a symlink"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    return None
+
+
+def refuse_special(path: str | Path) -> None:
+    """Refuse (OutputError, exit 2) an output path that is a symlink, FIFO, socket or device."""
+    kind = special_kind(path)
+    if kind is not None:
+        raise OutputError(path, None, f"is {kind}, not a regular file: refusing to write over it "
+                          "(left as it was; remove it or choose another path)")
 
 
 def _pid_alive(pid: int) -> bool:
@@ -166,9 +196,12 @@ def _about_output(exc: OSError, paths: Sequence[Path]) -> bool:
 def atomic_files(targets: Sequence[str | Path], suffix: str = ".tmp") -> Iterator[list[Path]]:
     """Yield a temporary path per target; when the block succeeds, each is flushed to disk and
     renamed over its target, in the order given (so put the file a resumption check reads
-    last), then the folders are flushed. When it fails, no target is touched."""
+    last), then the folders are flushed. When it fails, no target is touched. A target that is
+    a symlink, FIFO, socket or device is refused (`refuse_special`), before and at the rename."""
     targets = [Path(t) for t in targets]
     temporaries: list[Path] = []
+    for target in targets:
+        refuse_special(target)
     try:
         for target in targets:
             _mkdir(target.parent)
@@ -185,6 +218,8 @@ def atomic_files(targets: Sequence[str | Path], suffix: str = ".tmp") -> Iterato
                 _fsync(tmp)
             except OSError as exc:
                 raise output_error(exc, target) from None
+        for target in targets:  # one may have appeared while the block ran
+            refuse_special(target)
         for target, tmp in zip(targets, temporaries, strict=True):
             try:
                 checkpoint("commit", target.name)

@@ -44,6 +44,7 @@ from pipeline.io.layout import STUDY_DIR, STUDY_STATUS, STUDY_TABLES, table_file
 from pipeline.io.outputs import check_replaceable, staged_directory
 from pipeline.io.processes import machine_workers
 from pipeline.io.provenance import provenance
+from pipeline.io.scratch import run_scratch
 from pipeline.io.tables import write_table
 from pipeline.jobs.session import (
     STUDY_RUN,
@@ -498,15 +499,24 @@ def _package_version() -> str:
 
 @contextlib.contextmanager
 def open_cluster(options: StudyOptions) -> Iterator[tuple[Any, ClusterInfo]]:
-    """A client of a LocalCluster on 127.0.0.1 (closed on exit), or of `options.scheduler`."""
+    """A client of a LocalCluster on 127.0.0.1 (closed on exit), or of `options.scheduler`.
+
+    The LocalCluster's scratch and locks live in OUT/.scratch/<this run>/, removed on exit;
+    an external scheduler's workers keep their own."""
+    import dask
     from distributed import Client, LocalCluster
 
     if options.workers is not None and options.workers < 1:
         raise InputError(None, "--workers", f"expected at least 1 worker process, got {options.workers}")
     if options.scheduler is None:
-        with LocalCluster(n_workers=options.workers or machine_workers(), threads_per_worker=1,
-                          processes=True, host="127.0.0.1", dashboard_address="127.0.0.1:0",
-                          memory_limit=options.memory_limit, silence_logs=logging.ERROR) as cluster, \
+        # Scratch space and lock files below --out, not in the shared temp folder (see
+        # pipeline/io/scratch.py); the config covers the scheduler, which takes no such option.
+        with run_scratch(options.out) as scratch, \
+                dask.config.set({"temporary-directory": str(scratch)}), \
+                LocalCluster(n_workers=options.workers or machine_workers(), threads_per_worker=1,
+                             processes=True, host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                             memory_limit=options.memory_limit, silence_logs=logging.ERROR,
+                             local_directory=str(scratch)) as cluster, \
                 Client(cluster, set_as_default=False) as client:
             yield client, _info(client, local=True)
         return

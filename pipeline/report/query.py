@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import re
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,9 +41,9 @@ import pyarrow.csv as pa_csv
 import pyarrow.parquet as pq
 from rich.table import Table
 
-from pipeline.io.atomic import atomic_path
 from pipeline.io.tables import PROVENANCE_ERRORS, read_provenance
-from pipeline.model.errors import InputError
+from pipeline.model.errors import InputError, OutputError
+from pipeline.report import exports
 
 STUDY_DIR = "study"
 VIEW_ORDER = ("predictions", "weights", "summary", "tests", "ratings", "explanations",
@@ -222,21 +223,28 @@ def _batches(relation: duckdb.DuckDBPyRelation) -> Iterator[pa.RecordBatch]:
 
 
 def run_query(sql: str, *, out: str | Path, max_rows: int = 50, csv: str | Path | None = None,
-              parquet: str | Path | None = None) -> QueryResult:
+              parquet: str | Path | None = None, force: bool = False) -> QueryResult:
     """Run one SELECT over the output folder's views.
 
     Keeps the first `max_rows` rows for display and counts the rest; with `csv` or
-    `parquet`, streams every row into that file (written whole or not at all).
+    `parquet`, streams every row into that file (written whole or not at all), or to standard
+    output for `-`. The file may replace an earlier export only, unless `force`; a symlink,
+    FIFO, socket or device there is refused (pipeline/report/exports.py).
     Bad SQL raises InputError with DuckDB's message on one line.
     """
     if csv is not None and parquet is not None:
         raise InputError(None, "--csv/--parquet", "give one output file, not both")
     found = catalog(out)
     target = Path(csv if csv is not None else parquet) if (csv or parquet) else None
-    if target is not None:
+    if exports.is_stdout(target):
+        if parquet is not None and sys.stdout.isatty():
+            raise OutputError(None, "--parquet -", "standard output is a terminal, not a place for "
+                              "Parquet's binary data: redirect it (> rows.parquet) or give a file name")
+    elif target is not None:
         inputs = {f.resolve() for v in found.views for f in v.files}
         if target.resolve() in inputs:
             raise InputError(target, None, "is one of the query's input tables: choose another file")
+        exports.check_target(target, force=force)  # before the query runs, not after
     con = connect(found)
     kind = _statement(con, sql, found)
     try:
@@ -254,7 +262,9 @@ def run_query(sql: str, *, out: str | Path, max_rows: int = 50, csv: str | Path 
                 relation = relation.project(", ".join(
                     f"CAST({_identifier(c)} AS VARCHAR) AS {_identifier(c)}" if _nested(t)
                     else _identifier(c) for c, t in zip(columns, types, strict=True)))
-            total, shown = _write(relation, target, csv is not None, max_rows)
+            record = exports.describe(sql=sql, out=found.out.resolve(), kind="csv" if csv is not None
+                                      else "parquet")
+            total, shown = _write(relation, target, csv is not None, max_rows, record=record, force=force)
     except duckdb.Error as exc:
         raise InputError(None, "query", _one_line(exc, found)) from None
     finally:
@@ -271,21 +281,32 @@ def _rows(batch: pa.RecordBatch) -> list[tuple[Any, ...]]:
     return list(zip(*data.values(), strict=True)) if data else []
 
 
-def _write(relation: duckdb.DuckDBPyRelation, target: Path, as_csv: bool,
-           max_rows: int) -> tuple[int, list[tuple[Any, ...]]]:
-    total, shown = 0, []
+def _write(relation: duckdb.DuckDBPyRelation, target: Path, as_csv: bool, max_rows: int, *,
+           record: dict[str, Any], force: bool) -> tuple[int, list[tuple[Any, ...]]]:
     reader = relation.to_arrow_reader(BATCH_ROWS)
-    with atomic_path(target, suffix=target.suffix or ".tmp") as tmp:
-        writer: Any = (pa_csv.CSVWriter(tmp, reader.schema) if as_csv
-                       else pq.ParquetWriter(tmp, reader.schema))
-        try:
-            for batch in reader:
-                writer.write_batch(batch)
-                total += batch.num_rows
-                if len(shown) < max_rows:
-                    shown.extend(_rows(batch.slice(0, max_rows - len(shown))))
-        finally:
-            writer.close()
+    if exports.is_stdout(target):
+        sys.stdout.flush()  # what was printed before goes first
+        sink = sys.stdout.buffer
+        shown = _write_to(sink, reader, as_csv, max_rows, record)
+        sink.flush()
+        return shown
+    with exports.export_path(target, as_csv=as_csv, record=record, force=force) as tmp:
+        return _write_to(tmp, reader, as_csv, max_rows, record)
+
+
+def _write_to(sink: Any, reader: pa.RecordBatchReader, as_csv: bool, max_rows: int,
+              record: dict[str, Any]) -> tuple[int, list[tuple[Any, ...]]]:
+    total, shown = 0, []
+    writer: Any = (pa_csv.CSVWriter(sink, reader.schema) if as_csv else
+                   pq.ParquetWriter(sink, reader.schema.with_metadata(exports.parquet_metadata(record))))
+    try:
+        for batch in reader:
+            writer.write_batch(batch)
+            total += batch.num_rows
+            if len(shown) < max_rows:
+                shown.extend(_rows(batch.slice(0, max_rows - len(shown))))
+    finally:
+        writer.close()
     return total, shown
 
 
