@@ -20,8 +20,10 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import os
 import re
 import shutil
+import sys
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -29,6 +31,7 @@ from pathlib import Path
 
 import av
 import numpy as np
+import pandas as pd
 import pytest
 import tomli_w
 
@@ -217,6 +220,32 @@ def drop_video_channel(root: Path) -> None:
     rewrite_mcap(root / "later/out/P01/canonical.mcap", replace_topics=["/overhead/video"])
 
 
+def symlink(relative: str, target: str) -> Callable[[Path], None]:
+    def setup(root: Path) -> None:
+        (root / relative).parent.mkdir(parents=True, exist_ok=True)
+        (root / relative).symlink_to(root / target, target_is_directory=(root / target).is_dir())
+    return setup
+
+
+def fifo(relative: str) -> Callable[[Path], None]:
+    def setup(root: Path) -> None:
+        (root / relative).parent.mkdir(parents=True, exist_ok=True)
+        os.mkfifo(root / relative)
+    return setup
+
+
+def query_tables(root: Path) -> None:
+    """A folder `pipeline query` reads: one study table at its top level."""
+    (root / "q").mkdir()
+    pd.DataFrame({"participant": ["P01", "P02"], "accuracy": [0.5, 0.75]}).to_parquet(
+        root / "q" / "summary.parquet")
+
+
+def stdout_is_a_terminal(root: Path) -> None:
+    """Standard output (the test's capture of it, replaced after every test) says it is a tty."""
+    sys.stdout.isatty = lambda: True  # type: ignore[method-assign]
+
+
 # ------------------------------------------------------------------ the commands
 
 
@@ -240,6 +269,10 @@ def stage(command: str, where: str, *extra: str, out: str | None = None) -> tupl
 
 def simulate_session(*extra: str) -> tuple[str, ...]:
     return ("simulate", "session", "--out", "{root}/simulated", *study_flag("simulate"), *extra)
+
+
+def query_to(flag: str, target: str) -> tuple[str, ...]:
+    return ("query", "select * from summary", "--out", "{root}/q", flag, target)
 
 
 @dataclass(frozen=True)
@@ -268,6 +301,16 @@ BOTH_MCAPS = ("vid/out/P01/actual.mcap", "vid/out/P01/canonical.mcap")
 NAME_RULE = re.escape("expected letters, digits, '_' or '-', starting with a letter or digit, "
                       "at most 64 characters (it becomes part of a file name)")
 e = re.escape
+NOT_AN_EXPORT = e("exists and is not an earlier export of `pipeline query`: left as it was "
+                  "(pass --force to replace it, or choose another path)")
+
+
+def over(kind: str, hint: str = "remove it or choose another path") -> str:
+    return e(f"is {kind}, not a regular file: refusing to write over it (left as it was; {hint})")
+
+
+SEG_DETECTIONS = "{root}/seg/out/P01/canonical.detections.parquet"
+CORR_HINT = "put the corrections in a regular file corrections.toml of the session folder"
 # A damaged recording (an unreadable MCAP too) fails that recording in detect and segment: exit 1,
 # the others go on. Review, which reads one file, stops with exit 2.
 DAMAGED_RECORDING = 1
@@ -597,6 +640,39 @@ CASES = [
          "{root}/data/predictions.parquet", None,
          e("missing: run `pipeline study run` or `study reproduce`")),
     # ---- issue 17: writes
+    Case("out-query-csv-over-an-mcap", query_to("--csv", MCAP), 2, MCAP, None, NOT_AN_EXPORT, query_tables),
+    Case("out-query-parquet-over-a-table", query_to("--parquet", SEG_DETECTIONS), 2, SEG_DETECTIONS, None,
+         NOT_AN_EXPORT, query_tables),
+    Case("out-query-csv-over-a-users-file", query_to("--csv", "{root}/notes.txt"), 2, "{root}/notes.txt",
+         None, NOT_AN_EXPORT, query_tables),
+    Case("out-query-csv-over-a-symlink", query_to("--csv", "{root}/q/rows.csv"), 2, "{root}/q/rows.csv",
+         None, over("a symlink"), steps(query_tables, symlink("q/rows.csv", "notes.txt"))),
+    Case("out-query-parquet-over-a-fifo", query_to("--parquet", "{root}/rows.parquet"), 2,
+         "{root}/rows.parquet", None, over("a FIFO"), steps(query_tables, fifo("rows.parquet"))),
+    Case("out-query-parquet-to-a-terminal", query_to("--parquet", "-"), 2, None, "--parquet -",
+         e("standard output is a terminal, not a place for Parquet's binary data: redirect it "
+           "(> rows.parquet) or give a file name"), steps(query_tables, stdout_is_a_terminal)),
+    Case("out-correct-over-a-symlink", stage("correct", "seg", "--task", "canonical", "--step", "0",
+                                             "--action", "1"),
+         2, CORR, None, over("a symlink", CORR_HINT), symlink("seg/P01/corrections.toml", "notes.txt")),
+    Case("out-correct-over-a-fifo", stage("correct", "seg", "--task", "canonical", "--step", "0",
+                                          "--action", "1"),
+         2, CORR, None, over("a FIFO", CORR_HINT), fifo("seg/P01/corrections.toml")),
+    Case("out-stage-output-over-a-symlink-segment", stage("segment", "seg"), 2,
+         "{root}/seg/out/P01/canonical.actions.parquet", None, over("a symlink"),
+         symlink("seg/out/P01/canonical.actions.parquet", "notes.txt")),
+    Case("out-stage-output-over-a-fifo-detect", stage("detect", "later"), 2,
+         "{root}/later/out/P01/canonical.detect.json", None, over("a FIFO"),
+         fifo("later/out/P01/canonical.detect.json")),
+    Case("out-stage-output-over-a-symlink-run", run_ann(), 2, "{root}/out/P01/predictions.parquet", None,
+         over("a symlink"), symlink("out/P01/predictions.parquet", "notes.txt")),
+    Case("out-stage-output-over-a-fifo-ingest", stage("ingest", "vid"), 2,
+         "{root}/vid/out/P01/canonical.mcap", None, over("a FIFO"), fifo("vid/out/P01/canonical.mcap")),
+    Case("out-scratch-symlink-study-run",
+         ("study", "run", "{root}/ann", "--out", "{root}/sr", "--trials", "2", *study_flag("study")),
+         2, "{root}/sr/.scratch", None, e("is a symlink, not a folder: the run's scratch folder must be one "
+                                          "it can make (left as it was; remove it)"),
+         symlink("sr/.scratch", "sources")),
     # ---- issue 17: ownership
     # ---- issue 17: serve
     # ---- issue 17: inputs
@@ -609,10 +685,21 @@ CASES = [
 # ------------------------------------------------------------------ running a case
 
 
+def _state(path: Path) -> str:
+    """A file's digest; a folder 'dir'; a symlink where it points; a FIFO, socket or device
+    its kind only (opening a FIFO would wait for a writer)."""
+    if path.is_symlink():
+        return "link to " + os.readlink(path)
+    if path.is_dir():
+        return "dir"
+    if not path.is_file():
+        return "special"
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 def snapshot(root: Path) -> dict[str, str]:
-    """Every file (content digest) and folder ('dir') below `root`."""
-    return {str(p.relative_to(root)): "dir" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in root.rglob("*")}
+    """Every file (content digest), folder ('dir'), symlink and special file below `root`."""
+    return {str(p.relative_to(root)): _state(p) for p in root.rglob("*")}
 
 
 def allowed(new: tuple[str, ...]) -> set[str]:

@@ -102,12 +102,12 @@ def special_kind(path: str | Path) -> str | None:
     return None
 
 
-def refuse_special(path: str | Path) -> None:
+def refuse_special(path: str | Path, *, hint: str = "remove it or choose another path") -> None:
     """Refuse (OutputError, exit 2) an output path that is a symlink, FIFO, socket or device."""
     kind = special_kind(path)
     if kind is not None:
         raise OutputError(path, None, f"is {kind}, not a regular file: refusing to write over it "
-                          "(left as it was; remove it or choose another path)")
+                          f"(left as it was; {hint})")
 
 
 def _pid_alive(pid: int) -> bool:

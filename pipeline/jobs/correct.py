@@ -13,7 +13,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from pipeline.io.atomic import write_text_atomic
+from pipeline.io.atomic import refuse_special, write_text_atomic
 from pipeline.io.layout import ACTIONS, DETECTIONS
 from pipeline.io.tables import read_provenance
 from pipeline.jobs.session import _read_output, _require, output_path, segment_context
@@ -49,6 +49,10 @@ def correct_session(study: Study, session_path: Path, out_dir: Path, change: Any
     if recording.video is None:
         raise InputError(recording.demonstration, None, "a hand-annotated demonstration: correct it in "
                          "that file (corrections.toml fixes segmentations of video)")
+    path = session.root / CORRECTIONS_FILE
+    # Written only as a regular file of the session folder: a link's target or a pipe is not
+    # the pipeline's to replace (and reading a FIFO would wait forever).
+    refuse_special(path, hint=f"put the corrections in a regular file {path.name} of the session folder")
     detections_file = _require(output_path(out_dir, session, change.task, kind=DETECTIONS), "detect",
                                session, out_dir)
     actions_file = _require(output_path(out_dir, session, change.task, kind=ACTIONS), "segment",
@@ -57,7 +61,6 @@ def correct_session(study: Study, session_path: Path, out_dir: Path, change: Any
     detect_quality, t0 = segment_context(out_dir, session, change.task)
     auto = segment_recording(detections, study, task=change.task, participant=session.participant,
                              detect_quality=detect_quality, t0_ns=t0)
-    path = session.root / CORRECTIONS_FILE
     try:
         data = path.read_bytes() if path.is_file() else None
         text = data.decode("utf-8") if data is not None else None

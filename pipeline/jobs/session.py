@@ -19,7 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from mcap.exceptions import McapError
 
-from pipeline.io.atomic import write_text_atomic
+from pipeline.io.atomic import refuse_special, write_text_atomic
 from pipeline.io.layout import (
     ACTIONS,
     ANNOTATIONS_TOPIC,
@@ -87,6 +87,13 @@ def output_path(out_dir: Path, session: Session, task: str, *, kind: str) -> Pat
 
 
 _MCAP_ERRORS = (InputError, OSError, ValueError, KeyError, McapError)  # an unreadable old output is redone
+
+
+def refuse_special_outputs(paths: Iterable[Path]) -> None:
+    """Before a stage writes any of its outputs: refuse (exit 2) when one is a symlink, FIFO,
+    socket or device, so it is not left with some outputs new and the rest old."""
+    for path in paths:
+        refuse_special(path)
 
 
 def ingest_is_current(target: Path, record: dict[str, Any], salvage: bool) -> bool:
@@ -238,6 +245,8 @@ def detect_session(study: Study, session: Session, out_dir: Path, *, force: bool
     config = study.detector
     chosen = _video_tasks(session, tasks)
     mcaps = {task: _require(mcap_path(out_dir, session, task), "ingest", session, out_dir) for task in chosen}
+    refuse_special_outputs(output_path(out_dir, session, task, kind=kind) for task in chosen
+                           for kind in (MCAP, DETECT_QUALITY, DETECTIONS))  # the MCAP gains channels
     outcomes = []
     for task in chosen:
         mcap = mcaps[task]
@@ -303,6 +312,8 @@ def segment_session(study: Study, session: Session, out_dir: Path, *,
     inputs_of = {task: _require(output_path(out_dir, session, task, kind=DETECTIONS), "detect", session,
                                   out_dir)
                  for task in chosen}
+    refuse_special_outputs(output_path(out_dir, session, task, kind=kind) for task in chosen
+                           for kind in (MCAP, QUALITY, ACTIONS))
     outcomes = []
     for task in chosen:
         mcap = mcap_path(out_dir, session, task)
@@ -414,11 +425,13 @@ def transfer_session(study: Study, session: Session, out_dir: Path,
     from pipeline.jobs.reproduce import write_study_tables
     from pipeline.transfer import transfer_study
 
+    folder = recording_dir(out_dir, session)
+    refuse_special_outputs(table_file(folder, name)
+                           for name in (FEATURES_TABLE, *STUDY_TABLES, "hyperparameters"))
     joined = join_session(study, session, out_dir)
     tables = transfer_study(study, joined, config)
     record = provenance(_transfer_sources(study, session, out_dir),
                         transfer_parameters(study, config.as_dict()), "transfer")
-    folder = recording_dir(out_dir, session)
     # Before the study tables: the last of those is what the up-to-date check reads.
     write_table(tables.features, FEATURES_TABLE, table_file(folder, FEATURES_TABLE), provenance=record)
     # write_study_tables writes STUDY_TABLES in order: the last one is what the check reads
