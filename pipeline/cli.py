@@ -10,7 +10,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
-import contextlib
 import gc
 import math
 import re
@@ -711,8 +710,6 @@ def cmd_query(args: argparse.Namespace) -> int:
     try:
         result = query.run_query(args.sql, out=args.out, csv=args.csv, parquet=args.parquet, force=args.force)
     except BrokenPipeError:  # `--csv - | head`: the reader has what it wants; stop quietly, as SIGPIPE does
-        with contextlib.suppress(OSError, ValueError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nor fail flushing at exit
         return 128 + 13
     if result.written is not None and str(result.written) == "-":  # stdout holds the rows
         print(f"{result.total_rows} rows written to standard output", file=sys.stderr)

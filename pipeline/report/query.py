@@ -27,7 +27,9 @@ the machine). Results are streamed in record batches, so `--csv`/`--parquet` of 
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import re
 import sys
 from collections.abc import Iterator
@@ -287,8 +289,13 @@ def _write(relation: duckdb.DuckDBPyRelation, target: Path, as_csv: bool, max_ro
     if exports.is_stdout(target):
         sys.stdout.flush()  # what was printed before goes first
         sink = sys.stdout.buffer
-        shown = _write_to(sink, reader, as_csv, max_rows, record)
-        sink.flush()
+        try:
+            shown = _write_to(sink, reader, as_csv, max_rows, record)
+            sink.flush()
+        except BrokenPipeError:  # the reader stopped (`| head`): nor fail flushing at exit
+            with contextlib.suppress(OSError, ValueError):
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            raise
         return shown
     with exports.export_path(target, as_csv=as_csv, record=record, force=force) as tmp:
         return _write_to(tmp, reader, as_csv, max_rows, record)
