@@ -137,6 +137,15 @@ def test_a_study_reproduce_folder_is_its_own_study_folder(synthetic_results):
     assert scalar("select count(distinct method) from summary", synthetic_results.out) == len(summary)
 
 
+def test_a_fifo_named_like_a_table_is_not_read(synthetic_results, tmp_path):
+    out = tmp_path / "results"
+    shutil.copytree(synthetic_results.out, out)
+    os.mkfifo(out / "extra.parquet")  # opening it to read would block until a writer comes
+    found = query.catalog(out)
+    assert "extra" not in {v.name for v in found.views}
+    assert scalar("select count(*) from summary", out) == len(synthetic_results.tables()["summary"])
+
+
 def test_cli_prints_a_table_as_a_person_reads_it(synthetic_results, capsys):
     out = str(synthetic_results.out)
     assert main(["query", "select method, round(mean_accuracy, 3) as mean from summary "

@@ -116,7 +116,8 @@ def _order(name: str) -> tuple[int, str]:
 
 
 def _tables_in(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.glob("*.parquet") if not p.name.startswith("."))
+    # is_file(): a FIFO or socket named *.parquet is no table (reading it would wait forever)
+    return sorted(p for p in folder.glob("*.parquet") if not p.name.startswith(".") and p.is_file())
 
 
 def _stage(path: Path) -> str:
