@@ -152,6 +152,30 @@ def survey_duplicate_after_q1(rows: list[list[str]]) -> None:
         row.insert(k, ["Q7_1", "Explain", '{"ImportId":"x"}'][n] if n < 3 else "2")
 
 
+def survey_as(encoding: str, line: int, column: str, value: str,
+              delimiter: str = ",") -> Callable[[Path], None]:
+    """The survey written in another encoding or with another separator, one cell changed."""
+    def setup(root: Path) -> None:
+        path = root / SURVEY
+        with path.open(newline="", encoding="utf-8-sig") as handle:
+            rows = list(csv.reader(handle))
+        rows[line - 1][rows[0].index(column)] = value
+        with path.open("w", newline="", encoding=encoding) as handle:
+            csv.writer(handle, delimiter=delimiter).writerows(rows)
+    return setup
+
+
+def nested_toml(relative: str, key: str, depth: int, *, arrays: bool) -> Callable[[Path], None]:
+    """`key` set to a value `depth` levels deep: arrays (`[[[…]]]`) or dotted tables."""
+    def setup(root: Path) -> None:
+        path = root / relative
+        text = path.read_text()
+        value = "[" * depth + "]" * depth if arrays else "1"
+        name = key if arrays else ".".join([key] + ["a"] * depth)
+        path.write_text(f"{name} = {value}\n" + text)  # first: a top-level key
+    return setup
+
+
 def write(relative: str, content: str | bytes) -> Callable[[Path], None]:
     def setup(root: Path) -> None:
         path = root / relative
@@ -286,8 +310,9 @@ CASES = [
          e("expected a rating 1-7, got 'lots'"), survey_cell(6, "Q8_3", "lots")),
     Case("questionnaire-rating-fraction", reproduce(), 2, Q, "line 4, participant P01, column Q7_1",
          e("expected a rating 1-7, got '4.5'"), survey_cell(4, "Q7_1", "4.5")),
+    # a value is quoted up to 200 characters, then its length (issue 17, one line)
     Case("questionnaire-rating-huge", reproduce(), 2, Q, "line 4, participant P01, column Q7_1",
-         e("rating " + "9" * 400 + " outside 1-7"), survey_cell(4, "Q7_1", "9" * 400)),
+         e("rating " + "9" * 200 + "…(400 characters) outside 1-7"), survey_cell(4, "Q7_1", "9" * 400)),
     Case("questionnaire-rating-missing", reproduce(), 2, Q, "line 4, participant P01, column Q14_1",
          e("missing physical rating of 'insert main wing'"), survey_cell(4, "Q14_1", "")),
     Case("questionnaire-rating-with-newline", reproduce(), 2, Q, "line 4, participant P01, column Q7_1",
@@ -309,7 +334,8 @@ CASES = [
          edit_csv(SURVEY, lambda rows: rows.pop(2))),
     Case("questionnaire-empty", reproduce(), 2, Q, None,
          e("expected a Qualtrics legacy export with three header rows"), write(SURVEY, "")),
-    Case("questionnaire-binary", reproduce(), 2, Q, None, "not a readable CSV file: 'utf-8' codec .*",
+    Case("questionnaire-binary", reproduce(), 2, Q, "line 1",
+         e("not UTF-8 text (byte 0xa8): export the responses as CSV in UTF-8"),
          write(SURVEY, random_bytes())),
     Case("questionnaire-control-character", reproduce(), 2, Q, "line 4, participant P01, column Q7_1",
          e("expected a rating 1-7, got '3\\x00'"), survey_cell(4, "Q7_1", "3\x00")),
@@ -602,6 +628,44 @@ CASES = [
     # ---- issue 17: inputs
     # ---- issue 17: signals
     # ---- issue 17: one line
+    Case("questionnaire-answer-over-128k", reproduce(), 2, Q, "line 5",
+         e("a cell over 131072 characters (Python's CSV limit for one answer)"),
+         survey_cell(5, "Q9", "why " * 40_000)),
+    Case("questionnaire-cp1252", reproduce(), 2, Q, "line 6",
+         e("not UTF-8 text (byte 0xe9, 'é' in Windows-1252): export the responses as CSV in UTF-8"),
+         survey_as("cp1252", 6, "Q9", "It was a café of parts")),
+    Case("questionnaire-semicolons", reproduce(), 2, Q, "line 1",
+         e("not comma-separated: the header row is separated by semicolons "
+           "(export the responses as CSV with commas)"),
+         survey_as("utf-8", 4, "Q9", "ok", delimiter=";")),
+    Case("questionnaire-tabs", reproduce(), 2, Q, "line 1",
+         e("not comma-separated: the header row is separated by tabs "
+           "(export the responses as CSV with commas)"),
+         survey_as("utf-8", 4, "Q9", "ok", delimiter="\t")),
+    Case("study-nested-arrays", reproduce(), 2, STUDY, None,
+         e("arrays or inline tables nested too deeply to read (expected at most 32 levels)"),
+         nested_toml("study.toml", "deep", 2000, arrays=True)),
+    Case("study-nested-tables", reproduce(), 2, STUDY, "deep" + ".a" * 32,
+         e("nested more than 32 levels deep (tables and arrays within each other; expected at most 32)"),
+         nested_toml("study.toml", "deep", 5000, arrays=False)),
+    Case("session-nested-arrays", run_ann(), 2, ANN, None,
+         e("arrays or inline tables nested too deeply to read (expected at most 32 levels)"),
+         nested_toml("ann/P01/session.toml", "deep", 2000, arrays=True)),
+    Case("session-nested-tables", run_ann(), 2, ANN, "deep" + ".a" * 32,
+         e("nested more than 32 levels deep (tables and arrays within each other; expected at most 32)"),
+         nested_toml("ann/P01/session.toml", "deep", 5000, arrays=False)),
+    Case("corrections-nested-arrays", stage("segment", "seg"), 2, CORR, None,
+         e("arrays or inline tables nested too deeply to read (expected at most 32 levels)"),
+         write("seg/P01/corrections.toml", "x = " + "[" * 2000 + "]" * 2000 + "\n")),
+    Case("corrections-nested-tables", stage("segment", "seg"), 2, CORR, "canonical" + ".a" * 32,
+         e("nested more than 32 levels deep (tables and arrays within each other; expected at most 32)"),
+         write("seg/P01/corrections.toml", ".".join(["canonical"] + ["a"] * 5000) + " = 1\n")),
+    Case("session-participant-megabytes", run_ann(), 2, ANN, "participant",
+         e("'" + "P" * 200 + "…(3000000 characters)': ") + NAME_RULE,
+         replace("ann/P01/session.toml", '"P01"', '"' + "P" * 3_000_000 + '"')),
+    Case("study-task-key-megabytes", stage("ingest", "vid"), 2, STUDY, "rig.tasks",
+         e("key '" + "T" * 200 + "…(3000000 characters)': ") + NAME_RULE,
+         replace("study.toml", "[rig.tasks.canonical]", "[rig.tasks." + "T" * 3_000_000 + "]")),
     # ---- issue 17 cases end
 ]
 

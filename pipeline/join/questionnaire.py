@@ -7,6 +7,7 @@ labels such as `1 (No effort at all)` / `7 (A lot of effort)`.
 
 from __future__ import annotations
 
+import codecs
 import csv
 import re
 from collections.abc import Collection
@@ -62,6 +63,41 @@ def _check_unique(path: Path, header: list[str]) -> None:
         first[name] = i
 
 
+def _check_delimiter(path: Path, header: list[str] | None) -> None:
+    """A header row read as one cell that holds semicolons or tabs: another separator than commas
+    (a spreadsheet set to a language that writes decimal commas exports so)."""
+    if header is None or len(header) != 1:
+        return
+    for name, delimiter in (("semicolons", ";"), ("tabs", "\t")):
+        if delimiter in header[0]:
+            raise InputError(path, "line 1", f"not comma-separated: the header row is separated by "
+                             f"{name} (export the responses as CSV with commas)")
+
+
+def _not_utf8(path: Path) -> InputError:
+    """The first byte that is not UTF-8, by line (the text decoder only knows its own buffer)."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        return InputError(path, None, f"cannot read questionnaire ({exc.strerror})")
+    bom = len(codecs.BOM_UTF8) if data.startswith(codecs.BOM_UTF8) else 0
+    try:
+        data[bom:].decode("utf-8")
+    except UnicodeDecodeError as exc:
+        offset = bom + exc.start
+    else:  # cannot happen: the decoder failed on this file
+        offset = bom
+    line = data.count(b"\n", 0, offset) + 1
+    byte = data[offset] if offset < len(data) else 0
+    try:
+        guess = f", '{bytes([byte]).decode('cp1252')}' in Windows-1252"
+        data.decode("cp1252")
+    except UnicodeDecodeError:
+        guess = ""
+    return InputError(path, f"line {line}", f"not UTF-8 text (byte 0x{byte:02x}{guess}): "
+                      "export the responses as CSV in UTF-8")
+
+
 def read_questionnaire(path: str | Path, study: Study, *,
                        participants: Collection[str] | None = None) -> Questionnaire:
     """Read and validate an export; identifying columns are dropped as it is read.
@@ -72,11 +108,15 @@ def read_questionnaire(path: str | Path, study: Study, *,
     """
     path = Path(path)
     q = study.questionnaire
+    start = 1  # the file line where the row being read starts
     try:
         with path.open(newline="", encoding="utf-8-sig") as handle:
             reader = csv.reader(handle)
             header = next(reader, None)
+            start = reader.line_num + 1
+            _check_delimiter(path, header)
             texts = next(reader, None)
+            start = reader.line_num + 1
             import_ids = next(reader, None)
             if header is None or texts is None or import_ids is None:
                 raise InputError(path, None, "expected a Qualtrics legacy export with three header rows")
@@ -95,8 +135,13 @@ def read_questionnaire(path: str | Path, study: Study, *,
                 start = reader.line_num + 1  # the file line where the next row starts
     except OSError as exc:
         raise InputError(path, None, f"cannot read questionnaire ({exc.strerror})") from None
-    except (csv.Error, UnicodeDecodeError) as exc:
-        raise InputError(path, None, f"not a readable CSV file: {exc}") from None
+    except UnicodeDecodeError:
+        raise _not_utf8(path) from None
+    except csv.Error as exc:
+        if str(exc).startswith("field larger than field limit"):
+            raise InputError(path, f"line {start}", f"a cell over {csv.field_size_limit()} characters "
+                             f"(Python's CSV limit for one answer)") from None
+        raise InputError(path, f"line {start}", f"not a readable CSV file: {exc}") from None
 
     position = {header[i]: k for k, i in enumerate(keep)}  # column -> index in a cut row
     if q.participant_column not in position:

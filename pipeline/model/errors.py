@@ -6,6 +6,7 @@ and keeps its traceback.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 
@@ -23,8 +24,9 @@ class _OneLineError(Exception):
         return (type(self), (self.file, self.where, self.message))
 
     def __str__(self) -> str:
-        parts = [p for p in (self.file, self.where) if p]
-        return ": ".join([*parts, self.message]).translate(_ONE_LINE)
+        # escaped first, so that what is clipped is what would be printed; a path is kept whole
+        quoted = [clip_values(p.translate(_ONE_LINE)) for p in (self.where, self.message) if p]
+        return ": ".join([*([self.file] if self.file else []), *quoted]).translate(_ONE_LINE)
 
 
 class InputError(_OneLineError):
@@ -41,3 +43,36 @@ class OutputError(_OneLineError):
 # A value quoted in a message may hold a newline (a CSV cell, a TOML string): the error
 # stays one line, with control characters written as escapes.
 _ONE_LINE = {c: repr(chr(c))[1:-1] for c in (*range(0x20), 0x7F) if c != 0x09}
+
+# A value quoted in a message may be huge (a 10 MB TOML string, a 400-digit rating): the line
+# quotes its first QUOTE_LIMIT characters and says how long it was. The FILE part is kept whole.
+QUOTE_LIMIT = 200
+# a quoted value, or any unbroken run, over QUOTE_LIMIT characters (one pass: a clipped value
+# is not clipped again)
+_N = f"{{{QUOTE_LIMIT + 1},}}"
+_LONG = re.compile(f"'[^']{_N}'|\"[^\"]{_N}\"|\\S{_N}")
+# What is left once every value is clipped is the pipeline's own words, which are short; a
+# value made of many short parts (a list of a million items) is cut in the middle instead.
+_LINE_LIMIT = 500
+
+
+def clip(value: str, limit: int = QUOTE_LIMIT) -> str:
+    """`value`, or its first `limit` characters and `…(N characters)`."""
+    return value if len(value) <= limit else f"{value[:limit]}…({len(value)} characters)"
+
+
+def clip_values(text: str) -> str:
+    """`text` with every quoted value and every unbroken run over QUOTE_LIMIT characters clipped."""
+    if len(text) <= QUOTE_LIMIT:
+        return text
+    text = _LONG.sub(lambda m: _clip_match(m[0]), text)
+    if len(text) > _LINE_LIMIT:
+        head, tail = text[:QUOTE_LIMIT], text[-QUOTE_LIMIT // 2:]
+        text = f"{head}…({len(text) - len(head) - len(tail)} characters)…{tail}"
+    return text
+
+
+def _clip_match(found: str) -> str:
+    if found[0] in "'\"" and found[-1] == found[0] and len(found) > 1:
+        return found[0] + clip(found[1:-1]) + found[0]
+    return clip(found)

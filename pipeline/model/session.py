@@ -9,7 +9,6 @@ from __future__ import annotations
 import datetime as dt
 import math
 import re
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ from pipeline.io.schemas import validate
 from pipeline.model.errors import InputError
 from pipeline.model.names import check_name
 from pipeline.model.study import Study
+from pipeline.model.tomlfile import loads_toml
 
 MANIFEST = "session.toml"
 _EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.UTC)
@@ -140,11 +140,12 @@ def load_session(session: str | Path, study: Study, check_files: bool = True) ->
     """Read and validate a manifest; with `check_files`, every referenced file must exist."""
     path = manifest_path(session)
     try:
-        document = tomllib.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise InputError(path, None, f"cannot read session manifest ({exc.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except UnicodeDecodeError as exc:
         raise InputError(path, None, f"not valid TOML: {exc}") from None
+    document = loads_toml(text, path)
     # TOML datetimes are not JSON types: validate them as strings, parse them below.
     validate(_jsonable(document), "session.schema.json", path)
     check_name(document["participant"], file=path, where="participant", what="participant id")

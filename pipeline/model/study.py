@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import re
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -15,6 +14,7 @@ from pipeline.model.detector import DetectorConfig, parse_detector
 from pipeline.model.errors import InputError
 from pipeline.model.names import NAME_RULE, check_name, is_name
 from pipeline.model.rig import Rig, parse_rig
+from pipeline.model.tomlfile import loads_toml
 
 
 @dataclass(frozen=True)
@@ -149,9 +149,10 @@ def load_study(path: str | Path | None = None) -> Study:
     except OSError as exc:
         raise InputError(path, None, f"cannot read study file ({exc.strerror})") from None
     try:
-        document = tomllib.loads(data.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
         raise InputError(path, None, f"not valid TOML: {exc}") from None
+    document = loads_toml(text, path)
     return dataclasses.replace(parse_study(document, path), source=path,
                                sha256=hashlib.sha256(data).hexdigest())
 

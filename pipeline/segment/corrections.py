@@ -55,6 +55,7 @@ from pipeline.io.schemas import validate
 from pipeline.model.errors import InputError
 from pipeline.model.study import Study, TaskSpec
 from pipeline.model.tasks import Feasibility, is_feasible
+from pipeline.model.tomlfile import loads_toml
 from pipeline.segment.decode import Step, fill_inferred
 from pipeline.segment.tracks import Timeline
 
@@ -99,11 +100,12 @@ def load_corrections(session_dir: Path, study: Study) -> Corrections | None:
         return None
     try:
         data = path.read_bytes()
-        document = tomllib.loads(data.decode("utf-8"))
+        text = data.decode("utf-8")
     except OSError as exc:
         raise InputError(path, None, f"cannot read corrections ({exc.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except UnicodeDecodeError as exc:
         raise InputError(path, None, f"not valid TOML: {exc}") from None
+    document = loads_toml(text, path)
     return parse_corrections(document, study, path, sha256=hashlib.sha256(data).hexdigest())
 
 
@@ -474,6 +476,7 @@ def _document(text: str | None, path: Path) -> tomlkit.TOMLDocument:
             doc.add(tomlkit.comment(line))
         doc.add(tomlkit.nl())
         return doc
+    loads_toml(text, path)  # nesting tomlkit would recurse into is refused first, as bad input
     try:
         return tomlkit.parse(text)
     except tomlkit.exceptions.ParseError as exc:
