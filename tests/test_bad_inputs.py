@@ -176,6 +176,18 @@ def nested_toml(relative: str, key: str, depth: int, *, arrays: bool) -> Callabl
     return setup
 
 
+def mcap_u64(relative: str, field: str, value: int) -> Callable[[Path], None]:
+    """Overwrite one little-endian u64 of an MCAP: the header record's length (after the 8-byte
+    magic and its opcode) or the footer's summary start (the footer is the last record)."""
+    def setup(root: Path) -> None:
+        path = root / relative
+        data = bytearray(path.read_bytes())
+        at = {"header-length": 9, "summary-start": len(data) - 8 - 20}[field]
+        data[at:at + 8] = value.to_bytes(8, "little")
+        path.write_bytes(bytes(data))
+    return setup
+
+
 def write(relative: str, content: str | bytes) -> Callable[[Path], None]:
     def setup(root: Path) -> None:
         path = root / relative
@@ -666,6 +678,31 @@ CASES = [
     Case("study-task-key-megabytes", stage("ingest", "vid"), 2, STUDY, "rig.tasks",
          e("key '" + "T" * 200 + "…(3000000 characters)': ") + NAME_RULE,
          replace("study.toml", "[rig.tasks.canonical]", "[rig.tasks." + "T" * 3_000_000 + "]")),
+    Case("session-video-name-too-long", stage("ingest", "vid"), 2, "{root}/vid/P01/session.toml",
+         "recordings.canonical.video", r"File name too long: \S{200}…\(\d+ characters\)",
+         replace("vid/P01/session.toml", '"canonical.mp4"', '"' + "c" * 300 + '.mp4"')),
+    Case("mcap-header-length-huge-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP,
+         None, e("not a readable MCAP file (RecordLengthLimitExceeded: HEADER record has length "
+                 "4611686018427387904 that exceeds limit 4294967296)"),
+         mcap_u64("later/out/P01/canonical.mcap", "header-length", 2**62)),
+    Case("mcap-header-length-huge-segment", stage("segment", "later"), DAMAGED_RECORDING, MCAP, None,
+         e("not a readable MCAP file (RecordLengthLimitExceeded: HEADER record has length "
+           "4611686018427387904 that exceeds limit 4294967296)"),
+         steps(copy("seg/out/P01/canonical.detections.parquet", "later/out/P01/canonical.detections.parquet"),
+               mcap_u64("later/out/P01/canonical.mcap", "header-length", 2**62))),
+    Case("mcap-header-length-huge-review", stage("review", "later"), 2, MCAP, None,
+         e("not a readable MCAP file (RecordLengthLimitExceeded: HEADER record has length "
+           "4611686018427387904 that exceeds limit 4294967296)"),
+         mcap_u64("later/out/P01/canonical.mcap", "header-length", 2**62)),
+    # the seek to 2**62 fails (EINVAL) where the file system cannot hold such an offset, else
+    # reads nothing: either way the recording fails with its line
+    Case("mcap-summary-start-huge-detect", stage("detect", "later", "--force"), DAMAGED_RECORDING, MCAP,
+         None, r"not a readable MCAP file \(.+\)",
+         mcap_u64("later/out/P01/canonical.mcap", "summary-start", 2**62)),
+    Case("mcap-summary-start-huge-segment", stage("segment", "later"), DAMAGED_RECORDING, MCAP, None,
+         r"not a readable MCAP file \(.+\)",
+         steps(copy("seg/out/P01/canonical.detections.parquet", "later/out/P01/canonical.detections.parquet"),
+               mcap_u64("later/out/P01/canonical.mcap", "summary-start", 2**62))),
     # ---- issue 17 cases end
 ]
 

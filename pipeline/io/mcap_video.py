@@ -21,9 +21,11 @@ from pipeline.model.errors import InputError
 # What reading a damaged or foreign MCAP raises: the mcap reader's own errors and those of
 # the record parsing, decompression and protobuf decoding under it (found by truncating and
 # overwriting bytes of real recordings). Anything else is a bug and keeps its traceback.
+# OSError: an offset past what the file system can hold (the footer's summary start set to
+# 2**62) makes the reader's seek fail with EINVAL.
 MCAP_READ_ERRORS: tuple[type[Exception], ...] = (
     McapError, CRCValidationError, ZstdError, DecodeError, struct.error, EOFError, OverflowError,
-    UnicodeDecodeError, KeyError)
+    UnicodeDecodeError, KeyError, OSError)
 
 T = TypeVar("T")
 
@@ -43,11 +45,15 @@ def open_mcap(mcap_path: str | Path) -> IO[bytes]:
 
 
 def mcap_reader(mcap_path: str | Path, handle: IO[bytes], **options: Any) -> Any:
-    """`make_reader`, which already reads the magic: a foreign file is an InputError."""
+    """`make_reader`, which already reads the magic, and the header record: a foreign file or
+    a damaged header is an InputError here, before any work (the seeking reader reads the
+    summary at the end and would only meet the header when the file is rewritten)."""
     try:
-        return make_reader(handle, **options)
+        reader = make_reader(handle, **options)
+        reader.get_header()
     except MCAP_READ_ERRORS as exc:
         raise unreadable(mcap_path, exc) from None
+    return reader
 
 
 def reading(mcap_path: str | Path, records: Iterator[T]) -> Iterator[T]:

@@ -76,11 +76,23 @@ class Session:
         missing = []
         for task, rec in self.recordings.items():
             for kind, path in (("video", rec.video), ("demonstration", rec.demonstration)):
-                if path is not None and not path.exists():
+                if path is not None and not _exists(path, self.manifest, f"recordings.{task}.{kind}"):
                     missing.append((f"recordings.{task}.{kind}", path))
-        if self.questionnaire is not None and not self.questionnaire.exists():
+        if self.questionnaire is not None and not _exists(self.questionnaire, self.manifest, "questionnaire"):
             missing.append(("questionnaire", self.questionnaire))
         return missing
+
+
+def _exists(path: Path, manifest: Path, key: str) -> bool:
+    """Whether `path` exists; a path that cannot even be looked up (a name over 255 bytes, a
+    loop of links) is bad input of the manifest, not a traceback."""
+    try:
+        path.stat()
+    except (FileNotFoundError, NotADirectoryError):
+        return False
+    except OSError as exc:
+        raise InputError(manifest, key, f"{exc.strerror}: {path}") from None
+    return True
 
 
 def manifest_path(session: str | Path) -> Path:
