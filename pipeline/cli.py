@@ -67,6 +67,7 @@ from pipeline.jobs import (
     study_toml_args,
     study_transfer_config,
 )
+from pipeline.jobs.study import check_scheduler
 from pipeline.model.errors import InputError, OutputError
 from pipeline.model.session import Session, Simulated, load_session
 from pipeline.model.study import Study, default_study_path, load_study
@@ -126,6 +127,20 @@ def _simulated(field: str) -> Callable[[str], Any]:
     return _number(spec["minimum"], spec["maximum"])
 
 
+def _out_path(text: str) -> Path:
+    """An output folder whose path is text: a byte that is not UTF-8 (os.fsdecode keeps it as a
+    surrogate) could not be written into the tables' and recordings' provenance, and would fail
+    only at the end of a run."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        shown = os.fsencode(text).decode("utf-8", "backslashreplace")
+        raise argparse.ArgumentTypeError(
+            f"'{shown}' is not UTF-8 (byte 0x{os.fsencode(text[exc.start])[0]:02x}): the pipeline records "
+            "its output paths as UTF-8 text; choose a folder whose name is") from None
+    return Path(text)
+
+
 # The range of every numeric option, in one place (manifest fields have theirs in schemas/).
 TRIALS = _integer(1, 10_000)
 WORKERS = _integer(1, 64)
@@ -150,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
                                  "published-layout data")
     reproduce.add_argument("--data", type=Path, required=True,
                            help="folder with survey_data.csv, canonical_demos.csv, complex_demos.csv")
-    reproduce.add_argument("--out", type=Path, required=True,
+    reproduce.add_argument("--out", type=_out_path, required=True,
                            help="output folder (replaced whole: new, empty or made by the pipeline)")
     _transfer_args(reproduce)
     reproduce.add_argument("--truth", type=Path, help="true weights (CSV from `simulate study`) "
@@ -169,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     study_run.add_argument("--workers", type=WORKERS, default=None,
                            help="worker processes (default: one per core; with --scheduler: wait "
                            "until this many are connected)")
-    study_run.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+    study_run.add_argument("--scheduler", metavar="tcp://HOST:PORT", type=check_scheduler,
                            help="run on this Dask scheduler (`dask scheduler`, `dask worker`) instead of "
                            "a local cluster; OUT and the sessions must be on a filesystem every worker sees")
     _adaptive_arg(study_run)
@@ -192,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate = commands.add_parser("simulate", help="synthetic data").add_subparsers(
         dest="simulate_command", required=True)
     sim_study = simulate.add_parser("study", help="a synthetic study in the published layout")
-    sim_study.add_argument("--out", type=Path, required=True)
+    sim_study.add_argument("--out", type=_out_path, required=True)
     sim_study.add_argument("--participants", type=PARTICIPANTS, default=12)
     sim_study.add_argument("--seed", type=SEED, default=0)
     sim_study.add_argument("--video", action="store_true",
@@ -205,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim_study.set_defaults(func=cmd_simulate_study)
 
     sim_session = simulate.add_parser("session", help="render one participant's overhead videos")
-    sim_session.add_argument("--out", type=Path, required=True, help="session folder to write")
+    sim_session.add_argument("--out", type=_out_path, required=True, help="session folder to write")
     sim_session.add_argument("--participant", type=USER_ID, default=1,
                              help="questionnaire User ID of the simulated participant")
     sim_session.add_argument("--seed", type=SEED, default=0)
@@ -246,7 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     query = commands.add_parser("query", help="SQL (DuckDB) over an output folder's tables")
     query.add_argument("sql", nargs="?", help="one SELECT over the views (list them with --tables)")
-    query.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
+    query.add_argument("--out", type=_out_path, default=Path("out"), help="output folder (default out/)")
     query.add_argument("--tables", action="store_true", help="list the views and their columns")
     target = query.add_mutually_exclusive_group()
     target.add_argument("--csv", type=Path, metavar="FILE", help="write every row to FILE as CSV")
@@ -266,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     correct.add_argument("--action", help="the step's action: name (as in study.toml) or id")
     correct.add_argument("--t-start", dest="t_start", type=float, help="seconds from the first frame")
     correct.add_argument("--t-end", dest="t_end", type=float, help="seconds from the first frame")
-    correct.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
+    correct.add_argument("--out", type=_out_path, default=Path("out"), help="output folder (default out/)")
     _study_arg(correct)
     correct.set_defaults(func=cmd_correct)
     return parser
@@ -286,7 +301,7 @@ def _transfer_args(job: argparse.ArgumentParser) -> None:
 def _job_args(job: argparse.ArgumentParser, *, study_flag: str = "--study", salvage: bool = False,
               workers: bool = False, transfer: bool = False) -> None:
     """The options a session job takes: only those its stages use."""
-    job.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
+    job.add_argument("--out", type=_out_path, default=Path("out"), help="output folder (default out/)")
     job.add_argument("--force", action="store_true", help="redo outputs that are up to date")
     if salvage:
         job.add_argument("--salvage", action="store_true",

@@ -703,6 +703,19 @@ CASES = [
          r"not a readable MCAP file \(.+\)",
          steps(copy("seg/out/P01/canonical.detections.parquet", "later/out/P01/canonical.detections.parquet"),
                mcap_u64("later/out/P01/canonical.mcap", "summary-start", 2**62))),
+    Case("option-scheduler-ucx", ("study", "run", "{root}/vid", "--out", "{root}/o", "--scheduler",
+                                  "ucx://127.0.0.1:8786"), 2, None, "--scheduler",
+         e("expected tcp://HOST:PORT, got 'ucx://127.0.0.1:8786' (plain TCP is the only scheme "
+           "`study run` supports: tls://, wss://, ucx:// and ws:// need security or transport settings "
+           "it does not take)")),
+    Case("option-scheduler-tls", ("study", "run", "{root}/vid", "--out", "{root}/o", "--scheduler",
+                                  "tls://127.0.0.1:8786"), 2, None, "--scheduler",
+         e("expected tcp://HOST:PORT, got 'tls://127.0.0.1:8786' ") + r"\(.+\)"),
+    Case("out-not-utf8-run", run_ann(out="{root}/out\udcff"), 2, None, None,
+         r"--out: '\S+/out\\xff' " + e("is not UTF-8 (byte 0xff): the pipeline records its output paths "
+                                         "as UTF-8 text; choose a folder whose name is")),
+    Case("out-not-utf8-reproduce", reproduce(out="{root}/r\udcfe"), 2, None, None,
+         r"--out: '\S+/r\\xfe' is not UTF-8 \(byte 0xfe\): .+"),
     # ---- issue 17 cases end
 ]
 

@@ -496,6 +496,19 @@ def _package_version() -> str:
     return __version__
 
 
+def check_scheduler(address: str) -> str:
+    """`address` if it is a scheduler `study run` can connect to: plain TCP (`tcp://HOST:PORT`,
+    or `HOST:PORT`, which Dask reads as tcp). Dask's tls:// and wss:// need a security
+    configuration (certificates) and ucx:// a transport package this command does not set up:
+    they would fail only after the connect timeout, with a TypeError."""
+    scheme, separator, rest = address.partition("://")
+    if separator and scheme.lower() != "tcp" or not (rest if separator else address).strip():
+        raise InputError(None, "--scheduler", f"expected tcp://HOST:PORT, got '{address}' (plain TCP is "
+                         "the only scheme `study run` supports: tls://, wss://, ucx:// and ws:// need "
+                         "security or transport settings it does not take)")
+    return address
+
+
 @contextlib.contextmanager
 def open_cluster(options: StudyOptions) -> Iterator[tuple[Any, ClusterInfo]]:
     """A client of a LocalCluster on 127.0.0.1 (closed on exit), or of `options.scheduler`."""
@@ -510,6 +523,7 @@ def open_cluster(options: StudyOptions) -> Iterator[tuple[Any, ClusterInfo]]:
                 Client(cluster, set_as_default=False) as client:
             yield client, _info(client, local=True)
         return
+    check_scheduler(options.scheduler)
     try:
         client = Client(options.scheduler, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
