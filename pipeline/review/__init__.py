@@ -5,7 +5,21 @@ processes (`viewer`: native `--open`, loopback-only `--serve`). It reads stage o
 never computes them: the canonical features come from the transfer stage's `features` table.
 """
 
-from pipeline.review.recording import (
+import os
+
+# Rerun's SDK sets up its Rust logging once, when imported, from RUST_LOG, and prints what its
+# file writer meets (a full disk) on stderr itself, beside the one line the pipeline prints for
+# it: off for the SDK in this process, unless the user set RUST_LOG; put back at once, so the
+# viewers started later get the user's environment.
+_RUST_LOG = os.environ.get("RUST_LOG")
+os.environ["RUST_LOG"] = "off" if _RUST_LOG is None else _RUST_LOG
+try:
+    import rerun  # noqa: F401 (imported here, under the setting above)
+finally:
+    if _RUST_LOG is None:
+        del os.environ["RUST_LOG"]
+
+from pipeline.review.recording import (  # noqa: E402
     APPLICATION_ID,
     METHODS,
     Contents,
@@ -15,7 +29,7 @@ from pipeline.review.recording import (
     write_review,
     write_study_review,
 )
-from pipeline.review.viewer import (
+from pipeline.review.viewer import (  # noqa: E402
     ServedViewer,
     has_display,
     open_viewer,

@@ -36,6 +36,8 @@ recomputes the method.
 from __future__ import annotations
 
 import contextlib
+import errno
+import os
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -271,8 +273,27 @@ def _recording(recording_id: str, path: Path) -> Iterator[rr.RecordingStream]:
     try:
         yield rec
     finally:
-        rec.flush()
-        rec.disconnect()
+        try:
+            rec.flush()
+        except RuntimeError:  # "File-writer thread shut down prematurely": a write failed
+            _raise_write_error(path)
+            raise
+        finally:
+            rec.disconnect()
+
+
+def _raise_write_error(path: Path) -> None:
+    """Rerun's file writer only logs the OS error that stopped it: write to the file once more
+    to meet that error as an OSError (disk full, file too large), which `atomic_path` reports
+    as one line naming the output; an EIO if the write goes through after all."""
+    try:
+        with path.open("ab") as handle:
+            handle.write(bytes(1 << 16))
+            handle.flush()
+            os.fsync(handle.fileno())
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
+    raise OSError(errno.EIO, "Rerun's file writer stopped", str(path))
 
 
 def _role(study: Study, task: str) -> str:
