@@ -716,6 +716,10 @@ CASES = [
                                          "as UTF-8 text; choose a folder whose name is")),
     Case("out-not-utf8-reproduce", reproduce(out="{root}/r\udcfe"), 2, None, None,
          r"--out: '\S+/r\\xfe' is not UTF-8 \(byte 0xfe\): .+"),
+    Case("session-unknown-keys-many", run_ann(), 2, ANN, "(top level)",
+         r"Additional properties are not allowed \('k0', 'k1', .{300,400}…\(\d+ characters\)….{150,200} "
+         r"were unexpected\)", write("ann/P01/session.toml",
+                                      "".join(f"k{i} = 1\n" for i in range(20_000)) + MANIFEST_ANN)),
     # ---- issue 17 cases end
 ]
 

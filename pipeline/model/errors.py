@@ -51,9 +51,10 @@ QUOTE_LIMIT = 200
 # is not clipped again)
 _N = f"{{{QUOTE_LIMIT + 1},}}"
 _LONG = re.compile(f"'[^']{_N}'|\"[^\"]{_N}\"|\\S{_N}")
-# What is left once every value is clipped is the pipeline's own words, which are short; a
-# value made of many short parts (a list of a million items) is cut in the middle instead.
-_LINE_LIMIT = 500
+# What is left once every value is clipped is the pipeline's own words (a list of a study's
+# actions at most a few hundred characters); a value made of many short parts (a list of a
+# million keys) is cut in the middle instead.
+_LINE_LIMIT = 1000
 
 
 def clip(value: str, limit: int = QUOTE_LIMIT) -> str:
@@ -67,7 +68,7 @@ def clip_values(text: str) -> str:
         return text
     text = _LONG.sub(lambda m: _clip_match(m[0]), text)
     if len(text) > _LINE_LIMIT:
-        head, tail = text[:QUOTE_LIMIT], text[-QUOTE_LIMIT // 2:]
+        head, tail = text[:2 * QUOTE_LIMIT], text[-QUOTE_LIMIT:]
         text = f"{head}…({len(text) - len(head) - len(tail)} characters)…{tail}"
     return text
 
