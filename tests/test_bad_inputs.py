@@ -188,6 +188,15 @@ def mcap_u64(relative: str, field: str, value: int) -> Callable[[Path], None]:
     return setup
 
 
+def segmented(root: Path) -> None:
+    """The `seg` session segmented (without corrections), as `pipeline correct` needs it."""
+    from pipeline.jobs import segment_session
+    from pipeline.model.session import load_session
+
+    study = load_study(root / "study.toml")
+    segment_session(study, load_session(root / "seg" / "P01", study), root / "seg" / "out")
+
+
 def write(relative: str, content: str | bytes) -> Callable[[Path], None]:
     def setup(root: Path) -> None:
         path = root / relative
@@ -720,6 +729,12 @@ CASES = [
          r"Additional properties are not allowed \('k0', 'k1', .{300,400}…\(\d+ characters\)….{150,200} "
          r"were unexpected\)", write("ann/P01/session.toml",
                                       "".join(f"k{i} = 1\n" for i in range(20_000)) + MANIFEST_ANN)),
+    Case("corrections-nested-tables-correct",
+         ("correct", "{root}/seg/P01", "--out", "{root}/seg/out", *study_flag("correct"), "--task",
+          "canonical", "--step", "0", "--action", "1"), 2, CORR, "canonical" + ".a" * 32,
+         e("nested more than 32 levels deep (tables and arrays within each other; expected at most 32)"),
+         steps(segmented,
+               write("seg/P01/corrections.toml", ".".join(["canonical"] + ["a"] * 5000) + " = 1\n"))),
     # ---- issue 17 cases end
 ]
 
