@@ -42,7 +42,7 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import pandas as pd
@@ -270,19 +270,23 @@ def _recording(recording_id: str, path: Path) -> Iterator[rr.RecordingStream]:
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id, send_properties=False)
     rec.set_log_time_enabled(False)  # wall-clock again; only our own timelines go in the file
     rec.save(path)
+    failed = False
     try:
         yield rec
+    except BaseException:
+        failed = True
+        raise
     finally:
         try:
             rec.flush()
         except RuntimeError:  # "File-writer thread shut down prematurely": a write failed
-            _raise_write_error(path)
-            raise
+            if not failed:  # else the block's own error is the one to report
+                _raise_write_error(path)
         finally:
             rec.disconnect()
 
 
-def _raise_write_error(path: Path) -> None:
+def _raise_write_error(path: Path) -> NoReturn:
     """Rerun's file writer only logs the OS error that stopped it: write to the file once more
     to meet that error as an OSError (disk full, file too large), which `atomic_path` reports
     as one line naming the output; an EIO if the write goes through after all."""
