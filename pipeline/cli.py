@@ -49,6 +49,7 @@ from pipeline.jobs import (
     StudyProgress,
     TaskRecord,
     TruthComparison,
+    check_scheduler,
     compare_to_truth,
     correct_session,
     detect_session,
@@ -67,7 +68,6 @@ from pipeline.jobs import (
     study_toml_args,
     study_transfer_config,
 )
-from pipeline.jobs.study import check_scheduler
 from pipeline.model.errors import InputError, OutputError
 from pipeline.model.session import Session, Simulated, load_session
 from pipeline.model.study import Study, default_study_path, load_study

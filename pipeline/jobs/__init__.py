@@ -38,14 +38,15 @@ from pipeline.jobs.study import (
     StudyProgress,
     StudyRun,
     TaskRecord,
+    check_scheduler,
     read_status,
     run_study,
 )
 
 __all__ = ["RECORDING_STAGES", "STAGES", "ClusterInfo", "ProgressFactory", "RecordingOutcome", "RunOptions",
            "SessionRun", "StatusReport", "StudyOptions", "StudyProgress", "StudyRun", "TaskRecord",
-           "TruthComparison", "compare_to_truth", "correct_session", "detect_session", "ingest_session",
-           "load_published_study", "locate_inputs", "output_path", "prepare_session", "read_status",
-           "reproduce", "review_path", "review_session", "review_sources", "review_study_tables",
-           "run_design", "run_session", "run_study", "segment_session", "session_transfer_config",
-           "study_review_files", "study_toml_args", "study_transfer_config"]
+           "TruthComparison", "check_scheduler", "compare_to_truth", "correct_session", "detect_session",
+           "ingest_session", "load_published_study", "locate_inputs", "output_path", "prepare_session",
+           "read_status", "reproduce", "review_path", "review_session", "review_sources",
+           "review_study_tables", "run_design", "run_session", "run_study", "segment_session",
+           "session_transfer_config", "study_review_files", "study_toml_args", "study_transfer_config"]
