@@ -735,6 +735,10 @@ CASES = [
          e("nested more than 32 levels deep (tables and arrays within each other; expected at most 32)"),
          steps(segmented,
                write("seg/P01/corrections.toml", ".".join(["canonical"] + ["a"] * 5000) + " = 1\n"))),
+    # a command to run is the pipeline's own advice: kept whole however long its paths are
+    Case("out-long-path-hint-detect", stage("detect", "later", out="{root}/" + "d" * 220), 2,
+         "{root}/" + "d" * 220 + "/P01/canonical.mcap", None,
+         r"missing: run `\S*pipeline\S* ingest \S+/P01 --out \S*" + "d" * 220 + "` first"),
     # ---- issue 17 cases end
 ]
 

@@ -48,9 +48,10 @@ _ONE_LINE = {c: repr(chr(c))[1:-1] for c in (*range(0x20), 0x7F) if c != 0x09}
 # quotes its first QUOTE_LIMIT characters and says how long it was. The FILE part is kept whole.
 QUOTE_LIMIT = 200
 # a quoted value, or any unbroken run, over QUOTE_LIMIT characters (one pass: a clipped value
-# is not clipped again)
+# is not clipped again); a command in backticks (`pipeline ingest SESSION --out OUT`) is the
+# pipeline's own advice, kept whole so that it can be run as printed
 _N = f"{{{QUOTE_LIMIT + 1},}}"
-_LONG = re.compile(f"'[^']{_N}'|\"[^\"]{_N}\"|\\S{_N}")
+_LONG = re.compile(f"`[^`]*`|'[^']{_N}'|\"[^\"]{_N}\"|\\S{_N}")
 # What is left once every value is clipped is the pipeline's own words (a list of a study's
 # actions at most a few hundred characters); a value made of many short parts (a list of a
 # million keys) is cut in the middle instead.
@@ -74,6 +75,8 @@ def clip_values(text: str) -> str:
 
 
 def _clip_match(found: str) -> str:
+    if found[0] == "`":
+        return found
     if found[0] in "'\"" and found[-1] == found[0] and len(found) > 1:
         return found[0] + clip(found[1:-1]) + found[0]
     return clip(found)
