@@ -9,7 +9,6 @@ from __future__ import annotations
 import datetime as dt
 import math
 import re
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,6 +18,7 @@ from pipeline.model.errors import InputError
 from pipeline.model.inputs import not_regular, read_regular
 from pipeline.model.names import check_name
 from pipeline.model.study import Study
+from pipeline.model.tomlfile import loads_toml
 
 MANIFEST = "session.toml"
 _EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.UTC)
@@ -77,11 +77,23 @@ class Session:
         missing = []
         for task, rec in self.recordings.items():
             for kind, path in (("video", rec.video), ("demonstration", rec.demonstration)):
-                if path is not None and not path.exists():
+                if path is not None and not _exists(path, self.manifest, f"recordings.{task}.{kind}"):
                     missing.append((f"recordings.{task}.{kind}", path))
-        if self.questionnaire is not None and not self.questionnaire.exists():
+        if self.questionnaire is not None and not _exists(self.questionnaire, self.manifest, "questionnaire"):
             missing.append(("questionnaire", self.questionnaire))
         return missing
+
+
+def _exists(path: Path, manifest: Path, key: str) -> bool:
+    """Whether `path` exists; a path that cannot even be looked up (a name over 255 bytes, a
+    loop of links) is bad input of the manifest, not a traceback."""
+    try:
+        path.stat()
+    except (FileNotFoundError, NotADirectoryError):
+        return False
+    except OSError as exc:
+        raise InputError(manifest, key, f"{exc.strerror}: {path}") from None
+    return True
 
 
 def manifest_path(session: str | Path) -> Path:
@@ -141,11 +153,12 @@ def load_session(session: str | Path, study: Study, check_files: bool = True) ->
     """Read and validate a manifest; with `check_files`, every referenced file must exist."""
     path = manifest_path(session)
     try:
-        document = tomllib.loads(read_regular(path).decode("utf-8"))
+        text = read_regular(path).decode("utf-8")
     except OSError as exc:
         raise InputError(path, None, f"cannot read session manifest ({exc.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except UnicodeDecodeError as exc:
         raise InputError(path, None, f"not valid TOML: {exc}") from None
+    document = loads_toml(text, path)
     # TOML datetimes are not JSON types: validate them as strings, parse them below.
     validate(_jsonable(document), "session.schema.json", path)
     check_name(document["participant"], file=path, where="participant", what="participant id")

@@ -36,11 +36,13 @@ recomputes the method.
 from __future__ import annotations
 
 import contextlib
+import errno
+import os
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import pandas as pd
@@ -268,11 +270,34 @@ def _recording(recording_id: str, path: Path) -> Iterator[rr.RecordingStream]:
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id, send_properties=False)
     rec.set_log_time_enabled(False)  # wall-clock again; only our own timelines go in the file
     rec.save(path)
+    failed = False
     try:
         yield rec
+    except BaseException:
+        failed = True
+        raise
     finally:
-        rec.flush()
-        rec.disconnect()
+        try:
+            rec.flush()
+        except RuntimeError:  # "File-writer thread shut down prematurely": a write failed
+            if not failed:  # else the block's own error is the one to report
+                _raise_write_error(path)
+        finally:
+            rec.disconnect()
+
+
+def _raise_write_error(path: Path) -> NoReturn:
+    """Rerun's file writer only logs the OS error that stopped it: write to the file once more
+    to meet that error as an OSError (disk full, file too large), which `atomic_path` reports
+    as one line naming the output; an EIO if the write goes through after all."""
+    try:
+        with path.open("ab") as handle:
+            handle.write(bytes(1 << 16))
+            handle.flush()
+            os.fsync(handle.fileno())
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
+    raise OSError(errno.EIO, "Rerun's file writer stopped", str(path))
 
 
 def _role(study: Study, task: str) -> str:

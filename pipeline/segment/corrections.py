@@ -56,6 +56,7 @@ from pipeline.model.errors import InputError
 from pipeline.model.inputs import read_regular
 from pipeline.model.study import Study, TaskSpec
 from pipeline.model.tasks import Feasibility, is_feasible
+from pipeline.model.tomlfile import loads_toml
 from pipeline.segment.decode import Step, fill_inferred
 from pipeline.segment.tracks import Timeline
 
@@ -100,11 +101,12 @@ def load_corrections(session_dir: Path, study: Study) -> Corrections | None:
         return None
     try:
         data = read_regular(path)  # a FIFO here is refused, not taken for "no corrections"
-        document = tomllib.loads(data.decode("utf-8"))
+        text = data.decode("utf-8")
     except OSError as exc:
         raise InputError(path, None, f"cannot read corrections ({exc.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except UnicodeDecodeError as exc:
         raise InputError(path, None, f"not valid TOML: {exc}") from None
+    document = loads_toml(text, path)
     return parse_corrections(document, study, path, sha256=hashlib.sha256(data).hexdigest())
 
 
@@ -475,6 +477,7 @@ def _document(text: str | None, path: Path) -> tomlkit.TOMLDocument:
             doc.add(tomlkit.comment(line))
         doc.add(tomlkit.nl())
         return doc
+    loads_toml(text, path)  # nesting tomlkit would recurse into is refused first, as bad input
     try:
         return tomlkit.parse(text)
     except tomlkit.exceptions.ParseError as exc:
