@@ -35,6 +35,7 @@ from rich.table import Table
 from rich.text import Text
 
 from pipeline.io.layout import FIGURES_DIR, SIMULATED_SESSIONS_DIR, STUDY_REVIEW_FILE
+from pipeline.io.outputs import check_output_tree
 from pipeline.io.processes import interrupts_kept
 from pipeline.io.schemas import load_json_schema
 from pipeline.jobs import (
@@ -397,6 +398,7 @@ def _options(args: argparse.Namespace, study: Study) -> RunOptions:
 
 def _session(args: argparse.Namespace, progress: Progress) -> tuple[Study, Session]:
     study = load_study(args.study)
+    check_output_tree(args.out, command=f"pipeline {args.command}")  # before anything is written
     session = prepare_session(args.session, study, render_progress=progress_bars(progress),
                               on_render=lambda s: console.print(
                                   f"rendering the simulated session {s.root} (first use) ..."))

@@ -1,15 +1,21 @@
-"""What the pipeline may replace: folders it made, and nothing else.
+"""What the pipeline may replace: the files a command recorded writing, and nothing else.
 
 The commands that replace a folder whole (`study reproduce`, `simulate study`,
 `simulate session`, the OUT/study folder of `study run`) stage the new folder beside the old
-one and swap it in (`staged_directory`). They leave a marker in it (`layout.OUTPUT_MARKER`:
-the pipeline's name and version, the command, and the SHA-256 of every file it wrote). An
-existing folder is replaced only when it is empty, or every file in it is either listed in its
-marker unchanged or carries the pipeline's provenance (Parquet `pipeline.provenance`, an MCAP
-written by the pipeline, a Rerun recording of its application id: outputs of versions older
-than the marker). Anything else is refused with one line naming the files and what to do; so
-is a `--out` that is a regular file, that is or holds an input, or that is or holds the current
-directory. Only the files found to be the pipeline's are removed from the old folder.
+one and swap it in (`staged_directory`). They leave a record in it (`layout.OUTPUT_MARKER`:
+the pipeline's name and version, the command, and the SHA-256 of every file it wrote). That
+record is the only authority (docs/ownership.md): an existing folder is replaced only when it
+is empty, or it is this command's (its record names this command) and every file in it is
+listed in the record unchanged. A file the record does not list is refused with one line
+naming it and what to do, whatever it is: a user's file, a renamed copy of the command's own
+table, or another command's output with the pipeline's provenance (a `pipeline run` tree, an
+older version's folder, which has no record). So is a folder whose record names another
+command, a folder inside one whose record lists files in it, a `--out` that is a regular file,
+that is or holds an input, or that is or holds the current directory. Only the files listed
+in the old folder's record are removed from it. Commands that write into OUT/<participant>/
+(`pipeline run`, its stages, `study run`) refuse an OUT that another command made whole
+(`check_output_tree`). A later stage that rewrites a file of a recorded folder (`review
+--study`, `study run`'s status) records it (`recorded_write`).
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ from pipeline.io.atomic import (
     HOST,
     _fsync,
     _mkdir,
+    atomic_path,
     current_umask,
     output_error,
     sweep_stale,
@@ -53,7 +60,7 @@ class Existing:
     """An existing output folder, file by file: what the pipeline wrote and what it did not."""
 
     path: Path
-    ours: tuple[Path, ...]  # files (relative) the pipeline wrote: listed and unchanged, or with provenance
+    ours: tuple[Path, ...]  # files (relative) the command's record lists, unchanged
     foreign: tuple[str, ...]    # the others, as shown to the user
     marked: bool
 
@@ -77,6 +84,21 @@ def write_marker(folder: Path, *, command: str, files: Iterable[str] | None = No
     return path
 
 
+def _accepted(entry: object) -> list[str]:
+    """The digests a record accepts for a file: one, or (while a later stage renames its new
+    version in: `recorded_write`) the old and the new."""
+    if isinstance(entry, str):
+        return [entry]
+    return [e for e in entry if isinstance(e, str)] if isinstance(entry, list) else []
+
+
+def _rewrite_record(folder: Path, marker: dict[str, object], name: str, digest: str | list[str]) -> None:
+    files = dict(marker["files"])  # type: ignore[call-overload]
+    files[name] = digest
+    write_text_atomic(Path(folder) / OUTPUT_MARKER,
+                      json.dumps({**marker, "files": files}, indent=1, sort_keys=True) + "\n")
+
+
 def read_marker(folder: Path) -> dict[str, object] | None:
     """The folder's marker when it is one of ours, else None."""
     try:
@@ -92,8 +114,15 @@ def read_marker(folder: Path) -> dict[str, object] | None:
 # ------------------------------------------------------------------ files with provenance
 
 
-def carries_provenance(path: Path) -> bool:
-    """A file an earlier version of the pipeline wrote, recognised by what it records."""
+# Provenance stages of the files `pipeline run` (and its stage commands, and `study run`'s
+# tasks) writes into OUT/<participant>/: what a refusal names as their maker.
+_TREE_STAGES = {"ingest": "pipeline run", "detect": "pipeline run", "segment": "pipeline run",
+                "transfer": "pipeline run", "review": "pipeline run"}
+
+
+def written_by(path: Path) -> str | None:
+    """The command a file's own provenance names as its maker (None: no pipeline provenance).
+    Only to say whose a refused file is: what a command may remove is its record's business."""
     suffix = path.suffix.lower()
     try:
         if suffix == ".parquet":
@@ -105,27 +134,39 @@ def carries_provenance(path: Path) -> bool:
             try:
                 metadata = pq.read_schema(path).metadata or {}
             except pa.ArrowException:
-                return False
+                return None
             record = json.loads(metadata.get(PROVENANCE_KEY, b"null"))
-            return isinstance(record, dict) and record.get("package") == PACKAGE
-        if suffix == ".mcap":
-            return _mcap_library(path).startswith(PACKAGE)
+            return _maker(record) if isinstance(record, dict) and record.get("package") == PACKAGE else None
+        if suffix == ".mcap":  # only ingest makes MCAPs (later stages add channels)
+            return "pipeline run" if _mcap_library(path).startswith(PACKAGE) else None
         if suffix in (".png", ".svg"):  # figures: provenance in a PNG text chunk, an SVG's dc:source
-            return _figure_provenance(path, suffix).get("package") == PACKAGE
+            record = _figure_provenance(path, suffix)
+            return _maker(record) if record.get("package") == PACKAGE else None
         if suffix == ".rrd":
             with path.open("rb") as handle:
                 if handle.read(4) != b"RRF2":
-                    return False
+                    return None
             from rerun.chunk import RrdReader
 
             try:
                 stores = RrdReader(path).recordings()
             except (RuntimeError, ValueError):
-                return False
-            return bool(stores) and all(s.application_id == RERUN_APPLICATION_ID for s in stores)
+                return None
+            if stores and all(s.application_id == RERUN_APPLICATION_ID for s in stores):
+                return "pipeline review"
     except (OSError, ValueError):
-        return False
-    return False
+        return None
+    return None
+
+
+def carries_provenance(path: Path) -> bool:
+    """A file the pipeline wrote, recognised by what it records (never a licence to remove it)."""
+    return written_by(path) is not None
+
+
+def _maker(record: dict[str, Any]) -> str:
+    stage = str(record.get("stage") or "the pipeline")
+    return _TREE_STAGES.get(stage, stage)
 
 
 def _figure_provenance(path: Path, suffix: str) -> dict[str, Any]:
@@ -193,12 +234,60 @@ def check_out_path(target: str | Path, *, inputs: Sequence[str | Path | None] = 
     return real
 
 
-def survey(folder: Path, *, enough: int | None = None) -> Existing:
-    """Sort the files below an existing folder into the pipeline's and the others; with
-    `enough`, stop once that many others are found (a refusal needs no more: `--out ~`)."""
+def owner(target: str | Path) -> tuple[Path, str] | None:
+    """The folder whose record claims `target`, and the command the record names: `target`
+    itself when it has a record, else the nearest folder above it whose record lists files
+    below it (OUT/sessions/P01 of `simulate study`); None when no record claims it."""
+    real = Path(target).resolve()
+    marker = read_marker(real) if real.is_dir() else None
+    if marker is not None:
+        return real, str(marker.get("command"))
+    for above in real.parents:
+        marker = read_marker(above)
+        if marker is not None:
+            prefix = real.relative_to(above).as_posix() + "/"
+            if any(str(name).startswith(prefix) for name in marker["files"]):  # type: ignore[union-attr]
+                return above, str(marker.get("command"))
+    return None
+
+
+def check_owner(target: str | Path, *, command: str) -> None:
+    """Refuse a `target` that another command's record claims, or that lies inside a folder a
+    command made whole (replacing it would leave that record untrue)."""
+    found = owner(target)
+    if found is None:
+        return
+    folder, made_by = found
+    if folder != Path(target).resolve():
+        raise OutputError(target, WHERE, f"is inside {folder}, which `{made_by}` made whole (its record "
+                          f"{OUTPUT_MARKER} lists files in it), and `{command}` replaces its --out whole: "
+                          "choose a folder outside it")
+    if made_by != command:
+        raise OutputError(target, WHERE, f"was made by `{made_by}` (its record {OUTPUT_MARKER} says so), "
+                          f"and `{command}` replaces only a folder it made itself: choose another --out")
+
+
+def check_output_tree(out: str | Path, *, command: str) -> None:
+    """`pipeline run`, its stages and `study run` write OUT/<participant>/ beside whatever else
+    is there: refuse an OUT that a command made whole (its files would mix into that folder)."""
+    found = owner(out)
+    if found is not None:
+        folder, made_by = found
+        what = "was" if folder == Path(out).resolve() else f"is inside {folder}, which was"
+        raise OutputError(out, WHERE, f"{what} made whole by `{made_by}` (its record {OUTPUT_MARKER} "
+                          f"says so), and `{command}` would write its participant folders into it: "
+                          "choose another --out")
+
+
+def survey(folder: Path, *, command: str | None = None, enough: int | None = None) -> Existing:
+    """Sort the files below an existing folder into those its record lists (as written) and the
+    others. The record counts only when it names `command` (None: whichever command it names).
+    With `enough`, stop once that many others are found (a refusal needs no more: `--out ~`)."""
     folder = Path(folder)
     marker = read_marker(folder)
-    listed: dict[str, str] = dict(marker["files"]) if marker else {}  # type: ignore[arg-type]
+    if marker is not None and command is not None and marker.get("command") != command:
+        marker = None  # another command's record lists nothing of this command's
+    listed: dict[str, object] = dict(marker["files"]) if marker else {}  # type: ignore[call-overload]
     ours: list[Path] = []
     foreign: list[str] = []
 
@@ -215,42 +304,56 @@ def survey(folder: Path, *, enough: int | None = None) -> Existing:
             rel = str(path.relative_to(folder))
             if path.is_symlink() or not stat.S_ISREG(path.lstat().st_mode):
                 foreign.append(rel)
-            elif rel == OUTPUT_MARKER and marker is not None:
+            elif (rel == OUTPUT_MARKER and marker is not None) or (
+                    rel in listed and sha256_file(path) in _accepted(listed[rel])):
                 ours.append(Path(rel))
-            elif (rel in listed and sha256_file(path) == listed[rel]) or carries_provenance(path):
-                ours.append(Path(rel))  # as written; or rewritten by a later stage (review --study)
             elif rel in listed:
-                foreign.append(f"{rel} (changed since the pipeline wrote it)")
+                foreign.append(f"{rel} {CHANGED}")
             else:
-                foreign.append(rel)
+                foreign.append(rel)  # provenance or not: what the record does not list is not ours
         if enough is not None and len(foreign) >= enough:
             break
     return Existing(folder, tuple(ours), tuple(foreign), marker is not None)
 
 
-def refusal(existing: Existing, *, hint: str = "") -> OutputError:
-    shown = ", ".join(existing.foreign[:3]) + (" and more" if len(existing.foreign) > 3 else "")
-    return OutputError(existing.path, WHERE, f"holds {shown}, not written by the pipeline, and this folder "
-                       "is replaced whole: choose a new or empty folder, or move those files away"
-                       + (f" ({hint})" if hint else ""))
+CHANGED = "(changed since the pipeline wrote it)"
 
 
-def check_replaceable(target: str | Path, *, inputs: Sequence[str | Path | None] = (),
+def refusal(existing: Existing, *, command: str, hint: str = "") -> OutputError:
+    shown = existing.foreign[:3]
+    names = ", ".join(shown) + (" and more" if len(existing.foreign) > 3 else "")
+    makers = [written_by(existing.path / name) for name in shown if not name.endswith(CHANGED)]
+    whose = sorted({m for m in makers if m})
+    then = ("this folder is replaced whole: choose a new or empty folder, or move those files away"
+            + (f" ({hint})" if hint else ""))
+    if not whose:
+        return OutputError(existing.path, WHERE, f"holds {names}, not written by the pipeline, and {then}")
+    made = ("made by " if all(makers) else "some made by ") + " and ".join(f"`{m}`" for m in whose)
+    record = (f"that its record ({OUTPUT_MARKER}) of what `{command}` wrote here does not list"
+              if existing.marked else
+              f"with no record ({OUTPUT_MARKER}) that `{command}` wrote them (another command's "
+              "outputs, or an older version's)")
+    return OutputError(existing.path, WHERE, f"holds {names} ({made}) {record}; {then}")
+
+
+def check_replaceable(target: str | Path, *, command: str, inputs: Sequence[str | Path | None] = (),
                       hint: str = "") -> Existing | None:
     """Everything `staged_directory` checks, done before a command starts its work: the
     existing folder (None when there is none), or an OutputError saying why not and what to do."""
     real = check_out_path(target, inputs=inputs)
+    check_owner(target, command=command)
     if not real.is_dir():
         return None
-    existing = survey(real, enough=4)
+    existing = survey(real, command=command, enough=4)
     if existing.foreign:
-        raise refusal(Existing(Path(target), existing.ours, existing.foreign, existing.marked), hint=hint)
+        raise refusal(Existing(Path(target), existing.ours, existing.foreign, existing.marked),
+                      command=command, hint=hint)
     return existing
 
 
 def remove_replaced(folder: Path) -> None:
-    """Empty a retired folder of the pipeline's files and remove it; whatever else it holds
-    (a file put there while the new folder was being made) stays where it is."""
+    """Empty a retired folder of the files its record lists (as written) and remove it;
+    whatever else it holds (a file put there while the new folder was being made) stays."""
     for root, _, _ in os.walk(folder):  # a read-only folder of ours (its mode went to the new one)
         with contextlib.suppress(OSError):
             os.chmod(root, stat.S_IMODE(os.stat(root).st_mode) | stat.S_IRWXU)
@@ -264,6 +367,25 @@ def remove_replaced(folder: Path) -> None:
     for root, _, _ in sorted(os.walk(folder), key=lambda w: -len(Path(w[0]).parts)):
         with contextlib.suppress(OSError):
             os.rmdir(root)  # only empty folders go
+
+
+@contextlib.contextmanager
+def recorded_write(target: str | Path, *, suffix: str = ".tmp") -> Iterator[Path]:
+    """Write `target` atomically (yield its temporary), keeping the record of its folder, if it
+    has one, true: while the new file is renamed in, the record accepts the old digest and the
+    new one (a kill in between leaves a folder its command may still replace), then the new one."""
+    target = Path(target)
+    folder = target.parent
+    recorded: tuple[dict[str, object], str] | None = None
+    with atomic_path(target, suffix) as tmp:
+        yield tmp
+        marker = read_marker(folder)
+        if marker is not None:
+            recorded = marker, sha256_file(tmp)
+            old = _accepted(marker["files"].get(target.name))  # type: ignore[union-attr]
+            _rewrite_record(folder, marker, target.name, [*old, recorded[1]])
+    if recorded is not None:
+        _rewrite_record(folder, recorded[0], target.name, recorded[1])
 
 
 # ------------------------------------------------------------------ replacing a folder whole
@@ -280,7 +402,7 @@ def staged_directory(target: str | Path, *, command: str, inputs: Sequence[str |
     parent = real.parent
     _mkdir(parent)
     sweep_stale(real)
-    existing = check_replaceable(target, inputs=inputs, hint=hint)
+    existing = check_replaceable(target, command=command, inputs=inputs, hint=hint)
     mode = stat.S_IMODE(real.stat().st_mode) if existing is not None else 0o777 & ~current_umask()
     try:
         staging = Path(os.path.join(parent, temporary_prefix(real, "staging") + secrets.token_hex(4)))
@@ -302,7 +424,8 @@ def staged_directory(target: str | Path, *, command: str, inputs: Sequence[str |
             os.chmod(staging, mode)
             checkpoint("commit", real.name)
             if os.path.lexists(real):
-                check_replaceable(target, inputs=inputs, hint=hint)  # again, just before the swap
+                check_replaceable(target, command=command, inputs=inputs,
+                                  hint=hint)  # again, just before the swap
                 retired = parent / (temporary_prefix(real, "old") + secrets.token_hex(4))
                 os.rename(real, retired)
                 checkpoint("swap", real.name)  # the old folder retired, the new one not yet in
@@ -323,5 +446,6 @@ def staged_directory(target: str | Path, *, command: str, inputs: Sequence[str |
             shutil.rmtree(staging, ignore_errors=True)
 
 
-__all__ = ["HOST", "Existing", "carries_provenance", "check_out_path", "check_replaceable", "read_marker",
-           "remove_replaced", "staged_directory", "survey", "write_marker"]
+__all__ = ["HOST", "Existing", "carries_provenance", "check_out_path", "check_output_tree", "check_owner",
+           "check_replaceable", "owner", "read_marker", "recorded_write", "remove_replaced",
+           "staged_directory", "survey", "write_marker", "written_by"]

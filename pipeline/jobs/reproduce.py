@@ -99,7 +99,7 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
     it may not hold the data, the study declaration or anything in `protect` (e.g. --truth)."""
     inputs = locate_inputs(data_dir)
     guarded = (Path(data_dir), study.source, *protect)
-    check_replaceable(out_dir, inputs=guarded)
+    check_replaceable(out_dir, command=COMMAND, inputs=guarded)
     joined = load_published_study(study, inputs)
     if not joined.participants:
         raise InputError(inputs.questionnaire, None, "no participant has ratings and both demonstrations")

@@ -231,4 +231,8 @@ def review_study_tables(out: Path) -> Path:
         if not path.is_file():
             raise InputError(path, None, "missing: run `pipeline study run` or `study reproduce`")
         tables[path.stem] = pd.read_parquet(path)
-    return write_study_review(tables["predictions"], tables["weights"], target)
+    from pipeline.io.outputs import recorded_write
+
+    with recorded_write(target, suffix=".rrd") as tmp:  # the study folder's record lists it
+        write_study_review(tables["predictions"], tables["weights"], tmp)
+    return target

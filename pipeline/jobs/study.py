@@ -41,7 +41,7 @@ import pandas as pd
 
 from pipeline import __version__
 from pipeline.io.layout import STUDY_DIR, STUDY_STATUS, STUDY_TABLES, table_file
-from pipeline.io.outputs import check_replaceable, staged_directory
+from pipeline.io.outputs import check_output_tree, check_replaceable, recorded_write, staged_directory
 from pipeline.io.processes import machine_workers
 from pipeline.io.provenance import provenance
 from pipeline.io.tables import write_table
@@ -567,7 +567,9 @@ def run_study(study: Study, sessions_dir: Path, options: StudyOptions, *,
     plans = load_plans(study, sessions_dir)
     specs, known = plan_tasks(plans)
     # OUT/study is replaced whole at the end: refuse it now, not after every session has run
-    check_replaceable(options.out / STUDY_DIR, inputs=[sessions_dir, study.source, *(p.path for p in plans)])
+    check_output_tree(options.out, command=STUDY_RUN)
+    check_replaceable(options.out / STUDY_DIR, command=STUDY_RUN,
+                      inputs=[sessions_dir, study.source, *(p.path for p in plans)])
     stage_options = StageOptions(options.out, options.force, options.salvage, options.transfer,
                                  options.study_transfer)
     progress = StudyProgress(total=len(specs) + len(known))
@@ -680,7 +682,8 @@ def write_status(out: Path, records: Sequence[TaskRecord], plans: Sequence[Sessi
                                     "force": options.force, "salvage": options.salvage,
                                     "transfer": options.transfer.as_dict()}, "study run")
     frame = status_frame(records)
-    write_table(frame, STUDY_STATUS, path, provenance=record)
+    with recorded_write(path) as tmp:  # OUT/study's record lists it: the next run may replace it
+        write_table(frame, STUDY_STATUS, tmp, provenance=record)
     return StatusReport(path, frame, summarise_status(frame))
 
 

@@ -29,3 +29,25 @@ def check_name(value: object, *, file: str | Path | None, where: str, what: str)
         raise InputError(file, where, f"{what} {value!r}: expected {NAME_RULE}")
     assert isinstance(value, str)
     return value
+
+
+# Names the output tree keeps for the pipeline's own folders beside OUT/<participant>/:
+# OUT/study/ (io.layout.STUDY_DIR) holds `study run`'s tables, and its swap would replace a
+# participant of that name. Dot-names (OUT/.scratch, the record, temporaries) are no names.
+# Compared ignoring case: on a case-insensitive file system (macOS) "Study" is OUT/study/.
+RESERVED_PARTICIPANTS = ("study",)
+RESERVED_RULE = ("a name other than " + " or ".join(repr(r) for r in RESERVED_PARTICIPANTS)
+                 + " in any case (OUT/study/ holds the study tables of `study run`, and its swap would "
+                 "replace that participant's folder)")
+
+
+def is_reserved(value: str) -> bool:
+    return value.lower() in RESERVED_PARTICIPANTS
+
+
+def check_participant(value: object, *, file: str | Path | None, where: str) -> str:
+    """`value` if it can name OUT/<participant>/, else InputError naming what is expected."""
+    name = check_name(value, file=file, where=where, what="participant id")
+    if is_reserved(name):
+        raise InputError(file, where, f"participant id {name!r}: expected {RESERVED_RULE}")
+    return name

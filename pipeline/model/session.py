@@ -16,7 +16,7 @@ from typing import Any
 
 from pipeline.io.schemas import validate
 from pipeline.model.errors import InputError
-from pipeline.model.names import check_name
+from pipeline.model.names import check_participant
 from pipeline.model.study import Study
 
 MANIFEST = "session.toml"
@@ -147,7 +147,7 @@ def load_session(session: str | Path, study: Study, check_files: bool = True) ->
         raise InputError(path, None, f"not valid TOML: {exc}") from None
     # TOML datetimes are not JSON types: validate them as strings, parse them below.
     validate(_jsonable(document), "session.schema.json", path)
-    check_name(document["participant"], file=path, where="participant", what="participant id")
+    check_participant(document["participant"], file=path, where="participant")
     root = path.parent
     recordings = {}
     for task, rec in document["recordings"].items():

@@ -17,7 +17,7 @@ import tomli_w
 
 from pipeline.io.atomic import atomic_path, staged_directory, write_text_atomic
 from pipeline.io.layout import TRUTH_WEIGHTS_FILE
-from pipeline.io.outputs import check_out_path, survey, write_marker
+from pipeline.io.outputs import check_out_path, check_owner, survey, write_marker
 from pipeline.model.errors import InputError
 from pipeline.model.session import MANIFEST, Session, Simulated
 from pipeline.model.study import Study
@@ -82,7 +82,8 @@ def simulate_session(study: Study, out_dir: str | Path, user_id: int, *, simulat
     out, inputs = Path(out_dir), [study.source]
     if force:
         real = check_out_path(out, inputs=inputs)
-        if real.is_dir() and survey(real).foreign:
+        check_owner(out, command=COMMAND)  # --force never writes into another command's folder
+        if real.is_dir() and survey(real, command=COMMAND).foreign:
             render_session(study, out, person, simulated=simulated, sequences=sequences,
                            progress=progress)
             write_marker(out, command=COMMAND, files=session_files(study))

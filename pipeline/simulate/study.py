@@ -22,6 +22,8 @@ import pandas as pd
 from pipeline.io.atomic import atomic_path, staged_directory
 from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE, SIMULATED_SESSIONS_DIR, TRUTH_WEIGHTS_FILE
 from pipeline.io.tables import write_table
+from pipeline.model.errors import InputError
+from pipeline.model.names import RESERVED_RULE, is_reserved
 from pipeline.model.session import Simulated
 from pipeline.model.study import RATING_KINDS, Study, TaskSpec
 from pipeline.model.tasks import TaskGraph, build_task_graph
@@ -76,6 +78,11 @@ def optimal_sequence(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
 def simulate_participant(study: Study, number: int, rng: np.random.Generator,
                          *, weights: np.ndarray | None = None) -> SyntheticParticipant:
     """One participant: ratings, weights and optimal demonstrations of both tasks."""
+    participant = study.questionnaire.participant_id(number)
+    if is_reserved(participant):  # it names a session, then OUT/<participant>/
+        raise InputError(study.source, "questionnaire.participant_format",
+                         f"{study.questionnaire.participant_format!r} makes {participant!r} of User ID "
+                         f"{number}: expected {RESERVED_RULE}")
     lo, hi = study.questionnaire.scale
     if weights is None:
         # Every feature carries some weight (none exactly 0): U[0.2, 1)^6.
@@ -88,8 +95,7 @@ def simulate_participant(study: Study, number: int, rng: np.random.Generator,
         graph = build_task_graph(task)
         phi = state_features(graph, ratings[key][:, :2])
         sequences[key] = optimal_sequence(graph, phi, weights, rng=rng)
-    return SyntheticParticipant(study.questionnaire.participant_id(number), number, weights,
-                                ratings, sequences)
+    return SyntheticParticipant(participant, number, weights, ratings, sequences)
 
 
 def synthetic_participant_rng(seed: int, number: int) -> np.random.Generator:
