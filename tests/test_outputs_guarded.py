@@ -164,21 +164,32 @@ def test_an_empty_folder_is_used(data, tmp_path):
     assert (out / "weights.parquet").is_file() and stat.S_IMODE(out.stat().st_mode) == 0o755
 
 
-def test_older_outputs_without_a_marker_are_still_replaced(data, tmp_path):
-    """Files that carry the pipeline's provenance are the pipeline's, marker or not."""
+def test_older_outputs_without_a_marker_are_refused(data, tmp_path, capsys):
+    """Issue 17 changed this rule: the record is the only authority. Files with the pipeline's
+    provenance but no record (as an earlier version left them) are refused, not replaced."""
     out = tmp_path / "out"
     assert main(reproduce_argv(data, out)) == 0
     (out / OUTPUT_MARKER).unlink()  # as an earlier version left it
-    old = pd.read_parquet(out / "summary.parquet")
-    write_table(old, "summary", out / "summary_v0.parquet",
-                provenance={"package": "assembly-pipeline", "version": "0.0.1", "stage": "study reproduce"})
+    before = tree(out)
+    capsys.readouterr()
+    err = cli_error(capsys, *reproduce_argv(data, out))
+    assert f"{out}: --out: holds demonstrations.parquet" in err and "made by `study reproduce`" in err
+    assert "older version" in err and tree(out) == before and hidden(tmp_path) == []
+
+
+def test_a_listed_file_rewritten_without_its_record_is_refused(data, tmp_path, capsys):
+    """Issue 17 changed this rule: a listed table rewritten after the record (provenance and
+    all) is no longer the command's; a later stage that rewrites one records it (review
+    --study: tests/test_ownership.py)."""
+    out = tmp_path / "out"
     assert main(reproduce_argv(data, out)) == 0
-    assert not (out / "summary_v0.parquet").exists() and (out / OUTPUT_MARKER).is_file()
-    # A listed table rewritten by the pipeline after the marker (as `review --study` rewrites
-    # study.rrd) is still the pipeline's.
+    old = pd.read_parquet(out / "summary.parquet")
     write_table(old.head(1), "summary", out / "summary.parquet",
                 provenance={"package": "assembly-pipeline", "version": __version__, "stage": "later"})
-    assert main(reproduce_argv(data, out)) == 0
+    before = tree(out)
+    capsys.readouterr()
+    err = cli_error(capsys, *reproduce_argv(data, out))
+    assert "summary.parquet (changed since the pipeline wrote it)" in err and tree(out) == before
 
 
 def test_a_marked_folder_with_a_foreign_or_changed_file_is_refused(study, tmp_path, capsys):
@@ -232,8 +243,7 @@ def test_study_run_guards_its_study_folder_and_run_keeps_other_files(annotated, 
     argv = ["study", "run", str(annotated), "--out", str(out), "--trials", "3"]
     assert main(argv) == 0
     assert (out / "study" / OUTPUT_MARKER).is_file()
-    (out / "study" / OUTPUT_MARKER).unlink()  # an earlier version's study folder: parquet + study.rrd
-    assert main(argv) == 0
+    assert main(argv) == 0  # its own folder, status.parquet recorded too: replaced
     assert sorted(p.name for p in (out / "study").iterdir()) == sorted(
         [OUTPUT_MARKER, FIGURES_DIR, "study.rrd", *(f"{t}.parquet" for t in (*STUDY_TABLES, STUDY_STATUS))])
     (out / "study" / "draft.md").write_text("my analysis")

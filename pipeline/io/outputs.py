@@ -329,10 +329,13 @@ def refusal(existing: Existing, *, command: str, hint: str = "") -> OutputError:
     if not whose:
         return OutputError(existing.path, WHERE, f"holds {names}, not written by the pipeline, and {then}")
     made = ("made by " if all(makers) else "some made by ") + " and ".join(f"`{m}`" for m in whose)
-    record = (f"that its record ({OUTPUT_MARKER}) of what `{command}` wrote here does not list"
-              if existing.marked else
-              f"with no record ({OUTPUT_MARKER}) that `{command}` wrote them (another command's "
-              "outputs, or an older version's)")
+    if existing.marked:
+        record = f"that its record ({OUTPUT_MARKER}) of what `{command}` wrote here does not list"
+    elif whose == [command]:  # provenance, no record: an older version's folder
+        record = (f"but no record ({OUTPUT_MARKER}) of the files `{command}` wrote here, as an older "
+                  "version left it (remove those files yourself to reuse it)")
+    else:
+        record = f"with no record ({OUTPUT_MARKER}) that `{command}` wrote them"
     return OutputError(existing.path, WHERE, f"holds {names} ({made}) {record}; {then}")
 
 
