@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import json
 import re
 import shutil
 import tomllib
@@ -215,6 +216,29 @@ def escaping_task_key(root: Path) -> None:
 
 def drop_video_channel(root: Path) -> None:
     rewrite_mcap(root / "later/out/P01/canonical.mcap", replace_topics=["/overhead/video"])
+
+
+def pipeline_table(path: Path, stage: str) -> bytes:
+    """A Parquet file carrying the pipeline's provenance, as `stage` would have written it."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    record = {"package": "assembly-pipeline", "version": "1", "stage": stage, "inputs": {}}
+    pq.write_table(pa.table({"participant": ["P01"]}).replace_schema_metadata(
+        {"pipeline.provenance": json.dumps(record)}), path)
+    return path.read_bytes()
+
+
+def recorded_folder(relative: str, command: str, *names: str) -> Callable[[Path], None]:
+    """A folder `command` made whole: `names` (tables with its provenance) and its record
+    (.assembly-pipeline.json) listing them, as io.outputs writes one."""
+    def setup(root: Path) -> None:
+        folder = root / relative
+        folder.mkdir(parents=True)
+        files = {name: hashlib.sha256(pipeline_table(folder / name, command)).hexdigest() for name in names}
+        (folder / ".assembly-pipeline.json").write_text(json.dumps(
+            {"package": "assembly-pipeline", "version": "1", "command": command, "files": files}))
+    return setup
 
 
 # ------------------------------------------------------------------ the commands
@@ -598,6 +622,53 @@ CASES = [
          e("missing: run `pipeline study run` or `study reproduce`")),
     # ---- issue 17: writes
     # ---- issue 17: ownership
+    Case("out-run-tree-under-reproduce", reproduce(out="{root}/later/out"), 2, "{root}/later/out", "--out",
+         e("holds P01/canonical.mcap (made by `pipeline run`) with no record (.assembly-pipeline.json) "
+           "that `study reproduce` wrote them; this folder is replaced whole: ") + ".+"),
+    Case("out-participant-folder-under-reproduce", reproduce(out="{root}/later/out/P01"), 2,
+         "{root}/later/out/P01", "--out", e("holds canonical.mcap (made by `pipeline run`)") + ".+"),
+    Case("out-renamed-copy-under-reproduce", reproduce(), 2, "{root}/result", "--out",
+         e("holds weights_backup_before_rerun.parquet (made by `study reproduce`) that its record "
+           "(.assembly-pipeline.json) of what `study reproduce` wrote here does not list; ") + ".+",
+         steps(recorded_folder("result", "study reproduce", "weights.parquet"),
+               copy("result/weights.parquet", "result/weights_backup_before_rerun.parquet"))),
+    Case("out-simulate-study-folder-under-reproduce", reproduce(out="{root}/sim"), 2, "{root}/sim", "--out",
+         e("was made by `simulate study` (its record .assembly-pipeline.json says so), and `study "
+           "reproduce` replaces only a folder it made itself: choose another --out"),
+         lambda root: shutil.copytree(root / "data", root / "sim")),
+    Case("out-reproduce-folder-under-simulate-study",
+         ("simulate", "study", "--out", "{root}/result", "--participants", "2", *study_flag("simulate")),
+         2, "{root}/result", "--out",
+         e("was made by `study reproduce` (its record .assembly-pipeline.json says so), and `simulate "
+           "study` replaces only a folder it made itself: choose another --out"),
+         recorded_folder("result", "study reproduce", "weights.parquet")),
+    Case("out-simulate-study-folder-under-simulate-session-force",
+         ("simulate", "session", "--out", "{root}/data", "--force", *study_flag("simulate")), 2,
+         "{root}/data", "--out", e("was made by `simulate study` (its record .assembly-pipeline.json "
+                                   "says so), and `simulate session` replaces only a folder it made itself")
+         + ".+"),
+    Case("out-study-run-folder-under-reproduce", reproduce(out="{root}/tree/study"), 2, "{root}/tree/study",
+         "--out", e("was made by `study run`") + ".+",
+         recorded_folder("tree/study", "study run", "weights.parquet", "status.parquet")),
+    Case("out-reproduce-folder-under-run", run_ann(out="{root}/result"), 2, "{root}/result", "--out",
+         e("was made whole by `study reproduce` (its record .assembly-pipeline.json says so), and "
+           "`pipeline run` would write its participant folders into it: choose another --out"),
+         recorded_folder("result", "study reproduce", "weights.parquet")),
+    Case("out-simulate-study-folder-under-ingest", stage("ingest", "vid", out="{root}/data"), 2,
+         "{root}/data", "--out", e("was made whole by `simulate study`") + ".+"),
+    Case("session-participant-study", run_ann(), 2, ANN, "participant",
+         e("participant id 'study': expected a name other than 'study' in any case (OUT/study/ holds the "
+           "study tables of `study run`, and its swap would replace that participant's folder)"),
+         replace("ann/P01/session.toml", '"P01"', '"study"')),
+    Case("session-participant-study-capitalised", stage("ingest", "vid"), 2, "{root}/vid/P01/session.toml",
+         "participant", e("participant id 'Study': expected a name other than 'study' in any case") + ".+",
+         replace("vid/P01/session.toml", '"P01"', '"Study"')),
+    Case("study-participant-format-reserved",
+         ("simulate", "study", "--out", "{root}/simulated", "--participants", "2", *study_flag("simulate")),
+         2, STUDY, "questionnaire.participant_format",
+         e("'study{0!s:.0}' makes 'study' of User ID 1: expected a name other than 'study' in any case")
+         + ".+",
+         replace("study.toml", 'participant_format = "P{:02d}"', 'participant_format = "study{0!s:.0}"')),
     # ---- issue 17: serve
     # ---- issue 17: inputs
     # ---- issue 17: signals
