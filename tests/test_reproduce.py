@@ -15,6 +15,7 @@ from pipeline.io.layout import OUTPUT_MARKER
 from pipeline.io.provenance import sha256_file
 from pipeline.io.tables import read_provenance, table_schema
 from pipeline.jobs.reproduce import reproduce
+from pipeline.model.errors import OutputError
 from pipeline.simulate.study import simulate_study
 from pipeline.transfer.stage import TransferConfig
 
@@ -107,15 +108,19 @@ def synthetic(study, tmp_path):
 
 
 def test_rerun_replaces_output_whole(study, synthetic, tmp_path):
-    """A table an older run wrote (it carries the pipeline's provenance) goes; the folder is
-    exactly the seven tables and the marker afterwards (a user's file is refused instead:
-    tests/test_outputs_guarded.py)."""
+    """The tables the last run recorded go; the folder is exactly the seven tables, the figures
+    and the marker afterwards. A copy of a table (provenance and all) is not in the record: it
+    is refused and kept (issue 17 changed this rule; tests/test_ownership.py)."""
     out = tmp_path / "out"
     reproduce(study, synthetic, out, config=TransferConfig(trials=5))
-    shutil.copy(out / "summary.parquet", out / "summary_of_an_older_run.parquet")
-    reproduce(study, synthetic, out, config=TransferConfig(trials=5))
+    (out / "summary.parquet").unlink()  # one of its own tables gone: the rest is still its own
+    reproduce(study, synthetic, out, config=TransferConfig(trials=7))
     assert sorted(p.name for p in out.iterdir()) == sorted(
         [OUTPUT_MARKER, "figures", *(f"{t}.parquet" for t in TABLES)])
+    shutil.copy(out / "summary.parquet", out / "summary_of_an_older_run.parquet")
+    with pytest.raises(OutputError, match="summary_of_an_older_run.parquet"):
+        reproduce(study, synthetic, out, config=TransferConfig(trials=5))
+    assert (out / "summary_of_an_older_run.parquet").read_bytes() == (out / "summary.parquet").read_bytes()
 
 
 def corrupt_rating(data, value):
