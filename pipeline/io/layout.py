@@ -42,7 +42,8 @@ STUDY_STATUS = "status"
 FEATURES_TABLE = "features"
 
 # The marker a command that replaces a folder whole leaves in it (pipeline name, version, the
-# files it wrote): such a folder may be replaced again; any other non-empty folder is refused.
+# command, the files it wrote): the record by which that command, and no other, may replace the
+# folder again, removing only the files it lists (docs/ownership.md).
 OUTPUT_MARKER = ".assembly-pipeline.json"
 # The Rerun application id of every recording the pipeline writes (review.rrd, study.rrd).
 RERUN_APPLICATION_ID = "assembly-study"
