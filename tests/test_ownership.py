@@ -222,3 +222,19 @@ def test_participant_study_fails_only_its_session_in_study_run(world, tmp_path, 
 
 def test_the_reserved_names_are_the_output_trees_own():
     assert STUDY_DIR in RESERVED_PARTICIPANTS
+
+
+def test_a_study_runs_status_alone_is_recorded(tmp_path):
+    """When the study task made no OUT/study (it failed), the status written there still comes
+    with a record, so the next `study run` may replace it."""
+    from pipeline.io.outputs import check_replaceable
+    from pipeline.jobs.study import ClusterInfo, StudyOptions, write_status
+
+    out = tmp_path / "out"
+    cluster = ClusterInfo("inproc://", 1, 1, 0, True, None)
+    for _ in range(2):
+        report = write_status(out, [], [], options=StudyOptions(out=out), cluster=cluster)
+        record = read_marker(out / STUDY_DIR)
+        assert record["command"] == "study run"
+        assert record["files"] == {"status.parquet": sha256_file(report.path)}
+        assert check_replaceable(out / STUDY_DIR, command="study run") is not None

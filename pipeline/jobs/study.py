@@ -41,7 +41,13 @@ import pandas as pd
 
 from pipeline import __version__
 from pipeline.io.layout import STUDY_DIR, STUDY_STATUS, STUDY_TABLES, table_file
-from pipeline.io.outputs import check_output_tree, check_replaceable, recorded_write, staged_directory
+from pipeline.io.outputs import (
+    check_output_tree,
+    check_replaceable,
+    read_marker,
+    recorded_write,
+    staged_directory,
+)
 from pipeline.io.processes import machine_workers
 from pipeline.io.provenance import provenance
 from pipeline.io.tables import write_table
@@ -682,6 +688,9 @@ def write_status(out: Path, records: Sequence[TaskRecord], plans: Sequence[Sessi
                                     "force": options.force, "salvage": options.salvage,
                                     "transfer": options.transfer.as_dict()}, "study run")
     frame = status_frame(records)
+    if read_marker(path.parent) is None and not (path.parent.is_dir() and any(path.parent.iterdir())):
+        with staged_directory(path.parent, command=STUDY_RUN):
+            pass  # the study task made no folder (it failed): the status is this run's only file there
     with recorded_write(path) as tmp:  # OUT/study's record lists it: the next run may replace it
         write_table(frame, STUDY_STATUS, tmp, provenance=record)
     return StatusReport(path, frame, summarise_status(frame))
