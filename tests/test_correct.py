@@ -73,13 +73,13 @@ def entries(study: Study, text: str) -> list[dict]:
 
 def test_first_change_writes_a_guarded_entry(study, rig, detections, tmp_path) -> None:
     done = edit(study, rig, detections, tmp_path, None,
-                Change("canonical", 2, "adjust", t_start=9.0, t_end=10.5))
-    assert entries(study, done.text) == [{"step": 2, "t_start": 9.0, "t_end": 10.5, "was": NAMES[2]}]
+                Change("canonical", 2, "adjust", t_start=9.0, t_end=10.25))
+    assert entries(study, done.text) == [{"step": 2, "t_start": 9.0, "t_end": 10.25, "was": NAMES[2]}]
     assert done.text.startswith("# Corrections of the automatic segmentation")
     assert done.feasible and done.pending is None
-    assert (done.steps[2].t_start, done.steps[2].t_end, done.steps[2].corrected) == (9.0, 10.5, True)
+    assert (done.steps[2].t_start, done.steps[2].t_end, done.steps[2].corrected) == (9.0, 10.25, True)
     assert "'canonical' step 2 (automatic step 2)" in done.summary
-    assert "-> 'insert short wire' (9.00-10.50 s)" in done.summary
+    assert "-> 'insert short wire' (9.00-10.25 s)" in done.summary
 
 
 def test_step_numbers_are_the_tables_after_earlier_corrections(study, rig, detections, tmp_path) -> None:

@@ -38,7 +38,9 @@ def actions_from(demos: pd.DataFrame) -> pd.DataFrame:
         "participant": demos.participant.to_numpy(), "task": demos.task.to_numpy(),
         "step": demos.step.to_numpy(), "action_id": demos.action_id.to_numpy(),
         "action": demos.action.to_numpy(), "t_start": demos.step.to_numpy() * 2.0,
-        "t_end": demos.step.to_numpy() * 2.0 + 1.5, "confidence": np.full(n, 0.9),
+        "t_end": demos.step.to_numpy() * 2.0 + 1.5, "t_start_lo": demos.step.to_numpy() * 2.0,
+        "t_start_hi": demos.step.to_numpy() * 2.0, "t_end_lo": demos.step.to_numpy() * 2.0 + 1.5,
+        "t_end_hi": demos.step.to_numpy() * 2.0 + 1.5, "confidence": np.full(n, 0.9),
         "flags": [["low_confidence"] if s == 1 else [] for s in demos.step],
         "evidence_tags": [[10] for _ in range(n)], "frame_start": demos.step.to_numpy() * 20,
         "frame_end": demos.step.to_numpy() * 20 + 15, "corrected": np.zeros(n, bool)})

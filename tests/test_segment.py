@@ -1,14 +1,12 @@
 """The segment stage on hand-scripted detection tables: events, timing, outputs.
 
-The scene helpers here (`Script`, `canonical_script`) are shared with the decode and
-corrections tests.
+The scene builders (`Script`, `canonical_script`) live in tests/builders.py; they are
+imported here too because other test modules import them from this one.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
-from dataclasses import dataclass, field
 
 import jsonschema
 import numpy as np
@@ -29,130 +27,21 @@ from pipeline.segment.stage import (
     write_segmentation,
 )
 from pipeline.segment.tracks import build_timeline
+from tests.builders import (  # noqa: F401 - re-exported: other test modules import them from here
+    BOXES,
+    CORNERS,
+    DEST,
+    FPS,
+    HOME,
+    PLACE,
+    T0_NS,
+    TOOL,
+    Script,
+    Truth,
+    canonical_script,
+    plan_detections,
+)
 from tests.video_fixtures import write_video
-
-FPS = 30.0
-T0_NS = 5_000_000_000  # recordings need not start at 0
-CORNERS = {0: (4.0, 4.0), 1: (116.0, 4.0), 2: (116.0, 76.0), 3: (4.0, 76.0)}
-
-
-@dataclass
-class Script:
-    """Keyframed tag positions (linear between keys) and intervals where a tag is hidden."""
-
-    duration: float
-    keys: dict[int, list[tuple[float, float, float]]] = field(default_factory=dict)
-    hidden: dict[int, list[tuple[float, float]]] = field(default_factory=dict)
-    wobble: dict[int, list[tuple[float, float, float]]] = field(default_factory=dict)  # t0, t1, amp
-
-    def rest(self, tag: int, xy: Sequence[float], t: float = 0.0) -> Script:
-        self.keys.setdefault(tag, []).append((t, float(xy[0]), float(xy[1])))
-        return self
-
-    def move(self, tag: int, t0: float, t1: float, dest: Sequence[float]) -> Script:
-        """Stay until t0, then travel at constant speed to `dest`, arriving at t1."""
-        _, x, y = self.keys[tag][-1]
-        self.keys[tag] += [(t0, x, y), (t1, float(dest[0]), float(dest[1]))]
-        return self
-
-    def hide(self, tag: int, t0: float, t1: float) -> Script:
-        self.hidden.setdefault(tag, []).append((t0, t1))
-        return self
-
-    def times(self) -> np.ndarray:
-        return np.arange(int(round(self.duration * FPS)) + 1) / FPS
-
-    def position(self, tag: int, t: np.ndarray) -> np.ndarray:
-        keys = np.asarray(self.keys[tag])
-        xy = np.stack([np.interp(t, keys[:, 0], keys[:, 1]), np.interp(t, keys[:, 0], keys[:, 2])], axis=1)
-        for t0, t1, amp in self.wobble.get(tag, []):
-            inside = (t > t0) & (t < t1)
-            xy[inside, 0] += amp * np.sin(2 * np.pi * 1.5 * t[inside])
-            xy[inside, 1] += 0.6 * amp * np.sin(2 * np.pi * 3.0 * t[inside] + 1.0)
-        return xy
-
-    def detections(self, *, participant: str = "P01", task: str = "canonical", noise_cm: float = 0.0,
-                   corners: bool = True, seed: int = 0, extra: pd.DataFrame | None = None) -> pd.DataFrame:
-        rng = np.random.default_rng(seed)
-        t = self.times()
-        frames = np.arange(t.size)
-        parts = []
-        tags = dict.fromkeys(CORNERS) if corners else {}
-        for tag in [*tags, *self.keys]:
-            xy = (np.repeat([CORNERS[tag]], t.size, axis=0) if tag in CORNERS else self.position(tag, t))
-            visible = np.ones(t.size, dtype=bool)
-            for t0, t1 in self.hidden.get(tag, []):
-                visible &= ~((t >= t0) & (t <= t1))
-            xy = xy + rng.normal(0.0, noise_cm, xy.shape) if noise_cm else xy
-            parts.append(pd.DataFrame({"frame": frames[visible], "tag_id": tag,
-                                       "x": xy[visible, 0], "y": xy[visible, 1]}))
-        rows = pd.concat(parts, ignore_index=True).sort_values(["frame", "tag_id"], kind="stable")
-        n = len(rows)
-        out = pd.DataFrame({
-            "participant": participant, "task": task,
-            "frame": rows["frame"].to_numpy(np.int64),
-            "t_ns": T0_NS + np.round(rows["frame"].to_numpy() / FPS * 1e9).astype(np.int64),
-            "tag_id": rows["tag_id"].to_numpy(np.int64),
-            "cx": rows["x"].to_numpy() * 10, "cy": rows["y"].to_numpy() * 10,
-            "corners": [[0.0] * 8] * n, "decision_margin": 60.0, "hamming": 0,
-            "table_x_cm": rows["x"].to_numpy(), "table_y_cm": rows["y"].to_numpy(),
-            "accepted": True, "reject_reason": None,
-        })
-        if extra is not None:
-            out = pd.concat([out, extra], ignore_index=True).sort_values(["frame", "tag_id"], kind="stable")
-        return out.reset_index(drop=True)
-
-
-# canonical layout: storage homes (x < 40) and workbench destinations near the anchors
-HOME = {12: (9.0, 12.0), 13: (20.0, 12.0), 14: (31.0, 12.0), 15: (9.0, 23.0), 16: (31.0, 66.0)}
-DEST = {12: (76.0, 28.0), 13: (86.0, 54.0), 14: (104.0, 36.0), 15: (56.0, 46.0)}
-BOXES = {10: (66.0, 36.0), 11: (96.0, 46.0)}
-# what each canonical action moves: place object, or tool target
-PLACE = {0: 12, 1: 13, 2: 14, 5: 15}
-TOOL = {3: 12, 4: 13}
-
-
-@dataclass(frozen=True)
-class Truth:
-    action: int
-    t_start: float
-    t_end: float
-
-
-def canonical_script(sequence: Sequence[int] = (0, 1, 2, 3, 4, 5), *, hide_carry: bool = True,
-                     dwell: float = 3.0, dwells: dict[int, float] | None = None
-                     ) -> tuple[Script, list[Truth]]:
-    """A canonical session performing `sequence`; returns the script and the true spans.
-
-    `dwells` overrides the tool dwell of single actions (a short one leaves no event)."""
-    script = Script(duration=0.0)
-    for tag, xy in {**HOME, **BOXES}.items():
-        script.rest(tag, xy)
-    t = 2.0
-    truth = []
-    for action in sequence:
-        if action in PLACE:
-            tag = PLACE[action]
-            t1 = t + 1.0
-            script.move(tag, t, t1, DEST[tag])
-            if hide_carry:
-                script.hide(tag, t - 0.2, t1 + 0.3)  # the hand covers it from the grasp to the release
-            truth.append(Truth(action, t, t1))
-            t = t1 + 1.5
-        else:
-            dwell_s = (dwells or {}).get(action, dwell)
-            target = DEST[TOOL[action]]
-            head = (target[0] + 0.8, target[1] - 0.6)
-            arrive = t + 1.0
-            script.move(16, t, arrive, head)
-            script.hide(TOOL[action], arrive - 0.1, arrive + dwell_s + 0.1)  # under the tool
-            script.wobble.setdefault(16, []).append((arrive, arrive + dwell_s, 0.5))
-            script.move(16, arrive + dwell_s, arrive + dwell_s + 1.0, HOME[16])
-            truth.append(Truth(action, arrive, arrive + dwell_s))
-            t = arrive + dwell_s + 2.0
-    script.duration = t + 2.0
-    return script, truth
-
 
 # --------------------------------------------------------------------------- helpers
 
@@ -177,7 +66,7 @@ def test_canonical_session_with_hidden_carries(study, rig):
     seg = segment(script.detections(noise_cm=0.15, seed=3), study, rig)
     actions = seg.actions
     assert list(actions["action_id"]) == [s.action for s in truth]
-    assert all(not f for f in actions["flags"]) and not actions["corrected"].any()
+    assert not actions["corrected"].any()
     assert (actions["confidence"] > 0.9).all()
     for row, true in zip(actions.itertuples(), truth, strict=True):
         if true.action in PLACE:
@@ -185,11 +74,18 @@ def test_canonical_session_with_hidden_carries(study, rig):
             # is bounded by the last and first sightings
             assert true.t_start - 0.2 - 2 * FRAME <= row.t_start <= true.t_start
             assert true.t_end <= row.t_end <= true.t_end + 0.3 + 2 * FRAME
+            # ... and so is each time's interval: 1.5 s unseen, so either may be > 0.5 s off
+            assert row.t_start_lo <= true.t_start <= row.t_start_hi
+            assert row.t_end_lo <= true.t_end <= row.t_end_hi
+            assert row.t_start_hi - row.t_start_lo > 1.0 and list(row.flags) == ["uncertain_time"]
             assert row.evidence_tags == [PLACE[true.action], 10 if true.action in (0, 5) else 11]
         else:
             # the span is the time within 5 cm of the target: a little before/after the stop
             assert abs(row.t_start - true.t_start) < 0.15 and abs(row.t_end - true.t_end) < 0.15
             assert row.evidence_tags == [16, TOOL[true.action]]
+            # the tool is in view throughout: its dwell's edges are known to a frame
+            assert row.t_start_hi - row.t_start_lo <= FRAME + 1e-9 and list(row.flags) == []
+            assert row.t_end_hi - row.t_end_lo <= FRAME + 1e-9
         assert row.frame_start == round(row.t_start * FPS) and row.frame_end == round(row.t_end * FPS)
     assert seg.t0_ns == T0_NS
 
@@ -259,7 +155,8 @@ def test_positions_without_corner_tags_or_image_columns(study, rig):
     slim = full[["frame", "t_ns", "tag_id", "table_x_cm", "table_y_cm", "accepted"]]
     seg = segment(slim, study, rig)
     assert list(seg.actions["action_id"]) == [s.action for s in truth]
-    assert not any(seg.actions["flags"])
+    # only the times of the hidden carries are in doubt (test_canonical_session_with_hidden_carries)
+    assert all(list(f) in ([], ["uncertain_time"]) for f in seg.actions["flags"])
 
 
 def test_rejected_detections_and_unknown_ids_are_ignored(study, rig):
@@ -304,7 +201,11 @@ def test_missed_event_is_inferred_and_flagged(study, rig):
     before, after = actions.iloc[row["step"] - 1], actions.iloc[row["step"] + 1]
     assert row["t_start"] == pytest.approx(before["t_end"])
     assert row["t_end"] == pytest.approx(after["t_start"])
-    assert seg.quality["flagged_steps"][0]["flags"] == ["inferred", "low_confidence"]
+    # its times may lie anywhere in the gap it fills (6.2 s): uncertain too
+    assert (row["t_start_lo"], row["t_start_hi"]) == (before["t_end"], after["t_start"])
+    assert (row["t_end_lo"], row["t_end_hi"]) == (before["t_end"], after["t_start"])
+    flagged = {s["step"]: s["flags"] for s in seg.quality["flagged_steps"]}
+    assert flagged[row["step"]] == ["inferred", "low_confidence", "uncertain_time"]
 
 
 # --------------------------------------------------------------------------- outputs
@@ -359,30 +260,6 @@ def test_frame_times_from_detect_define_the_grid(study, rig):
     assert seg.t0_ns == T0_NS
 
 
-def plan_detections(plan, rig, task: str, seed: int, noise_cm: float = 0.05) -> pd.DataFrame:
-    """Detections straight from the simulator's exact tracks: a held part is hidden by the hand,
-    a target by a tool head within 3 cm (no rendering, so this stays fast)."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(int(np.ceil(plan.duration * FPS))) / FPS
-    rig_task = rig.tasks[task]
-    tools = [o.id for o in rig_task.storage if o.kind == "tool"]
-    pose = {tag: plan.pose(tag, t)[0] for tag in rig_task.tag_ids}
-    parts = []
-    for tag in rig_task.tag_ids:
-        visible = np.ones(t.size, dtype=bool)
-        if tag not in tools:
-            for hold in plan.holds:
-                if hold.tag == tag:
-                    visible &= ~((t >= hold.t0) & (t <= hold.t1))
-            for tool in tools:
-                visible &= np.hypot(*(pose[tool] - pose[tag]).T) > 3.0
-        xy = pose[tag] + rng.normal(0.0, noise_cm, pose[tag].shape)
-        f = np.flatnonzero(visible)
-        parts.append(pd.DataFrame({"frame": f, "t_ns": np.round(t[f] * 1e9).astype(np.int64), "tag_id": tag,
-                                   "table_x_cm": xy[f, 0], "table_y_cm": xy[f, 1], "accepted": True}))
-    return pd.concat(parts, ignore_index=True).sort_values(["frame", "tag_id"], kind="stable")
-
-
 @pytest.mark.parametrize(("task", "sequence"), [
     ("canonical", [0, 3, 1, 5, 2, 4]),
     ("actual", [0, 2, 1, 2, 3, 4, 2, 2, 5, 4, 4, 4, 6, 6, 6, 6, 7]),
@@ -395,14 +272,19 @@ def test_simulated_plans_segment_to_their_truth(study, rig, task, sequence):
     seg = segment(plan_detections(plan, rig, task, seed=11), study, rig, task=task)
     actions = seg.actions
     assert list(actions["action_id"]) == sequence
-    assert not any(actions["flags"])
+    # the hand hides a part from the grasp until just before it lands: when it left storage
+    # is known only to that second or so (uncertain_time); the rest is seen
+    assert all(list(f) in ([], ["uncertain_time"]) for f in actions["flags"])
     for row, true in zip(actions.itertuples(), truth.itertuples(), strict=True):
         if "@" in true.objects:  # tool: the dwell is seen directly
             assert row.evidence_tags == [int(x) for x in true.objects.split("@")]
             assert abs(row.t_start - true.t_start) < 0.1 and abs(row.t_end - true.t_end) < 0.1
+            assert list(row.flags) == []
         else:  # place: the hand hides the part while carried; the span ends as it settles
             assert row.evidence_tags[0] == int(true.objects)
             assert true.t_start - 1.0 < row.t_start <= true.t_start + FRAME
             # the part is in view as it settles: its stillness is found from frame-rate samples
             # of a decelerating track, so up to two frames early; the contract allows 0.5 s late
             assert true.t_end - 2 * FRAME <= row.t_end < true.t_end + 0.5
+            assert row.t_start_lo <= true.t_start <= row.t_start_hi
+            assert list(row.flags) == (["uncertain_time"] if row.t_start_hi - row.t_start > 0.5 else [])

@@ -26,8 +26,11 @@ never shift each other:
     step = 0
     t_start = 3.2                        # times only: op defaults to "adjust"
 
-The corrected sequence must be feasible for the task; otherwise InputError
-names the file, the entry and the unmet precondition.
+The corrected sequence must be feasible for the task, and its steps must not overlap
+(a step ends no later than the next one starts); otherwise InputError names the file,
+the entry and the unmet precondition or the overlapping step. A time a person gives is
+exact (its interval is that time); an entry that retimes an automatic step accepts the
+time it leaves as well, so `uncertain_time` is then dropped.
 
 `pipeline correct` edits the file for a reviewer (`edit_corrections`): it takes a step
 number as the actions table and the review show it (after earlier corrections; while
@@ -55,7 +58,7 @@ from pipeline.io.schemas import validate
 from pipeline.model.errors import InputError
 from pipeline.model.study import Study, TaskSpec
 from pipeline.model.tasks import Feasibility, is_feasible
-from pipeline.segment.decode import Step, fill_inferred
+from pipeline.segment.decode import Step, fill_inferred, flag_time
 from pipeline.segment.tracks import Timeline
 
 FILENAME = "corrections.toml"
@@ -222,10 +225,12 @@ def apply_corrections(steps: Sequence[Step], task: TaskSpec, entries: Sequence[C
                                flags=("corrected",))
         for i, entry in pending:
             # a single given time still wins over the interpolated one
-            filled[i] = _retime(replace(filled[i], corrected=True), entry, timeline, path)
+            filled[i] = _retime(replace(filled[i], corrected=True), entry, timeline, path, inserted=True)
         result = filled
     else:
         result = [s for s in out if s is not None]
+    result = [flag_time(s) for s in result]
+    _refuse_overlaps(result, origin, task, path)
 
     feasible = is_feasible(task, [s.action for s in result])
     if check and not feasible:
@@ -252,7 +257,27 @@ def _corrected(step: Step, entry: Correction, timeline: Timeline, path: Path) ->
     return _retime(new, entry, timeline, path)
 
 
-def _retime(step: Step, entry: Correction, timeline: Timeline, path: Path) -> Step:
+def _refuse_overlaps(steps: Sequence[Step], origin: Sequence[Correction | None], task: TaskSpec,
+                     path: Path) -> None:
+    """InputError naming the entry whose times make a step overlap its neighbour."""
+    for k in range(len(steps) - 1):
+        a, b = steps[k], steps[k + 1]
+        if a.t_end <= b.t_start + 1e-9:
+            continue
+        # the entry that gave the time in conflict; automatic steps never overlap each other
+        late, early = origin[k], origin[k + 1]
+        if early is not None and (early.t_start is not None or late is None or late.t_end is None):
+            where = f"{early.where}.t_start" if early.t_start is not None else early.where
+        elif late is not None:
+            where = f"{late.where}.t_end" if late.t_end is not None else late.where
+        else:  # pragma: no cover - the decoder never makes an overlap (check_steps)
+            raise AssertionError(f"automatic steps {k} and {k + 1} overlap")
+        raise InputError(path, where, f"after corrections step {k + 1} ('{task.actions[b.action].name}') "
+                         f"would start at {b.t_start:.3f} s, before step {k} "
+                         f"('{task.actions[a.action].name}') ends at {a.t_end:.3f} s: steps must not overlap")
+
+
+def _retime(step: Step, entry: Correction, timeline: Timeline, path: Path, *, inserted: bool = False) -> Step:
     t_start = entry.t_start if entry.t_start is not None else step.t_start
     t_end = entry.t_end if entry.t_end is not None else step.t_end
     if t_end < t_start:
@@ -260,7 +285,11 @@ def _retime(step: Step, entry: Correction, timeline: Timeline, path: Path) -> St
         raise InputError(path, f"{entry.where}.{field}",
                          f"step would end ({t_end:.3f} s) before it starts ({t_start:.3f} s)")
     if entry.t_start is not None or entry.t_end is not None:
-        step = replace(step, t_start=t_start, t_end=t_end)
+        # times a person gives are exact; retiming a step they see accepts its other time too
+        # (an insert's missing time is only interpolated: its interval stays the gap)
+        step = replace(step, t_start=t_start, t_end=t_end,
+                       start_bounds=None if entry.t_start is not None or not inserted else step.start_bounds,
+                       end_bounds=None if entry.t_end is not None or not inserted else step.end_bounds)
         if entry.t_start is not None:
             step = replace(step, frame_start=timeline.frame_at(t_start))
         if entry.t_end is not None:

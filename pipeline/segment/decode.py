@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -46,9 +46,16 @@ class DecodeParams:
         return math.exp(-self.insert_cost)
 
 
+TIME_TOLERANCE_S = 0.5  # a reported time that may be further than this from the truth is flagged
+UNCERTAIN_TIME = "uncertain_time"
+
+
 @dataclass(frozen=True)
 class Step:
-    """One row of the segmented sequence (times in seconds from the first frame)."""
+    """One row of the segmented sequence (times in seconds from the first frame).
+
+    `start_bounds` and `end_bounds` are the intervals the evidence leaves for the start and
+    the end (None: exactly the reported time)."""
 
     action: int
     t_start: float
@@ -60,6 +67,58 @@ class Step:
     frame_end: int = 0
     corrected: bool = False
     event: int | None = None  # index of the raw event it came from
+    start_bounds: tuple[float, float] | None = None
+    end_bounds: tuple[float, float] | None = None
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(t_start_lo, t_start_hi, t_end_lo, t_end_hi), each interval holding its time."""
+        s_lo, s_hi = self.start_bounds or (self.t_start, self.t_start)
+        e_lo, e_hi = self.end_bounds or (self.t_end, self.t_end)
+        return (min(s_lo, self.t_start), max(s_hi, self.t_start),
+                min(e_lo, self.t_end), max(e_hi, self.t_end))
+
+    @property
+    def time_uncertainty(self) -> float:
+        """How far the reported start or end may be from the truth: max(t - lo, hi - t)."""
+        s_lo, s_hi, e_lo, e_hi = self.bounds()
+        return max(self.t_start - s_lo, s_hi - self.t_start, self.t_end - e_lo, e_hi - self.t_end)
+
+
+def flag_time(step: Step, tolerance: float = TIME_TOLERANCE_S) -> Step:
+    """`uncertain_time` on exactly the steps whose times may be more than `tolerance` off."""
+    uncertain = step.time_uncertainty > tolerance + 1e-9
+    if uncertain == (UNCERTAIN_TIME in step.flags):
+        return step  # flags keep their order
+    kept = tuple(f for f in step.flags if f != UNCERTAIN_TIME)
+    return replace(step, flags=(*kept, UNCERTAIN_TIME) if uncertain else kept)
+
+
+def overlaps(steps: Sequence[Step]) -> list[int]:
+    """Indices k where step k ends after step k + 1 starts (the invariant: none)."""
+    return [k for k in range(len(steps) - 1) if steps[k].t_end > steps[k + 1].t_start + 1e-9]
+
+
+def separate(steps: Sequence[Step], timeline: Timeline) -> list[Step]:
+    """Steps in sequence order made not to overlap: where the evidence of two consecutive
+    steps overlaps, both are cut at the middle of the overlap (kept within each step's own
+    span), and each cut time's interval is widened to hold both the evidence and the cut."""
+    out = list(steps)
+    for k in range(len(out) - 1):
+        a, b = out[k], out[k + 1]
+        if a.t_end <= b.t_start:
+            continue
+        cut = max(0.5 * (a.t_end + b.t_start), a.t_start)
+        a_lo, a_hi = a.end_bounds or (a.t_end, a.t_end)
+        b_lo, b_hi = b.start_bounds or (b.t_start, b.t_start)
+        out[k] = replace(a, t_end=cut, frame_end=timeline.frame_at(cut),
+                         end_bounds=(min(a_lo, cut), max(a_hi, a.t_end)))
+        b = replace(b, t_start=cut, frame_start=timeline.frame_at(cut),
+                    start_bounds=(min(b_lo, b.t_start), max(b_hi, cut)))
+        if b.t_end < cut:  # b lay wholly inside a (events come in t_end order, so not from decoding)
+            e_lo, e_hi = b.end_bounds or (b.t_end, b.t_end)
+            b = replace(b, t_end=cut, frame_end=timeline.frame_at(cut), end_bounds=(e_lo, max(e_hi, cut)))
+        out[k + 1] = b
+    return out
 
 
 @dataclass(frozen=True)
@@ -186,7 +245,8 @@ def _clip(candidates: Candidates, params: DecodeParams) -> list[tuple[int, float
 def fill_inferred(steps: Sequence[Step | None], actions: Sequence[int], timeline: Timeline,
                   *, t_begin: float, t_finish: float, confidence: float,
                   flags: tuple[str, ...] = ("inferred",)) -> list[Step]:
-    """Replace None entries by steps whose times split the gap between the known neighbours."""
+    """Replace None entries by steps whose times split the gap between the known neighbours;
+    the whole gap is the interval each of their times can lie in."""
     out: list[Step] = []
     i = 0
     while i < len(steps):
@@ -204,6 +264,6 @@ def fill_inferred(steps: Sequence[Step | None], actions: Sequence[int], timeline
         for k in range(i, j):
             a, b = float(edges[k - i]), float(edges[k - i + 1])
             out.append(Step(actions[k], a, b, confidence, flags, (), timeline.frame_at(a),
-                            timeline.frame_at(b), False, None))
+                            timeline.frame_at(b), False, None, (lo, hi), (lo, hi)))
         i = j
     return out

@@ -10,6 +10,11 @@ Events follow the rig contract (`[rig]` of study.toml, thresholds from the Rig):
   the storage rest .. the start of that stillness.
 - tool T @ X: T stays within `tool_radius_cm` of X's last known position for at least
   `tool_dwell_s` (gaps up to `max_gap_s`). Span: the dwell.
+
+Each event's start and end come with the interval the evidence leaves them (between the
+last sighting that says "not yet" and the first that says "by now"); steps never overlap
+(`check_steps` when the table is written), and a step whose times may be more than 0.5 s
+off gets the flag `uncertain_time`.
 """
 
 from __future__ import annotations
@@ -33,7 +38,16 @@ from pipeline.model.rig import PlaceSignature, Rig, RigTask, ToolSignature
 from pipeline.model.study import Study, TaskSpec
 from pipeline.model.tasks import build_task_graph, is_feasible
 from pipeline.segment.corrections import Corrections, apply_corrections
-from pipeline.segment.decode import Alignment, DecodeParams, Step, decode, fill_inferred
+from pipeline.segment.decode import (
+    TIME_TOLERANCE_S,
+    Alignment,
+    DecodeParams,
+    Step,
+    decode,
+    fill_inferred,
+    flag_time,
+    separate,
+)
 from pipeline.segment.tracks import Rest, Timeline, Track, build_timeline, build_track, true_runs
 
 SEGMENT_SCHEMA = "action_segment"
@@ -62,6 +76,8 @@ class Event:
     frame_start: int
     frame_end: int
     detail: dict[str, float] = field(default_factory=dict, compare=False)
+    start_bounds: tuple[float, float] | None = None  # where the evidence leaves the start (None: exact)
+    end_bounds: tuple[float, float] | None = None
 
     @property
     def action(self) -> int:
@@ -106,6 +122,19 @@ def _in_zone(zone: Any, xy: np.ndarray) -> np.ndarray:
     x, y = xy[..., 0], xy[..., 1]
     with np.errstate(invalid="ignore"):
         return (x >= zone.x0) & (x < zone.x1) & (y >= zone.y0) & (y < zone.y1)
+
+
+def _previous_sighting(observed: np.ndarray, frame: int) -> int | None:
+    """The last observed frame before `frame` (None if none)."""
+    seen = np.flatnonzero(observed[:max(frame, 0)])
+    return int(seen[-1]) if seen.size else None
+
+
+def _next_sighting(observed: np.ndarray, frame: int, *, inclusive: bool = False) -> int | None:
+    """The first observed frame after (or at, `inclusive`) `frame` (None if none)."""
+    first = frame if inclusive else frame + 1
+    seen = np.flatnonzero(observed[first:])
+    return int(first + seen[0]) if seen.size else None
 
 
 def _close_gaps(mask: np.ndarray, t: np.ndarray, max_gap_s: float) -> np.ndarray:
@@ -230,10 +259,26 @@ def _place_event(ctx: _Context, obj: int, sigs: list[PlaceSignature], track: Tra
         if not candidates:
             continue  # put down elsewhere on the bench; it may still be moved to its anchor
         candidates.sort(key=lambda c: (-c[0].confidence, c[1]))
-        return Event("place", tuple(c for c, _ in candidates), float(t[start]), float(t[rest.first]),
-                     start, rest.first,
+        # the start: between the last sighting at rest in storage and the next sighting
+        at_rest = _previous_sighting(track.observed, start + 1)
+        moved = _next_sighting(track.observed, start)
+        start_bounds = (float(t[at_rest if at_rest is not None else start]),
+                        float(t[moved if moved is not None else start]))
+        # the end: between the last sighting before the rest and the first sighting in it
+        settled = _next_sighting(track.observed, rest.first, inclusive=True)
+        settled = rest.first if settled is None else settled
+        before = _previous_sighting(track.observed, settled)
+        end, end_lo = rest.first, float(t[before]) if before is not None else float(t[start])
+        if (before is not None and before > start
+                and t[settled] - t[before] > TIME_TOLERANCE_S):
+            # seen moving after it left storage, then hidden (a hand over it) until seen at
+            # rest: it arrived by the last evidence of motion, not seconds later
+            end = before
+        return Event("place", tuple(c for c, _ in candidates), float(t[start]), float(t[end]),
+                     start, end,
                      {"distance_cm": candidates[0][1], "still_s": rest.duration(ctx.timeline),
-                      "coverage": coverage})
+                      "coverage": coverage},
+                     start_bounds, (min(end_lo, float(t[end])), max(float(t[settled]), float(t[end]))))
     return None
 
 
@@ -300,8 +345,14 @@ def _dwells(ctx: _Context, tool: Track, targets: list[tuple[int, int]]) -> list[
                            for item in best_per_action.values())
         best = scored[0]
         worked.add(best[2])
+        # the dwell's edges: between the sightings either side of its first and last frame
+        # (the recording's end bounds a dwell still going on when it stops)
+        s_lo, s_hi = _previous_sighting(tool.observed, a), _next_sighting(tool.observed, a, inclusive=True)
+        e_lo, e_hi = _previous_sighting(tool.observed, b + 1), _next_sighting(tool.observed, b)
         events.append(Event("tool", candidates, float(t[a]), float(t[b]), a, b,
-                            {"distance_cm": best[1], "dwell_s": best[4], "coverage": coverage}))
+                            {"distance_cm": best[1], "dwell_s": best[4], "coverage": coverage},
+                            (float(t[a if s_lo is None else s_lo]), float(t[a if s_hi is None else s_hi])),
+                            (float(t[b if e_lo is None else e_lo]), float(t[-1 if e_hi is None else e_hi]))))
     return events
 
 
@@ -310,7 +361,8 @@ def _dwells(ctx: _Context, tool: Track, targets: list[tuple[int, int]]) -> list[
 
 def steps_from_alignment(alignment: Alignment, events: Sequence[Event], timeline: Timeline,
                          *, params: DecodeParams) -> list[Step]:
-    """Steps of the decoded sequence; inferred steps share the time between their neighbours."""
+    """Steps of the decoded sequence; inferred steps share the time between their neighbours.
+    Steps never overlap (`separate`); times that may be more than 0.5 s off are flagged."""
     steps: list[Step | None] = []
     for item in alignment.steps:
         if item.event is None:
@@ -320,12 +372,14 @@ def steps_from_alignment(alignment: Alignment, events: Sequence[Event], timeline
         tags = next((c.tags for c in event.candidates if c.action == item.action), event.tags)
         steps.append(Step(item.action, event.t_start, event.t_end, item.confidence,
                           ("changed",) if item.changed else (), tags, event.frame_start,
-                          event.frame_end, False, item.event))
+                          event.frame_end, False, item.event, event.start_bounds, event.end_bounds))
+    kept = iter(separate([s for s in steps if s is not None], timeline))
+    steps = [None if s is None else next(kept) for s in steps]
     actions = [s.action for s in alignment.steps]
     end_time = float(timeline.t[-1]) if timeline.n_frames else 0.0
     out = fill_inferred(steps, actions, timeline, t_begin=0.0, t_finish=end_time,
                         confidence=params.inferred_confidence)
-    return [_flag_low(s, params.low_confidence) for s in out]
+    return [flag_time(_flag_low(s, params.low_confidence)) for s in out]
 
 
 def _flag_low(step: Step, threshold: float) -> Step:
@@ -344,6 +398,7 @@ def actions_frame(steps: Sequence[Step], task: TaskSpec, participant: str) -> pd
         "action": [task.actions[s.action].name for s in steps],
         "t_start": [float(s.t_start) for s in steps],
         "t_end": [float(s.t_end) for s in steps],
+        **{name: [float(s.bounds()[i]) for s in steps] for i, name in enumerate(BOUND_COLUMNS)},
         "confidence": [float(s.confidence) for s in steps],
         "flags": [list(s.flags) for s in steps],
         "evidence_tags": [[int(x) for x in s.evidence_tags] for s in steps],
@@ -354,7 +409,29 @@ def actions_frame(steps: Sequence[Step], task: TaskSpec, participant: str) -> pd
     frame = pd.DataFrame(rows, columns=table_schema("actions").names)
     return frame.astype({"step": "int64", "action_id": "int64", "frame_start": "int64",
                          "frame_end": "int64", "t_start": "float64", "t_end": "float64",
+                         **dict.fromkeys(BOUND_COLUMNS, "float64"),
                          "confidence": "float64", "corrected": "bool"})
+
+
+BOUND_COLUMNS = ("t_start_lo", "t_start_hi", "t_end_lo", "t_end_hi")
+
+
+def check_steps(actions: pd.DataFrame) -> None:
+    """The actions table's invariants: no step ends after the next one starts, and each time
+    lies in its interval. A violation is a bug in segmenting (corrections that would make one
+    are refused as bad input before), never a result to write."""
+    rows = actions.sort_values("step", kind="stable")
+    start, end = rows["t_start"].to_numpy(np.float64), rows["t_end"].to_numpy(np.float64)
+    bad = np.flatnonzero(end[:-1] > start[1:] + 1e-9)
+    if bad.size:
+        k = int(rows["step"].iloc[bad[0]])
+        raise AssertionError(f"steps {k} and {k + 1} overlap: step {k} ends at {end[bad[0]]:.3f} s, "
+                             f"step {k + 1} starts at {start[bad[0] + 1]:.3f} s")
+    lo_s, hi_s, lo_e, hi_e = (rows[c].to_numpy(np.float64) for c in BOUND_COLUMNS)
+    outside = ~((lo_s <= start + 1e-9) & (start <= hi_s + 1e-9) & (lo_e <= end + 1e-9) & (end <= hi_e + 1e-9))
+    if outside.any():
+        k = int(rows["step"].iloc[int(np.flatnonzero(outside)[0])])
+        raise AssertionError(f"step {k}: a time outside its interval")
 
 
 # --------------------------------------------------------------------------- public API
@@ -508,6 +585,7 @@ def write_segmentation(mcap_path: Path | None, seg: Segmentation, parquet_path: 
     first): the table the up-to-date check reads is committed last, after everything else of
     the stage is in place, so a failure on the way is redone by the next run."""
     to_arrow(seg.actions, "actions")
+    check_steps(seg.actions)
     write_text_atomic(quality_path, json.dumps(seg.quality, indent=2, sort_keys=True, default=_jsonable)
                       + "\n")
     if mcap_path is not None:

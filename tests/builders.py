@@ -1,0 +1,159 @@
+"""Detection tables built from scripts, without rendering video: keyframed tag tracks
+(`Script`), a canonical session performing a given sequence (`canonical_script`), and the
+simulator's exact plans (`plan_detections`)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+FPS = 30.0
+T0_NS = 5_000_000_000  # recordings need not start at 0
+CORNERS = {0: (4.0, 4.0), 1: (116.0, 4.0), 2: (116.0, 76.0), 3: (4.0, 76.0)}
+
+
+@dataclass
+class Script:
+    """Keyframed tag positions (linear between keys) and intervals where a tag is hidden."""
+
+    duration: float
+    keys: dict[int, list[tuple[float, float, float]]] = field(default_factory=dict)
+    hidden: dict[int, list[tuple[float, float]]] = field(default_factory=dict)
+    wobble: dict[int, list[tuple[float, float, float]]] = field(default_factory=dict)  # t0, t1, amp
+
+    def rest(self, tag: int, xy: Sequence[float], t: float = 0.0) -> Script:
+        self.keys.setdefault(tag, []).append((t, float(xy[0]), float(xy[1])))
+        return self
+
+    def move(self, tag: int, t0: float, t1: float, dest: Sequence[float]) -> Script:
+        """Stay until t0, then travel at constant speed to `dest`, arriving at t1."""
+        _, x, y = self.keys[tag][-1]
+        self.keys[tag] += [(t0, x, y), (t1, float(dest[0]), float(dest[1]))]
+        return self
+
+    def hide(self, tag: int, t0: float, t1: float) -> Script:
+        self.hidden.setdefault(tag, []).append((t0, t1))
+        return self
+
+    def times(self) -> np.ndarray:
+        return np.arange(int(round(self.duration * FPS)) + 1) / FPS
+
+    def position(self, tag: int, t: np.ndarray) -> np.ndarray:
+        keys = np.asarray(self.keys[tag])
+        xy = np.stack([np.interp(t, keys[:, 0], keys[:, 1]), np.interp(t, keys[:, 0], keys[:, 2])], axis=1)
+        for t0, t1, amp in self.wobble.get(tag, []):
+            inside = (t > t0) & (t < t1)
+            xy[inside, 0] += amp * np.sin(2 * np.pi * 1.5 * t[inside])
+            xy[inside, 1] += 0.6 * amp * np.sin(2 * np.pi * 3.0 * t[inside] + 1.0)
+        return xy
+
+    def detections(self, *, participant: str = "P01", task: str = "canonical", noise_cm: float = 0.0,
+                   corners: bool = True, seed: int = 0, extra: pd.DataFrame | None = None) -> pd.DataFrame:
+        rng = np.random.default_rng(seed)
+        t = self.times()
+        frames = np.arange(t.size)
+        parts = []
+        tags = dict.fromkeys(CORNERS) if corners else {}
+        for tag in [*tags, *self.keys]:
+            xy = (np.repeat([CORNERS[tag]], t.size, axis=0) if tag in CORNERS else self.position(tag, t))
+            visible = np.ones(t.size, dtype=bool)
+            for t0, t1 in self.hidden.get(tag, []):
+                visible &= ~((t >= t0) & (t <= t1))
+            xy = xy + rng.normal(0.0, noise_cm, xy.shape) if noise_cm else xy
+            parts.append(pd.DataFrame({"frame": frames[visible], "tag_id": tag,
+                                       "x": xy[visible, 0], "y": xy[visible, 1]}))
+        rows = pd.concat(parts, ignore_index=True).sort_values(["frame", "tag_id"], kind="stable")
+        n = len(rows)
+        out = pd.DataFrame({
+            "participant": participant, "task": task,
+            "frame": rows["frame"].to_numpy(np.int64),
+            "t_ns": T0_NS + np.round(rows["frame"].to_numpy() / FPS * 1e9).astype(np.int64),
+            "tag_id": rows["tag_id"].to_numpy(np.int64),
+            "cx": rows["x"].to_numpy() * 10, "cy": rows["y"].to_numpy() * 10,
+            "corners": [[0.0] * 8] * n, "decision_margin": 60.0, "hamming": 0,
+            "table_x_cm": rows["x"].to_numpy(), "table_y_cm": rows["y"].to_numpy(),
+            "accepted": True, "reject_reason": None,
+        })
+        if extra is not None:
+            out = pd.concat([out, extra], ignore_index=True).sort_values(["frame", "tag_id"], kind="stable")
+        return out.reset_index(drop=True)
+
+
+# canonical layout: storage homes (x < 40) and workbench destinations near the anchors
+HOME = {12: (9.0, 12.0), 13: (20.0, 12.0), 14: (31.0, 12.0), 15: (9.0, 23.0), 16: (31.0, 66.0)}
+DEST = {12: (76.0, 28.0), 13: (86.0, 54.0), 14: (104.0, 36.0), 15: (56.0, 46.0)}
+BOXES = {10: (66.0, 36.0), 11: (96.0, 46.0)}
+# what each canonical action moves: place object, or tool target
+PLACE = {0: 12, 1: 13, 2: 14, 5: 15}
+TOOL = {3: 12, 4: 13}
+
+
+@dataclass(frozen=True)
+class Truth:
+    action: int
+    t_start: float
+    t_end: float
+
+
+def canonical_script(sequence: Sequence[int] = (0, 1, 2, 3, 4, 5), *, hide_carry: bool = True,
+                     dwell: float = 3.0, dwells: dict[int, float] | None = None, lead_s: float = 2.0,
+                     tail_s: float | None = None) -> tuple[Script, list[Truth]]:
+    """A canonical session performing `sequence`; returns the script and the true spans.
+
+    `dwells` overrides the tool dwell of single actions (a short one leaves no event). The
+    first action starts `lead_s` after the first frame; with `tail_s`, the last frame comes
+    that long after the last action ends (else 4 s after a tool's, 3.5 s after a place's)."""
+    script = Script(duration=0.0)
+    for tag, xy in {**HOME, **BOXES}.items():
+        script.rest(tag, xy)
+    t = lead_s
+    truth = []
+    for action in sequence:
+        if action in PLACE:
+            tag = PLACE[action]
+            t1 = t + 1.0
+            script.move(tag, t, t1, DEST[tag])
+            if hide_carry:
+                script.hide(tag, t - 0.2, t1 + 0.3)  # the hand covers it from the grasp to the release
+            truth.append(Truth(action, t, t1))
+            t = t1 + 1.5
+        else:
+            dwell_s = (dwells or {}).get(action, dwell)
+            target = DEST[TOOL[action]]
+            head = (target[0] + 0.8, target[1] - 0.6)
+            arrive = t + 1.0
+            script.move(16, t, arrive, head)
+            script.hide(TOOL[action], arrive - 0.1, arrive + dwell_s + 0.1)  # under the tool
+            script.wobble.setdefault(16, []).append((arrive, arrive + dwell_s, 0.5))
+            script.move(16, arrive + dwell_s, arrive + dwell_s + 1.0, HOME[16])
+            truth.append(Truth(action, arrive, arrive + dwell_s))
+            t = arrive + dwell_s + 2.0
+    script.duration = t + 2.0 if tail_s is None else truth[-1].t_end + tail_s
+    return script, truth
+
+
+def plan_detections(plan, rig, task: str, seed: int, noise_cm: float = 0.05) -> pd.DataFrame:
+    """Detections straight from the simulator's exact tracks: a held part is hidden by the hand,
+    a target by a tool head within 3 cm (no rendering, so this stays fast)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(np.ceil(plan.duration * FPS))) / FPS
+    rig_task = rig.tasks[task]
+    tools = [o.id for o in rig_task.storage if o.kind == "tool"]
+    pose = {tag: plan.pose(tag, t)[0] for tag in rig_task.tag_ids}
+    parts = []
+    for tag in rig_task.tag_ids:
+        visible = np.ones(t.size, dtype=bool)
+        if tag not in tools:
+            for hold in plan.holds:
+                if hold.tag == tag:
+                    visible &= ~((t >= hold.t0) & (t <= hold.t1))
+            for tool in tools:
+                visible &= np.hypot(*(pose[tool] - pose[tag]).T) > 3.0
+        xy = pose[tag] + rng.normal(0.0, noise_cm, pose[tag].shape)
+        f = np.flatnonzero(visible)
+        parts.append(pd.DataFrame({"frame": f, "t_ns": np.round(t[f] * 1e9).astype(np.int64), "tag_id": tag,
+                                   "table_x_cm": xy[f, 0], "table_y_cm": xy[f, 1], "accepted": True}))
+    return pd.concat(parts, ignore_index=True).sort_values(["frame", "tag_id"], kind="stable")
