@@ -3,7 +3,8 @@
 Each published participant's two sequences are rendered by the simulator
 (profile `default` or `hard`), run through ingest -> detect -> segment, and
 the segmented steps are scored against the simulator's truth: the sequence,
-t_end within 0.5 s, and whether every wrong step carries a flag. Then the
+t_start and t_end within 0.5 s (a step whose action is right but a time is further off is
+wrong too: "mistimed"), and whether every wrong step carries a flag. Then the
 transfer results from the segmented sequences are compared with those from
 the published sequences.
 """
@@ -30,6 +31,7 @@ from pipeline.model.study import Study
 from pipeline.simulate.session import manifest_document
 
 T_END_TOLERANCE_S = 0.5
+TIME_TOLERANCE_S = T_END_TOLERANCE_S  # t_start and t_end: further off than this is a wrong step
 PROFILES = ("default", "hard")
 BLOCK = "make accuracy"
 # The checkout's page; an installed package has none (then a run only prints, unless --page).
@@ -46,13 +48,23 @@ class RecordingScore:
     steps: int
     exact: bool
     edit_distance: int
-    wrong_steps: tuple[int, ...]  # segmented steps not matched to the truth
+    wrong_steps: tuple[int, ...]  # segmented steps not matched to the truth, or mistimed
     unflagged_wrong: tuple[int, ...]
     max_t_end_error_s: float  # over steps whose action is right
+    mistimed_steps: tuple[int, ...] = ()  # action right, t_start or t_end more than 0.5 s off
+    unflagged_mistimed: tuple[int, ...] = ()
+    max_t_start_error_s: float = 0.0
 
 
 def edit_alignment(truth: Sequence[int], found: Sequence[int]) -> tuple[int, set[int]]:
     """Levenshtein distance and the indices of `found` that a best alignment keeps as matches."""
+    distance, pairs = matched_pairs(truth, found)
+    return distance, set(pairs)
+
+
+def matched_pairs(truth: Sequence[int], found: Sequence[int]) -> tuple[int, dict[int, int]]:
+    """Levenshtein distance and, for each index of `found` a best alignment keeps as a match,
+    the index of `truth` it matches."""
     n, m = len(truth), len(found)
     cost = np.zeros((n + 1, m + 1), dtype=int)
     cost[:, 0], cost[0, :] = np.arange(n + 1), np.arange(m + 1)
@@ -60,11 +72,12 @@ def edit_alignment(truth: Sequence[int], found: Sequence[int]) -> tuple[int, set
         for j in range(1, m + 1):
             cost[i, j] = min(cost[i - 1, j] + 1, cost[i, j - 1] + 1,
                              cost[i - 1, j - 1] + (truth[i - 1] != found[j - 1]))
-    matched, i, j = set(), n, m
+    matched: dict[int, int] = {}
+    i, j = n, m
     while i > 0 and j > 0:
         if cost[i, j] == cost[i - 1, j - 1] + (truth[i - 1] != found[j - 1]):
             if truth[i - 1] == found[j - 1]:
-                matched.add(j - 1)
+                matched[j - 1] = i - 1
             i, j = i - 1, j - 1
         elif cost[i, j] == cost[i - 1, j] + 1:
             i -= 1
@@ -77,14 +90,21 @@ def score_recording(actions: pd.DataFrame, truth: pd.DataFrame, participant: str
                     profile: str) -> RecordingScore:
     found = actions.sort_values("step")
     expected = truth.sort_values("step")
-    distance, matched = edit_alignment(expected.action_id.tolist(), found.action_id.tolist())
-    wrong = tuple(int(s) for k, s in enumerate(found.step) if k not in matched)
+    distance, matched = matched_pairs(expected.action_id.tolist(), found.action_id.tolist())
+    steps = found.step.tolist()
+    start_error = {k: abs(float(found.t_start.iloc[k]) - float(expected.t_start.iloc[i]))
+                   for k, i in matched.items()}
+    end_error = {k: abs(float(found.t_end.iloc[k]) - float(expected.t_end.iloc[i]))
+                 for k, i in matched.items()}
+    mistimed = tuple(int(steps[k]) for k in sorted(matched)
+                     if max(start_error[k], end_error[k]) > TIME_TOLERANCE_S)
+    wrong = tuple(sorted({int(s) for k, s in enumerate(steps) if k not in matched} | set(mistimed)))
     flags = dict(zip(found.step, found["flags"], strict=True))
     unflagged = tuple(s for s in wrong if len(flags[s]) == 0)
-    errors = [abs(f - t) for f, t, fa, ta in zip(found.t_end, expected.t_end, found.action_id,
-                                                  expected.action_id, strict=False) if fa == ta]
     return RecordingScore(participant, task, profile, len(expected), distance == 0, distance, wrong,
-                          unflagged, float(max(errors, default=0.0)))
+                          unflagged, float(max(end_error.values(), default=0.0)), mistimed,
+                          tuple(s for s in mistimed if len(flags[s]) == 0),
+                          float(max(start_error.values(), default=0.0)))
 
 
 def published_sequences(study: Study, data_dir: Path) -> dict[str, dict[str, tuple[int, ...]]]:
@@ -144,6 +164,10 @@ def summarise(scores: Sequence[RecordingScore]) -> pd.DataFrame:
             "wrong steps": sum(len(s.wrong_steps) for s in mine),
             "wrong and unflagged": sum(len(s.unflagged_wrong) for s in mine),
             "max t_end error (s)": max(s.max_t_end_error_s for s in mine),
+            # not columns of the page's block yet (its layout is parsed back): printed only
+            "mistimed steps": sum(len(s.mistimed_steps) for s in mine),
+            "mistimed and unflagged": sum(len(s.unflagged_mistimed) for s in mine),
+            "max t_start error (s)": max(s.max_t_start_error_s for s in mine),
         })
     return pd.DataFrame(rows)
 
@@ -213,7 +237,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 for s in result:
                     print(f"{profile:7s} {participant} {s.task:9s} exact={s.exact} "
                           f"edit={s.edit_distance} wrong={list(s.wrong_steps)} "
-                          f"unflagged={list(s.unflagged_wrong)} max|dt_end|={s.max_t_end_error_s:.2f}s",
+                          f"unflagged={list(s.unflagged_wrong)} mistimed={list(s.mistimed_steps)} "
+                          f"mistimed_unflagged={list(s.unflagged_mistimed)} "
+                          f"max|dt_start|={s.max_t_start_error_s:.2f}s "
+                          f"max|dt_end|={s.max_t_end_error_s:.2f}s",
                           flush=True)
     summary = summarise(scores)
     print(summary.to_string(index=False))
