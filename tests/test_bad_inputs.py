@@ -603,6 +603,10 @@ CASES = [
     # ---- issue 17: signals
     # ---- issue 17: one line
     # ---- issue 17 cases end
+    Case("corrections-overlap", stage("segment", "seg"), 2, CORR, "canonical[0].t_end",
+         e("after corrections step 3 ('screw long bolt') would start at ") + r"\d+\.\d{3} s, "
+         + e("before step 2 ('insert short wire') ends at 11.000 s: steps must not overlap"),
+         write("seg/P01/corrections.toml", "[[canonical]]\nstep = 2\nt_end = 11.0\n")),
 ]
 
 

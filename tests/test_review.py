@@ -110,7 +110,8 @@ def actions_for(study: Study, task: str, sequence: list[int], duration_s: float)
         "participant": PARTICIPANT, "task": task, "step": np.arange(n), "action_id": sequence,
         "action": [spec.actions[a].name for a in sequence], "t_start": edges[:-1],
         "t_end": edges[1:] - 0.01, "confidence": np.linspace(0.9, 0.5, n),
-        "flags": [["low_confidence"] if i == 1 else [] for i in range(n)],
+        # step 3's flag is one the review has no special case for: shown like any other
+        "flags": [["low_confidence"] if i == 1 else ["uncertain_time"] if i == 3 else [] for i in range(n)],
         "evidence_tags": [[1] for _ in range(n)], "frame_start": np.arange(n), "frame_end": np.arange(n),
         "corrected": [i == 2 for i in range(n)],
     })
@@ -311,6 +312,7 @@ def test_segments_are_spans(study: Study, inputs: ReviewInputs, rrd: dict[str, l
     assert as_ns(end0["video_time"]) == int(round(actions.t_end[0] * 1e9))
     assert any("corrected by a person" in t and t.startswith("start step 2 ") for t in by_text)
     assert any("FLAGGED low_confidence" in t and t.startswith("start step 1 ") for t in by_text)
+    assert any("FLAGGED uncertain_time" in t and t.startswith("start step 3 ") for t in by_text)
     states = [r["StateChange:state"][0] for r in rrd["/actual/segments/action"] if r.get("StateChange:state")]
     assert states[:2] == [f"0: {actions.action[0]}", ""]
     assert states[2] == f"1: {actions.action[1]} [low_confidence]"
