@@ -59,6 +59,8 @@ def test_default_profile_is_exact(evaluated):
         for score in scores:
             assert score.exact, (participant, score.task, score.wrong_steps)
             assert score.max_t_end_error_s <= T_END_TOLERANCE_S, (participant, score.task)
+            # every t_start and t_end within 0.5 s of the truth, or flagged
+            assert not score.unflagged_mistimed, (participant, score.task, score.mistimed_steps)
 
 
 def test_hard_profile_errors_are_flagged(evaluated):
@@ -66,7 +68,9 @@ def test_hard_profile_errors_are_flagged(evaluated):
     scores = [s for (profile, _), (found, _) in results.items() if profile == "hard" for s in found]
     steps = sum(s.steps for s in scores)
     assert 1 - sum(s.edit_distance for s in scores) / steps >= 0.97
-    assert all(not s.unflagged_wrong for s in scores), [s.unflagged_wrong for s in scores]
+    # the hard profile's target is on actions only: a mistimed step may go unflagged there
+    unflagged = [sorted(set(s.unflagged_wrong) - set(s.unflagged_mistimed)) for s in scores]
+    assert not any(unflagged), unflagged
 
 
 def test_transfer_from_video_equals_transfer_from_published_sequences(study, study_data, evaluated):
