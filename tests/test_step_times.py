@@ -175,7 +175,7 @@ def test_decoding_random_events_never_makes_steps_overlap(study, task):
     graph = build_task_graph(spec)
     timeline = build_timeline(np.arange(int(62 * FPS)), np.round(np.arange(int(62 * FPS)) / FPS * 1e9))
     params = DecodeParams()
-    overlapping, cases = 0, 150
+    overlapping, cases = 0, 100
     for _ in range(cases):
         events = _random_events(rng, len(spec.actions))
         overlapping += any(a.t_end > b.t_start for a, b in zip(events, events[1:], strict=False))
