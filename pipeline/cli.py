@@ -253,6 +253,22 @@ def build_parser() -> argparse.ArgumentParser:
     target.add_argument("--parquet", type=Path, metavar="FILE", help="write every row to FILE")
     query.set_defaults(func=cmd_query)
 
+    calibrate = commands.add_parser("calibrate", help="camera intrinsics from a video of a printed "
+                                    "ChArUco board (writes a [camera] table for session manifests)")
+    calibrate.add_argument("video", type=Path, help="a short recording of the board, moved and tilted "
+                           "over the whole frame")
+    calibrate.add_argument("--out", type=Path, required=True, help="TOML file to write, e.g. camera.toml")
+    calibrate.add_argument("--force", action="store_true", help="replace --out if it exists")
+    calibrate.add_argument("--squares-x", type=_integer(3, 100), default=5, help="squares across (default 5)")
+    calibrate.add_argument("--squares-y", type=_integer(3, 100), default=7, help="squares down (default 7)")
+    calibrate.add_argument("--square-mm", type=_number(0.1, 10_000), default=40.0,
+                           help="side of a square (default 40)")
+    calibrate.add_argument("--marker-mm", type=_number(0.1, 10_000), default=20.0,
+                           help="side of a marker (default 20)")
+    calibrate.add_argument("--dictionary", default="DICT_6X6_250", help="ArUco dictionary of the "
+                           "markers (default DICT_6X6_250)")
+    calibrate.set_defaults(func=cmd_calibrate)
+
     correct = commands.add_parser("correct", help="correct one step of a segmentation "
                                   "(writes the session's corrections.toml)")
     correct.add_argument("session", type=Path, help="session folder or its session.toml")
@@ -747,6 +763,37 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
                                     sequences=sequences or None, progress=progress_bars(progress),
                                     force=args.force)
     console.print(f"simulated session written: {manifest}")
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from pipeline.detect.calibrate import DICTIONARIES, Board, NoBoard, calibrate, video_frames
+    from pipeline.io.atomic import write_text_atomic
+
+    out = args.out
+    if os.path.lexists(out) and (out.is_symlink() or not out.is_file()):
+        raise OutputError(out, None, "exists and is not a regular file: choose another --out")
+    if out.exists() and not args.force:
+        raise OutputError(out, None, "exists: choose another --out, or --force to replace it")
+    if out.exists() and args.video.exists() and out.samefile(args.video):
+        raise OutputError(out, None, "is the input video: choose another --out")
+    if args.dictionary not in DICTIONARIES:
+        raise InputError(None, "--dictionary", f"unknown ArUco dictionary '{args.dictionary}' "
+                         "(e.g. DICT_4X4_50, DICT_5X5_100, DICT_6X6_250)")
+    try:
+        board = Board(args.squares_x, args.squares_y, args.square_mm, args.marker_mm, args.dictionary)
+    except ValueError as exc:
+        raise InputError(None, "--marker-mm", str(exc)) from None
+    try:
+        result = calibrate(video_frames(args.video), board=board)
+    except NoBoard as exc:
+        raise InputError(args.video, None, str(exc)) from None
+    write_text_atomic(out, result.camera_toml(args.video.name))
+    console.print(f"{result.views} views of {result.frames} frames: reprojection error "
+                  f"{result.reprojection_error_px:.3f} px; fx {result.fx:.1f}, fy {result.fy:.1f}, "
+                  f"cx {result.cx:.1f}, cy {result.cy:.1f}, k1 {result.distortion[0]:.4f}", soft_wrap=True)
+    console.print(f"wrote {out}: paste its \\[camera] table into the session manifests of this camera "
+                  f"at {result.width}x{result.height}", soft_wrap=True)
     return 0
 
 

@@ -603,6 +603,24 @@ CASES = [
     # ---- issue 17: signals
     # ---- issue 17: one line
     # ---- issue 17 cases end
+    # ---------------------------------------------------------------- calibrate (issue 19)
+    Case("video-no-board-calibrate", ("calibrate", "{root}/sources/good.mp4", "--out", "{root}/camera.toml"),
+         2, "{root}/sources/good.mp4", None,
+         e("the ChArUco board (5x7 squares of 40 mm, 20 mm markers, DICT_6X6_250) was found in 0 of "
+           "15 frames, and calibration needs at least 4")),
+    Case("video-audio-only-calibrate", ("calibrate", "{root}/sources/audio.mp4", "--out", "{root}/c.toml"),
+         2, "{root}/sources/audio.mp4", "container", e("no video stream found")),
+    Case("video-text-file-calibrate", ("calibrate", "{root}/notes.txt", "--out", "{root}/c.toml"),
+         2, "{root}/notes.txt", None, r"cannot read the video \(.+\)"),
+    Case("out-exists-calibrate", ("calibrate", "{root}/sources/good.mp4", "--out", "{root}/notes.txt"),
+         2, "{root}/notes.txt", None, e("exists: choose another --out, or --force to replace it")),
+    Case("out-is-a-folder-calibrate", ("calibrate", "{root}/sources/good.mp4", "--out", "{root}/sources",
+                                       "--force"),
+         2, "{root}/sources", None, e("exists and is not a regular file: choose another --out")),
+    Case("option-dictionary-unknown-calibrate", ("calibrate", "{root}/sources/good.mp4", "--out",
+                                                 "{root}/c.toml", "--dictionary", "DICT_9X9"),
+         2, None, "--dictionary", e("unknown ArUco dictionary 'DICT_9X9' (e.g. DICT_4X4_50, DICT_5X5_100, "
+                                    "DICT_6X6_250)")),
 ]
 
 
