@@ -213,6 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim_session.add_argument("--width", type=WIDTH, default=1280)
     sim_session.add_argument("--height", type=HEIGHT, default=720)
     sim_session.add_argument("--fps", type=FPS, default=30.0)
+    sim_session.add_argument("--lens", choices=["wide"], help="through a wide webcam's lens (barrel "
+                             "distortion); its intrinsics go into the manifest's [camera]")
     sim_session.add_argument("--force", action="store_true",
                              help="write into a folder the simulator did not make (its own files are "
                              "overwritten, others kept)")
@@ -757,7 +759,7 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
                 raise InputError(None, f"--{task}", f"expected comma-separated action ids, "
                                  f"got '{text}'") from None
     simulated = Simulated(seed=args.seed, profile=args.profile, width=args.width,
-                          height=args.height, fps=args.fps)
+                          height=args.height, fps=args.fps, lens=args.lens)
     with new_progress() as progress:
         manifest = simulate_session(study, args.out, args.participant, simulated=simulated,
                                     sequences=sequences or None, progress=progress_bars(progress),

@@ -18,7 +18,7 @@ from pipeline.detect.stage import detect_recording, write_detections
 # Bump when this stage's results change (detections, detect.json and the tag channels):
 # outputs made by another version are redone. The package version is not part of the
 # up-to-date key (pipeline/jobs/keys.py), so a release does not redo every output.
-ALGORITHM_VERSION = 3
+ALGORITHM_VERSION = 4
 
 __all__ = ["ALGORITHM_VERSION", "ChunkResult", "ChunkSpec", "DetectResult", "detect_chunk",
            "detect_recording", "merge_chunks", "plan_chunks", "write_detections"]

@@ -6,6 +6,11 @@ take each corner's median image position (robust to stray detections), fit the
 homography to the medians and count the observations within `inlier_px` of them.
 A camera bump shows as every visible corner tag jumping by the same kind of
 distance and staying there; the frames from that point get their own segment.
+
+A camera whose intrinsics are known (the session manifest's `[camera]`) has its points
+undistorted first (`undistort`, OpenCV's `undistortPoints` with P = K: still pixels, of the
+ideal pinhole image), since a lens's distortion is what a homography cannot model.
+`corner_tag_error_cm` measures how well a fit holds over the corner tags' own corners.
 """
 
 from __future__ import annotations
@@ -16,7 +21,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from pipeline.model.session import Intrinsics
+
 Matrix = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+# undistortPoints runs a fixed 5 iterations by default, visibly short of convergence towards the
+# corners of a wide lens (k1 ~ -0.3): iterate until the points move less than 1e-6 px
+CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-6)
 
 
 @dataclass(frozen=True)
@@ -94,6 +104,39 @@ def reprojection_errors(h: np.ndarray, image_pts: np.ndarray, table_pts: np.ndar
     """Image-pixel distance between each observation and its table point mapped back."""
     back = apply_homography(np.linalg.inv(h), table_pts)
     return np.hypot(*(back - np.asarray(image_pts, dtype=float).reshape(-1, 2)).T)
+
+
+def undistort(points: np.ndarray, camera: Intrinsics | None) -> np.ndarray:
+    """Image points (..., 2) as the ideal pinhole camera `camera` would see them (pixels);
+    unchanged without intrinsics."""
+    pts = np.asarray(points, dtype=np.float64)
+    if camera is None or not len(pts):
+        return pts
+    k = np.array([[camera.fx, 0.0, camera.cx], [0.0, camera.fy, camera.cy], [0.0, 0.0, 1.0]])
+    flat = np.ascontiguousarray(pts.reshape(-1, 1, 2))
+    out = cv2.undistortPoints(flat, k, np.asarray(camera.distortion, dtype=np.float64), P=k,
+                              criteria=CRITERIA)
+    return out.reshape(pts.shape)
+
+
+def corner_tag_errors_cm(segments: list[HomographySegment], frames: np.ndarray, ids: np.ndarray,
+                         points_px: np.ndarray, centres: Mapping[int, tuple[float, float]],
+                         size_cm: float) -> np.ndarray:
+    """Table distances (cm) of corner-tag points to where the rig puts them, through their
+    frame's segment homography: each sighting's centre and four corners (`points_px` (N, 5, 2),
+    centre first), a corner against the nearest corner of its tag's square of `size_cm`."""
+    if not len(frames):
+        return np.zeros(0)
+    pts = np.asarray(points_px, dtype=float).reshape(len(frames), 5, 2)
+    table = to_table(segments, np.repeat(frames, 5), pts.reshape(-1, 2)).reshape(-1, 5, 2)
+    centre = np.array([centres[int(t)] for t in ids], dtype=float)
+    half = size_cm / 2
+    square = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
+    d_centre = np.hypot(*(table[:, 0] - centre).T)
+    # (N, 4 detected, 4 expected): the nearest expected corner of each detected one
+    d_corner = np.linalg.norm(table[:, 1:, None, :] - (centre[:, None, None, :] + square[None, None]),
+                              axis=-1).min(axis=2)
+    return np.concatenate([d_centre, d_corner.ravel()])
 
 
 def _as_matrix(h: np.ndarray) -> Matrix:

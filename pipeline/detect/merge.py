@@ -31,8 +31,10 @@ from pipeline.detect.homography import (
     HomographyParams,
     HomographySegment,
     NotEnoughCorners,
+    corner_tag_errors_cm,
     estimate_segments,
     to_table,
+    undistort,
 )
 from pipeline.detect.search import CENTER, CORNERS, CX, CY, MARGIN
 from pipeline.detect.vetting import REASONS, classify, mark_duplicates, teleports
@@ -40,6 +42,7 @@ from pipeline.detect.video import DecodeDamage
 from pipeline.io.layout import VIDEO_TOPIC
 from pipeline.model.detector import DetectorConfig
 from pipeline.model.errors import InputError
+from pipeline.model.session import Intrinsics
 from pipeline.model.study import Study
 
 CODES = ("", *REASONS)   # a row's reason code: 0 accepted, k >= 1 rejected for CODES[k]
@@ -61,12 +64,19 @@ class DetectResult:
     frame_times_ns: np.ndarray               # (F,) int64 log time of every frame
     participant: str = ""
     task: str = ""
+    camera: Intrinsics | None = None         # the intrinsics the points were undistorted with
+
+    def table_xy(self, k: int) -> np.ndarray:
+        """(N_k, 2) table cm of chunk k's tag centres (undistorted first when the camera is
+        known); NaN where no homography covers the frame."""
+        chunk = self.chunks[k]
+        return to_table(self.homographies, chunk.frames, undistort(chunk.values[:, CENTER], self.camera))
 
     def table(self, k: int) -> pa.Table:
         """Chunk k's rows as the `detections` table (schemas/arrow/detections.json)."""
         chunk, code = self.chunks[k], self.codes[k]
         n = chunk.rows
-        xy = to_table(self.homographies, chunk.frames, chunk.values[:, CENTER])
+        xy = self.table_xy(k)
         accepted = code == 0
         reason = pa.DictionaryArray.from_arrays(pa.array(code.astype(np.int8), mask=accepted),
                                                 pa.array(CODES, pa.string())).dictionary_decode()
@@ -112,11 +122,14 @@ def homography_params(config: DetectorConfig) -> HomographyParams:
 
 
 def merge_chunks(mcap_path: str | Path, chunks: Sequence[ChunkResult], study: Study, *, task: str,
-                 participant: str, config: DetectorConfig | None = None) -> DetectResult:
+                 participant: str, config: DetectorConfig | None = None,
+                 camera: Intrinsics | None = None) -> DetectResult:
     """Vet every detection of a recording whose chunks (a whole plan, in order) are given.
 
-    Pure: reads neither the MCAP nor anything else (`mcap_path` names the recording in
-    errors). InputError when the corner tags or the task's tags were not seen.
+    With `camera`, tag positions are undistorted before the homography and the table
+    coordinates (the rows keep the image pixels detected). Pure: reads neither the MCAP nor
+    anything else (`mcap_path` names the recording in errors). InputError when the corner
+    tags or the task's tags were not seen.
     """
     config = config or study.detector
     mcap_path = Path(mcap_path)
@@ -129,7 +142,7 @@ def merge_chunks(mcap_path: str | Path, chunks: Sequence[ChunkResult], study: St
     # pass 1: row- and frame-local rejections; corner sightings
     codes: list[np.ndarray] = []
     times: list[np.ndarray] = []
-    corner_k, corner_rows, corner_frames, corner_tags, corner_xy = [], [], [], [], []
+    corner_k, corner_rows, corner_frames, corner_tags, corner_xy, corner_raw = [], [], [], [], [], []
     not_unknown: set[int] = set()
     stats, expected = [], 0
     damage = DecodeDamage()
@@ -148,7 +161,8 @@ def merge_chunks(mcap_path: str | Path, chunks: Sequence[ChunkResult], study: St
         corner_rows.append(rows.astype(np.int32))
         corner_frames.append(chunk.frames[rows])
         corner_tags.append(chunk.ids[rows])
-        corner_xy.append(chunk.values[rows, CENTER])
+        corner_raw.append(chunk.values[rows, CENTER])
+        corner_xy.append(undistort(corner_raw[-1], camera))
         not_unknown.update(np.unique(chunk.ids[code != _CODE["unknown_id"]]).tolist())
         codes.append(code)
         times.append(chunk.times_ns)
@@ -164,6 +178,11 @@ def merge_chunks(mcap_path: str | Path, chunks: Sequence[ChunkResult], study: St
         segments, inlier = estimate_segments(c_frames, c_tags, np.concatenate(corner_xy),
                                              corners=corner_centres, n_frames=n_frames,
                                              params=homography_params(config))
+        # what the homography of the points as detected would have been: detect.json compares
+        raw_segments = (estimate_segments(c_frames, c_tags, np.concatenate(corner_raw),
+                                          corners=corner_centres, n_frames=n_frames,
+                                          params=homography_params(config))[0]
+                        if camera is not None else None)
     except NotEnoughCorners:
         seen = sorted(set(c_tags.tolist()))
         lead = (f"only corner tags {seen} of {sorted(corner_ids)}" if seen
@@ -172,15 +191,19 @@ def merge_chunks(mcap_path: str | Path, chunks: Sequence[ChunkResult], study: St
                          f"{lead} seen in {n_frames} frames: cannot compute the table homography") from None
     for k, row in zip(c_k[~inlier], c_rows[~inlier], strict=True):
         codes[k][row] = _CODE["corner_outlier"]
-    del c_k, c_rows, c_frames, c_tags, inlier
+    del c_k, c_rows, c_frames, c_tags, inlier, corner_xy, corner_raw
 
-    # pass 2: each task tag's accepted sightings on the table, for the teleport filter
+    # pass 2: each task tag's accepted sightings on the table, for the teleport filter; how far
+    # the accepted corner-tag points land from the rig's corners, with and without undistortion
     series: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]] = {}
+    errors = _CornerErrors(corner_centres, study.require_rig().corner_tag_size_cm, camera)
     for k, chunk in enumerate(chunks):
+        errors.add(chunk, np.isin(chunk.ids, sorted(corner_ids)) & (codes[k] == 0), segments,
+                   raw_segments)
         rows = np.nonzero(np.isin(chunk.ids, sorted(task_ids)) & (codes[k] == 0))[0]
         if not len(rows):
             continue
-        xy = to_table(segments, chunk.frames[rows], chunk.values[rows, CENTER])
+        xy = to_table(segments, chunk.frames[rows], undistort(chunk.values[rows, CENTER], camera))
         for tag in np.unique(chunk.ids[rows]).tolist():
             sel = chunk.ids[rows] == tag
             series.setdefault(tag, []).append((chunk.frames[rows[sel]].astype(np.int32), xy[sel],
@@ -199,7 +222,43 @@ def merge_chunks(mcap_path: str | Path, chunks: Sequence[ChunkResult], study: St
             codes[k][row] = _CODE["teleport"]
 
     quality = _quality(chunks, codes, n_frames, segments, stats, sorted(known), damage)
-    return DetectResult(chunks, tuple(codes), segments, quality, frame_times, participant, task)
+    quality["homography"].update(errors.as_dict())
+    return DetectResult(chunks, tuple(codes), segments, quality, frame_times, participant, task, camera)
+
+
+class _CornerErrors:
+    """Sums of squared table distances of corner-tag points (`corner_tag_errors_cm`), for the
+    homography used and, when the points were undistorted, for the one of the raw points."""
+
+    def __init__(self, centres: dict[int, tuple[float, float]], size_cm: float,
+                 camera: Intrinsics | None) -> None:
+        self.centres, self.size_cm, self.camera = centres, size_cm, camera
+        self.used = self.raw = 0.0
+        self.n = 0
+
+    def add(self, chunk: ChunkResult, selected: np.ndarray, segments: list[HomographySegment],
+            raw_segments: list[HomographySegment] | None) -> None:
+        if not selected.any():
+            return
+        frames, ids = chunk.frames[selected], chunk.ids[selected]
+        pts = chunk.values[selected, :10].reshape(-1, 5, 2)   # cx, cy, then the four corners
+        used = corner_tag_errors_cm(segments, frames, ids, undistort(pts, self.camera),
+                                    self.centres, self.size_cm)
+        self.used += float(np.sum(used ** 2))
+        self.n += len(used)
+        if raw_segments is not None:
+            raw = corner_tag_errors_cm(raw_segments, frames, ids, pts, self.centres, self.size_cm)
+            self.raw += float(np.sum(raw ** 2))
+
+    def _rms(self, total: float) -> float:
+        return round(float(np.sqrt(total / self.n)), 4) if self.n else 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"undistorted": self.camera is not None,
+                               "reprojection_error_cm": self._rms(self.used)}
+        if self.camera is not None:
+            out["reprojection_error_cm_without_undistortion"] = self._rms(self.raw)
+        return out
 
 
 def _codes_of(reason: np.ndarray) -> np.ndarray:

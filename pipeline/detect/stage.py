@@ -35,7 +35,7 @@ from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from google.protobuf.timestamp_pb2 import Timestamp
 
 from pipeline.detect.chunks import ChunkResult, ChunkSpec, detect_chunk, known_tags, plan_chunks
-from pipeline.detect.homography import segment_index, to_table
+from pipeline.detect.homography import segment_index
 from pipeline.detect.merge import CODES, DetectResult, homography_params, merge_chunks
 from pipeline.detect.pool import run_chunks
 from pipeline.detect.search import CENTER, CORNERS, CX, CY, MARGIN
@@ -44,6 +44,7 @@ from pipeline.detect.vetting import REASONS, classify, mark_duplicates, teleport
 from pipeline.io.atomic import atomic_path
 from pipeline.io.layout import ANNOTATIONS_TOPIC, DETECTIONS_METADATA, DETECTIONS_TOPIC
 from pipeline.io.mcap_rewrite import json_channel, protobuf_channel, rewrite_mcap
+from pipeline.io.mcap_video import read_calibration
 from pipeline.io.tables import TableWriter
 from pipeline.model.detector import DetectorConfig
 from pipeline.model.study import Study
@@ -66,6 +67,7 @@ def detect_recording(mcap_path: str | Path, study: Study, *, task: str, particip
     `config` defaults to the study's `[detector]` table. The chunks of
     `plan_chunks(mcap, chunk_s=config.chunk_s)` run in `workers` local processes
     (here, one after the other, when 1); the result is the same for any `workers`.
+    The camera's intrinsics, when ingest recorded them, undistort the tag positions.
     With `spill_dir`, chunk results go to a private folder there instead of memory;
     call `result.close()` when done with the result. `runner` replaces the local processes
     (`run_chunks`'s signature; a study run's submits each chunk as a Dask task).
@@ -74,6 +76,7 @@ def detect_recording(mcap_path: str | Path, study: Study, *, task: str, particip
     mcap_path = Path(mcap_path)
     known_tags(study, task)  # no rig, unknown task: fail before any work
     specs = plan_chunks(mcap_path, chunk_s=config.chunk_s)
+    camera = read_calibration(mcap_path)  # the manifest's [camera], as ingest recorded it
     job = partial(detect_chunk, mcap_path, study=study, task=task, config=config)
     chunks: list[ChunkResult] | SpilledChunks = (
         SpilledChunks(spill_dir, mcap_path.stem) if spill_dir is not None else [])
@@ -82,7 +85,8 @@ def detect_recording(mcap_path: str | Path, study: Study, *, task: str, particip
         with contextlib.closing(results):
             for chunk in results:
                 chunks.append(chunk)
-        return merge_chunks(mcap_path, chunks, study, task=task, participant=participant, config=config)
+        return merge_chunks(mcap_path, chunks, study, task=task, participant=participant, config=config,
+                            camera=camera)
     except BaseException:
         if isinstance(chunks, SpilledChunks):
             chunks.close()
@@ -115,7 +119,7 @@ def frame_messages(result: DetectResult) -> Iterator[tuple[int, dict[str, Any], 
     for k in range(len(result.chunks)):
         chunk, code = result.chunks[k], result.codes[k]
         spec = chunk.spec
-        xy = to_table(result.homographies, chunk.frames, chunk.values[:, CENTER])
+        xy = result.table_xy(k)   # from the undistorted points, when the camera is known
         table = [None if x != x else [x, y] for x, y in xy.tolist()]  # NaN: no homography
         corners = chunk.values[:, CORNERS].reshape(-1, 4, 2).round(3).tolist()
         ids, hamming = chunk.ids.tolist(), chunk.hamming.tolist()

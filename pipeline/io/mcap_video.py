@@ -15,8 +15,9 @@ from mcap.stream_reader import CRCValidationError
 from mcap_protobuf.decoder import DecoderFactory
 from zstandard import ZstdError
 
-from pipeline.io.layout import RECORDING_METADATA, VIDEO_TOPIC
+from pipeline.io.layout import CALIBRATION_TOPIC, RECORDING_METADATA, VIDEO_TOPIC
 from pipeline.model.errors import InputError
+from pipeline.model.session import Intrinsics
 
 # What reading a damaged or foreign MCAP raises: the mcap reader's own errors and those of
 # the record parsing, decompression and protobuf decoding under it (found by truncating and
@@ -94,6 +95,15 @@ def iter_decoded_messages(mcap_path: str | Path, topic: str) -> Iterator[tuple[i
         for _schema, _channel, message, decoded in reading(
                 mcap_path, reader.iter_decoded_messages(topics=[topic])):
             yield message.log_time, decoded
+
+
+def read_calibration(mcap_path: str | Path) -> Intrinsics | None:
+    """The camera's intrinsics as ingest recorded them (the manifest's `[camera]`), or None."""
+    for _t, message in iter_decoded_messages(mcap_path, CALIBRATION_TOPIC):
+        k = list(message.K)
+        return Intrinsics(fx=k[0], fy=k[4], cx=k[2], cy=k[5], distortion=tuple(message.D),
+                          distortion_model=message.distortion_model or "plumb_bob")
+    return None
 
 
 def read_recording_metadata(mcap_path: str | Path, name: str = RECORDING_METADATA) -> dict[str, str]:

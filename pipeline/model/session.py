@@ -56,6 +56,7 @@ class Simulated:
     width: int = 1280
     height: int = 720
     fps: float = 30.0
+    lens: str | None = None  # "wide": barrel distortion; the manifest's [camera] gives it
 
 
 @dataclass(frozen=True)

@@ -17,14 +17,12 @@ import cv2
 import numpy as np
 
 from pipeline.detect.calibrate import Board
+from pipeline.detect.homography import CRITERIA
 from pipeline.io.atomic import atomic_path
 from pipeline.model.rig import Rig
 from pipeline.model.session import Intrinsics
 
 LENSES = ("wide",)
-# undistortPoints runs a fixed 5 iterations by default, visibly short of convergence towards
-# the corners of a wide lens; detect uses the same criteria (pipeline/detect/homography.py)
-CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-6)
 
 
 def draw_lens(rng: np.random.Generator, kind: str = "wide") -> tuple[float, float]:

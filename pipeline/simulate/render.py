@@ -25,6 +25,8 @@ from av.video.frame import PictureType
 
 from pipeline.io.atomic import atomic_path
 from pipeline.model.rig import Rig
+from pipeline.model.session import Intrinsics
+from pipeline.simulate.lens import aimed_homography, remap_through, source_map
 from pipeline.simulate.scene import HAND, SHOULDER_CM, Event, Plan, is_tool, plan_recording
 
 CANVAS_CM = (-18.0, -14.0, 138.0, 96.0)  # x0, y0, x1, y1 of the drawn world (table + floor)
@@ -40,6 +42,8 @@ class RenderSettings:
     height: int = 720
     fps: float = 30.0
     profile: str = "default"  # or "hard"
+    # a lens (`simulate.lens`): this camera's intrinsics and distortion, aimed at the table centre
+    camera: Intrinsics | None = None
 
 
 @dataclass(frozen=True)
@@ -178,8 +182,14 @@ class _Scene:
                  rng: np.random.Generator) -> None:
         self.rig, self.plan, self.settings, self.profile = rig, plan, settings, profile
         self.canvas = Canvas.for_output(settings.height)
-        self.world_to_image = camera_homography(rig, settings, rng)
+        camera = settings.camera
+        self.world_to_image = (camera_homography(rig, settings, rng) if camera is None
+                               else aimed_homography(rig, camera, rng))
         self.warp = self.world_to_image @ self.canvas.to_world()
+        # through a lens, each output pixel reads the canvas where its ideal-image point comes from
+        self.lens_maps = (None if camera is None else
+                          remap_through(source_map(camera, settings.width, settings.height),
+                                        np.linalg.inv(self.warp)))
         self.light = _light_map(self.canvas, self.warp, settings, rng)
         self.background = _background(rig, self.canvas, rng)
         self.sprites = {tag: _object_sprite(plan.task.name_of(tag), tag, is_tool(plan.task, tag),
@@ -214,8 +224,11 @@ class _Scene:
         fingers = 3.0 if holding is not None and is_tool(self.plan.task, holding) else 7.5
         self._draw_hand(img, hand_xy, SHOULDER_CM, self.profile.hand_scale, fingers)
         self._blur_motion(img, static, i, hand_xy)
-        warped = cv2.warpPerspective(img, self.warp, (self.settings.width, self.settings.height),
-                                     flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if self.lens_maps is None:
+            warped = cv2.warpPerspective(img, self.warp, (self.settings.width, self.settings.height),
+                                         flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        else:
+            warped = cv2.remap(img, *self.lens_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         noise = self.noise[self.noise_pick[i]]
         # gain (flicker, exposure) and zero-mean noise (stored +128) in one saturating pass
         return cv2.addWeighted(warped, float(self.gain[i]), noise, 1.0, -128.0)

@@ -19,9 +19,10 @@ from pipeline.io.atomic import atomic_path, staged_directory, write_text_atomic
 from pipeline.io.layout import TRUTH_WEIGHTS_FILE
 from pipeline.io.outputs import check_out_path, survey, write_marker
 from pipeline.model.errors import InputError
-from pipeline.model.session import MANIFEST, Session, Simulated
+from pipeline.model.session import MANIFEST, Intrinsics, Session, Simulated
 from pipeline.model.study import Study
 from pipeline.model.tasks import is_feasible
+from pipeline.simulate.lens import draw_lens, lens_intrinsics
 from pipeline.simulate.render import RenderSettings, render_recording
 from pipeline.simulate.study import (
     SyntheticParticipant,
@@ -38,24 +39,39 @@ ProgressFactory = Callable[[str], Callable[[int, int | None], None]]
 
 
 def manifest_document(participant: str, tasks: Sequence[str], *, questionnaire: str | None,
-                      simulated: Simulated | None = None) -> dict[str, Any]:
+                      simulated: Simulated | None = None,
+                      camera: Intrinsics | None = None) -> dict[str, Any]:
     """A session.toml as data: one video per task, named `<task>.mp4` beside the manifest."""
     document: dict[str, Any] = {"participant": participant}
     if questionnaire is not None:
         document["questionnaire"] = questionnaire
     document["recordings"] = {task: {"video": f"{task}.mp4"} for task in tasks}
+    if camera is not None:
+        document["camera"] = {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy,
+                              "distortion": list(camera.distortion)}
     if simulated is not None:
         document["simulated"] = {"seed": simulated.seed, "user_id": simulated.user_id,
                                  "profile": simulated.profile, "width": simulated.width,
                                  "height": simulated.height, "fps": simulated.fps}
+        if simulated.lens is not None:
+            document["simulated"]["lens"] = simulated.lens
     return document
 
 
-def manifest_text(participant: str, tasks: Sequence[str], simulated: Simulated) -> str:
+def manifest_text(participant: str, tasks: Sequence[str], simulated: Simulated,
+                  camera: Intrinsics | None = None) -> str:
     return ("# A simulated session: the files it names are rendered on first use\n"
             "# (`pipeline run` renders them from [simulated] when they are missing).\n"
             + tomli_w.dumps(manifest_document(participant, tasks, questionnaire=QUESTIONNAIRE,
-                                              simulated=simulated)))
+                                              simulated=simulated, camera=camera)))
+
+
+def session_camera(study: Study, simulated: Simulated, number: int) -> Intrinsics | None:
+    """The lens of a simulated session (one camera for all its recordings), or None."""
+    if simulated.lens is None:
+        return None
+    k1, k2 = draw_lens(np.random.default_rng([simulated.seed, number, 0]), simulated.lens)
+    return lens_intrinsics(study.require_rig(), simulated.width, simulated.height, k1, k2)
 
 
 COMMAND = "simulate session"
@@ -100,7 +116,7 @@ def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipa
     participant has a sequence for (each the same video whichever others are rendered)."""
     out = Path(out_dir)
     simulated = Simulated(simulated.seed, person.number, simulated.profile, simulated.width,
-                          simulated.height, simulated.fps)
+                          simulated.height, simulated.fps, simulated.lens)
     chosen = dict(person.sequences)
     for task, sequence in (sequences or {}).items():
         result = is_feasible(study.tasks[task], list(sequence))
@@ -110,8 +126,9 @@ def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipa
     person = type(person)(person.participant, person.number, person.weights, person.ratings, chosen)
 
     rig = study.require_rig()
+    camera = session_camera(study, simulated, person.number)
     settings = RenderSettings(width=simulated.width, height=simulated.height, fps=simulated.fps,
-                              profile=simulated.profile)
+                              profile=simulated.profile, camera=camera)
     out.mkdir(parents=True, exist_ok=True)
     truths, tasks = [], [t for t in (study.canonical_task, study.actual_task) if t in chosen]
     for k, task in enumerate((study.canonical_task, study.actual_task), start=1):
@@ -133,7 +150,7 @@ def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipa
     manifest = out / MANIFEST
     if write_manifest:
         write_text_atomic(manifest, manifest_text(
-            person.participant, tuple(tasks), simulated))
+            person.participant, tuple(tasks), simulated, camera))
     return manifest
 
 
