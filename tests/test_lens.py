@@ -20,6 +20,7 @@ from pipeline.detect import detect_chunk, merge_chunks, plan_chunks
 from pipeline.detect.homography import undistort
 from pipeline.io.layout import ANNOTATIONS_TOPIC, DETECTIONS_TOPIC
 from pipeline.jobs import detect_session, ingest_session
+from pipeline.model.errors import InputError
 from pipeline.model.session import Intrinsics, Simulated, load_session
 from pipeline.model.study import Study
 from pipeline.simulate.lens import distort_normalized
@@ -112,6 +113,24 @@ def test_undistort_inverts_the_lens() -> None:
     seen = distort_normalized(normalized, camera.distortion) @ k[:, :2].T + k[:, 2]
     assert np.abs(undistort(seen, camera) - ideal).max() < 1e-3
     assert np.array_equal(undistort(seen, None), seen)
+
+
+def test_coefficients_a_manifest_leaves_out_are_zero() -> None:
+    pts = np.array([[10.0, 20.0], [1200.0, 700.0]])
+    short = Intrinsics(900.0, 900.0, 639.5, 359.5, (-0.2, 0.03))
+    full = Intrinsics(900.0, 900.0, 639.5, 359.5, (-0.2, 0.03, 0.0, 0.0, 0.0))
+    assert np.allclose(undistort(pts, short), undistort(pts, full))
+    assert np.abs(undistort(pts, short) - pts).max() > 10
+
+
+def test_a_distortion_model_detect_cannot_undistort_with_is_refused(study: Study, tmp_path: Path) -> None:
+    (tmp_path / "session.toml").write_text(
+        'participant = "P01"\n[recordings.canonical]\nvideo = "c.mp4"\n[camera]\nfx = 900.0\n'
+        'fy = 900.0\ncx = 640.0\ncy = 360.0\ndistortion = [0.1, 0.0, 0.0, 0.0]\n'
+        'distortion_model = "equidistant"\n')
+    with pytest.raises(InputError) as err:
+        load_session(tmp_path, study, check_files=False)
+    assert err.value.where == "camera.distortion_model" and "plumb_bob" in err.value.message
 
 
 def test_simulate_session_lens_option(study: Study, tmp_path: Path) -> None:

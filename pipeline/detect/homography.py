@@ -106,6 +106,13 @@ def reprojection_errors(h: np.ndarray, image_pts: np.ndarray, table_pts: np.ndar
     return np.hypot(*(back - np.asarray(image_pts, dtype=float).reshape(-1, 2)).T)
 
 
+def distortion_vector(coefficients: tuple[float, ...]) -> np.ndarray:
+    """The coefficients as OpenCV takes them (4, 5, 8, 12 or 14): the ones a manifest leaves
+    out, e.g. `[k1, k2]`, are zero."""
+    size = next(n for n in (4, 5, 8, 12, 14) if n >= len(coefficients))
+    return np.array([*coefficients, *[0.0] * (size - len(coefficients))], dtype=np.float64)
+
+
 def undistort(points: np.ndarray, camera: Intrinsics | None) -> np.ndarray:
     """Image points (..., 2) as the ideal pinhole camera `camera` would see them (pixels);
     unchanged without intrinsics."""
@@ -114,8 +121,7 @@ def undistort(points: np.ndarray, camera: Intrinsics | None) -> np.ndarray:
         return pts
     k = np.array([[camera.fx, 0.0, camera.cx], [0.0, camera.fy, camera.cy], [0.0, 0.0, 1.0]])
     flat = np.ascontiguousarray(pts.reshape(-1, 1, 2))
-    out = cv2.undistortPoints(flat, k, np.asarray(camera.distortion, dtype=np.float64), P=k,
-                              criteria=CRITERIA)
+    out = cv2.undistortPoints(flat, k, distortion_vector(camera.distortion), P=k, criteria=CRITERIA)
     return out.reshape(pts.shape)
 
 

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from pipeline.detect.calibrate import Board
-from pipeline.detect.homography import CRITERIA
+from pipeline.detect.homography import CRITERIA, distortion_vector
 from pipeline.io.atomic import atomic_path
 from pipeline.model.rig import Rig
 from pipeline.model.session import Intrinsics
@@ -84,8 +84,7 @@ def source_map(camera: Intrinsics, width: int, height: int) -> np.ndarray:
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
     grid = np.column_stack([xs.ravel(), ys.ravel()]).reshape(-1, 1, 2)
     k = matrix(camera)
-    ideal = cv2.undistortPoints(grid, k, np.asarray(camera.distortion, dtype=float), P=k,
-                                criteria=CRITERIA)
+    ideal = cv2.undistortPoints(grid, k, distortion_vector(camera.distortion), P=k, criteria=CRITERIA)
     return ideal.reshape(height, width, 2)
 
 
