@@ -9,8 +9,10 @@ import json
 import tomllib
 from pathlib import Path
 
+import av
 import numpy as np
 import pandas as pd
+import pupil_apriltags
 import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
@@ -103,6 +105,14 @@ def test_the_mcap_keeps_the_detected_pixels_and_table_cm_of_the_undistorted(lens
         assert np.allclose(det["table_cm"], [row.table_x_cm, row.table_y_cm])
         moved = max(moved, float(np.abs(undistort(raw, camera) - raw).max()))
     assert moved > 5  # the corner tags' pixels, far from where undistortion puts them
+    # ... and the pixels are the video's: the tags where a detector finds them in the frame
+    with av.open(str(lens_session / "canonical.mp4")) as container:
+        gray = next(container.decode(video=0)).to_ndarray(format="gray")
+    found = {d.tag_id: d.center for d in pupil_apriltags.Detector(families="tag36h11").detect(gray)}
+    corner_tags = [t for t in (0, 1, 2, 3) if t in found and t in first.index]
+    assert len(corner_tags) >= 3
+    for tag in corner_tags:
+        assert np.hypot(*(found[tag] - first.loc[tag, ["cx", "cy"]].to_numpy(float))) < 0.5
 
 
 def test_undistort_inverts_the_lens() -> None:
