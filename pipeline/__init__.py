@@ -1,8 +1,17 @@
 """Study-session data pipeline for human-robot assembly research."""
 
-from importlib.metadata import PackageNotFoundError, version
+from __future__ import annotations
 
-try:
-    __version__ = version("assembly-pipeline")
-except PackageNotFoundError:  # running from a source tree without install
-    __version__ = "0.0.0+source"
+
+def __getattr__(name: str) -> str:
+    # read on first use: importlib.metadata costs ~40 ms, a third of `pipeline --help`
+    if name == "__version__":
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            value = version("assembly-pipeline")
+        except PackageNotFoundError:  # running from a source tree without install
+            value = "0.0.0+source"
+        globals()["__version__"] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

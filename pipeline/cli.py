@@ -11,12 +11,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import gc
-import math
-import re
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import NoReturn
 
 import pandas as pd
 from rich.console import Console
@@ -34,9 +32,9 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
+from pipeline.cli_parser import build_parser
 from pipeline.io.layout import FIGURES_DIR, SIMULATED_SESSIONS_DIR, STUDY_REVIEW_FILE
 from pipeline.io.processes import interrupts_kept
-from pipeline.io.schemas import load_json_schema
 from pipeline.jobs import (
     RECORDING_STAGES,
     STAGES,
@@ -69,7 +67,7 @@ from pipeline.jobs import (
 )
 from pipeline.model.errors import InputError, OutputError
 from pipeline.model.session import Session, Simulated, load_session
-from pipeline.model.study import Study, default_study_path, load_study
+from pipeline.model.study import Study, find_study, load_study
 from pipeline.transfer import FEATURE_NAMES
 
 console = Console(highlight=False)
@@ -83,220 +81,6 @@ METHOD_LABELS = {
     "adaptive": "adaptive (online Bayesian update)",
     "hindsight": "hindsight (best particle for the demo)",
 }
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with its errors as the pipeline's: one line, `error: --trials: ...`, exit 2
-    (raised as InputError, so `main` prints it like any other bad input)."""
-
-    def error(self, message: str) -> NoReturn:
-        if message.startswith("argument "):  # a bad value: name the option, nothing else
-            raise InputError(None, None, message.removeprefix("argument "))
-        raise InputError(None, self.prog, f"{message} (see {self.prog} --help)")
-
-
-def _integer(lo: int, hi: int, *, even: bool = False) -> Callable[[str], int]:
-    kind = "an even integer" if even else "an integer"
-
-    def parse(text: str) -> int:
-        value = int(text) if re.fullmatch(r"-?[0-9]+", text.strip()) else None
-        if value is None or not lo <= value <= hi or (even and value % 2):
-            raise argparse.ArgumentTypeError(f"expected {kind} {lo}-{hi}, got '{text}'")
-        return value
-    return parse
-
-
-def _number(lo: float, hi: float) -> Callable[[str], float]:
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            value = math.nan
-        if not lo <= value <= hi:  # nan fails too
-            raise argparse.ArgumentTypeError(f"expected a number {lo:g}-{hi:g}, got '{text}'")
-        return value
-    return parse
-
-
-def _simulated(field: str) -> Callable[[str], Any]:
-    """An option that becomes a `[simulated]` manifest field takes that field's range."""
-    spec = load_json_schema("session.schema.json")["properties"]["simulated"]["properties"][field]
-    if spec["type"] == "integer":
-        return _integer(spec["minimum"], spec["maximum"], even=spec.get("multipleOf") == 2)
-    return _number(spec["minimum"], spec["maximum"])
-
-
-# The range of every numeric option, in one place (manifest fields have theirs in schemas/).
-TRIALS = _integer(1, 10_000)
-WORKERS = _integer(1, 64)
-PARTICIPANTS = _integer(1, 1000)
-SEED = _simulated("seed")
-USER_ID = _simulated("user_id")
-WIDTH, HEIGHT, FPS = _simulated("width"), _simulated("height"), _simulated("fps")
-
-
-def _study_arg(parser: argparse.ArgumentParser, flag: str = "--study") -> None:
-    parser.add_argument(flag, dest="study", type=Path, default=default_study_path(),
-                        help="study declaration (default: sessions/study.toml)")
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="pipeline", description=__doc__)
-    commands = parser.add_subparsers(dest="command", required=True)
-
-    study = commands.add_parser("study", help="study-level jobs").add_subparsers(
-        dest="study_command", required=True)
-    reproduce = study.add_parser("reproduce", help="weights, predictions and statistics from "
-                                 "published-layout data")
-    reproduce.add_argument("--data", type=Path, required=True,
-                           help="folder with survey_data.csv, canonical_demos.csv, complex_demos.csv")
-    reproduce.add_argument("--out", type=Path, required=True,
-                           help="output folder (replaced whole: new, empty or made by the pipeline)")
-    _transfer_args(reproduce)
-    reproduce.add_argument("--truth", type=Path, help="true weights (CSV from `simulate study`) "
-                           "to compare the learned ones with")
-    _adaptive_arg(reproduce)
-    reproduce.add_argument("--workers", type=WORKERS, default=None,
-                           help="worker processes for the participants and the figures (default: one "
-                           "per core; the same outputs whatever their number)")
-    _study_arg(reproduce)
-    reproduce.set_defaults(func=cmd_study_reproduce)
-
-    study_run = study.add_parser("run", help="every session folder as one Dask task graph "
-                                 "(ingest .. review per session), then the study tables")
-    study_run.add_argument("sessions", type=Path, help="folder of session folders")
-    _job_args(study_run, salvage=True, transfer=True)
-    study_run.add_argument("--workers", type=WORKERS, default=None,
-                           help="worker processes (default: one per core; with --scheduler: wait "
-                           "until this many are connected)")
-    study_run.add_argument("--scheduler", metavar="tcp://HOST:PORT",
-                           help="run on this Dask scheduler (`dask scheduler`, `dask worker`) instead of "
-                           "a local cluster; OUT and the sessions must be on a filesystem every worker sees")
-    _adaptive_arg(study_run)
-    study_run.set_defaults(func=cmd_study_run)
-
-    study_status = study.add_parser("status", help="what the last `study run` into OUT did, per "
-                                    "session, recording and stage (exit 1 when anything failed)")
-    study_status.add_argument("out", type=Path, help="the study run's output folder")
-    study_status.set_defaults(func=cmd_study_status)
-
-    design = study.add_parser("design", help="can the canonical task teach the weights? simulated "
-                              "participants, recovered weights, for each --study")
-    design.add_argument("--study", dest="studies", type=Path, action="append",
-                        help="study declaration; repeat to compare (default: sessions/study.toml)")
-    design.add_argument("--participants", type=int, default=200, help="simulated per population")
-    design.add_argument("--seed", type=SEED, default=0)
-    design.add_argument("--method", choices=["paper", "maxent"], default="paper", help="IRL method")
-    design.set_defaults(func=cmd_study_design)
-
-    simulate = commands.add_parser("simulate", help="synthetic data").add_subparsers(
-        dest="simulate_command", required=True)
-    sim_study = simulate.add_parser("study", help="a synthetic study in the published layout")
-    sim_study.add_argument("--out", type=Path, required=True)
-    sim_study.add_argument("--participants", type=PARTICIPANTS, default=12)
-    sim_study.add_argument("--seed", type=SEED, default=0)
-    sim_study.add_argument("--video", action="store_true",
-                           help="also render every participant's session (videos + manifest) "
-                           "under OUT/sessions/")
-    sim_study.add_argument("--profile", choices=["default", "hard"], default="default")
-    sim_study.add_argument("--width", type=WIDTH, default=1280)
-    sim_study.add_argument("--height", type=HEIGHT, default=720)
-    _study_arg(sim_study)
-    sim_study.set_defaults(func=cmd_simulate_study)
-
-    sim_session = simulate.add_parser("session", help="render one participant's overhead videos")
-    sim_session.add_argument("--out", type=Path, required=True, help="session folder to write")
-    sim_session.add_argument("--participant", type=USER_ID, default=1,
-                             help="questionnaire User ID of the simulated participant")
-    sim_session.add_argument("--seed", type=SEED, default=0)
-    sim_session.add_argument("--profile", choices=["default", "hard"], default="default")
-    sim_session.add_argument("--width", type=WIDTH, default=1280)
-    sim_session.add_argument("--height", type=HEIGHT, default=720)
-    sim_session.add_argument("--fps", type=FPS, default=30.0)
-    sim_session.add_argument("--force", action="store_true",
-                             help="write into a folder the simulator did not make (its own files are "
-                             "overwritten, others kept)")
-    for task in ("canonical", "actual"):
-        sim_session.add_argument(f"--{task}", metavar="IDS",
-                                 help=f"{task} action ids, comma-separated (default: the "
-                                 "simulated participant's optimal order)")
-    _study_arg(sim_session)
-    sim_session.set_defaults(func=cmd_simulate_session)
-
-    for name, text, func, extra in (
-            ("ingest", "overhead videos -> MCAP", cmd_ingest, {"salvage": True}),
-            ("detect", "AprilTags in every ingested video", cmd_detect, {"workers": True}),
-            ("segment", "detections -> action sequence (applies corrections.toml)", cmd_segment, {}),
-            ("run", "the whole job for one session: ingest .. review", cmd_run,
-             {"salvage": True, "workers": True, "transfer": True})):
-        job = commands.add_parser(name, help=text)
-        job.add_argument("session", type=Path, help="session folder or its session.toml")
-        _job_args(job, **extra)
-        job.set_defaults(func=func)
-
-    review = commands.add_parser("review", help="Rerun recording of a session (or of the study)")
-    review.add_argument("session", type=Path, nargs="?", help="session folder or its session.toml")
-    review.add_argument("--study", dest="study_out", type=Path, metavar="OUT",
-                        help="write OUT/study.rrd from the study tables in OUT instead")
-    _job_args(review, study_flag="--study-toml")
-    viewer = review.add_mutually_exclusive_group()
-    viewer.add_argument("--open", action="store_true", help="open the native viewer")
-    viewer.add_argument("--serve", action="store_true", help="serve the web viewer on 127.0.0.1")
-    review.set_defaults(func=cmd_review)
-
-    query = commands.add_parser("query", help="SQL (DuckDB) over an output folder's tables")
-    query.add_argument("sql", nargs="?", help="one SELECT over the views (list them with --tables)")
-    query.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
-    query.add_argument("--tables", action="store_true", help="list the views and their columns")
-    target = query.add_mutually_exclusive_group()
-    target.add_argument("--csv", type=Path, metavar="FILE", help="write every row to FILE as CSV")
-    target.add_argument("--parquet", type=Path, metavar="FILE", help="write every row to FILE")
-    query.set_defaults(func=cmd_query)
-
-    correct = commands.add_parser("correct", help="correct one step of a segmentation "
-                                  "(writes the session's corrections.toml)")
-    correct.add_argument("session", type=Path, help="session folder or its session.toml")
-    correct.add_argument("--task", required=True, help="task key (canonical, actual)")
-    correct.add_argument("--step", type=int, required=True,
-                         help="the step as the actions table and the review number it")
-    edit = correct.add_mutually_exclusive_group()
-    edit.add_argument("--insert", action="store_true",
-                      help="insert --action before --step (the number of steps appends)")
-    edit.add_argument("--delete", action="store_true", help="delete the step")
-    correct.add_argument("--action", help="the step's action: name (as in study.toml) or id")
-    correct.add_argument("--t-start", dest="t_start", type=float, help="seconds from the first frame")
-    correct.add_argument("--t-end", dest="t_end", type=float, help="seconds from the first frame")
-    correct.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
-    _study_arg(correct)
-    correct.set_defaults(func=cmd_correct)
-    return parser
-
-
-def _adaptive_arg(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--adaptive", action="store_true",
-                        help="also the `adaptive` and `hindsight` methods (hyperparameters by "
-                        "leave-one-participant-out cross-validation; about 1.2 s more)")
-
-
-def _transfer_args(job: argparse.ArgumentParser) -> None:
-    job.add_argument("--trials", type=TRIALS, default=100, help="random-weight trials")
-    job.add_argument("--seed", type=SEED, default=0, help="seed of the random-weight baseline")
-
-
-def _job_args(job: argparse.ArgumentParser, *, study_flag: str = "--study", salvage: bool = False,
-              workers: bool = False, transfer: bool = False) -> None:
-    """The options a session job takes: only those its stages use."""
-    job.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
-    job.add_argument("--force", action="store_true", help="redo outputs that are up to date")
-    if salvage:
-        job.add_argument("--salvage", action="store_true",
-                         help="keep the readable parts of a truncated or damaged video")
-    if workers:
-        job.add_argument("--workers", type=WORKERS, default=2,
-                         help="worker processes (default 2; they split the detection)")
-    if transfer:
-        _transfer_args(job)
-    _study_arg(job, study_flag)
 
 
 def print_results(summary: pd.DataFrame, tests: pd.DataFrame, n_steps: int, *,
@@ -369,7 +153,8 @@ class FramesPerSecond(ProgressColumn):
 def new_progress() -> Progress:
     """Per recording: frames done of total, frames/s, ETA."""
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    FramesPerSecond(), TimeRemainingColumn(), console=console, transient=True)
+                    FramesPerSecond(), TimeRemainingColumn(), console=console, transient=True,
+                    disable=not console.is_terminal)  # a pipe gets no bars (nor their blank line)
 
 
 def print_outcomes(session: Session, outcomes: list[RecordingOutcome]) -> None:
@@ -522,7 +307,8 @@ class StudyDisplay:
 
 def study_progress() -> Progress:
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=True)
+                    TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=True,
+                    disable=not console.is_terminal)  # a pipe gets no bars (nor their blank line)
 
 
 def cmd_study_run(args: argparse.Namespace) -> int:
@@ -545,8 +331,8 @@ def cmd_study_run(args: argparse.Namespace) -> int:
         console.print(f"study tables: {result.study_dir}/ ; figures: {result.study_dir / FIGURES_DIR}/ ; "
                       f"study review: {result.study_dir / STUDY_REVIEW_FILE}", soft_wrap=True)
         print_hint("query", hints.command("pipeline", "query", "select * from summary", "--out", args.out))
-        print_hint("view the review", hints.viewer(result.study_dir / STUDY_REVIEW_FILE,
-                                                   ["--study", args.out, *study_toml_args(study)]))
+        print_hint("view the review", hints.viewer(result.study_dir / STUDY_REVIEW_FILE, [
+            "--study", args.out, *study_toml_args(study, args.sessions)]))
     console.print(f"status: {result.status.path} (.venv/bin/pipeline study status {args.out})",
                   soft_wrap=True)
     return result.exit_code
@@ -605,7 +391,7 @@ def cmd_review(args: argparse.Namespace) -> int:
     elif args.session is not None:
         study = load_study(args.study)
         refresh = hints.command("pipeline", "review", args.session, "--out", args.out,
-                                *study_toml_args(study))
+                                *study_toml_args(study, args.session))
         if args.serve:
             session = load_session(args.session, study, check_files=False)
             path, sources = review_path(args.out, session), review_sources(args.out, session)
@@ -646,9 +432,10 @@ def serve_review(path: Path, sources: list[Path], refresh: str) -> int:
     return 0 if outcome.startswith("stopped") else 1
 
 
-def _study_flag(study: Study, flag: str) -> list[str | Path]:
-    """`flag FILE` for a printed command when the run did not use the default declaration."""
-    return [flag, *study_toml_args(study)[1:]] if study_toml_args(study) else []
+def _study_flag(study: Study, flag: str, start: Path) -> list[str | Path]:
+    """`flag FILE` for a printed command that would not find the same declaration from `start`."""
+    given = study_toml_args(study, start)
+    return [flag, *given[1:]] if given else []
 
 
 def cmd_correct(args: argparse.Namespace) -> int:
@@ -659,7 +446,7 @@ def cmd_correct(args: argparse.Namespace) -> int:
     change = Change.from_options(args.task, args.step, action=args.action, insert=args.insert,
                                  delete=args.delete, t_start=args.t_start, t_end=args.t_end)
     edited = correct_session(study, args.session, args.out, change, segment_command=hints.command(
-        "pipeline", "segment", args.session, "--out", args.out, *_study_flag(study, "--study")))
+        "pipeline", "segment", args.session, "--out", args.out, *_study_flag(study, "--study", args.session)))
     console.print(f"{edited.path}: {edited.summary}", soft_wrap=True)
     if not edited.table_current:
         console.print(f"[yellow]note:[/] the actions table of '{args.task}' does not show {edited.path.name} "
@@ -668,7 +455,7 @@ def cmd_correct(args: argparse.Namespace) -> int:
         console.print(f"'{args.task}' as {edited.path.name} now gives it (the step numbers to use next):")
         console.print("\n".join(edited.numbered()), soft_wrap=True, markup=False)
     refresh = hints.command("pipeline", "run", args.session, "--out", args.out,
-                            *_study_flag(study, "--study"))
+                            *_study_flag(study, "--study", args.session))
     if edited.pending:
         console.print(f"[yellow]note:[/] the '{args.task}' sequence is not feasible yet, {edited.pending}. "
                       f"Correct the steps it depends on (`pipeline correct` again), then refresh with "
@@ -711,13 +498,24 @@ def cmd_query(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_init(args: argparse.Namespace) -> int:
+    from pipeline.jobs import init_study_folder
+
+    files = init_study_folder(args.folder)
+    console.print(f"study folder made: {args.folder}/ (" + ", ".join(
+        str(f.relative_to(args.folder)) for f in files) + ")", markup=False, soft_wrap=True)
+    console.print(f"next: the commands in {args.folder / 'README.md'}, run from {args.folder}/",
+                  markup=False, soft_wrap=True)
+    return 0
+
+
 def cmd_study_design(args: argparse.Namespace) -> int:
     from pipeline.jobs import run_design
     from pipeline.simulate import format_comparison, format_report
 
     if args.participants < 3:
         raise InputError(None, "--participants", "expected at least 3 (a rank correlation over them)")
-    reports = run_design(args.studies or [default_study_path()], participants=args.participants,
+    reports = run_design(args.studies, participants=args.participants,
                          seed=args.seed, method=args.method)
     for report in reports:  # Markdown, not wrapped: paste it into a report as it is
         console.print(format_report(report), markup=False, soft_wrap=True)
@@ -750,11 +548,14 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def dispatch(args: argparse.Namespace) -> int:
+    """Run a parsed command: its one-line errors, exit codes and Ctrl-C as the pipeline's."""
     try:
-        args = build_parser().parse_args(argv)
+        console.quiet = bool(getattr(args, "quiet", False))
+        _choose_study(args)
+        func = args.func if callable(args.func) else globals()[args.func]
         with interrupts_kept():   # a Ctrl-C swallowed by a finalizer still stops the command
-            return args.func(args)
+            return func(args)
     except (InputError, OutputError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -763,13 +564,35 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
-def run() -> NoReturn:
-    """The `pipeline` command: `main()`, then exit without the interpreter's final collections.
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return dispatch(args)
 
-    Everything still on the heap at exit (pandas, SciPy, matplotlib) is reachable, so those
-    passes free nothing the exit would not, and cost ~0.2 s per command. Frozen objects are
-    still finalized by reference counting; Python never promised `__del__` at exit to the rest.
-    """
+
+def _choose_study(args: argparse.Namespace) -> None:
+    """`args.study` as the command will use it (`--study`, else found from the folder the command
+    works on, else the packaged default); -v says which."""
+    if not hasattr(args, "study") and not hasattr(args, "studies"):
+        return
+    start = getattr(args, getattr(args, "study_from", None) or "", None)
+    if hasattr(args, "studies"):
+        if args.studies:
+            return
+        choice = find_study(start)
+        args.studies = [choice.path]
+    else:
+        choice = find_study(start, given=args.study)
+        args.study = choice.path
+    if getattr(args, "verbose", False):
+        console.print(choice.line(), markup=False, soft_wrap=True)
+
+
+def run() -> NoReturn:
+    """`python -m pipeline.cli`: as the `pipeline` command."""
     code = main()
     gc.freeze()
     sys.exit(code)

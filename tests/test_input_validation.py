@@ -280,7 +280,7 @@ def test_correction_times_are_finite(study):
     (["simulate", "session", "--out", "O", "--fps", "nan"], "--fps", "got 'nan'"),
     (["simulate", "session", "--out", "O", "--width", "100000"], "--width",
      "expected an even integer 320-3840, got '100000'"),
-    (["simulate", "session", "--out", "O", "--height", "241"], "--height", "even integer 240-2160"),
+    (["simulate", "session", "--out", "O", "--height", "241"], "--height", "even integer 180-2160"),
     (["simulate", "session", "--out", "O", "--participant", "0"], "--participant",
      "expected an integer 1-999999"),
     (["simulate", "session", "--out", "O", "--seed", "4294967296"], "--seed", "0-4294967295"),

@@ -4,6 +4,7 @@ is up to date; per session, per study, `study reproduce`. Holds no algorithm.
 
 from pipeline.jobs.correct import correct_session
 from pipeline.jobs.design import run_design
+from pipeline.jobs.init import init_study_folder
 from pipeline.jobs.reproduce import load_published_study, locate_inputs, reproduce
 from pipeline.jobs.run import (
     RunOptions,
@@ -45,6 +46,7 @@ from pipeline.jobs.study import (
 __all__ = ["RECORDING_STAGES", "STAGES", "ClusterInfo", "ProgressFactory", "RecordingOutcome", "RunOptions",
            "SessionRun", "StatusReport", "StudyOptions", "StudyProgress", "StudyRun", "TaskRecord",
            "TruthComparison", "compare_to_truth", "correct_session", "detect_session", "ingest_session",
+           "init_study_folder",
            "load_published_study", "locate_inputs", "output_path", "prepare_session", "read_status",
            "reproduce", "review_path", "review_session", "review_sources", "review_study_tables",
            "run_design", "run_session", "run_study", "segment_session", "session_transfer_config",

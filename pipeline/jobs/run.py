@@ -30,7 +30,7 @@ from pipeline.jobs.session import (
 )
 from pipeline.model.errors import InputError
 from pipeline.model.session import Session, load_session, require_files
-from pipeline.model.study import Study, default_study_path
+from pipeline.model.study import Study, find_study
 from pipeline.transfer import FEATURE_NAMES, AdaptiveConfig, AdaptiveParams, TransferConfig, TransferTables
 
 OnStage = Callable[[Session, list[RecordingOutcome]], None]
@@ -204,15 +204,22 @@ def _summarise(run: SessionRun, study: Study, out: Path, review_path: Path | Non
                                   tuple(hints.participant_queries(session.participant, out, views))))
     if review_path:
         run.outputs.append(Output(review_path, "", (("view it", hints.viewer(
-            review_path, [session.root, "--out", out, *study_toml_args(study)])),)))
+            review_path, [session.root, "--out", out, *study_toml_args(study, session.root)])),)))
 
 
-def study_toml_args(study: Study) -> list[str | Path]:
-    """`--study-toml FILE` for a hint when the run did not use the default declaration."""
-    default = default_study_path()
-    if study.source is None or Path(study.source) == default:
+def study_toml_args(study: Study, start: Path | None = None) -> list[str | Path]:
+    """`--study-toml FILE` for a hint when a command started from `start` (a session folder;
+    default: the current folder) would not find the same declaration by itself."""
+    if study.source is None or _same_file(study.source, find_study(start).path):
         return []
     return ["--study-toml", Path(study.source)]
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return Path(a).resolve() == Path(b).resolve()
+    except OSError:
+        return False
 
 
 def study_review_files(out: Path) -> tuple[Path, list[Path]]:

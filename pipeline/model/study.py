@@ -137,13 +137,67 @@ class Study:
         return self.tasks[self.actual_task]
 
 
+STUDY_FILE = "study.toml"
+
+
 def default_study_path() -> Path:
-    return Path("sessions") / "study.toml"
+    """The published study's declaration, the default study: the copy packed into the wheel,
+    or `sessions/study.toml` of the source tree (the one source both come from)."""
+    packed = Path(__file__).resolve().parent.parent / "_data" / STUDY_FILE
+    if packed.is_file():
+        return packed
+    return Path(__file__).resolve().parents[2] / "sessions" / STUDY_FILE
+
+
+def example_session_path() -> Path:
+    """The example session's manifest (`sessions/example/session.toml`), packed or in the source tree."""
+    packed = Path(__file__).resolve().parent.parent / "_data" / "example" / "session.toml"
+    if packed.is_file():
+        return packed
+    return Path(__file__).resolve().parents[2] / "sessions" / "example" / "session.toml"
+
+
+@dataclass(frozen=True)
+class StudyChoice:
+    """Which study declaration a command uses, and why (`-v` prints it)."""
+
+    path: Path
+    reason: str  # "--study", "found in or above FOLDER", "the packaged default"
+
+    def line(self) -> str:
+        return f"study: {self.path} ({self.reason})"
+
+
+def find_study(start: str | Path | None = None, *, given: str | Path | None = None) -> StudyChoice:
+    """The study a command uses, found the way git finds `.git`: `given` (`--study`), else the
+    first `study.toml` in `start` (a session folder, or its session.toml; default: the current
+    folder) or a folder above it, else the published study's packaged declaration."""
+    if given is not None:
+        return StudyChoice(Path(given), "--study")
+    named = folder = Path(start) if start is not None else Path(".")
+    if folder.is_file() or (folder.suffix == ".toml" and not folder.is_dir()):  # a session.toml
+        folder = folder.parent
+    while not folder.exists() and folder != folder.parent:  # a folder yet to be made: its nearest parent
+        folder = folder.parent
+    here = folder.resolve()
+    for candidate in (here, *here.parents):
+        found = candidate / STUDY_FILE
+        if found.is_file():
+            return StudyChoice(_relative_if_below_cwd(found), f"found from {named}")
+    return StudyChoice(default_study_path(), "the packaged default")
+
+
+def _relative_if_below_cwd(path: Path) -> Path:
+    """`sessions/study.toml` rather than `/home/.../sessions/study.toml` in messages and hints."""
+    try:
+        return path.relative_to(Path.cwd().resolve())
+    except ValueError:
+        return path
 
 
 def load_study(path: str | Path | None = None) -> Study:
     """Read and validate a study declaration; raises InputError naming the key."""
-    path = Path(path) if path is not None else default_study_path()
+    path = Path(path) if path is not None else find_study().path
     try:
         data = path.read_bytes()
     except OSError as exc:
