@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("CI", "1")  # keeps Rerun (review bench) from sending usage data
 
 MODULES = ["bench.bench_transfer", "bench.bench_render", "bench.bench_ingest", "bench.bench_detect",
-           "bench.bench_review", "bench.bench_study"]
+           "bench.bench_review", "bench.bench_study", "bench.bench_cli"]
 
 
 def main(selected: list[str]) -> int:

@@ -11,7 +11,6 @@ import argparse
 import gc
 import math
 import re
-import subprocess
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -145,6 +144,8 @@ def _command(group: argparse._SubParsersAction, name: str, words: str, text: str
 
 def version() -> str:
     """The package version, and the commit when running from a git checkout."""
+    import subprocess
+
     from pipeline import __version__
 
     root = Path(__file__).resolve().parents[1]
