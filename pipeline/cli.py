@@ -70,7 +70,53 @@ from pipeline.model.session import Session, Simulated, load_session
 from pipeline.model.study import Study, find_study, load_study
 from pipeline.transfer import FEATURE_NAMES
 
-console = Console(highlight=False)
+# markup=False: a message is printed as it is, whatever text it carries (`[adaptive]` of the study
+# file, `[red]` in a file name or an error); the few styled words are Text with a style.
+console = Console(highlight=False, markup=False)
+
+# --format of the command being run: "auto" draws rich tables on a terminal and prints plain
+# rows elsewhere; "tsv" and "md" choose.
+table_format = "auto"
+
+
+def styled(style: str, word: str, rest: str = "") -> Text:
+    """`word` in `style`, then `rest` as it is (never read as markup)."""
+    return Text.assemble((word, style), rest)
+
+
+def print_note(text: str) -> None:
+    console.print(styled("yellow", "note:", f" {text}"), soft_wrap=True)
+
+
+def _cell(value: object) -> str:
+    plain = value.plain if isinstance(value, Text) else str(value)
+    return " ".join(plain.split("\n")).replace("\t", " ")
+
+
+def print_table(table: Table) -> None:
+    """A table as rich draws it on a terminal; elsewhere (or with --format tsv|md) plain rows,
+    never wrapped: tab-separated, or Markdown. The title comes before, the caption after."""
+    fmt = table_format if table_format != "auto" else "rich" if console.is_terminal else "tsv"
+    if fmt == "rich":
+        console.print(table)
+        return
+    header = [_cell(c.header) for c in table.columns]
+    rows = list(zip(*([_cell(v) for v in c.cells] for c in table.columns), strict=True))
+    if fmt == "md":
+        def line(cells: Sequence[str]) -> str:
+            return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
+        lines = [line(header), line(["---"] * len(header)), *(line(r) for r in rows)]
+        if table.title:
+            lines = [f"**{_cell(table.title)}**", "", *lines]
+    else:
+        lines = ["\t".join(header), *("\t".join(r) for r in rows)]
+        if table.title:
+            lines.insert(0, _cell(table.title))
+    if table.caption:
+        lines.append(_cell(table.caption))
+    if not console.quiet:  # past rich, which would expand the tabs
+        console.file.write("\n".join(lines) + "\n")
+        console.file.flush()
 
 METHOD_LABELS = {
     "paper": "transferred (paper IRL)",
@@ -96,7 +142,7 @@ def print_results(summary: pd.DataFrame, tests: pd.DataFrame, n_steps: int, *,
     for row in summary.itertuples():
         table.add_row(METHOD_LABELS.get(row.method, row.method), f"{row.mean_accuracy:.3f}",
                       f"{row.se_timesteps:.3f}", f"{row.se_participants:.3f}")
-    console.print(table)
+    print_table(table)
     console.print("¹ as the paper printed it: std of the per-timestep means / √steps")
     console.print("² standard error over participants")
     for row in tests.itertuples():
@@ -161,14 +207,15 @@ def print_outcomes(session: Session, outcomes: list[RecordingOutcome]) -> None:
     from pipeline.segment import format_quality
 
     for outcome in outcomes:
-        mark = {"written": "[green]✓[/]", "up to date": "[green]=[/]", "no video": "·",
-                "failed": "[red]✗[/]", "not run": "[red]·[/]"}[outcome.status]
+        mark, style = {"written": ("✓", "green"), "up to date": ("=", "green"), "no video": ("·", ""),
+                       "failed": ("✗", "red"), "not run": ("·", "red")}[outcome.status]
         where = f" {outcome.output}" if outcome.output else ""
         # soft_wrap: one line per recording however narrow the terminal (or a pipe) is
-        console.print(f"{mark} {outcome.stage} {session.participant} {outcome.task}: {outcome.status}"
-                      f"{where}" + (f" ({outcome.detail})" if outcome.detail else ""), soft_wrap=True)
+        console.print(styled(style, mark, f" {outcome.stage} {session.participant} {outcome.task}: "
+                             f"{outcome.status}{where}" + (f" ({outcome.detail})" if outcome.detail else "")),
+                      soft_wrap=True)
         if outcome.report is not None:
-            console.print(format_quality(outcome.report))
+            console.print(format_quality(outcome.report), soft_wrap=True)
 
 
 def _options(args: argparse.Namespace, study: Study) -> RunOptions:
@@ -212,10 +259,10 @@ def print_run(study: Study, run: SessionRun) -> None:
     for note in run.notes:
         console.print(note)
     if run.stopped:
-        console.print(f"[red]stopped: {run.stopped}[/]")
+        console.print(Text(f"stopped: {run.stopped}", style="red"), soft_wrap=True)
         return
     for warning in run.review_warnings:
-        console.print(f"[yellow]note:[/] {warning}")
+        print_note(warning)
     console.rule(f"{session.participant}: summary")
     for task, (n_steps, flagged) in run.steps.items():
         console.print(f"{task}: {n_steps} steps found, {len(flagged)} flagged"
@@ -237,7 +284,7 @@ def print_run(study: Study, run: SessionRun) -> None:
             true = int(by[methods[0]].loc[step, "true_action"])
             table.add_row(str(step), f"{true} {study.actual.actions[true].name}",
                           *(f"{by[m].loc[step, 'accuracy']:.2f}" for m in methods))
-        console.print(table)
+        print_table(table)
         console.print("mean accuracy: " + ", ".join(f"{m} {by[m].accuracy.mean():.3f}" for m in by))
         adaptive = study.adaptive
         if adaptive is None:
@@ -302,7 +349,8 @@ class StudyDisplay:
             self.progress.update(self.bars[stage], completed=done)
         if record is not None and record.state == "failed":
             error = (record.error or "").removeprefix("error: ")
-            self.progress.console.print(f"[red]✗[/] {record.label}: failed ({error})", soft_wrap=True)
+            self.progress.console.print(styled("red", "✗", f" {record.label}: failed ({error})"),
+                                        soft_wrap=True)
 
 
 def study_progress() -> Progress:
@@ -351,9 +399,9 @@ def cmd_study_status(args: argparse.Namespace) -> int:
         note = row.error if isinstance(row.error, str) else row.detail if isinstance(row.detail, str) else ""
         table.add_row(who if isinstance(who, str) else "(study)",
                       row.recording if isinstance(row.recording, str) else "", row.stage,
-                      f"[{STATE_STYLES.get(row.state, '')}]{row.state}[/]", seconds,
+                      Text(row.state, style=STATE_STYLES.get(row.state, "")), seconds,
                       row.worker if isinstance(row.worker, str) else "", note)
-    console.print(table)
+    print_table(table)
     console.print(report.summary.line(), soft_wrap=True)
     return report.summary.exit_code
 
@@ -400,7 +448,7 @@ def cmd_review(args: argparse.Namespace) -> int:
                 study, session = _session(args, progress)
             result = review_session(study, session, args.out)
             for warning in result.warnings:
-                console.print(f"[yellow]note:[/] {warning}")
+                print_note(warning)
             path = result.path
     else:
         raise InputError(None, "review", "give a SESSION or --study OUT")
@@ -421,8 +469,8 @@ def serve_review(path: Path, sources: list[Path], refresh: str) -> int:
     stale = stale_inputs(path, sources)
     if stale:
         more = f" (and {len(stale) - 1} more)" if len(stale) > 1 else ""
-        console.print(f"[yellow]note:[/] {path} is older than {stale[0]}{more}: it does not show "
-                      f"their latest contents; refresh it with `{refresh}`", soft_wrap=True)
+        print_note(f"{path} is older than {stale[0]}{more}: it does not show "
+                   f"their latest contents; refresh it with `{refresh}`")
     def ready(viewer: ServedViewer) -> None:
         console.print(f"serving {path} on 127.0.0.1 only: {viewer.url}", soft_wrap=True)
         console.print("nothing leaves this machine; Ctrl-C (or SIGTERM) stops the server", soft_wrap=True)
@@ -449,17 +497,17 @@ def cmd_correct(args: argparse.Namespace) -> int:
         "pipeline", "segment", args.session, "--out", args.out, *_study_flag(study, "--study", args.session)))
     console.print(f"{edited.path}: {edited.summary}", soft_wrap=True)
     if not edited.table_current:
-        console.print(f"[yellow]note:[/] the actions table of '{args.task}' does not show {edited.path.name} "
-                      "as it was yet: steps were numbered as the file gives them", soft_wrap=True)
+        print_note(f"the actions table of '{args.task}' does not show {edited.path.name} "
+                   "as it was yet: steps were numbered as the file gives them")
     if edited.renumbered or not edited.table_current:
         console.print(f"'{args.task}' as {edited.path.name} now gives it (the step numbers to use next):")
         console.print("\n".join(edited.numbered()), soft_wrap=True, markup=False)
     refresh = hints.command("pipeline", "run", args.session, "--out", args.out,
                             *_study_flag(study, "--study", args.session))
     if edited.pending:
-        console.print(f"[yellow]note:[/] the '{args.task}' sequence is not feasible yet, {edited.pending}. "
-                      f"Correct the steps it depends on (`pipeline correct` again), then refresh with "
-                      f"`{refresh}`", soft_wrap=True)
+        print_note(f"the '{args.task}' sequence is not feasible yet, {edited.pending}. "
+                   f"Correct the steps it depends on (`pipeline correct` again), then refresh with "
+                   f"`{refresh}`")
     else:
         console.print(f"refresh the outputs with `{refresh}` (segment, transfer and review are redone; "
                       "ingest and detect are up to date)", soft_wrap=True)
@@ -486,7 +534,7 @@ def cmd_query(args: argparse.Namespace) -> int:
     from pipeline.report import query
 
     if args.tables:
-        console.print(query.views_table(*query.describe(args.out)))
+        print_table(query.views_table(*query.describe(args.out)))
         return 0
     if not args.sql:
         raise InputError(None, "query", "give the SQL to run, or --tables to list the views")
@@ -494,7 +542,7 @@ def cmd_query(args: argparse.Namespace) -> int:
     if result.written is not None:
         console.print(f"{result.total_rows} rows written to {result.written}", soft_wrap=True)
     else:
-        console.print(query.result_table(result))
+        print_table(query.result_table(result))
     return 0
 
 
@@ -550,8 +598,11 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
 
 def dispatch(args: argparse.Namespace) -> int:
     """Run a parsed command: its one-line errors, exit codes and Ctrl-C as the pipeline's."""
+    global table_format
     try:
         console.quiet = bool(getattr(args, "quiet", False))
+        console.soft_wrap = not console.is_terminal  # a pipe or a file gets whole lines
+        table_format = getattr(args, "format", "auto")
         _choose_study(args)
         func = args.func if callable(args.func) else globals()[args.func]
         with interrupts_kept():   # a Ctrl-C swallowed by a finalizer still stops the command

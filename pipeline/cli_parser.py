@@ -171,6 +171,12 @@ class _Version(argparse.Action):
         parser.exit()
 
 
+def _format_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--format", choices=["auto", "tsv", "md"], default="auto",
+                        help="tables: auto draws them on a terminal and prints tab-separated rows "
+                        "elsewhere (never wrapped); tsv or md (Markdown) choose")
+
+
 def _study_arg(parser: argparse.ArgumentParser, flag: str = "--study", *,
                where: str = "the session folder") -> None:
     parser.add_argument(flag, dest="study", type=Path, default=None, metavar="STUDY_TOML",
@@ -206,6 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     reproduce.add_argument("--workers", type=WORKERS, default=None,
                            help="worker processes for the participants and the figures (default: one "
                            "per core; the same outputs whatever their number)")
+    _format_arg(reproduce)
     _study_arg(reproduce, where="the --data folder")
     reproduce.set_defaults(func="cmd_study_reproduce", study_from="data")
 
@@ -220,11 +227,13 @@ def build_parser() -> argparse.ArgumentParser:
                            help="run on this Dask scheduler (`dask scheduler`, `dask worker`) instead of "
                            "a local cluster; OUT and the sessions must be on a filesystem every worker sees")
     _adaptive_arg(study_run)
+    _format_arg(study_run)
     study_run.set_defaults(func="cmd_study_run", study_from="sessions")
 
     study_status = _command(study, "status", "study status", "what the last `study run` into OUT did, "
                             "per session, recording and stage (exit 1 when anything failed)")
     study_status.add_argument("out", type=Path, help="the study run's output folder")
+    _format_arg(study_status)
     study_status.set_defaults(func="cmd_study_status", study_from=None)
 
     design = _command(study, "design", "study design", "can the canonical task teach the weights? "
@@ -284,6 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
         job = _command(commands, name, name, text)
         job.add_argument("session", type=Path, help="session folder or its session.toml")
         _job_args(job, **extra)
+        if name == "run":
+            _format_arg(job)
         job.set_defaults(func=func, study_from="session")
 
     review = _command(commands, "review", "review", "Rerun recording of a session (or of the study)")
@@ -303,6 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     target = query.add_mutually_exclusive_group()
     target.add_argument("--csv", type=Path, metavar="FILE", help="write every row to FILE as CSV")
     target.add_argument("--parquet", type=Path, metavar="FILE", help="write every row to FILE")
+    _format_arg(query)
     query.set_defaults(func="cmd_query", study_from=None)
 
     correct = _command(commands, "correct", "correct", "correct one step of a segmentation "

@@ -173,9 +173,10 @@ def one_video_and_separate(study, simulated_session, tmp_path_factory):
     joined.mkdir(parents=True)
     for name in ("canonical.mp4", "actual.mp4"):
         shutil.copy(simulated_session / name, separate / name)
-    (separate / "session.toml").write_text('participant = "P03"\n[recordings.canonical]\n'
-                                           'video = "canonical.mp4"\n[recordings.actual]\n'
-                                           'video = "actual.mp4"\n')
+    (separate / "session.toml").write_text('participant = "P03"\n[recordings.canonical]\n'  # log times
+                                           'video = "canonical.mp4"\nstart_time = 1970-01-01T00:00:00Z\n'
+                                           '[recordings.actual]\nvideo = "actual.mp4"\n'  # = video times
+                                           'start_time = 1970-01-01T00:00:00Z\n')
     starts = concatenate([separate / "canonical.mp4", separate / "actual.mp4"], joined / "session.mp4")
     with av.open(str(joined / "session.mp4")) as container:
         stream = container.streams.video[0]

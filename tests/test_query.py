@@ -144,10 +144,10 @@ def test_cli_prints_a_table_as_a_person_reads_it(synthetic_results, capsys):
     printed = capsys.readouterr().out
     summary = synthetic_results.tables()["summary"].sort_values("mean_accuracy", ascending=False)
     n = len(summary)
-    lines = [line for line in printed.splitlines() if "│" in line]
-    assert len(lines) == n  # one line a method (the header is drawn with ┃)
-    assert [line.split("│")[1].strip() for line in lines[-n:]] == summary.method.tolist()
-    assert [line.split("│")[2].strip() for line in lines[-n:]] == [
+    lines = [line for line in printed.splitlines() if "\t" in line]  # not a terminal: tab-separated
+    assert len(lines) == n + 1  # the header (names and types), then one line a method
+    assert [line.split("\t")[0] for line in lines[-n:]] == summary.method.tolist()
+    assert [line.split("\t")[1] for line in lines[-n:]] == [
         f"{round(v, 3):.6g}" for v in summary.mean_accuracy]
     assert f"{n} rows" in printed and "method" in printed and "varchar" in printed
 
@@ -248,7 +248,7 @@ def test_tables_lists_views_rows_and_columns(study_run_layout, capsys):
     assert ("flags", "VARCHAR[]") in by_name["actions"].columns
     assert [c for c, _ in by_name["weights"].columns][:3] == ["participant", "method", "back_physical"]
     for name in by_name:
-        assert f"│ {name} " in printed
+        assert f"\n{name}\t" in printed
     assert "12 files in 6" in printed  # actions: 2 tasks x 6 participant folders
     assert "example-study-results" in printed  # said to be left out
 
@@ -327,7 +327,7 @@ def test_every_hint_pipeline_run_prints_runs(session_run):
         assert_program_exists(line)
     result = run_hint(listing)
     assert result.returncode == 0, result.stderr
-    assert "│ actions " in result.stdout and "│ predictions " in result.stdout
+    assert "\nactions\t" in result.stdout and "\npredictions\t" in result.stdout
     result = run_hint(steps)
     assert result.returncode == 0, result.stderr
     actions = sum(len(pd.read_parquet(p)) for p in (session_run.out / "P03").glob("*.actions.parquet"))
@@ -385,7 +385,7 @@ def test_study_run_and_reproduce_hints_run(synthetic_results, tmp_path):
             study_folder = out / "study" if (out / "study").is_dir() else out  # study run / reproduce
             methods = pd.read_parquet(study_folder / "summary.parquet").method
             assert "random_weights" in result.stdout and f"{len(methods)} rows" in result.stdout
-            assert all(f"│ {m} " in result.stdout for m in methods)
+            assert all(f"\n{m}\t" in result.stdout for m in methods)
     study_viewer = [h for h in serving if "--study" in h]
     assert len(study_viewer) == 1
     serve_hint(study_viewer[0])
@@ -409,7 +409,7 @@ def test_hints_name_the_venv_path_from_the_project_folder(tmp_path, monkeypatch,
                     f" --out {synthetic_results.out}")
     result = run_hint(line, cwd=project)
     assert result.returncode == 0, result.stderr
-    assert re.search(r"│\s+6\s+│", result.stdout)  # six participants' paper weights
+    assert re.search(r"\n6\n", result.stdout)  # six participants' paper weights
     monkeypatch.setenv("PATH", f"{project / '.venv' / 'bin'}:/usr/bin:/bin")
     assert hints.program("pipeline") == ["pipeline"]  # on PATH: the bare name
     (project / ".venv" / "bin" / "pipeline").unlink()

@@ -223,7 +223,7 @@ def test_study_status_prints_the_table(local_run, capsys):
     out = local_run[0]
     assert main(["study", "status", str(out)]) == 1
     printed = capsys.readouterr().out
-    lines = [line for line in printed.splitlines() if line.startswith("│ P04")]
+    lines = [line for line in printed.splitlines() if line.startswith("P04\t")]  # tab-separated
     assert any("actual" in line and "ingest" in line and "failed" in line for line in lines), printed
     assert any("transfer" in line and "not run" in line for line in lines)
     summary = printed.splitlines()[-1]

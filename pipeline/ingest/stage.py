@@ -7,6 +7,7 @@ without B-frames, because neither Foxglove nor Rerun plays B-frames.
 
 from __future__ import annotations
 
+import datetime as dt
 import hashlib
 import json
 import math
@@ -107,7 +108,7 @@ class _NeedsTranscode(Exception):
 
 
 def ingest_recording(source: Path, out_path: Path, *, participant: str, task: str,
-                     start_time_ns: int = 0, intrinsics: Intrinsics | None = None,
+                     start_time_ns: int | None = 0, intrinsics: Intrinsics | None = None,
                      image_fps: float = 30.0, salvage: bool = False,
                      clip: tuple[float, float] | None = None,
                      provenance: dict[str, Any] | None = None,
@@ -116,6 +117,8 @@ def ingest_recording(source: Path, out_path: Path, *, participant: str, task: st
 
     `clip` = (in, out) seconds from the video's first frame keeps only the frames in
     [in, out) (pipeline/ingest/clip.py); timestamps stay start_time + time in the video.
+    `start_time_ns` None (the manifest gives none): the video's creation time from its container
+    metadata, else the file's modification time; the MCAP metadata says which (`start_time_source`).
     `provenance` (what the caller's up-to-date check compares) goes into the MCAP as the
     metadata record `provenance` ({"json": the record})."""
     extra = ({PROVENANCE_METADATA: {"json": json.dumps(provenance, sort_keys=True)}}
@@ -124,6 +127,8 @@ def ingest_recording(source: Path, out_path: Path, *, participant: str, task: st
     if not source.exists():
         raise InputError(source, None, "file not found (expected a video file or image folder)")
     warnings: list[str] = []
+    start_time_ns, start_source = _start_time(source, start_time_ns)
+    extra[START_METADATA] = {"start_time_source": start_source, "start_time_ns": str(start_time_ns)}
     with atomic_path(out_path) as tmp:
         if source.is_dir():
             plan, frames = _image_source(source, image_fps, salvage, warnings, clip)
@@ -139,6 +144,43 @@ def ingest_recording(source: Path, out_path: Path, *, participant: str, task: st
         width=plan.width, height=plan.height, transcoded=plan.transcode_reason is not None,
         transcode_reason=plan.transcode_reason, source_bytes=_source_bytes(source),
         mcap_bytes=out_path.stat().st_size, warnings=tuple(warnings))
+
+
+START_METADATA = "start_time"  # the MCAP metadata record saying where the log times start from
+
+# Container creation times at or before this are a writer's zero, not a recording's start.
+_NOT_A_DATE_NS = 24 * 3600 * NS
+
+
+def _start_time(source: Path, given: int | None) -> tuple[int, str]:
+    """The wall-clock time of the video's time 0, and where it came from."""
+    if given is not None:
+        return given, "start_time given (session.toml)"
+    if source.is_file():
+        created = _creation_time_ns(source)
+        if created is not None:
+            return created, "video creation_time"
+    return source.stat().st_mtime_ns, "file modification time"
+
+
+def _creation_time_ns(source: Path) -> int | None:
+    """`creation_time` of the container (or of its video stream), when it is a real date."""
+    try:
+        with av.open(str(source), "r") as container:
+            tags = [container.metadata, *(s.metadata for s in container.streams.video)]
+    except (av.error.FFmpegError, UnicodeDecodeError, OSError):
+        return None  # reading it properly reports the damage, later
+    for found in (t.get("creation_time") for t in tags):
+        try:
+            moment = dt.datetime.fromisoformat(str(found).replace("Z", "+00:00"))
+        except ValueError:
+            continue
+        if moment.tzinfo is None:
+            moment = moment.replace(tzinfo=dt.UTC)  # ffmpeg writes UTC
+        ns = int(moment.timestamp()) * NS + moment.microsecond * 1000
+        if ns > _NOT_A_DATE_NS:
+            return ns
+    return None
 
 
 # --------------------------------------------------------------------------- video files

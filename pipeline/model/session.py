@@ -41,7 +41,7 @@ class Recording:
     task: str
     video: Path | None
     demonstration: Path | None
-    start_time_ns: int  # UTC nanoseconds since the epoch; 0 when not given
+    start_time_ns: int | None  # UTC nanoseconds since the epoch; None: not given (ingest takes the video's)
     fps: float | None  # only for image folders
     clip: tuple[float, float] | None = None  # (in, out) seconds from the video's first frame
 
@@ -159,7 +159,7 @@ def load_session(session: str | Path, study: Study, check_files: bool = True) ->
             video=root / rec["video"] if "video" in rec else None,
             demonstration=root / rec["demonstration"] if "demonstration" in rec else None,
             start_time_ns=_start_time_ns(rec["start_time"], path, f"{where}.start_time")
-            if "start_time" in rec else 0,
+            if "start_time" in rec else None,
             fps=rec.get("fps"),
             clip=_clip(rec, path, where) if "clip" in rec else None,
         )

@@ -7,6 +7,7 @@ own seeded stream, so re-rendering one recording reproduces it exactly.
 
 from __future__ import annotations
 
+import datetime as dt
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -37,13 +38,31 @@ TRUTH = "truth.csv"
 ProgressFactory = Callable[[str], Callable[[int, int | None], None]]
 
 
+# The simulated sessions take place on a weekday morning of the published study's season.
+_FIRST_DAY = dt.datetime(2022, 2, 7, 9, 0, tzinfo=dt.UTC)
+
+
+def seeded_start_times(seed: int, user_id: int, tasks: Sequence[str]) -> dict[str, dt.datetime]:
+    """When each recording of a simulated session starts (the MCAP log times follow it): the
+    same for the same seed and participant, the tasks 15 minutes apart."""
+    rng = np.random.default_rng([seed, user_id, 0x5717])  # a stream of its own: renders unchanged
+    start = _FIRST_DAY + dt.timedelta(weeks=int(rng.integers(0, 8)), days=int(rng.integers(0, 5)),
+                                      minutes=int(rng.integers(0, 8 * 60)))
+    return {task: start + dt.timedelta(minutes=15 * k) for k, task in enumerate(tasks)}
+
+
 def manifest_document(participant: str, tasks: Sequence[str], *, questionnaire: str | None,
                       simulated: Simulated | None = None) -> dict[str, Any]:
-    """A session.toml as data: one video per task, named `<task>.mp4` beside the manifest."""
+    """A session.toml as data: one video per task, named `<task>.mp4` beside the manifest; a
+    simulated session's recordings get seeded start times."""
     document: dict[str, Any] = {"participant": participant}
     if questionnaire is not None:
         document["questionnaire"] = questionnaire
     document["recordings"] = {task: {"video": f"{task}.mp4"} for task in tasks}
+    if simulated is not None:
+        starts = seeded_start_times(simulated.seed, simulated.user_id, tasks)
+        for task in tasks:
+            document["recordings"][task]["start_time"] = starts[task]
     if simulated is not None:
         document["simulated"] = {"seed": simulated.seed, "user_id": simulated.user_id,
                                  "profile": simulated.profile, "width": simulated.width,
