@@ -86,9 +86,23 @@ def rerun_binary() -> str | None:
     return str(beside) if beside.exists() else shutil.which("rerun")
 
 
+# Set to 1 to let the `rerun` processes the pipeline starts send Rerun's usage data.
+ANALYTICS_OPT_IN = "PIPELINE_RERUN_ANALYTICS"
+
+
 def rerun_env(extra: dict[str, str] | None = None) -> dict[str, str]:
-    """The environment of every `rerun` process we start: CI=1 turns its usage data off."""
-    return {**os.environ, **(extra or {}), "CI": "1"}
+    """The environment of every `rerun` process we start, with its usage data off.
+
+    Rerun 0.41's analytics read one switch from the environment, `CI` (and `FORCE_RERUN_ANALYTICS`
+    to force them on); there is no variable of its own. So `CI=1` goes to the rerun processes only,
+    where no other tool sees it, and never into the user's shell, this process or its other
+    children; `rerun analytics disable` would write the user's config. The SDK in this process
+    only writes .rrd files and starts no analytics (tests/test_no_telemetry.py). Opt in with
+    PIPELINE_RERUN_ANALYTICS=1."""
+    env = {**os.environ, **(extra or {})}
+    if os.environ.get(ANALYTICS_OPT_IN) != "1":
+        env["CI"] = "1"
+    return env
 
 
 def has_display() -> bool:
