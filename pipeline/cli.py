@@ -198,7 +198,7 @@ class FramesPerSecond(ProgressColumn):
 
 def new_progress() -> Progress:
     """Per recording: frames done of total, frames/s, ETA."""
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+    return Progress(TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(),
                     FramesPerSecond(), TimeRemainingColumn(), console=console, transient=True,
                     disable=not console.is_terminal)  # a pipe gets no bars (nor their blank line)
 
@@ -354,7 +354,7 @@ class StudyDisplay:
 
 
 def study_progress() -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+    return Progress(TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(),
                     TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=True,
                     disable=not console.is_terminal)  # a pipe gets no bars (nor their blank line)
 
