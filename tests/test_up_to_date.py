@@ -20,6 +20,7 @@ import pipeline.ingest
 import pipeline.join
 import pipeline.segment
 import pipeline.transfer
+from pipeline.io.mcap_video import read_recording_metadata
 from pipeline.jobs.session import detect_session, ingest_session, segment_session, transfer_or_skip
 from pipeline.model.session import load_session
 from pipeline.model.study import Study, parse_study
@@ -136,10 +137,13 @@ def test_new_video_bytes(case):
 def test_start_time_moves_the_detections(case):
     """The defect: detect keyed on the video's SHA only kept the old t_ns."""
     before = pd.read_parquet(case.out / "P01" / "canonical.detections.parquet")
+    # no start_time: the video's own time (here its modification time)
+    start = read_recording_metadata(case.out / "P01" / "canonical.mcap", "start_time")
+    assert start["start_time_source"] == "file modification time"
     set_manifest(case, canonical='start_time = "2026-01-31T14:05:00Z"\n')
     assert run_stages(case) == ALL
     after = pd.read_parquet(case.out / "P01" / "canonical.detections.parquet")
-    offset = 1_769_868_300 * 1_000_000_000
+    offset = 1_769_868_300 * 1_000_000_000 - int(start["start_time_ns"])
     assert (after.t_ns - before.t_ns == offset).all()
     actions = pd.read_parquet(case.out / "P01" / "canonical.actions.parquet")
     assert actions.t_start.min() < 60  # still seconds from the first frame
