@@ -11,6 +11,7 @@ import sys
 
 import pytest
 
+import pipeline
 from pipeline.cli_parser import build_parser, version
 from tests.helpers import ROOT
 
@@ -76,7 +77,7 @@ def test_version_names_the_commit_in_a_checkout() -> None:
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                           text=True, check=True).stdout.strip()
     assert done.stdout.strip() == version()
-    assert done.stdout.startswith("pipeline 0.1.0 (git ") and head in done.stdout
+    assert done.stdout.startswith(f"pipeline {pipeline.__version__} (git {head}")
 
 
 HEAVY = ("numpy", "pandas", "scipy", "pyarrow", "rich", "cv2", "av", "dask", "rerun", "duckdb",

@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import sysconfig
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -47,11 +48,14 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str,
 def test_the_installed_package_is_the_wheels_not_this_tree(installed: tuple[Path, dict[str, str]],
                                                           tmp_path: Path) -> None:
     venv, env = installed
-    where = _run([venv / "bin" / "python", "-c", "import pipeline; print(pipeline.__file__)"],
+    where = _run([venv / "bin" / "python", "-c", "import pipeline as p; print(p.__file__, p.__version__)"],
                  cwd=tmp_path, env=env)
-    assert Path(where.stdout.strip()).is_relative_to(venv), where
+    module, package_version = where.stdout.split()
+    assert Path(module).is_relative_to(venv), where
+    assert package_version == tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
     version = _run([venv / "bin" / "pipeline", "--version"], cwd=tmp_path, env=env)
-    assert version.returncode == 0 and version.stdout.strip() == "pipeline 0.1.0", version  # no git
+    # outside a checkout: the version alone
+    assert version.returncode == 0 and version.stdout.strip() == f"pipeline {package_version}", version
     helped = _run([venv / "bin" / "python", "-m", "pipeline", "--help"], cwd=tmp_path, env=env)
     assert helped.returncode == 0 and "pipeline init" in helped.stdout.split("examples:")[-1], helped
 
