@@ -29,7 +29,7 @@ def test_minimal_manifest(study, tmp_path):
     session = load_session(write(tmp_path / "s", MINIMAL), study)
     assert session.participant == "P04"
     assert session.recordings["actual"].video == tmp_path / "s" / "actual.mp4"
-    assert session.recordings["canonical"].start_time_ns == 0
+    assert session.recordings["canonical"].start_time_ns is None  # not given: ingest takes the video's
     assert session.questionnaire is None and session.camera is None
 
 
