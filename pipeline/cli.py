@@ -13,6 +13,7 @@ import argparse
 import gc
 import math
 import re
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -35,7 +36,7 @@ from rich.table import Table
 from rich.text import Text
 
 from pipeline.io.layout import FIGURES_DIR, SIMULATED_SESSIONS_DIR, STUDY_REVIEW_FILE
-from pipeline.io.processes import interrupts_kept
+from pipeline.io.processes import Interrupted, interrupts_kept
 from pipeline.io.schemas import load_json_schema
 from pipeline.jobs import (
     RECORDING_STAGES,
@@ -758,9 +759,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (InputError, OutputError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:  # Ctrl-C: the stages have stopped their workers and removed temporaries
+    except KeyboardInterrupt as exc:  # the stages have stopped their workers and removed temporaries
         print("interrupted", file=sys.stderr)
-        return 130
+        return 128 + (exc.signum if isinstance(exc, Interrupted) else signal.SIGINT)
 
 
 def run() -> NoReturn:

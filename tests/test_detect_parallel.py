@@ -236,12 +236,16 @@ def test_ctrl_c_while_the_workers_start_stops_the_run_cleanly(monkeypatch: pytes
     of the pool's own, no worker left."""
     from tests.test_processes import interrupt_pool_start
 
-    specs = [ChunkSpec(k, 10 * k, 10 * k + 10, k, k + 1) for k in range(4)]
+    # no failing chunk (index 2): whenever the workers get to their chunks, only the interrupt
+    # can stop the run, and it must do so before the 60 s chunks (index > 2) end
+    specs = [ChunkSpec(k, 10 * k, 10 * k + 10, k, k + 1) for k in (0, 1, 3, 4)]
     before = set(_live_children())
     interrupt_pool_start(monkeypatch)
+    start = time.monotonic()
     with pytest.raises(KeyboardInterrupt), \
             contextlib.closing(run_chunks(_failing_job, specs, workers=2)) as results:
         list(results)
+    assert time.monotonic() - start < 30
     assert set(_live_children()) - before == set()
 
 
@@ -343,25 +347,36 @@ def session(rendered_canonical: Path, tmp_path_factory: pytest.TempPathFactory) 
     return {"session": folder, "study": study, "out": out}
 
 
-def _detect(session: dict[str, Path], out: Path) -> subprocess.Popen:
+def _detect(session: dict[str, Path], out: Path, trace: Path | None = None) -> subprocess.Popen:
     shutil.copytree(session["out"], out)
     env = {**os.environ, "PYTHONPATH": str(ROOT), "CI": "1"}
+    if trace is not None:   # every decoded frame: "<pid> detect.frame <mcap>" (pipeline/io/faults.py)
+        env["PIPELINE_FAULT_TRACE"] = str(trace)
     return subprocess.Popen([sys.executable, "-m", "pipeline.cli", "detect", str(session["session"]),
                              "--out", str(out), "--study", str(session["study"]), "--workers", "2"],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _workers_of(process: subprocess.Popen, timeout: float = 120.0) -> list[psutil.Process]:
-    """Poll (not sleep a fixed time) until the command has two worker processes."""
+def _workers_of(process: subprocess.Popen, trace: Path, timeout: float = 120.0) -> list[psutil.Process]:
+    """Poll (not sleep a fixed time) until the command has two worker processes and one of
+    them has decoded a frame of its chunk (the run has most of its chunks ahead of it)."""
     parent = psutil.Process(process.pid)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         assert process.poll() is None, f"detect ended before its workers were seen: {process.communicate()}"
         children = [c for c in parent.children(recursive=True) if c.status() != psutil.STATUS_ZOMBIE]
-        if len(children) >= 2:
+        decoding = {int(line.split()[0]) for line in _lines(trace) if " detect.frame " in line}
+        if len(children) >= 2 and decoding & {c.pid for c in children}:
             return children
         time.sleep(0.02)
     raise AssertionError("no worker processes appeared")
+
+
+def _lines(path: Path) -> list[str]:
+    try:
+        return path.read_text().splitlines()
+    except FileNotFoundError:
+        return []
 
 
 def _gone(processes: list[psutil.Process], timeout: float = 15.0) -> list[psutil.Process]:
@@ -372,8 +387,8 @@ def _gone(processes: list[psutil.Process], timeout: float = 15.0) -> list[psutil
 @pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM", "SIGINT"])
 def test_workers_end_with_the_command(session: dict[str, Path], tmp_path: Path, how: str) -> None:
     out = tmp_path / "out"
-    process = _detect(session, out)
-    workers = _workers_of(process)
+    process = _detect(session, out, trace=tmp_path / "trace")
+    workers = _workers_of(process, tmp_path / "trace")
     process.send_signal(getattr(signal, how))
     code = process.wait(timeout=60)
     assert _gone(workers) == [], f"workers outlived the command after {how}"
@@ -390,7 +405,7 @@ def test_workers_end_with_the_command(session: dict[str, Path], tmp_path: Path, 
         _stdout, stderr = process.communicate()
         assert code == (143 if how == "SIGTERM" else 130), stderr
         assert "Traceback" not in stderr
-        assert stderr.strip().splitlines()[-1:] == (["interrupted"] if how == "SIGINT" else [])
+        assert stderr.strip().splitlines()[-1:] == ["interrupted"]
         assert leftovers == ["canonical.mcap"], "a stopped run leaves no temporary files"
 
 

@@ -5,10 +5,11 @@ that finishes takes the next, so uneven chunks balance out) and yields the resul
 in plan order, with at most 2 x workers results held at once.
 
 Workers die with their parent and leave Ctrl-C to it (pipeline/io/processes.py), so a
-`kill -9` of the command leaves no orphan blocked on a pipe. While
-the workers run, SIGTERM and SIGHUP in the parent raise SystemExit (exit 128 + n);
-on that, on Ctrl-C, on any error and when the caller stops early, the parent kills
-its workers before the exception leaves `run_chunks`.
+`kill -9` of the command leaves no orphan blocked on a pipe. While the workers run,
+Ctrl-C, SIGTERM and SIGHUP in the parent only set a flag that the wait loop checks every
+POLL_S (`signals_deferred`), and raise `Interrupted` (exit 128 + n) from there, outside any
+future's lock; on that, on any error and when the caller stops early, the parent kills its
+workers before the exception leaves `run_chunks`.
 """
 
 from __future__ import annotations
@@ -17,15 +18,13 @@ import contextlib
 import multiprocessing as mp
 import os
 import queue
-import threading
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from types import FrameType
 from typing import Any
 
 from pipeline.detect.chunks import ChunkProgress, ChunkResult, ChunkSpec
-from pipeline.io.processes import TERMINATING_SIGNALS, handlers_set, init_worker, signals_held
+from pipeline.io.processes import init_worker, signals_deferred
 
 Job = Callable[..., ChunkResult]          # job(spec, progress=...) -> ChunkResult
 Progress = Callable[[int, int | None], None]
@@ -45,21 +44,6 @@ def _init_worker(parent: int, job: Job, progress_queue: Any) -> None:
 def _run_one(spec: ChunkSpec) -> ChunkResult:
     assert _JOB is not None
     return _JOB(spec, progress=_QUEUE.put)
-
-
-@contextlib.contextmanager
-def _terminating_signals() -> Iterator[None]:
-    """SIGTERM / SIGHUP raise SystemExit(128 + n) instead of ending the process on the spot,
-    so the caller's cleanup (workers, temporary files) runs. Main thread only."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def stop(signum: int, frame: FrameType | None) -> None:
-        raise SystemExit(128 + signum)
-
-    with handlers_set(TERMINATING_SIGNALS, stop):
-        yield
 
 
 def _kill(pool: ProcessPoolExecutor) -> None:
@@ -111,7 +95,9 @@ def _in_processes(job: Job, specs: list[ChunkSpec], workers: int,
             except queue.Empty:
                 return
 
-    with _terminating_signals():
+    # The whole life of the pool, its start (the first submission forks the workers and starts
+    # the manager thread) and its shutdown included: a signal is acted on only by stop.check().
+    with signals_deferred() as stop:
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                                    initargs=(os.getpid(), job, progress_queue))
         finished = False
@@ -126,16 +112,18 @@ def _in_processes(job: Job, specs: list[ChunkSpec], workers: int,
                         return
                     pending.append(pool.submit(_run_one, spec))
 
-            with signals_held():   # the first submission forks the workers
-                refill()
+            refill()
             while pending:
+                stop.check()
                 wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
+                stop.check()
                 drain()
                 while pending and pending[0].done():
                     result = pending.popleft().result()   # raises the chunk's error
                     refill()
                     drain()
                     yield result
+                    stop.check()
                 for future in pending:  # a failure further on stops the run now
                     if future.done() and future.exception() is not None:
                         raise future.exception()  # type: ignore[misc]

@@ -98,12 +98,69 @@ def signals_held() -> Iterator[None]:
             signal.raise_signal(number)   # now handled as it would have been
 
 
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, SIGTERM or SIGHUP, acted on where the command chose to (`signals_deferred`):
+    like Ctrl-C's KeyboardInterrupt, the command prints `interrupted` and exits 128 + signum."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+class SignalFlag:
+    """The signals `signals_deferred` received; `check()` raises the first as `Interrupted`."""
+
+    def __init__(self) -> None:
+        self.received: list[int] = []
+        self.acted = False
+
+    def __call__(self, signum: int, _frame: Any) -> None:   # the handler: no lock, no raise
+        self.received.append(signum)
+
+    def check(self) -> None:
+        if self.received and not self.acted:
+            self.acted = True
+            raise Interrupted(self.received[0])
+
+
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[SignalFlag]:
+    """Ctrl-C, SIGTERM and SIGHUP inside the block only set a flag, which the block's loop
+    checks (`flag.check()` raises `Interrupted`) at points of its choosing.
+
+    A handler that raises does so wherever the main thread is: inside `concurrent.futures.wait()`
+    it can leave a future's lock held, and the pool's shutdown then waited on it for ever (1 in
+    12 Ctrl-Cs during detect); inside a Dask cluster's start or close, half of it was left.
+    A signal the block never acted on is raised as `Interrupted` when it ends (or handed to the
+    previous handler if that is one of ours, or dropped if it was ignored). Main thread only
+    (elsewhere the flag is never set)."""
+    flag = SignalFlag()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+    previous = {number: signal.getsignal(number) for number in HELD_SIGNALS}
+    try:
+        with handlers_set(HELD_SIGNALS, flag):
+            yield flag
+    finally:
+        if flag.received and not flag.acted:
+            number = flag.received[0]
+            before = previous[number]
+            if callable(before) and before is not signal.default_int_handler:
+                signal.raise_signal(number)   # an enclosing block's or the caller's handler decides
+            elif before != signal.SIG_IGN:
+                flag.acted = True
+                raise Interrupted(number)
+
+
 REDELIVER_S = 0.05   # by then the main thread is out of the finalizer that swallowed a signal
 
 
 def _signal_of(exc: BaseException) -> int | None:
     """The signal a swallowed exception stood for: Ctrl-C's KeyboardInterrupt, or the
     SystemExit(128 + n) of a termination handler (pipeline/detect/pool.py)."""
+    if isinstance(exc, Interrupted):
+        return exc.signum
     if isinstance(exc, KeyboardInterrupt):
         return signal.SIGINT
     if isinstance(exc, SystemExit) and isinstance(exc.code, int) and exc.code - 128 in HELD_SIGNALS:
