@@ -29,6 +29,8 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import logging
+import os
+import re
 import time
 import traceback
 import uuid
@@ -40,9 +42,12 @@ from typing import Any
 import pandas as pd
 
 from pipeline import __version__
-from pipeline.io.layout import STUDY_DIR, STUDY_STATUS, STUDY_TABLES, table_file
+from pipeline.detect.spill import KIND as SPILL_KIND
+from pipeline.detect.spill import sweep_stale as sweep_spills
+from pipeline.io.atomic import sweep_stale
+from pipeline.io.layout import STUDY_DIR, STUDY_STATUS, STUDY_TABLES, participant_dir, table_file
 from pipeline.io.outputs import check_replaceable, staged_directory
-from pipeline.io.processes import machine_workers
+from pipeline.io.processes import SignalFlag, machine_workers, signals_deferred
 from pipeline.io.provenance import provenance
 from pipeline.io.tables import write_table
 from pipeline.jobs.session import (
@@ -68,6 +73,7 @@ STATES = (DONE, UP_TO_DATE, FAILED, NOT_RUN)
 SUCCEEDED = (DONE, UP_TO_DATE)
 
 CONNECT_TIMEOUT_S = 30
+POLL_S = 0.05   # how often the client looks for finished tasks and for a signal
 WAIT_FOR_WORKERS_S = 120
 # Chunk tasks before any stage task (whose priority is its video's size in MB): a detect task
 # that has submitted its chunks waits, holding a thread, until they are done, so they go first.
@@ -577,12 +583,22 @@ def run_study(study: Study, sessions_dir: Path, options: StudyOptions, *,
         progress.count(record)
     if on_task:
         on_task(progress, None)
-    with open_cluster(options) as (client, cluster):
-        if on_cluster:
-            on_cluster(cluster)
-        records = _execute(client, specs, study, stage_options, progress, on_task)
-    ordered = _in_status_order(plans, known, [records[s.key] for s in specs])
-    status = write_status(options.out, ordered, plans, options=options, cluster=cluster)
+    # Ctrl-C, SIGTERM and SIGHUP only set a flag, acted on between tasks: never inside the
+    # cluster's start or close (half a cluster left, semaphores leaked, workers orphaned).
+    with signals_deferred() as stop:
+        try:
+            with open_cluster(options) as (client, cluster):
+                stop.check()
+                if on_cluster:
+                    on_cluster(cluster)
+                records = _execute(client, specs, study, stage_options, progress, on_task, stop)
+            stop.check()
+        except KeyboardInterrupt:
+            # the cluster is closed: what its killed workers were writing is removed
+            sweep_interrupted(options.out, plans)
+            raise
+        ordered = _in_status_order(plans, known, [records[s.key] for s in specs])
+        status = write_status(options.out, ordered, plans, options=options, cluster=cluster)
     run = StudyRun(ordered, status, cluster, options.out / STUDY_DIR)
     if status.summary.tables_written:
         run.tables = {name: pd.read_parquet(table_file(run.study_dir, name))
@@ -591,8 +607,36 @@ def run_study(study: Study, sessions_dir: Path, options: StudyOptions, *,
     return run
 
 
+# `.<name>.tmp-…`/`.staging-…`/`.old-…` (pipeline/io/atomic.py), `.<stem>.detect-chunks.…`
+_TEMPORARY = re.compile(r"\.(?P<target>.+?)\.(?:tmp|staging|old)-")
+_SPILL = re.compile(rf"\.(?P<stem>.+?)\.{re.escape(SPILL_KIND)}\.")
+
+
+def sweep_interrupted(out: Path, plans: Sequence[SessionPlan]) -> list[Path]:
+    """Remove the temporaries and chunk folders that killed processes of this host left in
+    OUT and its sessions' folders (a worker stopped mid-write by the cluster's close); those
+    of live processes (another run, an external worker still busy) stay. Returns what went."""
+    folders = [Path(out), *(participant_dir(out, plan.session.participant) for plan in plans
+                            if plan.session is not None)]
+    removed: list[Path] = []
+    for folder in dict.fromkeys(folders):
+        try:
+            names = sorted(os.listdir(folder))
+        except OSError:
+            continue
+        for name in names:
+            if (match := _SPILL.match(name)) is not None:
+                removed += sweep_spills(folder, match["stem"])
+            elif (match := _TEMPORARY.match(name)) is not None:
+                before = os.path.lexists(folder / name)
+                sweep_stale(folder / match["target"])
+                if before and not os.path.lexists(folder / name):
+                    removed.append(folder / name)
+    return removed
+
+
 def _execute(client: Any, specs: Sequence[TaskSpec], study: Study, options: StageOptions,
-             progress: StudyProgress, on_task: OnTask | None) -> dict[str, TaskRecord]:
+             progress: StudyProgress, on_task: OnTask | None, stop: SignalFlag) -> dict[str, TaskRecord]:
     from distributed import as_completed
 
     token = uuid.uuid4().hex[:8]
@@ -605,12 +649,18 @@ def _execute(client: Any, specs: Sequence[TaskSpec], study: Study, options: Stag
         by_future[future.key] = spec
     records: dict[str, TaskRecord] = {}
     try:
-        for future in as_completed(list(futures.values()), loop=client.loop):
-            spec = by_future[future.key]
-            records[spec.key] = _collect(future, spec, futures)
-            progress.count(records[spec.key])
-            if on_task:
-                on_task(progress, records[spec.key])
+        completed = as_completed(list(futures.values()), loop=client.loop)
+        while not completed.is_empty():
+            stop.check()   # a signal's flag, every POLL_S at the latest
+            batch = completed.next_batch(block=False)
+            if not batch:
+                time.sleep(POLL_S)
+            for future in batch:
+                spec = by_future[future.key]
+                records[spec.key] = _collect(future, spec, futures)
+                progress.count(records[spec.key])
+                if on_task:
+                    on_task(progress, records[spec.key])
     except BaseException:
         client.cancel(list(futures.values()))  # an interrupted run leaves the cluster idle
         raise

@@ -1,0 +1,237 @@
+"""Signals everywhere alike (issue 17, points 9 and 10), on a machine under load.
+
+- Ctrl-C to the main `pipeline detect` process only (not its workers: a `kill -INT PID`),
+  TRIES times in a loop, each time once the run is in a known state: its worker pool starting
+  (the chunk folder appeared), a chunk running (a worker decoded a frame), a chunk's result
+  in (its file in the chunk folder). Each try is bounded: a hang fails the test. It once
+  deadlocked 1 in 12 tries (the pool's shutdown waited on a future's lock for ever).
+- `pipeline study run` on its own LocalCluster gets SIGTERM, SIGHUP or SIGINT once a detect
+  task is running: exit 128 + n, `interrupted`, no traceback, no leaked-semaphore warning, no
+  temporary or chunk folder left, no process of the run alive.
+
+Two busy processes (`yes`) share the cores meanwhile. `make test` runs 3 tries and the SIGTERM
+study case; `make faults` (PIPELINE_FAULTS=all) 50 tries and all three study cases.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import psutil
+import pytest
+
+from tests.test_study_dask import _csv
+
+ROOT = Path(__file__).resolve().parents[1]
+FAULTS = os.environ.get("PIPELINE_FAULTS") == "all"
+TRIES = 50 if FAULTS else 3
+HANG_S = 60          # a try that takes longer than this after its signal has hung
+STATE_S = 240        # the longest wait for the state a try signals in
+STUDY_SIGNALS = ("SIGTERM", "SIGHUP", "SIGINT") if FAULTS else ("SIGTERM",)
+# what a killed writer leaves: `.<name>.tmp-…`, `.staging-…`, `.old-…`, `.<stem>.detect-chunks.…`
+TEMPORARY = re.compile(r"^\..+\.((tmp|staging|old)-|detect-chunks\.)")
+
+
+@pytest.fixture
+def busy() -> Iterator[None]:
+    """Two processes that keep the machine's cores busy (the suite held on a quiet machine
+    and failed beside two of these: issue 19, section 6); killed after the test."""
+    hogs = [subprocess.Popen(["yes"], stdout=subprocess.DEVNULL) for _ in range(2)]
+    try:
+        yield
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+
+
+def _env(marker: str, **extra: str) -> dict[str, str]:
+    """The command's environment; `marker` is inherited by every process it starts, so a test
+    finds them all (forked workers, Dask's nannies and workers) even once they are orphans."""
+    return {**os.environ, "PYTHONPATH": str(ROOT), "CI": "1", "PYTHONUNBUFFERED": "1",
+            "PIPELINE_SIGNAL_TEST": marker, **extra}
+
+
+def _marked(marker: str) -> list[psutil.Process]:
+    found = []
+    for process in psutil.process_iter():
+        with contextlib.suppress(psutil.Error):
+            if process.environ().get("PIPELINE_SIGNAL_TEST") == marker \
+                    and process.status() != psutil.STATUS_ZOMBIE:
+                found.append(process)
+    return found
+
+
+def _wait_for(condition: Callable[[], bool], process: subprocess.Popen, what: str) -> None:
+    """Poll until `condition()`, failing if the command ended first or STATE_S passed."""
+    deadline = time.monotonic() + STATE_S
+    while not condition():
+        assert process.poll() is None, f"the command ended (exit {process.returncode}) before {what}"
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.01)
+
+
+def _lines(path: Path) -> list[str]:
+    try:
+        return path.read_text().splitlines()
+    except FileNotFoundError:
+        return []
+
+
+def _stopped(process: subprocess.Popen, how: str, marker: str) -> int:
+    """The exit code of `process` after `how`; a hang fails the test (and kills what is left)."""
+    process.send_signal(getattr(signal, how))
+    try:
+        return process.wait(timeout=HANG_S)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"{how}: the command hung (no exit {HANG_S} s after the signal)")
+    finally:
+        for left in _marked(marker):
+            with contextlib.suppress(psutil.Error):
+                left.kill()
+
+
+def _no_process_left(marker: str) -> None:
+    """Every process of the run ends with it (workers die within a few seconds of it)."""
+    _gone, alive = psutil.wait_procs(_marked(marker), timeout=30)
+    assert [p for p in alive if p.status() != psutil.STATUS_ZOMBIE] == [], "processes outlived the run"
+
+
+def _temporaries(out: Path) -> list[str]:
+    return sorted(str(p.relative_to(out)) for p in out.rglob(".*") if TEMPORARY.match(p.name))
+
+
+# ------------------------------------------------------------------ Ctrl-C during detect (point 10)
+
+
+@pytest.fixture(scope="module")
+def ingested(rendered_canonical: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A one-recording session (12 s at 1280x720), ingested, and a study with 1 s chunks:
+    twelve chunks, so a run signalled at its first chunk has most of its work ahead."""
+    from pipeline.cli import main
+
+    root = tmp_path_factory.mktemp("signals")
+    folder = root / "session"
+    folder.mkdir()
+    shutil.copy(rendered_canonical.with_suffix(".mp4"), folder / "canonical.mp4")
+    (folder / "session.toml").write_text('participant = "P02"\n'
+                                         '[recordings.canonical]\nvideo = "canonical.mp4"\n')
+    study = root / "study.toml"
+    text = (ROOT / "sessions" / "study.toml").read_text()
+    assert "\nchunk_s = 10.0" in text
+    study.write_text(text.replace("\nchunk_s = 10.0", "\nchunk_s = 1.0"))
+    out = root / "out"
+    assert main(["ingest", str(folder), "--out", str(out)]) == 0
+    return {"session": folder, "study": study, "out": out}
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+# The moments a try signals at, in turn: the pool starting (the chunk folder is made just
+# before it), a worker decoding its chunk (the main thread waits on the futures), a chunk's
+# result in (the main thread went back to waiting after spilling it).
+def _pool_starting(spills: list[Path], trace: Path, main_pid: int) -> bool:
+    return bool(spills)
+
+
+def _chunk_running(spills: list[Path], trace: Path, main_pid: int) -> bool:
+    return any(line.split()[0] != str(main_pid) for line in _lines(trace) if " detect.frame " in line)
+
+
+def _chunk_done(spills: list[Path], trace: Path, main_pid: int) -> bool:
+    return any(any(folder.glob("*.npz")) for folder in spills)
+
+
+MOMENTS = (_pool_starting, _chunk_running, _chunk_done)
+
+
+def test_ctrl_c_to_the_main_process_during_detect_never_hangs(ingested: dict[str, Path], busy: None,
+                                                              tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    shutil.copytree(ingested["out"], out)
+    folder = out / "P02"
+    before = _digest(folder / "canonical.mcap")
+    for attempt in range(TRIES):
+        moment = MOMENTS[attempt % len(MOMENTS)]
+        marker, trace = uuid.uuid4().hex, tmp_path / f"trace-{attempt}"
+        stderr_path = tmp_path / f"stderr-{attempt}"
+        with stderr_path.open("w") as stderr:
+            process = subprocess.Popen(
+                [sys.executable, "-m", "pipeline.cli", "detect", str(ingested["session"]), "--out", str(out),
+                 "--study", str(ingested["study"]), "--workers", "2"],
+                env=_env(marker, PIPELINE_FAULT_TRACE=str(trace)), stdout=subprocess.DEVNULL, stderr=stderr)
+            try:
+                _wait_for(lambda: moment(list(folder.glob(".canonical.detect-chunks.*")), trace, process.pid),
+                          process, f"try {attempt}: {moment.__name__}")
+                code = _stopped(process, "SIGINT", marker)
+            finally:
+                if process.poll() is None:
+                    process.kill()
+                    process.wait()
+        printed = stderr_path.read_text()
+        where = f"try {attempt} ({moment.__name__}): {printed[-2000:]}"
+        assert code == 130, where
+        assert "Traceback" not in printed and printed.strip().splitlines()[-1:] == ["interrupted"], where
+        _no_process_left(marker)
+        assert sorted(p.name for p in folder.iterdir()) == ["canonical.mcap"], where
+    assert _digest(folder / "canonical.mcap") == before
+
+
+# ------------------------------------------------------------------ study run (point 9)
+
+
+@pytest.fixture(scope="module")
+def study_sessions(study, simulated_session: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One session: the canonical task on video (44 s at 640x360, 10 fps), the actual task a
+    demonstration CSV (its truth)."""
+    import pandas as pd
+
+    root = tmp_path_factory.mktemp("signals-study") / "sessions"
+    folder = root / "P01"
+    folder.mkdir(parents=True)
+    shutil.copy(simulated_session / "canonical.mp4", folder / "canonical.mp4")
+    truth = pd.read_csv(simulated_session / "truth.csv")
+    (folder / "actual.csv").write_text(_csv(study, "actual", truth.query("task == 'actual'").action_id))
+    (folder / "session.toml").write_text('participant = "P01"\n[recordings.canonical]\nvideo = "canonical.mp4"\n'
+                                         '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    return root
+
+
+@pytest.mark.parametrize("how", STUDY_SIGNALS)
+def test_study_run_stops_cleanly_on_a_signal(study_sessions: Path, busy: None, tmp_path: Path,
+                                             how: str) -> None:
+    out, marker = tmp_path / "out", uuid.uuid4().hex
+    stderr_path = tmp_path / "stderr"
+    with stderr_path.open("w") as stderr:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "pipeline.cli", "study", "run", str(study_sessions), "--out", str(out),
+             "--workers", "2", "--trials", "5"],
+            env=_env(marker), stdout=subprocess.DEVNULL, stderr=stderr, start_new_session=True)
+        try:
+            # a detect task is running on a worker: its chunk folder is there
+            _wait_for(lambda: any((out / "P01").glob(".canonical.detect-chunks.*")), process,
+                      "the detect task to start")
+            code = _stopped(process, how, marker)
+        finally:
+            if process.poll() is None:
+                os.killpg(process.pid, signal.SIGKILL)
+                process.wait()
+    _no_process_left(marker)   # also Python's resource tracker, which would print the warning
+    printed = stderr_path.read_text()
+    assert code == 128 + getattr(signal, how), printed
+    assert printed.strip().splitlines()[-1:] == ["interrupted"], printed
+    assert "Traceback" not in printed and "leaked" not in printed, printed
+    assert _temporaries(out) == []
