@@ -36,7 +36,7 @@ from rich.table import Table
 from rich.text import Text
 
 from pipeline.io.layout import FIGURES_DIR, SIMULATED_SESSIONS_DIR, STUDY_REVIEW_FILE
-from pipeline.io.processes import Interrupted, interrupts_kept
+from pipeline.io.processes import Interrupted, interrupts_kept, terminations_interrupt
 from pipeline.io.schemas import load_json_schema
 from pipeline.jobs import (
     RECORDING_STAGES,
@@ -754,7 +754,8 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        with interrupts_kept():   # a Ctrl-C swallowed by a finalizer still stops the command
+        # SIGTERM and SIGHUP stop a command as Ctrl-C does; one swallowed by a finalizer still does
+        with terminations_interrupt(), interrupts_kept():
             return args.func(args)
     except (InputError, OutputError) as exc:
         print(f"error: {exc}", file=sys.stderr)

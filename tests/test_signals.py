@@ -158,36 +158,40 @@ def _chunk_done(spills: list[Path], trace: Path, main_pid: int) -> bool:
 MOMENTS = (_pool_starting, _chunk_running, _chunk_done)
 
 
+def _interrupt_detect(ingested: dict[str, Path], out: Path, tmp_path: Path, attempt: int) -> None:
+    """One try: `pipeline detect` started, SIGINT to its main process at the try's moment."""
+    moment, folder = MOMENTS[attempt % len(MOMENTS)], out / "P02"
+    marker, trace = uuid.uuid4().hex, tmp_path / f"trace-{attempt}"
+    stderr_path = tmp_path / f"stderr-{attempt}"
+    with stderr_path.open("w") as stderr:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "pipeline.cli", "detect", str(ingested["session"]), "--out", str(out),
+             "--study", str(ingested["study"]), "--workers", "2"],
+            env=_env(marker, PIPELINE_FAULT_TRACE=str(trace)), stdout=subprocess.DEVNULL, stderr=stderr)
+        try:
+            _wait_for(lambda: moment(list(folder.glob(".canonical.detect-chunks.*")), trace, process.pid),
+                      process, f"try {attempt}: {moment.__name__}")
+            code = _stopped(process, "SIGINT", marker)
+        finally:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    printed = stderr_path.read_text()
+    where = f"try {attempt} ({moment.__name__}): {printed[-2000:]}"
+    assert code == 130, where
+    assert "Traceback" not in printed and printed.strip().splitlines()[-1:] == ["interrupted"], where
+    _no_process_left(marker)
+    assert sorted(p.name for p in folder.iterdir()) == ["canonical.mcap"], where
+
+
 def test_ctrl_c_to_the_main_process_during_detect_never_hangs(ingested: dict[str, Path], busy: None,
                                                               tmp_path: Path) -> None:
     out = tmp_path / "out"
     shutil.copytree(ingested["out"], out)
-    folder = out / "P02"
-    before = _digest(folder / "canonical.mcap")
+    before = _digest(out / "P02" / "canonical.mcap")
     for attempt in range(TRIES):
-        moment = MOMENTS[attempt % len(MOMENTS)]
-        marker, trace = uuid.uuid4().hex, tmp_path / f"trace-{attempt}"
-        stderr_path = tmp_path / f"stderr-{attempt}"
-        with stderr_path.open("w") as stderr:
-            process = subprocess.Popen(
-                [sys.executable, "-m", "pipeline.cli", "detect", str(ingested["session"]), "--out", str(out),
-                 "--study", str(ingested["study"]), "--workers", "2"],
-                env=_env(marker, PIPELINE_FAULT_TRACE=str(trace)), stdout=subprocess.DEVNULL, stderr=stderr)
-            try:
-                _wait_for(lambda: moment(list(folder.glob(".canonical.detect-chunks.*")), trace, process.pid),
-                          process, f"try {attempt}: {moment.__name__}")
-                code = _stopped(process, "SIGINT", marker)
-            finally:
-                if process.poll() is None:
-                    process.kill()
-                    process.wait()
-        printed = stderr_path.read_text()
-        where = f"try {attempt} ({moment.__name__}): {printed[-2000:]}"
-        assert code == 130, where
-        assert "Traceback" not in printed and printed.strip().splitlines()[-1:] == ["interrupted"], where
-        _no_process_left(marker)
-        assert sorted(p.name for p in folder.iterdir()) == ["canonical.mcap"], where
-    assert _digest(folder / "canonical.mcap") == before
+        _interrupt_detect(ingested, out, tmp_path, attempt)
+    assert _digest(out / "P02" / "canonical.mcap") == before
 
 
 # ------------------------------------------------------------------ study run (point 9)
@@ -205,7 +209,8 @@ def study_sessions(study, simulated_session: Path, tmp_path_factory: pytest.Temp
     shutil.copy(simulated_session / "canonical.mp4", folder / "canonical.mp4")
     truth = pd.read_csv(simulated_session / "truth.csv")
     (folder / "actual.csv").write_text(_csv(study, "actual", truth.query("task == 'actual'").action_id))
-    (folder / "session.toml").write_text('participant = "P01"\n[recordings.canonical]\nvideo = "canonical.mp4"\n'
+    (folder / "session.toml").write_text('participant = "P01"\n'
+                                         '[recordings.canonical]\nvideo = "canonical.mp4"\n'
                                          '[recordings.actual]\ndemonstration = "actual.csv"\n')
     return root
 
@@ -235,3 +240,31 @@ def test_study_run_stops_cleanly_on_a_signal(study_sessions: Path, busy: None, t
     assert printed.strip().splitlines()[-1:] == ["interrupted"], printed
     assert "Traceback" not in printed and "leaked" not in printed, printed
     assert _temporaries(out) == []
+
+
+# ------------------------------------------------------------------ outside the worker pools
+
+
+@pytest.mark.parametrize("how", ("SIGTERM", "SIGHUP") if FAULTS else ("SIGHUP",))
+def test_a_termination_outside_the_pools_stops_like_ctrl_c(ingested: dict[str, Path], busy: None,
+                                                           tmp_path: Path, how: str) -> None:
+    """SIGTERM / SIGHUP while ingest writes its MCAP (no worker pool: the command's own
+    process): not the end on the spot, but Ctrl-C's clean-up, exit code and message."""
+    out, marker, trace, stderr_path = tmp_path / "out", uuid.uuid4().hex, tmp_path / "trace", tmp_path / "err"
+    with stderr_path.open("w") as stderr:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "pipeline.cli", "ingest", str(ingested["session"]), "--out", str(out)],
+            env=_env(marker, PIPELINE_FAULT_TRACE=str(trace)), stdout=subprocess.DEVNULL, stderr=stderr)
+        try:
+            _wait_for(lambda: any(" ingest.frame " in line for line in _lines(trace)), process,
+                      "ingest to write a frame")
+            code = _stopped(process, how, marker)
+        finally:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    printed = stderr_path.read_text()
+    assert code == 128 + getattr(signal, how), printed
+    assert "Traceback" not in printed and printed.strip().splitlines()[-1:] == ["interrupted"], printed
+    _no_process_left(marker)
+    assert _temporaries(out) == [] and not (out / "P02" / "canonical.mcap").exists()

@@ -153,6 +153,22 @@ def signals_deferred() -> Iterator[SignalFlag]:
                 raise Interrupted(number)
 
 
+@contextlib.contextmanager
+def terminations_interrupt() -> Iterator[None]:
+    """SIGTERM and SIGHUP inside the block raise `Interrupted`, as Ctrl-C raises
+    KeyboardInterrupt: the command's clean-up runs and it exits 143 / 129 with `interrupted`,
+    instead of ending on the spot wherever it was. Main thread only (elsewhere nothing changes)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, _frame: Any) -> None:
+        raise Interrupted(signum)
+
+    with handlers_set(TERMINATING_SIGNALS, interrupt):
+        yield
+
+
 REDELIVER_S = 0.05   # by then the main thread is out of the finalizer that swallowed a signal
 
 
