@@ -54,9 +54,10 @@ bench: $(STAMP)
 	$(NO_TELEMETRY) $(BIN)/python bench/run.py
 
 # Kill and resume: `kill -9` of `pipeline run` and `study run` at every point of the matrix in
-# tests/test_kill_resume.py, then the same command again (`make test` tries a few of them).
+# tests/test_kill_resume.py, then the same command again (`make test` tries a few of them);
+# signals under load (tests/test_signals.py): Ctrl-C to detect 50 times, study run's three.
 faults: $(STAMP)
-	PIPELINE_FAULTS=all $(BIN)/python -m pytest -q -rx tests/test_kill_resume.py
+	PIPELINE_FAULTS=all $(BIN)/python -m pytest -q -rx tests/test_kill_resume.py tests/test_signals.py
 
 # Reproduce the published study from ../shared/study-2022 (or $$STUDY_DATA).
 reproduce: $(STAMP)
