@@ -17,10 +17,11 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ALL_COMPLETED, FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from typing import Any, TypeVar
 
 PR_SET_PDEATHSIG = 1
+POLL_S = 0.05   # how often a pool's wait looks at the signal flag
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -271,15 +272,31 @@ def process_map(function: Callable[[T], R], items: Iterable[T], *, workers: int,
         if meanwhile is not None:
             meanwhile()
         return [function(item) for item in items]
-    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=init_worker,
-                               initargs=(os.getpid(),))
-    try:
-        # A fork pool starts all its workers at the first submission (map submits every item),
-        # so nothing `meanwhile` imports or holds is forked into them half-done.
-        with signals_held():
-            results = pool.map(function, items)
-        if meanwhile is not None:
-            meanwhile()
-        return list(results)
-    finally:  # on an error, the items not started are dropped, not run
-        pool.shutdown(wait=True, cancel_futures=True)
+    # As in the detect pool: a signal only sets a flag, looked at between waits, so none is
+    # raised inside the pool's start, a future's lock or the shutdown.
+    with signals_deferred() as stop:
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=init_worker,
+                                   initargs=(os.getpid(),))
+        try:
+            # A fork pool starts all its workers at the first submission, so nothing `meanwhile`
+            # imports or holds is forked into them half-done.
+            futures = [pool.submit(function, item) for item in items]
+            stop.check()
+            if meanwhile is not None:
+                meanwhile()
+            when = FIRST_EXCEPTION
+            while True:
+                done, not_done = wait(futures, timeout=POLL_S, return_when=when)
+                stop.check()
+                if not not_done:
+                    break
+                if when == FIRST_EXCEPTION and any(f.exception() is not None for f in done):
+                    when = ALL_COMPLETED   # on an error, the items not started are dropped, not run
+                    for future in not_done:
+                        future.cancel()
+            failed = [f for f in futures if not f.cancelled() and f.exception() is not None]
+            if failed:   # the first failed item's error, in item order
+                raise failed[0].exception()  # type: ignore[misc]
+            return [future.result() for future in futures]
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
