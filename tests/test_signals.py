@@ -194,6 +194,63 @@ def test_ctrl_c_to_the_main_process_during_detect_never_hangs(ingested: dict[str
     assert _digest(out / "P02" / "canonical.mcap") == before
 
 
+# The hang itself, made certain: the signal lands while `concurrent.futures.wait()` holds the
+# first of its futures' locks (CPython checks for signals between any two bytecodes, so an
+# external signal hits that moment only now and then). A handler that raises leaves the lock
+# held, and the pool's shutdown joins its manager thread, which waits for it in
+# Future.cancel(), for ever.
+LANDING = r"""
+import contextlib, os, signal, sys, time
+from concurrent.futures import _base
+from pipeline.detect.chunks import ChunkSpec
+from pipeline.detect.pool import run_chunks
+from pipeline.io.processes import process_map
+
+def landing(self):
+    for future in self.futures:
+        future._condition.acquire()
+        if not landing.sent:
+            landing.sent = True
+            os.kill(os.getpid(), signal.SIGINT)   # its handler runs here, one lock held
+landing.sent = False
+
+def chunk(spec, progress):
+    time.sleep(600)   # only the interrupt ends the run
+
+def item(x):
+    time.sleep(600)
+
+_base._AcquireFutures.__enter__ = landing
+try:
+    if sys.argv[1] == "run_chunks":
+        specs = [ChunkSpec(k, 10 * k, 10 * k + 10, k, k + 1) for k in range(4)]
+        with contextlib.closing(run_chunks(chunk, specs, workers=2)) as results:
+            list(results)
+    else:
+        process_map(item, range(4), workers=2)
+except KeyboardInterrupt:
+    print("interrupted", landing.sent)
+    sys.exit(130)
+"""
+
+
+@pytest.mark.parametrize("pool", ["run_chunks", "process_map"])
+def test_a_signal_while_wait_holds_a_futures_lock_does_not_hang(pool: str) -> None:
+    marker = uuid.uuid4().hex
+    process = subprocess.Popen([sys.executable, "-c", LANDING, pool], env=_env(marker),
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        printed, _ = process.communicate(timeout=HANG_S)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"{pool}: hung after a Ctrl-C inside wait()")
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert (process.returncode, printed) == (130, "interrupted True\n")
+    _no_process_left(marker)
+
+
 # ------------------------------------------------------------------ study run (point 9)
 
 

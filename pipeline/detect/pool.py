@@ -14,7 +14,6 @@ workers before the exception leaves `run_chunks`.
 
 from __future__ import annotations
 
-import contextlib
 import multiprocessing as mp
 import os
 import queue
@@ -24,7 +23,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from typing import Any
 
 from pipeline.detect.chunks import ChunkProgress, ChunkResult, ChunkSpec
-from pipeline.io.processes import init_worker, signals_deferred
+from pipeline.io.processes import init_worker, kill_workers, signals_deferred
 
 Job = Callable[..., ChunkResult]          # job(spec, progress=...) -> ChunkResult
 Progress = Callable[[int, int | None], None]
@@ -44,17 +43,6 @@ def _init_worker(parent: int, job: Job, progress_queue: Any) -> None:
 def _run_one(spec: ChunkSpec) -> ChunkResult:
     assert _JOB is not None
     return _JOB(spec, progress=_QUEUE.put)
-
-
-def _kill(pool: ProcessPoolExecutor) -> None:
-    """Kill the pool's workers now (Python 3.14 has pool.kill_workers(); 3.11 does not)."""
-    killer = getattr(pool, "kill_workers", None)
-    if killer is not None:
-        killer()
-        return
-    for process in list((getattr(pool, "_processes", None) or {}).values()):
-        with contextlib.suppress(OSError, ValueError, AttributeError):
-            process.kill()
 
 
 def run_chunks(job: Job, specs: Sequence[ChunkSpec], *, workers: int,
@@ -130,7 +118,7 @@ def _in_processes(job: Job, specs: list[ChunkSpec], workers: int,
             finished = True
         finally:
             if not finished:
-                _kill(pool)
+                kill_workers(pool)
             pool.shutdown(wait=True, cancel_futures=True)
             drain()
             progress_queue.close()

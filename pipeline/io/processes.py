@@ -242,6 +242,17 @@ def init_worker(parent: int) -> None:
             signal.signal(getattr(signal, name), signal.SIG_DFL)
 
 
+def kill_workers(pool: ProcessPoolExecutor) -> None:
+    """Kill the pool's workers now (Python 3.14 has pool.kill_workers(); 3.11 does not)."""
+    killer = getattr(pool, "kill_workers", None)
+    if killer is not None:
+        killer()
+        return
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            process.kill()
+
+
 def machine_workers() -> int:
     """One worker process per core this process may run on."""
     try:
@@ -297,6 +308,10 @@ def process_map(function: Callable[[T], R], items: Iterable[T], *, workers: int,
             failed = [f for f in futures if not f.cancelled() and f.exception() is not None]
             if failed:   # the first failed item's error, in item order
                 raise failed[0].exception()  # type: ignore[misc]
-            return [future.result() for future in futures]
+            results = [future.result() for future in futures]
+        except BaseException:   # a signal or an error: the items running are not waited for
+            kill_workers(pool)
+            raise
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+        return results
