@@ -38,7 +38,7 @@ FAULTS = os.environ.get("PIPELINE_FAULTS") == "all"
 TRIES = 50 if FAULTS else 3
 HANG_S = 60          # a try that takes longer than this after its signal has hung
 STATE_S = 240        # the longest wait for the state a try signals in
-STUDY_SIGNALS = ("SIGTERM", "SIGHUP", "SIGINT") if FAULTS else ("SIGTERM",)
+STUDY_SIGNALS = ("SIGTERM", "SIGHUP", "SIGINT", "SIGINT group") if FAULTS else ("SIGTERM",)
 # what a killed writer leaves: `.<name>.tmp-…`, `.staging-…`, `.old-…`, `.<stem>.detect-chunks.…`
 TEMPORARY = re.compile(r"^\..+\.((tmp|staging|old)-|detect-chunks\.)")
 
@@ -90,8 +90,13 @@ def _lines(path: Path) -> list[str]:
 
 
 def _stopped(process: subprocess.Popen, how: str, marker: str) -> int:
-    """The exit code of `process` after `how`; a hang fails the test (and kills what is left)."""
-    process.send_signal(getattr(signal, how))
+    """The exit code of `process` after `how` (a signal's name: to the process; with " group":
+    to its process group, as a terminal's Ctrl-C); a hang fails the test (and kills what is left)."""
+    name, _, group = how.partition(" ")
+    if group:
+        os.killpg(process.pid, getattr(signal, name))
+    else:
+        process.send_signal(getattr(signal, name))
     try:
         return process.wait(timeout=HANG_S)
     except subprocess.TimeoutExpired:
@@ -293,7 +298,7 @@ def test_study_run_stops_cleanly_on_a_signal(study_sessions: Path, busy: None, t
                 process.wait()
     _no_process_left(marker)   # also Python's resource tracker, which would print the warning
     printed = stderr_path.read_text()
-    assert code == 128 + getattr(signal, how), printed
+    assert code == 128 + getattr(signal, how.split()[0]), printed
     assert printed.strip().splitlines()[-1:] == ["interrupted"], printed
     assert "Traceback" not in printed and "leaked" not in printed, printed
     assert _temporaries(out) == []
