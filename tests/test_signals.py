@@ -21,6 +21,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -330,3 +331,33 @@ def test_a_termination_outside_the_pools_stops_like_ctrl_c(ingested: dict[str, P
     assert "Traceback" not in printed and printed.strip().splitlines()[-1:] == ["interrupted"], printed
     _no_process_left(marker)
     assert _temporaries(out) == [] and not (out / "P02" / "canonical.mcap").exists()
+
+
+def test_an_interrupted_study_run_sweeps_only_what_dead_processes_of_this_host_left(tmp_path: Path) -> None:
+    """What `study run` removes after closing its cluster on a signal (sweep_interrupted)."""
+    from pipeline.io.atomic import HOST
+    from pipeline.jobs.study import SessionPlan, sweep_interrupted
+    from pipeline.model.session import Session
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    out, live = tmp_path / "out", os.getpid()
+    folder = out / "P01"
+    folder.mkdir(parents=True)
+    spill_host = re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname()) or "host"   # detect/spill.py
+    stale = [folder / f".canonical.mcap.tmp-{HOST}-{dead.pid}-ab12cd.mcap",
+             folder / f".canonical.detect-chunks.{dead.pid}@{spill_host}.x1y2",
+             out / f".study.staging-{HOST}-{dead.pid}-zz99"]
+    kept = [folder / f".canonical.mcap.tmp-{HOST}-{live}-ab12cd.mcap",          # a live process's
+            folder / f".canonical.detect-chunks.{live}@{spill_host}.x1y2",
+            folder / f".canonical.mcap.tmp-otherhost-{dead.pid}-ab12cd.mcap",   # another host's
+            folder / ".notes.tmp-mine", folder / "canonical.mcap"]              # not ours
+    for path in stale + kept:
+        if ".detect-chunks." in path.name or ".staging-" in path.name:
+            path.mkdir()
+        else:
+            path.write_text("x")
+    session = Session(participant="P01", manifest=tmp_path / "P01" / "session.toml", recordings={})
+    removed = sweep_interrupted(out, [SessionPlan("P01", tmp_path / "P01" / "session.toml", session)])
+    assert sorted(removed) == sorted(stale)
+    assert [p for p in stale if os.path.lexists(p)] == [] and all(p.exists() for p in kept)

@@ -44,7 +44,7 @@ import pandas as pd
 from pipeline import __version__
 from pipeline.detect.spill import KIND as SPILL_KIND
 from pipeline.detect.spill import sweep_stale as sweep_spills
-from pipeline.io.atomic import sweep_stale
+from pipeline.io.atomic import stale_temporaries, sweep_stale
 from pipeline.io.layout import STUDY_DIR, STUDY_STATUS, STUDY_TABLES, participant_dir, table_file
 from pipeline.io.outputs import check_replaceable, staged_directory
 from pipeline.io.processes import SignalFlag, machine_workers, signals_deferred
@@ -627,11 +627,10 @@ def sweep_interrupted(out: Path, plans: Sequence[SessionPlan]) -> list[Path]:
         for name in names:
             if (match := _SPILL.match(name)) is not None:
                 removed += sweep_spills(folder, match["stem"])
-            elif (match := _TEMPORARY.match(name)) is not None:
-                before = os.path.lexists(folder / name)
+            elif (match := _TEMPORARY.match(name)) is not None and os.path.lexists(folder / name):
+                stale = [path for _, path in stale_temporaries(folder / match["target"])]
                 sweep_stale(folder / match["target"])
-                if before and not os.path.lexists(folder / name):
-                    removed.append(folder / name)
+                removed += [path for path in stale if not os.path.lexists(path)]
     return removed
 
 
