@@ -587,7 +587,7 @@ def run_study(study: Study, sessions_dir: Path, options: StudyOptions, *,
     # cluster's start or close (half a cluster left, semaphores leaked, workers orphaned).
     with signals_deferred() as stop:
         try:
-            with open_cluster(options) as (client, cluster):
+            with _workers_leave_ctrl_c(), open_cluster(options) as (client, cluster):
                 stop.check()
                 if on_cluster:
                     on_cluster(cluster)
@@ -605,6 +605,20 @@ def run_study(study: Study, sessions_dir: Path, options: StudyOptions, *,
                       for name in (*STUDY_TABLES, "hyperparameters")
                       if table_file(run.study_dir, name).is_file()}
     return run
+
+
+WORKER_SETUP = "pipeline.jobs.worker_setup"
+
+
+def _workers_leave_ctrl_c() -> contextlib.AbstractContextManager[object]:
+    """The worker processes of a LocalCluster started inside preload WORKER_SETUP (as well as
+    any preload configured), which ignores Ctrl-C there: the nannies read the setting when the
+    cluster makes them, and keep it for any worker they restart."""
+    import dask
+
+    preload = dask.config.get("distributed.worker.preload", default=None) or []
+    preload = [preload] if isinstance(preload, str) else list(preload)
+    return dask.config.set({"distributed.worker.preload": [*preload, WORKER_SETUP]})
 
 
 # `.<name>.tmp-…`/`.staging-…`/`.old-…` (pipeline/io/atomic.py), `.<stem>.detect-chunks.…`
