@@ -615,6 +615,7 @@ def _workers_leave_ctrl_c() -> contextlib.AbstractContextManager[object]:
     any preload configured), which ignores Ctrl-C there: the nannies read the setting when the
     cluster makes them, and keep it for any worker they restart."""
     import dask
+    import distributed  # noqa: F401  (its defaults in dask.config first: set() restores only what it saw)
 
     preload = dask.config.get("distributed.worker.preload", default=None) or []
     preload = [preload] if isinstance(preload, str) else list(preload)
