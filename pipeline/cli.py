@@ -11,6 +11,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import gc
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -35,7 +36,7 @@ from rich.text import Text
 from pipeline.cli_parser import build_parser
 from pipeline.io.layout import FIGURES_DIR, SIMULATED_SESSIONS_DIR, STUDY_REVIEW_FILE
 from pipeline.io.outputs import check_output_tree
-from pipeline.io.processes import interrupts_kept
+from pipeline.io.processes import Interrupted, interrupts_kept, terminations_interrupt
 from pipeline.jobs import (
     RECORDING_STAGES,
     STAGES,
@@ -644,14 +645,15 @@ def dispatch(args: argparse.Namespace) -> int:
         table_format = getattr(args, "format", "auto")
         _choose_study(args)
         func = args.func if callable(args.func) else globals()[args.func]
-        with interrupts_kept():   # a Ctrl-C swallowed by a finalizer still stops the command
+        # SIGTERM and SIGHUP stop a command as Ctrl-C does; one swallowed by a finalizer still does
+        with terminations_interrupt(), interrupts_kept():
             return func(args)
     except (InputError, OutputError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:  # Ctrl-C: the stages have stopped their workers and removed temporaries
+    except KeyboardInterrupt as exc:  # the stages have stopped their workers and removed temporaries
         print("interrupted", file=sys.stderr)
-        return 130
+        return 128 + (exc.signum if isinstance(exc, Interrupted) else signal.SIGINT)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

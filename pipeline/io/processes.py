@@ -17,10 +17,11 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ALL_COMPLETED, FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from typing import Any, TypeVar
 
 PR_SET_PDEATHSIG = 1
+POLL_S = 0.05   # how often a pool's wait looks at the signal flag
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -98,12 +99,85 @@ def signals_held() -> Iterator[None]:
             signal.raise_signal(number)   # now handled as it would have been
 
 
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, SIGTERM or SIGHUP, acted on where the command chose to (`signals_deferred`):
+    like Ctrl-C's KeyboardInterrupt, the command prints `interrupted` and exits 128 + signum."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+class SignalFlag:
+    """The signals `signals_deferred` received; `check()` raises the first as `Interrupted`."""
+
+    def __init__(self) -> None:
+        self.received: list[int] = []
+        self.acted = False
+
+    def __call__(self, signum: int, _frame: Any) -> None:   # the handler: no lock, no raise
+        self.received.append(signum)
+
+    def check(self) -> None:
+        if self.received and not self.acted:
+            self.acted = True
+            raise Interrupted(self.received[0])
+
+
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[SignalFlag]:
+    """Ctrl-C, SIGTERM and SIGHUP inside the block only set a flag, which the block's loop
+    checks (`flag.check()` raises `Interrupted`) at points of its choosing.
+
+    A handler that raises does so wherever the main thread is: inside `concurrent.futures.wait()`
+    it can leave a future's lock held, and the pool's shutdown then waited on it for ever (1 in
+    12 Ctrl-Cs during detect); inside a Dask cluster's start or close, half of it was left.
+    A signal the block never acted on is raised as `Interrupted` when it ends (or handed to the
+    previous handler if that is one of ours, or dropped if it was ignored). Main thread only
+    (elsewhere the flag is never set)."""
+    flag = SignalFlag()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+    previous = {number: signal.getsignal(number) for number in HELD_SIGNALS}
+    try:
+        with handlers_set(HELD_SIGNALS, flag):
+            yield flag
+    finally:
+        if flag.received and not flag.acted:
+            number = flag.received[0]
+            before = previous[number]
+            if callable(before) and before is not signal.default_int_handler:
+                signal.raise_signal(number)   # an enclosing block's or the caller's handler decides
+            elif before != signal.SIG_IGN:
+                flag.acted = True
+                raise Interrupted(number)
+
+
+@contextlib.contextmanager
+def terminations_interrupt() -> Iterator[None]:
+    """SIGTERM and SIGHUP inside the block raise `Interrupted`, as Ctrl-C raises
+    KeyboardInterrupt: the command's clean-up runs and it exits 143 / 129 with `interrupted`,
+    instead of ending on the spot wherever it was. Main thread only (elsewhere nothing changes)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, _frame: Any) -> None:
+        raise Interrupted(signum)
+
+    with handlers_set(TERMINATING_SIGNALS, interrupt):
+        yield
+
+
 REDELIVER_S = 0.05   # by then the main thread is out of the finalizer that swallowed a signal
 
 
 def _signal_of(exc: BaseException) -> int | None:
     """The signal a swallowed exception stood for: Ctrl-C's KeyboardInterrupt, or the
     SystemExit(128 + n) of a termination handler (pipeline/detect/pool.py)."""
+    if isinstance(exc, Interrupted):
+        return exc.signum
     if isinstance(exc, KeyboardInterrupt):
         return signal.SIGINT
     if isinstance(exc, SystemExit) and isinstance(exc.code, int) and exc.code - 128 in HELD_SIGNALS:
@@ -168,6 +242,17 @@ def init_worker(parent: int) -> None:
             signal.signal(getattr(signal, name), signal.SIG_DFL)
 
 
+def kill_workers(pool: ProcessPoolExecutor) -> None:
+    """Kill the pool's workers now (Python 3.14 has pool.kill_workers(); 3.11 does not)."""
+    killer = getattr(pool, "kill_workers", None)
+    if killer is not None:
+        killer()
+        return
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            process.kill()
+
+
 def machine_workers() -> int:
     """One worker process per core this process may run on."""
     try:
@@ -198,15 +283,35 @@ def process_map(function: Callable[[T], R], items: Iterable[T], *, workers: int,
         if meanwhile is not None:
             meanwhile()
         return [function(item) for item in items]
-    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=init_worker,
-                               initargs=(os.getpid(),))
-    try:
-        # A fork pool starts all its workers at the first submission (map submits every item),
-        # so nothing `meanwhile` imports or holds is forked into them half-done.
-        with signals_held():
-            results = pool.map(function, items)
-        if meanwhile is not None:
-            meanwhile()
-        return list(results)
-    finally:  # on an error, the items not started are dropped, not run
-        pool.shutdown(wait=True, cancel_futures=True)
+    # As in the detect pool: a signal only sets a flag, looked at between waits, so none is
+    # raised inside the pool's start, a future's lock or the shutdown.
+    with signals_deferred() as stop:
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=init_worker,
+                                   initargs=(os.getpid(),))
+        try:
+            # A fork pool starts all its workers at the first submission, so nothing `meanwhile`
+            # imports or holds is forked into them half-done.
+            futures = [pool.submit(function, item) for item in items]
+            stop.check()
+            if meanwhile is not None:
+                meanwhile()
+            when = FIRST_EXCEPTION
+            while True:
+                done, not_done = wait(futures, timeout=POLL_S, return_when=when)
+                stop.check()
+                if not not_done:
+                    break
+                if when == FIRST_EXCEPTION and any(f.exception() is not None for f in done):
+                    when = ALL_COMPLETED   # on an error, the items not started are dropped, not run
+                    for future in not_done:
+                        future.cancel()
+            failed = [f for f in futures if not f.cancelled() and f.exception() is not None]
+            if failed:   # the first failed item's error, in item order
+                raise failed[0].exception()  # type: ignore[misc]
+            results = [future.result() for future in futures]
+        except BaseException:   # a signal or an error: the items running are not waited for
+            kill_workers(pool)
+            raise
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+        return results
