@@ -30,7 +30,10 @@ COMMANDS = [words for words, _ in _leaves(build_parser())]
 
 
 def test_every_command_is_listed() -> None:
-    assert len(COMMANDS) == 14 and ("init",) in COMMANDS and ("study", "reproduce") in COMMANDS
+    expected = {("init",), ("study", "reproduce"), ("study", "run"), ("study", "status"), ("study", "design"),
+                ("simulate", "study"), ("simulate", "session"), ("ingest",), ("detect",), ("segment",),
+                ("run",), ("review",), ("query",), ("calibrate",), ("correct",)}
+    assert set(COMMANDS) == expected and len(COMMANDS) == len(expected)
 
 
 @pytest.mark.parametrize("words", COMMANDS, ids=" ".join)
