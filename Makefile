@@ -37,7 +37,8 @@ notebooks: $(STAMP)
 	cp notebooks/*.ipynb out/notebooks/
 	$(BIN)/jupyter-execute --inplace out/notebooks/*.ipynb
 
-# Segmentation accuracy on simulated sessions of all 19 published participants, both profiles.
+# Segmentation accuracy on simulated sessions of all 19 published participants, all three profiles
+# (default, hard, real: about an hour on 2 cores; `--profiles real --participants P04` for one).
 accuracy: $(STAMP)
 	$(NO_TELEMETRY) $(BIN)/python -m pipeline.simulate.evaluate --data $${STUDY_DATA:-../shared/study-2022}
 

@@ -128,6 +128,17 @@ def _simulated(field: str) -> Callable[[str], Any]:
     return _number(spec["minimum"], spec["maximum"])
 
 
+def _effects(text: str) -> tuple[str, ...]:
+    """`--effects lens,knock`: the names the manifest's [simulated] effects takes ('' is none)."""
+    known = load_json_schema("session.schema.json")["properties"]["simulated"]["properties"][
+        "effects"]["items"]["enum"]
+    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown effect '{unknown[0]}' (effects: {', '.join(known)})")
+    return names
+
+
 def _out_path(text: str) -> Path:
     """An output folder whose path is text: a byte that is not UTF-8 (os.fsdecode keeps it as a
     surrogate) could not be written into the tables' and recordings' provenance, and would fail
@@ -214,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim_study.add_argument("--video", action="store_true",
                            help="also render every participant's session (videos + manifest) "
                            "under OUT/sessions/")
-    sim_study.add_argument("--profile", choices=["default", "hard"], default="default")
+    sim_study.add_argument("--profile", choices=["default", "hard", "real"], default="default")
     sim_study.add_argument("--width", type=WIDTH, default=1280)
     sim_study.add_argument("--height", type=HEIGHT, default=720)
     _study_arg(sim_study)
@@ -225,12 +236,17 @@ def build_parser() -> argparse.ArgumentParser:
     sim_session.add_argument("--participant", type=USER_ID, default=1,
                              help="questionnaire User ID of the simulated participant")
     sim_session.add_argument("--seed", type=SEED, default=0)
-    sim_session.add_argument("--profile", choices=["default", "hard"], default="default")
+    sim_session.add_argument("--profile", choices=["default", "hard", "real"], default="default",
+                             help="the look: default, hard (noise, dropped frames, stray tags) or "
+                             "real (what real rigs do: every one of --effects)")
     sim_session.add_argument("--width", type=WIDTH, default=1280)
     sim_session.add_argument("--height", type=HEIGHT, default=720)
     sim_session.add_argument("--fps", type=FPS, default=30.0)
     sim_session.add_argument("--lens", choices=["wide"], help="through a wide webcam's lens (barrel "
                              "distortion); its intrinsics go into the manifest's [camera]")
+    sim_session.add_argument("--effects", type=_effects, metavar="NAMES",
+                             help="comma-separated real-rig effects to draw instead of the "
+                             "profile's: lens, idle_hand, knock, shadow, blur ('' for none)")
     sim_session.add_argument("--force", action="store_true",
                              help="write into a folder the simulator did not make (its own files are "
                              "overwritten, others kept)")
@@ -786,7 +802,7 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
                 raise InputError(None, f"--{task}", f"expected comma-separated action ids, "
                                  f"got '{text}'") from None
     simulated = Simulated(seed=args.seed, profile=args.profile, width=args.width,
-                          height=args.height, fps=args.fps, lens=args.lens)
+                          height=args.height, fps=args.fps, lens=args.lens, effects=args.effects)
     with new_progress() as progress:
         manifest = simulate_session(study, args.out, args.participant, simulated=simulated,
                                     sequences=sequences or None, progress=progress_bars(progress),

@@ -58,6 +58,7 @@ class Simulated:
     height: int = 720
     fps: float = 30.0
     lens: str | None = None  # "wide": barrel distortion; the manifest's [camera] gives it
+    effects: tuple[str, ...] | None = None  # real-rig effects (simulate.render.EFFECTS); None: the profile's
 
 
 @dataclass(frozen=True)
@@ -187,7 +188,9 @@ def load_session(session: str | Path, study: Study, check_files: bool = True) ->
         questionnaire=root / document["questionnaire"] if "questionnaire" in document else None,
         camera=Intrinsics(**{**camera, "distortion": tuple(camera.get("distortion", ()))})
         if camera else None,
-        simulated=Simulated(**simulated) if simulated else None,
+        simulated=Simulated(**{**simulated, **({"effects": tuple(simulated["effects"])}
+                                                if "effects" in simulated else {})})
+        if simulated else None,
     )
     if check_files:
         require_files(result)

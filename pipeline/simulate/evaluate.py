@@ -1,7 +1,7 @@
 """Segmentation accuracy on simulated sessions of the published participants (`make accuracy`).
 
 Each published participant's two sequences are rendered by the simulator
-(profile `default` or `hard`), run through ingest -> detect -> segment, and
+(profile `default`, `hard` or `real`), run through ingest -> detect -> segment, and
 the segmented steps are scored against the simulator's truth: the sequence,
 t_start and t_end within 0.5 s (a step whose action is right but a time is further off is
 wrong too: "mistimed"), and whether every wrong step carries a flag. Then the
@@ -26,13 +26,13 @@ from pipeline.io import doc_blocks
 from pipeline.io.atomic import write_text_atomic
 from pipeline.io.layout import ACTIONS
 from pipeline.model.errors import InputError, OutputError
-from pipeline.model.session import MANIFEST, Simulated
+from pipeline.model.session import MANIFEST, Intrinsics, Simulated
 from pipeline.model.study import Study
-from pipeline.simulate.session import manifest_document
+from pipeline.simulate.session import manifest_document, session_camera
 
 T_END_TOLERANCE_S = 0.5
 TIME_TOLERANCE_S = T_END_TOLERANCE_S  # t_start and t_end: further off than this is a wrong step
-PROFILES = ("default", "hard")
+PROFILES = ("default", "hard", "real")
 BLOCK = "make accuracy"
 # The checkout's page; an installed package has none (then a run only prints, unless --page).
 PAGE = Path(__file__).resolve().parents[2] / "docs" / "performance.md"
@@ -116,16 +116,20 @@ def published_sequences(study: Study, data_dir: Path) -> dict[str, dict[str, tup
             for p in joined.participants}
 
 
-def session_manifest(folder: Path, participant: str, tasks: Sequence[str], *, questionnaire: Path) -> Path:
+def session_manifest(folder: Path, participant: str, tasks: Sequence[str], *, questionnaire: Path,
+                     camera: Intrinsics | None = None) -> Path:
     path = folder / MANIFEST
     write_text_atomic(path, tomli_w.dumps(manifest_document(participant, tasks,
-                                                            questionnaire=str(questionnaire.resolve()))))
+                                                            questionnaire=str(questionnaire.resolve()),
+                                                            camera=camera)))
     return path
 
 
 def evaluate_participant(study: Study, data_dir: Path, participant: str,
                          *, sequences: dict[str, tuple[int, ...]], work: Path, profile: str,
-                         seed: int = 0, fps: float = 30.0) -> tuple[list[RecordingScore], Path]:
+                         seed: int = 0, fps: float = 30.0, width: int = 1280, height: int = 720,
+                         effects: tuple[str, ...] | None = None
+                         ) -> tuple[list[RecordingScore], Path]:
     """Render, ingest, detect, segment one participant; score; return the session folder."""
     from pipeline.jobs import detect_session, ingest_session, output_path, segment_session
     from pipeline.model.session import load_session
@@ -136,10 +140,12 @@ def evaluate_participant(study: Study, data_dir: Path, participant: str,
     folder = work / profile / participant
     person = simulate_participant(study, number, np.random.default_rng([seed, number]))
     person = type(person)(participant, number, person.weights, person.ratings, sequences)
-    render_session(study, folder, person, simulated=Simulated(seed, number, profile, fps=fps),
-                   write_manifest=False)
+    simulated = Simulated(seed, number, profile, width=width, height=height, fps=fps, effects=effects)
+    render_session(study, folder, person, simulated=simulated, write_manifest=False)
+    # a lens (the real profile's) is told to detect, as a lab would from `pipeline calibrate`
     manifest = session_manifest(folder, participant, list(sequences),
-                                questionnaire=data_dir / "survey_data.csv")
+                                questionnaire=data_dir / "survey_data.csv",
+                                camera=session_camera(study, simulated, number))
     session = load_session(manifest, study)
     out = folder / "out"
     ingest_session(session, out)

@@ -26,7 +26,8 @@ from av.video.frame import PictureType
 from pipeline.io.atomic import atomic_path
 from pipeline.model.rig import Rig
 from pipeline.model.session import Intrinsics
-from pipeline.simulate.lens import aimed_homography, remap_through, source_map
+from pipeline.simulate.effects import Knock, RigEffects, schedule
+from pipeline.simulate.lens import aimed_homography, distort_normalized, matrix, remap_through, source_map
 from pipeline.simulate.scene import HAND, SHOULDER_CM, Event, Plan, is_tool, plan_recording
 
 CANVAS_CM = (-18.0, -14.0, 138.0, 96.0)  # x0, y0, x1, y1 of the drawn world (table + floor)
@@ -41,9 +42,11 @@ class RenderSettings:
     width: int = 1280
     height: int = 720
     fps: float = 30.0
-    profile: str = "default"  # or "hard"
+    profile: str = "default"  # or "hard", "real"
     # a lens (`simulate.lens`): this camera's intrinsics and distortion, aimed at the table centre
     camera: Intrinsics | None = None
+    # the real-rig effects drawn (names from EFFECTS); None: the profile's own
+    effects: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -56,12 +59,23 @@ class Profile:
     exposure_jumps: bool
     extras: bool  # other hand resting on the table, stray tag-like patterns
     hand_scale: float
+    effects: tuple[str, ...] = ()  # what real rigs do (EFFECTS), on top of the rest
 
+
+# What a real rig's camera does that the default look does not (the `real` profile has them
+# all; `RenderSettings.effects` / `simulate session --effects` picks any of them alone):
+# lens: a wide webcam's barrel distortion (its intrinsics go into the manifest's [camera]);
+# idle_hand: the other hand flat on the workbench, over a fixed part or one placed moments
+# before; knock: the camera turned and shifted once, for good; shadow: a person leaning over a
+# third of the table; blur: the whole frame interval's motion blur on what moves.
+EFFECTS = ("lens", "idle_hand", "knock", "shadow", "blur")
 
 PROFILES = {
     "default": Profile(3.0, 0.5, 0.0, False, False, 1.0),
     "hard": Profile(6.0, 1.0, 0.1, True, True, 1.2),
+    "real": Profile(4.0, 0.5, 0.0, False, False, 1.0, effects=EFFECTS),
 }
+BLUR_EXPOSURE = 1.0  # the `blur` effect: the shutter open the whole frame interval (dim room)
 
 
 def render_recording(rig: Rig, task_key: str, sequence: Sequence[int], *, out_video: Path,
@@ -74,12 +88,19 @@ def render_recording(rig: Rig, task_key: str, sequence: Sequence[int], *, out_vi
     so `plan_recording(rig, task_key, sequence, <same fresh rng>, hard)` gives
     the exact object tracks behind the video.
     """
-    profile = _profile(settings)
-    plan = plan_recording(rig, task_key, sequence, rng=rng, hard=settings.profile == "hard")
-    scene = _Scene(rig, plan, settings, profile, rng)
+    scene = prepare_scene(rig, task_key, sequence, rng=rng, settings=settings)
     with atomic_path(out_video, suffix=Path(out_video).suffix or ".mp4") as tmp:
         _encode(scene, tmp, settings, progress)
-    return plan.truth()
+    return scene.plan.truth()
+
+
+def prepare_scene(rig: Rig, task_key: str, sequence: Sequence[int], *, rng: np.random.Generator,
+                  settings: RenderSettings = RenderSettings()) -> _Scene:
+    """What `render_recording` draws from: the plan (`scene.plan`), the effects' schedule
+    (`scene.rig_effects`) and each frame (`scene.render(i, t)` of `scene.frames`)."""
+    profile = _profile(settings)
+    plan = plan_recording(rig, task_key, sequence, rng=rng, hard=settings.profile == "hard")
+    return _Scene(rig, plan, settings, profile, rng)
 
 
 def frame_times(plan: Plan, settings: RenderSettings, rng: np.random.Generator,
@@ -97,7 +118,20 @@ def _profile(settings: RenderSettings) -> Profile:
         raise ValueError(f"unknown profile '{settings.profile}' (profiles: {sorted(PROFILES)})")
     if settings.width % 2 or settings.height % 2:
         raise ValueError("width and height must be even (yuv420p)")
+    effects = effects_of(settings)
+    if "lens" in effects and settings.camera is None:
+        raise ValueError("the lens effect needs the camera's intrinsics (RenderSettings.camera)")
     return PROFILES[settings.profile]
+
+
+def effects_of(settings: RenderSettings) -> frozenset[str]:
+    """The real-rig effects a render draws: the settings' own, else its profile's."""
+    chosen = settings.effects if settings.effects is not None else (
+        PROFILES[settings.profile].effects if settings.profile in PROFILES else ())
+    unknown = sorted(set(chosen) - set(EFFECTS))
+    if unknown:
+        raise ValueError(f"unknown effect(s) {unknown} (effects: {list(EFFECTS)})")
+    return frozenset(chosen)
 
 
 # ------------------------------------------------------------------ encoding
@@ -187,9 +221,10 @@ class _Scene:
                                else aimed_homography(rig, camera, rng))
         self.warp = self.world_to_image @ self.canvas.to_world()
         # through a lens, each output pixel reads the canvas where its ideal-image point comes from
+        self._lens_source = (None if camera is None
+                             else source_map(camera, settings.width, settings.height))
         self.lens_maps = (None if camera is None else
-                          remap_through(source_map(camera, settings.width, settings.height),
-                                        np.linalg.inv(self.warp)))
+                          remap_through(self._lens_source, np.linalg.inv(self.warp)))
         self.light = _light_map(self.canvas, self.warp, settings, rng)
         self.background = _background(rig, self.canvas, rng)
         self.sprites = {tag: _object_sprite(plan.task.name_of(tag), tag, is_tool(plan.task, tag),
@@ -205,6 +240,22 @@ class _Scene:
         self._poses = {tag: plan.pose(tag, self.frames[1]) for tag in plan.paths}
         self._static_key: tuple | None = None
         self._static: np.ndarray | None = None
+        self.effects = effects_of(settings)
+        self.exposure = BLUR_EXPOSURE if "blur" in self.effects else profile.exposure
+        self.rig_effects = RigEffects()
+        self.knocked: tuple[np.ndarray, tuple | None] | None = None
+        if self.effects:
+            # drawn last, from a stream of their own: without effects nothing above changes
+            fx = np.random.default_rng(int(rng.integers(0, 2 ** 63)))
+            self.rig_effects = schedule(rig, plan, self.effects, fx, width=settings.width,
+                                        knock_fits=self._knock_fits)
+        if self.rig_effects.knock is not None:
+            warp = self.knock_matrix() @ self.warp
+            # through a lens the remap maps are the pose's: rebuilt for the knocked one
+            self.knocked = (warp, None if camera is None else remap_through(
+                self._lens_source, np.linalg.inv(warp)))
+        self._shadow_masks = [self._shadow_mask(shadow.x0, shadow.x1)
+                              for shadow in self.rig_effects.shadows]
 
     def render_yuv(self, i: int, t: float) -> np.ndarray:
         return cv2.cvtColor(self.render(i, t), cv2.COLOR_BGR2YUV_I420)
@@ -224,24 +275,36 @@ class _Scene:
         fingers = 3.0 if holding is not None and is_tool(self.plan.task, holding) else 7.5
         self._draw_hand(img, hand_xy, SHOULDER_CM, self.profile.hand_scale, fingers)
         self._blur_motion(img, static, i, hand_xy)
-        if self.lens_maps is None:
-            warped = cv2.warpPerspective(img, self.warp, (self.settings.width, self.settings.height),
+        for shadow, mask in zip(self.rig_effects.shadows, self._shadow_masks, strict=True):
+            strength = shadow.strength(t)
+            if strength > 0:
+                _darken(img, mask, shadow.depth * strength)
+        warp, maps = self.warp, self.lens_maps
+        if self.knocked is not None and t >= self.rig_effects.knock.t:  # type: ignore[union-attr]
+            warp, maps = self.knocked
+        if maps is None:
+            warped = cv2.warpPerspective(img, warp, (self.settings.width, self.settings.height),
                                          flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         else:
-            warped = cv2.remap(img, *self.lens_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            warped = cv2.remap(img, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         noise = self.noise[self.noise_pick[i]]
         # gain (flicker, exposure) and zero-mean noise (stored +128) in one saturating pass
         return cv2.addWeighted(warped, float(self.gain[i]), noise, 1.0, -128.0)
 
     def _static_layer(self, t: float, holding: int | None) -> np.ndarray:
         released = sum(1 for h in self.plan.holds if h.t1 < t)
-        key = (holding, released)
+        idle = self.rig_effects.idle_hand_at(t)
+        key = (holding, released, idle)
         if key != self._static_key or self._static is None:
             layer = self.background.copy()
             for tag in self.plan.task.tag_ids:
                 if tag != holding:
                     xy, yaw = self.plan.pose(tag, np.array([t]))
                     self._paste(layer, tag, xy[0], float(yaw[0]))
+            if idle is not None:
+                # flat on the table and still: part of the still layer, under what is carried
+                self._draw_hand(layer, np.asarray(self.rig_effects.idle_hands[idle].xy),
+                                OTHER_SHOULDER_CM, 1.1)
             self._static, self._static_key = layer, key
         return self._static
 
@@ -296,6 +359,48 @@ class _Scene:
         thumb = hand + across * s * 6.0 * scale + along * s * 2.0 * scale
         cv2.line(img, _pt(hand), _pt(thumb), dark, int(s * 2.2 * scale), cv2.LINE_AA)
 
+    def knock_matrix(self) -> np.ndarray:
+        """The knock in the camera's ideal image (identity without one)."""
+        knock = self.rig_effects.knock
+        return np.eye(3) if knock is None else knock.matrix(self.settings.width, self.settings.height)
+
+    def corner_outlines(self, knock: Knock | None = None) -> np.ndarray:
+        """(corners, 4, 2) image px of the corner tags' quiet-zone outlines (through the lens),
+        before the knock, or after `knock`."""
+        rig, settings = self.rig, self.settings
+        half = rig.corner_tag_size_cm / 2 + rig.quiet_zone_cm
+        square = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
+        table = np.concatenate([np.asarray(c.center) + square for c in rig.corners])
+        h = self.world_to_image
+        if knock is not None:
+            h = knock.matrix(settings.width, settings.height) @ h
+        ideal = _apply(h, table)
+        camera = settings.camera
+        if camera is not None:
+            k = matrix(camera)
+            normalized = (ideal - [camera.cx, camera.cy]) / [camera.fx, camera.fy]
+            ideal = (distort_normalized(normalized, camera.distortion) @ k[:2, :2].T
+                     + [camera.cx, camera.cy])
+        return ideal.reshape(len(rig.corners), 4, 2)
+
+    def _knock_fits(self, knock: Knock) -> bool:
+        xy = self.corner_outlines(knock)
+        margin = 2.0
+        return bool((xy[..., 0] >= margin).all() and (xy[..., 0] <= self.settings.width - margin).all()
+                    and (xy[..., 1] >= margin).all()
+                    and (xy[..., 1] <= self.settings.height - margin).all())
+
+    def _shadow_mask(self, x0: float, x1: float) -> tuple[slice, np.ndarray]:
+        """Canvas columns a shadow band reaches and its soft-edged weight there (0..1)."""
+        s, canvas = self.canvas.px_per_cm, self.canvas
+        soft = 4.0 * s  # a person's shadow under room light: edges some cm wide
+        a, b = int(canvas.px((x0, 0.0))[0]), int(canvas.px((x1, 0.0))[0])
+        lo, hi = max(a - int(3 * soft), 0), min(b + int(3 * soft), canvas.width)
+        xs = np.arange(lo, hi, dtype=np.float32)
+        ramp = np.clip(np.minimum(xs - a, b - xs) / soft + 0.5, 0.0, 1.0)
+        weight = np.repeat(ramp[None, :], canvas.height, axis=0)
+        return slice(lo, hi), np.ascontiguousarray(weight)
+
     def _draw_event(self, img: np.ndarray, event: Event) -> None:
         if event.kind == "other_hand":
             self._draw_hand(img, np.asarray(event.xy), OTHER_SHOULDER_CM, 1.1)
@@ -312,7 +417,7 @@ class _Scene:
         if j1 == j0:
             return
         velocity = (xy[j1] - xy[j0]) / (times[j1] - times[j0])  # cm/s
-        length = np.linalg.norm(velocity) * self.profile.exposure / self.settings.fps
+        length = np.linalg.norm(velocity) * self.exposure / self.settings.fps
         length_px = int(round(length * self.canvas.px_per_cm))
         if length_px < 2:
             return
@@ -631,6 +736,14 @@ def _soft_disc(r: int, radius: int) -> np.ndarray:
     disc = np.zeros((2 * r, 2 * r), np.float32)
     cv2.circle(disc, (r, r), radius, 1.0, -1)
     return cv2.GaussianBlur(disc, (0, 0), max(1.0, radius * 0.25))
+
+
+def _darken(img: np.ndarray, band: tuple[slice, np.ndarray], depth: float) -> None:
+    """Multiply the band's columns by 1 - depth * weight (a soft-edged shadow)."""
+    cols, weight = band
+    roi = img[:, cols]
+    factor = 1.0 - depth * weight
+    roi[:] = cv2.multiply(roi, cv2.merge([factor] * 3), dtype=cv2.CV_8U)
 
 
 def _pt(xy: np.ndarray) -> tuple[int, int]:

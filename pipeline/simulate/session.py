@@ -23,7 +23,7 @@ from pipeline.model.session import MANIFEST, Intrinsics, Session, Simulated
 from pipeline.model.study import Study
 from pipeline.model.tasks import is_feasible
 from pipeline.simulate.lens import draw_lens, lens_intrinsics
-from pipeline.simulate.render import RenderSettings, render_recording
+from pipeline.simulate.render import RenderSettings, effects_of, render_recording
 from pipeline.simulate.study import (
     SyntheticParticipant,
     simulate_participant,
@@ -55,6 +55,8 @@ def manifest_document(participant: str, tasks: Sequence[str], *, questionnaire: 
                                  "height": simulated.height, "fps": simulated.fps}
         if simulated.lens is not None:
             document["simulated"]["lens"] = simulated.lens
+        if simulated.effects is not None:
+            document["simulated"]["effects"] = list(simulated.effects)
     return document
 
 
@@ -67,10 +69,13 @@ def manifest_text(participant: str, tasks: Sequence[str], simulated: Simulated,
 
 
 def session_camera(study: Study, simulated: Simulated, number: int) -> Intrinsics | None:
-    """The lens of a simulated session (one camera for all its recordings), or None."""
-    if simulated.lens is None:
+    """The lens of a simulated session (one camera for all its recordings), or None: `lens`,
+    else the wide lens when the session's effects have one (the `real` profile)."""
+    effects = effects_of(RenderSettings(profile=simulated.profile, effects=simulated.effects))
+    kind = simulated.lens or ("wide" if "lens" in effects else None)
+    if kind is None:
         return None
-    k1, k2 = draw_lens(np.random.default_rng([simulated.seed, number, 0]), simulated.lens)
+    k1, k2 = draw_lens(np.random.default_rng([simulated.seed, number, 0]), kind)
     return lens_intrinsics(study.require_rig(), simulated.width, simulated.height, k1, k2)
 
 
@@ -117,7 +122,7 @@ def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipa
     participant has a sequence for (each the same video whichever others are rendered)."""
     out = Path(out_dir)
     simulated = Simulated(simulated.seed, person.number, simulated.profile, simulated.width,
-                          simulated.height, simulated.fps, simulated.lens)
+                          simulated.height, simulated.fps, simulated.lens, simulated.effects)
     chosen = dict(person.sequences)
     for task, sequence in (sequences or {}).items():
         result = is_feasible(study.tasks[task], list(sequence))
@@ -129,7 +134,7 @@ def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipa
     rig = study.require_rig()
     camera = session_camera(study, simulated, person.number)
     settings = RenderSettings(width=simulated.width, height=simulated.height, fps=simulated.fps,
-                              profile=simulated.profile, camera=camera)
+                              profile=simulated.profile, camera=camera, effects=simulated.effects)
     out.mkdir(parents=True, exist_ok=True)
     truths, tasks = [], [t for t in (study.canonical_task, study.actual_task) if t in chosen]
     for k, task in enumerate((study.canonical_task, study.actual_task), start=1):
