@@ -27,7 +27,7 @@ from pipeline.io.atomic import atomic_path
 from pipeline.model.rig import Rig
 from pipeline.model.session import Intrinsics
 from pipeline.simulate.effects import Knock, RigEffects, schedule
-from pipeline.simulate.lens import aimed_homography, distort_normalized, matrix, remap_through, source_map
+from pipeline.simulate.lens import aimed_homography, distort_normalized, remap_through, source_map
 from pipeline.simulate.scene import HAND, SHOULDER_CM, Event, Plan, is_tool, plan_recording
 
 CANVAS_CM = (-18.0, -14.0, 138.0, 96.0)  # x0, y0, x1, y1 of the drawn world (table + floor)
@@ -364,24 +364,28 @@ class _Scene:
         knock = self.rig_effects.knock
         return np.eye(3) if knock is None else knock.matrix(self.settings.width, self.settings.height)
 
-    def corner_outlines(self, knock: Knock | None = None) -> np.ndarray:
-        """(corners, 4, 2) image px of the corner tags' quiet-zone outlines (through the lens),
-        before the knock, or after `knock`."""
-        rig, settings = self.rig, self.settings
-        half = rig.corner_tag_size_cm / 2 + rig.quiet_zone_cm
-        square = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
-        table = np.concatenate([np.asarray(c.center) + square for c in rig.corners])
+    def image_points(self, table_xy: np.ndarray, knock: Knock | None = None) -> np.ndarray:
+        """Where table points (cm, (n, 2)) are in the frame (px, through the lens): before the
+        knock, or after `knock`."""
+        settings = self.settings
         h = self.world_to_image
         if knock is not None:
             h = knock.matrix(settings.width, settings.height) @ h
-        ideal = _apply(h, table)
+        ideal = _apply(h, np.asarray(table_xy, dtype=float).reshape(-1, 2))
         camera = settings.camera
-        if camera is not None:
-            k = matrix(camera)
-            normalized = (ideal - [camera.cx, camera.cy]) / [camera.fx, camera.fy]
-            ideal = (distort_normalized(normalized, camera.distortion) @ k[:2, :2].T
-                     + [camera.cx, camera.cy])
-        return ideal.reshape(len(rig.corners), 4, 2)
+        if camera is None:
+            return ideal
+        normalized = (ideal - [camera.cx, camera.cy]) / [camera.fx, camera.fy]
+        return distort_normalized(normalized, camera.distortion) * [camera.fx, camera.fy] + [
+            camera.cx, camera.cy]
+
+    def corner_outlines(self, knock: Knock | None = None) -> np.ndarray:
+        """(corners, 4, 2) frame px of the corner tags' quiet-zone outlines (`image_points`)."""
+        rig = self.rig
+        half = rig.corner_tag_size_cm / 2 + rig.quiet_zone_cm
+        square = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
+        table = np.concatenate([np.asarray(c.center) + square for c in rig.corners])
+        return self.image_points(table, knock).reshape(len(rig.corners), 4, 2)
 
     def _knock_fits(self, knock: Knock) -> bool:
         xy = self.corner_outlines(knock)
