@@ -18,9 +18,12 @@ from pipeline.simulate.evaluate import (
 
 # Rendering dominates (about 50 s per participant at 25 fps), so the suite samples: the default
 # profile on P04's canonical recording (36 s of video), the hard profile on both of P05's
-# recordings (140 s), which also carry the transfer check; `make accuracy` runs all 19, both
-# tasks, both profiles.
-SAMPLE = {("default", "P04"): ("canonical",), ("hard", "P05"): ("canonical", "actual")}
+# recordings (140 s), which also carry the transfer check, and the real profile's idle hand and
+# lens on P04's canonical recording at a lower resolution; `make accuracy` runs all 19, both
+# tasks, all three profiles.
+SAMPLE = {("default", "P04"): ("canonical",), ("hard", "P05"): ("canonical", "actual"),
+          ("real", "P04"): ("canonical",)}
+RENDER = {"real": {"width": 960, "height": 540, "fps": 15.0, "effects": ("lens", "idle_hand")}}
 
 
 def test_make_accuracy_runs_without_a_warning():
@@ -45,9 +48,10 @@ def evaluated(study, study_data, tmp_path_factory):
     work = tmp_path_factory.mktemp("accuracy")
     results = {}
     for (profile, participant), tasks in SAMPLE.items():
+        options = RENDER.get(profile, {"fps": 25.0})
         results[(profile, participant)] = evaluate_participant(
-            study, study_data, participant, work=work, profile=profile, fps=25.0,
-            sequences={task: sequences[participant][task] for task in tasks})
+            study, study_data, participant, work=work, profile=profile,
+            sequences={task: sequences[participant][task] for task in tasks}, **options)
     return sequences, results
 
 
@@ -61,6 +65,41 @@ def test_default_profile_is_exact(evaluated):
             assert score.max_t_end_error_s <= T_END_TOLERANCE_S, (participant, score.task)
             # every t_start and t_end within 0.5 s of the truth, or flagged
             assert not score.unflagged_mistimed, (participant, score.task, score.mistimed_steps)
+
+
+def _real(evaluated):
+    _, results = evaluated
+    return [s for (profile, _), (found, _) in results.items() if profile == "real" for s in found]
+
+
+def test_real_profile_sequences_are_exact(evaluated):
+    scores = _real(evaluated)
+    assert scores
+    for score in scores:
+        assert score.exact, (score.participant, score.task, score.wrong_steps)
+
+
+def test_real_profile_steps_never_overlap(study, evaluated):
+    from pipeline.io.layout import ACTIONS
+    from pipeline.jobs import output_path
+    from pipeline.model.session import load_session
+
+    _, results = evaluated
+    for (profile, _), (scores, folder) in results.items():
+        if profile != "real":
+            continue
+        session = load_session(folder / "session.toml", study)
+        for score in scores:
+            actions = pd.read_parquet(output_path(folder / "out", session, score.task, kind=ACTIONS))
+            actions = actions.sort_values("step")
+            assert (actions.t_end.to_numpy()[:-1] <= actions.t_start.to_numpy()[1:]).all(), actions
+
+
+def test_real_profile_no_wrong_step_goes_unflagged(evaluated):
+    """Every step right in its action and within 0.5 s in its times, or flagged."""
+    for score in _real(evaluated):
+        assert not score.unflagged_wrong, (score.participant, score.task, score.wrong_steps,
+                                           score.mistimed_steps)
 
 
 def test_hard_profile_errors_are_flagged(evaluated):

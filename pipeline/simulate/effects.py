@@ -99,7 +99,7 @@ def idle_hands(rig: Rig, plan: Plan, rng: np.random.Generator) -> list[Event]:
     while t < plan.duration - 3.5:
         start, tag = t, fixed[int(rng.integers(len(fixed)))]
         if len(events) % 2:
-            coming = [(end, part) for end, part in placed if t - 1.0 <= end < t + 8.0]
+            coming = [(end, part) for end, part in placed if t - 3.0 <= end < t + 8.0]
             if coming:
                 end, tag = coming[0]
                 start = end + rng.uniform(*RECENT_PLACE_S)
