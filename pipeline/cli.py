@@ -596,7 +596,7 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
                 raise InputError(None, f"--{task}", f"expected comma-separated action ids, "
                                  f"got '{text}'") from None
     simulated = Simulated(seed=args.seed, profile=args.profile, width=args.width,
-                          height=args.height, fps=args.fps, lens=args.lens)
+                          height=args.height, fps=args.fps, lens=args.lens, effects=args.effects)
     with new_progress() as progress:
         manifest = simulate_session(study, args.out, args.participant, simulated=simulated,
                                     sequences=sequences or None, progress=progress_bars(progress),

@@ -74,6 +74,17 @@ def _number(lo: float, hi: float) -> Callable[[str], float]:
     return parse
 
 
+def _effects(text: str) -> tuple[str, ...]:
+    """`--effects lens,knock`: the names the manifest's [simulated] effects takes ('' is none)."""
+    known = load_json_schema("session.schema.json")["properties"]["simulated"]["properties"][
+        "effects"]["items"]["enum"]
+    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown effect '{unknown[0]}' (effects: {', '.join(known)})")
+    return names
+
+
 def _out_path(text: str) -> Path:
     """An output folder whose path is text: a byte that is not UTF-8 (os.fsdecode keeps it as a
     surrogate) could not be written into the tables' and recordings' provenance, and would fail
@@ -280,8 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim_study.add_argument("--video", action="store_true",
                            help="also render every participant's session (videos + manifest) "
                            "under OUT/sessions/")
-    sim_study.add_argument("--profile", choices=["default", "hard"], default="default",
-                           help="rendering profile (hard: blur, glare, occlusions)")
+    sim_study.add_argument("--profile", choices=["default", "hard", "real"], default="default",
+                           help="rendering profile (hard: blur, glare, occlusions; real: what real rigs "
+                           "do: lens, idle hand, knock, shadow, blur)")
     sim_study.add_argument("--width", type=WIDTH, default=1280, help="video width (px), with --video")
     sim_study.add_argument("--height", type=HEIGHT, default=720, help="video height (px), with --video")
     _study_arg(sim_study, where="the current folder")
@@ -293,8 +305,12 @@ def build_parser() -> argparse.ArgumentParser:
     sim_session.add_argument("--participant", type=USER_ID, default=1,
                              help="questionnaire User ID of the simulated participant")
     sim_session.add_argument("--seed", type=SEED, default=0, help="seed of the rendering and the demos")
-    sim_session.add_argument("--profile", choices=["default", "hard"], default="default",
-                             help="rendering profile (hard: blur, glare, occlusions)")
+    sim_session.add_argument("--profile", choices=["default", "hard", "real"], default="default",
+                             help="rendering profile (hard: blur, glare, occlusions; real: what real "
+                             "rigs do: every one of --effects)")
+    sim_session.add_argument("--effects", type=_effects, metavar="NAMES",
+                             help="comma-separated real-rig effects to draw instead of the "
+                             "profile's: lens, idle_hand, knock, shadow, blur ('' for none)")
     sim_session.add_argument("--width", type=WIDTH, default=1280, help="video width (px)")
     sim_session.add_argument("--height", type=HEIGHT, default=720, help="video height (px)")
     sim_session.add_argument("--fps", type=FPS, default=30.0, help="frames per second")
