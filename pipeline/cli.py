@@ -266,6 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
     query.add_argument("sql", nargs="?", help="one SELECT over the views (list them with --tables)")
     query.add_argument("--out", type=_out_path, default=Path("out"), help="output folder (default out/)")
     query.add_argument("--tables", action="store_true", help="list the views and their columns")
+    query.add_argument("--allow", type=Path, action="append", default=[], metavar="PATH",
+                       help="a file or folder the SQL may read too, e.g. read_csv('PATH'); repeatable")
     target = query.add_mutually_exclusive_group()
     target.add_argument("--csv", type=Path, metavar="FILE", help="write every row to FILE as CSV "
                         "(- for standard output)")
@@ -744,7 +746,8 @@ def cmd_query(args: argparse.Namespace) -> int:
     if not args.sql:
         raise InputError(None, "query", "give the SQL to run, or --tables to list the views")
     try:
-        result = query.run_query(args.sql, out=args.out, csv=args.csv, parquet=args.parquet, force=args.force)
+        result = query.run_query(args.sql, out=args.out, csv=args.csv, parquet=args.parquet,
+                                 force=args.force, allow=args.allow)
     except BrokenPipeError:  # `--csv - | head`: the reader has what it wants; stop quietly, as SIGPIPE does
         return 128 + 13
     if result.written is not None and str(result.written) == "-":  # stdout holds the rows

@@ -5,14 +5,16 @@ from __future__ import annotations
 import json
 from functools import cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline.io.atomic import atomic_files, atomic_path, output_error
 from pipeline.io.schemas import schema_dir
+
+if TYPE_CHECKING:  # annotations only: `pipeline query` reads provenance without loading pandas
+    import pandas as pd
 
 _TYPES: dict[str, pa.DataType] = {
     "string": pa.string(),

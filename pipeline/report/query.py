@@ -19,20 +19,29 @@ study job. A folder holding a study job's tables (stage `study ...`, e.g.
 `Catalog.other_studies`. Any other folder (`out/example-study/`, the simulator's data) is
 not the pipeline's output and is ignored.
 
-The connection is a sandbox: only single SELECT (or EXPLAIN) statements run, DuckDB may
-read files only under OUT, and it neither installs nor loads extensions (nothing leaves
-the machine). Results are streamed in record batches, so `--csv`/`--parquet` of a large
-`detections` view never sits in memory whole.
+The connection reads and never writes. DuckDB itself limits what files it opens: OUT and
+the files and folders named with `--allow` (`allowed_directories`, `allowed_paths`, with
+`enable_external_access` off), neither installing nor loading extensions (nothing leaves
+the machine), and the configuration locked so that no `SET` undoes it. Those settings still
+let `COPY ... TO` write into an allowed folder, and `ATTACH` or `EXPORT DATABASE` run, so
+each statement's DuckDB type is checked too (`read_only`): queries (SELECT, WITH, PIVOT,
+UNPIVOT, DESCRIBE, SUMMARIZE, SHOW, VALUES), EXPLAIN of a query and the PRAGMAs that only
+read run; anything else is refused with one line naming it.
+
+Columns stored as Arrow dictionaries (categoricals) are cast to ENUMs of their dictionary,
+in its order (DuckDB reads them as VARCHAR). Results are streamed in record batches, so
+`--csv`/`--parquet` of a large `detections` view never sits in memory whole.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import os
 import re
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,14 +52,22 @@ import pyarrow.csv as pa_csv
 import pyarrow.parquet as pq
 from rich.table import Table
 
-from pipeline.io.tables import PROVENANCE_ERRORS, read_provenance
+from pipeline.io.tables import PROVENANCE_ERRORS, PROVENANCE_KEY
 from pipeline.model.errors import InputError, OutputError
 from pipeline.report import exports
 
 STUDY_DIR = "study"
 VIEW_ORDER = ("predictions", "weights", "summary", "tests", "ratings", "explanations",
               "demonstrations", "actions", "detections", "status")
-ALLOWED_STATEMENTS = ("SELECT", "EXPLAIN")
+# What runs: DuckDB's SELECT type covers WITH, DESCRIBE, SUMMARIZE, SHOW, VALUES, UNPIVOT and
+# FROM-first queries; PIVOT is a MULTI statement (checked in `read_only`); EXPLAIN of either.
+READ_ONLY = "SELECT, WITH, PIVOT, DESCRIBE, SUMMARIZE, SHOW, EXPLAIN and the PRAGMAs that read"
+# PRAGMAs that only report (each is a table function too); others change settings or run SQL
+# from files (import_database), so they are refused.
+READ_ONLY_PRAGMAS = frozenset({
+    "table_info", "show", "show_tables", "show_tables_expanded", "show_databases",
+    "database_list", "database_size", "version", "platform", "functions", "collations",
+    "storage_info", "metadata_info", "user_agent"})
 PER_SESSION_STAGES = ("detect", "segment", "transfer")  # provenance stages of `pipeline run`
 BATCH_ROWS = 65_536
 
@@ -61,15 +78,22 @@ class View:
     files: tuple[Path, ...]
     source: str  # "study folder" | "participant folders"
     add_participant: bool = False  # participant column taken from the folder name
+    dictionary_columns: tuple[str, ...] = ()  # stored as Arrow dictionaries of strings
 
-    def sql(self) -> str:
-        """The SELECT behind the view."""
+    def sql(self, enums: dict[str, list[str]] | None = None) -> str:
+        """The SELECT behind the view; `enums` casts those columns to ENUMs of those values."""
         if self.add_participant:
-            return " UNION ALL BY NAME ".join(
+            select = " UNION ALL BY NAME ".join(
                 f"SELECT {_literal(f.parent.name)} AS participant, * FROM read_parquet({_literal(f)})"
                 for f in self.files)
-        paths = ", ".join(_literal(f) for f in self.files)
-        return f"SELECT * FROM read_parquet([{paths}], union_by_name = true)"
+        else:
+            paths = ", ".join(_literal(f) for f in self.files)
+            select = f"SELECT * FROM read_parquet([{paths}], union_by_name = true)"
+        if not enums:
+            return select
+        casts = ", ".join(f"CAST({_identifier(c)} AS ENUM({', '.join(map(_literal, values))})) "
+                          f"AS {_identifier(c)}" for c, values in enums.items())
+        return f"SELECT * REPLACE ({casts}) FROM ({select})"
 
 
 @dataclass(frozen=True)
@@ -120,23 +144,46 @@ def _tables_in(folder: Path) -> list[Path]:
     return sorted(p for p in folder.glob("*.parquet") if not p.name.startswith(".") and p.is_file())
 
 
-def _stage(path: Path) -> str:
-    try:
-        return str(read_provenance(path).get("stage", ""))
-    except PROVENANCE_ERRORS:  # no or foreign metadata: not a study job's table
-        return ""
+class _Footers:
+    """Each table's Arrow schema, read once per catalog (provenance, columns, dictionaries)."""
+
+    def __init__(self) -> None:
+        self._schemas: dict[Path, pa.Schema | None] = {}
+
+    def schema(self, path: Path) -> pa.Schema | None:
+        if path not in self._schemas:
+            try:
+                self._schemas[path] = pq.read_schema(path)
+            except PROVENANCE_ERRORS:  # not Parquet (DuckDB says so when the view is read)
+                self._schemas[path] = None
+        return self._schemas[path]
+
+    def stage(self, path: Path) -> str:
+        schema = self.schema(path)
+        try:
+            return str(json.loads((schema.metadata or {})[PROVENANCE_KEY]).get("stage", ""))
+        except (*PROVENANCE_ERRORS, AttributeError, TypeError):  # no or foreign metadata
+            return ""
+
+    def names(self, path: Path) -> list[str]:
+        schema = self.schema(path)
+        return schema.names if schema is not None else []
+
+    def dictionary_columns(self, paths: tuple[Path, ...]) -> tuple[str, ...]:
+        found: dict[str, None] = {}
+        for path in paths:
+            for f in self.schema(path) or ():
+                if pa.types.is_dictionary(f.type) and pa.types.is_string(f.type.value_type):
+                    found[f.name] = None
+        return tuple(found)
 
 
-def _kind_of_folder(folder: Path) -> str:
+def _kind_of_folder(folder: Path, footers: _Footers) -> str:
     """"participant", "study" (another study's results) or "other", by the tables' provenance."""
-    stages = {_stage(p) for p in _tables_in(folder)}
+    stages = {footers.stage(p) for p in _tables_in(folder)}
     if any(s.startswith("study") for s in stages):
         return "study"
     return "participant" if stages & set(PER_SESSION_STAGES) else "other"
-
-
-def _has_participant_column(path: Path) -> bool:
-    return "participant" in pq.read_schema(path).names
 
 
 def catalog(out: str | Path) -> Catalog:
@@ -150,10 +197,11 @@ def catalog(out: str | Path) -> Catalog:
     elif _tables_in(out):
         study_dir = out
     participants, others = [], []
+    footers = _Footers()
     for folder in sorted(p for p in out.iterdir() if p.is_dir() and not p.name.startswith(".")):
         if folder == study_dir or not _tables_in(folder):
             continue
-        kind = _kind_of_folder(folder)
+        kind = _kind_of_folder(folder, footers)
         if kind == "participant":
             participants.append(folder)
         elif kind == "study":
@@ -162,7 +210,8 @@ def catalog(out: str | Path) -> Catalog:
     if study_dir is not None:
         for path in _tables_in(study_dir):
             if "." not in path.stem:
-                views[path.stem] = View(path.stem, (path,), "study folder")
+                views[path.stem] = View(path.stem, (path,), "study folder",
+                                        dictionary_columns=footers.dictionary_columns((path,)))
     per_folder: dict[str, list[Path]] = {}
     for folder in participants:
         for path in _tables_in(folder):
@@ -170,8 +219,9 @@ def catalog(out: str | Path) -> Catalog:
             if "." in path.stem or name not in views:
                 per_folder.setdefault(name, []).append(path)
     for name, files in per_folder.items():
-        add = not all(_has_participant_column(f) for f in files)
-        views[name] = View(name, tuple(files), "participant folders", add_participant=add)
+        add = not all("participant" in footers.names(f) for f in files)
+        views[name] = View(name, tuple(files), "participant folders", add_participant=add,
+                           dictionary_columns=footers.dictionary_columns(tuple(files)))
     if not views:
         raise InputError(out, None, "no tables found: expected the study tables (`pipeline study "
                          "run` or `study reproduce`) or participant folders (`pipeline run`)"
@@ -181,21 +231,106 @@ def catalog(out: str | Path) -> Catalog:
     return Catalog(out, study_dir, tuple(participants), ordered, tuple(others))
 
 
-def connect(source: str | Path | Catalog) -> duckdb.DuckDBPyConnection:
-    """An in-memory DuckDB connection with one view per table, sandboxed to the output folder.
+def enum_values(view: View) -> dict[str, list[str]]:
+    """Each dictionary column's values in dictionary order, over the view's files and row groups
+    (a value first seen in a later file goes after the earlier ones)."""
+    if not view.dictionary_columns:
+        return {}
+    values: dict[str, dict[str, None]] = {c: {} for c in view.dictionary_columns}
+    for path in view.files:
+        table = pq.ParquetFile(path)
+        present = [c for c in view.dictionary_columns if c in table.schema_arrow.names]
+        for column in present:
+            for chunk in table.read(columns=[column]).column(column).chunks:
+                if isinstance(chunk, pa.DictionaryArray):
+                    values[column].update(dict.fromkeys(v for v in chunk.dictionary.to_pylist()
+                                                        if v is not None))
+    return {c: list(v) for c, v in values.items() if v}
+
+
+def allowed(paths: Iterable[str | Path] = ()) -> tuple[list[str], list[str]]:
+    """(folders, files) DuckDB may read besides OUT: each as written and with links resolved, so
+    that `read_csv('../shared/x.csv')` and its real path both match."""
+    folders: list[str] = []
+    files: list[str] = []
+    for given in paths:
+        path = Path(given)
+        if path.is_dir():
+            folders += [os.path.abspath(path) + "/", str(path.resolve()) + "/"]
+        elif path.is_file():
+            files += [os.path.abspath(path), str(path.resolve())]
+        else:
+            raise InputError(path, "--allow", "not found, or neither a regular file nor a folder")
+    return list(dict.fromkeys(folders)), list(dict.fromkeys(files))
+
+
+def _list(values: list[str]) -> str:
+    return "[" + ", ".join(_literal(v) for v in values) + "]"
+
+
+class Connection:
+    """A DuckDB connection over an output folder's views that runs read-only SQL only.
+
+    `sql`, `query` and `execute` refuse what `read_only` refuses (InputError, one line); the
+    rest is DuckDB's own connection (`con.table("weights").df()` ...). Files are read as DuckDB's
+    locked settings allow. Python itself can still write files, of course: this keeps SQL from
+    changing the output folder, it is no sandbox against the notebook's author.
+    """
+
+    def __init__(self, con: duckdb.DuckDBPyConnection, found: Catalog) -> None:
+        self.duckdb = con
+        self.catalog = found
+
+    def check(self, sql: str) -> str:
+        return read_only(self.duckdb, sql, self.catalog)
+
+    def sql(self, query: str, **options: Any) -> duckdb.DuckDBPyRelation:
+        self.check(query)
+        return self.duckdb.sql(query, **options)
+
+    query = sql
+
+    def execute(self, query: str, parameters: object = None) -> Connection:
+        self.check(query)
+        self.duckdb.execute(query, parameters)
+        return self
+
+    def executemany(self, query: str, parameters: object = None) -> Connection:
+        self.check(query)
+        self.duckdb.executemany(query, parameters)
+        return self
+
+    def cursor(self) -> Connection:
+        return Connection(self.duckdb.cursor(), self.catalog)  # same database, same settings
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.duckdb, name)
+
+    def __enter__(self) -> Connection:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.duckdb.close()
+
+
+def connect(source: str | Path | Catalog, *, allow: Iterable[str | Path] = ()) -> Connection:
+    """An in-memory DuckDB connection with one view per table, reading only OUT and `allow`.
 
     For notebooks and scripts as much as for the CLI: `connect("out").sql("...").df()`.
     """
     found = source if isinstance(source, Catalog) else catalog(source)
+    folders, files = allowed(allow)
     con = duckdb.connect(":memory:")
     for view in found.views:
-        con.execute(f"CREATE VIEW {_identifier(view.name)} AS {view.sql()}")
-    root = str(found.out.resolve()) + "/"
-    con.execute(f"SET allowed_directories = [{_literal(root)}]")
+        con.execute(f"CREATE VIEW {_identifier(view.name)} AS {view.sql(enum_values(view))}")
+    folders.insert(0, str(found.out.resolve()) + "/")
+    con.execute(f"SET allowed_directories = {_list(folders)}")
+    if files:
+        con.execute(f"SET allowed_paths = {_list(files)}")
     for setting in ("enable_external_access = false", "autoinstall_known_extensions = false",
                     "autoload_known_extensions = false", "lock_configuration = true"):
         con.execute(f"SET {setting}")
-    return con
+    return Connection(con, found)
 
 
 def _one_line(error: duckdb.Error, found: Catalog) -> str:
@@ -204,21 +339,76 @@ def _one_line(error: duckdb.Error, found: Catalog) -> str:
     message = re.sub(r"\s+", " ", " ".join(kept)).strip() or type(error).__name__
     if isinstance(error, duckdb.CatalogException):
         message += f" (views here: {', '.join(v.name for v in found.views)})"
+    elif isinstance(error, duckdb.PermissionException) and "disabled by configuration" in message:
+        message += f" (files are read from {found.out}/ and what --allow names only)"
     return message
 
 
-def _statement(con: duckdb.DuckDBPyConnection, sql: str, found: Catalog) -> str:
+def _tokens(sql: str) -> list[tuple[int, str, str]]:
+    """(offset, type, text) of each token but comments, by DuckDB's own tokenizer."""
+    found = duckdb.tokenize(sql)
+    ends = [offset for offset, _ in found[1:]] + [len(sql)]
+    return [(offset, kind.name, sql[offset:end].strip())
+            for (offset, kind), end in zip(found, ends, strict=True) if kind.name != "comment"]
+
+
+def _refused(what: str) -> InputError:
+    return InputError(None, "query", f"{what} is refused: only read-only statements run here "
+                      f"({READ_ONLY}); the output folder is read, never changed")
+
+
+def read_only(con: duckdb.DuckDBPyConnection, sql: str, found: Catalog) -> str:
+    """The statement's kind when it only reads (SELECT, PIVOT, EXPLAIN, PRAGMA), else InputError."""
     try:
         statements = con.extract_statements(sql)
     except duckdb.Error as exc:
         raise InputError(None, "query", _one_line(exc, found)) from None
     if len(statements) != 1:
         raise InputError(None, "query", f"expected one SQL statement, got {len(statements)}")
-    kind = statements[0].type.name
-    if kind not in ALLOWED_STATEMENTS:
-        raise InputError(None, "query", f"only queries run here (SELECT, EXPLAIN), not {kind}: "
-                         "the output folder is read, never changed")
-    return kind
+    return _kind(con, statements[0].query, statements[0].type.name)
+
+
+def _kind(con: duckdb.DuckDBPyConnection, sql: str, kind: str) -> str:
+    tokens = _tokens(sql)
+    if tokens and tokens[-1][2] == ";":  # DuckDB keeps the statement's own semicolon
+        sql, tokens = sql[:tokens[-1][0]], tokens[:-1]
+    first = tokens[0][2].upper() if tokens else kind
+    if kind == "SELECT":
+        return kind
+    if kind == "MULTI":
+        # DuckDB turns a PIVOT whose columns come from the data into CREATE TYPE (the pivot's
+        # ENUM) + the statement using it, which could be a COPY or CREATE. The same text
+        # parsed as a subquery of a SELECT is one statement only if it is itself a query.
+        try:
+            wrapped = con.extract_statements(f"SELECT * FROM (\n{sql}\n)")
+        except duckdb.Error:
+            wrapped = []
+        if len(wrapped) == 1 and wrapped[0].type.name in ("SELECT", "MULTI"):
+            return "PIVOT"
+        raise _refused(f"{first} (with a PIVOT)")
+    if kind == "EXPLAIN":  # EXPLAIN [ANALYZE] [(options)] statement; ANALYZE runs it
+        rest = 1 + (len(tokens) > 1 and tokens[1][2].upper() == "ANALYZE")
+        if rest < len(tokens) and tokens[rest][2] == "(":
+            depth = 0
+            for i in range(rest, len(tokens)):
+                depth += {"(": 1, ")": -1}.get(tokens[i][2], 0)
+                if depth == 0:
+                    rest = i + 1
+                    break
+        inner = con.extract_statements(sql[tokens[rest][0]:]) if rest < len(tokens) else []
+        if len(inner) != 1:
+            raise _refused("EXPLAIN of more or less than one statement")
+        try:
+            _kind(con, inner[0].query, inner[0].type.name)
+        except InputError:
+            raise _refused(f"EXPLAIN of {_tokens(inner[0].query)[0][2].upper()}") from None
+        return "EXPLAIN"
+    if first == "PRAGMA":  # DuckDB's type is PRAGMA, or SET for `PRAGMA threads = 1`
+        name = tokens[1][2].lower() if len(tokens) > 1 else ""
+        if kind == "PRAGMA" and name in READ_ONLY_PRAGMAS and not any(t[2] == "=" for t in tokens):
+            return "PRAGMA"
+        raise _refused(f"PRAGMA {name}")
+    raise _refused(first if first.isalpha() else kind)
 
 
 def _batches(relation: duckdb.DuckDBPyRelation) -> Iterator[pa.RecordBatch]:
@@ -226,8 +416,9 @@ def _batches(relation: duckdb.DuckDBPyRelation) -> Iterator[pa.RecordBatch]:
 
 
 def run_query(sql: str, *, out: str | Path, max_rows: int = 50, csv: str | Path | None = None,
-              parquet: str | Path | None = None, force: bool = False) -> QueryResult:
-    """Run one SELECT over the output folder's views.
+              parquet: str | Path | None = None, force: bool = False,
+              allow: Iterable[str | Path] = ()) -> QueryResult:
+    """Run one read-only statement over the output folder's views (and the files `allow` names).
 
     Keeps the first `max_rows` rows for display and counts the rest; with `csv` or
     `parquet`, streams every row into that file (written whole or not at all), or to standard
@@ -248,10 +439,14 @@ def run_query(sql: str, *, out: str | Path, max_rows: int = 50, csv: str | Path 
         if target.resolve() in inputs:
             raise InputError(target, None, "is one of the query's input tables: choose another file")
         exports.check_target(target, force=force)  # before the query runs, not after
-    con = connect(found)
-    kind = _statement(con, sql, found)
+    con = connect(found, allow=allow)
     try:
-        relation = con.sql(sql)
+        kind = con.check(sql)
+    except InputError:
+        con.close()
+        raise
+    try:
+        relation = con.duckdb.sql(sql)  # checked above
         columns, types = list(relation.columns), [str(t) for t in relation.types]
         shown: list[tuple[Any, ...]] = []
         total = 0
