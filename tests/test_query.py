@@ -209,9 +209,9 @@ def cli_error(capsys, *argv: str) -> str:
     ("select * from nothing", "query: Catalog Error: Table with name nothing does not exist!"),
     ("select nope from weights", "query: Binder Error: Referenced column \"nope\" not found"),
     ("select 1; select 2", "query: expected one SQL statement, got 2"),
-    ("create table t as select 1", "only queries run here (SELECT, EXPLAIN), not CREATE"),
-    ("insert into weights values (1)", "not INSERT"),
-    ("set enable_external_access = true", "not SET"),
+    ("create table t as select 1", "query: CREATE is refused: only read-only statements run"),
+    ("insert into weights values (1)", "INSERT is refused"),
+    ("set enable_external_access = true", "SET is refused"),
     ("select * from read_csv('/etc/passwd')", "Permission Error"),
     ("select * from read_parquet('https://example.invalid/x.parquet')", "Permission Error"),
 ])
@@ -225,7 +225,7 @@ def test_bad_sql_is_one_line_and_exit_2(study_run_layout, capsys, sql, message):
 def test_copy_cannot_write_anywhere(study_run_layout, tmp_path, capsys):
     for target in (tmp_path / "x.csv", study_run_layout / "x.csv"):
         err = cli_error(capsys, f"copy (select 1) to '{target}'", "--out", str(study_run_layout))
-        assert "not COPY" in err and not target.exists()
+        assert "COPY is refused" in err and not target.exists()
 
 
 def test_a_failing_query_leaves_no_partial_file(study_run_layout, tmp_path, capsys, monkeypatch):

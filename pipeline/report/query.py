@@ -375,18 +375,8 @@ def _kind(con: duckdb.DuckDBPyConnection, sql: str, kind: str) -> str:
     first = tokens[0][2].upper() if tokens else kind
     if kind == "SELECT":
         return kind
-    if kind == "MULTI":
-        # DuckDB turns a PIVOT whose columns come from the data into CREATE TYPE (the pivot's
-        # ENUM) + the statement using it, which could be a COPY or CREATE. The same text
-        # parsed as a subquery of a SELECT is one statement only if it is itself a query.
-        try:
-            wrapped = con.extract_statements(f"SELECT * FROM (\n{sql}\n)")
-        except duckdb.Error:
-            wrapped = []
-        if len(wrapped) == 1 and wrapped[0].type.name in ("SELECT", "MULTI"):
-            return "PIVOT"
-        raise _refused(f"{first} (with a PIVOT)")
-    if kind == "EXPLAIN":  # EXPLAIN [ANALYZE] [(options)] statement; ANALYZE runs it
+    if first == "EXPLAIN" and kind in ("EXPLAIN", "MULTI"):  # MULTI: EXPLAIN of a PIVOT
+        # EXPLAIN [ANALYZE] [(options)] statement; ANALYZE runs the statement
         rest = 1 + (len(tokens) > 1 and tokens[1][2].upper() == "ANALYZE")
         if rest < len(tokens) and tokens[rest][2] == "(":
             depth = 0
@@ -403,6 +393,17 @@ def _kind(con: duckdb.DuckDBPyConnection, sql: str, kind: str) -> str:
         except InputError:
             raise _refused(f"EXPLAIN of {_tokens(inner[0].query)[0][2].upper()}") from None
         return "EXPLAIN"
+    if kind == "MULTI":
+        # DuckDB turns a PIVOT whose columns come from the data into CREATE TYPE (the pivot's
+        # ENUM) + the statement using it, which could be a COPY or CREATE. The same text
+        # parsed as a subquery of a SELECT is one statement only if it is itself a query.
+        try:
+            wrapped = con.extract_statements(f"SELECT * FROM (\n{sql}\n)")
+        except duckdb.Error:
+            wrapped = []
+        if len(wrapped) == 1 and wrapped[0].type.name in ("SELECT", "MULTI"):
+            return "PIVOT"
+        raise _refused(f"{first} (with a PIVOT)")
     if first == "PRAGMA":  # DuckDB's type is PRAGMA, or SET for `PRAGMA threads = 1`
         name = tokens[1][2].lower() if len(tokens) > 1 else ""
         if kind == "PRAGMA" and name in READ_ONLY_PRAGMAS and not any(t[2] == "=" for t in tokens):
