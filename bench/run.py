@@ -39,6 +39,7 @@ MODULES = [
     "bench.bench_detect",
     "bench.bench_review",
     "bench.bench_study",
+    "bench.bench_query",
 ]
 PAGE = ROOT / "docs" / "performance.md"
 BLOCK = "make bench"

@@ -6,11 +6,12 @@ import json
 import math
 from functools import cache
 from pathlib import Path
-from typing import Any
-
-import jsonschema
+from typing import TYPE_CHECKING, Any
 
 from pipeline.model.errors import InputError
+
+if TYPE_CHECKING:  # imported where used: `pipeline query` needs schema_dir only
+    import jsonschema
 
 
 def schema_dir() -> Path:
@@ -64,6 +65,8 @@ def validate(document: Any, schema_name: str, file: str | Path) -> None:
     found = _non_finite(document)
     if found is not None:
         raise InputError(file, key_path(found[0]), f"expected a finite number, got {found[1]}")
+    import jsonschema
+
     validator = jsonschema.Draft202012Validator(load_json_schema(schema_name))
     errors = sorted(validator.iter_errors(document), key=lambda e: list(e.absolute_path))
     if errors:

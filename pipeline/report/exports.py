@@ -32,7 +32,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline import __version__
+import pipeline
 from pipeline.io.atomic import atomic_files, atomic_path, refuse_special
 from pipeline.model.errors import OutputError
 
@@ -52,7 +52,7 @@ def record_path(target: Path) -> Path:
 
 def describe(*, sql: str, out: Path, kind: str) -> dict[str, Any]:
     """What an export records about itself."""
-    return {"command": COMMAND, "format": kind, "sql": sql, "out": str(out), "version": __version__}
+    return {"command": COMMAND, "format": kind, "sql": sql, "out": str(out), "version": pipeline.__version__}
 
 
 def parquet_metadata(record: dict[str, Any]) -> dict[bytes, bytes]:
