@@ -1001,6 +1001,18 @@ CASES = [
          "{root}/" + "d" * 220 + "/P01/canonical.mcap", None,
          r"missing: run `\S*pipeline\S* ingest \S+/P01 --out \S*" + "d" * 220 + "` first"),
     # ---- issue 17 cases end
+    # issue 20: `pipeline query` reads what --allow names and writes nothing, even there
+    Case("out-query-copy-into-an-allowed-folder", ("query", "copy (select * from summary) to "
+         "'{root}/q/x.csv'", "--out", "{root}/q", "--allow", "{root}/q"), 2, None, "query",
+         e("COPY is refused: only read-only statements run here (") + ".*" + e("); the output folder "
+           "is read, never changed"), query_tables),
+    Case("option-query-allow-missing", ("query", "select 1", "--out", "{root}/q", "--allow",
+         "{root}/nope"), 2, "{root}/nope", "--allow",
+         e("not found, or neither a regular file nor a folder"), query_tables),
+    Case("out-query-read-outside-allowed", ("query", "select * from read_csv('{root}/notes.txt')",
+         "--out", "{root}/q"), 2, None, "query", e("Permission Error: Cannot access file ") + ".*"
+         + e(" - file system operations are disabled by configuration (files are read from ")
+         + ".*" + e(" and what --allow names only)"), steps(query_tables, write("notes.txt", "x\n1\n"))),
     Case("corrections-overlap", stage("segment", "seg"), 2, CORR, "canonical[0].t_end",
          e("after corrections step 3 ('screw long bolt') would start at ") + r"\d+\.\d{3} s, "
          + e("before step 2 ('insert short wire') ends at 11.000 s: steps must not overlap"),
