@@ -184,3 +184,31 @@ def test_dictionary_columns_are_enums_in_dictionary_order(tmp_path):
     assert steps["task"] == "ENUM('canonical', 'actual')"  # first seen first, then the new ones
     assert con.sql("select participant, task from steps order by all").fetchall() == [
         ("P01", "canonical"), ("P02", "canonical"), ("P02", "actual")]  # in the ENUM's order
+
+
+def test_arrow_schema_is_read_as_pyarrow_reads_it(tmp_path):
+    """The footer's ARROW:schema is decoded without pyarrow: names and dictionary columns agree."""
+    table = pa.table({
+        "s": pa.array(["x", "y"]).dictionary_encode(), "i": pa.array([1, 2]).dictionary_encode(),
+        "l": pa.array(["x", "y"], pa.large_string()).dictionary_encode(), "plain": ["a", "b"],
+        "nested": [[1], [2]], "struct": [{"q": 1}, {"q": 2}], "ünïcode name": [1.0, 2.0]})
+    path = tmp_path / "mixed.parquet"
+    pq.write_table(table, path)
+    value = pq.read_metadata(path).metadata[b"ARROW:schema"]
+    assert query.arrow_fields(value) == [
+        ("s", True), ("i", False), ("l", True), ("plain", False), ("nested", False),
+        ("struct", False), ("ünïcode name", False)]
+
+
+def test_a_query_loads_neither_pyarrow_nor_pandas(synthetic_results):
+    """What a short query costs is DuckDB's: pyarrow, numpy and pandas stay unloaded."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from pipeline.report import query; "
+            "r = query.run_query('select method, count(*) from predictions group by 1', "
+            f"out={str(synthetic_results.out)!r}); "
+            "assert r.total_rows > 0; print(sorted(m for m in ('pyarrow', 'numpy', 'pandas', 'matplotlib') "
+            "if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]"

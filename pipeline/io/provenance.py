@@ -12,6 +12,9 @@ from typing import Any
 from pipeline import __version__
 from pipeline.model.inputs import open_regular
 
+# The Parquet key-value metadata entry holding a table's provenance (pipeline/io/tables.py).
+PROVENANCE_KEY = b"pipeline.provenance"
+
 
 def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
     """A FIFO or device is an InputError at once (it would block or never end)."""

@@ -28,7 +28,7 @@ _TYPES: dict[str, pa.DataType] = {
     "timestamp[ms, UTC]": pa.timestamp("ms", tz="UTC"),
 }
 
-PROVENANCE_KEY = b"pipeline.provenance"
+from pipeline.io.provenance import PROVENANCE_KEY  # noqa: E402 (defined without pyarrow for `pipeline query`)
 
 
 class SchemaViolation(ValueError):

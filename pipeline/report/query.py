@@ -35,26 +35,30 @@ in its order (DuckDB reads them as VARCHAR). Results are streamed in record batc
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import json
 import math
 import os
 import re
+import struct
 import sys
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import duckdb
-import pyarrow as pa
-import pyarrow.csv as pa_csv
-import pyarrow.parquet as pq
 from rich.table import Table
 
-from pipeline.io.tables import PROVENANCE_ERRORS, PROVENANCE_KEY
+from pipeline.io.provenance import PROVENANCE_KEY
 from pipeline.model.errors import InputError, OutputError
-from pipeline.report import exports
+
+if TYPE_CHECKING:
+    import pyarrow as pa
+
+# pyarrow (with numpy, ~0.3 s to import) is loaded only when a result is exported, is longer
+# than what is shown, or a table has dictionary columns: a query costs what DuckDB costs.
 
 STUDY_DIR = "study"
 VIEW_ORDER = ("predictions", "weights", "summary", "tests", "ratings", "explanations",
@@ -145,37 +149,107 @@ def _tables_in(folder: Path) -> list[Path]:
 
 
 class _Footers:
-    """Each table's Arrow schema, read once per catalog (provenance, columns, dictionaries)."""
+    """Each table's key-value metadata, read by DuckDB in one go: provenance, column names and
+    which columns are Arrow dictionaries (from the ARROW:schema entry, decoded here)."""
 
-    def __init__(self) -> None:
-        self._schemas: dict[Path, pa.Schema | None] = {}
-
-    def schema(self, path: Path) -> pa.Schema | None:
-        if path not in self._schemas:
+    def __init__(self, paths: Iterable[Path]) -> None:
+        self._kv: dict[str, dict[str, bytes]] = {}
+        listed = [str(p) for p in paths]
+        if listed:
+            con = duckdb.connect(":memory:")
             try:
-                self._schemas[path] = pq.read_schema(path)
-            except PROVENANCE_ERRORS:  # not Parquet (DuckDB says so when the view is read)
-                self._schemas[path] = None
-        return self._schemas[path]
+                rows = con.sql(f"SELECT file_name, decode(key), value FROM parquet_kv_metadata("
+                               f"{_list(listed)})").fetchall()
+            except duckdb.Error:  # a file that is not Parquet: each on its own, below
+                rows = []
+                for path in listed:
+                    with contextlib.suppress(duckdb.Error):
+                        rows += con.sql(f"SELECT file_name, decode(key), value FROM "
+                                        f"parquet_kv_metadata({_literal(path)})").fetchall()
+            finally:
+                con.close()
+            for name, key, value in rows:
+                self._kv.setdefault(name, {})[key] = value
+        self._fields: dict[Path, list[tuple[str, bool]]] = {}
 
     def stage(self, path: Path) -> str:
-        schema = self.schema(path)
         try:
-            return str(json.loads((schema.metadata or {})[PROVENANCE_KEY]).get("stage", ""))
-        except (*PROVENANCE_ERRORS, AttributeError, TypeError):  # no or foreign metadata
+            return str(json.loads(self._kv[str(path)][PROVENANCE_KEY.decode()]).get("stage", ""))
+        except (KeyError, ValueError, AttributeError, TypeError):  # no or foreign metadata
             return ""
 
+    def fields(self, path: Path) -> list[tuple[str, bool]]:
+        """(name, stored as a dictionary of strings) of each top-level column."""
+        if path not in self._fields:
+            schema = self._kv.get(str(path), {}).get("ARROW:schema")
+            try:
+                self._fields[path] = arrow_fields(schema) if schema else _fields_by_pyarrow(path)
+            except (ValueError, IndexError, struct.error, UnicodeDecodeError):
+                self._fields[path] = _fields_by_pyarrow(path)
+        return self._fields[path]
+
     def names(self, path: Path) -> list[str]:
-        schema = self.schema(path)
-        return schema.names if schema is not None else []
+        return [name for name, _ in self.fields(path)]
 
     def dictionary_columns(self, paths: tuple[Path, ...]) -> tuple[str, ...]:
-        found: dict[str, None] = {}
-        for path in paths:
-            for f in self.schema(path) or ():
-                if pa.types.is_dictionary(f.type) and pa.types.is_string(f.type.value_type):
-                    found[f.name] = None
-        return tuple(found)
+        return tuple(dict.fromkeys(n for p in paths for n, is_dict in self.fields(p) if is_dict))
+
+
+def _fields_by_pyarrow(path: Path) -> list[tuple[str, bool]]:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        schema = pq.read_schema(path)
+    except (OSError, pa.ArrowException, ValueError):  # not Parquet: DuckDB says so when it is read
+        return []
+    return [(f.name, pa.types.is_dictionary(f.type) and (pa.types.is_string(f.type.value_type)
+                                                         or pa.types.is_large_string(f.type.value_type)))
+            for f in schema]
+
+
+def _u32(data: bytes, at: int) -> int:
+    return int(struct.unpack_from("<I", data, at)[0])
+
+
+def _slot(data: bytes, table: int, slot: int) -> int | None:
+    """Where a flatbuffer table's field `slot` is, or None when it is absent."""
+    vtable = table - int(struct.unpack_from("<i", data, table)[0])
+    at = 4 + 2 * slot
+    if at + 2 > struct.unpack_from("<H", data, vtable)[0]:
+        return None
+    offset = int(struct.unpack_from("<H", data, vtable + at)[0])
+    return table + offset if offset else None
+
+
+def _follow(data: bytes, at: int | None) -> int:
+    if at is None:
+        raise ValueError("a required flatbuffer field is absent")
+    return at + _u32(data, at)
+
+
+def arrow_fields(value: bytes) -> list[tuple[str, bool]]:
+    """(name, is a dictionary of strings) of each field of a Parquet file's ARROW:schema entry:
+    a base64 Arrow IPC Schema message (format/Message.fbs, Schema.fbs), read without pyarrow."""
+    data = base64.b64decode(value)
+    start = 8 if data[:4] == b"\xff\xff\xff\xff" else 4  # continuation marker, then the length
+    message = start + _u32(data, start)
+    header_type = _slot(data, message, 1)
+    if header_type is None or data[header_type] != 1:  # MessageHeader.Schema
+        raise ValueError("not an Arrow schema message")
+    fields = _follow(data, _slot(data, _follow(data, _slot(data, message, 2)), 1))
+    found = []
+    for i in range(_u32(data, fields)):
+        field_at = _follow(data, fields + 4 + 4 * i)
+        name_at = _slot(data, field_at, 0)
+        name = ""
+        if name_at is not None:
+            text = _follow(data, name_at)
+            name = data[text + 4:text + 4 + _u32(data, text)].decode()
+        type_at = _slot(data, field_at, 2)  # for a dictionary field, the type of its values
+        strings = type_at is not None and data[type_at] in (5, 20, 24)  # Utf8, LargeUtf8, Utf8View
+        found.append((name, strings and _slot(data, field_at, 4) is not None))  # 4: dictionary
+    return found
 
 
 def _kind_of_folder(folder: Path, footers: _Footers) -> str:
@@ -197,8 +271,10 @@ def catalog(out: str | Path) -> Catalog:
     elif _tables_in(out):
         study_dir = out
     participants, others = [], []
-    footers = _Footers()
-    for folder in sorted(p for p in out.iterdir() if p.is_dir() and not p.name.startswith(".")):
+    folders = sorted(p for p in out.iterdir() if p.is_dir() and not p.name.startswith("."))
+    footers = _Footers([*(_tables_in(study_dir) if study_dir is not None else []),
+                        *(t for f in folders if f != study_dir for t in _tables_in(f))])
+    for folder in folders:
         if folder == study_dir or not _tables_in(folder):
             continue
         kind = _kind_of_folder(folder, footers)
@@ -236,6 +312,9 @@ def enum_values(view: View) -> dict[str, list[str]]:
     (a value first seen in a later file goes after the earlier ones)."""
     if not view.dictionary_columns:
         return {}
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     values: dict[str, dict[str, None]] = {c: {} for c in view.dictionary_columns}
     for path in view.files:
         table = pq.ParquetFile(path)
@@ -431,7 +510,9 @@ def run_query(sql: str, *, out: str | Path, max_rows: int = 50, csv: str | Path 
         raise InputError(None, "--csv/--parquet", "give one output file, not both")
     found = catalog(out)
     target = Path(csv if csv is not None else parquet) if (csv or parquet) else None
-    if exports.is_stdout(target):
+    if target is not None:
+        from pipeline.report import exports
+    if target is not None and exports.is_stdout(target):
         if parquet is not None and sys.stdout.isatty():
             raise OutputError(None, "--parquet -", "standard output is a terminal, not a place for "
                               "Parquet's binary data: redirect it (> rows.parquet) or give a file name")
@@ -452,10 +533,14 @@ def run_query(sql: str, *, out: str | Path, max_rows: int = 50, csv: str | Path 
         shown: list[tuple[Any, ...]] = []
         total = 0
         if target is None:
-            for batch in _batches(relation):
-                total += batch.num_rows
-                if len(shown) < max_rows:
-                    shown.extend(_rows(batch.slice(0, max_rows - len(shown))))
+            first = relation.limit(max_rows + 1).fetchall()
+            if len(first) <= max_rows:  # all of it: no Arrow needed
+                shown, total = [tuple(r) for r in first], len(first)
+            else:  # more: run it again as an Arrow stream, to count without holding it
+                for batch in _batches(con.duckdb.sql(sql)):
+                    total += batch.num_rows
+                    if len(shown) < max_rows:
+                        shown.extend(_rows(batch.slice(0, max_rows - len(shown))))
         else:
             if csv is not None:  # CSV has no lists: write them as DuckDB prints them, '[1, 3]'
                 relation = relation.project(", ".join(
@@ -482,6 +567,8 @@ def _rows(batch: pa.RecordBatch) -> list[tuple[Any, ...]]:
 
 def _write(relation: duckdb.DuckDBPyRelation, target: Path, as_csv: bool, max_rows: int, *,
            record: dict[str, Any], force: bool) -> tuple[int, list[tuple[Any, ...]]]:
+    from pipeline.report import exports
+
     reader = relation.to_arrow_reader(BATCH_ROWS)
     if exports.is_stdout(target):
         sys.stdout.flush()  # what was printed before goes first
@@ -500,6 +587,11 @@ def _write(relation: duckdb.DuckDBPyRelation, target: Path, as_csv: bool, max_ro
 
 def _write_to(sink: Any, reader: pa.RecordBatchReader, as_csv: bool, max_rows: int,
               record: dict[str, Any]) -> tuple[int, list[tuple[Any, ...]]]:
+    import pyarrow.csv as pa_csv
+    import pyarrow.parquet as pq
+
+    from pipeline.report import exports
+
     total, shown = 0, []
     writer: Any = (pa_csv.CSVWriter(sink, reader.schema) if as_csv else
                    pq.ParquetWriter(sink, reader.schema.with_metadata(exports.parquet_metadata(record))))
