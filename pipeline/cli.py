@@ -267,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     query.add_argument("--out", type=_out_path, default=Path("out"), help="output folder (default out/)")
     query.add_argument("--tables", action="store_true", help="list the views and their columns")
     query.add_argument("--allow", type=Path, action="append", default=[], metavar="PATH",
-                       help="a file or folder the SQL may read too, e.g. read_csv('PATH'); repeatable")
+                       help="a file or folder the SQL may read too (a CSV beside the outputs); repeatable")
     target = query.add_mutually_exclusive_group()
     target.add_argument("--csv", type=Path, metavar="FILE", help="write every row to FILE as CSV "
                         "(- for standard output)")
