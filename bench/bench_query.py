@@ -44,29 +44,34 @@ def study_out() -> Path:
     return out
 
 
-def best_wall(argv: list[str]) -> float:
+def best_walls(commands: dict[str, list[str]]) -> dict[str, float]:
+    """Best wall time of each command over REPEAT rounds, the commands taking turns in each round
+    (so that a burst of load on a shared machine hits them alike)."""
     env = {**os.environ, "CI": "1",
            "PYTHONPATH": os.pathsep.join(filter(None, (str(ROOT), os.environ.get("PYTHONPATH"))))}
-    best = float("inf")
+    best = dict.fromkeys(commands, float("inf"))
     for _ in range(REPEAT):
-        start = time.perf_counter()
-        done = subprocess.run(argv, env=env, capture_output=True, text=True)
-        wall = time.perf_counter() - start
-        if done.returncode != 0:
-            raise RuntimeError(f"{argv[:4]} exited {done.returncode}: {done.stderr[-2000:]}")
-        best = min(best, wall)
+        for name, argv in commands.items():
+            start = time.perf_counter()
+            done = subprocess.run(argv, env=env, capture_output=True, text=True)
+            wall = time.perf_counter() - start
+            if done.returncode != 0:
+                raise RuntimeError(f"{name} exited {done.returncode}: {done.stderr[-2000:]}")
+            best[name] = min(best[name], wall)
     return best
 
 
 def run() -> list[dict[str, Any]]:
     out = study_out()
     predictions = out / "predictions.parquet"
-    plain = best_wall([sys.executable, "-c", "import duckdb; print(duckdb.connect().sql("
-                       f"{SQL.format(predictions=f'read_parquet({str(predictions)!r})')!r}).fetchall())"])
-    cli = best_wall([sys.executable, "-m", "pipeline.cli", "query", SQL.format(predictions="predictions"),
-                     "--out", str(out)])
-    module = best_wall([sys.executable, "-c", "from pipeline.report import query; print(query.run_query("
-                        f"{SQL.format(predictions='predictions')!r}, out={str(out)!r}).rows)"])
+    walls = best_walls({
+        "plain": [sys.executable, "-c", "import duckdb; print(duckdb.connect().sql("
+                  f"{SQL.format(predictions=f'read_parquet({str(predictions)!r})')!r}).fetchall())"],
+        "cli": [sys.executable, "-m", "pipeline.cli", "query", SQL.format(predictions="predictions"),
+                "--out", str(out)],
+        "module": [sys.executable, "-c", "from pipeline.report import query; print(query.run_query("
+                   f"{SQL.format(predictions='predictions')!r}, out={str(out)!r}).rows)"]})
+    plain, cli, module = walls["plain"], walls["cli"], walls["module"]
     return [
         row("query.duckdb_s", plain, "s"),
         row("query.cli_s", cli, "s", baseline="query.duckdb_s", ratio=cli / plain),
