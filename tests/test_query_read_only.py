@@ -130,6 +130,8 @@ def test_writing_into_an_allowed_folder_is_refused_and_nothing_is_written(
     ("use memory", "USE is refused"),
     ("insert into weights select * from weights", "INSERT is refused"),
     ("create view v as select 1", "CREATE is refused"),
+    ("with x as (insert into weights select * from weights returning *) select * from x",
+     "INSERT (inside a WITH) is refused"),
 ])
 def test_statements_that_change_state_are_refused_naming_them(synthetic_results, capsys, sql, named):
     assert named in refused(capsys, sql, "--out", str(synthetic_results.out))

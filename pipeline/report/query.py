@@ -453,6 +453,11 @@ def _kind(con: duckdb.DuckDBPyConnection, sql: str, kind: str) -> str:
         sql, tokens = sql[:tokens[-1][0]], tokens[:-1]
     first = tokens[0][2].upper() if tokens else kind
     if kind == "SELECT":
+        # DuckDB parses `WITH x AS (INSERT ... RETURNING *) SELECT ...` as a SELECT
+        changes = [t[2].upper() for t in tokens if t[1] == "keyword"
+                   and t[2].upper() in ("INSERT", "UPDATE", "DELETE", "MERGE")]
+        if changes:
+            raise _refused(f"{changes[0]} (inside a {first})")
         return kind
     if first == "EXPLAIN" and kind in ("EXPLAIN", "MULTI"):  # MULTI: EXPLAIN of a PIVOT
         # EXPLAIN [ANALYZE] [(options)] statement; ANALYZE runs the statement
