@@ -40,6 +40,7 @@ MODULES = [
     "bench.bench_review",
     "bench.bench_study",
     "bench.bench_cli",
+    "bench.bench_query",
 ]
 PAGE = ROOT / "docs" / "performance.md"
 BLOCK = "make bench"

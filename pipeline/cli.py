@@ -543,7 +543,8 @@ def cmd_query(args: argparse.Namespace) -> int:
     if not args.sql:
         raise InputError(None, "query", "give the SQL to run, or --tables to list the views")
     try:
-        result = query.run_query(args.sql, out=args.out, csv=args.csv, parquet=args.parquet, force=args.force)
+        result = query.run_query(args.sql, out=args.out, csv=args.csv, parquet=args.parquet,
+                                 force=args.force, allow=args.allow)
     except BrokenPipeError:  # `--csv - | head`: the reader has what it wants; stop quietly, as SIGPIPE does
         return 128 + 13
     if result.written is not None and str(result.written) == "-":  # stdout holds the rows
