@@ -65,7 +65,8 @@ def test_describe_summarize_with_and_explain_run(synthetic_results, capsys):
                            out=out).rows == [(n,)]
     for sql in ("explain select * from weights", "explain analyze select count(*) from weights",
                 "explain pivot weights on method using first(back_physical)", "pragma version"):
-        assert "│" in run(capsys, sql, "--out", out)  # a table was printed
+        printed = run(capsys, sql, "--out", out).splitlines()  # not a terminal: tab-separated rows
+        assert len(printed) >= 3, printed  # a header, rows, and the count
 
 
 def test_read_csv_of_an_allowed_file_or_folder_runs(synthetic_results, study_data, capsys, monkeypatch):
@@ -79,7 +80,7 @@ def test_read_csv_of_an_allowed_file_or_folder_runs(synthetic_results, study_dat
     monkeypatch.chdir(study_data.parent)  # a relative path, as the analyst writes it
     printed = run(capsys, "select count(*) from read_csv('study-2022/survey_data.csv', header = true)",
                   "--out", str(synthetic_results.out), "--allow", "study-2022")
-    assert f" {rows} " in printed
+    assert printed.splitlines()[1] == str(rows), printed  # not a terminal: header, then the row
 
 
 def test_a_file_outside_the_allowed_set_is_refused(synthetic_results, tmp_path, capsys):
@@ -90,7 +91,8 @@ def test_a_file_outside_the_allowed_set_is_refused(synthetic_results, tmp_path, 
     secret.write_text("x\n3\n")
     out = str(synthetic_results.out)
     allow = ["--allow", str(tmp_path / "allowed")]
-    assert " 1 │" in run(capsys, f"select x from read_csv('{tmp_path}/allowed/a.csv')", "--out", out, *allow)
+    printed = run(capsys, f"select x from read_csv('{tmp_path}/allowed/a.csv')", "--out", out, *allow)
+    assert printed.splitlines()[1] == "1", printed
     for path in (secret, tmp_path / "allowed-too.csv", tmp_path / "allowed" / ".." / "secret.csv"):
         err = refused(capsys, f"select * from read_csv('{path}')", "--out", out, *allow)
         assert "Permission Error" in err and "what --allow names only" in err
