@@ -607,7 +607,7 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from pipeline.detect.calibrate import DICTIONARIES, Board, NoBoard, calibrate, video_frames
+    from pipeline.detect import DICTIONARIES, Board, NoBoard, calibrate, video_frames
     from pipeline.io.atomic import write_text_atomic
 
     out = args.out

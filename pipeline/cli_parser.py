@@ -101,7 +101,7 @@ def _out_path(text: str) -> Path:
 
 def _scheduler(address: str) -> str:
     """A Dask scheduler address the pipeline can reach (checked here, before any work)."""
-    from pipeline.jobs.study import check_scheduler  # only when --scheduler is given
+    from pipeline.jobs import check_scheduler  # only when --scheduler is given
 
     return check_scheduler(address)
 

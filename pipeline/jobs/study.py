@@ -42,8 +42,7 @@ from typing import Any
 import pandas as pd
 
 from pipeline import __version__
-from pipeline.detect.spill import KIND as SPILL_KIND
-from pipeline.detect.spill import sweep_stale as sweep_spills
+from pipeline.detect import SPILL_KIND, sweep_spills
 from pipeline.io.atomic import stale_temporaries, sweep_stale
 from pipeline.io.layout import STUDY_DIR, STUDY_STATUS, STUDY_TABLES, participant_dir, table_file
 from pipeline.io.outputs import (

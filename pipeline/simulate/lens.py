@@ -16,8 +16,7 @@ import av
 import cv2
 import numpy as np
 
-from pipeline.detect.calibrate import Board
-from pipeline.detect.homography import CRITERIA, distortion_vector
+from pipeline.detect import CRITERIA, Board, distortion_vector
 from pipeline.io.atomic import atomic_path
 from pipeline.model.rig import Rig
 from pipeline.model.session import Intrinsics
