@@ -57,6 +57,7 @@ from pipeline.jobs import (
     ingest_session,
     prepare_session,
     read_status,
+    read_truth,
     review_path,
     review_session,
     review_sources,
@@ -170,7 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
                            help="output folder (replaced whole: new, empty or made by the pipeline)")
     _transfer_args(reproduce)
     reproduce.add_argument("--truth", type=Path, help="true weights (CSV from `simulate study`) "
-                           "to compare the learned ones with")
+                           "to compare the learned ones with (and to draw in the weights figure)")
+    reproduce.add_argument("--figures", choices=["report", "paper"], default="report",
+                           help="figure style: report (title and caption in the image, PNG + SVG) or "
+                           "paper (captions in figures/captions.md, PDF + SVG + 300 dpi PNG, "
+                           "colourblind-safe palette)")
     _adaptive_arg(reproduce)
     reproduce.add_argument("--workers", type=WORKERS, default=None,
                            help="worker processes for the participants and the figures (default: one "
@@ -383,9 +388,11 @@ def print_beyond_paper(summary: pd.DataFrame, predictions: pd.DataFrame,
 
 def print_truth(comparisons: list[TruthComparison]) -> None:
     console.print("How close the learned weights are to the true ones "
-                  "(cosine similarity; weights matter only up to scale):")
+                  "(cosine similarity; weights matter only up to scale), beside the untrained "
+                  "all-ones vector the fits start from:", soft_wrap=True)
     for c in comparisons:
-        console.print(f"  {c.method}: mean {c.mean:.3f}, min {c.min:.3f} over {c.n} participants")
+        console.print(f"  {c.method}: mean {c.mean:.3f}, min {c.min:.3f} over {c.n} participants "
+                      f"(all-ones: mean {c.ones_mean:.3f})", soft_wrap=True)
 
 
 def progress_bars(progress: Progress) -> ProgressFactory:
@@ -615,13 +622,15 @@ def cmd_study_reproduce(args: argparse.Namespace) -> int:
     from pipeline.jobs import reproduce
 
     study = load_study(args.study)
+    truth = read_truth(args.truth) if args.truth else None  # a bad file: refused before any work
     result = reproduce(study, args.data, args.out, config=study_transfer_config(
         study, trials=args.trials, seed=args.seed, adaptive=args.adaptive),
-        protect=(args.truth,) if args.truth else (), workers=args.workers)
+        protect=(args.truth,) if args.truth else (), workers=args.workers, figures=args.figures,
+        truth=truth)
     print_results(result.tables.summary, result.tables.tests, study.actual.n_steps,
                   predictions=result.tables.predictions, hyperparameters=result.tables.hyperparameters)
     if args.truth:
-        print_truth(compare_to_truth(result.tables.weights, args.truth))
+        print_truth(compare_to_truth(result.tables.weights, truth))
     console.print(f"tables written to {result.out}/: "
                   + ", ".join(p.name for p in result.files.values()), soft_wrap=True)
     console.print(f"figures written to {result.out / FIGURES_DIR}/: "

@@ -58,7 +58,7 @@ def test_printed_reports_for_both_populations(capsys):
     assert printed.count("| same_tool |") == 5  # four reports and the comparison, one row each
     assert "| feature | Spearman ρ | identifiable (ρ ≥ 0.7) |" in printed
     assert printed.count("accuracy on the actual task with the learned weights") == 4
-    assert "canonical-two-tools.toml U[0, 1)^6 |" in printed.splitlines()[-9]  # the comparison's head
+    assert "canonical-two-tools.toml U[0, 1)^6 |" in printed.splitlines()[-12]  # the comparison's head
 
 
 def test_the_variant_identifies_same_tool_better(study):

@@ -12,6 +12,7 @@ import pytest
 from matplotlib.figure import Figure
 from PIL import Image
 
+from pipeline.io.outputs import figure_provenance
 from pipeline.jobs.reproduce import write_tables
 from pipeline.report import figures as fig
 from pipeline.report.figures import FIGURE_BUILDERS, study_figures, write_figures
@@ -51,7 +52,7 @@ def test_accuracy_per_step_is_the_table_mean_with_its_standard_error(synthetic):
     legend = [t.get_text() for t in figure.figure.axes[0].get_legend().get_texts()]
     methods = sorted(set(predictions.method))
     assert "oracle" in methods and len(legend) == len(methods) == len(tables["summary"])
-    steps = np.sort(predictions.step.unique()) + 1
+    steps = np.sort(predictions.step.unique())  # numbered as in the table
     for method in methods:
         acc = predictions[predictions.method == method].pivot(index="participant", columns="step",
                                                              values="accuracy").to_numpy()
@@ -216,11 +217,14 @@ def test_written_files_are_real_images_with_provenance(synthetic, tmp_path):
     for name in NAMES:
         assert_real_image(tmp_path / "figures" / f"{name}.png", made[name].figure)
         with Image.open(tmp_path / "figures" / f"{name}.png") as image:
-            assert json.loads(image.text["pipeline.provenance"]) == record
+            carried = json.loads(image.text["pipeline.provenance"])
+            assert carried.pop("figure")["name"] == name  # its fingerprint (test_paper_figures.py)
+            assert carried == record
             assert image.text["Description"] == made[name].caption
         root = ET.parse(tmp_path / "figures" / f"{name}.svg").getroot()
         assert root.tag.endswith("svg") and len(list(root.iter())) > 100
-        assert json.dumps(record, sort_keys=True) in (tmp_path / "figures" / f"{name}.svg").read_text()
+        assert figure_provenance(tmp_path / "figures" / f"{name}.svg") == json.loads(
+            image.text["pipeline.provenance"])
     again = write_figures(tables, tmp_path / "again", provenance=record)
     for first, second in zip(paths, again, strict=True):
         assert first.read_bytes() == second.read_bytes(), first.name  # deterministic

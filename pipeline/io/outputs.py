@@ -169,6 +169,14 @@ def _maker(record: dict[str, Any]) -> str:
     return _TREE_STAGES.get(stage, stage)
 
 
+def figure_provenance(path: Path) -> dict[str, Any]:
+    """The provenance record a PNG or SVG figure carries ({} when none or unreadable)."""
+    try:
+        return _figure_provenance(path, path.suffix.lower())
+    except (OSError, ValueError):
+        return {}
+
+
 def _figure_provenance(path: Path, suffix: str) -> dict[str, Any]:
     """The `pipeline.provenance` record a figure carries ({} when none or unreadable)."""
     if suffix == ".png":

@@ -11,6 +11,7 @@ from pipeline.jobs.run import (
     TruthComparison,
     compare_to_truth,
     prepare_session,
+    read_truth,
     review_study_tables,
     run_session,
     session_transfer_config,
@@ -47,6 +48,6 @@ __all__ = ["RECORDING_STAGES", "STAGES", "ClusterInfo", "ProgressFactory", "Reco
            "SessionRun", "StatusReport", "StudyOptions", "StudyProgress", "StudyRun", "TaskRecord",
            "TruthComparison", "check_scheduler", "compare_to_truth", "correct_session", "detect_session",
            "ingest_session", "load_published_study", "locate_inputs", "output_path", "prepare_session",
-           "read_status", "reproduce", "review_path", "review_session", "review_sources",
+           "read_status", "read_truth", "reproduce", "review_path", "review_session", "review_sources",
            "review_study_tables", "run_design", "run_session", "run_study", "segment_session",
            "session_transfer_config", "study_review_files", "study_toml_args", "study_transfer_config"]

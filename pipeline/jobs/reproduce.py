@@ -93,9 +93,14 @@ COMMAND = "study reproduce"
 
 def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
               *, config: TransferConfig, protect: tuple[Path, ...] = (),
-              workers: int | None = 1) -> ReproduceResult:
+              workers: int | None = 1, figures: str = "report",
+              truth: pd.DataFrame | None = None) -> ReproduceResult:
     """Compute everything first (participants and figures over `workers` processes; None: one
     per core), then swap the whole output directory in at once.
+
+    `figures` is the figures' style (report.figures.STYLES); `truth`, true weights to draw in
+    the weights figure. A figure whose tables are those of the figure being replaced is
+    copied, not redrawn.
 
     `out_dir` may be replaced only when it is new, empty or the pipeline's (io/outputs.py);
     it may not hold the data, the study declaration or anything in `protect` (e.g. --truth)."""
@@ -120,10 +125,11 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
     out = Path(out_dir)
     with staged_directory(out, command=COMMAND, inputs=guarded) as staging:
         written = write_study_tables(staging, joined, tables, record=record)
-        figures = write_figures(
+        drawn = write_figures(
             {"predictions": tables.predictions, "weights": tables.weights,
-             "summary": tables.summary, "tests": tables.tests},
-            staging / FIGURES_DIR, provenance=record, workers=workers)
+             "summary": tables.summary, "tests": tables.tests, "truth": truth},
+            staging / FIGURES_DIR, provenance=record, workers=workers, style=figures,
+            previous=out / FIGURES_DIR if (out / FIGURES_DIR).is_dir() else None)
     files = {name: out / path.name for name, path in written.items()}
     return ReproduceResult(joined, tables, out, files,
-                           [out / FIGURES_DIR / path.name for path in figures])
+                           [out / FIGURES_DIR / path.name for path in drawn])

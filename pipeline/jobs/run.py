@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from pipeline.io.layout import ACTIONS, STUDY_DIR, STUDY_REVIEW_FILE, TRUTH_WEIGHTS_FILE, table_file
@@ -70,6 +71,7 @@ class TruthComparison:
     mean: float
     min: float
     n: int
+    ones_mean: float = float("nan")  # the all-ones vector's mean cosine over the same participants
 
 
 @dataclass(frozen=True)
@@ -112,10 +114,8 @@ def prepare_session(path: Path, study: Study, *,
     return session
 
 
-def compare_to_truth(weights: pd.DataFrame, truth_csv: Path) -> list[TruthComparison]:
-    """How close the learned weights are to the true ones (weights matter only up to scale)."""
-    from pipeline.transfer import cosine_to_truth
-
+def read_truth(truth_csv: Path) -> pd.DataFrame:
+    """True weights (`simulate study`'s CSV: participant and the six features)."""
     try:
         truth = pd.read_csv(truth_csv)
     except (OSError, pd.errors.ParserError, UnicodeDecodeError) as exc:
@@ -123,12 +123,23 @@ def compare_to_truth(weights: pd.DataFrame, truth_csv: Path) -> list[TruthCompar
     missing = [c for c in ("participant", *FEATURE_NAMES) if c not in truth.columns]
     if missing:
         raise InputError(truth_csv, "header", f"missing columns {missing}")
+    return truth
+
+
+def compare_to_truth(weights: pd.DataFrame, truth_csv: Path | pd.DataFrame) -> list[TruthComparison]:
+    """How close the learned weights are to the true ones (weights matter only up to scale),
+    beside what the untrained all-ones vector (where the IRL fits start) scores against them."""
+    from pipeline.transfer import cosine_to_truth
+
+    truth = truth_csv if isinstance(truth_csv, pd.DataFrame) else read_truth(truth_csv)
     out = []
     for method, group in weights.groupby("method", sort=False):
         merged = group.merge(truth, on="participant", suffixes=("", "_true"))
-        cos = cosine_to_truth(merged[list(FEATURE_NAMES)].to_numpy(),
-                              merged[[f"{f}_true" for f in FEATURE_NAMES]].to_numpy())
-        out.append(TruthComparison(str(method), float(cos.mean()), float(cos.min()), len(cos)))
+        true = merged[[f"{f}_true" for f in FEATURE_NAMES]].to_numpy()
+        cos = cosine_to_truth(merged[list(FEATURE_NAMES)].to_numpy(), true)
+        ones = cosine_to_truth(np.ones_like(true, dtype=float), true)
+        out.append(TruthComparison(str(method), float(cos.mean()), float(cos.min()), len(cos),
+                                   float(ones.mean())))
     return out
 
 

@@ -592,6 +592,7 @@ def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[P
     study_dir = out_dir / STUDY_DIR
     with staged_directory(study_dir, command=STUDY_RUN, inputs=sessions) as staging:
         write_tables(staging, tables, record)
-        write_figures(tables, staging / FIGURES_DIR, provenance=record)
+        write_figures(tables, staging / FIGURES_DIR, provenance=record,
+                      previous=study_dir / FIGURES_DIR if (study_dir / FIGURES_DIR).is_dir() else None)
         write_study_review(tables["predictions"], tables["weights"], staging / STUDY_REVIEW_FILE)
     return study_dir, tables

@@ -20,7 +20,9 @@ read off a grid of multipliers (0 and 2^-8 .. 2^8 in quarter octaves), all
 evaluated in one batched value-iteration sweep. A range reaching 0 and the
 top of the grid means the demonstration says nothing about that weight.
 
-Finally the accuracy of w_hat predicting the participant's actual-task demo.
+Finally the accuracy of w_hat predicting the participant's actual-task demo, and the mean
+cosine of w_hat to w_true. Each beside the same for the untrained all-ones vector (where the
+IRL fits start): a learned figure is worth only what it adds to that baseline.
 """
 
 from __future__ import annotations
@@ -100,6 +102,9 @@ class DesignReport:
     features: tuple[FeatureRecovery, ...]
     actual_accuracy: float  # mean over participants
     actual_accuracy_se: float
+    cosine: float = float("nan")  # mean over participants of cos(w_hat, w_true)
+    ones_cosine: float = float("nan")  # ... of cos(1, w_true): the untrained baseline
+    ones_accuracy: float = float("nan")  # actual-task accuracy with all-ones weights
 
     def feature(self, name: str) -> FeatureRecovery:
         return next(f for f in self.features if f.feature == name)
@@ -111,6 +116,7 @@ class SimulatedParticipant:
     learned: np.ndarray  # (6,) fitted on the canonical demo
     ranges: np.ndarray  # (6, 2) lowest and highest multiplier keeping the demo optimal
     actual_accuracy: float
+    ones_accuracy: float = float("nan")  # the same prediction with all-ones weights
 
 
 def greedy_demo(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
@@ -165,7 +171,8 @@ def simulate_person(study: Study, population: Population, rng: np.random.Generat
     learned = fit_weights(canonical, phi["canonical"], demo_canonical, method=method).weights  # type: ignore[arg-type]
     return SimulatedParticipant(
         weights, learned, optimality_ranges(canonical, phi["canonical"], weights, demo_canonical),
-        predict_sequence(actual, phi["actual"], learned, demo_actual).mean_accuracy)
+        predict_sequence(actual, phi["actual"], learned, demo_actual).mean_accuracy,
+        predict_sequence(actual, phi["actual"], np.ones(N_FEATURES), demo_actual).mean_accuracy)
 
 
 def summarise_recovery(people: Sequence[SimulatedParticipant]) -> tuple[FeatureRecovery, ...]:
@@ -195,10 +202,16 @@ def design_report(study: Study, population: Population, *, participants: int = 2
         raise ValueError("a rank correlation needs at least 3 participants")
     people = [simulate_person(study, population, np.random.default_rng([seed, i]), method=method)
               for i in range(participants)]
+    from pipeline.transfer import cosine_to_truth
+
     accuracy = np.array([p.actual_accuracy for p in people])
+    true = np.array([p.weights for p in people])
+    cosine = cosine_to_truth(np.array([p.learned for p in people]), true)
+    ones = cosine_to_truth(np.ones_like(true), true)
     return DesignReport(study.name, str(study.source or ""), study.canonical_task, population,
                         participants, seed, method, summarise_recovery(people), float(accuracy.mean()),
-                        float(accuracy.std(ddof=1) / np.sqrt(len(accuracy))))
+                        float(accuracy.std(ddof=1) / np.sqrt(len(accuracy))), float(cosine.mean()),
+                        float(ones.mean()), float(np.mean([p.ones_accuracy for p in people])))
 
 
 # ---------------------------------------------------------------- reading and printing
@@ -222,7 +235,10 @@ def format_report(report: DesignReport) -> str:
                      f"{_range(f.range_low, f.range_high)} | {f.optimal_at_zero:.0%} | "
                      f"{f.optimal_at_top:.0%} |")
     lines += ["", f"accuracy on the actual task with the learned weights: {report.actual_accuracy:.3f} "
-              f"(SE {report.actual_accuracy_se:.3f})"]
+              f"(SE {report.actual_accuracy_se:.3f}); with the untrained all-ones weights: "
+              f"{report.ones_accuracy:.3f}",
+              f"cosine of the learned to the true weights: mean {report.cosine:.3f}; all-ones to the "
+              f"true weights: mean {report.ones_cosine:.3f}"]
     return "\n".join(lines)
 
 
@@ -235,5 +251,10 @@ def format_comparison(reports: Sequence[DesignReport]) -> str:
                  for r in reports]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines.append("| actual-task accuracy | " + " | ".join(f"{r.actual_accuracy:.3f}" for r in reports)
+                 + " |")
+    lines.append("| … with all-ones weights | " + " | ".join(f"{r.ones_accuracy:.3f}" for r in reports)
+                 + " |")
+    lines.append("| cosine to the true weights | " + " | ".join(f"{r.cosine:.3f}" for r in reports) + " |")
+    lines.append("| … all-ones to the true weights | " + " | ".join(f"{r.ones_cosine:.3f}" for r in reports)
                  + " |")
     return "\n".join(lines)

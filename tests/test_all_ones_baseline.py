@@ -1,0 +1,64 @@
+"""Issue 20 §5: every cosine to the true weights is printed beside the all-ones vector's (where the
+IRL fits start), so a learned figure is read against what no learning scores."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from pipeline.cli import main, print_truth
+from pipeline.jobs import compare_to_truth
+from pipeline.model.study import load_study
+from pipeline.simulate import design
+from pipeline.transfer import FEATURE_NAMES
+
+ROOT = Path(__file__).resolve().parents[1]
+W = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
+ONES_COSINE = 21 / math.sqrt(6 * 91)  # Σw / (√6 ‖w‖), ‖w‖² = 1 + 4 + … + 36 = 91: 0.8987
+
+
+def test_truth_comparison_prints_the_all_ones_cosine_beside_the_learned(tmp_path, capsys):
+    truth = tmp_path / "truth.csv"
+    pd.DataFrame([{"participant": "P1", **dict(zip(FEATURE_NAMES, W, strict=True))},
+                  {"participant": "P2", **dict.fromkeys(FEATURE_NAMES, 0.5)}]).to_csv(truth, index=False)
+    weights = pd.DataFrame([
+        {"participant": "P1", "method": "paper", **dict(zip(FEATURE_NAMES, W, strict=True))},
+        {"participant": "P1", "method": "maxent", **dict.fromkeys(FEATURE_NAMES, 1.0)}])
+    comparisons = compare_to_truth(weights, truth)
+    assert [c.method for c in comparisons] == ["paper", "maxent"]
+    assert comparisons[0].mean == pytest.approx(1.0) and comparisons[0].n == 1
+    assert comparisons[0].ones_mean == pytest.approx(ONES_COSINE)  # over P1 only: the one compared
+    assert comparisons[1].mean == pytest.approx(ONES_COSINE) == comparisons[1].ones_mean
+    print_truth(comparisons)
+    assert capsys.readouterr().out.splitlines() == [
+        "How close the learned weights are to the true ones (cosine similarity; weights matter only "
+        "up to scale), beside the untrained all-ones vector the fits start from:",
+        "  paper: mean 1.000, min 1.000 over 1 participants (all-ones: mean 0.899)",
+        "  maxent: mean 0.899, min 0.899 over 1 participants (all-ones: mean 0.899)",
+    ]
+
+
+@pytest.mark.filterwarnings("ignore:An input array is constant")  # one fixed w: ρ undefined, not asked
+def test_design_report_computes_and_prints_the_all_ones_baseline(study):
+    fixed = design.Population(low=W, high=W)  # every simulated participant's true weights are W
+    report = design.design_report(study, fixed, participants=3)
+    assert report.ones_cosine == pytest.approx(ONES_COSINE)
+    assert 0 < report.cosine <= 1 and 0 < report.ones_accuracy <= 1
+    text = design.format_report(report)
+    assert (f"cosine of the learned to the true weights: mean {report.cosine:.3f}; all-ones to the "
+            "true weights: mean 0.899") in text.splitlines()
+    assert text.splitlines()[-2].endswith(f"with the untrained all-ones weights: {report.ones_accuracy:.3f}")
+
+
+def test_study_design_prints_the_baseline_rows(capsys):
+    assert main(["study", "design", "--study", str(ROOT / "sessions" / "study.toml"),
+                 "--participants", "3"]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    reports = design.design_report(load_study(ROOT / "sessions" / "study.toml"), design.populations()[0],
+                                   participants=3)
+    assert f"| cosine to the true weights | {reports.cosine:.3f} |" in " ".join(printed)
+    assert f"| … all-ones to the true weights | {reports.ones_cosine:.3f} |" in " ".join(printed)
+    assert f"| … with all-ones weights | {reports.ones_accuracy:.3f} |" in " ".join(printed)
