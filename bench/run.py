@@ -34,6 +34,7 @@ from pipeline.model.errors import InputError, OutputError  # noqa: E402
 # One line per benchmark module: its run() returns rows (bench.common.row).
 MODULES = [
     "bench.bench_transfer",
+    "bench.bench_figures",
     "bench.bench_render",
     "bench.bench_ingest",
     "bench.bench_detect",

@@ -157,6 +157,13 @@ def _study_arg(parser: argparse.ArgumentParser, flag: str = "--study") -> None:
                         help="study declaration (default: sessions/study.toml)")
 
 
+def _figures_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--figures", choices=["report", "paper"], default="report",
+                        help="figure style: report (title and caption in the image, PNG + SVG) or "
+                        "paper (captions in figures/captions.md, PDF + SVG + 300 dpi PNG, "
+                        "colourblind-safe palette)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="pipeline", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -172,10 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     _transfer_args(reproduce)
     reproduce.add_argument("--truth", type=Path, help="true weights (CSV from `simulate study`) "
                            "to compare the learned ones with (and to draw in the weights figure)")
-    reproduce.add_argument("--figures", choices=["report", "paper"], default="report",
-                           help="figure style: report (title and caption in the image, PNG + SVG) or "
-                           "paper (captions in figures/captions.md, PDF + SVG + 300 dpi PNG, "
-                           "colourblind-safe palette)")
+    _figures_arg(reproduce)
     _adaptive_arg(reproduce)
     reproduce.add_argument("--workers", type=WORKERS, default=None,
                            help="worker processes for the participants and the figures (default: one "
@@ -194,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
                            help="run on this Dask scheduler (`dask scheduler`, `dask worker`) instead of "
                            "a local cluster; OUT and the sessions must be on a filesystem every worker sees")
     _adaptive_arg(study_run)
+    _figures_arg(study_run)
     study_run.set_defaults(func=cmd_study_run)
 
     study_status = study.add_parser("status", help="what the last `study run` into OUT did, per "
@@ -576,7 +581,7 @@ def cmd_study_run(args: argparse.Namespace) -> int:
     options = _options(args, study)
     options = StudyOptions(out=args.out, force=args.force, salvage=args.salvage, workers=args.workers,
                            scheduler=args.scheduler, transfer=options.transfer,
-                           study_transfer=options.study_transfer)
+                           study_transfer=options.study_transfer, figures=args.figures)
     with study_progress() as progress:
         display = StudyDisplay(progress)
         result = run_study(study, args.sessions, options, on_cluster=display.cluster,

@@ -273,3 +273,28 @@ def test_reproduce_twice_draws_once_and_prints_the_all_ones_baseline(tmp_path, c
     assert main(argv) == 0
     assert calls == []
     assert {p.name: figure_provenance(p) for p in (out / "figures").glob("*.svg")} == first
+
+
+def test_study_run_outputs_in_paper_style_are_kept_when_unchanged(synthetic_results, tmp_path, monkeypatch):
+    """`study run --figures paper`'s study folder (written through write_study_outputs, as
+    tests/test_figures.py does): the paper files, and a second write draws nothing."""
+    from pipeline.jobs.reproduce import write_tables
+    from pipeline.jobs.session import write_study_outputs
+    from pipeline.transfer.stage import TransferConfig
+
+    tables = synthetic_results.tables()
+    out = tmp_path / "out"
+    participants = sorted(set(tables["predictions"].participant))
+    for person in participants:
+        write_tables(out / person, {name: frame[frame.participant == person] for name, frame in
+                                    tables.items() if "participant" in frame}, record={})
+    sources = [synthetic_results.result.out.parent / "data" / "survey_data.csv"]
+    study_dir, _ = write_study_outputs(out, participants, sources, config=TransferConfig(trials=5),
+                                       figures="paper")
+    names = sorted(p.name for p in (study_dir / "figures").iterdir())
+    assert names == sorted([f"{n}.{e}" for n in NAMES for e in ("pdf", "svg", "png")] + ["captions.md"])
+    before = {n: (study_dir / "figures" / n).read_bytes() for n in names}
+    calls = drawn(monkeypatch)
+    write_study_outputs(out, participants, sources, config=TransferConfig(trials=5), figures="paper")
+    assert calls == []
+    assert {n: (study_dir / "figures" / n).read_bytes() for n in names} == before

@@ -570,12 +570,12 @@ STUDY_RUN = "study run"
 
 
 def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[Path],
-                        *, config: TransferConfig,
-                        study: Study | None = None) -> tuple[Path, dict[str, pd.DataFrame]]:
+                        *, config: TransferConfig, study: Study | None = None,
+                        figures: str = "report") -> tuple[Path, dict[str, pd.DataFrame]]:
     """OUT/study/: the participants' tables joined, summary and tests over them all, the
     figures (OUT/study/figures/) and study.rrd. The folder is replaced whole. With
     cross-validated `adaptive` in `config` (needs `study`), the transfer is recomputed over
-    all participants."""
+    all participants. `figures`: their style; one whose tables are unchanged is copied."""
     from pipeline.io.atomic import staged_directory
     from pipeline.io.layout import FIGURES_DIR
     from pipeline.jobs.reproduce import write_tables
@@ -592,7 +592,7 @@ def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[P
     study_dir = out_dir / STUDY_DIR
     with staged_directory(study_dir, command=STUDY_RUN, inputs=sessions) as staging:
         write_tables(staging, tables, record)
-        write_figures(tables, staging / FIGURES_DIR, provenance=record,
+        write_figures(tables, staging / FIGURES_DIR, provenance=record, style=figures,
                       previous=study_dir / FIGURES_DIR if (study_dir / FIGURES_DIR).is_dir() else None)
         write_study_review(tables["predictions"], tables["weights"], staging / STUDY_REVIEW_FILE)
     return study_dir, tables

@@ -91,6 +91,7 @@ class StudyOptions:
     transfer: TransferConfig = field(default_factory=TransferConfig)   # per session
     study_transfer: TransferConfig | None = None   # the study tables' (default: `transfer`), e.g. --adaptive
     memory_limit: str | int | float = "auto"  # per LocalCluster worker: "auto" splits the machine's memory
+    figures: str = "report"  # the study figures' style (report.figures.STYLES)
 
 
 @dataclass(frozen=True)
@@ -441,7 +442,8 @@ def _study_tables(spec: TaskSpec, study: Study, options: StageOptions,
     manifests = dict(spec.manifests)
     write_study_outputs(options.out, [r.participant for r in ok if r.participant],
                         [manifests[str(r.folder)] for r in ok],
-                        config=options.study_transfer or options.transfer, study=study)
+                        config=options.study_transfer or options.transfer, study=study,
+                        figures=options.figures)
     return DONE, f"{len(ok)} of {len(upstream)} sessions with a questionnaire"
 
 

@@ -506,9 +506,32 @@ def _save_figure(job: tuple[str, Mapping[str, pd.DataFrame], Path, dict[str, Any
             elif fmt == "png":
                 metadata["pipeline.provenance"] = record
             with atomic_path(target, suffix=f".{fmt}") as tmp:
-                item.figure.savefig(tmp, format=fmt, dpi=dpi, metadata=metadata)
+                if fmt == "png" and style == "paper":
+                    _save_opaque_png(item.figure, tmp, metadata)
+                else:
+                    item.figure.savefig(tmp, format=fmt, dpi=dpi, metadata=metadata)
             written.append(target)
     return written, item.caption
+
+
+def _save_opaque_png(figure: Figure, target: Path, metadata: Mapping[str, str | None]) -> None:
+    """The figure as an RGB PNG at its own dpi, zlib level 1: at 300 dpi, encoding the RGBA
+    that savefig writes is most of the drawing time; the background is opaque white anyway,
+    and level 1 instead of 6 costs ~10 % in size for half the time (bench/bench_figures.py)."""
+    import matplotlib
+    from PIL import Image
+    from PIL.PngImagePlugin import PngInfo
+
+    canvas = figure.canvas
+    canvas.draw()
+    info = PngInfo()
+    for key, value in {"Software": f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/",
+                       **metadata}.items():
+        if value is not None:
+            info.add_text(key, value)
+    image = Image.frombuffer("RGBA", canvas.get_width_height(), canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
+    image.convert("RGB").save(target, format="png", compress_level=1, pnginfo=info,
+                              dpi=(figure.dpi, figure.dpi))
 
 
 def _unchanged(previous: Path | None, name: str, fingerprint: dict[str, Any], style: str) -> bool:
