@@ -21,7 +21,7 @@ Arrays, for a method m with P participants and K steps, acc[p, k] from `predicti
    a dotted line without a band, a baseline dashed, a transferred method solid.
 2. `weights`: one panel per feature; x = participant, y = that participant's learned
    weight, one marker per method in `weights` (hollow for a reference); with `truth`
-   (participant and the six features, e.g. `simulate study`'s true weights), a black cross
+   (participant and the six features, e.g. `simulate study`'s true weights), a grey cross
    per participant at the true weight (gid `weights/<feature>/truth`).
 3. `participant_accuracy`: one panel per row of `tests` (method vs baseline): each
    participant's mean over steps, (1/K) Σ_k acc[p, k], under the baseline (x = 0)
