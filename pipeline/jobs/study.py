@@ -103,6 +103,7 @@ class StageOptions:
     salvage: bool
     transfer: TransferConfig
     study_transfer: TransferConfig | None = None
+    figures: str = "report"  # the study figures' style
 
 
 @dataclass(frozen=True)
@@ -603,7 +604,7 @@ def run_study(study: Study, sessions_dir: Path, options: StudyOptions, *,
     check_replaceable(options.out / STUDY_DIR, command=STUDY_RUN,
                       inputs=[sessions_dir, study.source, *(p.path for p in plans)])
     stage_options = StageOptions(options.out, options.force, options.salvage, options.transfer,
-                                 options.study_transfer)
+                                 options.study_transfer, options.figures)
     progress = StudyProgress(total=len(specs) + len(known))
     for stage in [*(r.stage for r in known), *(s.stage for s in specs)]:
         progress.stages.setdefault(stage, [0, 0])[1] += 1
