@@ -62,3 +62,15 @@ def test_study_design_prints_the_baseline_rows(capsys):
     assert f"| cosine to the true weights | {reports.cosine:.3f} |" in " ".join(printed)
     assert f"| … all-ones to the true weights | {reports.ones_cosine:.3f} |" in " ".join(printed)
     assert f"| … with all-ones weights | {reports.ones_accuracy:.3f} |" in " ".join(printed)
+
+
+def test_a_bad_truth_file_is_refused_before_any_work(tmp_path, capsys):
+    """--truth is read first (it is drawn in the weights figure): a file without the feature
+    columns is one line and exit 2, and no output folder is made."""
+    bad = tmp_path / "truth.csv"
+    bad.write_text("participant,back_physical\nP01,0.5\n")
+    assert main(["study", "reproduce", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "out"),
+                 "--truth", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: {bad}: header: missing columns") and "\n" not in err, err
+    assert not (tmp_path / "out").exists()
