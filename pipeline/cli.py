@@ -55,6 +55,7 @@ from pipeline.jobs import (
     ingest_session,
     prepare_session,
     read_status,
+    read_truth,
     review_path,
     review_session,
     review_sources,
@@ -177,9 +178,11 @@ def print_beyond_paper(summary: pd.DataFrame, predictions: pd.DataFrame,
 
 def print_truth(comparisons: list[TruthComparison]) -> None:
     console.print("How close the learned weights are to the true ones "
-                  "(cosine similarity; weights matter only up to scale):")
+                  "(cosine similarity; weights matter only up to scale), beside the untrained "
+                  "all-ones vector the fits start from:", soft_wrap=True)
     for c in comparisons:
-        console.print(f"  {c.method}: mean {c.mean:.3f}, min {c.min:.3f} over {c.n} participants")
+        console.print(f"  {c.method}: mean {c.mean:.3f}, min {c.min:.3f} over {c.n} participants "
+                      f"(all-ones: mean {c.ones_mean:.3f})", soft_wrap=True)
 
 
 def progress_bars(progress: Progress) -> ProgressFactory:
@@ -367,7 +370,7 @@ def cmd_study_run(args: argparse.Namespace) -> int:
     options = _options(args, study)
     options = StudyOptions(out=args.out, force=args.force, salvage=args.salvage, workers=args.workers,
                            scheduler=args.scheduler, transfer=options.transfer,
-                           study_transfer=options.study_transfer)
+                           study_transfer=options.study_transfer, figures=args.figures)
     with study_progress() as progress:
         display = StudyDisplay(progress)
         result = run_study(study, args.sessions, options, on_cluster=display.cluster,
@@ -413,13 +416,15 @@ def cmd_study_reproduce(args: argparse.Namespace) -> int:
     from pipeline.jobs import reproduce
 
     study = load_study(args.study)
+    truth = read_truth(args.truth) if args.truth else None  # a bad file: refused before any work
     result = reproduce(study, args.data, args.out, config=study_transfer_config(
         study, trials=args.trials, seed=args.seed, adaptive=args.adaptive),
-        protect=(args.truth,) if args.truth else (), workers=args.workers)
+        protect=(args.truth,) if args.truth else (), workers=args.workers, figures=args.figures,
+        truth=truth)
     print_results(result.tables.summary, result.tables.tests, study.actual.n_steps,
                   predictions=result.tables.predictions, hyperparameters=result.tables.hyperparameters)
     if args.truth:
-        print_truth(compare_to_truth(result.tables.weights, args.truth))
+        print_truth(compare_to_truth(result.tables.weights, truth))
     console.print(f"tables written to {result.out}/: "
                   + ", ".join(p.name for p in result.files.values()), soft_wrap=True)
     console.print(f"figures written to {result.out / FIGURES_DIR}/: "

@@ -242,7 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
                            help="output folder (replaced whole: new, empty or made by the pipeline)")
     _transfer_args(reproduce)
     reproduce.add_argument("--truth", type=Path, help="true weights (CSV from `simulate study`) "
-                           "to compare the learned ones with")
+                           "to compare the learned ones with (and to draw in the weights figure)")
+    _figures_arg(reproduce)
     _adaptive_arg(reproduce)
     reproduce.add_argument("--workers", type=WORKERS, default=None,
                            help="worker processes for the participants and the figures (default: one "
@@ -261,6 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
     study_run.add_argument("--scheduler", metavar="tcp://HOST:PORT", type=_scheduler,
                            help="run on this Dask scheduler (`dask scheduler`, `dask worker`) instead of "
                            "a local cluster; OUT and the sessions must be on a filesystem every worker sees")
+    _figures_arg(study_run)
     _adaptive_arg(study_run)
     _format_arg(study_run)
     study_run.set_defaults(func="cmd_study_run", study_from="sessions")
@@ -395,6 +397,13 @@ def build_parser() -> argparse.ArgumentParser:
     _study_arg(correct)
     correct.set_defaults(func="cmd_correct", study_from="session")
     return parser
+
+
+def _figures_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--figures", choices=["report", "paper"], default="report",
+                        help="figure style: report (title and caption in the image, PNG + SVG) or "
+                        "paper (captions in figures/captions.md, PDF + SVG + 300 dpi PNG, "
+                        "colourblind-safe palette)")
 
 
 def _adaptive_arg(parser: argparse.ArgumentParser) -> None:

@@ -12,6 +12,7 @@ from pipeline.jobs.run import (
     TruthComparison,
     compare_to_truth,
     prepare_session,
+    read_truth,
     review_study_tables,
     run_session,
     session_transfer_config,
@@ -48,7 +49,7 @@ __all__ = ["RECORDING_STAGES", "STAGES", "ClusterInfo", "ProgressFactory", "Reco
            "SessionRun", "StatusReport", "StudyOptions", "StudyProgress", "StudyRun", "TaskRecord",
            "TruthComparison", "check_scheduler", "compare_to_truth", "correct_session", "detect_session",
            "ingest_session", "init_study_folder", "load_published_study", "locate_inputs", "output_path",
-           "prepare_session",
-           "read_status", "reproduce", "review_path", "review_session", "review_sources",
+           "prepare_session", "read_status", "read_truth", "reproduce", "review_path", "review_session",
+           "review_sources",
            "review_study_tables", "run_design", "run_session", "run_study", "segment_session",
            "session_transfer_config", "study_review_files", "study_toml_args", "study_transfer_config"]

@@ -96,6 +96,7 @@ class StudyOptions:
     transfer: TransferConfig = field(default_factory=TransferConfig)   # per session
     study_transfer: TransferConfig | None = None   # the study tables' (default: `transfer`), e.g. --adaptive
     memory_limit: str | int | float = "auto"  # per LocalCluster worker: "auto" splits the machine's memory
+    figures: str = "report"  # the study figures' style (report.figures.STYLES)
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,7 @@ class StageOptions:
     salvage: bool
     transfer: TransferConfig
     study_transfer: TransferConfig | None = None
+    figures: str = "report"  # the study figures' style
 
 
 @dataclass(frozen=True)
@@ -446,7 +448,8 @@ def _study_tables(spec: TaskSpec, study: Study, options: StageOptions,
     manifests = dict(spec.manifests)
     write_study_outputs(options.out, [r.participant for r in ok if r.participant],
                         [manifests[str(r.folder)] for r in ok],
-                        config=options.study_transfer or options.transfer, study=study)
+                        config=options.study_transfer or options.transfer, study=study,
+                        figures=options.figures)
     return DONE, f"{len(ok)} of {len(upstream)} sessions with a questionnaire"
 
 
@@ -606,7 +609,7 @@ def run_study(study: Study, sessions_dir: Path, options: StudyOptions, *,
     check_replaceable(options.out / STUDY_DIR, command=STUDY_RUN,
                       inputs=[sessions_dir, study.source, *(p.path for p in plans)])
     stage_options = StageOptions(options.out, options.force, options.salvage, options.transfer,
-                                 options.study_transfer)
+                                 options.study_transfer, options.figures)
     progress = StudyProgress(total=len(specs) + len(known))
     for stage in [*(r.stage for r in known), *(s.stage for s in specs)]:
         progress.stages.setdefault(stage, [0, 0])[1] += 1
