@@ -33,7 +33,8 @@ STUDY_REVIEW_FILE = "study.rrd"
 STUDY_DIR = "study"
 FIGURES_DIR = "figures"  # beside the study tables: OUT/figures/, OUT/study/figures/
 # Tables a participant's transfer writes and a study concatenates; then recomputed over all.
-PARTICIPANT_TABLES = ("ratings", "explanations", "demonstrations", "weights", "predictions")
+PARTICIPANT_TABLES = ("participants", "ratings", "explanations", "demonstrations", "weights",
+                      "predictions")
 SUMMARY_TABLES = ("summary", "tests")
 STUDY_TABLES = PARTICIPANT_TABLES + SUMMARY_TABLES
 # One row per (session, recording, stage) of a study run, in OUT/study/ beside the tables.

@@ -9,6 +9,7 @@ from typing import Any
 
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute  # noqa: F401  (pa.compute)
 import pyarrow.parquet as pq
 
 from pipeline.io.atomic import atomic_files, atomic_path, output_error
@@ -82,6 +83,73 @@ def check_arrow(table: pa.Table, name: str) -> pa.Table:
         raise SchemaViolation(f"table '{name}': {exc}") from exc
 
 
+# Tables whose columns after the declared ones come from the study file (participants.json's
+# "answers"): their Arrow types by kind; every such field says its kind and Qualtrics id.
+ANSWER_TYPES: dict[str, pa.DataType] = {
+    "likert": pa.int64(),
+    "choice": pa.dictionary(pa.int32(), pa.string(), ordered=True),
+    "text": pa.string(),
+}
+
+
+@cache
+def _answer_tables() -> frozenset[str]:
+    return frozenset(path.stem for path in (schema_dir() / "arrow").glob("*.json")
+                     if "answers" in json.loads(path.read_text()))
+
+
+def answer_field(name: str, kind: str, metadata: dict[str, str]) -> pa.Field:
+    """A study-declared column of an answers table: nullable (a question may be skipped)."""
+    return pa.field(name, ANSWER_TYPES[kind], nullable=True, metadata={**metadata, "kind": kind})
+
+
+def check_answers(table: pa.Table, name: str) -> pa.Table:
+    """An answers table (participants) checked: the declared leading columns, then fields of the
+    answer types, each with its kind and Qualtrics id; choices re-encoded to the declared order
+    (a Parquet file keeps only the choices it uses, so concatenated files disagree)."""
+    schema = table_schema(name)
+    head = table.schema.names[:len(schema)]
+    if head != schema.names:
+        raise SchemaViolation(f"table '{name}': columns {table.schema.names}, expected {schema.names} first")
+    fields, columns = list(schema), [table.column(i).cast(f.type) for i, f in enumerate(schema)]
+    for i in range(len(schema), table.num_columns):
+        field, column = table.schema.field(i), table.column(i)
+        meta = {k.decode(): v.decode() for k, v in (field.metadata or {}).items()}
+        kind = meta.get("kind")
+        if kind not in ANSWER_TYPES or "qualtrics_id" not in meta:
+            raise SchemaViolation(f"table '{name}': column '{field.name}' lacks its kind or qualtrics_id")
+        if kind == "choice":
+            choices = json.loads(meta["choices"])
+            values = column.cast(pa.string()) if pa.types.is_dictionary(column.type) else column
+            indices = pa.compute.index_in(values, value_set=pa.array(choices, pa.string()))
+            if indices.null_count != values.null_count:
+                raise SchemaViolation(f"table '{name}': column '{field.name}' holds undeclared choices")
+            column = pa.chunked_array(
+                [pa.DictionaryArray.from_arrays(chunk.cast(pa.int32()), pa.array(choices, pa.string()),
+                                                ordered=True) for chunk in indices.chunks],
+                ANSWER_TYPES["choice"])
+        else:
+            try:
+                column = column.cast(ANSWER_TYPES[kind], safe=True)
+            except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as exc:
+                raise SchemaViolation(f"table '{name}': column '{field.name}': {exc}") from exc
+        fields.append(answer_field(field.name, kind, meta))
+        columns.append(column)
+    for field, column in zip(schema, columns, strict=False):
+        if not field.nullable and column.null_count:
+            raise SchemaViolation(f"table '{name}': column '{field.name}' has "
+                                  f"{column.null_count} null(s) but is not nullable")
+    return pa.Table.from_arrays(columns, schema=pa.schema(fields, metadata=schema.metadata))
+
+
+def _checked(frame: pd.DataFrame | pa.Table, name: str) -> pa.Table:
+    if name in _answer_tables():
+        if not isinstance(frame, pa.Table):
+            raise SchemaViolation(f"table '{name}': expected an Arrow table (its fields carry metadata)")
+        return check_answers(frame, name)
+    return check_arrow(frame, name) if isinstance(frame, pa.Table) else to_arrow(frame, name)
+
+
 class TableWriter:
     """Stream a declared table into a Parquet file batch by batch, in row groups of at least
     `rows_per_group` rows (the last one may be smaller), so a long table is never whole in
@@ -129,21 +197,21 @@ class TableWriter:
             self._writer.close()
 
 
-def write_table(frame: pd.DataFrame, name: str, path: str | Path,
+def write_table(frame: pd.DataFrame | pa.Table, name: str, path: str | Path,
                 *, provenance: dict[str, Any] | None = None) -> Path:
     """Validate and write atomically, with provenance in the Parquet key-value metadata."""
-    table = _with_provenance(to_arrow(frame, name), provenance)
+    table = _with_provenance(_checked(frame, name), provenance)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp)
     return Path(path)
 
 
-def write_tables(folder: str | Path, frames: dict[str, pd.DataFrame],
+def write_tables(folder: str | Path, frames: dict[str, pd.DataFrame | pa.Table],
                  *, provenance: dict[str, Any] | None = None) -> dict[str, Path]:
     """`folder/<name>.parquet` for each table, as a set: all are validated and written to
     temporaries before any is renamed into place (in the order given), so a failure leaves
     the old set."""
-    tables = {name: _with_provenance(to_arrow(frame, name), provenance) for name, frame in frames.items()}
+    tables = {name: _with_provenance(_checked(frame, name), provenance) for name, frame in frames.items()}
     paths = {name: Path(folder) / f"{name}.parquet" for name in tables}
     with atomic_files(list(paths.values())) as temporaries:
         for (name, table), tmp in zip(tables.items(), temporaries, strict=True):

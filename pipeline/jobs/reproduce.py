@@ -10,6 +10,7 @@ from importlib import import_module
 from pathlib import Path
 
 import pandas as pd
+import pyarrow as pa
 
 from pipeline.io import tables as table_io
 from pipeline.io.atomic import staged_directory
@@ -65,7 +66,7 @@ def load_published_study(study: Study, inputs: StudyInputs) -> JoinedStudy:
     return join(study, questionnaire, demos)
 
 
-def write_tables(out_dir: Path, frames: dict[str, pd.DataFrame],
+def write_tables(out_dir: Path, frames: dict[str, pd.DataFrame | pa.Table],
                  record: dict[str, object]) -> dict[str, Path]:
     """Write each table as `out_dir/<name>.parquet`, checked against its contract; as a set:
     a failure leaves the old set (io.tables.write_tables)."""
@@ -74,10 +75,11 @@ def write_tables(out_dir: Path, frames: dict[str, pd.DataFrame],
 
 def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTables,
                        *, record: dict[str, object]) -> dict[str, Path]:
-    """The seven study tables of a join and its transfer (eight with `adaptive`: hyperparameters),
+    """The eight study tables of a join and its transfer (nine with `adaptive`: hyperparameters),
     in STUDY_TABLES order (a session's up-to-date check reads the last one, so it is renamed last)."""
-    frames = {
-        "ratings": joined.ratings, "explanations": joined.explanations,
+    assert joined.answers is not None, "a join read from the questionnaire has its answers"
+    frames: dict[str, pd.DataFrame | pa.Table] = {
+        "participants": joined.answers, "ratings": joined.ratings, "explanations": joined.explanations,
         "demonstrations": joined.demonstrations, "weights": tables.weights,
         "predictions": tables.predictions, "summary": tables.summary, "tests": tables.tests,
     }

@@ -543,8 +543,14 @@ def collect_study_tables(out_dir: Path, participants: list[str],
     """Concatenate the participants' tables and recompute summary and tests over them all."""
     from pipeline.transfer import summarise_predictions
 
-    tables = {name: pd.concat([pd.read_parquet(out_dir / p / f"{name}.parquet") for p in participants],
-                              ignore_index=True) for name in PARTICIPANT_TABLES}
+    tables: dict[str, Any] = {
+        name: pd.concat([pd.read_parquet(out_dir / p / f"{name}.parquet") for p in participants],
+                        ignore_index=True) for name in PARTICIPANT_TABLES if name != "participants"}
+    # Arrow, not pandas: the answers' field metadata (Qualtrics ids, scales) is part of the table;
+    # promote_options: each file's choices are those its participant used (re-encoded on write)
+    tables["participants"] = pa.concat_tables(
+        [pq.read_table(out_dir / p / "participants.parquet") for p in participants],
+        promote_options="permissive")
     tables["summary"], tables["tests"] = summarise_predictions(tables["predictions"], methods)
     # `adaptive` with study.toml's hyperparameters: say so at the study level too
     chosen = [table_file(participant_dir(out_dir, p), "hyperparameters") for p in participants]

@@ -9,17 +9,20 @@ from __future__ import annotations
 
 import codecs
 import csv
+import json
 import re
 from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
+import pyarrow as pa
 
 from pipeline.model.errors import InputError
 from pipeline.model.inputs import open_regular_text
 from pipeline.model.names import check_name
-from pipeline.model.study import Study
+from pipeline.io.tables import answer_field, table_schema
+from pipeline.model.study import AnswerSpec, Study
 
 # Qualtrics' standard columns that identify a person or their device.
 IDENTIFYING_COLUMNS: frozenset[str] = frozenset({
@@ -41,6 +44,7 @@ class Questionnaire:
     ratings: pd.DataFrame
     explanations: pd.DataFrame
     source: Path
+    answers: pa.Table | None = None  # participants.parquet: one row per participant
 
 
 def parse_rating(value: str) -> int | None:
@@ -125,6 +129,7 @@ def read_questionnaire(path: str | Path, study: Study, *,
                 raise InputError(path, "row 3",
                                  'expected the Qualtrics ImportId header row ({"ImportId": ...})')
             _check_unique(path, header)  # the second row (question texts) may repeat
+            _check_declared(path, header, study)
             drop = IDENTIFYING_COLUMNS | set(q.identifying_columns)
             keep = [i for i, name in enumerate(header) if name not in drop]
             question = {header[i]: texts[i] if i < len(texts) else "" for i in keep}
@@ -158,8 +163,14 @@ def read_questionnaire(path: str | Path, study: Study, *,
         if column not in position:
             raise InputError(path, f"column {column}", "explanation column is missing")
 
+    for answer in q.answers:
+        if answer.column not in position:
+            raise InputError(path, f"column {answer.column}", f"answer '{answer.name}' is missing")
+    codes_form = _codes_form(path, study, [row for _, row in rows], position)
+
     lo, hi = q.scale
     found: list[str] = []
+    answers: list[dict[str, object]] = []
     ratings: dict[tuple[str, str, int], dict[str, object]] = {}
     explanations = []
     for line, row in rows:
@@ -192,6 +203,10 @@ def read_questionnaire(path: str | Path, study: Study, *,
                 "participant": participant, "task": task_key, "action_id": action_id,
                 "action": action_name, "physical": None, "mental": None, "familiarity": None})
             record[kind] = rating
+        answers.append({"participant": participant, **{
+            spec.name: _answer(path, f"line {line}, participant {participant}, column {spec.column}",
+                               spec, row[position[spec.column]].strip(), codes_form=codes_form)
+            for spec in q.answers}})
         for column, task_key in q.explanations:
             answer = row[position[column]].strip()
             if answer:
@@ -206,4 +221,93 @@ def read_questionnaire(path: str | Path, study: Study, *,
         ratings_table[column] = ratings_table[column].astype("Int64")
     explanations_table = pd.DataFrame(explanations, columns=[
         "participant", "task", "question_id", "question", "answer"])
-    return Questionnaire(tuple(found), ratings_table, explanations_table, path)
+    schema = participants_schema(study)
+    answers_table = pa.Table.from_pylist(answers, schema=schema) if answers else schema.empty_table()
+    return Questionnaire(tuple(found), ratings_table, explanations_table, path, answers_table)
+
+
+def participants_schema(study: Study) -> pa.Schema:
+    """participants.parquet's schema: the declared leading columns, then one field per
+    `[[questionnaire.answers]]`, its Qualtrics id, kind and scale or choices in the metadata."""
+    base = table_schema("participants")
+    fields = list(base)
+    for spec in study.questionnaire.answers:
+        meta = {"description": spec.description, "qualtrics_id": spec.column}
+        if spec.task is not None:
+            meta["task"] = spec.task
+        if spec.kind == "likert":
+            meta["scale"] = f"{spec.scale[0]}-{spec.scale[1]}"
+            if spec.labels:
+                meta["labels"] = json.dumps({str(k): v for k, v in spec.labels})
+        if spec.kind == "choice":
+            meta["choices"] = json.dumps(list(spec.choices))
+            if spec.codes:
+                meta["codes"] = json.dumps(list(spec.codes))
+        fields.append(answer_field(spec.name, spec.kind, meta))
+    return pa.schema(fields, metadata=base.metadata)
+
+
+def _check_declared(path: Path, header: list[str], study: Study) -> None:
+    """Every export column is declared somewhere in the study file (an undeclared one might
+    identify someone); a rename shows as missing and unexpected columns together, in one line.
+    Only missing columns are left to the checks below, which say what each one held."""
+    q = study.questionnaire
+    required = [q.participant_column, *(c for *_, c in study.rating_columns()),
+                *(c for c, _ in q.explanations), *(a.column for a in q.answers)]
+    declared = {*required, *IDENTIFYING_COLUMNS, *q.identifying_columns, *q.administrative_columns}
+    present = {name for name in header if name}
+    unexpected = [name for name in header if name and name not in declared]
+    missing = list(dict.fromkeys(c for c in required if c not in present))
+    if unexpected:
+        said = f"missing {', '.join(missing)}; " if missing else ""
+        raise InputError(path, "row 1", f"columns do not match the study file's questionnaire "
+                         f"mapping: {said}unexpected {', '.join(unexpected)} (declare each export "
+                         f"column in study.toml: a rating, an explanation, an answer, identifying "
+                         f"or administrative)")
+
+
+def _codes_form(path: Path, study: Study, rows: list[list[str]], position: dict[str, int]) -> bool:
+    """Whether the export writes choices as Qualtrics' numeric codes ("values") instead of
+    their text ("labels"): codes when no choice cell is a declared choice and every one is a
+    number. Codes are read through the study file's `codes`; without them, refused."""
+    choices = [a for a in study.questionnaire.answers if a.kind == "choice"]
+    cells = [(a, row[position[a.column]].strip()) for a in choices for row in rows]
+    cells = [(a, cell) for a, cell in cells if cell]
+    if not cells or any(cell in a.choices for a, cell in cells):
+        return False
+    if not all(_NUMBER.match(cell) for _, cell in cells):
+        return False  # neither form: each bad cell is named as the rows are read
+    for answer in choices:
+        if not answer.codes:
+            raise InputError(path, f"column {answer.column}", "choices written as numeric codes "
+                             "(Qualtrics' \"values\"), but the study file declares no codes for "
+                             f"answer '{answer.name}': expected the export with choice text "
+                             "(\"labels\"), or codes in study.toml")
+    return True
+
+
+def _answer(path: Path, where: str, spec: AnswerSpec, value: str, *,
+            codes_form: bool) -> object:
+    """One answer as its declared type; None when the participant left it empty."""
+    if not value:
+        return None
+    if spec.kind == "text":
+        return value
+    if spec.kind == "likert":
+        lo, hi = spec.scale
+        number = parse_rating(value)
+        if number is None:
+            raise InputError(path, where, f"expected an answer {lo}-{hi}, got '{value}'")
+        if not lo <= number <= hi:
+            raise InputError(path, where, f"answer {number} outside {lo}-{hi}")
+        return number
+    if codes_form:
+        code = int(value.split(".")[0])
+        if code not in spec.codes:
+            raise InputError(path, where, f"code {code} is none of the declared codes "
+                             f"{', '.join(map(str, spec.codes))}")
+        return spec.choices[spec.codes.index(code)]
+    if value not in spec.choices:
+        raise InputError(path, where, f"expected one of {', '.join(repr(c) for c in spec.choices)}, "
+                         f"got '{value}'")
+    return value

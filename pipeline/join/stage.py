@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
 
 from pipeline.join.questionnaire import Questionnaire
 from pipeline.model.errors import InputError
@@ -30,6 +32,7 @@ class JoinedStudy:
     ratings: pd.DataFrame
     explanations: pd.DataFrame
     demonstrations: pd.DataFrame
+    answers: pa.Table | None = None  # participants.parquet (None: not read, e.g. a study's re-transfer)
 
     def participant(self, study: Study, participant: str) -> ParticipantData:
         return ParticipantData(
@@ -75,4 +78,7 @@ def join(study: Study, questionnaire: Questionnaire,
         explanations=questionnaire.explanations[
             questionnaire.explanations.participant.isin(participants)].reset_index(drop=True),
         demonstrations=demos[demos.participant.isin(participants)].reset_index(drop=True),
+        answers=None if questionnaire.answers is None else questionnaire.answers.filter(
+            pc.is_in(questionnaire.answers.column("participant"),
+                     value_set=pa.array(participants, pa.string()))),
     )

@@ -80,6 +80,24 @@ class TaskSpec:
         return None
 
 
+ANSWER_KINDS = ("likert", "choice", "text")
+
+
+@dataclass(frozen=True)
+class AnswerSpec:
+    """One column of participants.parquet: an export column, its stable name and its type."""
+
+    column: str  # the Qualtrics export column id, e.g. Q10_1
+    name: str  # snake_case, e.g. canonical_factor_physical_effort
+    kind: str  # likert | choice | text
+    task: str | None = None
+    description: str = ""
+    scale: tuple[int, int] = (1, 7)  # likert
+    labels: tuple[tuple[int, str], ...] = ()  # likert: the labelled points, e.g. (1, "Not at all")
+    choices: tuple[str, ...] = ()  # choice, in their declared (ordered) order
+    codes: tuple[int, ...] = ()  # choice: Qualtrics' numeric values of `choices`, for a values export
+
+
 @dataclass(frozen=True)
 class QuestionnaireSpec:
     participant_column: str
@@ -87,6 +105,8 @@ class QuestionnaireSpec:
     scale: tuple[int, int] = (1, 7)
     identifying_columns: tuple[str, ...] = ()
     explanations: tuple[tuple[str, str], ...] = ()  # (column, task key)
+    administrative_columns: tuple[str, ...] = ()
+    answers: tuple[AnswerSpec, ...] = ()
 
     def participant_id(self, raw: int) -> str:
         return self.participant_format.format(raw)
@@ -180,6 +200,8 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
         scale=tuple(q.get("scale", [1, 7])),  # type: ignore[arg-type]
         identifying_columns=tuple(q.get("identifying_columns", [])),
         explanations=tuple(explanations),
+        administrative_columns=tuple(q.get("administrative_columns", [])),
+        answers=_parse_answers(q, tasks, tuple(q.get("scale", [1, 7])), path),  # type: ignore[arg-type]
     )
     _check_participant_format(questionnaire.participant_format, path)
     lo, hi = questionnaire.scale
@@ -197,6 +219,55 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
         adaptive=AdaptiveHyperparameters(float(adaptive["temperature"]), float(adaptive["prior_width"]))
         if adaptive else None,
     )
+
+
+def _parse_answers(q: dict[str, Any], tasks: dict[str, TaskSpec], scale: tuple[int, int],
+                   path: str | Path) -> tuple[AnswerSpec, ...]:
+    """`[[questionnaire.answers]]`: unique names and columns, a task's answers named after it,
+    choices with as many distinct codes."""
+    answers: list[AnswerSpec] = []
+    names: set[str] = {"participant"}
+    taken = {q["participant_column"], *q.get("identifying_columns", []),
+             *q.get("administrative_columns", [])}
+    columns: set[str] = set()
+    for i, item in enumerate(q.get("answers", [])):
+        where = f"questionnaire.answers[{i}]"
+        name, column, kind, task = item["name"], item["column"], item["kind"], item.get("task")
+        if name in names:
+            raise InputError(path, f"{where}.name", f"duplicate answer name '{name}'")
+        if column in columns or column in taken:
+            raise InputError(path, f"{where}.column", f"column '{column}' is declared twice")
+        if task is not None:
+            if task not in tasks:
+                raise InputError(path, f"{where}.task", f"unknown task '{task}'")
+            if not name.startswith(f"{task}_"):  # the blocks repeat their questions
+                raise InputError(path, f"{where}.name", f"'{name}' answers task '{task}': expected "
+                                 f"a name starting with '{task}_'")
+        choices = tuple(item.get("choices", ()))
+        codes = tuple(item.get("codes", ()))
+        if kind == "choice":
+            if not choices or len(set(choices)) != len(choices):
+                raise InputError(path, f"{where}.choices", "expected distinct choices")
+            if codes and (len(codes) != len(choices) or len(set(codes)) != len(codes)):
+                raise InputError(path, f"{where}.codes",
+                                 f"expected {len(choices)} distinct codes, one per choice")
+        elif choices or codes:
+            raise InputError(path, f"{where}.choices", f"choices and codes are for kind 'choice', "
+                             f"not '{kind}'")
+        lo, hi = tuple(item.get("scale", scale))
+        if lo >= hi:
+            raise InputError(path, f"{where}.scale", f"expected [low, high] with low < high, got {[lo, hi]}")
+        labels = []
+        for point, label in item.get("labels", {}).items():
+            if not re.fullmatch(r"-?[0-9]+", point) or not lo <= int(point) <= hi:
+                raise InputError(path, f"{where}.labels", f"'{point}' is no point of the scale {lo}-{hi}")
+            labels.append((int(point), label))
+        names.add(name)
+        columns.add(column)
+        answers.append(AnswerSpec(column=column, name=name, kind=kind, task=task,
+                                  description=item.get("description", ""), scale=(lo, hi),
+                                  labels=tuple(sorted(labels)), choices=choices, codes=codes))
+    return tuple(answers)
 
 
 def _check_participant_format(fmt: str, path: str | Path) -> None:

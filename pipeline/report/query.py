@@ -48,7 +48,7 @@ from pipeline.model.errors import InputError, OutputError
 from pipeline.report import exports
 
 STUDY_DIR = "study"
-VIEW_ORDER = ("predictions", "weights", "summary", "tests", "ratings", "explanations",
+VIEW_ORDER = ("predictions", "weights", "summary", "tests", "participants", "ratings", "explanations",
               "demonstrations", "actions", "detections", "status")
 ALLOWED_STATEMENTS = ("SELECT", "EXPLAIN")
 PER_SESSION_STAGES = ("detect", "segment", "transfer")  # provenance stages of `pipeline run`

@@ -13,7 +13,7 @@ from __future__ import annotations
 import csv
 import json
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ from pipeline.io.tables import write_table
 from pipeline.model.errors import InputError
 from pipeline.model.names import RESERVED_RULE, is_reserved
 from pipeline.model.session import Simulated
-from pipeline.model.study import RATING_KINDS, Study, TaskSpec
+from pipeline.model.study import RATING_KINDS, AnswerSpec, Study, TaskSpec
 from pipeline.model.tasks import TaskGraph, build_task_graph
 from pipeline.transfer import FEATURE_NAMES, N_FEATURES, best_actions, state_features, value_iteration
 
@@ -58,6 +58,7 @@ class SyntheticParticipant:
     weights: np.ndarray  # (6,) true preference weights
     ratings: dict[str, np.ndarray]  # task key -> (A, 3) physical, mental, familiarity
     sequences: dict[str, tuple[int, ...]]  # task key -> demonstration
+    answers: dict[str, str] = field(default_factory=dict)  # export column -> cell ([[questionnaire.answers]])
 
 
 def optimal_sequence(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
@@ -95,7 +96,37 @@ def simulate_participant(study: Study, number: int, rng: np.random.Generator,
         graph = build_task_graph(task)
         phi = state_features(graph, ratings[key][:, :2])
         sequences[key] = optimal_sequence(graph, phi, weights, rng=rng)
-    return SyntheticParticipant(participant, number, weights, ratings, sequences)
+    # Drawn last: the ratings, weights and demonstrations are those of a study without answers.
+    answers: dict[str, str] = {}
+    for spec in study.questionnaire.answers:
+        answers[spec.column] = _synthetic_answer(spec, weights, answers, rng)
+    return SyntheticParticipant(participant, number, weights, ratings, sequences, answers)
+
+
+# A factor question is answered Yes more often the more the participant's true weights
+# make of it (FEATURE_NAMES: back/front physical, back/front mental, part, tool).
+_FACTOR_WEIGHTS = {"physical": (0, 2), "mental": (1, 3)}
+
+
+def _synthetic_answer(spec: AnswerSpec, weights: np.ndarray, earlier: dict[str, str],
+                      rng: np.random.Generator) -> str:
+    """A plausible cell of the export for one declared answer, in labels form."""
+    if spec.kind == "likert":
+        lo, hi = spec.scale
+        value = int(rng.integers(max(lo, (lo + hi) // 2), hi + 1))  # the upper half: tasks alike
+        label = dict(spec.labels).get(value)
+        return f"{value} ({label})" if label else str(value)
+    if spec.kind == "choice":
+        if set(spec.choices) == {"No", "Yes"}:
+            used = next((idx for key, idx in _FACTOR_WEIGHTS.items() if key in spec.name), None)
+            p_yes = float(np.mean(weights[list(used)])) if used else 0.5
+            return "Yes" if rng.random() < p_yes else "No"
+        # the last choice ("Other", "More than ...") rarely
+        p = np.array([3.0] * (len(spec.choices) - 1) + [1.0]) if len(spec.choices) > 1 else np.ones(1)
+        return spec.choices[int(rng.choice(len(spec.choices), p=p / p.sum()))]
+    if spec.name.endswith("_other") and not any(cell == "Other" for cell in earlier.values()):
+        return ""  # "Other - Text" is only written when Other was chosen
+    return f"Synthetic answer to {spec.column} ({spec.name.replace('_', ' ')})."
 
 
 def synthetic_participant_rng(seed: int, number: int) -> np.random.Generator:
@@ -128,6 +159,8 @@ def _export_columns(study: Study) -> list[tuple[str, str, str]]:
     for column, task_key in study.questionnaire.explanations:
         columns.append((column, f"Explain why you performed the {task_key} task in this order",
                         f"QID_{column}_TEXT"))
+    for spec in study.questionnaire.answers:
+        columns.append((spec.column, spec.description or spec.name, f"QID_{spec.column}"))
     seen: set[str] = set()
     return [c for c in columns if not (c[0] in seen or seen.add(c[0]))]
 
@@ -143,7 +176,7 @@ def _cell(study: Study, person: SyntheticParticipant, column: str) -> str:
     for explained, task_key in study.questionnaire.explanations:
         if explained == column:
             return f"I preferred this order for the {task_key} task (synthetic)."
-    return ""
+    return person.answers.get(column, "")
 
 
 def write_qualtrics_export(path: Path, study: Study,

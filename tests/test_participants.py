@@ -1,0 +1,157 @@
+"""participants.parquet: every non-identifying questionnaire answer, typed and labelled
+(issue 20, section 1)."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.cli import main
+from pipeline.io.layout import STUDY_TABLES
+from pipeline.join import read_questionnaire
+from pipeline.model.errors import InputError
+from pipeline.simulate.study import simulate_participants, write_qualtrics_export
+
+SURVEY = "survey_data.csv"
+
+
+def export_columns(path) -> list[str]:
+    with open(path, newline="", encoding="utf-8-sig") as handle:
+        return next(csv.reader(handle))
+
+
+def test_every_export_column_is_in_a_table_or_declared_excluded(study, published_results, study_data):
+    """The done-when check: each column of the published export reaches some output table
+    (by its column id: an answer's Qualtrics id in participants' field metadata, a rating's
+    via the study file's mapping in ratings, an explanation's question_id) or the study file
+    declares it identifying or administrative."""
+    out = published_results.results
+    q = study.questionnaire
+    participants = pq.read_schema(out / "participants.parquet")
+    in_participants = {f.metadata[b"qualtrics_id"].decode() for f in participants
+                       if f.metadata and b"qualtrics_id" in f.metadata}
+    ratings = pd.read_parquet(out / "ratings.parquet")
+    in_ratings = {column for task, action, kind, column in study.rating_columns()
+                  if ratings[(ratings.task == task.key) & (ratings.action_id == action.id)][kind].notna().all()
+                  and len(ratings[(ratings.task == task.key) & (ratings.action_id == action.id)]) == 19}
+    in_explanations = set(pd.read_parquet(out / "explanations.parquet").question_id)
+    participant_ids = set(pd.read_parquet(out / "participants.parquet").participant)
+    excluded = set(q.identifying_columns) | set(q.administrative_columns)
+    unaccounted = [c for c in export_columns(study_data / SURVEY)
+                   if c not in in_participants | in_ratings | in_explanations | excluded
+                   and not (c == q.participant_column and len(participant_ids) == 19)]
+    assert unaccounted == []
+    # the answers named in the issue are in the table
+    for column in ("Q2", "Q3", "Q4", "Q5", "Q10_1", "Q10_4", "Q17_1", "Q17_4", "Q20", "Q21"):
+        assert column in in_participants
+
+
+def test_one_row_per_participant_typed_as_declared(study, published_results):
+    path = published_results.results / "participants.parquet"
+    schema = pq.read_schema(path)
+    frame = pd.read_parquet(path)
+    assert len(frame) == 19 and frame.participant.is_unique and frame.participant.iloc[0] == "P04"
+    assert schema.names == ["participant", *(a.name for a in study.questionnaire.answers)]
+    by_name = {a.name: a for a in study.questionnaire.answers}
+    for field in schema:
+        if field.name == "participant":
+            continue
+        answer, meta = by_name[field.name], {k.decode(): v.decode() for k, v in field.metadata.items()}
+        assert meta["qualtrics_id"] == answer.column and meta["kind"] == answer.kind
+        if answer.kind == "likert":
+            assert field.type == pa.int64() and meta["scale"] == "1-7"
+            assert str(frame[field.name].dtype) in {"int64", "Int64", "float64"}
+            values = frame[field.name].dropna()
+            assert values.between(1, 7).all() and len(values)
+        elif answer.kind == "choice":
+            assert pa.types.is_dictionary(field.type) and field.type.ordered
+            assert json.loads(meta["choices"]) == list(answer.choices)
+            dtype = frame[field.name].dtype
+            assert isinstance(dtype, pd.CategoricalDtype) and dtype.ordered
+            assert list(dtype.categories) == list(answer.choices)  # unused choices too
+        else:
+            assert field.type == pa.string()
+    # names carry the task where the blocks repeat a question
+    assert {"canonical_factor_physical_effort", "actual_factor_physical_effort"} <= set(schema.names)
+    p04 = frame.set_index("participant").loc["P04"]
+    assert p04.gender in {"Male", "Female"} and p04.canonical_factor_physical_effort in {"Yes", "No"}
+    # ordered: an analyst can compare experience levels
+    assert (frame.diy_assemblies >= "1-3 assemblies").any()
+
+
+def test_no_identifying_column_or_value_in_any_output(study, published_results, study_data):
+    raw = pd.read_csv(study_data / SURVEY, skiprows=[1, 2], dtype=str)
+    identifying = set(study.questionnaire.identifying_columns)
+    secrets = {v for c in ("IPAddress", "ResponseId") for v in raw[c].dropna()}
+    for path in sorted(published_results.results.glob("*.parquet")):
+        table = pq.read_table(path)
+        ids = {f.metadata.get(b"qualtrics_id", b"").decode() for f in table.schema if f.metadata}
+        assert not (set(table.column_names) | ids) & identifying, path.name
+        text = table.to_pandas().to_csv()
+        assert not any(secret in text for secret in secrets), path.name
+    assert "participants" in STUDY_TABLES
+
+
+def test_simulated_study_reproduced_has_participants(synthetic_results, study):
+    frame = pd.read_parquet(synthetic_results.results / "participants.parquet")
+    assert len(frame) == 6 and list(frame.columns)[1:] == [a.name for a in study.questionnaire.answers]
+    assert isinstance(frame.canonical_factor_mental_effort.dtype, pd.CategoricalDtype)
+    assert frame.task_similarity.notna().all() and frame.gender.notna().all()
+    # seeded: the same seed writes the same answers
+    again = simulate_participants(study, 6, seed=7)
+    assert [p.answers["Q2"] for p in again] == frame.gender.astype(str).tolist()
+
+
+def test_query_selects_participants(published_results, capsys):
+    assert main(["query", "select participant, gender, task_similarity from participants "
+                 "order by participant limit 2", "--out", str(published_results.results)]) == 0
+    printed = capsys.readouterr().out
+    assert "P04" in printed and "gender" in printed
+
+
+@pytest.fixture()
+def export(tmp_path, study):
+    path = tmp_path / "survey.csv"
+    write_qualtrics_export(path, study, simulate_participants(study, 3, seed=0))
+    return path
+
+
+def rewrite(path, change) -> None:
+    rows = list(csv.reader(path.open(newline="")))
+    change(rows)
+    with path.open("w", newline="") as handle:
+        csv.writer(handle).writerows(rows)
+
+
+def test_numeric_codes_are_read_through_the_mapping(study, export, tmp_path):
+    labels = read_questionnaire(export, study).answers
+    choices = {a.column: a for a in study.questionnaire.answers if a.kind == "choice"}
+
+    def to_codes(rows):
+        for k, name in enumerate(rows[0]):
+            if name in choices:
+                for row in rows[3:]:
+                    if row[k]:
+                        row[k] = str(choices[name].codes[choices[name].choices.index(row[k])])
+    rewrite(export, to_codes)
+    codes = read_questionnaire(export, study).answers
+    assert codes.to_pylist() == labels.to_pylist()
+
+
+def test_numeric_codes_without_declared_codes_are_refused(study, export):
+    import dataclasses
+
+    answers = tuple(dataclasses.replace(a, codes=()) if a.column == "Q3" else a
+                    for a in study.questionnaire.answers)
+    bare = dataclasses.replace(study, questionnaire=dataclasses.replace(study.questionnaire,
+                                                                        answers=answers))
+    choices = {a.column: a for a in answers if a.kind == "choice"}
+    rewrite(export, lambda rows: [row.__setitem__(k, "1") for k, name in enumerate(rows[0])
+                                  if name in choices for row in rows[3:]])
+    with pytest.raises(InputError, match="column Q3: choices written as numeric codes"):
+        read_questionnaire(export, bare)
