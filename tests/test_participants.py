@@ -30,15 +30,15 @@ def test_every_export_column_is_in_a_table_or_declared_excluded(study, published
     (by its column id: an answer's Qualtrics id in participants' field metadata, a rating's
     via the study file's mapping in ratings, an explanation's question_id) or the study file
     declares it identifying or administrative."""
-    out = published_results.results
+    out = published_results.out
     q = study.questionnaire
     participants = pq.read_schema(out / "participants.parquet")
     in_participants = {f.metadata[b"qualtrics_id"].decode() for f in participants
                        if f.metadata and b"qualtrics_id" in f.metadata}
     ratings = pd.read_parquet(out / "ratings.parquet")
+    rated = ratings.groupby(["task", "action_id"]).count()  # non-null values per rating kind
     in_ratings = {column for task, action, kind, column in study.rating_columns()
-                  if ratings[(ratings.task == task.key) & (ratings.action_id == action.id)][kind].notna().all()
-                  and len(ratings[(ratings.task == task.key) & (ratings.action_id == action.id)]) == 19}
+                  if rated.loc[(task.key, action.id), kind] == 19}
     in_explanations = set(pd.read_parquet(out / "explanations.parquet").question_id)
     participant_ids = set(pd.read_parquet(out / "participants.parquet").participant)
     excluded = set(q.identifying_columns) | set(q.administrative_columns)
@@ -52,7 +52,7 @@ def test_every_export_column_is_in_a_table_or_declared_excluded(study, published
 
 
 def test_one_row_per_participant_typed_as_declared(study, published_results):
-    path = published_results.results / "participants.parquet"
+    path = published_results.out / "participants.parquet"
     schema = pq.read_schema(path)
     frame = pd.read_parquet(path)
     assert len(frame) == 19 and frame.participant.is_unique and frame.participant.iloc[0] == "P04"
@@ -88,7 +88,7 @@ def test_no_identifying_column_or_value_in_any_output(study, published_results, 
     raw = pd.read_csv(study_data / SURVEY, skiprows=[1, 2], dtype=str)
     identifying = set(study.questionnaire.identifying_columns)
     secrets = {v for c in ("IPAddress", "ResponseId") for v in raw[c].dropna()}
-    for path in sorted(published_results.results.glob("*.parquet")):
+    for path in sorted(published_results.out.glob("*.parquet")):
         table = pq.read_table(path)
         ids = {f.metadata.get(b"qualtrics_id", b"").decode() for f in table.schema if f.metadata}
         assert not (set(table.column_names) | ids) & identifying, path.name
@@ -98,7 +98,7 @@ def test_no_identifying_column_or_value_in_any_output(study, published_results, 
 
 
 def test_simulated_study_reproduced_has_participants(synthetic_results, study):
-    frame = pd.read_parquet(synthetic_results.results / "participants.parquet")
+    frame = pd.read_parquet(synthetic_results.out / "participants.parquet")
     assert len(frame) == 6 and list(frame.columns)[1:] == [a.name for a in study.questionnaire.answers]
     assert isinstance(frame.canonical_factor_mental_effort.dtype, pd.CategoricalDtype)
     assert frame.task_similarity.notna().all() and frame.gender.notna().all()
@@ -109,7 +109,7 @@ def test_simulated_study_reproduced_has_participants(synthetic_results, study):
 
 def test_query_selects_participants(published_results, capsys):
     assert main(["query", "select participant, gender, task_similarity from participants "
-                 "order by participant limit 2", "--out", str(published_results.results)]) == 0
+                 "order by participant limit 2", "--out", str(published_results.out)]) == 0
     printed = capsys.readouterr().out
     assert "P04" in printed and "gender" in printed
 
