@@ -160,6 +160,43 @@ def survey_duplicate_after_q1(rows: list[list[str]]) -> None:
         row.insert(k, ["Q7_1", "Explain", '{"ImportId":"x"}'][n] if n < 3 else "2")
 
 
+def survey_rename(renames: dict[str, str]) -> Callable[[Path], None]:
+    """A re-export whose column ids changed (issue 20)."""
+    def change(rows: list[list[str]]) -> None:
+        rows[0] = [renames.get(name, name) for name in rows[0]]
+    return edit_csv(SURVEY, change)
+
+
+def survey_as_codes(line: int = 0, column: str = "", code: str = "") -> Callable[[Path], None]:
+    """The survey in Qualtrics' numeric-codes form ("values"), through the study file's codes;
+    then `column` of file line `line` set to `code` (issue 20)."""
+    answers = {a.column: a for a in load_study(STUDY_TOML).questionnaire.answers if a.kind == "choice"}
+
+    def change(rows: list[list[str]]) -> None:
+        for k, name in enumerate(rows[0]):
+            for row in rows[3:] if name in answers else ():
+                if row[k]:
+                    row[k] = str(answers[name].codes[answers[name].choices.index(row[k])])
+        if line:
+            rows[line - 1][rows[0].index(column)] = code
+    return edit_csv(SURVEY, change)
+
+
+def study_answer(index: int, **changes: object) -> Callable[[Path], None]:
+    """`[[questionnaire.answers]]` item `index` of the world's study.toml changed (None: key removed)."""
+    def setup(root: Path) -> None:
+        path = root / "study.toml"
+        document = tomllib.loads(path.read_text())
+        item = document["questionnaire"]["answers"][index]
+        for key, value in changes.items():
+            if value is None:
+                item.pop(key, None)
+            else:
+                item[key] = value
+        path.write_text(tomli_w.dumps(document))
+    return setup
+
+
 def survey_as(encoding: str, line: int, column: str, value: str,
               delimiter: str = ",") -> Callable[[Path], None]:
     """The survey written in another encoding or with another separator, one cell changed."""
@@ -1001,6 +1038,37 @@ CASES = [
          "{root}/" + "d" * 220 + "/P01/canonical.mcap", None,
          r"missing: run `\S*pipeline\S* ingest \S+/P01 --out \S*" + "d" * 220 + "` first"),
     # ---- issue 17 cases end
+    # ---------------------------------------------------------------- issue 20: every answer
+    Case("questionnaire-renamed-columns", reproduce(), 2, Q, "row 1",
+         e("columns do not match the study file's questionnaire mapping: missing Q10_1, Q20; "
+           "unexpected Q10_01, similarity_task (declare each export column in study.toml: a rating, "
+           "an explanation, an answer, identifying or administrative)"),
+         survey_rename({"Q10_1": "Q10_01", "Q20": "similarity_task"})),
+    Case("questionnaire-undeclared-column", run_ann(), 2, QS, "row 1",
+         e("columns do not match the study file's questionnaire mapping: unexpected Email (declare each "
+           "export column in study.toml: a rating, an explanation, an answer, identifying or "
+           "administrative)"),
+         survey_rename({"UserLanguage": "Email"})),
+    Case("questionnaire-numeric-codes-unknown-code", reproduce(), 2, Q,
+         "line 4, participant P01, column Q3", e("code 9 is none of the declared codes 1, 2, 3, 4"),
+         survey_as_codes(4, "Q3", "9")),
+    Case("questionnaire-numeric-codes-undeclared", reproduce(), 2, Q, "column Q3",
+         e("choices written as numeric codes (Qualtrics' \"values\"), but the study file declares no "
+           "codes for answer 'diy_assemblies': expected the export with choice text (\"labels\"), or "
+           "codes in study.toml"),
+         steps(survey_as_codes(), study_answer(2, codes=None))),
+    Case("questionnaire-answer-not-a-choice", reproduce(), 2, Q, "line 4, participant P01, column Q3",
+         e("expected one of 'None', '1-3 assemblies', '4-7 assemblies', 'More than 8 assemblies', "
+           "got 'Lots'"), survey_cell(4, "Q3", "Lots")),
+    Case("questionnaire-answer-off-scale", reproduce(), 2, Q, "line 5, participant P02, column Q20",
+         e("answer 9 outside 1-7"), survey_cell(5, "Q20", "9")),
+    Case("questionnaire-answer-missing", reproduce(), 2, Q, "column Q21",
+         e("answer 'preference_similarity' is missing"), survey_drop("Q21")),
+    Case("study-answer-name-without-task", reproduce(), 2, STUDY, "questionnaire.answers[6].name",
+         e("'factor_physical_effort' answers task 'canonical': expected a name starting with "
+           "'canonical_'"), study_answer(6, name="factor_physical_effort")),
+    Case("study-answer-codes-mismatch", reproduce(), 2, STUDY, "questionnaire.answers[2].codes",
+         e("expected 4 distinct codes, one per choice"), study_answer(2, codes=[1, 2])),
     Case("corrections-overlap", stage("segment", "seg"), 2, CORR, "canonical[0].t_end",
          e("after corrections step 3 ('screw long bolt') would start at ") + r"\d+\.\d{3} s, "
          + e("before step 2 ('insert short wire') ends at 11.000 s: steps must not overlap"),

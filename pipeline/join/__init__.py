@@ -13,5 +13,5 @@ from pipeline.join.stage import JoinedStudy, ParticipantData, join
 ALGORITHM_VERSION = 2  # 2: participants.parquet
 
 __all__ = ["ALGORITHM_VERSION", "DEMONSTRATION_COLUMNS", "JoinedStudy", "ParticipantData",
-           "Questionnaire", "join", "participants_schema", "read_published_demonstrations", "read_questionnaire",
-           "read_session_demonstration"]
+           "Questionnaire", "join", "participants_schema", "read_published_demonstrations",
+           "read_questionnaire", "read_session_demonstration"]

@@ -18,10 +18,10 @@ from pathlib import Path
 import pandas as pd
 import pyarrow as pa
 
+from pipeline.io.tables import answer_field, table_schema
 from pipeline.model.errors import InputError
 from pipeline.model.inputs import open_regular_text
 from pipeline.model.names import check_name
-from pipeline.io.tables import answer_field, table_schema
 from pipeline.model.study import AnswerSpec, Study
 
 # Qualtrics' standard columns that identify a person or their device.
