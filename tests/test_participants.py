@@ -12,7 +12,6 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline.cli import main
-from pipeline.io.layout import STUDY_TABLES
 from pipeline.join import read_questionnaire
 from pipeline.model.errors import InputError
 from pipeline.simulate.study import simulate_participants, write_qualtrics_export
@@ -82,19 +81,6 @@ def test_one_row_per_participant_typed_as_declared(study, published_results):
     assert p04.gender in {"Male", "Female"} and p04.canonical_factor_physical_effort in {"Yes", "No"}
     # ordered: an analyst can compare experience levels
     assert (frame.diy_assemblies >= "1-3 assemblies").any()
-
-
-def test_no_identifying_column_or_value_in_any_output(study, published_results, study_data):
-    raw = pd.read_csv(study_data / SURVEY, skiprows=[1, 2], dtype=str)
-    identifying = set(study.questionnaire.identifying_columns)
-    secrets = {v for c in ("IPAddress", "ResponseId") for v in raw[c].dropna()}
-    for path in sorted(published_results.out.glob("*.parquet")):
-        table = pq.read_table(path)
-        ids = {f.metadata.get(b"qualtrics_id", b"").decode() for f in table.schema if f.metadata}
-        assert not (set(table.column_names) | ids) & identifying, path.name
-        text = table.to_pandas().to_csv()
-        assert not any(secret in text for secret in secrets), path.name
-    assert "participants" in STUDY_TABLES
 
 
 def test_simulated_study_reproduced_has_participants(synthetic_results, study):

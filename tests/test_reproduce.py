@@ -15,11 +15,13 @@ from pipeline.io.layout import OUTPUT_MARKER
 from pipeline.io.provenance import sha256_file
 from pipeline.io.tables import read_provenance, table_schema
 from pipeline.jobs.reproduce import reproduce
+from pipeline.join import participants_schema
 from pipeline.model.errors import OutputError
 from pipeline.simulate.study import simulate_study
 from pipeline.transfer.stage import TransferConfig
 
-TABLES = ["ratings", "explanations", "demonstrations", "weights", "predictions", "summary", "tests"]
+TABLES = ["participants", "ratings", "explanations", "demonstrations", "weights", "predictions", "summary",
+          "tests"]
 
 
 @pytest.fixture(scope="module")
@@ -63,12 +65,14 @@ def test_t_tests_agree_with_scipy(published):
         assert row.t == pytest.approx(ref.statistic) and row.p == pytest.approx(ref.pvalue)
 
 
-def test_tables_follow_their_contracts(published, study_data):
+def test_tables_follow_their_contracts(published, study, study_data):
     for name in TABLES:
         path = published.out / f"{name}.parquet"
         schema = pq.read_schema(path)
-        assert schema.names == table_schema(name).names
-        assert [f.type for f in schema] == [f.type for f in table_schema(name)]
+        # participants: the declared leading column, then the study file's answers
+        declared = participants_schema(study) if name == "participants" else table_schema(name)
+        assert schema.names == declared.names
+        assert [f.type for f in schema] == [f.type for f in declared]
         record = read_provenance(path)
         assert record["inputs"]["questionnaire"]["sha256"] == sha256_file(
             study_data / "survey_data.csv")
@@ -85,12 +89,22 @@ def test_analysts_can_query_with_duckdb(published):
     assert rows[0][0] in {"paper", "maxent"} and rows[-1][0] == "random_actions"
 
 
-def test_no_identifying_values_in_any_output(published, study_data):
+def test_no_identifying_values_in_any_output(published, study, study_data):
+    """No identifying value, and no identifying column (by name or as an answer's Qualtrics id
+    in the field metadata), in any table of the output, participants.parquet included."""
     raw = pd.read_csv(study_data / "survey_data.csv", skiprows=[1, 2], dtype=str)
     secrets = {v for c in ("IPAddress", "ResponseId") for v in raw[c].dropna()}
-    for name in TABLES:
-        text = pd.read_parquet(published.out / f"{name}.parquet").to_csv()
-        assert not any(secret in text for secret in secrets), name
+    identifying = set(study.questionnaire.identifying_columns)
+    assert {"IPAddress", "LocationLatitude", "RecipientEmail", "ResponseId"} <= identifying
+    files = sorted(published.out.rglob("*.parquet"))
+    assert {f"{name}.parquet" for name in TABLES} <= {path.name for path in files}
+    for path in files:
+        table = pq.read_table(path)
+        ids = {f.metadata[b"qualtrics_id"].decode() for f in table.schema
+               if f.metadata and b"qualtrics_id" in f.metadata}
+        assert not (set(table.column_names) | ids) & identifying, path.name
+        text = table.to_pandas().to_csv()
+        assert not any(secret in text for secret in secrets), path.name
 
 
 def test_same_inputs_same_outputs(published, study, study_data, tmp_path):
@@ -181,7 +195,9 @@ def test_cli_missing_participant_column(synthetic, tmp_path, capsys):
     path.write_text(path.read_text().replace("Q1,", "Q1x,", 1))
     err = cli_error(capsys, "study", "reproduce", "--data", str(synthetic), "--out",
                     str(tmp_path / "out"))
-    assert "survey_data.csv: column Q1: participant id column" in err
+    # a renamed column: the one line names the missing and the unexpected one (issue 20)
+    assert "survey_data.csv: row 1: columns do not match the study file's questionnaire mapping: " \
+        "missing Q1; unexpected Q1x" in err
 
 
 def test_cli_malformed_study(synthetic, tmp_path, capsys):
