@@ -26,8 +26,8 @@ from pipeline.jobs.reproduce import write_tables
 from pipeline.model.errors import InputError
 from pipeline.report import query
 
-STUDY_TABLES = ("ratings", "explanations", "demonstrations", "weights", "predictions", "summary",
-                "tests")
+STUDY_TABLES = ("participants", "ratings", "explanations", "demonstrations", "weights", "predictions",
+                "summary", "tests")
 PER_PARTICIPANT = ("ratings", "explanations", "demonstrations", "weights", "predictions")
 
 
@@ -93,8 +93,9 @@ def test_views_come_from_the_study_folder_and_the_participant_folders(study_run_
     assert found.study_dir == study_run_layout / "study"
     assert [p.name for p in found.participant_dirs] == [f"P0{i}" for i in range(1, 7)]
     assert found.other_studies == (study_run_layout / "example-study-results",)
-    assert [v.name for v in found.views] == ["predictions", "weights", "summary", "tests", "ratings",
-                                              "explanations", "demonstrations", "actions", "detections"]
+    assert [v.name for v in found.views] == ["predictions", "weights", "summary", "tests", "participants",
+                                              "ratings", "explanations", "demonstrations", "actions",
+                                              "detections"]
     for name in STUDY_TABLES:
         assert found.view(name).files == (study_run_layout / "study" / f"{name}.parquet",)
     assert len(found.view("actions").files) == 12 and found.view("actions").source == "participant folders"

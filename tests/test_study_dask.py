@@ -40,7 +40,8 @@ from tests.video_fixtures import garbage
 
 ROOT = Path(__file__).resolve().parents[1]
 GOOD = ("P01", "P02", "P03")
-TABLES = ("ratings", "explanations", "demonstrations", "weights", "predictions", "summary", "tests")
+TABLES = ("participants", "ratings", "explanations", "demonstrations", "weights", "predictions", "summary",
+          "tests")
 LOOPBACK = ("127.0.0.1", "::1")
 
 
