@@ -141,3 +141,60 @@ def test_numeric_codes_without_declared_codes_are_refused(study, export):
                                   if name in choices for row in rows[3:]])
     with pytest.raises(InputError, match="column Q3: choices written as numeric codes"):
         read_questionnaire(export, bare)
+
+
+def test_pipeline_run_and_study_run_write_participants(study, tmp_path):
+    """Per session (`pipeline run`: OUT/<P>/participants.parquet, that participant's row) and
+    at study level (`study run`: OUT/study/, everyone's rows, still typed and labelled)."""
+    from pipeline.simulate.study import simulate_study
+    from tests.helpers import run_cli
+
+    people = simulate_study(study, tmp_path / "data", 3, seed=4)
+    for person in people[:2]:
+        folder = tmp_path / "sessions" / person.participant
+        folder.mkdir(parents=True)
+        for task in ("canonical", "actual"):
+            rows = "".join(f"{k + 1},{a}\n" for k, a in enumerate(person.sequences[task]))
+            (folder / f"{task}.csv").write_text("step,action\n" + rows)
+        (folder / "session.toml").write_text(
+            f'participant = "{person.participant}"\nquestionnaire = "../../data/{SURVEY}"\n'
+            '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
+            '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    out = tmp_path / "out"
+    run_cli("run", tmp_path / "sessions" / "P01", "--out", out, "--trials", "2")
+    one = pq.read_table(out / "P01" / "participants.parquet")
+    assert one.column("participant").to_pylist() == ["P01"]
+    assert one.schema.field("gender").metadata[b"qualtrics_id"] == b"Q2"
+    run_cli("study", "run", tmp_path / "sessions", "--out", out, "--trials", "2")
+    path = out / "study" / "participants.parquet"
+    frame = pd.read_parquet(path)
+    assert frame.participant.tolist() == ["P01", "P02"]
+    assert frame.gender.astype(str).tolist() == [p.answers["Q2"] for p in people[:2]]
+    for answer in study.questionnaire.answers:
+        field = pq.read_schema(path).field(answer.name)
+        assert field.metadata[b"qualtrics_id"].decode() == answer.column
+        if answer.kind == "choice":  # each session's file kept only its choices; re-encoded whole
+            assert list(frame[answer.name].dtype.categories) == list(answer.choices)
+            assert frame[answer.name].dtype.ordered
+
+
+def test_the_writer_enforces_the_answer_contract(study, export, tmp_path):
+    """write_table checks an answers table as it checks the others: the declared leading column,
+    each answer field's kind and Qualtrics id, choices only from the declared ones."""
+    from pipeline.io.tables import SchemaViolation, write_table
+
+    table = read_questionnaire(export, study).answers
+    write_table(table, "participants", tmp_path / "ok.parquet")
+    assert pq.read_schema(tmp_path / "ok.parquet").field("gender").type.ordered
+    bare = table.schema.field("gender").with_metadata({"description": "no id"})
+    with pytest.raises(SchemaViolation, match="'gender' lacks its kind or qualtrics_id"):
+        write_table(table.set_column(1, bare, table.column("gender")), "participants", tmp_path / "x.parquet")
+    odd = pa.array(["Robot"] * table.num_rows, pa.string())
+    with pytest.raises(SchemaViolation, match="'gender' holds undeclared choices"):
+        write_table(table.set_column(1, table.schema.field("gender").with_type(pa.string()), odd),
+                    "participants", tmp_path / "x.parquet")
+    with pytest.raises(SchemaViolation, match="expected an Arrow table"):
+        write_table(table.to_pandas(), "participants", tmp_path / "x.parquet")
+    with pytest.raises(SchemaViolation, match="expected \\['participant'\\] first"):
+        write_table(table.drop_columns(["participant"]), "participants", tmp_path / "x.parquet")
+    assert not (tmp_path / "x.parquet").exists()
