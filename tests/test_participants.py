@@ -93,11 +93,20 @@ def test_simulated_study_reproduced_has_participants(synthetic_results, study):
     assert [p.answers["Q2"] for p in again] == frame.gender.astype(str).tolist()
 
 
-def test_query_selects_participants(published_results, capsys):
-    assert main(["query", "select participant, gender, task_similarity from participants "
-                 "order by participant limit 2", "--out", str(published_results.out)]) == 0
+def test_query_selects_participants(published_results, capsys, tmp_path):
+    out = str(published_results.out)
+    assert main(["query", "select * from participants", "--out", out]) == 0
     printed = capsys.readouterr().out
-    assert "P04" in printed and "gender" in printed
+    assert "19 rows" in printed  # 23 columns squeezed into the terminal; every value in the CSV
+    assert main(["query", "select * from participants", "--out", out,
+                 "--csv", str(tmp_path / "p.csv")]) == 0
+    exported = pd.read_csv(tmp_path / "p.csv")
+    assert len(exported) == 19 and list(exported.columns) == pq.read_schema(
+        published_results.out / "participants.parquet").names
+    assert main(["query", "select gender, count(*) as n from participants group by gender "
+                 "order by gender", "--out", out, "--csv", str(tmp_path / "g.csv")]) == 0
+    counts = pd.read_csv(tmp_path / "g.csv").set_index("gender").n
+    assert counts.to_dict() == {"Female": 7, "Male": 12}  # the README's 12 M / 7 F
 
 
 @pytest.fixture()
