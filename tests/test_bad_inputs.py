@@ -1052,6 +1052,10 @@ CASES = [
     Case("questionnaire-numeric-codes-unknown-code", reproduce(), 2, Q,
          "line 4, participant P01, column Q3", e("code 9 is none of the declared codes 1, 2, 3, 4"),
          survey_as_codes(4, "Q3", "9")),
+    Case("questionnaire-numeric-codes-not-a-code", reproduce(), 2, Q,
+         "line 4, participant P01, column Q3",
+         e("expected a numeric code (1, 2, 3, 4: the export writes choices as codes), got 'Lots'"),
+         survey_as_codes(4, "Q3", "Lots")),
     Case("questionnaire-numeric-codes-undeclared", reproduce(), 2, Q, "column Q3",
          e("choices written as numeric codes (Qualtrics' \"values\"), but the study file declares no "
            "codes for answer 'diy_assemblies': expected the export with choice text (\"labels\"), or "

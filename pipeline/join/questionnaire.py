@@ -268,15 +268,13 @@ def _check_declared(path: Path, header: list[str], study: Study) -> None:
 
 def _codes_form(path: Path, study: Study, rows: list[list[str]], position: dict[str, int]) -> bool:
     """Whether the export writes choices as Qualtrics' numeric codes ("values") instead of
-    their text ("labels"): codes when no choice cell is a declared choice and every one is a
-    number. Codes are read through the study file's `codes`; without them, refused."""
+    their text ("labels"): codes when no choice cell is a declared choice and some are numbers
+    (another cell, perhaps another participant's, is named as its row is read). Codes are read
+    through the study file's `codes`; without them, refused."""
     choices = [a for a in study.questionnaire.answers if a.kind == "choice"]
     cells = [(a, row[position[a.column]].strip()) for a in choices for row in rows]
-    cells = [(a, cell) for a, cell in cells if cell]
-    if not cells or any(cell in a.choices for a, cell in cells):
+    if any(cell in a.choices for a, cell in cells) or not any(_NUMBER.match(c) for _, c in cells):
         return False
-    if not all(_NUMBER.match(cell) for _, cell in cells):
-        return False  # neither form: each bad cell is named as the rows are read
     for answer in choices:
         if not answer.codes:
             raise InputError(path, f"column {answer.column}", "choices written as numeric codes "
@@ -302,7 +300,10 @@ def _answer(path: Path, where: str, spec: AnswerSpec, value: str, *,
             raise InputError(path, where, f"answer {number} outside {lo}-{hi}")
         return number
     if codes_form:
-        code = int(value.split(".")[0])
+        if not _NUMBER.match(value):
+            raise InputError(path, where, f"expected a numeric code ({', '.join(map(str, spec.codes))}: "
+                             f"the export writes choices as codes), got '{value}'")
+        code = int(value.strip().split(".")[0])
         if code not in spec.codes:
             raise InputError(path, where, f"code {code} is none of the declared codes "
                              f"{', '.join(map(str, spec.codes))}")
