@@ -379,7 +379,7 @@ def test_disk_full_is_one_line_and_leaves_the_old_output(data, tmp_path, capsys,
 
     def fills_up(table, where, *args, **kwargs):
         calls.append(where)
-        if len(calls) == 4:
+        if len(calls) == 5:  # participants, ratings, explanations, demonstrations, weights
             raise OSError(errno.ENOSPC, "Error writing bytes to file. Detail: [errno 28] No space left "
                           "on device")
         return real(table, where, *args, **kwargs)
