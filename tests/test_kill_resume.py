@@ -44,7 +44,7 @@ MATRIX = [
     *(Point("run", "commit", label) for label in (
         "canonical.mcap#1", "canonical.detect.json", "canonical.mcap#2", "canonical.detections.parquet",
         "canonical.mcap#3", "canonical.quality.json", "canonical.actions.parquet", "features.parquet",
-        "ratings.parquet",
+        "participants.parquet", "ratings.parquet",
         "explanations.parquet", "demonstrations.parquet", "weights.parquet", "predictions.parquet",
         "summary.parquet", "tests.parquet", "review.rrd")),
     # study run: inside a session, then the study folder (its tables, study.rrd, the swap)
