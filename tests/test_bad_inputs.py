@@ -1071,6 +1071,9 @@ CASES = [
     Case("study-answer-name-without-task", reproduce(), 2, STUDY, "questionnaire.answers[6].name",
          e("'factor_physical_effort' answers task 'canonical': expected a name starting with "
            "'canonical_'"), study_answer(6, name="factor_physical_effort")),
+    Case("study-answer-identifying-column", reproduce(), 2, STUDY, "questionnaire.answers[1].column",
+         e("column 'RecipientEmail' is already the participant column, identifying or administrative"),
+         study_answer(1, column="RecipientEmail")),
     Case("study-answer-codes-mismatch", reproduce(), 2, STUDY, "questionnaire.answers[2].codes",
          e("expected 4 distinct codes, one per choice"), study_answer(2, codes=[1, 2])),
     Case("corrections-overlap", stage("segment", "seg"), 2, CORR, "canonical[0].t_end",

@@ -235,7 +235,10 @@ def _parse_answers(q: dict[str, Any], tasks: dict[str, TaskSpec], scale: tuple[i
         name, column, kind, task = item["name"], item["column"], item["kind"], item.get("task")
         if name in names:
             raise InputError(path, f"{where}.name", f"duplicate answer name '{name}'")
-        if column in columns or column in taken:
+        if column in taken:  # an identifying column never becomes an answer
+            raise InputError(path, f"{where}.column", f"column '{column}' is already the participant "
+                             "column, identifying or administrative")
+        if column in columns:
             raise InputError(path, f"{where}.column", f"column '{column}' is declared twice")
         if task is not None:
             if task not in tasks:
