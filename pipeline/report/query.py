@@ -61,7 +61,7 @@ if TYPE_CHECKING:
 # than what is shown, or a table has dictionary columns: a query costs what DuckDB costs.
 
 STUDY_DIR = "study"
-VIEW_ORDER = ("predictions", "weights", "summary", "tests", "ratings", "explanations",
+VIEW_ORDER = ("predictions", "weights", "summary", "tests", "participants", "ratings", "explanations",
               "demonstrations", "actions", "detections", "status")
 # What runs: DuckDB's SELECT type covers WITH, DESCRIBE, SUMMARIZE, SHOW, VALUES, UNPIVOT and
 # FROM-first queries; PIVOT is a MULTI statement (checked in `read_only`); EXPLAIN of either.
