@@ -214,6 +214,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim_study.add_argument("--video", action="store_true",
                            help="also render every participant's session (videos + manifest) "
                            "under OUT/sessions/")
+    sim_study.add_argument("--population", choices=["published", "optimal"], default="published",
+                           help="published: fitted to the 2022 study (noisy choosers, "
+                           "docs/simulated-population.md); optimal: optimal demonstrators")
     sim_study.add_argument("--profile", choices=["default", "hard"], default="default")
     sim_study.add_argument("--width", type=WIDTH, default=1280)
     sim_study.add_argument("--height", type=HEIGHT, default=720)
@@ -727,7 +730,7 @@ def cmd_simulate_study(args: argparse.Namespace) -> int:
                  if args.video else None)
     with new_progress() as progress:
         participants = simulate_study(study, args.out, args.participants, seed=args.seed, video=simulated,
-                                      progress=progress_bars(progress))
+                                      progress=progress_bars(progress), population=args.population)
     console.print(f"simulated {len(participants)} participants (seed {args.seed}) into {args.out}/")
     if args.video:
         for person in participants:

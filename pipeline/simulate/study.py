@@ -1,8 +1,10 @@
 """Synthetic participants with known weights, written in the published formats.
 
-Each participant gets random 1-7 ratings and preference weights; their
-demonstrations are the optimal (greedy) policy of those weights on both tasks,
-ties broken by the seeded generator. The files match the authors' release so
+Each participant gets random 1-7 ratings and preference weights from a
+population (population.py): `optimal` (weights U[0.2, 1)^6, demonstrations the
+greedy policy of those weights on both tasks, ties broken by the seeded
+generator) or `published` (fitted to the 2022 study: Dirichlet weights and a
+Boltzmann chooser with a log-normal temperature per participant). The files match the authors' release so
 `study reproduce` reads them unchanged: a Qualtrics legacy export (with
 placeholder identifying columns, which the reader must drop) and the
 published demonstration layout.
@@ -27,10 +29,14 @@ from pipeline.model.names import RESERVED_RULE, is_reserved
 from pipeline.model.session import Simulated
 from pipeline.model.study import RATING_KINDS, Study, TaskSpec
 from pipeline.model.tasks import TaskGraph, build_task_graph
+from pipeline.simulate.population import FittedPopulation, boltzmann_sequence, load_population
 from pipeline.transfer import FEATURE_NAMES, N_FEATURES, best_actions, state_features, value_iteration
 
 ProgressFactory = Callable[[str], Callable[[int, int | None], None]]
-WEIGHT_LOW = 0.2  # synthetic weights are drawn from U[WEIGHT_LOW, 1)
+WEIGHT_LOW = 0.2  # `optimal` synthetic weights are drawn from U[WEIGHT_LOW, 1)
+# The API's default stays `optimal` (tests and the bundled example assert its outputs); the
+# CLI's default is `published`.
+API_POPULATION = "optimal"
 END_LABELS = {"effort": ("No effort at all", "A lot of effort"),
               "familiarity": ("Not at all familiar", "Highly familiar")}
 # Qualtrics' standard leading columns; the identifying ones get placeholder values.
@@ -58,6 +64,7 @@ class SyntheticParticipant:
     weights: np.ndarray  # (6,) true preference weights
     ratings: dict[str, np.ndarray]  # task key -> (A, 3) physical, mental, familiarity
     sequences: dict[str, tuple[int, ...]]  # task key -> demonstration
+    temperature: float = 0.0  # Boltzmann temperature of the demonstrations; 0: optimal
 
 
 def optimal_sequence(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
@@ -75,16 +82,31 @@ def optimal_sequence(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
     return tuple(sequence)
 
 
+def resolve_population(population: str | FittedPopulation | None) -> FittedPopulation | None:
+    """None for `optimal`, else the fitted population (by name, or as given)."""
+    population = API_POPULATION if population is None else population
+    if isinstance(population, FittedPopulation):
+        return population
+    return None if population == "optimal" else load_population(population)
+
+
 def simulate_participant(study: Study, number: int, rng: np.random.Generator,
-                         *, weights: np.ndarray | None = None) -> SyntheticParticipant:
-    """One participant: ratings, weights and optimal demonstrations of both tasks."""
+                         *, weights: np.ndarray | None = None,
+                         population: str | FittedPopulation | None = None) -> SyntheticParticipant:
+    """One participant: ratings, weights and demonstrations of both tasks (optimal ones, or
+    Boltzmann-noisy ones with a fitted population)."""
+    fitted = resolve_population(population)
     participant = study.questionnaire.participant_id(number)
     if is_reserved(participant):  # it names a session, then OUT/<participant>/
         raise InputError(study.source, "questionnaire.participant_format",
                          f"{study.questionnaire.participant_format!r} makes {participant!r} of User ID "
                          f"{number}: expected {RESERVED_RULE}")
     lo, hi = study.questionnaire.scale
-    if weights is None:
+    temperature = 0.0
+    if fitted is not None:
+        drawn, temperature = fitted.draw(rng)
+        weights = drawn if weights is None else weights
+    elif weights is None:
         # Every feature carries some weight (none exactly 0): U[0.2, 1)^6.
         weights = WEIGHT_LOW + (1.0 - WEIGHT_LOW) * rng.random(N_FEATURES)
     weights = np.asarray(weights, dtype=float)
@@ -94,8 +116,9 @@ def simulate_participant(study: Study, number: int, rng: np.random.Generator,
         ratings[key] = rng.integers(lo, hi + 1, size=(task.n_actions, 3))
         graph = build_task_graph(task)
         phi = state_features(graph, ratings[key][:, :2])
-        sequences[key] = optimal_sequence(graph, phi, weights, rng=rng)
-    return SyntheticParticipant(participant, number, weights, ratings, sequences)
+        sequences[key] = (optimal_sequence(graph, phi, weights, rng=rng) if fitted is None
+                          else boltzmann_sequence(graph, phi, weights, temperature, rng=rng))
+    return SyntheticParticipant(participant, number, weights, ratings, sequences, temperature)
 
 
 def synthetic_participant_rng(seed: int, number: int) -> np.random.Generator:
@@ -103,8 +126,11 @@ def synthetic_participant_rng(seed: int, number: int) -> np.random.Generator:
     return np.random.default_rng([seed, number])
 
 
-def simulate_participants(study: Study, n: int, seed: int) -> list[SyntheticParticipant]:
-    return [simulate_participant(study, number, synthetic_participant_rng(seed, number))
+def simulate_participants(study: Study, n: int, seed: int, *,
+                          population: str | FittedPopulation | None = None) -> list[SyntheticParticipant]:
+    fitted = resolve_population(population) or "optimal"  # loaded once for all of them
+    return [simulate_participant(study, number, synthetic_participant_rng(seed, number),
+                                 population=fitted)
             for number in range(1, n + 1)]
 
 
@@ -189,11 +215,12 @@ def truth_table(participants: Sequence[SyntheticParticipant]) -> pd.DataFrame:
 
 def simulate_study(study: Study, out_dir: str | Path, n_participants: int,
                    *, seed: int, video: Simulated | None = None,
-                   progress: ProgressFactory | None = None) -> list[SyntheticParticipant]:
+                   progress: ProgressFactory | None = None,
+                   population: str | FittedPopulation | None = None) -> list[SyntheticParticipant]:
     """Write a synthetic study in the published layout, plus the true weights; with `video`,
     every participant's session too (OUT/sessions/<P>/). The folder is replaced whole, when it
     is new, empty or made by the pipeline (pipeline/io/outputs.py)."""
-    participants = simulate_participants(study, n_participants, seed)
+    participants = simulate_participants(study, n_participants, seed, population=population)
     with staged_directory(out_dir, command="simulate study", inputs=[study.source]) as staging:
         write_qualtrics_export(staging / QUESTIONNAIRE_FILE, study, participants)
         for key, name in DEMO_FILES.items():
