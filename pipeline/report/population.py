@@ -41,7 +41,8 @@ def accuracy_matrix(study: Study, people: Sequence[ParticipantData],
                     config: TransferConfig) -> dict[str, np.ndarray]:
     """method -> (participants, T) per-step accuracy."""
     results = [transfer_participant(study, d, config) for d in people]
-    return {m: np.stack([r.predictions[m].accuracy for r in results]) for m in METHODS}
+    return {m: np.stack([r.predictions[m].accuracy for r in results]) for m in METHODS
+            if m in results[0].predictions}
 
 
 def simulated_study(study: Study, n: int, seed: int, population: FittedPopulation,

@@ -21,8 +21,9 @@ log sigma). Each participant's weights are marginalised by importance sampling w
 from the flat Dirichlet(1) (`draws`, (K, 6)) shared by every participant and every theta
 (common random numbers: the objective is smooth in theta), and tau by quadrature on a log
 grid (`TAU_GRID`, (J,)); the importance weights are self-normalised, so the estimate is a
-weighted mean over the draws and a concentrated alpha cannot exceed the best draw. `demo_log_likelihoods` gives the (N, K, J) array of
-log P(demos_i | w_k, tau_j) the objective sums over; it is computed once.
+weighted mean over the draws and a concentrated alpha cannot exceed the best draw.
+`demo_log_likelihoods` gives the (N, K, J) array of log P(demos_i | w_k, tau_j) the
+objective sums over; it is computed once.
 
     python -m pipeline.simulate.population --data ../shared/study-2022 \
         --out pipeline/simulate/populations/published.json
@@ -62,7 +63,13 @@ class FittedPopulation:
     alpha: np.ndarray  # (6,)
     mu: float
     sigma: float
+    canonical_offset: float = 0.0  # log tau on the canonical task minus log tau on the actual one
+    progress_slope: float = 0.0  # log tau at step t is log tau + slope * (1/2 - t / T)
     name: str = "published"
+
+    def temperatures(self, temperature: float) -> dict[str, float]:
+        """Task role -> the participant's temperature on it."""
+        return {"canonical": temperature * float(np.exp(self.canonical_offset)), "actual": temperature}
 
     def draw(self, rng: np.random.Generator) -> tuple[np.ndarray, float]:
         """(6,) weights and a temperature."""
@@ -72,7 +79,8 @@ class FittedPopulation:
     def as_dict(self) -> dict[str, object]:
         return {"model": "w ~ Dirichlet(alpha); log tau ~ Normal(mu, sigma); Boltzmann(Q / tau)",
                 "alpha": [float(a) for a in self.alpha], "mu": float(self.mu),
-                "sigma": float(self.sigma)}
+                "sigma": float(self.sigma), "canonical_offset": float(self.canonical_offset),
+                "progress_slope": float(self.progress_slope)}
 
 
 def load_population(name: str = DEFAULT_POPULATION, *, path: Path | None = None) -> FittedPopulation:
@@ -81,7 +89,9 @@ def load_population(name: str = DEFAULT_POPULATION, *, path: Path | None = None)
     alpha = np.asarray(document["alpha"], dtype=float)
     if alpha.shape != (N_FEATURES,) or not np.all(alpha > 0) or not document["sigma"] >= 0:
         raise ValueError(f"{name}: expected alpha ({N_FEATURES},) > 0 and sigma >= 0")
-    return FittedPopulation(alpha, float(document["mu"]), float(document["sigma"]), name)
+    return FittedPopulation(alpha, float(document["mu"]), float(document["sigma"]),
+                            float(document.get("canonical_offset", 0.0)),
+                            float(document.get("progress_slope", 0.0)), name)
 
 
 def boltzmann_policy(q: np.ndarray, temperature: float) -> np.ndarray:
@@ -97,15 +107,17 @@ def boltzmann_policy(q: np.ndarray, temperature: float) -> np.ndarray:
 
 
 def boltzmann_sequence(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray, temperature: float,
-                       *, rng: np.random.Generator) -> tuple[int, ...]:
-    """A demonstration: from the start, each action drawn from the Boltzmann policy of Q."""
+                       *, rng: np.random.Generator, progress_slope: float = 0.0) -> tuple[int, ...]:
+    """A demonstration: from the start, each action drawn from the Boltzmann policy of Q, at
+    temperature * exp(progress_slope * (1/2 - t / T)) on step t."""
     reward = phi @ weights
     values = value_iteration(graph, reward)
     state, sequence = 0, []
-    for _ in range(graph.n_steps):
+    for step in range(graph.n_steps):
+        tau = temperature * float(np.exp(progress_slope * (0.5 - step / graph.n_steps)))
         succ = graph.successor[state]
         q = np.where(succ >= 0, reward[state] + values[np.where(succ >= 0, succ, 0)], -np.inf)
-        action = int(rng.choice(len(q), p=boltzmann_policy(q, temperature)))
+        action = int(rng.choice(len(q), p=boltzmann_policy(q, tau)))
         sequence.append(action)
         state = int(succ[action])
     return tuple(sequence)
@@ -229,6 +241,7 @@ def folds(n: int, *, size: int = 4, seed: int = 0) -> list[np.ndarray]:
 
 
 def _published_inputs(data: Path, study_path: Path | None):
+    """The study, its task graphs, its participants' data and (phi, phi, demo, demo) of each."""
     from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE
     from pipeline.join import join, read_published_demonstrations, read_questionnaire
     from pipeline.model.study import load_study
@@ -242,9 +255,52 @@ def _published_inputs(data: Path, study_path: Path | None):
         for key, task in (("canonical", study.canonical), ("actual", study.actual))])
     graphs = (build_task_graph(study.canonical), build_task_graph(study.actual))
     people = [joined.participant(study, p) for p in joined.participants]
-    return graphs, [(state_features(graphs[0], d.canonical_ratings),
+    return study, graphs, people, [(state_features(graphs[0], d.canonical_ratings),
                      state_features(graphs[1], d.actual_ratings),
                      d.canonical_sequence, d.actual_sequence) for d in people]
+
+
+CALIBRATION_GRID = {"concentration": (1.0, 2.0, 4.0), "mu": (-10.0, -9.0, -8.5),
+                    "canonical_offset": (5.5, 7.0, 8.5)}
+CALIBRATION_SIGMA = 1.5
+CALIBRATED = ("paper", "random_weights", "random_actions")
+
+
+def calibrate(study, published, shape: FittedPopulation, *, studies: int = 2,
+              trials: int = 20) -> tuple[FittedPopulation, float]:
+    """Stage 2: alpha's shape from the likelihood fit, its concentration and the temperatures
+    (mu, the canonical task's offset; sigma held) by matching the mean accuracies of CALIBRATED
+    on `studies` simulated studies per grid point (seeds 1000..) to the published ones, in units
+    of their SE over participants. Returns the best population and its squared error."""
+    from pipeline.join import ParticipantData
+    from pipeline.simulate.study import simulate_participants
+    from pipeline.transfer.stage import TransferConfig, transfer_participant
+
+    config = TransferConfig(methods=("paper",), oracle=False, trials=trials)
+
+    def means(people) -> tuple[np.ndarray, np.ndarray]:
+        results = [transfer_participant(study, d, config) for d in people]
+        per = np.array([[r.predictions[m].mean_accuracy for m in CALIBRATED] for r in results])
+        return per.mean(axis=0), per.std(axis=0, ddof=1) / np.sqrt(len(per))
+
+    target, se = means(published)
+    best: tuple[float, FittedPopulation] | None = None
+    for c in CALIBRATION_GRID["concentration"]:
+        for mu in CALIBRATION_GRID["mu"]:
+            for offset in CALIBRATION_GRID["canonical_offset"]:
+                candidate = FittedPopulation(shape.alpha * c, mu, CALIBRATION_SIGMA, offset)
+                sims = [means([ParticipantData(p.participant, p.ratings[study.canonical_task][:, :2],
+                                               p.ratings[study.actual_task][:, :2],
+                                               p.sequences[study.canonical_task],
+                                               p.sequences[study.actual_task])
+                               for p in simulate_participants(study, len(published), 1000 + s,
+                                                              population=candidate)])[0]
+                        for s in range(studies)]
+                error = float(np.sum(((np.mean(sims, axis=0) - target) / se) ** 2))
+                if best is None or error < best[0]:
+                    best = (error, candidate)
+    assert best is not None
+    return best[1], best[0]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -256,7 +312,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--draws", type=int, default=4000, help="weight samples per participant")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    graphs, people = _published_inputs(args.data, args.study)
+    study, graphs, data, people = _published_inputs(args.data, args.study)
     draws = proposal_draws(args.draws, seed=args.seed)
     ll = demo_log_likelihoods(graphs, people, draws)
     random_chooser = ll[:, 0, -1]  # tau = 1: ~ uniform over the feasible actions
@@ -264,17 +320,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     for k, held in enumerate(folds(len(people), seed=args.seed)):
         train = np.setdiff1d(np.arange(len(people)), held)
         model = fit(ll[train], draws)
-        single = fit(ll[train], draws, fixed_sigma=0.05)
         rows.append({"fold": k, "held_out": [int(i) for i in held],
-                     "published": float(marginal_log_likelihood(ll[held], draws, model.alpha, model.mu,
-                                                                model.sigma).mean()),
-                     "single_temperature": float(marginal_log_likelihood(
-                         ll[held], draws, single.alpha, single.mu, single.sigma).mean()),
+                     "likelihood_fit": float(marginal_log_likelihood(ll[held], draws, model.alpha,
+                                                                     model.mu, model.sigma).mean()),
                      "random_chooser": float(random_chooser[held].mean()),
                      "optimal_zero_likelihood": int(np.sum(ll[held][:, :, 0].max(axis=1) < -50))})
         print(json.dumps(rows[-1]))
-    population = fit(ll, draws)
-    document = {**population.as_dict(), "fitted_to": str(args.data), "participants": len(people),
+    shape = fit(ll, draws)
+    population, error = calibrate(study, data, shape)
+    document = {**population.as_dict(), "likelihood_fit": shape.as_dict(),
+                "calibration_error": error, "fitted_to": str(args.data), "participants": len(people),
                 "draws": args.draws, "seed": args.seed,
                 "command": "python -m pipeline.simulate.population --data DATA --out FILE",
                 "held_out_folds": rows}

@@ -17,6 +17,7 @@ import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -29,8 +30,10 @@ from pipeline.model.names import RESERVED_RULE, is_reserved
 from pipeline.model.session import Simulated
 from pipeline.model.study import RATING_KINDS, Study, TaskSpec
 from pipeline.model.tasks import TaskGraph, build_task_graph
-from pipeline.simulate.population import FittedPopulation, boltzmann_sequence, load_population
 from pipeline.transfer import FEATURE_NAMES, N_FEATURES, best_actions, state_features, value_iteration
+
+if TYPE_CHECKING:
+    from pipeline.simulate.population import FittedPopulation
 
 ProgressFactory = Callable[[str], Callable[[int, int | None], None]]
 WEIGHT_LOW = 0.2  # `optimal` synthetic weights are drawn from U[WEIGHT_LOW, 1)
@@ -84,6 +87,9 @@ def optimal_sequence(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
 
 def resolve_population(population: str | FittedPopulation | None) -> FittedPopulation | None:
     """None for `optimal`, else the fitted population (by name, or as given)."""
+    # imported here: `python -m pipeline.simulate.population` must not find it already imported
+    from pipeline.simulate.population import FittedPopulation, load_population
+
     population = API_POPULATION if population is None else population
     if isinstance(population, FittedPopulation):
         return population
@@ -95,6 +101,8 @@ def simulate_participant(study: Study, number: int, rng: np.random.Generator,
                          population: str | FittedPopulation | None = None) -> SyntheticParticipant:
     """One participant: ratings, weights and demonstrations of both tasks (optimal ones, or
     Boltzmann-noisy ones with a fitted population)."""
+    from pipeline.simulate.population import boltzmann_sequence
+
     fitted = resolve_population(population)
     participant = study.questionnaire.participant_id(number)
     if is_reserved(participant):  # it names a session, then OUT/<participant>/
@@ -111,13 +119,14 @@ def simulate_participant(study: Study, number: int, rng: np.random.Generator,
         weights = WEIGHT_LOW + (1.0 - WEIGHT_LOW) * rng.random(N_FEATURES)
     weights = np.asarray(weights, dtype=float)
     ratings, sequences = {}, {}
-    for key in (study.canonical_task, study.actual_task):
+    for role, key in (("canonical", study.canonical_task), ("actual", study.actual_task)):
         task = study.tasks[key]
         ratings[key] = rng.integers(lo, hi + 1, size=(task.n_actions, 3))
         graph = build_task_graph(task)
         phi = state_features(graph, ratings[key][:, :2])
         sequences[key] = (optimal_sequence(graph, phi, weights, rng=rng) if fitted is None
-                          else boltzmann_sequence(graph, phi, weights, temperature, rng=rng))
+                          else boltzmann_sequence(graph, phi, weights, fitted.temperatures(temperature)[role],
+                                                  rng=rng, progress_slope=fitted.progress_slope))
     return SyntheticParticipant(participant, number, weights, ratings, sequences, temperature)
 
 

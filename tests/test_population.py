@@ -1,0 +1,116 @@
+"""The fitted participant population: its parameters load, its noisy chooser is the Boltzmann
+policy computed by hand, the simulator stays deterministic per seed, and a few simulated studies
+reproduce the report's figure (docs/simulated-population.md)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.model.tasks import build_task_graph
+from pipeline.simulate.population import (
+    FittedPopulation,
+    boltzmann_policy,
+    boltzmann_sequence,
+    load_population,
+    sequence_log_likelihood,
+)
+from pipeline.simulate.study import simulate_participant, simulate_participants, synthetic_participant_rng
+from pipeline.transfer import state_features, value_iteration
+from pipeline.transfer.stage import TransferConfig
+from tests.helpers import run_cli
+
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "simulated-population.md"
+
+
+def test_the_fitted_parameters_load_and_draw_weights_on_the_simplex():
+    population = load_population("published")
+    assert population.alpha.shape == (6,) and np.all(population.alpha > 0)
+    assert population.sigma > 0
+    weights, temperature = population.draw(np.random.default_rng(0))
+    assert weights.shape == (6,) and np.all(weights >= 0) and weights.sum() == pytest.approx(1.0)
+    assert temperature > 0
+
+
+def test_a_two_action_state_chooses_with_the_boltzmann_probabilities():
+    # Q = (1, 0, infeasible) at temperature 0.5: e^2 / (e^2 + 1) and 1 / (e^2 + 1), by hand.
+    p = boltzmann_policy(np.array([1.0, 0.0, -np.inf]), 0.5)
+    assert p == pytest.approx([0.880797, 0.119203, 0.0], abs=1e-6)
+    # temperature 0: the optimal demonstrator, ties split evenly
+    assert boltzmann_policy(np.array([2.0, 2.0, 1.0]), 0.0) == pytest.approx([0.5, 0.5, 0.0])
+
+
+@pytest.mark.parametrize("temperature", [0.0, 1e-12])
+def test_a_cold_chooser_demonstrates_an_optimal_sequence(study, temperature):
+    graph = build_task_graph(study.actual)
+    rng = np.random.default_rng(3)
+    phi = state_features(graph, rng.integers(1, 8, size=(graph.task.n_actions, 2)))
+    weights = rng.dirichlet(np.ones(6))
+    sequence = boltzmann_sequence(graph, phi, weights, temperature, rng=rng)
+    reward = phi @ weights
+    path = graph.path(sequence)
+    # its return is the optimal value of the start state
+    assert reward[path].sum() == pytest.approx(value_iteration(graph, reward)[0], rel=1e-12)
+
+
+def test_a_hot_chooser_deviates_and_the_fit_scores_its_choices_as_the_simulator_makes_them(study):
+    graph = build_task_graph(study.canonical)
+    rng = np.random.default_rng(5)
+    phi = state_features(graph, rng.integers(1, 8, size=(graph.task.n_actions, 2)))
+    weights = rng.dirichlet(np.ones(6))
+    sequence = boltzmann_sequence(graph, phi, weights, 0.01, rng=rng)
+    reward = phi @ weights
+    values = value_iteration(graph, reward)
+    expected, state = 0.0, 0
+    for action in sequence:  # log P(a | s) of the simulator's own policy, step by step
+        succ = graph.successor[state]
+        q = np.where(succ >= 0, reward[state] + values[np.where(succ >= 0, succ, 0)], -np.inf)
+        expected += np.log(boltzmann_policy(q, 0.01)[action])
+        state = int(succ[action])
+    got = sequence_log_likelihood(graph, phi, weights[None], sequence, np.array([0.01]))
+    assert got.shape == (1, 1) and got[0, 0] == pytest.approx(expected, rel=1e-9)
+
+
+def test_the_simulator_is_deterministic_per_seed_with_the_fitted_population(study):
+    def people(seed: int) -> list[tuple]:
+        return [(p.weights.tolist(), p.temperature, p.sequences,
+                 {k: r.tolist() for k, r in p.ratings.items()})
+                for p in simulate_participants(study, 3, seed, population="published")]
+
+    assert people(4) == people(4)
+    assert people(4) != people(5)
+    # a participant is the same alone as in a study (one generator per participant)
+    alone = simulate_participant(study, 2, synthetic_participant_rng(4, 2), population="published")
+    assert alone.sequences == people(4)[1][2]
+    # the optimal population is still there, and noiseless
+    assert all(p.temperature == 0 for p in simulate_participants(study, 2, 4, population="optimal"))
+
+
+def test_the_cli_simulates_the_published_population_by_default_and_the_optimal_one_on_request(tmp_path):
+    def study_files(name: str, *flags: str) -> dict[str, bytes]:
+        run_cli("simulate", "study", "--out", tmp_path / name, "--participants", "3", "--seed", "9", *flags)
+        return {p.name: p.read_bytes() for p in sorted((tmp_path / name).iterdir())
+                if p.suffix == ".csv"}
+
+    default = study_files("default")
+    assert default == study_files("again")
+    assert default == study_files("published", "--population", "published")
+    optimal = study_files("optimal", "--population", "optimal")
+    assert optimal["truth_weights.csv"] != default["truth_weights.csv"]
+
+
+def test_three_simulated_studies_reproduce_the_reports_paper_accuracy(study):
+    """The docs' simulated mean of `paper` (20 studies), from 3 studies of 19: their mean's SD
+    across seed sets is ~0.012 (the studies' SD ~0.02 / sqrt 3), so 0.04 is > 3 SD."""
+    from pipeline.report.population import simulated_study
+
+    row = next(line for line in DOCS.read_text().splitlines() if line.startswith("| paper |"))
+    documented = float(re.split(r"\s*\|\s*", row)[3].split()[0])
+    config = TransferConfig(methods=("paper",), oracle=False, trials=5)
+    population = load_population("published")
+    assert isinstance(population, FittedPopulation)
+    means = [simulated_study(study, 19, seed, population, config)["paper"].mean() for seed in range(3)]
+    assert np.mean(means) == pytest.approx(documented, abs=0.04)
