@@ -88,10 +88,10 @@ def optimal_sequence(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
 def resolve_population(population: str | FittedPopulation | None) -> FittedPopulation | None:
     """None for `optimal`, else the fitted population (by name, or as given)."""
     # imported here: `python -m pipeline.simulate.population` must not find it already imported
-    from pipeline.simulate.population import FittedPopulation, load_population
+    from pipeline.simulate.population import load_population
 
     population = API_POPULATION if population is None else population
-    if isinstance(population, FittedPopulation):
+    if not isinstance(population, str):  # not isinstance(FittedPopulation): __main__ has its own
         return population
     return None if population == "optimal" else load_population(population)
 
