@@ -333,8 +333,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "draws": args.draws, "seed": args.seed,
                 "command": "python -m pipeline.simulate.population --data DATA --out FILE",
                 "held_out_folds": rows}
+    from pipeline.io.atomic import atomic_path
+
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(document, indent=2) + "\n")
+    with atomic_path(args.out) as tmp:  # the old parameters stay whole if this fails
+        tmp.write_text(json.dumps(document, indent=2) + "\n")
     print(json.dumps(population.as_dict()))
     return 0
 
