@@ -8,6 +8,9 @@ The model (population `published`):
         P(a | s) = exp(Q(s, a) / tau) / sum_b exp(Q(s, b) / tau)    over the feasible a
     Q(s, a) = R(s) + V(s'), V by undiscounted value iteration of R = phi @ w (transfer/planning.py)
 
+    on the canonical task the temperature is tau * exp(canonical_offset); on step t of T it is
+    also multiplied by exp(progress_slope * (1/2 - t / T)) (stored as 0: it did not help)
+
 so a participant plans with their own weights and chooses noisily among the plans; tau -> 0
 is today's optimal demonstrator (greedy, ties at random), tau -> inf a random chooser. Weights
 matter only up to scale, and the simplex fixes it, so tau is measured in units of the Q values
@@ -15,10 +18,15 @@ of weights summing to 1 (features are L2-normalised per task, so Q differences a
 
 Population `optimal` is the simulator's original one: w ~ U[0.2, 1)^6, tau = 0.
 
-Fit (`fit`): maximum marginal likelihood of the participants' canonical and actual
+The fit has two stages. Stage 2 (`calibrate`): alpha's shape from stage 1, its concentration,
+mu and canonical_offset (sigma held at CALIBRATION_SIGMA) on the grid CALIBRATION_GRID, matching
+the published mean accuracy of `paper`, random weights and random actions on simulated studies
+(stage 1's temperatures make far noisier studies than the published one; docs/simulated-population.md).
+
+Stage 1 (`fit`): maximum marginal likelihood of the participants' canonical and actual
 demonstrations, given the features of their own ratings, over theta = (log alpha (6,), mu,
 log sigma). Each participant's weights are marginalised by importance sampling with K draws
-from the flat Dirichlet(1) (`draws`, (K, 6)) shared by every participant and every theta
+from a mix of flat and sparse Dirichlets (`proposal_draws`, (K, 6)) shared by every participant and every theta
 (common random numbers: the objective is smooth in theta), and tau by quadrature on a log
 grid (`TAU_GRID`, (J,)); the importance weights are self-normalised, so the estimate is a
 weighted mean over the draws and a concentrated alpha cannot exceed the best draw.
