@@ -27,7 +27,7 @@ Stage 1 (`fit`): maximum marginal likelihood of the participants' canonical and 
 demonstrations, given the features of their own ratings, over theta = (log alpha (6,), mu,
 log sigma). Each participant's weights are marginalised by importance sampling with K
 draws from a mix of flat and sparse Dirichlets (`proposal_draws`, (K, 6)) shared by every
-participant and every theta (common random numbers: the objective is smooth in theta), and tau by quadrature on a log
+participant and every theta (common random numbers: the objective is smooth), and tau by quadrature on a log
 grid (`TAU_GRID`, (J,)); the importance weights are self-normalised, so the estimate is a
 weighted mean over the draws and a concentrated alpha cannot exceed the best draw.
 `demo_log_likelihoods` gives the (N, K, J) array of log P(demos_i | w_k, tau_j) the
