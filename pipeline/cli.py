@@ -531,7 +531,7 @@ def cmd_simulate_study(args: argparse.Namespace) -> int:
                  if args.video else None)
     with new_progress() as progress:
         participants = simulate_study(study, args.out, args.participants, seed=args.seed, video=simulated,
-                                      progress=progress_bars(progress))
+                                      progress=progress_bars(progress), population=args.population)
     console.print(f"simulated {len(participants)} participants (seed {args.seed}) into {args.out}/")
     if args.video:
         for person in participants:

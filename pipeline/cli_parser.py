@@ -290,6 +290,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim_study.add_argument("--out", type=_out_path, required=True, help="folder to write")
     sim_study.add_argument("--participants", type=PARTICIPANTS, default=12, help="simulated participants")
     sim_study.add_argument("--seed", type=SEED, default=0, help="seed of everything simulated")
+    sim_study.add_argument("--population", choices=["published", "optimal"], default="published",
+                           help="published: fitted to the 2022 study (noisy choosers, "
+                           "docs/simulated-population.md); optimal: optimal demonstrators")
     sim_study.add_argument("--video", action="store_true",
                            help="also render every participant's session (videos + manifest) "
                            "under OUT/sessions/")
