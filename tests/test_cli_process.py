@@ -38,4 +38,7 @@ def test_openblas_gets_one_thread_unless_the_user_chose() -> None:
     setting, threads = _threads(None)
     assert setting == "1"
     assert threads == _threads("1")[1]
-    assert _threads("3") == ("3", threads + 2)  # a user's choice is kept, and reaches OpenBLAS
+    # a user's choice is kept, and reaches OpenBLAS: numpy's two more threads at least (OpenCV's
+    # bundled OpenBLAS, loaded with the calibration module, takes the same setting)
+    setting, more = _threads("3")
+    assert setting == "3" and more >= threads + 2

@@ -91,10 +91,9 @@ def test_served_review_connects_nowhere_but_loopback(ingested: tuple[Path, Path]
             assert line and time.monotonic() < deadline, "".join(lines)
             lines.append(line)
         served = psutil.Process(tracer.pid).children()  # the pipeline, under strace
-        rerun = [p for p in served[0].children(recursive=True) if "rerun" in p.name()]
-        assert rerun, [p.name() for p in served[0].children(recursive=True)]
-        assert rerun[0].environ().get("CI") == "1"  # Rerun's switch, in Rerun's process only
-        assert "CI" not in served[0].environ()
+        # Rerun's process served the viewer app only while it was read, and is gone: one process serves
+        assert served[0].children(recursive=True) == []
+        assert "CI" not in served[0].environ()  # Rerun's switch went to Rerun's process only
         os.kill(served[0].pid, signal.SIGTERM)
         assert tracer.wait(timeout=60) == 0, tracer.stdout.read()
     finally:
@@ -102,7 +101,7 @@ def test_served_review_connects_nowhere_but_loopback(ingested: tuple[Path, Path]
             tracer.kill()
             tracer.wait()
     assert all(a in ("127.0.0.1", "::1") for a in _addresses(trace)), _addresses(trace)
-    assert _addresses(trace)  # the trace saw connections: the page server reaching Rerun's, on loopback
+    assert _addresses(trace)  # the trace saw connections: the app read from Rerun's port, on loopback
     assert not (tmp_path / ".config" / "rerun").exists()
 
 

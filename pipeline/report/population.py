@@ -21,9 +21,8 @@ import numpy as np
 
 from pipeline.join import ParticipantData
 from pipeline.model.study import Study, load_study
-from pipeline.simulate.population import FittedPopulation, load_population
-from pipeline.simulate.study import simulate_participants
-from pipeline.transfer.stage import TransferConfig, transfer_participant
+from pipeline.simulate import FittedPopulation, load_population, simulate_participants
+from pipeline.transfer import TransferConfig, transfer_participant
 
 METHODS = ("paper", "maxent", "random_weights", "random_actions")
 LABELS = {"paper": "paper", "maxent": "maxent", "random_weights": "random weights",

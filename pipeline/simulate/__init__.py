@@ -5,17 +5,19 @@ accuracy harness (evaluate). Writes only the session folders and study folders i
 from typing import Any
 
 from pipeline.simulate.design import (
-           DesignReport,
-           design_report,
-           format_comparison,
-           format_report,
-           populations,
+    DesignReport,
+    design_report,
+    format_comparison,
+    format_report,
+    populations,
 )
+from pipeline.simulate.population import FittedPopulation, load_population
 from pipeline.simulate.session import render_missing, render_session, simulate_session
-from pipeline.simulate.study import simulate_study
+from pipeline.simulate.study import simulate_participants, simulate_study
 
-__all__ = ["DesignReport", "design_report", "format_comparison", "format_report", "populations",
-           "render_missing", "render_session", "score_recording", "simulate_session", "simulate_study"]
+__all__ = ["DesignReport", "FittedPopulation", "design_report", "format_comparison", "format_report",
+           "load_population", "populations", "render_missing", "render_session", "score_recording",
+           "simulate_participants", "simulate_session", "simulate_study"]
 
 
 def __getattr__(name: str) -> Any:

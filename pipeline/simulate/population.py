@@ -53,9 +53,7 @@ from scipy.optimize import minimize
 from scipy.special import gammaln, logsumexp
 
 from pipeline.model.tasks import TaskGraph
-from pipeline.transfer.features import N_FEATURES
-from pipeline.transfer.planning import best_actions, value_iteration
-from pipeline.transfer.predict import step_q_values
+from pipeline.transfer import N_FEATURES, best_actions, step_q_values, value_iteration
 
 POPULATIONS_DIR = Path(__file__).parent / "populations"
 POPULATION_NAMES = ("published", "optimal")
@@ -254,7 +252,7 @@ def _published_inputs(data: Path, study_path: Path | None):
     from pipeline.join import join, read_published_demonstrations, read_questionnaire
     from pipeline.model.study import load_study
     from pipeline.model.tasks import build_task_graph
-    from pipeline.transfer.features import state_features
+    from pipeline.transfer import state_features
 
     study = load_study(study_path)
     questionnaire = read_questionnaire(data / QUESTIONNAIRE_FILE, study)
@@ -282,7 +280,7 @@ def calibrate(study, published, shape: FittedPopulation, *, studies: int = 2,
     of their SE over participants. Returns the best population and its squared error."""
     from pipeline.join import ParticipantData
     from pipeline.simulate.study import simulate_participants
-    from pipeline.transfer.stage import TransferConfig, transfer_participant
+    from pipeline.transfer import TransferConfig, transfer_participant
 
     config = TransferConfig(methods=("paper",), oracle=False, trials=trials)
 

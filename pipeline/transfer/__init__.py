@@ -7,7 +7,7 @@ from pipeline.transfer.features import FEATURE_NAMES, N_FEATURES, state_features
 from pipeline.transfer.irl import METHODS as IRL_METHODS
 from pipeline.transfer.irl import fit_weights
 from pipeline.transfer.planning import TIE_ATOL, TIE_RTOL, best_actions, value_iteration
-from pipeline.transfer.predict import predict_sequence
+from pipeline.transfer.predict import predict_sequence, step_q_values
 from pipeline.transfer.stage import (
     BASELINES,
     REFERENCES,
@@ -15,6 +15,7 @@ from pipeline.transfer.stage import (
     TransferTables,
     gap_by_step,
     summarise_predictions,
+    transfer_participant,
     transfer_study,
 )
 from pipeline.transfer.stats import cosine_to_truth
@@ -28,4 +29,5 @@ __all__ = ["ALGORITHM_VERSION", "BASELINES", "FEATURE_NAMES", "IRL_METHODS", "N_
            "TIE_ATOL", "TIE_RTOL", "AdaptiveConfig", "AdaptiveParams", "TransferConfig", "TransferTables",
            "best_actions",
            "cosine_to_truth", "fit_weights", "gap_by_step", "predict_sequence", "state_features",
-           "summarise_predictions", "transfer_study", "value_iteration"]
+           "step_q_values", "summarise_predictions", "transfer_participant", "transfer_study",
+           "value_iteration"]
