@@ -779,7 +779,7 @@ CASES = [
          ("simulate", "study", "--out", "{root}/simulated", "--participants", "0"),
          2, None, None, e("--participants: expected an integer 1-1000, got '0'")),
     Case("option-profile-unknown", simulate_session("--profile", "easy"), 2, None, None,
-         e("--profile: invalid choice: 'easy' (choose from 'default', 'hard')")),
+         e("--profile: invalid choice: 'easy' (choose from 'default', 'hard', 'real')")),
     Case("option-unknown", reproduce("--colour"), 2, None, "pipeline",
          e("unrecognized arguments: --colour (see pipeline --help)")),
     Case("option-session-missing", ("run",), 2, None, "pipeline run",

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 import pytest
 from matplotlib.figure import Figure
 from PIL import Image
@@ -264,9 +266,11 @@ def test_study_run_outputs_have_figures(study, synthetic, tmp_path):
     result, tables = synthetic
     out = tmp_path / "out"
     participants = sorted(set(tables["predictions"].participant))
+    answers = pq.read_table(result.out / "participants.parquet")  # Arrow: its fields carry metadata
     for person in participants:  # what `pipeline run` leaves in each participant folder
         write_tables(out / person, {name: frame[frame.participant == person] for name, frame in
-                                    tables.items() if "participant" in frame}, record={})
+                                    tables.items() if "participant" in frame and name != "participants"}
+                     | {"participants": answers.filter(pc.field("participant") == person)}, record={})
     sources = [result.out.parent / "data" / "survey_data.csv"]
     study_dir, written = write_study_outputs(out, participants, sources, config=TransferConfig(trials=5))
     assert sorted(p.name for p in (study_dir / "figures").iterdir()) == FILES

@@ -270,14 +270,14 @@ def test_a_whole_accuracy_run_writes_its_block(fake_evaluation, tmp_path: Path) 
     page = tmp_path / "performance.md"
     page.write_text(page_with("old\n", "make accuracy"))
     assert evaluate.main(["--data", str(tmp_path), "--page", str(page)]) == 0
-    assert len(fake_evaluation) == 4
+    assert len(fake_evaluation) == 2 * len(evaluate.PROFILES)  # 2 participants, every profile
     text = page.read_text()
     run, summary = evaluate.parse_accuracy_block(doc_blocks.block(text, "make accuracy"))
     assert run.command == f"python -m pipeline.simulate.evaluate --data {tmp_path} --page {page}"
     assert summary.to_dict("records") == [
         {"profile": p, "recordings": 2, "exact sequences": 2, "steps right (edit distance)": 1.0,
          "wrong steps": 0, "wrong and unflagged": 0, "max t_end error (s)": 0.25}
-        for p in ("default", "hard")]
+        for p in evaluate.PROFILES]
     assert text.startswith(PROSE_BEFORE) and text.endswith(PROSE_AFTER.replace("\r\n", "\n"))
 
 

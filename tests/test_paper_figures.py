@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 from pypdf import PdfReader
@@ -285,9 +287,11 @@ def test_study_run_outputs_in_paper_style_are_kept_when_unchanged(synthetic_resu
     tables = synthetic_results.tables()
     out = tmp_path / "out"
     participants = sorted(set(tables["predictions"].participant))
+    answers = pq.read_table(synthetic_results.result.out / "participants.parquet")  # fields carry metadata
     for person in participants:
         write_tables(out / person, {name: frame[frame.participant == person] for name, frame in
-                                    tables.items() if "participant" in frame}, record={})
+                                    tables.items() if "participant" in frame and name != "participants"}
+                     | {"participants": answers.filter(pc.field("participant") == person)}, record={})
     sources = [synthetic_results.result.out.parent / "data" / "survey_data.csv"]
     study_dir, _ = write_study_outputs(out, participants, sources, config=TransferConfig(trials=5),
                                        figures="paper")

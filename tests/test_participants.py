@@ -207,3 +207,24 @@ def test_the_writer_enforces_the_answer_contract(study, export, tmp_path):
     with pytest.raises(SchemaViolation, match="expected \\['participant'\\] first"):
         write_table(table.drop_columns(["participant"]), "participants", tmp_path / "x.parquet")
     assert not (tmp_path / "x.parquet").exists()
+
+
+def test_answers_leave_every_other_draw_as_it_was(study):
+    """The answers come from a stream of their own: participants drawn one after another from one
+    generator get the same weights, ratings and demonstrations with or without declared answers."""
+    import dataclasses
+
+    import numpy as np
+
+    from pipeline.simulate.study import simulate_participant
+
+    bare = dataclasses.replace(study, questionnaire=dataclasses.replace(study.questionnaire, answers=()))
+    def three(declared):  # one generator for all three, as a test or a notebook draws them
+        rng = np.random.default_rng(5)
+        return [simulate_participant(declared, n, rng) for n in (1, 2, 3)]
+
+    with_answers, without = three(study), three(bare)
+    assert all(p.answers for p in with_answers) and not any(p.answers for p in without)
+    for a, b in zip(with_answers, without, strict=True):
+        assert np.array_equal(a.weights, b.weights) and a.sequences == b.sequences
+        assert all(np.array_equal(a.ratings[k], b.ratings[k]) for k in a.ratings)

@@ -248,6 +248,9 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
             raise InputError(path, f"questionnaire.explanations[{i}].task",
                              f"unknown task '{item['task']}'")
         explanations.append((item["column"], item["task"]))
+    lo, hi = tuple(q.get("scale", [1, 7]))
+    if lo >= hi:  # before the answers, whose likert scale defaults to this one
+        raise InputError(path, "questionnaire.scale", f"expected [low, high] with low < high, got {[lo, hi]}")
     questionnaire = QuestionnaireSpec(
         participant_column=q["participant_column"],
         participant_format=q.get("participant_format", "P{:02d}"),
@@ -258,9 +261,6 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
         answers=_parse_answers(q, tasks, tuple(q.get("scale", [1, 7])), path),  # type: ignore[arg-type]
     )
     _check_participant_format(questionnaire.participant_format, path)
-    lo, hi = questionnaire.scale
-    if lo >= hi:
-        raise InputError(path, "questionnaire.scale", f"expected [low, high] with low < high, got {[lo, hi]}")
     adaptive = document.get("adaptive")
     return Study(
         name=document["name"],

@@ -128,10 +128,13 @@ def simulate_participant(study: Study, number: int, rng: np.random.Generator,
         sequences[key] = (optimal_sequence(graph, phi, weights, rng=rng) if fitted is None
                           else boltzmann_sequence(graph, phi, weights, fitted.temperatures(temperature)[role],
                                                   rng=rng, progress_slope=fitted.progress_slope))
-    # Drawn last: the ratings, weights and demonstrations are those of a study without answers.
+    # From a stream of their own (spawning leaves `rng` where it was): the ratings, weights and
+    # demonstrations, of this participant and of the next ones drawn from `rng`, are those of a
+    # study without answers.
+    answer_rng = rng.spawn(1)[0]
     answers: dict[str, str] = {}
     for spec in study.questionnaire.answers:
-        answers[spec.column] = _synthetic_answer(spec, weights, answers, rng)
+        answers[spec.column] = _synthetic_answer(spec, weights, answers, answer_rng)
     return SyntheticParticipant(participant, number, weights, ratings, sequences, answers,
                                 temperature=temperature)
 
