@@ -204,14 +204,18 @@ def test_arrow_schema_is_read_as_pyarrow_reads_it(tmp_path):
         ("struct", False), ("ünïcode name", False)]
 
 
-def test_a_query_loads_neither_pyarrow_nor_pandas(synthetic_results):
-    """What a short query costs is DuckDB's: pyarrow, numpy and pandas stay unloaded."""
+def test_a_query_loads_neither_pyarrow_nor_pandas(synthetic_results, tmp_path):
+    """What a short query costs is DuckDB's: pyarrow, numpy and pandas stay unloaded (in a folder
+    without dictionary columns: their ENUMs' values are read with pyarrow, participants' choices)."""
+    import shutil
     import subprocess
     import sys
 
+    out = tmp_path / "results"
+    shutil.copytree(synthetic_results.out, out, ignore=shutil.ignore_patterns("participants.parquet"))
     code = ("import sys; from pipeline.report import query; "
             "r = query.run_query('select method, count(*) from predictions group by 1', "
-            f"out={str(synthetic_results.out)!r}); "
+            f"out={str(out)!r}); "
             "assert r.total_rows > 0; print(sorted(m for m in ('pyarrow', 'numpy', 'pandas', 'matplotlib') "
             "if m in sys.modules))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

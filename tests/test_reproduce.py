@@ -216,7 +216,9 @@ def test_cli_end_to_end_on_synthetic_study(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "random actions" in printed and "t(5)" in printed and "cosine" in printed
     truth = pd.read_csv(data / "truth_weights.csv")
-    assert len(truth) == 6 and np.all((truth.iloc[:, 1:] >= 0.2) & (truth.iloc[:, 1:] < 1))
+    # the CLI's default population, fitted to the published study: weights on the simplex
+    weights = truth.iloc[:, 1:].to_numpy()
+    assert len(truth) == 6 and np.all(weights >= 0) and np.allclose(weights.sum(axis=1), 1.0)
     assert len(pd.read_parquet(out / "weights.parquet")) == 6 * 3  # paper, maxent, oracle
 
 

@@ -660,6 +660,7 @@ def test_loopback_page_drops_external_links_and_guards_fetch() -> None:
 
 @needs_proc
 def test_serve_binds_loopback_only_and_serves_the_viewer_app(written: ReviewResult) -> None:
+    before = {pid for pid in descendants(os.getpid()) if alive(pid)}  # the suite's own, if any
     with viewer.serve(written.path, timeout=30) as served:
         assert served.url.startswith(f"http://127.0.0.1:{served.port}/")
         secret = served.url.split("/")[3]
@@ -680,7 +681,7 @@ def test_serve_binds_loopback_only_and_serves_the_viewer_app(written: ReviewResu
         assert urllib.request.urlopen(data, timeout=10).read() == written.path.read_bytes()
         # One port, ours, on loopback; no other process (Rerun's was stopped once the app was read).
         assert listening([os.getpid()]) == [f"127.0.0.1:{served.port}"]
-        assert not [pid for pid in descendants(os.getpid()) if alive(pid)]
+        assert not [pid for pid in descendants(os.getpid()) if alive(pid) and pid not in before]
     with pytest.raises(OSError):
         urllib.request.urlopen(served.url, timeout=10)  # stopped: the port is closed
 
