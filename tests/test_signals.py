@@ -361,3 +361,29 @@ def test_an_interrupted_study_run_sweeps_only_what_dead_processes_of_this_host_l
     removed = sweep_interrupted(out, [SessionPlan("P01", tmp_path / "P01" / "session.toml", session)])
     assert sorted(removed) == sorted(stale)
     assert [p for p in stale if os.path.lexists(p)] == [] and all(p.exists() for p in kept)
+
+
+def test_a_signal_while_the_spill_folder_is_made_leaves_no_folder(ingested: dict[str, Path], tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """The moment the loop above catches only under load (`_pool_starting`): Ctrl-C right after the
+    chunk folder exists, before the stage holds it. It still acts (KeyboardInterrupt), and the
+    folder goes with it."""
+    import tempfile
+    import types
+
+    from pipeline.detect import detect_recording
+    from pipeline.detect import spill as spill_module
+    from pipeline.model.study import load_study
+
+    def mkdtemp(**kwargs: object) -> str:
+        made = tempfile.mkdtemp(**kwargs)  # type: ignore[arg-type]
+        signal.raise_signal(signal.SIGINT)  # lands here, as a user's Ctrl-C can
+        return made
+
+    monkeypatch.setattr(spill_module, "tempfile", types.SimpleNamespace(mkdtemp=mkdtemp))
+    spill_dir = tmp_path / "spill"
+    spill_dir.mkdir()
+    with pytest.raises(KeyboardInterrupt):
+        detect_recording(ingested["out"] / "P02" / "canonical.mcap", load_study(ingested["study"]),
+                         task="canonical", participant="P02", workers=1, spill_dir=spill_dir)
+    assert list(spill_dir.iterdir()) == []

@@ -45,6 +45,7 @@ from pipeline.io.atomic import atomic_path
 from pipeline.io.layout import ANNOTATIONS_TOPIC, DETECTIONS_METADATA, DETECTIONS_TOPIC
 from pipeline.io.mcap_rewrite import json_channel, protobuf_channel, rewrite_mcap
 from pipeline.io.mcap_video import read_calibration
+from pipeline.io.processes import signals_held
 from pipeline.io.tables import TableWriter
 from pipeline.model.detector import DetectorConfig
 from pipeline.model.study import Study
@@ -78,9 +79,12 @@ def detect_recording(mcap_path: str | Path, study: Study, *, task: str, particip
     specs = plan_chunks(mcap_path, chunk_s=config.chunk_s)
     camera = read_calibration(mcap_path)  # the manifest's [camera], as ingest recorded it
     job = partial(detect_chunk, mcap_path, study=study, task=task, config=config)
-    chunks: list[ChunkResult] | SpilledChunks = (
-        SpilledChunks(spill_dir, mcap_path.stem) if spill_dir is not None else [])
+    chunks: list[ChunkResult] | SpilledChunks = []
     try:
+        if spill_dir is not None:
+            # a Ctrl-C landing while the folder is made acts once `chunks` holds it (removed below)
+            with signals_held():
+                chunks = SpilledChunks(spill_dir, mcap_path.stem)
         results = (runner or run_chunks)(job, specs, workers=max(1, workers), progress=progress)
         with contextlib.closing(results):
             for chunk in results:
