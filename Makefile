@@ -44,7 +44,7 @@ accuracy: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check pipeline tests bench
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile  # two workers, a test file each: the suite fits 2 cores
 
 # System packages some tests need (Debian's chromium for the review's browser test); without
 # them those tests skip, except under CI, where .ci/run installs them first.
