@@ -58,10 +58,9 @@ def matrix(camera: Intrinsics) -> np.ndarray:
     return np.array([[camera.fx, 0.0, camera.cx], [0.0, camera.fy, camera.cy], [0.0, 0.0, 1.0]])
 
 
-def aimed_homography(rig: Rig, camera: Intrinsics, rng: np.random.Generator,
-                     *, height_cm: float = 160.0) -> np.ndarray:
-    """Table cm -> ideal (undistorted) image px of a camera up to ~12 deg off overhead, its
-    optical axis on the table's centre (draws what `render.camera_homography` draws)."""
+def camera_rotation(rng: np.random.Generator) -> np.ndarray:
+    """(3, 3) rotation of a camera up to ~12 deg off overhead: a tilt of 3-12 deg in a random
+    direction and a roll of up to 4 deg (three draws from `rng`, in that order)."""
     tilt = math.radians(rng.uniform(3.0, 12.0))
     azimuth = rng.uniform(0.0, 2 * math.pi)
     roll = math.radians(rng.uniform(-4.0, 4.0))
@@ -70,7 +69,14 @@ def aimed_homography(rig: Rig, camera: Intrinsics, rng: np.random.Generator,
     ry = np.array([[math.cos(ay), 0, math.sin(ay)], [0, 1, 0], [-math.sin(ay), 0, math.cos(ay)]])
     rz = np.array([[math.cos(roll), -math.sin(roll), 0], [math.sin(roll), math.cos(roll), 0],
                    [0, 0, 1]])
-    rotation = rz @ rx @ ry
+    return rz @ rx @ ry
+
+
+def aimed_homography(rig: Rig, camera: Intrinsics, rng: np.random.Generator,
+                     *, height_cm: float = 160.0) -> np.ndarray:
+    """Table cm -> ideal (undistorted) image px of a camera up to ~12 deg off overhead, its
+    optical axis on the table's centre (draws what `render.camera_homography` draws)."""
+    rotation = camera_rotation(rng)
     w, h = rig.table_size_cm
     # camera coordinates of a table point p: R p + t, with the table centre at depth height_cm
     t = np.array([0.0, 0.0, height_cm]) - rotation @ np.array([w / 2, h / 2, 0.0])

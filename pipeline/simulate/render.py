@@ -27,7 +27,13 @@ from pipeline.io.atomic import atomic_path
 from pipeline.model.rig import Rig
 from pipeline.model.session import Intrinsics
 from pipeline.simulate.effects import Knock, RigEffects, schedule
-from pipeline.simulate.lens import aimed_homography, distort_normalized, remap_through, source_map
+from pipeline.simulate.lens import (
+    aimed_homography,
+    camera_rotation,
+    distort_normalized,
+    remap_through,
+    source_map,
+)
 from pipeline.simulate.scene import HAND, SHOULDER_CM, Event, Plan, is_tool, plan_recording
 
 CANVAS_CM = (-18.0, -14.0, 138.0, 96.0)  # x0, y0, x1, y1 of the drawn world (table + floor)
@@ -448,15 +454,7 @@ class _Scene:
 
 def camera_homography(rig: Rig, settings: RenderSettings, rng: np.random.Generator) -> np.ndarray:
     """Table cm -> image px of a camera up to ~12 deg off overhead, framing the table."""
-    tilt = math.radians(rng.uniform(3.0, 12.0))
-    azimuth = rng.uniform(0.0, 2 * math.pi)
-    roll = math.radians(rng.uniform(-4.0, 4.0))
-    ax, ay = tilt * math.cos(azimuth), tilt * math.sin(azimuth)
-    rx = np.array([[1, 0, 0], [0, math.cos(ax), -math.sin(ax)], [0, math.sin(ax), math.cos(ax)]])
-    ry = np.array([[math.cos(ay), 0, math.sin(ay)], [0, 1, 0], [-math.sin(ay), 0, math.cos(ay)]])
-    rz = np.array([[math.cos(roll), -math.sin(roll), 0], [math.sin(roll), math.cos(roll), 0],
-                   [0, 0, 1]])
-    rotation = rz @ rx @ ry
+    rotation = camera_rotation(rng)
     width, height = rig.table_size_cm
     centre = np.array([width / 2, height / 2, -160.0])  # 1.6 m above the table, z into it
     t = -rotation @ centre
