@@ -380,7 +380,7 @@ def cmd_study_run(args: argparse.Namespace) -> int:
         print_results(result.tables["summary"], result.tables["tests"], study.actual.n_steps,
                       predictions=result.tables["predictions"],
                       hyperparameters=result.tables.get("hyperparameters"))
-        from pipeline.report import hints
+        from pipeline.io import hints
 
         console.print(f"study tables: {result.study_dir}/ ; figures: {result.study_dir / FIGURES_DIR}/ ; "
                       f"study review: {result.study_dir / STUDY_REVIEW_FILE}", soft_wrap=True)
@@ -429,14 +429,14 @@ def cmd_study_reproduce(args: argparse.Namespace) -> int:
                   + ", ".join(p.name for p in result.files.values()), soft_wrap=True)
     console.print(f"figures written to {result.out / FIGURES_DIR}/: "
                   + ", ".join(p.name for p in result.figures), soft_wrap=True)
-    from pipeline.report import hints
+    from pipeline.io import hints
 
     print_hint("query", hints.command("pipeline", "query", "select * from summary", "--out", result.out))
     return 0
 
 
 def cmd_review(args: argparse.Namespace) -> int:
-    from pipeline.report import hints
+    from pipeline.io import hints
     from pipeline.review import open_viewer
 
     if args.study_out is not None:
@@ -496,7 +496,7 @@ def _study_flag(study: Study, flag: str, start: Path) -> list[str | Path]:
 
 
 def cmd_correct(args: argparse.Namespace) -> int:
-    from pipeline.report import hints
+    from pipeline.io import hints
     from pipeline.segment import Change
 
     study = load_study(args.study)

@@ -14,9 +14,9 @@ import pandas as pd
 import pytest
 
 from pipeline.cli import main
+from pipeline.io import hints
 from pipeline.model.errors import InputError
 from pipeline.model.study import Study
-from pipeline.report import hints
 from pipeline.segment.corrections import (
     Change,
     Edited,

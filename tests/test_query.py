@@ -406,7 +406,7 @@ def test_study_run_and_reproduce_hints_run(synthetic_results, tmp_path):
 
 def test_hints_name_the_venv_path_from_the_project_folder(tmp_path, monkeypatch, synthetic_results):
     """From a project folder whose .venv is not on PATH, hints say `.venv/bin/pipeline`."""
-    from pipeline.report import hints
+    from pipeline.io import hints
 
     project = tmp_path / "project"
     (project / ".venv" / "bin").mkdir(parents=True)
@@ -436,7 +436,7 @@ def test_hints_name_the_venv_path_from_the_project_folder(tmp_path, monkeypatch,
     ["pipeline", "review", "sessions/my session", "--out", "out dir"],
 ])
 def test_hint_quoting_survives_the_shell(argv):
-    from pipeline.report import hints
+    from pipeline.io import hints
 
     line = hints.command(*argv)
     assert shlex.split(line)[1:] == argv[1:]

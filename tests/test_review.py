@@ -28,11 +28,11 @@ from rerun.components import LineStrip2DBatch, VideoSampleBatch
 
 from pipeline.cli import main
 from pipeline.ingest.stage import ingest_recording
+from pipeline.io import hints
 from pipeline.io.mcap_video import iter_video_messages
 from pipeline.jobs.reproduce import reproduce
 from pipeline.model.errors import InputError
 from pipeline.model.study import Study
-from pipeline.report import hints
 from pipeline.review import (
     RecordingInputs,
     ReviewInputs,

@@ -201,7 +201,7 @@ def _summarise(run: SessionRun, study: Study, out: Path, review_path: Path | Non
     truth = session.root / TRUTH_WEIGHTS_FILE
     if run.tables is not None and session.simulated is not None and truth.is_file():
         run.truth = compare_to_truth(run.tables.weights, truth)
-    from pipeline.report import hints
+    from pipeline.io import hints
 
     for task in session.recordings:
         mcap = mcap_path(out, session, task)

@@ -169,7 +169,7 @@ def ingest_session(session: Session, out_dir: Path, *, salvage: bool = False, fo
 
 def redo_command(stage: str, session: Session, out_dir: Path, *, force: bool = False) -> str:
     """The command that (re)makes `stage`'s outputs of `session`, runnable as printed."""
-    from pipeline.report import hints
+    from pipeline.io import hints
 
     words = hints.command("pipeline", stage, session.root, "--out", out_dir, *(["--force"] if force else []))
     return f"`{words}`"

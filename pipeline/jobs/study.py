@@ -494,7 +494,7 @@ def run_task(spec: TaskSpec, study: Study, options: StageOptions, *upstream: Tas
     # A task's failure, bad input or a bug of ours, must not stop the other sessions (issue 12):
     # it is recorded, not hidden: its status row names the type (not "error:" as bad input is),
     # a bug's row keeps its traceback in `detail`, and the study run exits 1.
-    except Exception as exc:
+    except Exception as exc:  # isolation, not hiding: recorded with its traceback, the run exits 1
         state, error, chunks_cpu = FAILED, one_line(exc), []
         detail = None if isinstance(exc, InputError | _Failed) else "".join(
             traceback.format_exception(exc)).rstrip()

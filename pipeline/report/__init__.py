@@ -1,5 +1,5 @@
 """For analysts: the study's figures drawn from its tables, `pipeline query` (DuckDB views over
-an output folder) and the command hints the pipeline prints. Reads outputs; never writes a table.
+an output folder). Reads outputs; never writes a table.
 """
 
 from __future__ import annotations

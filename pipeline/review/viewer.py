@@ -57,6 +57,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import unquote, urlsplit
 
+from pipeline.io.hints import has_display
 from pipeline.io.processes import HELD_SIGNALS, die_with_parent_preexec, handlers_set
 from pipeline.model.errors import InputError
 
@@ -155,12 +156,6 @@ def rerun_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     return env
 
 
-def has_display() -> bool:
-    if sys.platform in ("darwin", "win32"):
-        return True
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
 def open_viewer(path: Path, serve_command: str | None = None) -> str:
     """Spawn the native viewer on `path` if there is one and a display; else say how to open it."""
     binary = rerun_binary()
@@ -169,7 +164,7 @@ def open_viewer(path: Path, serve_command: str | None = None) -> str:
                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                    start_new_session=True, env=rerun_env())
         return f"opened {path} in the Rerun viewer (pid {process.pid})"
-    from pipeline.report import hints  # commands that run as printed (the rerun beside this interpreter)
+    from pipeline.io import hints  # commands that run as printed (the rerun beside this interpreter)
 
     reason = "no display (DISPLAY/WAYLAND_DISPLAY unset)" if binary else "no `rerun` binary found"
     serve_hint = serve_command or hints.command("pipeline", "review", "SESSION", "--serve")

@@ -52,6 +52,13 @@ def quote(arg: str) -> str:
     return shlex.quote(arg)
 
 
+def has_display() -> bool:
+    """Whether a native window can open here (macOS and Windows always; elsewhere X11 or Wayland)."""
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
 def command(name: str, *args: str | Path) -> str:
     """A pasteable command line: `command("pipeline", "query", "select 1")`."""
     words = [*program(name), *(shown_path(a) if isinstance(a, Path) else a for a in args)]
@@ -62,8 +69,6 @@ def viewer(recording: Path, review_args: list[str | Path]) -> str:
     """How to look at a Rerun recording from here: the native viewer when there is a
     display (its gRPC server bound to loopback), else `pipeline review ARGS --serve`,
     which serves the web viewer on 127.0.0.1 and prints the URL."""
-    from pipeline.review import has_display
-
     if has_display():
         return command("rerun", "--bind", "127.0.0.1", recording)
     return command("pipeline", "review", *review_args, "--serve")
