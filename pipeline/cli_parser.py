@@ -17,8 +17,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from pipeline.io.schemas import load_json_schema
 from pipeline.model.errors import InputError
+from pipeline.model.schemas import load_json_schema
 
 DESCRIPTION = """Study-session data pipeline: overhead videos -> MCAP -> AprilTags -> action sequences,
 joined with the questionnaire, preferences transferred from the canonical to the actual task,

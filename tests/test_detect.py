@@ -31,10 +31,10 @@ from pipeline.detect.stage import (
 )
 from pipeline.detect.video import decode_range
 from pipeline.ingest.stage import ingest_recording
-from pipeline.io.schemas import schema_dir
 from pipeline.io.tables import read_provenance, table_schema
 from pipeline.model.errors import InputError
 from pipeline.model.rig import Rig
+from pipeline.model.schemas import schema_dir
 from pipeline.model.study import Study, load_study
 from tests.helpers import base_document
 

@@ -20,12 +20,12 @@ import tomli_w
 from pipeline.cli import main
 from pipeline.io.mcap_rewrite import json_channel, rewrite_mcap
 from pipeline.io.mcap_video import iter_video_messages, read_recording_metadata
-from pipeline.io.schemas import load_json_schema
 from pipeline.jobs import session as jobs_session
 from pipeline.join.demonstrations import read_published_demonstrations, read_session_demonstration
 from pipeline.join.questionnaire import read_questionnaire
 from pipeline.model.errors import InputError
 from pipeline.model.names import is_name
+from pipeline.model.schemas import load_json_schema
 from pipeline.model.session import load_session
 from pipeline.model.study import load_study, parse_study
 from pipeline.segment.corrections import parse_corrections

@@ -16,9 +16,9 @@ import pytest
 from mcap.reader import make_reader
 
 from pipeline.ingest.stage import ingest_recording
-from pipeline.io.schemas import schema_dir
 from pipeline.io.tables import read_provenance, table_schema
 from pipeline.model.errors import InputError
+from pipeline.model.schemas import schema_dir
 from pipeline.segment.stage import (
     SEGMENTS_TOPIC,
     build_tracks,

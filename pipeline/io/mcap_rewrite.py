@@ -22,7 +22,7 @@ from mcap.writer import CompressionType, Writer
 from pipeline.io.atomic import atomic_path
 from pipeline.io.faults import checkpoint
 from pipeline.io.mcap_video import MCAP_READ_ERRORS, open_mcap, reading, unreadable
-from pipeline.io.schemas import schema_dir
+from pipeline.model.schemas import schema_dir
 
 CHUNK_BYTES = 1 << 20
 

@@ -12,7 +12,7 @@ import pyarrow.compute  # noqa: F401  (pa.compute)
 import pyarrow.parquet as pq
 
 from pipeline.io.atomic import atomic_files, atomic_path, output_error
-from pipeline.io.schemas import schema_dir
+from pipeline.model.schemas import schema_dir
 
 if TYPE_CHECKING:  # annotations only: `pipeline query` reads provenance without loading pandas
     import pandas as pd

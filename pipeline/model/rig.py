@@ -11,8 +11,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from pipeline.io.schemas import validate
 from pipeline.model.errors import InputError
+from pipeline.model.schemas import validate
 
 if TYPE_CHECKING:
     from pipeline.model.study import TaskSpec

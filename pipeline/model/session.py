@@ -13,10 +13,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.io.schemas import validate
 from pipeline.model.errors import InputError
 from pipeline.model.inputs import not_regular, read_regular
 from pipeline.model.names import check_participant
+from pipeline.model.schemas import validate
 from pipeline.model.study import Study
 from pipeline.model.tomlfile import loads_toml
 

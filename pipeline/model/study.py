@@ -9,12 +9,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.io.schemas import validate
 from pipeline.model.detector import DetectorConfig, parse_detector
 from pipeline.model.errors import InputError
 from pipeline.model.inputs import read_regular
 from pipeline.model.names import NAME_RULE, check_name, is_name
 from pipeline.model.rig import Rig, parse_rig
+from pipeline.model.schemas import validate
 from pipeline.model.tomlfile import loads_toml
 
 

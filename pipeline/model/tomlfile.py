@@ -50,7 +50,7 @@ def _deeper_than(document: dict[str, Any], limit: int) -> list[Any] | None:
 
 
 def _key_path(path: list[Any]) -> str:
-    """`['a', 'b', 0]` -> `a.b[0]` (as pipeline.io.schemas.key_path writes it)."""
+    """`['a', 'b', 0]` -> `a.b[0]` (as pipeline.model.schemas.key_path writes it)."""
     out = ""
     for part in path:
         out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))

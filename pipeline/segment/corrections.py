@@ -54,9 +54,9 @@ import tomlkit
 import tomlkit.exceptions
 import tomlkit.items
 
-from pipeline.io.schemas import validate
 from pipeline.model.errors import InputError
 from pipeline.model.inputs import read_regular
+from pipeline.model.schemas import validate
 from pipeline.model.study import Study, TaskSpec
 from pipeline.model.tasks import Feasibility, is_feasible
 from pipeline.model.tomlfile import loads_toml
