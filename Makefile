@@ -40,7 +40,7 @@ notebooks: $(STAMP)
 # Segmentation accuracy on simulated sessions of all 19 published participants, all three profiles
 # (default, hard, real: about an hour on 2 cores; `--profiles real --participants P04` for one).
 accuracy: $(STAMP)
-	$(NO_TELEMETRY) $(BIN)/python -m pipeline.simulate.evaluate --data $${STUDY_DATA:-../shared/study-2022}
+	$(NO_TELEMETRY) $(BIN)/python -m pipeline.accuracy --data $${STUDY_DATA:-../shared/study-2022}
 
 test: $(STAMP)
 	$(BIN)/ruff check pipeline tests bench

@@ -9,7 +9,7 @@ import sys
 import pandas as pd
 import pytest
 
-from pipeline.simulate.evaluate import (
+from pipeline.accuracy import (
     T_END_TOLERANCE_S,
     edit_alignment,
     evaluate_participant,
@@ -29,9 +29,9 @@ REAL_RENDER = {"width": 960, "height": 540, "fps": 15.0, "effects": ("lens", "id
 
 
 def test_make_accuracy_runs_without_a_warning():
-    """`make accuracy` runs `python -m pipeline.simulate.evaluate`: the package must not import
+    """`make accuracy` runs `python -m pipeline.accuracy`: the package must not import
     that module first (runpy's RuntimeWarning about unpredictable behaviour)."""
-    run = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-m", "pipeline.simulate.evaluate",
+    run = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-m", "pipeline.accuracy",
                           "--help"], capture_output=True, text=True, timeout=120, check=False)
     assert run.returncode == 0 and "RuntimeWarning" not in run.stderr, run.stderr
 

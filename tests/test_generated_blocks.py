@@ -15,9 +15,9 @@ import pandas as pd
 import pytest
 
 from bench import run as bench_run
+from pipeline import accuracy as evaluate
 from pipeline.io import doc_blocks
 from pipeline.model.errors import InputError
-from pipeline.simulate import evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGE = ROOT / "docs" / "performance.md"
@@ -273,7 +273,7 @@ def test_a_whole_accuracy_run_writes_its_block(fake_evaluation, tmp_path: Path) 
     assert len(fake_evaluation) == 2 * len(evaluate.PROFILES)  # 2 participants, every profile
     text = page.read_text()
     run, summary = evaluate.parse_accuracy_block(doc_blocks.block(text, "make accuracy"))
-    assert run.command == f"python -m pipeline.simulate.evaluate --data {tmp_path} --page {page}"
+    assert run.command == f"python -m pipeline.accuracy --data {tmp_path} --page {page}"
     assert summary.to_dict("records") == [
         {"profile": p, "recordings": 2, "exact sequences": 2, "steps right (edit distance)": 1.0,
          "wrong steps": 0, "wrong and unflagged": 0, "max t_end error (s)": 0.25}

@@ -12,9 +12,9 @@ import pytest
 from jupyter_client.manager import KernelManager
 from nbclient import NotebookClient
 
+from pipeline.accuracy import score_recording
 from pipeline.model.errors import InputError
 from pipeline.report import sessions
-from pipeline.simulate.evaluate import score_recording
 from pipeline.transfer import BASELINES, REFERENCES
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -82,7 +82,7 @@ def test_written_manifests_survive_quotes_and_backslashes(tmp_path: Path) -> Non
     """TOML the pipeline writes goes through tomli-w: a path with `"` or `\\` stays a path."""
     import tomllib
 
-    from pipeline.simulate.evaluate import session_manifest
+    from pipeline.accuracy import session_manifest
 
     folder = tmp_path / 'lab "A"\\2024'
     folder.mkdir()

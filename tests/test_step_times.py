@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from pipeline.accuracy import score_recording
 from pipeline.model.errors import InputError
 from pipeline.model.tasks import build_task_graph
 from pipeline.segment.corrections import Change, edit_corrections, load_corrections
@@ -28,7 +29,6 @@ from pipeline.segment.stage import (
     write_segmentation,
 )
 from pipeline.segment.tracks import build_timeline
-from pipeline.simulate.evaluate import score_recording
 from tests.builders import BOXES, DEST, FPS, HOME, PLACE, TOOL, Script, canonical_script
 
 FRAME = 1.0 / FPS

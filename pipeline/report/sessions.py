@@ -106,7 +106,7 @@ def simulator_truth(folder: Path) -> Path | None:
 def truth_errors(out: str | Path) -> pd.DataFrame:
     """Segmented against simulated truth, per recording: the edit distance of the action
     sequence, the wrong steps (and which of them carry no flag), the largest t_end error
-    over steps whose action is right (`pipeline.simulate.evaluate.score_recording`)."""
+    over steps whose action is right (`pipeline.simulate.scoring.score_recording`)."""
     from pipeline.simulate import score_recording
 
     rows = []

@@ -1,8 +1,7 @@
-"""Synthetic data: simulated participants, rendered overhead sessions and the segmentation
-accuracy harness (evaluate). Writes only the session folders and study folders it is asked for.
+"""Synthetic data: simulated participants, rendered overhead sessions, and the score of a
+segmentation against their truth (scoring; the harness that runs the pipeline is
+pipeline/accuracy.py). Writes only the session folders and study folders it is asked for.
 """
-
-from typing import Any
 
 from pipeline.simulate.design import (
     DesignReport,
@@ -12,19 +11,25 @@ from pipeline.simulate.design import (
     populations,
 )
 from pipeline.simulate.population import FittedPopulation, load_population
-from pipeline.simulate.session import render_missing, render_session, simulate_session
-from pipeline.simulate.study import simulate_participants, simulate_study
+from pipeline.simulate.scoring import (
+    T_END_TOLERANCE_S,
+    TIME_TOLERANCE_S,
+    RecordingScore,
+    edit_alignment,
+    matched_pairs,
+    score_recording,
+)
+from pipeline.simulate.session import (
+    manifest_document,
+    render_missing,
+    render_session,
+    session_camera,
+    simulate_session,
+)
+from pipeline.simulate.study import simulate_participant, simulate_participants, simulate_study
 
-__all__ = ["DesignReport", "FittedPopulation", "design_report", "format_comparison", "format_report",
-           "load_population", "populations", "render_missing", "render_session", "score_recording",
-           "simulate_participants", "simulate_session", "simulate_study"]
-
-
-def __getattr__(name: str) -> Any:
-    """`score_recording` on first use: importing it here would run `pipeline.simulate.evaluate`
-    before `python -m pipeline.simulate.evaluate` (`make accuracy`) does, which runpy warns of."""
-    if name == "score_recording":
-        from pipeline.simulate.evaluate import score_recording
-
-        return score_recording
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__all__ = ["T_END_TOLERANCE_S", "TIME_TOLERANCE_S", "DesignReport", "FittedPopulation", "RecordingScore",
+           "design_report", "edit_alignment", "format_comparison", "format_report", "load_population",
+           "manifest_document", "matched_pairs", "populations", "render_missing", "render_session",
+           "score_recording", "session_camera", "simulate_participant", "simulate_participants",
+           "simulate_session", "simulate_study"]

@@ -1,4 +1,5 @@
-"""Segmentation accuracy on simulated sessions of the published participants (`make accuracy`).
+"""The accuracy harness (`make accuracy`), the layer above jobs: segmentation accuracy on
+simulated sessions of the published participants.
 
 Each published participant's two sequences are rendered by the simulator
 (profile `default`, `hard` or `real`), run through ingest -> detect -> segment, and
@@ -15,7 +16,6 @@ import argparse
 import sys
 import tempfile
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,83 +28,24 @@ from pipeline.io.layout import ACTIONS
 from pipeline.model.errors import InputError, OutputError
 from pipeline.model.session import MANIFEST, Intrinsics, Simulated
 from pipeline.model.study import Study
-from pipeline.simulate.session import manifest_document, session_camera
+from pipeline.simulate import (  # noqa: F401 (the scores, re-exported for the harness's users)
+    T_END_TOLERANCE_S,
+    TIME_TOLERANCE_S,
+    RecordingScore,
+    edit_alignment,
+    manifest_document,
+    matched_pairs,
+    score_recording,
+    session_camera,
+)
 
-T_END_TOLERANCE_S = 0.5
-TIME_TOLERANCE_S = T_END_TOLERANCE_S  # t_start and t_end: further off than this is a wrong step
 PROFILES = ("default", "hard", "real")
 BLOCK = "make accuracy"
 # The checkout's page; an installed package has none (then a run only prints, unless --page).
-PAGE = Path(__file__).resolve().parents[2] / "docs" / "performance.md"
+PAGE = Path(__file__).resolve().parents[1] / "docs" / "performance.md"
 COLUMNS = ("profile", "recordings", "exact sequences", "steps right (edit distance)", "wrong steps",
            "wrong and unflagged", "max t_end error (s)")
 
-
-@dataclass(frozen=True)
-class RecordingScore:
-    participant: str
-    task: str
-    profile: str
-    steps: int
-    exact: bool
-    edit_distance: int
-    wrong_steps: tuple[int, ...]  # segmented steps not matched to the truth, or mistimed
-    unflagged_wrong: tuple[int, ...]
-    max_t_end_error_s: float  # over steps whose action is right
-    mistimed_steps: tuple[int, ...] = ()  # action right, t_start or t_end more than 0.5 s off
-    unflagged_mistimed: tuple[int, ...] = ()
-    max_t_start_error_s: float = 0.0
-
-
-def edit_alignment(truth: Sequence[int], found: Sequence[int]) -> tuple[int, set[int]]:
-    """Levenshtein distance and the indices of `found` that a best alignment keeps as matches."""
-    distance, pairs = matched_pairs(truth, found)
-    return distance, set(pairs)
-
-
-def matched_pairs(truth: Sequence[int], found: Sequence[int]) -> tuple[int, dict[int, int]]:
-    """Levenshtein distance and, for each index of `found` a best alignment keeps as a match,
-    the index of `truth` it matches."""
-    n, m = len(truth), len(found)
-    cost = np.zeros((n + 1, m + 1), dtype=int)
-    cost[:, 0], cost[0, :] = np.arange(n + 1), np.arange(m + 1)
-    for i in range(1, n + 1):
-        for j in range(1, m + 1):
-            cost[i, j] = min(cost[i - 1, j] + 1, cost[i, j - 1] + 1,
-                             cost[i - 1, j - 1] + (truth[i - 1] != found[j - 1]))
-    matched: dict[int, int] = {}
-    i, j = n, m
-    while i > 0 and j > 0:
-        if cost[i, j] == cost[i - 1, j - 1] + (truth[i - 1] != found[j - 1]):
-            if truth[i - 1] == found[j - 1]:
-                matched[j - 1] = i - 1
-            i, j = i - 1, j - 1
-        elif cost[i, j] == cost[i - 1, j] + 1:
-            i -= 1
-        else:
-            j -= 1
-    return int(cost[n, m]), matched
-
-
-def score_recording(actions: pd.DataFrame, truth: pd.DataFrame, participant: str, *, task: str,
-                    profile: str) -> RecordingScore:
-    found = actions.sort_values("step")
-    expected = truth.sort_values("step")
-    distance, matched = matched_pairs(expected.action_id.tolist(), found.action_id.tolist())
-    steps = found.step.tolist()
-    start_error = {k: abs(float(found.t_start.iloc[k]) - float(expected.t_start.iloc[i]))
-                   for k, i in matched.items()}
-    end_error = {k: abs(float(found.t_end.iloc[k]) - float(expected.t_end.iloc[i]))
-                 for k, i in matched.items()}
-    mistimed = tuple(int(steps[k]) for k in sorted(matched)
-                     if max(start_error[k], end_error[k]) > TIME_TOLERANCE_S)
-    wrong = tuple(sorted({int(s) for k, s in enumerate(steps) if k not in matched} | set(mistimed)))
-    flags = dict(zip(found.step, found["flags"], strict=True))
-    unflagged = tuple(s for s in wrong if len(flags[s]) == 0)
-    return RecordingScore(participant, task, profile, len(expected), distance == 0, distance, wrong,
-                          unflagged, float(max(end_error.values(), default=0.0)), mistimed,
-                          tuple(s for s in mistimed if len(flags[s]) == 0),
-                          float(max(start_error.values(), default=0.0)))
 
 
 def published_sequences(study: Study, data_dir: Path) -> dict[str, dict[str, tuple[int, ...]]]:
@@ -133,8 +74,7 @@ def evaluate_participant(study: Study, data_dir: Path, participant: str,
     """Render, ingest, detect, segment one participant; score; return the session folder."""
     from pipeline.jobs import detect_session, ingest_session, output_path, segment_session
     from pipeline.model.session import load_session
-    from pipeline.simulate.session import render_session
-    from pipeline.simulate.study import simulate_participant
+    from pipeline.simulate import render_session, simulate_participant
 
     number = int("".join(ch for ch in participant if ch.isdigit()))
     folder = work / profile / participant
@@ -228,7 +168,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     chosen = args.participants or list(sequences)
     whole = set(chosen) == set(sequences) and sorted(args.profiles) == sorted(PROFILES)
-    command = doc_blocks.command_line(["python", "-m", "pipeline.simulate.evaluate"], argv,
+    command = doc_blocks.command_line(["python", "-m", "pipeline.accuracy"], argv,
                                       make_target="accuracy", settings=("STUDY_DATA",))
     start, at_start = doc_blocks.now(), doc_blocks.machine()
     with tempfile.TemporaryDirectory() as tmp:
