@@ -1,14 +1,32 @@
-"""Detection tables built from scripts, without rendering video: keyframed tag tracks
-(`Script`), a canonical session performing a given sequence (`canonical_script`), and the
-simulator's exact plans (`plan_detections`)."""
+"""The suite's shared builders: detection tables built from scripts without rendering video
+(keyframed tag tracks, `Script`; a canonical session performing a given sequence,
+`canonical_script`; the simulator's exact plans, `plan_detections`), synthetic top-down clips
+(`compose_clip`), and small helpers the test modules share."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+import io
+import os
+import signal
+import threading
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from concurrent.futures import process as futures_process
 from dataclasses import dataclass, field
+from fractions import Fraction
+from pathlib import Path
 
+import av
+import cv2
 import numpy as np
 import pandas as pd
+import pytest
+from rerun.chunk import RrdReader
+
+from pipeline.cli import main
+from pipeline.ingest.stage import ingest_recording
+from pipeline.model.rig import Rig
 
 FPS = 30.0
 T0_NS = 5_000_000_000  # recordings need not start at 0
@@ -157,3 +175,104 @@ def plan_detections(plan, rig, task: str, seed: int, noise_cm: float = 0.05) -> 
         parts.append(pd.DataFrame({"frame": f, "t_ns": np.round(t[f] * 1e9).astype(np.int64), "tag_id": tag,
                                    "table_x_cm": xy[f, 0], "table_y_cm": xy[f, 1], "accepted": True}))
     return pd.concat(parts, ignore_index=True).sort_values(["frame", "tag_id"], kind="stable")
+
+
+# ------------------------------------------------------------------ synthetic top-down clips
+
+PX_PER_CM = 8.0           # of the top-down canvas
+SIZE = (960, 640)         # camera image
+CLIP_FPS = 30  # of compose_clip's videos
+# canvas px -> camera px: a little rotation, scale and perspective
+CAMERA = np.array([[0.95, 0.03, 22.0], [-0.02, 0.96, 18.0], [1e-5, -2e-5, 1.0]])
+Layout = Callable[[int], dict[int, tuple[float, float]]]
+
+
+def _tag_patch(tag: int, size_cm: float) -> np.ndarray:
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    side = int(round(size_cm * PX_PER_CM))
+    marker = cv2.resize(cv2.aruco.generateImageMarker(dictionary, tag, 8), (side, side),
+                        interpolation=cv2.INTER_NEAREST)
+    quiet = int(PX_PER_CM)
+    return cv2.copyMakeBorder(np.where(marker > 127, 235, 25).astype(np.uint8),
+                              quiet, quiet, quiet, quiet, cv2.BORDER_CONSTANT, value=235)
+
+
+def _paste(canvas: np.ndarray, patch: np.ndarray, xy: tuple[float, float]) -> None:
+    h, w = patch.shape
+    x0, y0 = int(round(xy[0] * PX_PER_CM - w / 2)), int(round(xy[1] * PX_PER_CM - h / 2))
+    canvas[y0:y0 + h, x0:x0 + w] = patch
+
+
+def compose_clip(path: Path, rig: Rig, layout: Layout, frames: int, corners: bool = True,
+                 camera: Callable[[int], np.ndarray] = lambda f: CAMERA) -> Path:
+    """An MCAP of a synthetic top-down clip: corner tags, `layout(frame)` = {tag: table xy}."""
+    rng = np.random.default_rng(0)
+    base = np.full((int(80 * PX_PER_CM), int(120 * PX_PER_CM)), 150, np.uint8)
+    base += rng.integers(0, 12, base.shape, dtype=np.uint8)  # some table texture
+    if corners:
+        for corner in rig.corners:
+            _paste(base, _tag_patch(corner.id, rig.corner_tag_size_cm), corner.center)
+    patches: dict[int, np.ndarray] = {}
+    mp4 = path.with_suffix(".mp4")
+    with av.open(str(mp4), "w", format="mp4") as container:
+        stream = container.add_stream("libx264", rate=Fraction(CLIP_FPS))
+        stream.width, stream.height, stream.pix_fmt = SIZE[0], SIZE[1], "yuv420p"
+        stream.options = {"preset": "ultrafast", "crf": "18", "bf": "0", "g": str(CLIP_FPS)}
+        for f in range(frames):
+            canvas = base.copy()
+            for tag, xy in layout(f).items():
+                size = rig.corner_tag_size_cm if tag in rig.corner_ids else rig.object_tag_size_cm
+                patch = patches.setdefault(tag, _tag_patch(tag, size))
+                _paste(canvas, patch, xy)
+            image = cv2.warpPerspective(canvas, camera(f), SIZE, flags=cv2.INTER_LINEAR,
+                                        borderValue=90)
+            noisy = np.clip(image + rng.normal(0, 1.5, image.shape), 0, 255).astype(np.uint8)
+            frame = av.VideoFrame.from_ndarray(cv2.cvtColor(noisy, cv2.COLOR_GRAY2BGR), format="bgr24")
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode(None))
+    ingest_recording(mp4, path, participant="P01", task="canonical")
+    return path
+
+
+def _canonical_layout(f: int) -> dict[int, tuple[float, float]]:
+    """Fixed boxes at their rig positions, a bolt sliding slowly, a false tag id 99, and
+    a short bolt that teleports far away for two frames (40, 41) and comes back."""
+    layout = {10: (66.0, 36.0), 11: (96.0, 46.0), 12: (15.0 + 0.2 * f, 20.0), 99: (25.0, 60.0),
+              13: (15.0, 40.0)}
+    if f in (40, 41):
+        layout[13] = (85.0, 70.0)
+    return layout
+
+
+def run(*argv: str) -> tuple[int, list[str], str]:
+    """`pipeline ARGV` in-process: (exit code, printed lines, stderr)."""
+    printed, errors = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(errors):
+        code = main(list(argv))
+    return code, printed.getvalue().splitlines(), errors.getvalue()
+
+
+def interrupt_pool_start(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C lands while a process pool starts its manager thread: the moment at which an
+    unprotected pool can no longer be shut down ("cannot join thread before it is started")."""
+    def start(self: threading.Thread) -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        threading.Thread.start(self)
+
+    monkeypatch.setattr(futures_process._ExecutorManagerThread, "start", start, raising=False)
+
+
+def read_rrd(path: Path, only: tuple[str, ...] | None = None) -> dict[str, list[dict]]:
+    """Entity path -> rows (dicts of column -> value) of every chunk of the recording
+    (of the entities at or below the paths `only` names)."""
+    rows: dict[str, list[dict]] = defaultdict(list)
+    for chunk in RrdReader(path).stream():
+        entity = chunk.entity_path
+        if only is None or any(entity == p or entity.startswith(p.rstrip("/") + "/") for p in only):
+            rows[entity].extend(chunk.to_record_batch().to_pylist())
+    return rows
+
+
+def demonstration_csv(study, task: str, sequence) -> str:
+    return "step,action\n" + "".join(f"{k + 1},{study.tasks[task].actions[a].name}\n"
+                                     for k, a in enumerate(sequence))

@@ -92,7 +92,7 @@ def session_run(tmp_path_factory: pytest.TempPathFactory):
 def tagged_clip(rig: Rig, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 90-frame overhead clip (mp4) with the rig's corner tags and canonical-task tags that
     detect and segment accept; shared: copy it before changing it."""
-    from tests.test_detect import _canonical_layout, compose_clip
+    from tests.builders import _canonical_layout, compose_clip
 
     return compose_clip(tmp_path_factory.mktemp("tagged") / "canonical.mcap", rig, _canonical_layout,
                         90).with_suffix(".mp4")

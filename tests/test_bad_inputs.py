@@ -46,8 +46,8 @@ from pipeline.ingest import ingest_recording
 from pipeline.io.mcap_rewrite import rewrite_mcap
 from pipeline.model.study import load_study
 from pipeline.simulate.study import simulate_study
+from tests.builders import canonical_script
 from tests.helpers import ROOT
-from tests.test_segment import canonical_script
 from tests.video_fixtures import pattern, stamps, truncate, write_mkv, write_video
 
 STUDY_TOML = ROOT / "sessions" / "study.toml"

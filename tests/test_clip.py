@@ -21,8 +21,7 @@ from pipeline.jobs.keys import mcap_provenance
 from pipeline.jobs.session import detect_session, ingest_session, segment_session
 from pipeline.model.errors import InputError
 from pipeline.model.session import clip_seconds, load_session
-from tests.test_ingest import annexb_source_packets, decode_h264
-from tests.video_fixtures import pattern, write_image_folder, write_video
+from tests.video_fixtures import annexb_source_packets, decode_h264, pattern, write_image_folder, write_video
 
 NS = 1_000_000_000
 START = 1_769_868_300 * NS  # 2026-01-31T14:05:00Z

@@ -25,9 +25,8 @@ from pipeline.segment.corrections import (
     parse_corrections,
 )
 from pipeline.segment.stage import recording_timeline, segment_recording
+from tests.builders import canonical_script, read_rrd
 from tests.conftest import SimulatedRun
-from tests.test_review import read_rrd
-from tests.test_segment import canonical_script
 
 NAMES = ("insert long bolt into large box", "insert short bolt into small box", "insert short wire",
          "screw long bolt", "screw short bolt", "insert long wire")

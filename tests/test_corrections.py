@@ -9,7 +9,7 @@ import pytest
 from pipeline.model.errors import InputError
 from pipeline.segment.corrections import load_corrections
 from pipeline.segment.stage import segment_recording
-from tests.test_segment import FPS, canonical_script
+from tests.builders import FPS, canonical_script
 
 
 @pytest.fixture(scope="module")

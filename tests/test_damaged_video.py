@@ -17,8 +17,7 @@ from pipeline.cli import main
 from pipeline.ingest.stage import ingest_recording
 from pipeline.io.mcap_video import iter_video_messages, read_recording_metadata
 from pipeline.model.errors import InputError
-from tests.test_ingest import annexb_source_packets
-from tests.video_fixtures import write_video
+from tests.video_fixtures import annexb_source_packets, write_video
 
 FRAMES, FPS, DAMAGE = 150, 30, 64 * 1024
 NS = 1_000_000_000

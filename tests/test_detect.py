@@ -3,12 +3,8 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
-from fractions import Fraction
 from pathlib import Path
 
-import av
-import cv2
 import jsonschema
 import numpy as np
 import pandas as pd
@@ -30,78 +26,17 @@ from pipeline.detect.stage import (
     write_detections,
 )
 from pipeline.detect.video import decode_range
-from pipeline.ingest.stage import ingest_recording
 from pipeline.io.tables import read_provenance, table_schema
 from pipeline.model.errors import InputError
 from pipeline.model.rig import Rig
 from pipeline.model.schemas import schema_dir
 from pipeline.model.study import Study, load_study
+from tests.builders import (
+    CAMERA,
+    _canonical_layout,
+    compose_clip,
+)
 from tests.helpers import base_document
-
-PX_PER_CM = 8.0           # of the top-down canvas
-SIZE = (960, 640)         # camera image
-FPS = 30
-# canvas px -> camera px: a little rotation, scale and perspective
-CAMERA = np.array([[0.95, 0.03, 22.0], [-0.02, 0.96, 18.0], [1e-5, -2e-5, 1.0]])
-
-Layout = Callable[[int], dict[int, tuple[float, float]]]
-
-
-def _tag_patch(tag: int, size_cm: float) -> np.ndarray:
-    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
-    side = int(round(size_cm * PX_PER_CM))
-    marker = cv2.resize(cv2.aruco.generateImageMarker(dictionary, tag, 8), (side, side),
-                        interpolation=cv2.INTER_NEAREST)
-    quiet = int(PX_PER_CM)
-    return cv2.copyMakeBorder(np.where(marker > 127, 235, 25).astype(np.uint8),
-                              quiet, quiet, quiet, quiet, cv2.BORDER_CONSTANT, value=235)
-
-
-def _paste(canvas: np.ndarray, patch: np.ndarray, xy: tuple[float, float]) -> None:
-    h, w = patch.shape
-    x0, y0 = int(round(xy[0] * PX_PER_CM - w / 2)), int(round(xy[1] * PX_PER_CM - h / 2))
-    canvas[y0:y0 + h, x0:x0 + w] = patch
-
-
-def compose_clip(path: Path, rig: Rig, layout: Layout, frames: int, corners: bool = True,
-                 camera: Callable[[int], np.ndarray] = lambda f: CAMERA) -> Path:
-    """An MCAP of a synthetic top-down clip: corner tags, `layout(frame)` = {tag: table xy}."""
-    rng = np.random.default_rng(0)
-    base = np.full((int(80 * PX_PER_CM), int(120 * PX_PER_CM)), 150, np.uint8)
-    base += rng.integers(0, 12, base.shape, dtype=np.uint8)  # some table texture
-    if corners:
-        for corner in rig.corners:
-            _paste(base, _tag_patch(corner.id, rig.corner_tag_size_cm), corner.center)
-    patches: dict[int, np.ndarray] = {}
-    mp4 = path.with_suffix(".mp4")
-    with av.open(str(mp4), "w", format="mp4") as container:
-        stream = container.add_stream("libx264", rate=Fraction(FPS))
-        stream.width, stream.height, stream.pix_fmt = SIZE[0], SIZE[1], "yuv420p"
-        stream.options = {"preset": "ultrafast", "crf": "18", "bf": "0", "g": str(FPS)}
-        for f in range(frames):
-            canvas = base.copy()
-            for tag, xy in layout(f).items():
-                size = rig.corner_tag_size_cm if tag in rig.corner_ids else rig.object_tag_size_cm
-                patch = patches.setdefault(tag, _tag_patch(tag, size))
-                _paste(canvas, patch, xy)
-            image = cv2.warpPerspective(canvas, camera(f), SIZE, flags=cv2.INTER_LINEAR,
-                                        borderValue=90)
-            noisy = np.clip(image + rng.normal(0, 1.5, image.shape), 0, 255).astype(np.uint8)
-            frame = av.VideoFrame.from_ndarray(cv2.cvtColor(noisy, cv2.COLOR_GRAY2BGR), format="bgr24")
-            container.mux(stream.encode(frame))
-        container.mux(stream.encode(None))
-    ingest_recording(mp4, path, participant="P01", task="canonical")
-    return path
-
-
-def _canonical_layout(f: int) -> dict[int, tuple[float, float]]:
-    """Fixed boxes at their rig positions, a bolt sliding slowly, a false tag id 99, and
-    a short bolt that teleports far away for two frames (40, 41) and comes back."""
-    layout = {10: (66.0, 36.0), 11: (96.0, 46.0), 12: (15.0 + 0.2 * f, 20.0), 99: (25.0, 60.0),
-              13: (15.0, 40.0)}
-    if f in (40, 41):
-        layout[13] = (85.0, 70.0)
-    return layout
 
 
 @pytest.fixture(scope="module")

@@ -234,7 +234,7 @@ def test_the_first_worker_error_stops_the_run_and_its_workers() -> None:
 def test_ctrl_c_while_the_workers_start_stops_the_run_cleanly(monkeypatch: pytest.MonkeyPatch) -> None:
     """The signal waits until the pool is up, then stops the run like any Ctrl-C: no traceback
     of the pool's own, no worker left."""
-    from tests.test_processes import interrupt_pool_start
+    from tests.builders import interrupt_pool_start
 
     # no failing chunk (index 2): whenever the workers get to their chunks, only the interrupt
     # can stop the run, and it must do so before the 60 s chunks (index > 2) end

@@ -4,8 +4,6 @@ when any recording failed (2 stays for bad input: manifests, corrections, the st
 
 from __future__ import annotations
 
-import contextlib
-import io
 import shlex
 import shutil
 from pathlib import Path
@@ -13,21 +11,14 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from pipeline.cli import main
 from pipeline.simulate.study import simulate_study
-from tests.test_segment import canonical_script
+from tests.builders import canonical_script, run
 from tests.video_fixtures import write_video
 
 TWO_VIDEOS = ('participant = "P01"\n[recordings.canonical]\nvideo = "canonical.mp4"\n'
               '[recordings.actual]\nvideo = "actual.mp4"\n')
 
 
-def run(*argv: str) -> tuple[int, list[str], str]:
-    """`pipeline ARGV` in-process: (exit code, printed lines, stderr)."""
-    printed, errors = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(errors):
-        code = main(list(argv))
-    return code, printed.getvalue().splitlines(), errors.getvalue()
 
 
 def line(lines: list[str], start: str) -> str:

@@ -20,6 +20,8 @@ from pipeline.io.provenance import sha256_file
 from pipeline.model.errors import InputError
 from pipeline.review.viewer import rerun_binary
 from tests.video_fixtures import (
+    annexb_source_packets,
+    decode_h264,
     garbage,
     pattern,
     truncate,
@@ -57,21 +59,6 @@ def videos(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return made
 
 
-def annexb_source_packets(path: Path) -> list[tuple[int, bytes, bool]]:
-    """Independent reference: (pts ns from first frame, Annex B bytes, keyframe) per packet."""
-    with av.open(str(path)) as container:
-        stream = container.streams.video[0]
-        bsf = av.BitStreamFilterContext(f"{stream.codec_context.name}_mp4toannexb", stream)
-        out, first = [], None
-        for packet in container.demux(stream):
-            if packet.size == 0 or packet.is_corrupt:
-                continue
-            first = packet.pts if first is None else first
-            # Read the pts first: filtering hands the packet's buffer to the filter.
-            ns = round((packet.pts - first) * stream.time_base * 1_000_000_000)
-            for filtered in bsf.filter(packet):
-                out.append((ns, bytes(filtered), filtered.is_keyframe))
-    return out
 
 
 def nal_types(data: bytes, hevc: bool) -> set[int]:
@@ -88,16 +75,6 @@ def run_rerun(*args: str) -> subprocess.CompletedProcess[str]:
                           timeout=60, check=False)
 
 
-def decode_h264(samples: list[bytes], codec: str = "h264") -> list[av.VideoFrame]:
-    """Decode Annex B samples in order, feeding pts = index; returns output frames."""
-    decoder = av.CodecContext.create(codec, "r")
-    frames = []
-    for index, sample in enumerate(samples):
-        packet = av.Packet(sample)
-        packet.pts = packet.dts = index
-        frames.extend(decoder.decode(packet))
-    frames.extend(decoder.decode(None))
-    return frames
 
 
 def ingest(source: Path, tmp_path: Path, **kwargs) -> object:

@@ -496,7 +496,7 @@ def test_a_failed_mcap_rewrite_leaves_segment_to_be_redone(study, tmp_path, monk
     from pipeline.jobs import ingest_session, segment_session
     from pipeline.model.session import load_session
     from pipeline.segment import stage as segment_stage
-    from tests.test_segment import canonical_script
+    from tests.builders import canonical_script
 
     session = load_session(video_session(tmp_path / "session"), study)
     out = tmp_path / "out"
@@ -528,7 +528,7 @@ def test_a_failed_detect_quality_write_leaves_detect_to_be_redone(study, tmp_pat
     from pipeline.jobs import detect_session, ingest_session
     from pipeline.jobs import session as jobs_session
     from pipeline.model.session import load_session
-    from tests.test_segment import canonical_script
+    from tests.builders import canonical_script
 
     session = load_session(video_session(tmp_path / "session"), study)
     out = tmp_path / "out"

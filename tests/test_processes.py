@@ -13,7 +13,6 @@ import subprocess
 import sys
 import threading
 import time
-from concurrent.futures import process as futures_process
 from pathlib import Path
 
 import pandas as pd
@@ -23,6 +22,7 @@ from pipeline import cli
 from pipeline.io.processes import interrupts_kept, process_map, signals_held
 from pipeline.report import write_figures
 from pipeline.transfer import TransferConfig, transfer_study
+from tests.builders import interrupt_pool_start
 from tests.helpers import ROOT
 from tests.procs import alive, descendants, needs_proc
 
@@ -76,14 +76,6 @@ def test_a_signal_waits_out_the_hold_and_then_arrives() -> None:
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
-def interrupt_pool_start(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Ctrl-C lands while a process pool starts its manager thread: the moment at which an
-    unprotected pool can no longer be shut down ("cannot join thread before it is started")."""
-    def start(self: threading.Thread) -> None:
-        os.kill(os.getpid(), signal.SIGINT)
-        threading.Thread.start(self)
-
-    monkeypatch.setattr(futures_process._ExecutorManagerThread, "start", start, raising=False)
 
 
 def _live_children() -> set[int]:

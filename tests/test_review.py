@@ -46,6 +46,7 @@ from pipeline.simulate.study import simulate_study
 from pipeline.transfer import AdaptiveConfig
 from pipeline.transfer.features import FEATURE_NAMES
 from pipeline.transfer.stage import TransferConfig
+from tests.builders import read_rrd
 from tests.procs import alive, descendants, listening, needs_proc
 from tests.video_fixtures import garbage, truncate, write_video
 
@@ -141,15 +142,6 @@ def written(inputs: ReviewInputs, tmp_path_factory: pytest.TempPathFactory) -> R
     return write_review(inputs, tmp_path_factory.mktemp("review") / PARTICIPANT / "review.rrd")
 
 
-def read_rrd(path: Path, only: tuple[str, ...] | None = None) -> dict[str, list[dict]]:
-    """Entity path -> rows (dicts of column -> value) of every chunk of the recording
-    (of the entities at or below the paths `only` names)."""
-    rows: dict[str, list[dict]] = defaultdict(list)
-    for chunk in RrdReader(path).stream():
-        entity = chunk.entity_path
-        if only is None or any(entity == p or entity.startswith(p.rstrip("/") + "/") for p in only):
-            rows[entity].extend(chunk.to_record_batch().to_pylist())
-    return rows
 
 
 @pytest.fixture(scope="module")

@@ -32,7 +32,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from tests.test_study_dask import _csv
+from tests.builders import demonstration_csv
 
 ROOT = Path(__file__).resolve().parents[1]
 FAULTS = os.environ.get("PIPELINE_FAULTS") == "all"
@@ -271,7 +271,8 @@ def study_sessions(study, simulated_session: Path, tmp_path_factory: pytest.Temp
     folder.mkdir(parents=True)
     shutil.copy(simulated_session / "canonical.mp4", folder / "canonical.mp4")
     truth = pd.read_csv(simulated_session / "truth.csv")
-    (folder / "actual.csv").write_text(_csv(study, "actual", truth.query("task == 'actual'").action_id))
+    actual = truth.query("task == 'actual'").action_id
+    (folder / "actual.csv").write_text(demonstration_csv(study, "actual", actual))
     (folder / "session.toml").write_text('participant = "P01"\n'
                                          '[recordings.canonical]\nvideo = "canonical.mp4"\n'
                                          '[recordings.actual]\ndemonstration = "actual.csv"\n')

@@ -10,7 +10,7 @@ import pandas as pd
 from pipeline.cli import main
 from pipeline.ingest.stage import ingest_recording
 from pipeline.io.mcap_rewrite import rewrite_mcap
-from tests.test_segment import canonical_script
+from tests.builders import canonical_script
 from tests.video_fixtures import write_video
 
 MANIFEST = 'participant = "P01"\n[recordings.canonical]\nvideo = "canonical.mp4"\n'

@@ -36,6 +36,7 @@ from pipeline.jobs.study import SessionPlan, plan_tasks
 from pipeline.model.session import Simulated, load_session
 from pipeline.simulate.study import simulate_study
 from pipeline.transfer import TransferConfig
+from tests.builders import demonstration_csv
 from tests.video_fixtures import garbage
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,9 +46,6 @@ TABLES = ("participants", "ratings", "explanations", "demonstrations", "weights"
 LOOPBACK = ("127.0.0.1", "::1")
 
 
-def _csv(study, task: str, sequence) -> str:
-    return "step,action\n" + "".join(f"{k + 1},{study.tasks[task].actions[a].name}\n"
-                                     for k, a in enumerate(sequence))
 
 
 def _manifest(participant: str, canonical: str, actual: str) -> str:
@@ -70,7 +68,7 @@ def sessions(study, simulated_session, tmp_path_factory) -> Path:
         canonical, actual = kinds[person.participant]
         for task, kind in (("canonical", canonical), ("actual", actual)):
             if kind == "demonstration":
-                (folder / f"{task}.csv").write_text(_csv(study, task, person.sequences[task]))
+                (folder / f"{task}.csv").write_text(demonstration_csv(study, task, person.sequences[task]))
         if canonical == "video":
             shutil.copy(video, folder / "canonical.mp4")
         if actual == "video":

@@ -11,7 +11,7 @@ from __future__ import annotations
 import pandas as pd
 
 from pipeline.simulate.study import simulate_study
-from tests.test_exit_codes import run
+from tests.builders import run
 
 NESTED = {
     "P02": "deep." + ".".join(["a"] * 5000) + " = 1\n",   # parses; validating it recursed

@@ -21,7 +21,7 @@ from pipeline.io.atomic import HOST
 from pipeline.simulate.study import simulate_study
 
 
-def _csv(study, task: str, sequence) -> str:
+def demonstration_csv(study, task: str, sequence) -> str:
     return "step,action\n" + "".join(f"{k + 1},{study.tasks[task].actions[a].name}\n"
                                      for k, a in enumerate(sequence))
 
@@ -34,7 +34,7 @@ def sessions(study, tmp_path_factory) -> Path:
         folder = root / "sessions" / person.participant
         folder.mkdir(parents=True)
         for task in ("canonical", "actual"):
-            (folder / f"{task}.csv").write_text(_csv(study, task, person.sequences[task]))
+            (folder / f"{task}.csv").write_text(demonstration_csv(study, task, person.sequences[task]))
         (folder / "session.toml").write_text(
             f'participant = "{person.participant}"\nquestionnaire = "../../data/survey_data.csv"\n'
             '[recordings.canonical]\ndemonstration = "canonical.csv"\n'

@@ -140,3 +140,32 @@ def write_mkv(path: Path, stamps_ms: list[int]) -> Path:
 
 def stamps(shift_ms: dict[int, int]) -> list[int]:
     return [true_ms(i) + shift_ms.get(i, 0) for i in range(FRAMES)]
+
+
+def annexb_source_packets(path: Path) -> list[tuple[int, bytes, bool]]:
+    """Independent reference: (pts ns from first frame, Annex B bytes, keyframe) per packet."""
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        bsf = av.BitStreamFilterContext(f"{stream.codec_context.name}_mp4toannexb", stream)
+        out, first = [], None
+        for packet in container.demux(stream):
+            if packet.size == 0 or packet.is_corrupt:
+                continue
+            first = packet.pts if first is None else first
+            # Read the pts first: filtering hands the packet's buffer to the filter.
+            ns = round((packet.pts - first) * stream.time_base * 1_000_000_000)
+            for filtered in bsf.filter(packet):
+                out.append((ns, bytes(filtered), filtered.is_keyframe))
+    return out
+
+
+def decode_h264(samples: list[bytes], codec: str = "h264") -> list[av.VideoFrame]:
+    """Decode Annex B samples in order, feeding pts = index; returns output frames."""
+    decoder = av.CodecContext.create(codec, "r")
+    frames = []
+    for index, sample in enumerate(samples):
+        packet = av.Packet(sample)
+        packet.pts = packet.dts = index
+        frames.extend(decoder.decode(packet))
+    frames.extend(decoder.decode(None))
+    return frames
