@@ -274,5 +274,69 @@ def read_rrd(path: Path, only: tuple[str, ...] | None = None) -> dict[str, list[
 
 
 def demonstration_csv(study, task: str, sequence) -> str:
-    return "step,action\n" + "".join(f"{k + 1},{study.tasks[task].actions[a].name}\n"
+    """A hand annotation of `sequence` (action ids): 1-based steps, action names."""
+    return "step,action\n" + "".join(f"{k + 1},{study.tasks[task].actions[int(a)].name}\n"
                                      for k, a in enumerate(sequence))
+
+
+def annotated_manifest(participant: str, *, questionnaire: str | Path | None,
+                       actual: str = 'demonstration = "actual.csv"') -> str:
+    """A session.toml with CSV demonstrations (no video); `actual` replaces the actual
+    recording's line (a video, say); no questionnaire line when it is None."""
+    answers = "" if questionnaire is None else f'questionnaire = "{questionnaire}"\n'
+    return (f'participant = "{participant}"\n{answers}'
+            f'[recordings.canonical]\ndemonstration = "canonical.csv"\n[recordings.actual]\n{actual}\n')
+
+
+def annotated_sessions(study, root: Path, count: int, *, seed: int, export: str = "data",
+                       only: int | None = None) -> list:
+    """`count` simulated participants: their questionnaire export in root/<export>/
+    survey_data.csv, and (the first `only` of them, else all) as annotated sessions in
+    root/sessions/<P>/ (canonical.csv, actual.csv, session.toml). Returns the people."""
+    from pipeline.simulate.study import simulate_study
+
+    people = simulate_study(study, root / export, count, seed=seed)
+    for person in people[:only]:
+        folder = root / "sessions" / person.participant
+        folder.mkdir(parents=True)
+        for task in ("canonical", "actual"):
+            (folder / f"{task}.csv").write_text(demonstration_csv(study, task, person.sequences[task]))
+        (folder / "session.toml").write_text(annotated_manifest(
+            person.participant, questionnaire=f"../../{export}/survey_data.csv"))
+    return people
+
+
+def ingested_with_short_chunks(rendered_canonical: Path, root: Path) -> dict[str, Path]:
+    """A one-recording session (P02, the rendered canonical video), ingested into root/out,
+    and a study file with 1 s detect chunks (a dozen chunks: a signal sent at the first one
+    finds most of the work ahead). Returns {"session", "study", "out"}."""
+    import shutil
+
+    folder = root / "session"
+    folder.mkdir()
+    shutil.copy(rendered_canonical.with_suffix(".mp4"), folder / "canonical.mp4")
+    (folder / "session.toml").write_text('participant = "P02"\n'
+                                         '[recordings.canonical]\nvideo = "canonical.mp4"\n')
+    study = root / "study.toml"
+    text = (Path(__file__).resolve().parents[1] / "sessions" / "study.toml").read_text()
+    assert "\nchunk_s = 10.0" in text
+    study.write_text(text.replace("\nchunk_s = 10.0", "\nchunk_s = 1.0"))
+    out = root / "out"
+    assert main(["ingest", str(folder), "--out", str(out)]) == 0
+    return {"session": folder, "study": study, "out": out}
+
+
+def system_tool(name: str, what: str, *, under_ci: bool | None = None) -> str:
+    """The path of a system tool a test needs (`what` names it for the reader); absent ->
+    skip, except under CI (the suite's starting environment, unless told) where it must be."""
+    import shutil
+
+    from tests.conftest import UNDER_CI
+
+    path = shutil.which(name)
+    if path is None:
+        reason = f"{what} is not installed (`.ci/install-system-deps` installs it)"
+        if UNDER_CI if under_ci is None else under_ci:
+            pytest.fail(f"{reason}; under CI it is required")
+        pytest.skip(reason)
+    return path

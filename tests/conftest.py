@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
+import pickle
+import shutil
+from collections.abc import Callable
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import pytest
 
@@ -23,6 +27,30 @@ os.environ["CI"] = os.environ.get("CI") or "1"
 
 def study_data_dir() -> Path:
     return Path(os.environ.get("STUDY_DATA", ROOT.parent / "shared" / "study-2022"))
+
+
+Built = TypeVar("Built")
+
+
+def built_once(factory: pytest.TempPathFactory, name: str, build: Callable[[Path], Built]) -> Built:
+    """`build(folder)` once per suite run, however many xdist workers ask: a session fixture
+    is per worker, and the renders behind these cost seconds each. The first worker builds
+    under a lock in the run's shared temporary folder; the others wait and read its result
+    (pickled beside it). A build that failed is retried by the next worker that asks."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        return build(factory.mktemp(name))
+    root = factory.getbasetemp().parent / f"built-{name}"
+    with open(root.with_suffix(".lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        done = root.with_suffix(".pickle")
+        if done.is_file():
+            return pickle.loads(done.read_bytes())
+        if root.exists():
+            shutil.rmtree(root)  # what a failed build left
+        root.mkdir()
+        value = build(root)
+        done.write_bytes(pickle.dumps(value))
+        return value
 
 
 @pytest.fixture(scope="session")
@@ -44,12 +72,14 @@ def rendered_canonical(rig: Rig, tmp_path_factory: pytest.TempPathFactory) -> Pa
     from pipeline.ingest import ingest_recording
     from pipeline.simulate.render import RenderSettings, render_recording
 
-    out = tmp_path_factory.mktemp("rendered")
-    video = out / "canonical.mp4"
-    render_recording(rig, "canonical", [0], out_video=video, rng=np.random.default_rng(5),
-                     settings=RenderSettings(width=1280, height=720, fps=30.0))
-    ingest_recording(video, out / "canonical.mcap", participant="P02", task="canonical")
-    return out / "canonical.mcap"
+    def build(out: Path) -> Path:
+        video = out / "canonical.mp4"
+        render_recording(rig, "canonical", [0], out_video=video, rng=np.random.default_rng(5),
+                         settings=RenderSettings(width=1280, height=720, fps=30.0))
+        ingest_recording(video, out / "canonical.mcap", participant="P02", task="canonical")
+        return out / "canonical.mcap"
+
+    return built_once(tmp_path_factory, "rendered", build)
 
 
 @pytest.fixture(scope="session")
@@ -71,21 +101,22 @@ def study_data() -> Path:
 def synthetic_results(study: Study, tmp_path_factory: pytest.TempPathFactory):
     from tests.report_fixtures import synthetic_study_results
 
-    return synthetic_study_results(study, tmp_path_factory.mktemp("synthetic-study"))
+    return built_once(tmp_path_factory, "synthetic-study", lambda root: synthetic_study_results(study, root))
 
 
 @pytest.fixture(scope="session")
 def published_results(study: Study, study_data: Path, tmp_path_factory: pytest.TempPathFactory):
     from tests.report_fixtures import published_results
 
-    return published_results(study, study_data, tmp_path_factory.mktemp("published-study"))
+    return built_once(tmp_path_factory, "published-study",
+                      lambda root: published_results(study, study_data, root))
 
 
 @pytest.fixture(scope="session")
 def session_run(tmp_path_factory: pytest.TempPathFactory):
     from tests.report_fixtures import rendered_session_run
 
-    return rendered_session_run(tmp_path_factory.mktemp("session-run"))
+    return built_once(tmp_path_factory, "session-run", rendered_session_run)
 
 
 @pytest.fixture(scope="session")
@@ -94,8 +125,8 @@ def tagged_clip(rig: Rig, tmp_path_factory: pytest.TempPathFactory) -> Path:
     detect and segment accept; shared: copy it before changing it."""
     from tests.builders import _canonical_layout, compose_clip
 
-    return compose_clip(tmp_path_factory.mktemp("tagged") / "canonical.mcap", rig, _canonical_layout,
-                        90).with_suffix(".mp4")
+    return built_once(tmp_path_factory, "tagged", lambda root: compose_clip(
+        root / "canonical.mcap", rig, _canonical_layout, 90).with_suffix(".mp4"))
 
 
 @pytest.fixture(scope="session")
@@ -105,9 +136,12 @@ def simulated_session(study: Study, tmp_path_factory: pytest.TempPathFactory) ->
     from pipeline.model.session import Simulated
     from pipeline.simulate import simulate_session
 
-    folder = tmp_path_factory.mktemp("simulated") / "P03"
-    simulate_session(study, folder, 3, simulated=Simulated(seed=5, width=640, height=360, fps=10.0))
-    return folder
+    def build(root: Path) -> Path:
+        simulate_session(study, root / "P03", 3,
+                         simulated=Simulated(seed=5, width=640, height=360, fps=10.0))
+        return root / "P03"
+
+    return built_once(tmp_path_factory, "simulated", build)
 
 
 # A rendered session run end to end once per suite: the review, `pipeline correct` and the
@@ -127,37 +161,38 @@ def simulated_run(tmp_path_factory: pytest.TempPathFactory) -> SimulatedRun:
     that change it work on a copy."""
     from tests.helpers import run_cli
 
-    root = tmp_path_factory.mktemp("simulated-run")
-    session, out = root / "P03", root / "out"
-    run_cli("simulate", "session", "--out", session, "--participant", "3", "--seed", "5",
-            "--width", "960", "--height", "540", "--fps", "8", "--actual", SIMULATED_ACTUAL)
-    return SimulatedRun(session, out, run_cli("run", session, "--out", out, "--trials", "10"))
+    def build(root: Path) -> SimulatedRun:
+        session, out = root / "P03", root / "out"
+        run_cli("simulate", "session", "--out", session, "--participant", "3", "--seed", "5",
+                "--width", "960", "--height", "540", "--fps", "8", "--actual", SIMULATED_ACTUAL)
+        return SimulatedRun(session, out, run_cli("run", session, "--out", out, "--trials", "10"))
+
+    return built_once(tmp_path_factory, "simulated-run", build)
 
 
 @pytest.fixture(scope="session")
 def corrected_run(simulated_run: SimulatedRun, tmp_path_factory: pytest.TempPathFactory) -> dict:
     """The loop on a copy of the rendered session: segment (done by `simulated_run`) -> correct
     three steps as a reviewer would (times of step 14; swap steps 7 and 8) -> rerun."""
-    import shutil
-
     import pandas as pd
 
     from tests.helpers import run_cli
 
-    session, out, _ = simulated_run
-    root = tmp_path_factory.mktemp("corrected")
-    shutil.copytree(session, root / "P03")
-    shutil.copytree(out, root / "out")
-    session, out = root / "P03", root / "out"
-    before = {name: pd.read_parquet(out / "P03" / f"{name}.parquet")
-              for name in ("actual.actions", "demonstrations", "predictions")}
-    printed = [
-        run_cli("correct", session, "--out", out, "--task", "actual", "--step", "14",
-                "--t-start", "85.9", "--t-end", "89.1"),
-        run_cli("correct", session, "--out", out, "--task", "actual", "--step", "7",
-                "--action", "screw propeller"),
-        run_cli("correct", session, "--out", out, "--task", "actual", "--step", "8",
-                "--action", "screw long bolt into tail wing"),
-    ]
-    rerun = run_cli("run", session, "--out", out, "--trials", "10")
-    return {"session": session, "out": out, "before": before, "printed": printed, "rerun": rerun}
+    def build(root: Path) -> dict:
+        shutil.copytree(simulated_run.session, root / "P03")
+        shutil.copytree(simulated_run.out, root / "out")
+        session, out = root / "P03", root / "out"
+        before = {name: pd.read_parquet(out / "P03" / f"{name}.parquet")
+                  for name in ("actual.actions", "demonstrations", "predictions")}
+        printed = [
+            run_cli("correct", session, "--out", out, "--task", "actual", "--step", "14",
+                    "--t-start", "85.9", "--t-end", "89.1"),
+            run_cli("correct", session, "--out", out, "--task", "actual", "--step", "7",
+                    "--action", "screw propeller"),
+            run_cli("correct", session, "--out", out, "--task", "actual", "--step", "8",
+                    "--action", "screw long bolt into tail wing"),
+        ]
+        rerun = run_cli("run", session, "--out", out, "--trials", "10")
+        return {"session": session, "out": out, "before": before, "printed": printed, "rerun": rerun}
+
+    return built_once(tmp_path_factory, "corrected", build)

@@ -15,6 +15,7 @@ from pipeline.simulate.study import simulate_study
 from pipeline.transfer import adaptive
 from pipeline.transfer.adaptive import AdaptiveConfig, AdaptiveParams
 from pipeline.transfer.stage import TransferConfig, transfer_study
+from tests.builders import annotated_sessions
 from tests.helpers import toy_task_features
 
 A, B, C = 0, 1, 2  # the toy task: a, b, then c (which needs a)
@@ -189,17 +190,7 @@ def sessions(study, tmp_path_factory):
     from tests.helpers import ROOT
 
     root = tmp_path_factory.mktemp("sessions")
-    people = simulate_study(study, root / "data", 3, seed=4)
-    for person in people:
-        folder = root / "sessions" / person.participant
-        folder.mkdir(parents=True)
-        for task in ("canonical", "actual"):
-            rows = "".join(f"{k + 1},{a}\n" for k, a in enumerate(person.sequences[task]))
-            (folder / f"{task}.csv").write_text("step,action\n" + rows)
-        (folder / "session.toml").write_text(
-            f'participant = "{person.participant}"\nquestionnaire = "../../data/survey_data.csv"\n'
-            '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
-            '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    annotated_sessions(study, root, 3, seed=4)
     given = root / "study-with-adaptive.toml"
     given.write_text((ROOT / "sessions" / "study.toml").read_text()
                      + "\n[adaptive]\ntemperature = 300.0\nprior_width = 2.0\n")

@@ -45,6 +45,7 @@ from pipeline.io.layout import VIDEO_TOPIC
 from pipeline.io.tables import SchemaViolation, TableWriter, read_provenance, table_schema
 from pipeline.model.errors import InputError
 from pipeline.model.study import Study
+from tests.builders import ingested_with_short_chunks
 
 ROOT = Path(__file__).resolve().parents[1]
 IDR, P_SLICE = b"\x00\x00\x00\x01\x65\x88", b"\x00\x00\x00\x01\x41\x9a"   # NAL types 5 and 1
@@ -332,19 +333,7 @@ def test_write_detections_streams_the_parquet_and_fails_before_touching_the_mcap
 @pytest.fixture(scope="module")
 def session(rendered_canonical: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """A one-recording session, ingested (OUT/P02/canonical.mcap), and a study with 1 s chunks."""
-    root = tmp_path_factory.mktemp("kill")
-    folder = root / "session"
-    folder.mkdir()
-    shutil.copy(rendered_canonical.with_suffix(".mp4"), folder / "canonical.mp4")
-    (folder / "session.toml").write_text('participant = "P02"\n'
-                                         '[recordings.canonical]\nvideo = "canonical.mp4"\n')
-    study = root / "study.toml"
-    text = (ROOT / "sessions" / "study.toml").read_text()
-    assert "\nchunk_s = 10.0" in text
-    study.write_text(text.replace("\nchunk_s = 10.0", "\nchunk_s = 1.0"))
-    out = root / "out"
-    assert main(["ingest", str(folder), "--out", str(out)]) == 0
-    return {"session": folder, "study": study, "out": out}
+    return ingested_with_short_chunks(rendered_canonical, tmp_path_factory.mktemp("kill"))
 
 
 def _detect(session: dict[str, Path], out: Path, trace: Path | None = None) -> subprocess.Popen:

@@ -11,8 +11,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from pipeline.simulate.study import simulate_study
-from tests.builders import canonical_script, run
+from tests.builders import annotated_manifest, annotated_sessions, canonical_script, run
 from tests.video_fixtures import write_video
 
 TWO_VIDEOS = ('participant = "P01"\n[recordings.canonical]\nvideo = "canonical.mp4"\n'
@@ -95,22 +94,11 @@ def test_missing_inputs_of_a_stage_are_bad_input_and_nothing_is_done(half_broken
 
 
 def test_study_run_writes_the_study_over_the_sessions_that_succeeded(study, tmp_path):
-    people = simulate_study(study, tmp_path / "data", 3, seed=2)
+    annotated_sessions(study, tmp_path, 3, seed=2)
     sessions = tmp_path / "sessions"
-    for person in people:
-        folder = sessions / person.participant
-        folder.mkdir(parents=True)
-        for task in ("canonical", "actual"):
-            rows = "".join(f"{k + 1},{study.tasks[task].actions[a].name}\n"
-                           for k, a in enumerate(person.sequences[task]))
-            (folder / f"{task}.csv").write_text("step,action\n" + rows)
-        actual = 'demonstration = "actual.csv"'
-        if person.participant == "P02":  # its actual task is a video without tags
-            write_video(folder / "actual.mp4", frames=40)
-            actual = 'video = "actual.mp4"'
-        (folder / "session.toml").write_text(
-            f'participant = "{person.participant}"\nquestionnaire = "../../data/survey_data.csv"\n'
-            f'[recordings.canonical]\ndemonstration = "canonical.csv"\n[recordings.actual]\n{actual}\n')
+    write_video(sessions / "P02" / "actual.mp4", frames=40)  # P02's actual task: a video without tags
+    (sessions / "P02" / "session.toml").write_text(annotated_manifest(
+        "P02", questionnaire="../../data/survey_data.csv", actual='video = "actual.mp4"'))
     out = tmp_path / "out"
     code, lines, err = run("study", "run", str(sessions), "--out", str(out), "--trials", "5")
     assert code == 1 and err == ""

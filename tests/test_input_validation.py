@@ -30,6 +30,7 @@ from pipeline.model.session import load_session
 from pipeline.model.study import load_study, parse_study
 from pipeline.segment.corrections import parse_corrections
 from pipeline.simulate.study import simulate_participants, simulate_study, write_qualtrics_export
+from tests.builders import annotated_sessions
 from tests.helpers import ROOT, base_document
 from tests.video_fixtures import write_video
 
@@ -431,17 +432,7 @@ def test_video_reader_turns_a_damaged_mcap_into_an_input_error(recording, damage
 @pytest.fixture()
 def shared_export(study, tmp_path: Path) -> Path:
     """Three annotated sessions sharing one export; P02's row has a bad rating."""
-    people = simulate_study(study, tmp_path / "data", 3, seed=2)
-    for person in people:
-        folder = tmp_path / "sessions" / person.participant
-        folder.mkdir(parents=True)
-        for task in ("canonical", "actual"):
-            rows = "".join(f"{k + 1},{a}\n" for k, a in enumerate(person.sequences[task]))
-            (folder / f"{task}.csv").write_text("step,action\n" + rows)
-        (folder / "session.toml").write_text(
-            f'participant = "{person.participant}"\nquestionnaire = "../../data/survey_data.csv"\n'
-            '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
-            '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    annotated_sessions(study, tmp_path, 3, seed=2)
     survey = tmp_path / "data" / "survey_data.csv"
     rows = rows_of(survey)
     rows[4][rows[0].index("Q14_5")] = "9"

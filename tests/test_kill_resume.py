@@ -17,6 +17,7 @@ import pandas as pd
 import pytest
 
 from pipeline.simulate.study import simulate_study
+from tests.builders import annotated_sessions, demonstration_csv
 from tests.kill_resume import (
     Point,
     assert_same_outputs,
@@ -74,26 +75,14 @@ def sessions(study, simulated_session, tmp_path_factory) -> Path:
     for name in ("canonical.mp4", "questionnaire.csv"):
         shutil.copy(simulated_session / name, video / name)
     truth = pd.read_csv(simulated_session / "truth.csv")
-    write_demonstration(video / "actual.csv", study, "actual", truth.query("task == 'actual'").action_id)
+    (video / "actual.csv").write_text(
+        demonstration_csv(study, "actual", truth.query("task == 'actual'").action_id))
     (video / "session.toml").write_text(
         'participant = "P03"\nquestionnaire = "questionnaire.csv"\n'
         '[recordings.canonical]\nvideo = "canonical.mp4"\nclip = [0, 20]\n'
         '[recordings.actual]\ndemonstration = "actual.csv"\n')
-    [person] = simulate_study(study, root.parent / "data", 1, seed=2)
-    annotated = root / "P01"
-    annotated.mkdir()
-    for task in ("canonical", "actual"):
-        write_demonstration(annotated / f"{task}.csv", study, task, person.sequences[task])
-    (annotated / "session.toml").write_text(
-        'participant = "P01"\nquestionnaire = "../../data/survey_data.csv"\n'
-        '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
-        '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    annotated_sessions(study, root.parent, 1, seed=2)  # P01, in root
     return root
-
-
-def write_demonstration(path: Path, study, task: str, sequence) -> None:
-    rows = "".join(f"{k + 1},{study.tasks[task].actions[int(a)].name}\n" for k, a in enumerate(sequence))
-    path.write_text("step,action\n" + rows)
 
 
 @pytest.fixture(scope="module")

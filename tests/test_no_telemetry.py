@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -17,7 +16,7 @@ import psutil
 import pytest
 
 from pipeline.review.viewer import ANALYTICS_OPT_IN, rerun_env
-from tests.conftest import UNDER_CI
+from tests.builders import system_tool
 
 PIPELINE = Path(sys.executable).parent / "pipeline"
 # connect(3, {sa_family=AF_INET, sin_port=htons(443), sin_addr=inet_addr("1.2.3.4")}, 16)
@@ -26,13 +25,7 @@ INET = re.compile(r'connect\(\d+, \{sa_family=AF_INET6?, .*?'
 
 
 def _strace() -> str:
-    path = shutil.which("strace")
-    if path is None:
-        reason = "`strace` is not installed (`.ci/install-system-deps` installs it)"
-        if UNDER_CI:
-            pytest.fail(f"{reason}; under CI it is required")
-        pytest.skip(reason)
-    return path
+    return system_tool("strace", "`strace`")
 
 
 def _user_env(home: Path) -> dict[str, str]:

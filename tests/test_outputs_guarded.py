@@ -40,6 +40,7 @@ from pipeline.io.layout import (
 )
 from pipeline.io.tables import write_table
 from pipeline.simulate.study import simulate_study
+from tests.builders import annotated_sessions
 from tests.video_fixtures import write_video
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -220,18 +221,7 @@ def test_failed_reproduce_keeps_the_previous_output_and_its_marker(own_data, tmp
 @pytest.fixture()
 def annotated(study, tmp_path) -> Path:
     """Two annotated sessions (CSV demonstrations, no video) below tmp_path/sessions."""
-    people = simulate_study(study, tmp_path / "export", 2, seed=4)
-    for person in people:
-        folder = tmp_path / "sessions" / person.participant
-        folder.mkdir(parents=True)
-        for task in ("canonical", "actual"):
-            rows = "".join(f"{k + 1},{study.tasks[task].actions[a].name}\n"
-                           for k, a in enumerate(person.sequences[task]))
-            (folder / f"{task}.csv").write_text("step,action\n" + rows)
-        (folder / "session.toml").write_text(
-            f'participant = "{person.participant}"\nquestionnaire = "../../export/survey_data.csv"\n'
-            '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
-            '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    annotated_sessions(study, tmp_path, 2, seed=4, export="export")
     return tmp_path / "sessions"
 
 

@@ -23,6 +23,7 @@ from pipeline.io.outputs import read_marker, recorded_write, staged_directory, s
 from pipeline.io.provenance import sha256_file
 from pipeline.model.names import RESERVED_PARTICIPANTS
 from pipeline.simulate.study import simulate_study
+from tests.builders import annotated_sessions
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY_TOML = ROOT / "sessions" / "study.toml"
@@ -52,17 +53,8 @@ def world(study, tmp_path_factory) -> Path:
     """A synthetic study (4 participants), P04 as an annotated session, and one `pipeline
     run` of it into run-out/ (P04/: its tables and review.rrd). Read only by the tests."""
     root = tmp_path_factory.mktemp("ownership")
-    people = simulate_study(study, root / "data", 4, seed=3)
-    person = people[3]
-    session = root / "sessions" / person.participant
-    session.mkdir(parents=True)
-    for task in ("canonical", "actual"):
-        rows = "".join(f"{k + 1},{a}\n" for k, a in enumerate(person.sequences[task]))
-        (session / f"{task}.csv").write_text("step,action\n" + rows)
-    (session / "session.toml").write_text(
-        f'participant = "{person.participant}"\nquestionnaire = "../../data/survey_data.csv"\n'
-        '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
-        '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    annotated_sessions(study, root, 4, seed=3)
+    session = root / "sessions" / "P04"
     assert main(["run", str(session), "--out", str(root / "run-out"), "--trials", "2"]) == 0
     return root
 

@@ -155,20 +155,10 @@ def test_numeric_codes_without_declared_codes_are_refused(study, export):
 def test_pipeline_run_and_study_run_write_participants(study, tmp_path):
     """Per session (`pipeline run`: OUT/<P>/participants.parquet, that participant's row) and
     at study level (`study run`: OUT/study/, everyone's rows, still typed and labelled)."""
-    from pipeline.simulate.study import simulate_study
+    from tests.builders import annotated_sessions
     from tests.helpers import run_cli
 
-    people = simulate_study(study, tmp_path / "data", 3, seed=4)
-    for person in people[:2]:
-        folder = tmp_path / "sessions" / person.participant
-        folder.mkdir(parents=True)
-        for task in ("canonical", "actual"):
-            rows = "".join(f"{k + 1},{a}\n" for k, a in enumerate(person.sequences[task]))
-            (folder / f"{task}.csv").write_text("step,action\n" + rows)
-        (folder / "session.toml").write_text(
-            f'participant = "{person.participant}"\nquestionnaire = "../../data/{SURVEY}"\n'
-            '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
-            '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    people = annotated_sessions(study, tmp_path, 3, seed=4, only=2)
     out = tmp_path / "out"
     run_cli("run", tmp_path / "sessions" / "P01", "--out", out, "--trials", "2")
     one = pq.read_table(out / "P01" / "participants.parquet")

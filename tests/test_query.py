@@ -25,6 +25,7 @@ from pipeline.io.tables import write_table
 from pipeline.jobs.reproduce import write_tables
 from pipeline.model.errors import InputError
 from pipeline.report import query
+from tests.builders import annotated_manifest
 
 STUDY_TABLES = ("participants", "ratings", "explanations", "demonstrations", "weights", "predictions",
                 "summary", "tests")
@@ -372,9 +373,7 @@ def test_study_run_and_reproduce_hints_run(synthetic_results, tmp_path):
             mine[["step", "action"]].assign(step=mine.step + 1).to_csv(folder / f"{task}.csv",
                                                                      index=False)
         (folder / "session.toml").write_text(
-            f'participant = "{person}"\nquestionnaire = "{data / "survey_data.csv"}"\n'
-            '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
-            '[recordings.actual]\ndemonstration = "actual.csv"\n')
+            annotated_manifest(person, questionnaire=data / "survey_data.csv"))
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
         assert main(["study", "run", str(tmp_path / "sessions"), "--out", str(tmp_path / "out"),

@@ -37,7 +37,7 @@ import pytest
 import websockets
 
 from pipeline.io.processes import die_with_parent_preexec
-from tests.conftest import UNDER_CI
+from tests.builders import system_tool
 from tests.procs import alive, descendants, needs_proc
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,15 +50,9 @@ CTRL, SHIFT = 2, 8  # DevTools modifier bits
 LOAD_TIMEOUT = 420.0
 
 
-def find_chromium() -> str:
+def find_chromium(*, under_ci: bool | None = None) -> str:
     """Debian's chromium; absent -> skip, except under CI where it must be there."""
-    path = shutil.which("chromium")
-    if path is None:
-        reason = "Debian's `chromium` is not installed (`.ci/install-system-deps` installs it)"
-        if UNDER_CI:
-            pytest.fail(f"{reason}; under CI it is required")
-        pytest.skip(reason)
-    return path
+    return system_tool("chromium", "Debian's `chromium`", under_ci=under_ci)
 
 
 @pytest.fixture(scope="module")
@@ -69,10 +63,9 @@ def chromium() -> str:
 @pytest.mark.parametrize("under_ci", [False, True])
 def test_without_chromium_skip_or_under_ci_fail(monkeypatch: pytest.MonkeyPatch, under_ci: bool) -> None:
     monkeypatch.setattr(shutil, "which", lambda _name: None)
-    monkeypatch.setattr(sys.modules[__name__], "UNDER_CI", under_ci)
     outcome = pytest.fail.Exception if under_ci else pytest.skip.Exception
     with pytest.raises(outcome, match="install-system-deps"):
-        find_chromium()
+        find_chromium(under_ci=under_ci)
 
 
 # --------------------------------------------------------------------------- a small DevTools client

@@ -32,7 +32,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from tests.builders import demonstration_csv
+from tests.builders import demonstration_csv, ingested_with_short_chunks
 
 ROOT = Path(__file__).resolve().parents[1]
 FAULTS = os.environ.get("PIPELINE_FAULTS") == "all"
@@ -125,21 +125,7 @@ def _temporaries(out: Path) -> list[str]:
 def ingested(rendered_canonical: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """A one-recording session (12 s at 1280x720), ingested, and a study with 1 s chunks:
     twelve chunks, so a run signalled at its first chunk has most of its work ahead."""
-    from pipeline.cli import main
-
-    root = tmp_path_factory.mktemp("signals")
-    folder = root / "session"
-    folder.mkdir()
-    shutil.copy(rendered_canonical.with_suffix(".mp4"), folder / "canonical.mp4")
-    (folder / "session.toml").write_text('participant = "P02"\n'
-                                         '[recordings.canonical]\nvideo = "canonical.mp4"\n')
-    study = root / "study.toml"
-    text = (ROOT / "sessions" / "study.toml").read_text()
-    assert "\nchunk_s = 10.0" in text
-    study.write_text(text.replace("\nchunk_s = 10.0", "\nchunk_s = 1.0"))
-    out = root / "out"
-    assert main(["ingest", str(folder), "--out", str(out)]) == 0
-    return {"session": folder, "study": study, "out": out}
+    return ingested_with_short_chunks(rendered_canonical, tmp_path_factory.mktemp("signals"))
 
 
 def _digest(path: Path) -> str:

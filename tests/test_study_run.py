@@ -10,8 +10,8 @@ import pandas as pd
 import pytest
 
 from pipeline.cli import main
-from pipeline.simulate.study import simulate_study
 from pipeline.transfer.features import FEATURE_NAMES
+from tests.builders import annotated_manifest, annotated_sessions
 
 N = 3
 
@@ -20,18 +20,7 @@ N = 3
 def sessions(study, tmp_path_factory):
     """Synthetic participants as annotated sessions (CSV demonstrations, no video)."""
     root = tmp_path_factory.mktemp("study")
-    people = simulate_study(study, root / "data", N, seed=2)
-    for person in people:
-        folder = root / "sessions" / person.participant
-        folder.mkdir(parents=True)
-        for task in ("canonical", "actual"):
-            rows = "".join(f"{k + 1},{study.tasks[task].actions[a].name}\n"
-                           for k, a in enumerate(person.sequences[task]))
-            (folder / f"{task}.csv").write_text("step,action\n" + rows)
-        (folder / "session.toml").write_text(
-            f'participant = "{person.participant}"\nquestionnaire = "../../data/survey_data.csv"\n'
-            '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
-            '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    annotated_sessions(study, root, N, seed=2)
     return root
 
 
@@ -77,9 +66,7 @@ def test_session_without_questionnaire_stops_after_segmenting(sessions, tmp_path
     for task in ("canonical", "actual"):
         (folder / f"{task}.csv").write_text(
             (sessions / "sessions" / "P01" / f"{task}.csv").read_text())
-    (folder / "session.toml").write_text(
-        'participant = "P09"\n[recordings.canonical]\ndemonstration = "canonical.csv"\n'
-        '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    (folder / "session.toml").write_text(annotated_manifest("P09", questionnaire=None))
     assert main(["run", str(folder), "--out", str(tmp_path / "out")]) == 0
     assert "stopped after segmenting" in capsys.readouterr().out
     assert not (tmp_path / "out" / "P09" / "predictions.parquet").exists()

@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import pandas as pd
 
-from pipeline.simulate.study import simulate_study
-from tests.builders import run
+from tests.builders import annotated_sessions, run
 
 NESTED = {
     "P02": "deep." + ".".join(["a"] * 5000) + " = 1\n",   # parses; validating it recursed
@@ -20,20 +19,11 @@ NESTED = {
 
 
 def test_a_nested_manifest_fails_its_session_not_the_study(study, tmp_path):
-    people = simulate_study(study, tmp_path / "data", 4, seed=2)
+    annotated_sessions(study, tmp_path, 4, seed=2)
     sessions = tmp_path / "sessions"
-    for person in people:
-        folder = sessions / person.participant
-        folder.mkdir(parents=True)
-        for task in ("canonical", "actual"):
-            rows = "".join(f"{k + 1},{study.tasks[task].actions[a].name}\n"
-                           for k, a in enumerate(person.sequences[task]))
-            (folder / f"{task}.csv").write_text("step,action\n" + rows)
-        (folder / "session.toml").write_text(
-            NESTED.get(person.participant, "")
-            + f'participant = "{person.participant}"\nquestionnaire = "../../data/survey_data.csv"\n'
-            '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
-            '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    for participant, nesting in NESTED.items():
+        manifest = sessions / participant / "session.toml"
+        manifest.write_text(nesting + manifest.read_text())
     out = tmp_path / "out"
 
     code, lines, err = run("study", "run", str(sessions), "--out", str(out), "--trials", "2")

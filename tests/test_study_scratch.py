@@ -18,27 +18,14 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.io.atomic import HOST
-from pipeline.simulate.study import simulate_study
-
-
-def demonstration_csv(study, task: str, sequence) -> str:
-    return "step,action\n" + "".join(f"{k + 1},{study.tasks[task].actions[a].name}\n"
-                                     for k, a in enumerate(sequence))
+from tests.builders import annotated_sessions
 
 
 @pytest.fixture(scope="module")
 def sessions(study, tmp_path_factory) -> Path:
     """Three participants with hand-annotated demonstrations: no video, a cheap study."""
     root = tmp_path_factory.mktemp("scratch-study")
-    for person in simulate_study(study, root / "data", 3, seed=4):
-        folder = root / "sessions" / person.participant
-        folder.mkdir(parents=True)
-        for task in ("canonical", "actual"):
-            (folder / f"{task}.csv").write_text(demonstration_csv(study, task, person.sequences[task]))
-        (folder / "session.toml").write_text(
-            f'participant = "{person.participant}"\nquestionnaire = "../../data/survey_data.csv"\n'
-            '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
-            '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    annotated_sessions(study, root, 3, seed=4)
     return root
 
 

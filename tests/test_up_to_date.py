@@ -7,7 +7,7 @@ from __future__ import annotations
 import copy
 import csv
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +26,7 @@ from pipeline.model.session import load_session
 from pipeline.model.study import Study, parse_study
 from pipeline.simulate.study import simulate_study
 from pipeline.transfer import TransferConfig
+from tests.builders import demonstration_csv
 from tests.helpers import ROOT
 
 STAGES = ("ingest", "detect", "segment", "transfer")
@@ -34,11 +35,6 @@ NONE = dict.fromkeys(STAGES, "up to date")
 MANIFEST = ('participant = "P01"\nquestionnaire = "survey.csv"\n'
             '[recordings.canonical]\nvideo = "canonical.mp4"\n{canonical}'
             '[recordings.actual]\ndemonstration = "actual.csv"\n{camera}')
-
-
-def write_demonstration(path: Path, study: Study, sequence: Sequence[int]) -> None:
-    rows = "".join(f"{k + 1},{study.actual.actions[a].name}\n" for k, a in enumerate(sequence))
-    path.write_text("step,action\n" + rows)
 
 
 def study_document() -> dict:
@@ -78,7 +74,7 @@ def baseline(study, tagged_clip, tmp_path_factory) -> Case:
     shutil.copy(tagged_clip, folder / "canonical.mp4")
     [person] = simulate_study(study, root / "data", 1, seed=3)
     shutil.copy(root / "data" / "survey_data.csv", folder / "survey.csv")
-    write_demonstration(folder / "actual.csv", study, person.sequences["actual"])
+    (folder / "actual.csv").write_text(demonstration_csv(study, "actual", person.sequences["actual"]))
     (folder / "session.toml").write_text(MANIFEST.format(canonical="", camera=""))
     case = Case(study, folder, root / "out")
     assert run_stages(case) == ALL
@@ -240,7 +236,7 @@ def test_annotated_demonstration(case):
                  if sequence[k] != sequence[k + 1]
                  and is_feasible(case.study.actual, swapped := [*sequence[:k], sequence[k + 1], sequence[k],
                                                                 *sequence[k + 2:]]))
-    write_demonstration(demo, case.study, other)
+    demo.write_text(demonstration_csv(case.study, "actual", other))
     assert run_stages(case) == {**NONE, "transfer": "written"}
 
 
