@@ -13,6 +13,7 @@ from pipeline.transfer.stage import (
     REFERENCES,
     TransferConfig,
     TransferTables,
+    cross_validate_adaptive,
     gap_by_step,
     summarise_predictions,
     transfer_participant,
@@ -27,7 +28,7 @@ ALGORITHM_VERSION = 1
 
 __all__ = ["ALGORITHM_VERSION", "BASELINES", "FEATURE_NAMES", "IRL_METHODS", "N_FEATURES", "REFERENCES",
            "TIE_ATOL", "TIE_RTOL", "AdaptiveConfig", "AdaptiveParams", "TransferConfig", "TransferTables",
-           "best_actions",
-           "cosine_to_truth", "fit_weights", "gap_by_step", "predict_sequence", "state_features",
+           "best_actions", "cosine_to_truth", "cross_validate_adaptive", "fit_weights", "gap_by_step",
+           "predict_sequence", "state_features",
            "step_q_values", "summarise_predictions", "transfer_participant", "transfer_study",
            "value_iteration"]
