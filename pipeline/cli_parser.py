@@ -281,6 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
     design.add_argument("--participants", type=int, default=200, help="simulated per population")
     design.add_argument("--seed", type=SEED, default=0, help="seed of the simulated participants")
     design.add_argument("--method", choices=["paper", "maxent"], default="paper", help="IRL method")
+    design.add_argument("--population", choices=["published", "optimal"], default="published",
+                        help="simulated people: `published`, fitted to the published study (noisy "
+                        "demonstrators, the default); `optimal`, optimal demonstrators with weights "
+                        "U[0.2, 1)^6 and U[0, 1)^6")
     design.set_defaults(func="cmd_study_design", study_from=None)
 
     simulate = commands.add_parser("simulate", help="synthetic data", description="synthetic data",

@@ -57,8 +57,10 @@ def test_study_design_prints_the_baseline_rows(capsys):
     assert main(["study", "design", "--study", str(ROOT / "sessions" / "study.toml"),
                  "--participants", "3"]) == 0
     printed = capsys.readouterr().out.splitlines()
-    reports = design.design_report(load_study(ROOT / "sessions" / "study.toml"), design.populations()[0],
-                                   participants=3)
+    from pipeline.simulate import load_population  # the default population: the fitted one
+
+    reports = design.design_report(load_study(ROOT / "sessions" / "study.toml"),
+                                   load_population("published"), participants=3)
     assert f"| cosine to the true weights | {reports.cosine:.3f} |" in " ".join(printed)
     assert f"| … all-ones to the true weights | {reports.ones_cosine:.3f} |" in " ".join(printed)
     assert f"| … with all-ones weights | {reports.ones_accuracy:.3f} |" in " ".join(printed)

@@ -49,9 +49,9 @@ def test_recovers_an_exercised_weight_and_flags_one_that_is_not(study):
     assert idle.optimal_at_top >= 0.9 and np.isinf(idle.range_high)
 
 
-def test_printed_reports_for_both_populations(capsys):
+def test_printed_reports_for_both_optimal_populations(capsys):
     assert main(["study", "design", "--study", str(ROOT / "sessions" / "study.toml"), "--study",
-                 str(VARIANT), "--participants", "5"]) == 0
+                 str(VARIANT), "--participants", "5", "--population", "optimal"]) == 0
     printed = capsys.readouterr().out
     for label in ("U[0.2, 1)^6", "U[0, 1)^6"):
         assert printed.count(f"weights {label} · 5 simulated participants") == 2  # one per study file
@@ -62,7 +62,7 @@ def test_printed_reports_for_both_populations(capsys):
 
 
 def test_the_variant_identifies_same_tool_better(study):
-    reports = run_design([ROOT / "sessions" / "study.toml", VARIANT], participants=N)
+    reports = run_design([ROOT / "sessions" / "study.toml", VARIANT], participants=N, population="optimal")
     published, variant = reports[:2], reports[2:]
     for p, v in zip(published, variant, strict=True):
         assert p.population == v.population
@@ -90,3 +90,30 @@ def test_bad_input_is_one_line_exit_2(argv, where, capsys, tmp_path):
     assert main(["study", "design", *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and where in err and "\n" not in err
+
+
+def test_the_default_is_the_fitted_population_with_noisy_demonstrations(capsys):
+    """`study design` simulates the population fitted to the published study unless told
+    `--population optimal`; its canonical demonstrations are often not optimal for the true
+    weights, and the report says for how many (the optimality ranges are over those that are)."""
+    from pipeline.simulate import load_population
+
+    study = load_study(ROOT / "sessions" / "study.toml")
+    assert main(["study", "design", "--study", str(ROOT / "sessions" / "study.toml"),
+                 "--participants", "3", "--seed", "2"]) == 0
+    printed = capsys.readouterr().out
+    report = design.design_report(study, load_population("published"), participants=3, seed=2)
+    assert printed.count("`published` population (Dirichlet weights, Boltzmann-noisy demonstrations) · "
+                         "3 simulated participants, seed 2") == 1
+    assert "U[0.2, 1)^6" not in printed
+    assert report.demo_optimal < 1  # the canonical task's temperatures are high: noisy demonstrations
+    assert (f"canonical demonstrations optimal for the true weights: {report.demo_optimal:.0%}"
+            in printed)
+    assert f"with the untrained all-ones weights: {report.ones_accuracy:.3f}" in printed
+
+
+def test_a_demonstration_not_optimal_for_the_weights_has_no_range():
+    """Toy task: a, c, b is optimal iff w1 >= w2 and w1 >= 2 w0; at w = (1, 1, 4, ...) it is not."""
+    graph, phi = toy_task_features()
+    ranges = design.optimality_ranges(graph, phi, np.array([1.0, 1.0, 4.0, 1.0, 1.0, 1.0]), (A, C, B))
+    assert ranges.shape == (6, 2) and np.isnan(ranges).all()

@@ -4,7 +4,9 @@ pipeline/accuracy.py). Writes only the session folders and study folders it is a
 """
 
 from pipeline.simulate.design import (
+    DESIGN_POPULATIONS,
     DesignReport,
+    design_populations,
     design_report,
     format_comparison,
     format_report,
@@ -28,8 +30,9 @@ from pipeline.simulate.session import (
 )
 from pipeline.simulate.study import simulate_participant, simulate_participants, simulate_study
 
-__all__ = ["T_END_TOLERANCE_S", "TIME_TOLERANCE_S", "DesignReport", "FittedPopulation", "RecordingScore",
-           "design_report", "edit_alignment", "format_comparison", "format_report", "load_population",
+__all__ = ["DESIGN_POPULATIONS", "T_END_TOLERANCE_S", "TIME_TOLERANCE_S", "DesignReport", "FittedPopulation",
+           "RecordingScore", "design_populations", "design_report", "edit_alignment", "format_comparison",
+           "format_report", "load_population",
            "manifest_document", "matched_pairs", "populations", "render_missing", "render_session",
            "score_recording", "session_camera", "simulate_participant", "simulate_participants",
            "simulate_session", "simulate_study"]

@@ -3,8 +3,11 @@
 For each simulated participant i (a generator seeded by (seed, i), so every
 study file and population sees the same ratings stream):
 
-    w_true ~ U[low, 1)^6; ratings ~ uniform on the questionnaire scale, (A, 2) per task
-    canonical demo = greedy-optimal order of w_true (ties at random); same for the actual task
+    w_true, demos: from the fitted `published` population (the default; population.py:
+        w_true ~ Dirichlet(alpha), both demonstrations Boltzmann-noisy with the participant's
+        temperature), or from an `optimal` demonstrator population: w_true ~ U[low, 1)^6 and
+        canonical demo = greedy-optimal order of w_true (ties at random); same for the actual task
+    ratings ~ uniform on the questionnaire scale, (A, 2) per task
     w_hat = fit_weights(canonical, demo)                          (the `paper` IRL by default)
 
 Per feature f, over the participants (weights matter only up to scale, so both
@@ -18,7 +21,9 @@ V*(start; w') == return(demo; w') with w'_f = m * w_true_f. V* is convex and
 the return linear in m, so that set is an interval containing m = 1; it is
 read off a grid of multipliers (0 and 2^-8 .. 2^8 in quarter octaves), all
 evaluated in one batched value-iteration sweep. A range reaching 0 and the
-top of the grid means the demonstration says nothing about that weight.
+top of the grid means the demonstration says nothing about that weight. A noisy
+demonstration that is not optimal for w_true itself has no range (NaN; the
+medians and shares are over the participants whose demonstration is optimal).
 
 Finally the accuracy of w_hat predicting the participant's actual-task demo, and the mean
 cosine of w_hat to w_true. Each beside the same for the untrained all-ones vector (where the
@@ -35,6 +40,7 @@ import numpy as np
 
 from pipeline.model.study import Study
 from pipeline.model.tasks import TaskGraph, build_task_graph
+from pipeline.simulate.population import FittedPopulation, boltzmann_sequence
 from pipeline.transfer import (
     FEATURE_NAMES,
     IRL_METHODS,
@@ -73,10 +79,25 @@ class Population:
 
 
 def populations() -> tuple[Population, ...]:
-    """The two weight populations the simulator knows: every feature matters a little, or any."""
+    """The two optimal-demonstrator populations: every feature matters a little, or any."""
     from pipeline.simulate.study import WEIGHT_LOW
 
     return Population(WEIGHT_LOW), Population(0.0)
+
+
+DESIGN_POPULATIONS = ("published", "optimal")  # `study design --population`; the first is the default
+
+
+def design_populations(name: str = "published") -> tuple[Population | FittedPopulation, ...]:
+    """`published`: the population fitted to the published study (noisy demonstrators);
+    `optimal`: the two optimal-demonstrator populations of `populations()`."""
+    if name == "optimal":
+        return populations()
+    if name != "published":
+        raise ValueError(f"unknown design population {name!r}; expected one of {DESIGN_POPULATIONS}")
+    from pipeline.simulate.population import load_population
+
+    return (load_population(name),)
 
 
 @dataclass(frozen=True)
@@ -88,6 +109,7 @@ class FeatureRecovery:
     range_high: float  # ... the highest (inf: still optimal at the top of the grid)
     optimal_at_zero: float  # share of participants whose demo stays optimal with this weight at 0
     optimal_at_top: float  # ... with this weight multiplied by the grid's top (2^8)
+    # (both over the participants whose demonstration is optimal for their true weights)
 
 
 @dataclass(frozen=True)
@@ -95,7 +117,7 @@ class DesignReport:
     study: str  # study name
     source: str  # study file
     canonical: str  # canonical task key
-    population: Population
+    population: Population | FittedPopulation
     participants: int
     seed: int
     method: str
@@ -105,6 +127,7 @@ class DesignReport:
     cosine: float = float("nan")  # mean over participants of cos(w_hat, w_true)
     ones_cosine: float = float("nan")  # ... of cos(1, w_true): the untrained baseline
     ones_accuracy: float = float("nan")  # actual-task accuracy with all-ones weights
+    demo_optimal: float = 1.0  # share of canonical demonstrations optimal for the true weights
 
     def feature(self, name: str) -> FeatureRecovery:
         return next(f for f in self.features if f.feature == name)
@@ -130,7 +153,8 @@ def greedy_demo(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
 def optimality_ranges(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
                       sequence: Sequence[int], *, factors: np.ndarray = RANGE_FACTORS) -> np.ndarray:
     """(6, 2): per feature, the lowest and highest multiplier m of weights[f] (others fixed)
-    for which `sequence` stays optimal; 0 / inf when it stays optimal to the grid's ends.
+    for which `sequence` stays optimal; 0 / inf when it stays optimal to the grid's ends; NaN
+    when `sequence` is not optimal for `weights` itself (a noisy demonstration).
 
     One sweep over a (S, 6 * M) batch of rewards; M = len(factors), which must contain 1.
     """
@@ -144,6 +168,8 @@ def optimality_ranges(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
     best = value_iteration(graph, reward)[0]
     demo = reward[graph.path(sequence)].sum(axis=0)
     optimal = (best - demo <= TIE_ATOL + TIE_RTOL * np.abs(best)).reshape(n, m)
+    if not optimal[0, one]:
+        return np.full((n, 2), np.nan)
     ranges = np.empty((n, 2))
     for f in range(n):
         row = optimal[f]
@@ -157,17 +183,28 @@ def optimality_ranges(graph: TaskGraph, phi: np.ndarray, weights: np.ndarray,
     return ranges
 
 
-def simulate_person(study: Study, population: Population, rng: np.random.Generator, *,
-                         method: str = "paper") -> SimulatedParticipant:
+def simulate_person(study: Study, population: Population | FittedPopulation, rng: np.random.Generator,
+                    *, method: str = "paper") -> SimulatedParticipant:
     canonical, actual = build_task_graph(study.canonical), build_task_graph(study.actual)
     lo, hi = study.questionnaire.scale
-    weights = population.draw(rng)
+    if isinstance(population, FittedPopulation):
+        weights, temperature = population.draw(rng)
+        taus = population.temperatures(temperature)
+    else:
+        weights, taus = population.draw(rng), None
     phi = {}
     for key, graph in (("canonical", canonical), ("actual", actual)):
         ratings = rng.integers(lo, hi + 1, size=(graph.task.n_actions, 2))
         phi[key] = state_features(graph, ratings)
-    demo_canonical = greedy_demo(canonical, phi["canonical"], weights, rng=rng)
-    demo_actual = greedy_demo(actual, phi["actual"], weights, rng=rng)
+    if taus is None:
+        demo_canonical = greedy_demo(canonical, phi["canonical"], weights, rng=rng)
+        demo_actual = greedy_demo(actual, phi["actual"], weights, rng=rng)
+    else:
+        assert isinstance(population, FittedPopulation)
+        demo_canonical, demo_actual = (
+            boltzmann_sequence(graph, phi[key], weights, taus[key], rng=rng,
+                               progress_slope=population.progress_slope)
+            for key, graph in (("canonical", canonical), ("actual", actual)))
     learned = fit_weights(canonical, phi["canonical"], demo_canonical, method=method).weights  # type: ignore[arg-type]
     return SimulatedParticipant(
         weights, learned, optimality_ranges(canonical, phi["canonical"], weights, demo_canonical),
@@ -182,19 +219,22 @@ def summarise_recovery(people: Sequence[SimulatedParticipant]) -> tuple[FeatureR
     true = np.array([p.weights / p.weights.sum() for p in people])
     learned = np.array([p.learned / p.learned.sum() for p in people])
     ranges = np.array([p.ranges for p in people])  # (N, 6, 2)
+    ranges = ranges[~np.isnan(ranges[:, 0, 0])]  # the demonstrations optimal for the true weights
     out = []
     for f, name in enumerate(FEATURE_NAMES):
         rho = float(spearmanr(learned[:, f], true[:, f]).statistic)
         rho = 0.0 if np.isnan(rho) else rho  # a learned weight that never moves: no recovery
-        out.append(FeatureRecovery(name, rho, rho >= IDENTIFIABLE_RHO,
-                                   float(np.median(ranges[:, f, 0])), float(np.median(ranges[:, f, 1])),
-                                   float((ranges[:, f, 0] == 0.0).mean()),
-                                   float(np.isinf(ranges[:, f, 1]).mean())))
+        if len(ranges):
+            span = (float(np.median(ranges[:, f, 0])), float(np.median(ranges[:, f, 1])),
+                    float((ranges[:, f, 0] == 0.0).mean()), float(np.isinf(ranges[:, f, 1]).mean()))
+        else:
+            span = (np.nan,) * 4
+        out.append(FeatureRecovery(name, rho, rho >= IDENTIFIABLE_RHO, *span))
     return tuple(out)
 
 
-def design_report(study: Study, population: Population, *, participants: int = 200, seed: int = 0,
-                  method: str = "paper") -> DesignReport:
+def design_report(study: Study, population: Population | FittedPopulation, *, participants: int = 200,
+                  seed: int = 0, method: str = "paper") -> DesignReport:
     """Simulate `participants` people of `population` on `study` and report recovery."""
     if method not in IRL_METHODS:
         raise ValueError(f"unknown IRL method {method!r}; expected one of {IRL_METHODS}")
@@ -211,13 +251,16 @@ def design_report(study: Study, population: Population, *, participants: int = 2
     return DesignReport(study.name, str(study.source or ""), study.canonical_task, population,
                         participants, seed, method, summarise_recovery(people), float(accuracy.mean()),
                         float(accuracy.std(ddof=1) / np.sqrt(len(accuracy))), float(cosine.mean()),
-                        float(ones.mean()), float(np.mean([p.ones_accuracy for p in people])))
+                        float(ones.mean()), float(np.mean([p.ones_accuracy for p in people])),
+                        float(np.mean([not np.isnan(p.ranges[0, 0]) for p in people])))
 
 
 # ---------------------------------------------------------------- reading and printing
 
 
 def _range(low: float, high: float) -> str:
+    if np.isnan(low):
+        return "none optimal"
     return f"{low:.2g}–{'∞' if np.isinf(high) else f'{high:.2g}'}"
 
 
@@ -234,6 +277,9 @@ def format_report(report: DesignReport) -> str:
         lines.append(f"| {f.feature} | {f.spearman:.2f} | {'yes' if f.identifiable else 'no'} | "
                      f"{_range(f.range_low, f.range_high)} | {f.optimal_at_zero:.0%} | "
                      f"{f.optimal_at_top:.0%} |")
+    if report.demo_optimal < 1:
+        lines += ["", f"canonical demonstrations optimal for the true weights: {report.demo_optimal:.0%} "
+                  "(the optimality ranges are over those)"]
     lines += ["", f"accuracy on the actual task with the learned weights: {report.actual_accuracy:.3f} "
               f"(SE {report.actual_accuracy_se:.3f}); with the untrained all-ones weights: "
               f"{report.ones_accuracy:.3f}",

@@ -73,6 +73,11 @@ class FittedPopulation:
     progress_slope: float = 0.0  # log tau at step t is log tau + slope * (1/2 - t / T)
     name: str = "published"
 
+    @property
+    def label(self) -> str:
+        """How reports name it: fitted weights and noisy demonstrations."""
+        return f"`{self.name}` population (Dirichlet weights, Boltzmann-noisy demonstrations)"
+
     def temperatures(self, temperature: float) -> dict[str, float]:
         """Task role -> the participant's temperature on it."""
         return {"canonical": temperature * float(np.exp(self.canonical_offset)), "actual": temperature}
