@@ -292,6 +292,9 @@ def print_run(study: Study, run: SessionRun) -> None:
                           *(f"{by[m].loc[step, 'accuracy']:.2f}" for m in methods))
         print_table(table)
         console.print("mean accuracy: " + ", ".join(f"{m} {by[m].accuracy.mean():.3f}" for m in by))
+        if run.ones_accuracy is not None:
+            console.print(f"  beside the untrained all-ones weights the fits start from: mean accuracy "
+                          f"{run.ones_accuracy:.3f}", soft_wrap=True)
         adaptive = study.adaptive
         if adaptive is None:
             console.print("adaptive: not reported for a single session: its hyperparameters are chosen by "
@@ -527,8 +530,9 @@ def cmd_simulate_study(args: argparse.Namespace) -> int:
     from pipeline.simulate import simulate_study
 
     study = load_study(args.study)
-    simulated = (Simulated(seed=args.seed, profile=args.profile, width=args.width, height=args.height)
-                 if args.video else None)
+    # the sessions' manifests name the population, so a re-render draws the same participant
+    simulated = (Simulated(seed=args.seed, profile=args.profile, width=args.width, height=args.height,
+                           population=args.population) if args.video else None)
     with new_progress() as progress:
         participants = simulate_study(study, args.out, args.participants, seed=args.seed, video=simulated,
                                       progress=progress_bars(progress), population=args.population)
@@ -579,7 +583,7 @@ def cmd_study_design(args: argparse.Namespace) -> int:
     if args.participants < 3:
         raise InputError(None, "--participants", "expected at least 3 (a rank correlation over them)")
     reports = run_design(args.studies, participants=args.participants,
-                         seed=args.seed, method=args.method)
+                         seed=args.seed, method=args.method, population=args.population)
     for report in reports:  # Markdown, not wrapped: paste it into a report as it is
         console.print(format_report(report), markup=False, soft_wrap=True)
         console.print()

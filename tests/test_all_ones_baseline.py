@@ -76,3 +76,32 @@ def test_a_bad_truth_file_is_refused_before_any_work(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"error: {bad}: header: missing columns") and "\n" not in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_pipeline_run_prints_the_all_ones_accuracy_beside_the_learned(study, tmp_path, capsys):
+    """`pipeline run` (what `make run` runs) prints, under the methods' mean accuracies, the
+    all-ones weights' own accuracy on the session's actual demonstration, computed here by hand."""
+    import numpy as np
+
+    from pipeline.model.tasks import build_task_graph
+    from pipeline.simulate import simulate_study
+    from pipeline.transfer import predict_sequence, state_features
+
+    [person] = simulate_study(study, tmp_path / "data", 1, seed=8, population="published")
+    folder = tmp_path / "sessions" / person.participant
+    folder.mkdir(parents=True)
+    for task in ("canonical", "actual"):
+        rows = "".join(f"{k + 1},{a}\n" for k, a in enumerate(person.sequences[task]))
+        (folder / f"{task}.csv").write_text("step,action\n" + rows)
+    (folder / "session.toml").write_text(
+        f'participant = "{person.participant}"\nquestionnaire = "../../data/survey_data.csv"\n'
+        '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
+        '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    assert main(["run", str(folder), "--out", str(tmp_path / "out"), "--trials", "2"]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    actual = build_task_graph(study.actual)
+    ones = predict_sequence(actual, state_features(actual, person.ratings["actual"][:, :2]), np.ones(6),
+                            person.sequences["actual"]).mean_accuracy
+    at = next(i for i, line in enumerate(printed) if line.startswith("mean accuracy: paper "))
+    assert printed[at + 1] == ("  beside the untrained all-ones weights the fits start from: mean accuracy "
+                               f"{ones:.3f}")

@@ -103,7 +103,7 @@ def test_the_default_is_the_fitted_population_with_noisy_demonstrations(capsys):
                  "--participants", "3", "--seed", "2"]) == 0
     printed = capsys.readouterr().out
     report = design.design_report(study, load_population("published"), participants=3, seed=2)
-    assert printed.count("`published` population (Dirichlet weights, Boltzmann-noisy demonstrations) · "
+    assert printed.count("weights `published` population (fitted, noisy demonstrations) · "
                          "3 simulated participants, seed 2") == 1
     assert "U[0.2, 1)^6" not in printed
     assert report.demo_optimal < 1  # the canonical task's temperatures are high: noisy demonstrations

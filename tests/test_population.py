@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline.model.errors import InputError
 from pipeline.model.tasks import build_task_graph
 from pipeline.simulate.population import (
     FittedPopulation,
@@ -114,3 +115,52 @@ def test_three_simulated_studies_reproduce_the_reports_paper_accuracy(study):
     assert isinstance(population, FittedPopulation)
     means = [simulated_study(study, 19, seed, population, config)["paper"].mean() for seed in range(3)]
     assert np.mean(means) == pytest.approx(documented, abs=0.04)
+
+
+def test_the_bundled_example_is_drawn_from_the_fitted_population_and_learning_shows(study):
+    """sessions/example names the `published` population, and its seed makes a participant
+    whose `paper` weights, learned from the canonical demonstration, predict the actual one
+    better than the all-ones vector the fit starts from, and lie closer to the true weights."""
+    from pipeline.model.session import load_session
+    from pipeline.transfer import cosine_to_truth, fit_weights, predict_sequence
+
+    session = load_session(Path(__file__).resolve().parents[1] / "sessions" / "example", study,
+                           check_files=False)
+    simulated = session.simulated
+    assert simulated is not None and simulated.population == "published"
+    person = simulate_participant(study, simulated.user_id,
+                                  synthetic_participant_rng(simulated.seed, simulated.user_id),
+                                  population=simulated.population)
+    assert person.temperature > 0 and person.participant == session.participant
+    canonical, actual = build_task_graph(study.canonical), build_task_graph(study.actual)
+    phi = state_features(actual, person.ratings[study.actual_task][:, :2])
+    learned = fit_weights(canonical, state_features(canonical, person.ratings[study.canonical_task][:, :2]),
+                          person.sequences[study.canonical_task], method="paper").weights
+    demo = person.sequences[study.actual_task]
+    accuracy = predict_sequence(actual, phi, learned, demo).mean_accuracy
+    ones = predict_sequence(actual, phi, np.ones(6), demo).mean_accuracy
+    assert accuracy > ones + 0.05
+    cosines = cosine_to_truth(np.array([learned, np.ones(6)]), np.array([person.weights] * 2))
+    assert cosines[0] > cosines[1] + 0.05
+
+
+def test_a_simulated_sessions_population_survives_its_manifest(study, tmp_path):
+    """`[simulated] population` is written and read back, so the files rendered on first use
+    are those of the participant the manifest names (the optimal population stays the default)."""
+    from pipeline.model.session import Simulated, load_session
+    from pipeline.simulate.session import manifest_text
+
+    for population in ("published", "optimal"):
+        folder = tmp_path / population
+        folder.mkdir()
+        text = manifest_text("P03", ("canonical", "actual"), Simulated(5, 3, population=population))
+        (folder / "session.toml").write_text(text)
+        assert ("population" in text) == (population != "optimal")
+        loaded = load_session(folder, study, check_files=False)
+        assert loaded.simulated is not None and loaded.simulated.population == population
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    noisy = text.replace("\n[simulated]\n", '\n[simulated]\npopulation = "noisy"\n')
+    (bad / "session.toml").write_text(noisy)
+    with pytest.raises(InputError, match="population"):
+        load_session(bad, study, check_files=False)

@@ -21,6 +21,7 @@ from pipeline.jobs.session import (
     RecordingOutcome,
     detect_session,
     ingest_session,
+    join_session,
     mcap_path,
     not_run,
     output_path,
@@ -89,6 +90,9 @@ class SessionRun:
     stopped: str | None = None            # why the run stopped early, if it did
     steps: dict[str, tuple[int, list[int]]] = field(default_factory=dict)  # task -> (steps, flagged)
     truth: list[TruthComparison] = field(default_factory=list)
+    # the untrained all-ones weights' mean accuracy on the actual demonstration (where the fits
+    # start: what the learned weights' accuracy is read against); None without a transfer
+    ones_accuracy: float | None = None
     outputs: list[Output] = field(default_factory=list)
     review_warnings: tuple[str, ...] = ()
     notes: list[str] = field(default_factory=list)
@@ -198,6 +202,8 @@ def _summarise(run: SessionRun, study: Study, out: Path, review_path: Path | Non
             frame = pd.read_parquet(actions, columns=["step", "flags"])
             run.steps[task] = (len(frame), [int(s) for s, f in zip(frame["step"], frame["flags"], strict=True)
                                             if len(f)])
+    if run.tables is not None:
+        run.ones_accuracy = all_ones_accuracy(study, session, out)
     truth = session.root / TRUTH_WEIGHTS_FILE
     if run.tables is not None and session.simulated is not None and truth.is_file():
         run.truth = compare_to_truth(run.tables.weights, truth)
@@ -216,6 +222,17 @@ def _summarise(run: SessionRun, study: Study, out: Path, review_path: Path | Non
     if review_path:
         run.outputs.append(Output(review_path, "", (("view it", hints.viewer(
             review_path, [session.root, "--out", out, *study_toml_args(study, session.root)])),)))
+
+
+def all_ones_accuracy(study: Study, session: Session, out: Path) -> float:
+    """Mean accuracy of the all-ones weights predicting the session's actual demonstration."""
+    from pipeline.model.tasks import build_task_graph
+    from pipeline.transfer import N_FEATURES, predict_sequence, state_features
+
+    data = join_session(study, session, out).participant(study, session.participant)
+    actual = build_task_graph(study.actual)
+    return predict_sequence(actual, state_features(actual, data.actual_ratings), np.ones(N_FEATURES),
+                            data.actual_sequence).mean_accuracy
 
 
 def study_toml_args(study: Study, start: Path | None = None) -> list[str | Path]:

@@ -59,6 +59,7 @@ class Simulated:
     fps: float = 30.0
     lens: str | None = None  # "wide": barrel distortion; the manifest's [camera] gives it
     effects: tuple[str, ...] | None = None  # real-rig effects (simulate.render.EFFECTS); None: the profile's
+    population: str = "optimal"  # whom the participant is drawn from (simulate/population.py)
 
 
 @dataclass(frozen=True)

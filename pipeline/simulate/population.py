@@ -76,7 +76,7 @@ class FittedPopulation:
     @property
     def label(self) -> str:
         """How reports name it: fitted weights and noisy demonstrations."""
-        return f"`{self.name}` population (Dirichlet weights, Boltzmann-noisy demonstrations)"
+        return f"`{self.name}` population (fitted, noisy demonstrations)"
 
     def temperatures(self, temperature: float) -> dict[str, float]:
         """Task role -> the participant's temperature on it."""

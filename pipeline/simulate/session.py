@@ -1,7 +1,8 @@
 """A simulated participant's session: overhead videos, truth, questionnaire, manifest.
 
-The participant (ratings, weights, optimal demonstrations) comes from
-`simulate.study`; the videos from `simulate.render`. Each part draws from its
+The participant (ratings, weights, demonstrations: optimal ones, or noisy ones of the fitted
+population with `[simulated] population = "published"`) comes from `simulate.study`; the
+videos from `simulate.render`. Each part draws from its
 own seeded stream, so re-rendering one recording reproduces it exactly.
 """
 
@@ -76,6 +77,8 @@ def manifest_document(participant: str, tasks: Sequence[str], *, questionnaire: 
             document["simulated"]["lens"] = simulated.lens
         if simulated.effects is not None:
             document["simulated"]["effects"] = list(simulated.effects)
+        if simulated.population != "optimal":
+            document["simulated"]["population"] = simulated.population
     return document
 
 
@@ -118,7 +121,8 @@ def simulate_session(study: Study, out_dir: str | Path, user_id: int, *, simulat
     another folder is refused unless `force`, which overwrites the simulator's own files in
     it and leaves every other file where it is.
     """
-    person = simulate_participant(study, user_id, synthetic_participant_rng(simulated.seed, user_id))
+    person = simulate_participant(study, user_id, synthetic_participant_rng(simulated.seed, user_id),
+                                  population=simulated.population)
     out, inputs = Path(out_dir), [study.source]
     if force:
         real = check_out_path(out, inputs=inputs)
@@ -141,7 +145,8 @@ def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipa
     participant has a sequence for (each the same video whichever others are rendered)."""
     out = Path(out_dir)
     simulated = Simulated(simulated.seed, person.number, simulated.profile, simulated.width,
-                          simulated.height, simulated.fps, simulated.lens, simulated.effects)
+                          simulated.height, simulated.fps, simulated.lens, simulated.effects,
+                          simulated.population)
     chosen = dict(person.sequences)
     for task, sequence in (sequences or {}).items():
         result = is_feasible(study.tasks[task], list(sequence))
@@ -183,6 +188,7 @@ def render_missing(study: Study, session: Session, progress: ProgressFactory | N
     """First use of a simulated session: render its files, keeping its manifest."""
     assert session.simulated is not None
     user_id = session.simulated.user_id
-    person = simulate_participant(study, user_id, synthetic_participant_rng(session.simulated.seed, user_id))
+    person = simulate_participant(study, user_id, synthetic_participant_rng(session.simulated.seed, user_id),
+                                  population=session.simulated.population)
     render_session(study, session.root, person, simulated=session.simulated, progress=progress,
                    write_manifest=False)
