@@ -164,3 +164,19 @@ def test_a_simulated_sessions_population_survives_its_manifest(study, tmp_path):
     (bad / "session.toml").write_text(noisy)
     with pytest.raises(InputError, match="population"):
         load_session(bad, study, check_files=False)
+
+
+def test_simulate_study_with_video_names_its_population_in_every_session(tmp_path, monkeypatch):
+    """`simulate study --video`: each rendered session's [simulated] table says the population
+    its participant came from, so a re-render on first use draws the same person (the renderer
+    itself is stubbed out: only the settings it is given matter here)."""
+    from pipeline.cli import main
+    from pipeline.simulate import session as session_module
+
+    given = []
+    monkeypatch.setattr(session_module, "render_session",
+                        lambda study, out, person, *, simulated, progress=None: given.append(
+                            (person.temperature, simulated.population)))
+    assert main(["simulate", "study", "--out", str(tmp_path / "s"), "--participants", "2",
+                 "--seed", "3", "--video"]) == 0
+    assert len(given) == 2 and all(t > 0 and p == "published" for t, p in given)
