@@ -93,3 +93,22 @@ def test_a_page_without_the_block_is_refused_before_any_work(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"error: {page}") and "adaptive-check" in err and "\n" not in err
     assert page.read_text() == "# no markers\n"
+
+
+def test_the_documented_block_is_a_run_of_this_module_and_the_prose_quotes_it():
+    """docs/simulated-population.md holds a whole run (20 studies, the command's defaults), and
+    the figure docs/beyond-the-paper.md puts beside the published +3.1 is that block's."""
+    text = check.PAGE.read_text()
+    body = doc_blocks.block(text, check.BLOCK, page=check.PAGE).splitlines()
+    run = doc_blocks.parse_run(body[:3])
+    assert run.command.startswith("python -m pipeline.report.adaptive_check --studies 20 ")
+    table = [line for line in body if line.startswith("|")]
+    columns, rows = doc_blocks.parse_table(table)
+    adaptive = dict(zip(columns, next(r for r in rows if r[0] == "`adaptive`"), strict=True))
+    assert adaptive["studies with a gain > 0"].endswith(" of 20")
+    assert adaptive["published study"].endswith("(+3.1)")
+    beyond = (check.PAGE.parent / "beyond-the-paper.md").read_text()
+    gain = adaptive["gain over `paper` (points)"]
+    low, high = adaptive["95 % interval of the mean gain"].split(" – ")
+    assert f"`adaptive` gains **{gain} points** over `paper` (95 % interval {low} to {high})" in " ".join(
+        beyond.split())
