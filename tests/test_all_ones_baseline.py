@@ -57,8 +57,10 @@ def test_study_design_prints_the_baseline_rows(capsys):
     assert main(["study", "design", "--study", str(ROOT / "sessions" / "study.toml"),
                  "--participants", "3"]) == 0
     printed = capsys.readouterr().out.splitlines()
-    reports = design.design_report(load_study(ROOT / "sessions" / "study.toml"), design.populations()[0],
-                                   participants=3)
+    from pipeline.simulate import load_population  # the default population: the fitted one
+
+    reports = design.design_report(load_study(ROOT / "sessions" / "study.toml"),
+                                   load_population("published"), participants=3)
     assert f"| cosine to the true weights | {reports.cosine:.3f} |" in " ".join(printed)
     assert f"| … all-ones to the true weights | {reports.ones_cosine:.3f} |" in " ".join(printed)
     assert f"| … with all-ones weights | {reports.ones_accuracy:.3f} |" in " ".join(printed)
@@ -74,3 +76,32 @@ def test_a_bad_truth_file_is_refused_before_any_work(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"error: {bad}: header: missing columns") and "\n" not in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_pipeline_run_prints_the_all_ones_accuracy_beside_the_learned(study, tmp_path, capsys):
+    """`pipeline run` (what `make run` runs) prints, under the methods' mean accuracies, the
+    all-ones weights' own accuracy on the session's actual demonstration, computed here by hand."""
+    import numpy as np
+
+    from pipeline.model.tasks import build_task_graph
+    from pipeline.simulate import simulate_study
+    from pipeline.transfer import predict_sequence, state_features
+
+    [person] = simulate_study(study, tmp_path / "data", 1, seed=8, population="published")
+    folder = tmp_path / "sessions" / person.participant
+    folder.mkdir(parents=True)
+    for task in ("canonical", "actual"):
+        rows = "".join(f"{k + 1},{a}\n" for k, a in enumerate(person.sequences[task]))
+        (folder / f"{task}.csv").write_text("step,action\n" + rows)
+    (folder / "session.toml").write_text(
+        f'participant = "{person.participant}"\nquestionnaire = "../../data/survey_data.csv"\n'
+        '[recordings.canonical]\ndemonstration = "canonical.csv"\n'
+        '[recordings.actual]\ndemonstration = "actual.csv"\n')
+    assert main(["run", str(folder), "--out", str(tmp_path / "out"), "--trials", "2"]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    actual = build_task_graph(study.actual)
+    ones = predict_sequence(actual, state_features(actual, person.ratings["actual"][:, :2]), np.ones(6),
+                            person.sequences["actual"]).mean_accuracy
+    at = next(i for i, line in enumerate(printed) if line.startswith("mean accuracy: paper "))
+    assert printed[at + 1] == ("  beside the untrained all-ones weights the fits start from: mean accuracy "
+                               f"{ones:.3f}")
