@@ -17,13 +17,8 @@ from pipeline.cli import main
 from pipeline.io import hints
 from pipeline.model.errors import InputError
 from pipeline.model.study import Study
-from pipeline.segment.corrections import (
-    Change,
-    Edited,
-    edit_corrections,
-    load_corrections,
-    parse_corrections,
-)
+from pipeline.segment.corrections import load_corrections, parse_corrections
+from pipeline.segment.editing import Change, Edited, edit_corrections
 from pipeline.segment.stage import recording_timeline, segment_recording
 from tests.builders import canonical_script, read_rrd
 from tests.conftest import SimulatedRun

@@ -12,8 +12,9 @@ import pytest
 from pipeline.accuracy import score_recording
 from pipeline.model.errors import InputError
 from pipeline.model.tasks import build_task_graph
-from pipeline.segment.corrections import Change, edit_corrections, load_corrections
+from pipeline.segment.corrections import load_corrections
 from pipeline.segment.decode import DecodeParams, Step, decode, flag_time, overlaps
+from pipeline.segment.editing import Change, edit_corrections
 from pipeline.segment.stage import (
     BOUND_COLUMNS,
     Candidate,

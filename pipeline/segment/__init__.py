@@ -3,7 +3,8 @@ programme, corrections.toml, quality report). Must not read video or know the ou
 """
 
 from pipeline.segment.corrections import FILENAME as CORRECTIONS_FILE
-from pipeline.segment.corrections import Change, Corrections, Edited, edit_corrections, load_corrections
+from pipeline.segment.corrections import Corrections, load_corrections
+from pipeline.segment.editing import Change, Edited, edit_corrections
 from pipeline.segment.stage import (
     DETECTION_COLUMNS,
     Segmentation,
