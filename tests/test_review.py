@@ -41,7 +41,8 @@ from pipeline.review import (
     write_review,
     write_study_review,
 )
-from pipeline.review import recording as review
+from pipeline.review import contents as review
+from pipeline.review.video import LINE_STRIP2D_TYPE, POINT2D_TYPE, VIDEO_SAMPLE_TYPE
 from pipeline.simulate.study import simulate_study
 from pipeline.transfer import AdaptiveConfig
 from pipeline.transfer.features import FEATURE_NAMES
@@ -494,12 +495,12 @@ def test_study_views_show_data(tables: dict[str, pd.DataFrame], tmp_path: Path) 
 
 def test_arrow_types_are_the_sdks() -> None:
     """The Arrow types the recording declares are the ones the SDK's public API produces."""
-    assert VideoSampleBatch([np.zeros(3, np.uint8)]).as_arrow_array().type == review.VIDEO_SAMPLE_TYPE
+    assert VideoSampleBatch([np.zeros(3, np.uint8)]).as_arrow_array().type == VIDEO_SAMPLE_TYPE
     strips = LineStrip2DBatch([[[0.0, 1.0], [2.0, 3.0]]]).as_arrow_array()
-    assert strips.type == review.LINE_STRIP2D_TYPE
+    assert strips.type == LINE_STRIP2D_TYPE
     columns = rr.LineStrips2D.columns(strips=pa.ListArray.from_arrays(
         pa.array([0, 2], pa.int32()), pa.FixedSizeListArray.from_arrays(
-            pa.array([0, 1, 2, 3], pa.float32()), type=review.POINT2D_TYPE), type=review.LINE_STRIP2D_TYPE))
+            pa.array([0, 1, 2, 3], pa.float32()), type=POINT2D_TYPE), type=LINE_STRIP2D_TYPE))
     assert len(list(columns)) == 1
 
 

@@ -1,8 +1,9 @@
 """Review: Rerun recordings of a participant (`review.rrd`) and of the study (`study.rrd`).
 
-Owns what is logged (`recording`), the layout saved with it (`blueprint`) and the viewer
-processes (`viewer`: native `--open`, loopback-only `--serve`). It reads stage outputs and
-never computes them: the canonical features come from the transfer stage's `features` table.
+Owns what is logged (`contents` names it; `recording` writes it, with `video` and `panels`),
+the layout saved with it (`blueprint`) and the viewer processes (`viewer`: native `--open`,
+loopback-only `--serve`). It reads stage outputs and never computes them: the canonical
+features come from the transfer stage's `features` table.
 """
 
 import os
@@ -19,16 +20,15 @@ finally:
     if _RUST_LOG is None:
         del os.environ["RUST_LOG"]
 
-from pipeline.review.recording import (  # noqa: E402
+from pipeline.review.contents import (  # noqa: E402
     APPLICATION_ID,
     METHODS,
     Contents,
     RecordingInputs,
     ReviewInputs,
     ReviewResult,
-    write_review,
-    write_study_review,
 )
+from pipeline.review.recording import write_review, write_study_review  # noqa: E402
 from pipeline.review.viewer import (  # noqa: E402
     ServedViewer,
     check_recording,

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 import rerun.blueprint as rrb
 
-from pipeline.review.recording import (
+from pipeline.review.contents import (
     BARS,
     DOCUMENT,
     LINES,
