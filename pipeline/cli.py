@@ -1,12 +1,16 @@
-"""Command line: argument parsing and printing only; the work happens in the stages."""
+"""Command line: argument parsing (`cli_parser`) and printing (`cli_output`) only; each command
+calls one job and prints what it returns.
+
+A command imports its job when it runs: `pipeline query` loads DuckDB, not pandas, the stage
+packages or Dask (issue 20: a query's wall time within half a second of plain DuckDB).
+"""
 
 from __future__ import annotations
 
 import os
 
-# OpenBLAS reads this once, when numpy loads (pandas below imports it). The pipeline's matrices
-# are small and it runs its own worker processes, which BLAS threads only contend with: on 2
-# cores `study reproduce`'s transfer takes 0.85 s instead of 1.3 s. A value the user set is kept.
+# OpenBLAS reads this once, when numpy loads. The pipeline's matrices are small and it runs its
+# own worker processes, which BLAS threads only contend with. A value the user set is kept.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
@@ -15,233 +19,78 @@ import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
-import pandas as pd
-from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    ProgressColumn,
-    Task,
-    TaskID,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
+from pipeline import cli_output
+from pipeline.cli_output import (
+    StudyDisplay,
+    console,
+    new_progress,
+    print_hint,
+    print_note,
+    print_outcomes,
+    print_results,
+    print_run,
+    print_status,
+    print_table,
+    print_truth,
+    progress_bars,
+    render_bars,
+    study_progress,
 )
-from rich.table import Table
-from rich.text import Text
-
 from pipeline.cli_parser import build_parser
 from pipeline.io.layout import FIGURES_DIR, SIMULATED_SESSIONS_DIR, STUDY_REVIEW_FILE
-from pipeline.io.outputs import check_output_tree
 from pipeline.io.processes import Interrupted, interrupts_kept, terminations_interrupt
-from pipeline.jobs import (
-    RECORDING_STAGES,
-    STAGES,
-    ClusterInfo,
-    ProgressFactory,
-    RecordingOutcome,
-    RunOptions,
-    SessionRun,
-    StudyOptions,
-    StudyProgress,
-    TaskRecord,
-    TruthComparison,
-    compare_to_truth,
-    correct_session,
-    detect_session,
-    ingest_session,
-    prepare_session,
-    read_status,
-    read_truth,
-    review_path,
-    review_session,
-    review_sources,
-    review_study_tables,
-    run_session,
-    run_study,
-    segment_session,
-    session_transfer_config,
-    study_review_files,
-    study_toml_args,
-    study_transfer_config,
-)
 from pipeline.model.errors import InputError, OutputError
-from pipeline.model.session import Session, Simulated, load_session
-from pipeline.model.study import Study, find_study, load_study
-from pipeline.transfer import FEATURE_NAMES
 
-# markup=False: a message is printed as it is, whatever text it carries (`[adaptive]` of the study
-# file, `[red]` in a file name or an error); the few styled words are Text with a style.
-console = Console(highlight=False, markup=False)
+if TYPE_CHECKING:
+    from rich.progress import Progress
 
-# --format of the command being run: "auto" draws rich tables on a terminal and prints plain
-# rows elsewhere; "tsv" and "md" choose.
-table_format = "auto"
+    from pipeline.jobs import ProgressFactory, RecordingOutcome, RunOptions
+    from pipeline.model.session import Session
+    from pipeline.model.study import Study
+    from pipeline.review import ServedViewer
 
-
-def styled(style: str, word: str, rest: str = "") -> Text:
-    """`word` in `style`, then `rest` as it is (never read as markup)."""
-    return Text.assemble((word, style), rest)
+# The options of `RunOptions` and of the transfer a command may take; one it does not take keeps
+# the default declared there.
+RUN_FIELDS = ("force", "salvage", "workers")
+TRANSFER_FIELDS = ("trials", "seed")
 
 
-def print_note(text: str) -> None:
-    console.print(styled("yellow", "note:", f" {text}"), soft_wrap=True)
-
-
-def _cell(value: object) -> str:
-    plain = value.plain if isinstance(value, Text) else str(value)
-    return " ".join(plain.split("\n")).replace("\t", " ")
-
-
-def print_table(table: Table) -> None:
-    """A table as rich draws it on a terminal; elsewhere (or with --format tsv|md) plain rows,
-    never wrapped: tab-separated, or Markdown. The title comes before, the caption after."""
-    fmt = table_format if table_format != "auto" else "rich" if console.is_terminal else "tsv"
-    if fmt == "rich":
-        console.print(table)
-        return
-    header = [_cell(c.header) for c in table.columns]
-    rows = list(zip(*([_cell(v) for v in c.cells] for c in table.columns), strict=True))
-    if fmt == "md":
-        def line(cells: Sequence[str]) -> str:
-            return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
-        lines = [line(header), line(["---"] * len(header)), *(line(r) for r in rows)]
-        if table.title:
-            lines = [f"**{_cell(table.title)}**", "", *lines]
-    else:
-        lines = ["\t".join(header), *("\t".join(r) for r in rows)]
-        if table.title:
-            lines.insert(0, _cell(table.title))
-    if table.caption:
-        lines.append(_cell(table.caption))
-    if not console.quiet:  # past rich, which would expand the tabs
-        console.file.write("\n".join(lines) + "\n")
-        console.file.flush()
-
-METHOD_LABELS = {
-    "paper": "transferred (paper IRL)",
-    "maxent": "transferred (max-ent IRL)",
-    "random_actions": "random actions",
-    "random_weights": "random weights",
-    "oracle": "oracle (paper IRL on the actual demo)",
-    "adaptive": "adaptive (online Bayesian update)",
-    "hindsight": "hindsight (best particle for the demo)",
-}
-
-
-def print_results(summary: pd.DataFrame, tests: pd.DataFrame, n_steps: int, *,
-                  predictions: pd.DataFrame | None = None,
-                  hyperparameters: pd.DataFrame | None = None) -> None:
-    n = int(summary.n_participants.iloc[0])
-    table = Table(title=f"Next-action prediction on the actual task ({n} participants, "
-                  f"{n_steps} steps)")
-    table.add_column("method")
-    table.add_column("mean accuracy", justify="right")
-    table.add_column('"SE"¹', justify="right")
-    table.add_column("SE²", justify="right")
-    for row in summary.itertuples():
-        table.add_row(METHOD_LABELS.get(row.method, row.method), f"{row.mean_accuracy:.3f}",
-                      f"{row.se_timesteps:.3f}", f"{row.se_participants:.3f}")
-    print_table(table)
-    console.print("¹ as the paper printed it: std of the per-timestep means / √steps")
-    console.print("² standard error over participants")
-    for row in tests.itertuples():
-        p = "p < 0.001" if row.p < 0.001 else f"p = {row.p:.3f}"
-        console.print(f"{row.method} vs {row.baseline.replace('_', ' ')}: "
-                      f"t({row.df}) = {row.t:.2f}, {p}")
-    if predictions is not None:
-        print_beyond_paper(summary, predictions, hyperparameters)
-
-
-def print_beyond_paper(summary: pd.DataFrame, predictions: pd.DataFrame,
-                       hyperparameters: pd.DataFrame | None) -> None:
-    """The gaps to `paper` per step, and where `adaptive`'s hyperparameters came from."""
-    from pipeline.transfer import gap_by_step
-
-    means = summary.set_index("method").mean_accuracy
-    for method in ("oracle", "hindsight", "adaptive"):
-        if method in means.index and "paper" in means.index:
-            gap = gap_by_step(predictions, method, "paper")
-            console.print(f"{method} − paper: {means[method] - means['paper']:+.3f}; by step: "
-                          + " ".join(f"{g:+.2f}" for g in gap.gap))
-    if hyperparameters is not None and len(hyperparameters):
-        chosen = hyperparameters.groupby(["source", "temperature", "prior_width"]).size()
-        console.print("adaptive hyperparameters: " + "; ".join(
-            f"temperature {t:g}, prior width {w:g} "
-            + (f"in {n} of {len(hyperparameters)} leave-one-participant-out folds" if source == "lopo"
-               else "from study.toml (not cross-validated)")
-            for (source, t, w), n in chosen.items()))
-
-
-def print_truth(comparisons: list[TruthComparison]) -> None:
-    console.print("How close the learned weights are to the true ones "
-                  "(cosine similarity; weights matter only up to scale), beside the untrained "
-                  "all-ones vector the fits start from:", soft_wrap=True)
-    for c in comparisons:
-        console.print(f"  {c.method}: mean {c.mean:.3f}, min {c.min:.3f} over {c.n} participants "
-                      f"(all-ones: mean {c.ones_mean:.3f})", soft_wrap=True)
-
-
-def progress_bars(progress: Progress) -> ProgressFactory:
-    """One rich task per recording, updated from the stage's progress callback."""
-    def factory(label: str) -> Callable[[int, int | None], None]:
-        task = progress.add_task(label, total=None)
-
-        def update(done: int, total: int | None) -> None:
-            progress.update(task, completed=done, total=total)
-        return update
-    return factory
-
-
-class FramesPerSecond(ProgressColumn):
-    def render(self, task: Task) -> Text:
-        return Text(f"{task.speed:.0f} frames/s" if task.speed else "")
-
-
-def new_progress() -> Progress:
-    """Per recording: frames done of total, frames/s, ETA."""
-    return Progress(TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(),
-                    FramesPerSecond(), TimeRemainingColumn(), console=console, transient=True,
-                    disable=not console.is_terminal)  # a pipe gets no bars (nor their blank line)
-
-
-def print_outcomes(session: Session, outcomes: list[RecordingOutcome]) -> None:
-    from pipeline.segment import format_quality
-
-    for outcome in outcomes:
-        mark, style = {"written": ("✓", "green"), "up to date": ("=", "green"), "no video": ("·", ""),
-                       "failed": ("✗", "red"), "not run": ("·", "red")}[outcome.status]
-        where = f" {outcome.output}" if outcome.output else ""
-        # soft_wrap: one line per recording however narrow the terminal (or a pipe) is
-        console.print(styled(style, mark, f" {outcome.stage} {session.participant} {outcome.task}: "
-                             f"{outcome.status}{where}" + (f" ({outcome.detail})" if outcome.detail else "")),
-                      soft_wrap=True)
-        if outcome.report is not None:
-            console.print(format_quality(outcome.report), soft_wrap=True)
+def _given(args: argparse.Namespace, names: Sequence[str]) -> dict[str, object]:
+    return {name: getattr(args, name) for name in names if hasattr(args, name)}
 
 
 def _options(args: argparse.Namespace, study: Study) -> RunOptions:
-    trials, seed = getattr(args, "trials", 100), getattr(args, "seed", 0)
-    return RunOptions(out=args.out, force=args.force, salvage=getattr(args, "salvage", False),
-                      workers=getattr(args, "workers", 2),
-                      transfer=session_transfer_config(study, trials=trials, seed=seed),
-                      study_transfer=study_transfer_config(study, trials=trials, seed=seed,
-                                                           adaptive=getattr(args, "adaptive", False)))
+    from pipeline.jobs import RunOptions, session_transfer_config, study_transfer_config
+
+    transfer = _given(args, TRANSFER_FIELDS)
+    return RunOptions(out=args.out, **_given(args, RUN_FIELDS),  # type: ignore[arg-type]
+                      transfer=session_transfer_config(study, **transfer),  # type: ignore[arg-type]
+                      study_transfer=study_transfer_config(
+                          study, **transfer, **_given(args, ("adaptive",))))  # type: ignore[arg-type]
+
+
+def _rendering(session: Session) -> None:
+    console.print(f"rendering the simulated session {session.root} (first use) ...")
 
 
 def _session(args: argparse.Namespace, progress: Progress) -> tuple[Study, Session]:
+    from pipeline.io.outputs import check_output_tree
+    from pipeline.jobs import prepare_session
+    from pipeline.model.study import load_study
+
     study = load_study(args.study)
     check_output_tree(args.out, command=f"pipeline {args.command}")  # before anything is written
     session = prepare_session(args.session, study, render_progress=progress_bars(progress),
-                              on_render=lambda s: console.print(
-                                  f"rendering the simulated session {s.root} (first use) ..."))
+                              on_render=_rendering)
     return study, session
 
 
-def _stage_command(run: Callable[..., list[RecordingOutcome]]) -> Callable[[argparse.Namespace], int]:
+StageRun = Callable[["Study", "Session", "RunOptions", "ProgressFactory"], "list[RecordingOutcome]"]
+
+
+def _stage_command(run: StageRun) -> Callable[[argparse.Namespace], int]:
     """`pipeline ingest|detect|segment`: one stage over a session's recordings."""
     def command(args: argparse.Namespace) -> int:
         with new_progress() as progress:
@@ -252,71 +101,32 @@ def _stage_command(run: Callable[..., list[RecordingOutcome]]) -> Callable[[argp
     return command
 
 
-cmd_ingest = _stage_command(lambda study, session, o, bars: ingest_session(
-    session, o.out, salvage=o.salvage, force=o.force, progress=bars))
-cmd_detect = _stage_command(lambda study, session, o, bars: detect_session(
-    study, session, o.out, force=o.force, workers=o.workers, progress=bars))
-cmd_segment = _stage_command(lambda study, session, o, bars: segment_session(
-    study, session, o.out, force=o.force))
+def _ingest(study: Study, session: Session, o: RunOptions, bars: ProgressFactory) -> list[RecordingOutcome]:
+    from pipeline.jobs import ingest_session
+
+    return ingest_session(session, o.out, salvage=o.salvage, force=o.force, progress=bars)
 
 
-def print_run(study: Study, run: SessionRun) -> None:
-    session = run.session
-    for note in run.notes:
-        console.print(note)
-    if run.stopped:
-        console.print(Text(f"stopped: {run.stopped}", style="red"), soft_wrap=True)
-        return
-    for warning in run.review_warnings:
-        print_note(warning)
-    console.rule(f"{session.participant}: summary")
-    for task, (n_steps, flagged) in run.steps.items():
-        console.print(f"{task}: {n_steps} steps found, {len(flagged)} flagged"
-                      + (f" (steps {', '.join(map(str, flagged))})" if flagged else ""))
-    if run.tables is not None:
-        weights = run.tables.weights.set_index("method")
-        console.print("weights: " + "; ".join(
-            f"{m} " + ", ".join(f"{f}={weights.loc[m, f]:.2f}" for f in FEATURE_NAMES)
-            for m in weights.index))
-        predictions = run.tables.predictions
-        methods = list(dict.fromkeys(predictions.method))
-        table = Table(title=f"{session.participant}: next-action prediction, actual task")
-        table.add_column("step", justify="right")
-        table.add_column("true action")
-        for method in methods:
-            table.add_column(METHOD_LABELS.get(method, method).replace("transferred ", ""))
-        by = {m: predictions[predictions.method == m].set_index("step") for m in methods}
-        for step in by[methods[0]].index:
-            true = int(by[methods[0]].loc[step, "true_action"])
-            table.add_row(str(step), f"{true} {study.actual.actions[true].name}",
-                          *(f"{by[m].loc[step, 'accuracy']:.2f}" for m in methods))
-        print_table(table)
-        console.print("mean accuracy: " + ", ".join(f"{m} {by[m].accuracy.mean():.3f}" for m in by))
-        adaptive = study.adaptive
-        if adaptive is None:
-            console.print("adaptive: not reported for a single session: its hyperparameters are chosen by "
-                          "leave-one-participant-out cross-validation over a study (`study reproduce "
-                          "--adaptive`, `study run --adaptive`); give [adaptive] temperature and "
-                          "prior_width in the study file to report it here")
-        else:
-            console.print(f"adaptive: hyperparameters from {study.source or 'the study file'} "
-                          f"(temperature {adaptive.temperature:g}, prior width "
-                          f"{adaptive.prior_width:g}), not cross-validated")
-    if run.truth:
-        print_truth(run.truth)
-    console.print("outputs:")
-    for output in run.outputs:
-        console.print(f"  {output.path}" + (f"  ({output.note})" if output.note else ""), soft_wrap=True)
-        for label, line in output.hints:
-            print_hint(label, line)
+def _detect(study: Study, session: Session, o: RunOptions, bars: ProgressFactory) -> list[RecordingOutcome]:
+    from pipeline.jobs import detect_session
+
+    return detect_session(study, session, o.out, force=o.force, workers=o.workers, progress=bars)
 
 
-def print_hint(label: str, line: str) -> None:
-    """A command to paste, on one line whatever the terminal width."""
-    console.print(f"    {label}: $ {line}", markup=False, soft_wrap=True)
+def _segment(study: Study, session: Session, o: RunOptions, bars: ProgressFactory) -> list[RecordingOutcome]:
+    from pipeline.jobs import segment_session
+
+    return segment_session(study, session, o.out, force=o.force)
+
+
+cmd_ingest = _stage_command(_ingest)
+cmd_detect = _stage_command(_detect)
+cmd_segment = _stage_command(_segment)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from pipeline.jobs import run_session
+
     with new_progress() as progress:
         study, session = _session(args, progress)
         run = run_session(study, session, _options(args, study), progress=progress_bars(progress),
@@ -325,47 +135,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     return run.exit_code
 
 
-STATE_STYLES = {"done": "green", "up to date": "green", "failed": "bold red", "not run": "yellow"}
-
-
-class StudyDisplay:
-    """The study run's progress: tasks done of all (ETA), and per stage; failures as they come."""
-
-    def __init__(self, progress: Progress) -> None:
-        self.progress = progress
-        self.bars: dict[str, TaskID] = {}
-
-    def cluster(self, info: ClusterInfo) -> None:
-        memory = f", {info.memory_limit / 2**30:.1f} GiB each" if info.memory_limit else ""
-        kind = "local cluster" if info.local else "scheduler"
-        self.progress.console.print(
-            f"{kind} {info.scheduler}: {info.workers} worker(s), {info.threads} thread(s){memory}, "
-            f"dashboard {info.dashboard or 'off'}")
-
-    def update(self, state: StudyProgress, record: TaskRecord | None) -> None:
-        if not self.bars:
-            self.bars["all"] = self.progress.add_task("study: tasks", total=state.total)
-            for stage in STAGES:
-                if stage in state.stages:
-                    unit = "recordings" if stage in RECORDING_STAGES else "sessions"
-                    label = "  study tables" if stage == "study" else f"  {stage} ({unit})"
-                    self.bars[stage] = self.progress.add_task(label, total=state.stages[stage][1])
-        self.progress.update(self.bars["all"], completed=state.finished)
-        for stage, (done, _total) in state.stages.items():
-            self.progress.update(self.bars[stage], completed=done)
-        if record is not None and record.state == "failed":
-            error = (record.error or "").removeprefix("error: ")
-            self.progress.console.print(styled("red", "✗", f" {record.label}: failed ({error})"),
-                                        soft_wrap=True)
-
-
-def study_progress() -> Progress:
-    return Progress(TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=True,
-                    disable=not console.is_terminal)  # a pipe gets no bars (nor their blank line)
-
-
 def cmd_study_run(args: argparse.Namespace) -> int:
+    from pipeline.io import hints
+    from pipeline.jobs import StudyOptions, run_study, study_toml_args
+    from pipeline.model.study import load_study
+
     study = load_study(args.study)
     options = _options(args, study)
     options = StudyOptions(out=args.out, force=args.force, salvage=args.salvage, workers=args.workers,
@@ -380,8 +154,6 @@ def cmd_study_run(args: argparse.Namespace) -> int:
         print_results(result.tables["summary"], result.tables["tests"], study.actual.n_steps,
                       predictions=result.tables["predictions"],
                       hyperparameters=result.tables.get("hyperparameters"))
-        from pipeline.io import hints
-
         console.print(f"study tables: {result.study_dir}/ ; figures: {result.study_dir / FIGURES_DIR}/ ; "
                       f"study review: {result.study_dir / STUDY_REVIEW_FILE}", soft_wrap=True)
         print_hint("query", hints.command("pipeline", "query", "select * from summary", "--out", args.out))
@@ -393,27 +165,17 @@ def cmd_study_run(args: argparse.Namespace) -> int:
 
 
 def cmd_study_status(args: argparse.Namespace) -> int:
+    from pipeline.jobs import read_status
+
     report = read_status(args.out)
-    table = Table(title=f"study run: {report.path}")
-    for name, justify in (("session", "left"), ("recording", "left"), ("stage", "left"),
-                          ("state", "left"), ("s", "right"), ("worker", "left")):
-        table.add_column(name, justify=justify)  # type: ignore[arg-type]
-    table.add_column("error / detail", overflow="fold")
-    for row in report.frame.itertuples():
-        who = row.participant if isinstance(row.participant, str) else row.session
-        seconds = f"{row.duration_s:.1f}" if pd.notna(row.duration_s) else ""
-        note = row.error if isinstance(row.error, str) else row.detail if isinstance(row.detail, str) else ""
-        table.add_row(who if isinstance(who, str) else "(study)",
-                      row.recording if isinstance(row.recording, str) else "", row.stage,
-                      Text(row.state, style=STATE_STYLES.get(row.state, "")), seconds,
-                      row.worker if isinstance(row.worker, str) else "", note)
-    print_table(table)
-    console.print(report.summary.line(), soft_wrap=True)
+    print_status(report)
     return report.summary.exit_code
 
 
 def cmd_study_reproduce(args: argparse.Namespace) -> int:
-    from pipeline.jobs import reproduce
+    from pipeline.io import hints
+    from pipeline.jobs import compare_to_truth, read_truth, reproduce, study_transfer_config
+    from pipeline.model.study import load_study
 
     study = load_study(args.study)
     truth = read_truth(args.truth) if args.truth else None  # a bad file: refused before any work
@@ -429,74 +191,45 @@ def cmd_study_reproduce(args: argparse.Namespace) -> int:
                   + ", ".join(p.name for p in result.files.values()), soft_wrap=True)
     console.print(f"figures written to {result.out / FIGURES_DIR}/: "
                   + ", ".join(p.name for p in result.figures), soft_wrap=True)
-    from pipeline.io import hints
-
     print_hint("query", hints.command("pipeline", "query", "select * from summary", "--out", result.out))
     return 0
 
 
+def _serving(viewer: ServedViewer) -> None:
+    console.print(f"serving {viewer.path} on 127.0.0.1 only: {viewer.url}", soft_wrap=True)
+    console.print("nothing leaves this machine, and only this URL (its secret) opens it; "
+                  "Ctrl-C (or SIGTERM) stops the server", soft_wrap=True)
+
+
 def cmd_review(args: argparse.Namespace) -> int:
-    from pipeline.io import hints
-    from pipeline.review import open_viewer
+    from pipeline.jobs import review_command
 
-    if args.study_out is not None:
-        path, sources = study_review_files(args.study_out)
-        refresh = hints.command("pipeline", "review", "--study", args.study_out)
-        if not args.serve:
-            path = review_study_tables(args.study_out)
-    elif args.session is not None:
-        study = load_study(args.study)
-        refresh = hints.command("pipeline", "review", args.session, "--out", args.out,
-                                *study_toml_args(study, args.session))
-        if args.serve:
-            session = load_session(args.session, study, check_files=False)
-            path, sources = review_path(args.out, session), review_sources(args.out, session)
-        else:
-            with new_progress() as progress:
-                study, session = _session(args, progress)
-            result = review_session(study, session, args.out)
-            for warning in result.warnings:
-                print_note(warning)
-            path = result.path
-    else:
-        raise InputError(None, "review", "give a SESSION or --study OUT")
-    if args.serve:
-        return serve_review(path, sources, refresh)
-    console.print(f"review written: {path}", soft_wrap=True)
-    if args.open:
-        console.print(open_viewer(path, serve_command=f"{refresh} --serve"), soft_wrap=True)
-    return 0
-
-
-def serve_review(path: Path, sources: list[Path], refresh: str) -> int:
-    """Serve an existing review on 127.0.0.1 until Ctrl-C or SIGTERM; never write it."""
-    from pipeline.review import ServedViewer, check_recording, serve_until_stopped, stale_inputs
-
-    if not os.path.lexists(path):
-        raise InputError(path, None, f"missing: run `{refresh}` first (--serve only serves)")
-    check_recording(path)
-    stale = stale_inputs(path, sources)
-    if stale:
-        more = f" (and {len(stale) - 1} more)" if len(stale) > 1 else ""
-        print_note(f"{path} is older than {stale[0]}{more}: it does not show "
-                   f"their latest contents; refresh it with `{refresh}`")
-    def ready(viewer: ServedViewer) -> None:
-        console.print(f"serving {path} on 127.0.0.1 only: {viewer.url}", soft_wrap=True)
-        console.print("nothing leaves this machine, and only this URL (its secret) opens it; "
-                      "Ctrl-C (or SIGTERM) stops the server", soft_wrap=True)
-
-    console.print(serve_until_stopped(path, on_ready=ready))
+    result = review_command(args.study, session=args.session, study_out=args.study_out, out=args.out,
+                            serve=args.serve, open_viewer_after=args.open, render_progress=render_bars,
+                            on_render=_rendering, on_note=print_note, on_ready=_serving)
+    if result.served is not None:
+        console.print(result.served)
+        return 0
+    for warning in result.warnings:
+        print_note(warning)
+    console.print(f"review written: {result.path}", soft_wrap=True)
+    if result.opened is not None:
+        console.print(result.opened, soft_wrap=True)
     return 0
 
 
 def _study_flag(study: Study, flag: str, start: Path) -> list[str | Path]:
     """`flag FILE` for a printed command that would not find the same declaration from `start`."""
+    from pipeline.jobs import study_toml_args
+
     given = study_toml_args(study, start)
     return [flag, *given[1:]] if given else []
 
 
 def cmd_correct(args: argparse.Namespace) -> int:
     from pipeline.io import hints
+    from pipeline.jobs import correct_session
+    from pipeline.model.study import load_study
     from pipeline.segment import Change
 
     study = load_study(args.study)
@@ -524,6 +257,8 @@ def cmd_correct(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate_study(args: argparse.Namespace) -> int:
+    from pipeline.model.session import Simulated
+    from pipeline.model.study import load_study
     from pipeline.simulate import simulate_study
 
     study = load_study(args.study)
@@ -589,6 +324,8 @@ def cmd_study_design(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate_session(args: argparse.Namespace) -> int:
+    from pipeline.model.session import Simulated
+    from pipeline.model.study import load_study
     from pipeline.simulate import simulate_session
 
     study = load_study(args.study)
@@ -644,11 +381,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def dispatch(args: argparse.Namespace) -> int:
     """Run a parsed command: its one-line errors, exit codes and Ctrl-C as the pipeline's."""
-    global table_format
     try:
-        console.quiet = bool(getattr(args, "quiet", False))
-        console.soft_wrap = not console.is_terminal  # a pipe or a file gets whole lines
-        table_format = getattr(args, "format", "auto")
+        cli_output.configure(quiet=bool(getattr(args, "quiet", False)), fmt=getattr(args, "format", "auto"))
         _choose_study(args)
         func = args.func if callable(args.func) else globals()[args.func]
         # SIGTERM and SIGHUP stop a command as Ctrl-C does; one swallowed by a finalizer still does
@@ -676,6 +410,8 @@ def _choose_study(args: argparse.Namespace) -> None:
     works on, else the packaged default); -v says which."""
     if not hasattr(args, "study") and not hasattr(args, "studies"):
         return
+    from pipeline.model.study import find_study
+
     start = getattr(args, getattr(args, "study_from", None) or "", None)
     if hasattr(args, "studies"):
         if args.studies:

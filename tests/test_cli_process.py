@@ -38,7 +38,7 @@ def test_openblas_gets_one_thread_unless_the_user_chose() -> None:
     setting, threads = _threads(None)
     assert setting == "1"
     assert threads == _threads("1")[1]
-    # a user's choice is kept, and reaches OpenBLAS: numpy's two more threads at least (OpenCV's
-    # bundled OpenBLAS, loaded with the calibration module, takes the same setting)
+    # a user's choice is kept, and reaches OpenBLAS: more threads (numpy's pool; OpenBLAS caps it
+    # at the cores there are, so on 2 cores one more)
     setting, more = _threads("3")
-    assert setting == "3" and more >= threads + 2
+    assert setting == "3" and more > threads

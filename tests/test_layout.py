@@ -49,7 +49,7 @@ def test_the_cli_only_parses_and_prints() -> None:
 # The layers, each importing only from its own and those before it (docs/design.md).
 LAYERS = {"model": 0, "io": 1, "ingest": 2, "detect": 2, "segment": 2, "join": 2, "transfer": 2,
           "simulate": 3, "jobs": 4, "report": 4, "review": 4, "accuracy": 5, "cli": 6, "cli_parser": 6,
-          "__main__": 6, "__init__": 0}
+          "cli_output": 6, "__main__": 6, "__init__": 0}
 
 
 def _package_graph() -> dict[str, set[str]]:

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 from rich.table import Table
 
-from pipeline import cli
+from pipeline import cli_output as cli
 from pipeline.jobs import RecordingOutcome, SessionRun
 
 MARKUP = "[adaptive] [red]x[/] [/]"

@@ -6,6 +6,7 @@ from pipeline.jobs.correct import correct_session
 from pipeline.jobs.design import run_design
 from pipeline.jobs.init import init_study_folder
 from pipeline.jobs.reproduce import load_published_study, locate_inputs, reproduce
+from pipeline.jobs.review import review_command
 from pipeline.jobs.run import (
     RunOptions,
     SessionRun,
@@ -49,7 +50,7 @@ __all__ = ["RECORDING_STAGES", "STAGES", "ClusterInfo", "ProgressFactory", "Reco
            "SessionRun", "StatusReport", "StudyOptions", "StudyProgress", "StudyRun", "TaskRecord",
            "TruthComparison", "check_scheduler", "compare_to_truth", "correct_session", "detect_session",
            "ingest_session", "init_study_folder", "load_published_study", "locate_inputs", "output_path",
-           "prepare_session", "read_status", "read_truth", "reproduce", "review_path", "review_session",
-           "review_sources",
+           "prepare_session", "read_status", "read_truth", "reproduce", "review_command", "review_path",
+           "review_session", "review_sources",
            "review_study_tables", "run_design", "run_session", "run_study", "segment_session",
            "session_transfer_config", "study_review_files", "study_toml_args", "study_transfer_config"]

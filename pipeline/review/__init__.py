@@ -36,6 +36,7 @@ from pipeline.review.viewer import (  # noqa: E402
     open_viewer,
     rerun_binary,
     serve,
+    serve_review,
     serve_until_stopped,
     stale_inputs,
 )
@@ -43,5 +44,5 @@ from pipeline.review.viewer import (  # noqa: E402
 __all__ = [
     "APPLICATION_ID", "METHODS", "Contents", "RecordingInputs", "ReviewInputs", "ReviewResult",
     "ServedViewer", "check_recording", "has_display", "open_viewer", "rerun_binary", "serve",
-    "serve_until_stopped", "stale_inputs", "write_review", "write_study_review",
+    "serve_review", "serve_until_stopped", "stale_inputs", "write_review", "write_study_review",
 ]

@@ -266,6 +266,22 @@ def serve_until_stopped(path: Path, *, on_ready: Callable[[ServedViewer], None])
     return f"stopped ({signal.Signals(caught[0]).name})"
 
 
+def serve_review(path: Path, sources: Iterable[Path], *, refresh: str, on_note: Callable[[str], None],
+                 on_ready: Callable[[ServedViewer], None]) -> str:
+    """Serve an existing review on 127.0.0.1 until Ctrl-C or SIGTERM; never write it. InputError
+    if it is missing (`refresh` is the command that writes it); `on_note` hears it is older
+    than one of its `sources`. Returns what `serve_until_stopped` does."""
+    if not os.path.lexists(path):
+        raise InputError(path, None, f"missing: run `{refresh}` first (--serve only serves)")
+    check_recording(path)
+    stale = stale_inputs(path, sources)
+    if stale:
+        more = f" (and {len(stale) - 1} more)" if len(stale) > 1 else ""
+        on_note(f"{path} is older than {stale[0]}{more}: it does not show "
+                f"their latest contents; refresh it with `{refresh}`")
+    return serve_until_stopped(path, on_ready=on_ready)
+
+
 # --------------------------------------------------------------------------- the viewer app
 
 
