@@ -38,6 +38,7 @@ from pipeline.review import (
     ReviewInputs,
     ReviewResult,
     viewer,
+    webpage,
     write_review,
     write_study_review,
 )
@@ -641,13 +642,13 @@ def test_loopback_page_drops_external_links_and_guards_fetch() -> None:
             '<link\n  href="https://fonts.googleapis.com/css2?family=Inter" rel="stylesheet" />\n'
             '<link rel="icon" href="favicon.ico" /></head><body><script src="re_viewer.js"></script>'
             '</body></html>')
-    page = viewer.loopback_page(html)
+    page = webpage.loopback_page(html)
     assert "googleapis" not in page and 'href="favicon.ico"' in page
     assert page.index("window.fetch = ") < page.index("re_viewer.js")  # the guard runs first
-    loading = viewer.loopback_page(html, "review.rrd")
+    loading = webpage.loopback_page(html, "review.rrd")
     assert loading.index("window.fetch = ") < loading.index('const name = "review.rrd";') < loading.index(
         "re_viewer.js")  # the loader is in place before the viewer sets window._handle
-    odd = viewer.loopback_page(html, "a</script><script>alert(1)</script>.rrd")
+    odd = webpage.loopback_page(html, "a</script><script>alert(1)</script>.rrd")
     assert odd.count("</script>") == loading.count("</script>")  # a name cannot end the script
 
 
@@ -660,10 +661,10 @@ def test_serve_binds_loopback_only_and_serves_the_viewer_app(written: ReviewResu
         data = f"http://127.0.0.1:{served.port}/{secret}/{written.path.name}"
         with urllib.request.urlopen(served.url, timeout=10) as response:
             page = response.read().decode()
-            assert response.status == 200 and response.headers["Content-Security-Policy"] == viewer.CSP
-        assert viewer.FETCH_GUARD in page and "fonts.googleapis.com" not in page
+            assert response.status == 200 and response.headers["Content-Security-Policy"] == webpage.CSP
+        assert webpage.FETCH_GUARD in page and "fonts.googleapis.com" not in page
         # the page loads the recording from beside itself (under the secret), after the guard
-        assert page.index(viewer.FETCH_GUARD) < page.index(viewer.recording_loader(written.path.name))
+        assert page.index(webpage.FETCH_GUARD) < page.index(webpage.recording_loader(written.path.name))
         assert "re_viewer.js" in page
         base = f"http://127.0.0.1:{served.port}/{secret}/"
         script = urllib.request.urlopen(base + "re_viewer.js", timeout=10).read()

@@ -2,8 +2,8 @@
 
 Owns what is logged (`contents` names it; `recording` writes it, with `video` and `panels`),
 the layout saved with it (`blueprint`) and the viewer processes (`viewer`: native `--open`,
-loopback-only `--serve`). It reads stage outputs and never computes them: the canonical
-features come from the transfer stage's `features` table.
+loopback-only `--serve` of the page in `webpage`). It reads stage outputs and never computes
+them: the canonical features come from the transfer stage's `features` table.
 """
 
 import os
