@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 def __getattr__(name: str) -> str:
-    # read on first use: importlib.metadata costs ~40 ms, a third of `pipeline --help`
+    # read on first use: importlib.metadata is a good part of `pipeline --help`'s start-up
     if name == "__version__":
         from importlib.metadata import PackageNotFoundError, version
 

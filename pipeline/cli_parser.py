@@ -459,7 +459,7 @@ def run() -> NoReturn:
     """The `pipeline` command: `main()`, then exit without the interpreter's final collections.
 
     Everything still on the heap at exit (pandas, SciPy, matplotlib) is reachable, so those
-    passes free nothing the exit would not, and cost ~0.2 s per command. Frozen objects are
+    passes free nothing the exit would not, and cost time on every command. Frozen objects are
     still finalized by reference counting; Python never promised `__del__` at exit to the rest.
     """
     code = main()

@@ -123,7 +123,7 @@ _DETECTORS: dict[tuple[int, int, str, tuple[float, float, bool, float, int]], An
 
 
 def _detector(c: DetectorConfig, role: str) -> Any:
-    """This thread's detector for `role` (making one costs ~30 ms, a chunk's search ~1.5 s).
+    """This thread's detector for `role` (making one costs little beside a chunk's search).
 
     The detector keeps no state between images but is not thread-safe: keyed by thread (a
     Dask worker may run chunks in several threads) and process (a forked worker makes its

@@ -72,7 +72,7 @@ def run_chunks(job: Job, specs: Sequence[ChunkSpec], *, workers: int,
 
 def _in_processes(job: Job, specs: list[ChunkSpec], workers: int,
                   report: ChunkProgress) -> Iterator[ChunkResult]:
-    # fork starts a worker in milliseconds (spawn re-imports numpy, cv2, av: ~1 s per worker)
+    # fork starts a worker at once (spawn re-imports numpy, cv2 and av in every worker)
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
     progress_queue = ctx.Queue()
 

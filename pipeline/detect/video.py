@@ -69,7 +69,7 @@ class DecodeDamage:
 def keyframe_index(mcap_path: Path) -> tuple[np.ndarray, np.ndarray, str]:
     """(log time ns (F,) int64, is keyframe (F,) bool, codec) of every video frame, in order.
 
-    One pass over the file that parses no picture (~0.1 s per minute of 1080p).
+    One pass over the file that parses no picture.
     """
     times: list[int] = []
     keys: list[bool] = []

@@ -113,7 +113,7 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
     if not joined.participants:
         raise InputError(inputs.questionnaire, None, "no participant has ratings and both demonstrations")
     workers = machine_workers() if workers is None else workers
-    # matplotlib's import (~0.3 s) is paid while the workers compute, not after them.
+    # matplotlib's import is paid while the workers compute, not after them.
     tables = transfer_study(study, joined, config, workers=workers,
                             meanwhile=lambda: import_module("pipeline.report.figures"))
     sources = {"questionnaire": inputs.questionnaire, "canonical_demos": inputs.canonical_demos,

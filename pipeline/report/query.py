@@ -57,7 +57,7 @@ from pipeline.model.errors import InputError, OutputError
 if TYPE_CHECKING:
     import pyarrow as pa
 
-# pyarrow (with numpy, ~0.3 s to import) is loaded only when a result is exported, is longer
+# pyarrow (with numpy, slow to import) is loaded only when a result is exported, is longer
 # than what is shown, or a table has dictionary columns: a query costs what DuckDB costs.
 
 STUDY_DIR = "study"

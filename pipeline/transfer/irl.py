@@ -58,7 +58,7 @@ def greedy_visitation(graph: TaskGraph, reward: np.ndarray) -> np.ndarray:
 
 
 def _logsumexp_rows(x: np.ndarray) -> np.ndarray:
-    """log sum exp over axis 1, -inf entries allowed (scipy's is ~10x slower on small rows)."""
+    """log sum exp over axis 1, -inf entries allowed (scipy's is much slower on small rows)."""
     peak = x.max(axis=1)
     return peak + np.log(np.exp(x - peak[:, None]).sum(axis=1))
 

@@ -43,7 +43,7 @@ def paired_test(method: str, baseline: str, method_accuracy: np.ndarray,
     if len(a) < 2:
         return PairedTest(method, baseline, float("nan"), 0, float("nan"))
     # t = mean(d) / (sd(d) / sqrt(n)), as scipy.stats.ttest_rel; the p-value from
-    # scipy.special, because importing scipy.stats costs ~0.5 s at start-up.
+    # scipy.special, because importing scipy.stats is slow at start-up.
     diff = a - b
     df = len(diff) - 1
     with np.errstate(divide="ignore", invalid="ignore"):  # identical pairs: t = ±inf or nan, as scipy
