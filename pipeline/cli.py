@@ -349,28 +349,12 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from pipeline.detect import DICTIONARIES, Board, NoBoard, calibrate, video_frames
-    from pipeline.io.atomic import write_text_atomic
+    from pipeline.jobs import calibrate_camera
 
     out = args.out
-    if os.path.lexists(out) and (out.is_symlink() or not out.is_file()):
-        raise OutputError(out, None, "exists and is not a regular file: choose another --out")
-    if out.exists() and not args.force:
-        raise OutputError(out, None, "exists: choose another --out, or --force to replace it")
-    if out.exists() and args.video.exists() and out.samefile(args.video):
-        raise OutputError(out, None, "is the input video: choose another --out")
-    if args.dictionary not in DICTIONARIES:
-        raise InputError(None, "--dictionary", f"unknown ArUco dictionary '{args.dictionary}' "
-                         "(e.g. DICT_4X4_50, DICT_5X5_100, DICT_6X6_250)")
-    try:
-        board = Board(args.squares_x, args.squares_y, args.square_mm, args.marker_mm, args.dictionary)
-    except ValueError as exc:
-        raise InputError(None, "--marker-mm", str(exc)) from None
-    try:
-        result = calibrate(video_frames(args.video), board=board)
-    except NoBoard as exc:
-        raise InputError(args.video, None, str(exc)) from None
-    write_text_atomic(out, result.camera_toml(args.video.name))
+    result = calibrate_camera(args.video, out, force=args.force, squares_x=args.squares_x,
+                              squares_y=args.squares_y, square_mm=args.square_mm, marker_mm=args.marker_mm,
+                              dictionary=args.dictionary)
     console.print(f"{result.views} views of {result.frames} frames: reprojection error "
                   f"{result.reprojection_error_px:.3f} px; fx {result.fx:.1f}, fy {result.fy:.1f}, "
                   f"cx {result.cx:.1f}, cy {result.cy:.1f}, k1 {result.distortion[0]:.4f}", soft_wrap=True)

@@ -2,6 +2,7 @@
 is up to date; per session, per study, `study reproduce`. Holds no algorithm.
 """
 
+from pipeline.jobs.calibrate import calibrate_camera
 from pipeline.jobs.correct import correct_session
 from pipeline.jobs.design import run_design
 from pipeline.jobs.init import init_study_folder
@@ -48,7 +49,8 @@ from pipeline.jobs.study import (
 
 __all__ = ["RECORDING_STAGES", "STAGES", "ClusterInfo", "ProgressFactory", "RecordingOutcome", "RunOptions",
            "SessionRun", "StatusReport", "StudyOptions", "StudyProgress", "StudyRun", "TaskRecord",
-           "TruthComparison", "check_scheduler", "compare_to_truth", "correct_session", "detect_session",
+           "TruthComparison", "calibrate_camera", "check_scheduler", "compare_to_truth", "correct_session",
+           "detect_session",
            "ingest_session", "init_study_folder", "load_published_study", "locate_inputs", "output_path",
            "prepare_session", "read_status", "read_truth", "reproduce", "review_command", "review_path",
            "review_session", "review_sources",
