@@ -164,7 +164,8 @@ def _prediction_line(task: TaskSpec, step: int, true: int, predicted: list[int],
 
 def _log_q_values(log: Log, entity: str, rows: pd.DataFrame, steps: np.ndarray,
                   starts: dict[int, int]) -> None:
-    """Bars of the feasible actions only (abscissa = action id); the count varies by step,
+    """Bars of the feasible actions only (abscissa = action id; each row's `q_values` is
+    (n_actions,), non-finite where infeasible, or missing); the count varies by step,
     which send_columns cannot batch for BarChart, hence one log call per step (~20)."""
     for step, q in zip(steps, rows["q_values"], strict=True):
         if q is None or (isinstance(q, float) and np.isnan(q)):

@@ -45,7 +45,7 @@ LINE_STRIP2D_TYPE = pa.list_(pa.field("item", POINT2D_TYPE, nullable=False))
 
 @dataclass
 class Video:
-    """What the video pass learned: frame times (ns from the first frame)."""
+    """What the video pass learned: frame times, (samples,) int64 ns from the first frame."""
 
     times_ns: np.ndarray
     samples: int
@@ -157,7 +157,8 @@ def log_tags(log: Log, entity: str, detections: pd.DataFrame, video: Video | Non
 
 
 def _strips(corners: pd.Series) -> pa.Array:
-    """Closed 5-point outlines as Arrow list<[f32; 2]>, built in one piece."""
+    """Closed 5-point outlines as Arrow list<[f32; 2]>, built in one piece: one per detection,
+    from its four (x, y) corners (any value that reshapes to (4, 2))."""
     xy = np.stack(corners.to_numpy()).astype(np.float32).reshape(-1, 4, 2)
     closed = np.concatenate([xy, xy[:, :1]], axis=1).reshape(-1)
     points = pa.FixedSizeListArray.from_arrays(pa.array(closed), type=POINT2D_TYPE)

@@ -88,10 +88,11 @@ class Scene:
                               for shadow in self.rig_effects.shadows]
 
     def render_yuv(self, i: int, t: float) -> np.ndarray:
+        """`render` as I420: (height * 3 // 2, width) uint8, what the encoder takes."""
         return cv2.cvtColor(self.render(i, t), cv2.COLOR_BGR2YUV_I420)
 
     def render(self, i: int, t: float) -> np.ndarray:
-        """The i-th kept frame (time t) as a BGR camera image."""
+        """The i-th kept frame (time t) as a BGR camera image, (height, width, 3) uint8."""
         holding = self.plan.holding(t)
         static = self._static_layer(t, holding)
         img = static.copy()
