@@ -38,10 +38,12 @@ from pipeline.review import (
     ReviewInputs,
     ReviewResult,
     viewer,
+    webpage,
     write_review,
     write_study_review,
 )
-from pipeline.review import recording as review
+from pipeline.review import contents as review
+from pipeline.review.video import LINE_STRIP2D_TYPE, POINT2D_TYPE, VIDEO_SAMPLE_TYPE
 from pipeline.simulate.study import simulate_study
 from pipeline.transfer import AdaptiveConfig
 from pipeline.transfer.features import FEATURE_NAMES
@@ -494,12 +496,12 @@ def test_study_views_show_data(tables: dict[str, pd.DataFrame], tmp_path: Path) 
 
 def test_arrow_types_are_the_sdks() -> None:
     """The Arrow types the recording declares are the ones the SDK's public API produces."""
-    assert VideoSampleBatch([np.zeros(3, np.uint8)]).as_arrow_array().type == review.VIDEO_SAMPLE_TYPE
+    assert VideoSampleBatch([np.zeros(3, np.uint8)]).as_arrow_array().type == VIDEO_SAMPLE_TYPE
     strips = LineStrip2DBatch([[[0.0, 1.0], [2.0, 3.0]]]).as_arrow_array()
-    assert strips.type == review.LINE_STRIP2D_TYPE
+    assert strips.type == LINE_STRIP2D_TYPE
     columns = rr.LineStrips2D.columns(strips=pa.ListArray.from_arrays(
         pa.array([0, 2], pa.int32()), pa.FixedSizeListArray.from_arrays(
-            pa.array([0, 1, 2, 3], pa.float32()), type=review.POINT2D_TYPE), type=review.LINE_STRIP2D_TYPE))
+            pa.array([0, 1, 2, 3], pa.float32()), type=POINT2D_TYPE), type=LINE_STRIP2D_TYPE))
     assert len(list(columns)) == 1
 
 
@@ -640,13 +642,13 @@ def test_loopback_page_drops_external_links_and_guards_fetch() -> None:
             '<link\n  href="https://fonts.googleapis.com/css2?family=Inter" rel="stylesheet" />\n'
             '<link rel="icon" href="favicon.ico" /></head><body><script src="re_viewer.js"></script>'
             '</body></html>')
-    page = viewer.loopback_page(html)
+    page = webpage.loopback_page(html)
     assert "googleapis" not in page and 'href="favicon.ico"' in page
     assert page.index("window.fetch = ") < page.index("re_viewer.js")  # the guard runs first
-    loading = viewer.loopback_page(html, "review.rrd")
+    loading = webpage.loopback_page(html, "review.rrd")
     assert loading.index("window.fetch = ") < loading.index('const name = "review.rrd";') < loading.index(
         "re_viewer.js")  # the loader is in place before the viewer sets window._handle
-    odd = viewer.loopback_page(html, "a</script><script>alert(1)</script>.rrd")
+    odd = webpage.loopback_page(html, "a</script><script>alert(1)</script>.rrd")
     assert odd.count("</script>") == loading.count("</script>")  # a name cannot end the script
 
 
@@ -659,10 +661,10 @@ def test_serve_binds_loopback_only_and_serves_the_viewer_app(written: ReviewResu
         data = f"http://127.0.0.1:{served.port}/{secret}/{written.path.name}"
         with urllib.request.urlopen(served.url, timeout=10) as response:
             page = response.read().decode()
-            assert response.status == 200 and response.headers["Content-Security-Policy"] == viewer.CSP
-        assert viewer.FETCH_GUARD in page and "fonts.googleapis.com" not in page
+            assert response.status == 200 and response.headers["Content-Security-Policy"] == webpage.CSP
+        assert webpage.FETCH_GUARD in page and "fonts.googleapis.com" not in page
         # the page loads the recording from beside itself (under the secret), after the guard
-        assert page.index(viewer.FETCH_GUARD) < page.index(viewer.recording_loader(written.path.name))
+        assert page.index(webpage.FETCH_GUARD) < page.index(webpage.recording_loader(written.path.name))
         assert "re_viewer.js" in page
         base = f"http://127.0.0.1:{served.port}/{secret}/"
         script = urllib.request.urlopen(base + "re_viewer.js", timeout=10).read()
