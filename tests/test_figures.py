@@ -24,6 +24,8 @@ from pipeline.transfer.stage import TransferConfig, summarise_predictions
 
 NAMES = ("accuracy_per_step", "weights", "participant_accuracy")
 FILES = sorted(f"{n}.{ext}" for n in NAMES for ext in ("png", "svg"))
+# `study reproduce` also draws the answers' figures: study.toml declares their comparisons
+REPRODUCED = ("accuracy_per_step", "weights", "participant_accuracy", "factors", "similarity")
 
 
 @pytest.fixture(scope="module")
@@ -253,8 +255,10 @@ def test_a_failed_write_leaves_no_partial_file(synthetic, tmp_path, monkeypatch)
 def test_study_reproduce_writes_the_figures(synthetic):
     """(The CLI's printed lines are run in tests/test_query.py.)"""
     result, tables = synthetic
-    assert sorted(p.name for p in (result.out / "figures").iterdir()) == FILES
-    assert result.figures == [result.out / "figures" / f"{n}.{e}" for n in NAMES for e in ("png", "svg")]
+    assert sorted(p.name for p in (result.out / "figures").iterdir()) == sorted(
+        f"{n}.{e}" for n in REPRODUCED for e in ("png", "svg"))
+    assert result.figures == [result.out / "figures" / f"{n}.{e}" for n in REPRODUCED
+                              for e in ("png", "svg")]
     made = figures_by_name(tables)
     for name in NAMES:
         assert_real_image(result.out / "figures" / f"{name}.png", made[name].figure)
@@ -272,8 +276,10 @@ def test_study_run_outputs_have_figures(study, synthetic, tmp_path):
                                     tables.items() if "participant" in frame and name != "participants"}
                      | {"participants": answers.filter(pc.field("participant") == person)}, record={})
     sources = [result.out.parent / "data" / "survey_data.csv"]
-    study_dir, written = write_study_outputs(out, participants, sources, config=TransferConfig(trials=5))
-    assert sorted(p.name for p in (study_dir / "figures").iterdir()) == FILES
+    study_dir, written = write_study_outputs(out, participants, sources, config=TransferConfig(trials=5),
+                                             study=study)
+    assert sorted(p.name for p in (study_dir / "figures").iterdir()) == sorted(
+        f"{n}.{e}" for n in REPRODUCED for e in ("png", "svg"))  # the answers' too: from study.toml
     accuracy = figures_by_name(written)["accuracy_per_step"].figure
     np.testing.assert_allclose(by_gid(accuracy, "mean/paper").get_ydata(),
                                tables["predictions"].query("method == 'paper'")

@@ -129,9 +129,11 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
         written = write_study_tables(staging, joined, tables, record=record)
         drawn = write_figures(
             {"predictions": tables.predictions, "weights": tables.weights,
-             "summary": tables.summary, "tests": tables.tests, "truth": truth},
+             "summary": tables.summary, "tests": tables.tests, "truth": truth,
+             "participants": joined.answers},
             staging / FIGURES_DIR, provenance=record, workers=workers, style=figures,
-            previous=out / FIGURES_DIR if (out / FIGURES_DIR).is_dir() else None)
+            previous=out / FIGURES_DIR if (out / FIGURES_DIR).is_dir() else None,
+            questionnaire=study.questionnaire)
     files = {name: out / path.name for name, path in written.items()}
     return ReproduceResult(joined, tables, out, files,
                            [out / FIGURES_DIR / path.name for path in drawn])

@@ -599,6 +599,7 @@ def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[P
     with staged_directory(study_dir, command=STUDY_RUN, inputs=sessions) as staging:
         write_tables(staging, tables, record)
         write_figures(tables, staging / FIGURES_DIR, provenance=record, style=figures,
-                      previous=study_dir / FIGURES_DIR if (study_dir / FIGURES_DIR).is_dir() else None)
+                      previous=study_dir / FIGURES_DIR if (study_dir / FIGURES_DIR).is_dir() else None,
+                      questionnaire=study.questionnaire if study is not None else None)
         write_study_review(tables["predictions"], tables["weights"], staging / STUDY_REVIEW_FILE)
     return study_dir, tables

@@ -98,6 +98,20 @@ class AnswerSpec:
     codes: tuple[int, ...] = ()  # choice: Qualtrics' numeric values of `choices`, for a values export
 
 
+COMPARISON_FIGURES = ("factors", "similarity")
+ACCURACY_MEASURE = "accuracy"  # a participant's mean next-action accuracy on the actual task
+
+
+@dataclass(frozen=True)
+class ComparisonSpec:
+    """`[[questionnaire.comparisons]]`: answers set against measures in one figure, a panel per
+    (answer, measure): a learned weight's feature (e.g. `front_physical`) or `accuracy`."""
+
+    figure: str  # factors | similarity
+    answers: tuple[str, ...]  # names of likert or choice answers
+    against: tuple[str, ...]
+
+
 @dataclass(frozen=True)
 class QuestionnaireSpec:
     participant_column: str
@@ -107,6 +121,7 @@ class QuestionnaireSpec:
     explanations: tuple[tuple[str, str], ...] = ()  # (column, task key)
     administrative_columns: tuple[str, ...] = ()
     answers: tuple[AnswerSpec, ...] = ()
+    comparisons: tuple[ComparisonSpec, ...] = ()
 
     def participant_id(self, raw: int) -> str:
         return self.participant_format.format(raw)
@@ -260,6 +275,8 @@ def parse_study(document: dict[str, Any], path: str | Path = "study.toml") -> St
         administrative_columns=tuple(q.get("administrative_columns", [])),
         answers=_parse_answers(q, tasks, tuple(q.get("scale", [1, 7])), path),  # type: ignore[arg-type]
     )
+    questionnaire = dataclasses.replace(questionnaire, comparisons=_parse_comparisons(
+        q, questionnaire.answers, path))
     _check_participant_format(questionnaire.participant_format, path)
     adaptive = document.get("adaptive")
     return Study(
@@ -325,6 +342,24 @@ def _parse_answers(q: dict[str, Any], tasks: dict[str, TaskSpec], scale: tuple[i
                                   description=item.get("description", ""), scale=(lo, hi),
                                   labels=tuple(sorted(labels)), choices=choices, codes=codes))
     return tuple(answers)
+
+
+def _parse_comparisons(q: dict[str, Any], answers: tuple[AnswerSpec, ...],
+                       path: str | Path) -> tuple[ComparisonSpec, ...]:
+    """`[[questionnaire.comparisons]]`: every answer named is a likert or choice answer (a
+    ranked one: Spearman's rho needs an order). The measures are checked against the tables
+    the figure is drawn from (the weights' features are the transfer's, not the study's)."""
+    kinds = {a.name: a.kind for a in answers}
+    found = []
+    for i, item in enumerate(q.get("comparisons", [])):
+        for j, name in enumerate(item["answers"]):
+            if kinds.get(name) not in ("likert", "choice"):
+                what = f"a {kinds[name]} answer" if name in kinds else "no answer declared"
+                raise InputError(path, f"questionnaire.comparisons[{i}].answers[{j}]",
+                                 f"'{name}' is {what}: expected the name of a likert or choice "
+                                 "answer of [[questionnaire.answers]]")
+        found.append(ComparisonSpec(item["figure"], tuple(item["answers"]), tuple(item["against"])))
+    return tuple(found)
 
 
 def _check_participant_format(fmt: str, path: str | Path) -> None:
