@@ -19,7 +19,7 @@ from pipeline.model.study import load_study
 from pipeline.report.figures import write_figures
 from pipeline.simulate.study import simulate_study
 
-TABLES = ("predictions", "weights", "summary", "tests")
+TABLES = ("predictions", "weights", "summary", "tests", "participants")  # all five figures
 
 
 def run() -> list[dict[str, Any]]:
@@ -42,18 +42,19 @@ def run() -> list[dict[str, Any]]:
         wall, wall_again = min(fresh), min(again)
         tables = {name: pd.read_parquet(out / "0" / f"{name}.parquet") for name in TABLES}
         workers = machine_workers()  # as `study reproduce` draws them
+        questionnaire = load_study(None).questionnaire  # the answers' figures' comparisons
         draw: dict[str, float] = {}
         for style in ("paper", "report"):
             target = Path(tmp) / style
             draw[style] = best_time(lambda target=target, style=style: write_figures(
-                tables, target, style=style, workers=workers), repeat=3)
+                tables, target, style=style, workers=workers, questionnaire=questionnaire), repeat=3)
 
     name = f"study reproduce --figures paper, {label}"
     return [
         row(name, wall, "s wall"),
-        row("figures drawn, paper style (PDF + SVG + 300 dpi PNG)", draw["paper"], "s wall",
+        row("figures drawn (all five), paper style (PDF + SVG + 300 dpi PNG)", draw["paper"], "s wall",
             name, draw["paper"] / wall, "<= 0.33 of reproduce"),
-        row("figures drawn, report style (PNG + SVG)", draw["report"], "s wall",
+        row("figures drawn (all five), report style (PNG + SVG)", draw["report"], "s wall",
             name, draw["report"] / wall, "<= 0.33 of reproduce"),
         row(f"{name}, again into the same folder (figures unchanged: copied)", wall_again, "s wall",
             name, wall_again / wall, "printed"),

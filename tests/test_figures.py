@@ -248,7 +248,8 @@ def test_a_failed_write_leaves_no_partial_file(synthetic, tmp_path, monkeypatch)
     with pytest.raises(OSError, match="disk full"):
         write_figures(tables, tmp_path)
     names = sorted(p.name for p in tmp_path.iterdir())
-    first = next(iter(FIGURE_BUILDERS))  # drawn first (the costliest), then the next one fails
+    # drawn first (the costliest of those these tables make), then the next one fails
+    first = next(name for name in FIGURE_BUILDERS if name in fig.drawable(tables, None))
     assert names == [f"{first}.png", f"{first}.svg"]  # whole files only
 
 

@@ -77,10 +77,16 @@ def answer_ranks(participants: pd.DataFrame, spec: AnswerSpec) -> pd.Series:
     return pd.Series(values.to_numpy(dtype=float), index=index.to_numpy(), name=spec.name)
 
 
-def measure_values(measure: str, method: str, *, weights: pd.DataFrame,
-                   predictions: pd.DataFrame) -> pd.Series:
+def measure_values(measure: str, method: str, *, weights: pd.DataFrame, predictions: pd.DataFrame,
+                   cache: dict[tuple[str, str], pd.Series] | None = None) -> pd.Series:
     """Per participant (as a string): the method's learned weight of the feature `measure`, or
-    with `accuracy` its mean accuracy over the actual task's steps."""
+    with `accuracy` its mean accuracy over the actual task's steps. `cache`: the values already
+    found for these tables, by (measure, method) (a figure plots what it correlates)."""
+    if cache is not None:
+        if (measure, method) not in cache:
+            cache[measure, method] = measure_values(measure, method, weights=weights,
+                                                    predictions=predictions)
+        return cache[measure, method]
     if measure == ACCURACY_MEASURE:
         means = participant_means(predictions, method)
         return pd.Series(means.to_numpy(dtype=float), index=means.index.astype(str))
@@ -102,7 +108,8 @@ def _methods(measure: str, weights: pd.DataFrame, predictions: pd.DataFrame) -> 
 
 
 def correlations(name: str, tables: Mapping[str, pd.DataFrame | None],
-                 questionnaire: QuestionnaireSpec) -> list[Correlation]:
+                 questionnaire: QuestionnaireSpec,
+                 cache: dict[tuple[str, str], pd.Series] | None = None) -> list[Correlation]:
     """Every (answer, measure, method) of figure `name`, with Spearman's ρ."""
     participants, weights, predictions = (tables["participants"], tables["weights"], tables["predictions"])
     assert participants is not None and weights is not None and predictions is not None
@@ -117,7 +124,7 @@ def correlations(name: str, tables: Mapping[str, pd.DataFrame | None],
                              "[[questionnaire.comparisons]] names it)")
         answers = answer_ranks(participants, spec)
         for method in _methods(measure, weights, predictions):
-            both = pd.concat([answers, measure_values(measure, method, weights=weights,
+            both = pd.concat([answers, measure_values(measure, method, weights=weights, cache=cache,
                                                       predictions=predictions)], axis=1).dropna()
             rho, p = spearman(both.iloc[:, 0].to_numpy(), both.iloc[:, 1].to_numpy())
             found.append(Correlation(spec.name, measure, method, rho, p, len(both)))
@@ -145,7 +152,8 @@ def answers_figure(name: str, tables: Mapping[str, pd.DataFrame | None],
     tables and study.toml's comparisons."""
     participants, weights, predictions = (tables["participants"], tables["weights"], tables["predictions"])
     assert participants is not None and weights is not None and predictions is not None
-    found = correlations(name, tables, questionnaire)
+    cache: dict[tuple[str, str], pd.Series] = {}
+    found = correlations(name, tables, questionnaire, cache)
     pairs = panels(name, questionnaire)
     methods = list(dict.fromkeys(c.method for c in found))
     colours = method_colours(methods, style)
@@ -183,7 +191,8 @@ def answers_figure(name: str, tables: Mapping[str, pd.DataFrame | None],
         offsets = np.linspace(-0.12, 0.12, len(stats)) if len(stats) > 1 else np.zeros(1)
         lo_hi = []
         for offset, stat in zip(offsets, stats, strict=False):
-            values = measure_values(measure, stat.method, weights=weights, predictions=predictions)
+            values = measure_values(measure, stat.method, weights=weights, predictions=predictions,
+                                    cache=cache)
             both = pd.concat([answers, values], axis=1).dropna().sort_index()
             x = both.iloc[:, 0].to_numpy() + offset + rng.uniform(-0.05, 0.05, len(both))
             y = both.iloc[:, 1].to_numpy()

@@ -61,10 +61,10 @@ from pipeline.report.method_figures import (  # noqa: F401  (re-exported)
 # costliest first, so that parallel workers finish together. Names are looked up when called
 # (tests replace a figure's function).
 FIGURE_BUILDERS: dict[str, Callable[..., StudyFigure]] = {
-    "weights": lambda t, style="report", questionnaire=None: weights_figure(
-        t["weights"], truth=t.get("truth"), style=style),
     "factors": lambda t, style="report", questionnaire=None: answers_figure(
         "factors", t, questionnaire, style=style),
+    "weights": lambda t, style="report", questionnaire=None: weights_figure(
+        t["weights"], truth=t.get("truth"), style=style),
     "participant_accuracy": lambda t, style="report", questionnaire=None: participant_accuracy_figure(
         t["predictions"], t.get("tests"), style=style),
     "accuracy_per_step": lambda t, style="report", questionnaire=None: accuracy_per_step_figure(
@@ -78,6 +78,9 @@ FIGURE_TABLES = {"weights": ("weights", "truth"), "participant_accuracy": ("pred
                  "accuracy_per_step": ("predictions", "summary"),
                  **{name: ("participants", "weights", "predictions") for name in ANSWER_FIGURES}}
 FIGURE_KEY = "figure"  # the provenance record's entry with the fingerprint
+# Titles at a fixed height: matplotlib otherwise measures every axis' tick labels at each save
+# to lift a title clear of top ticks, which these figures do not have (a sixth of a PDF's time).
+BUILD_RC = {"axes.titley": 1.0}
 
 
 def study_figures(predictions: pd.DataFrame, weights: pd.DataFrame, summary: pd.DataFrame,
@@ -90,8 +93,9 @@ def study_figures(predictions: pd.DataFrame, weights: pd.DataFrame, summary: pd.
     _check_style(style)
     tables = {"predictions": predictions, "weights": weights, "summary": summary, "tests": tests,
               "truth": truth, "participants": participants}
-    return [FIGURE_BUILDERS[name](tables, style=style, questionnaire=questionnaire)
-            for name in drawable(tables, questionnaire)]
+    with rc_context(BUILD_RC):
+        return [FIGURE_BUILDERS[name](tables, style=style, questionnaire=questionnaire)
+                for name in drawable(tables, questionnaire)]
 
 
 def drawable(tables: Mapping[str, pd.DataFrame | None],
@@ -137,7 +141,8 @@ def _save_figure(job: tuple[str, Mapping[str, pd.DataFrame], Path, dict[str, Any
     """Draw one figure and write it in every format (in a worker process, or not); the paths
     and the caption."""
     name, tables, folder, base, style, questionnaire = job
-    item = FIGURE_BUILDERS[name](tables, style=style, questionnaire=questionnaire)
+    with rc_context(BUILD_RC):
+        item = FIGURE_BUILDERS[name](tables, style=style, questionnaire=questionnaire)
     record = json.dumps(base | {FIGURE_KEY: figure_fingerprint(name, tables, style, questionnaire)},
                         sort_keys=True, default=str)
     written = []
