@@ -30,12 +30,16 @@ example-study: $(STAMP)
 	$(BIN)/pipeline simulate study --out out/example-study --seed 7 --population optimal
 	$(BIN)/pipeline study reproduce --data out/example-study --out out/example-study-results --truth out/example-study/truth_weights.csv
 
-# The analyst notebooks, executed on what `make run` / `make example-study` wrote:
-# copies with their outputs in out/notebooks/ (the committed ones stay clean).
+# The analyst notebooks, executed on what `make run` / `make example-study` wrote, or on any
+# output folder: STUDY_OUT=DIR for study_results (e.g. out/study-2022 of `make reproduce`), RUN_OUT=DIR
+# for segmentation_quality; OUT=DIR sets both (a `study run` folder has both). Executed copies
+# with their outputs go to out/notebooks/ (the committed ones stay clean); the parameters are
+# injected after each notebook's `parameters` cell, as papermill does.
+STUDY_OUT ?= $(or $(OUT),out/example-study-results)
+RUN_OUT ?= $(or $(OUT),out)
 notebooks: $(STAMP)
-	mkdir -p out/notebooks
-	cp notebooks/*.ipynb out/notebooks/
-	$(BIN)/jupyter-execute --inplace out/notebooks/*.ipynb
+	$(BIN)/python notebooks/execute.py notebooks/study_results.ipynb out/notebooks/study_results.ipynb OUT=$(abspath $(STUDY_OUT))
+	$(BIN)/python notebooks/execute.py notebooks/segmentation_quality.ipynb out/notebooks/segmentation_quality.ipynb OUT=$(abspath $(RUN_OUT))
 
 # Segmentation accuracy on simulated sessions of all 19 published participants, all three profiles
 # (default, hard, real: about an hour on 2 cores; `--profiles real --participants P04` for one).

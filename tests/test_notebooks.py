@@ -3,19 +3,23 @@
 from __future__ import annotations
 
 import ast
+import importlib.util
+import os
 import re
+import subprocess
+import time
 from pathlib import Path
 
 import nbformat
 import pandas as pd
 import pytest
-from jupyter_client.manager import KernelManager
-from nbclient import NotebookClient
 
 from pipeline.accuracy import score_recording
 from pipeline.model.errors import InputError
 from pipeline.report import sessions
+from pipeline.report.answer_figures import correlations
 from pipeline.transfer import BASELINES, REFERENCES
+from tests.procs import descendants
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ROOT / "notebooks"
@@ -59,20 +63,64 @@ def test_committed_notebook_is_clean_with_one_parameter(name):
     assert ast.literal_eval(statement.value) == make_target_out(target)
 
 
-def execute(name: str, out: Path) -> nbformat.NotebookNode:
-    """Run the notebook as Jupyter would (cwd notebooks/), in a fresh kernel, with OUT set."""
-    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
-    parameter_cell(nb).source = f"OUT = {str(out)!r}"
-    manager = KernelManager(kernel_name="python3")
-    assert manager.ip == "127.0.0.1"  # the kernel's sockets stay on loopback
-    NotebookClient(nb, km=manager, timeout=300, resources={"metadata": {"path": str(NOTEBOOKS)}}
-                   ).execute()
+def executor():
+    """notebooks/execute.py, what `make notebooks` runs (a script beside the notebooks)."""
+    spec = importlib.util.spec_from_file_location("notebook_execute", NOTEBOOKS / "execute.py")
+    assert spec and spec.loader
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def kernels() -> list[int]:
+    """This test process's kernels still running (ipykernel_launcher below it)."""
+    found = []
+    for pid in descendants(os.getpid()):
+        try:
+            if b"ipykernel_launcher" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                found.append(pid)
+        except OSError:
+            pass  # gone meanwhile
+    return found
+
+
+def execute(name: str, out: Path, *, written: Path | None = None) -> nbformat.NotebookNode:
+    """Run the notebook as Jupyter would (cwd notebooks/), in a fresh kernel, with OUT injected
+    after its parameters cell as papermill does; the kernel is gone afterwards. With `written`,
+    through the command `make notebooks` runs, which writes the executed copy there."""
+    from jupyter_client.manager import KernelManager
+
+    assert KernelManager(kernel_name="python3").ip == "127.0.0.1"  # the kernel's sockets: loopback
+    if written is None:
+        nb = executor().execute(NOTEBOOKS / name, {"OUT": str(out)}, cwd=NOTEBOOKS, timeout=300)
+    else:
+        assert executor().main([str(NOTEBOOKS / name), str(written), f"OUT={out}"]) == 0
+        nb = nbformat.read(written, as_version=4)
+    injected = [c for c in nb.cells if "injected-parameters" in c.metadata.get("tags", [])]
+    assert [c.source for c in injected] == [f"# Parameters\nOUT = {str(out)!r}\n"]
+    deadline = time.monotonic() + 10  # shut down, not abandoned: wait for the process to go
+    while kernels() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert kernels() == [], "a kernel outlived its notebook"
     return nb
 
 
 def printed(nb: nbformat.NotebookNode) -> str:
-    return "".join(o.text for c in nb.cells if c.cell_type == "code" for o in c.outputs
-                   if o.output_type == "stream" and o.name == "stdout")
+    """What the notebook shows as text: printed lines, and each displayed DataFrame's text form."""
+    parts = []
+    for cell in nb.cells:
+        for o in cell.get("outputs", []) if cell.cell_type == "code" else []:
+            if o.output_type == "stream" and o.name == "stdout":
+                parts.append(o.text)
+            elif o.output_type in ("display_data", "execute_result") and "text/plain" in o.data:
+                parts.append(o.data["text/plain"] + "\n")
+    return "".join(parts)
+
+
+def html_tables(nb: nbformat.NotebookNode) -> int:
+    """DataFrames shown as Jupyter shows them: HTML tables."""
+    return sum("<table" in o.get("data", {}).get("text/html", "") for c in nb.cells
+               if c.cell_type == "code" for o in c.outputs)
 
 
 def images(nb: nbformat.NotebookNode) -> int:
@@ -107,7 +155,10 @@ def check_study_results(nb: nbformat.NotebookNode, tables: dict[str, pd.DataFram
         assert pd.isna(row.oracle_gap) or f"{row.oracle_gap:.3f}" in line.replace("-0.000", "0.000")
     for row in tables["tests"].itertuples():
         assert f"t({row.df}) = {row.t:.2f}" in text
-    assert images(nb) == 3
+    assert images(nb) == 5  # per step, weights, pairs; factors and similarity
+    assert html_tables(nb) >= 8
+    check_participants(text, tables)
+    check_spearman(nb, tables)
     failing = failing_participants(tables)
     listed = re.findall(r"^(P\d+): paper", text, re.M)
     assert listed == failing
@@ -122,6 +173,49 @@ def check_study_results(nb: nbformat.NotebookNode, tables: dict[str, pd.DataFram
             assert answer in text  # their own words beside their scores
     check_oracle_gap(text, tables)
     return text
+
+
+def check_participants(text: str, tables: dict[str, pd.DataFrame]) -> None:
+    """The paper's demographics line, from the participants table by hand."""
+    people = tables["participants"]
+    gender = people.gender.astype(str).value_counts()
+    line = next(line for line in text.splitlines() if line.startswith(f"{len(people)} participants ("))
+    for choice, count in gender.items():
+        assert f"{count} {choice.lower()}" in line
+    experience = people.assembly_experience
+    assert f"median {experience.median():g}, range {experience.min()}-{experience.max()}" in line
+
+
+def check_spearman(nb: nbformat.NotebookNode, tables: dict[str, pd.DataFrame]) -> None:
+    """The notebook's Spearman table is the figures' statistics (pipeline.report.answer_figures)."""
+    from pipeline.model.study import load_study
+
+    shown = next(o.data["text/plain"] for c in nb.cells if c.cell_type == "code" for o in c.outputs
+                 if "figure" in o.get("data", {}).get("text/plain", "")[:40]
+                 and "answer" in o.data["text/plain"][:200])
+    study = load_study(ROOT / "sessions" / "study.toml")
+    for name in ("factors", "similarity"):
+        for c in correlations(name, tables, study.questionnaire):
+            rho, p = ("NaN" if pd.isna(v) else f"{v:.3f}" for v in (c.rho, c.p))
+            assert re.search(rf"{name}\s+{c.answer}\s+{c.measure}\s+{c.method}\s+{re.escape(rho)}"
+                             rf"\s+{re.escape(p)}\s+{c.n}\s*$", shown, re.M), (name, c)
+
+
+def test_notebooks_import_only_connect():
+    """Only `pipeline query`'s connect() of the pipeline: no private imports in a notebook."""
+    for path in sorted(NOTEBOOKS.glob("*.ipynb")):
+        nb = nbformat.read(path, as_version=4)
+        for cell in nb.cells:
+            if cell.cell_type != "code":
+                continue
+            for node in ast.walk(ast.parse(cell.source)):
+                if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("pipeline"):
+                    assert node.module == "pipeline.report.query", (path.name, node.module)
+                    assert [a.name for a in node.names] == ["connect"], path.name
+                elif isinstance(node, ast.Import):
+                    assert not any(a.name.startswith("pipeline") for a in node.names), path.name
+                assert not (isinstance(node, ast.Attribute) and node.attr == "to_string"), \
+                    f"{path.name}: tables are shown as DataFrames, not printed"
 
 
 def signed(value: float) -> str:
@@ -144,9 +238,28 @@ def check_oracle_gap(text: str, tables: dict[str, pd.DataFrame]) -> None:
     assert "mean: " + ", ".join(f"{m} {signed(gaps[m])}" for m in columns) in section
 
 
-def test_study_results_on_the_synthetic_study(synthetic_results):
-    nb = execute("study_results.ipynb", synthetic_results.out)
+def test_study_results_on_the_synthetic_study(synthetic_results, tmp_path):
+    nb = execute("study_results.ipynb", synthetic_results.out, written=tmp_path / "executed.ipynb")
     check_study_results(nb, synthetic_results.tables())
+
+
+def test_make_notebooks_takes_any_output_folder():
+    """`make notebooks STUDY_OUT=DIR` (study_results), `RUN_OUT=DIR` (segmentation_quality),
+    `OUT=DIR` for both; the defaults are the folders the Makefile's targets write."""
+    def commands(*variables: str) -> dict[str, str]:
+        dry = subprocess.run(["make", "-n", "notebooks", *variables], cwd=ROOT, check=True,
+                             capture_output=True, text=True).stdout
+        found = re.findall(r"notebooks/execute\.py notebooks/(\S+) out/notebooks/\1 OUT=(\S+)$", dry, re.M)
+        assert sorted(name for name, _ in found) == sorted(RUNS)
+        return dict(found)
+
+    defaults = commands()
+    for name, (target, _) in RUNS.items():
+        assert defaults[name] == str(ROOT / make_target_out(target))
+    assert commands("STUDY_OUT=/data/study-2022") == {
+        "study_results.ipynb": "/data/study-2022", "segmentation_quality.ipynb": str(ROOT / "out")}
+    assert set(commands("OUT=/data/run").values()) == {"/data/run"}
+    assert commands("RUN_OUT=/data/run")["segmentation_quality.ipynb"] == "/data/run"
 
 
 def test_study_results_on_the_published_study(published_results):
