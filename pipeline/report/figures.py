@@ -22,7 +22,11 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+import matplotlib.backends.backend_pdf
+import matplotlib.backends.backend_svg
 import pandas as pd
+import scipy.stats
+from fontTools import subset
 from matplotlib import rc_context
 from matplotlib.figure import Figure
 
@@ -77,6 +81,10 @@ FIGURE_ORDER = ("accuracy_per_step", "weights", "participant_accuracy", *ANSWER_
 FIGURE_TABLES = {"weights": ("weights", "truth"), "participant_accuracy": ("predictions", "tests"),
                  "accuracy_per_step": ("predictions", "summary"),
                  **{name: ("participants", "weights", "predictions") for name in ANSWER_FIGURES}}
+# Imported once here, before the figure workers fork (`study reproduce` imports this module
+# while the transfer computes): otherwise every worker imports them again at its first PDF
+# (fontTools' subsetter, for the embedded fonts) and first Spearman's rho, about a second each.
+_PRELOADED = (matplotlib.backends.backend_pdf, matplotlib.backends.backend_svg, subset, scipy.stats)
 FIGURE_KEY = "figure"  # the provenance record's entry with the fingerprint
 # Titles at a fixed height: matplotlib otherwise measures every axis' tick labels at each save
 # to lift a title clear of top ticks, which these figures do not have (a sixth of a PDF's time).
