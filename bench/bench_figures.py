@@ -48,6 +48,10 @@ def run() -> list[dict[str, Any]]:
             target = Path(tmp) / style
             draw[style] = best_time(lambda target=target, style=style: write_figures(
                 tables, target, style=style, workers=workers, questionnaire=questionnaire), repeat=3)
+        # the three figures of the methods alone (what was drawn before the answers' two)
+        draw["three"] = best_time(lambda: write_figures(
+            {n: t for n, t in tables.items() if n != "participants"}, Path(tmp) / "three",
+            style="paper", workers=workers), repeat=3)
 
     name = f"study reproduce --figures paper, {label}"
     return [
@@ -56,6 +60,8 @@ def run() -> list[dict[str, Any]]:
             name, draw["paper"] / wall, "<= 0.33 of reproduce"),
         row("figures drawn (all five), report style (PNG + SVG)", draw["report"], "s wall",
             name, draw["report"] / wall, "<= 0.33 of reproduce"),
+        row("figures drawn, paper style, the three of the methods only", draw["three"], "s wall",
+            name, draw["three"] / wall, "printed"),
         row(f"{name}, again into the same folder (figures unchanged: copied)", wall_again, "s wall",
             name, wall_again / wall, "printed"),
     ]
