@@ -86,12 +86,9 @@ def real(study, study_data, tmp_path_factory):
     return score, actions.sort_values("step")
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 19: the idle hand lands on the short bolt (13) 0.9 s after it comes to rest and stays "
-    "5.5 s, over the screw-short-bolt dwell: segment does not observe that place, infers "
-    "'insert short bolt into small box' as step 1 (5.5-9.6 s, flagged inferred), and the "
-    "sequence is [0, 1, 3, 5, 4, 2] for [0, 3, 5, 1, 4, 2] (edit distance 2)"))
 def test_real_profile_sequence_is_exact(real):
+    """The idle hand lands on the short bolt 0.9 s after it comes to rest and stays 5.5 s (over
+    the screw-short-bolt dwell): the place is still observed (issue 19, §3)."""
     score, _ = real
     assert score.exact, (score.participant, score.task, score.wrong_steps)
 

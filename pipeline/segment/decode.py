@@ -93,6 +93,26 @@ def flag_time(step: Step, tolerance: float = TIME_TOLERANCE_S) -> Step:
     return replace(step, flags=(*kept, UNCERTAIN_TIME) if uncertain else kept)
 
 
+def centre_times(step: Step, timeline: Timeline, tolerance: float = TIME_TOLERANCE_S) -> Step:
+    """The step with each time whose interval is at most 2 `tolerance` wide moved (the least
+    distance) to where no time in its interval is more than `tolerance` away: into
+    [hi - tolerance, lo + tolerance]. The evidence's best guess at an edge of a short gap
+    (the first frame seen at rest, 0.7 s after the last seen moving) becomes a time that is
+    right wherever in the gap the truth lies, so it needs no flag. Times whose interval is
+    wider stay where the evidence puts them (and are flagged)."""
+    def centred(t: float, bounds: tuple[float, float] | None) -> float:
+        if bounds is None or bounds[1] - bounds[0] > 2 * tolerance:
+            return t
+        lo, hi = min(bounds[0], t), max(bounds[1], t)
+        return float(min(max(t, hi - tolerance), lo + tolerance))
+
+    t_start, t_end = centred(step.t_start, step.start_bounds), centred(step.t_end, step.end_bounds)
+    if (t_start, t_end) == (step.t_start, step.t_end) or t_start > t_end:
+        return step  # a step as short as its doubt: left as the evidence has it
+    return replace(step, t_start=t_start, t_end=t_end, frame_start=timeline.frame_at(t_start),
+                   frame_end=timeline.frame_at(t_end))
+
+
 def overlaps(steps: Sequence[Step]) -> list[int]:
     """Indices k where step k ends after step k + 1 starts (the invariant: none)."""
     return [k for k in range(len(steps) - 1) if steps[k].t_end > steps[k + 1].t_start + 1e-9]

@@ -43,6 +43,7 @@ from pipeline.segment.decode import (
     Alignment,
     DecodeParams,
     Step,
+    centre_times,
     decode,
     fill_inferred,
     flag_time,
@@ -362,7 +363,8 @@ def _dwells(ctx: _Context, tool: Track, targets: list[tuple[int, int]]) -> list[
 def steps_from_alignment(alignment: Alignment, events: Sequence[Event], timeline: Timeline,
                          *, params: DecodeParams) -> list[Step]:
     """Steps of the decoded sequence; inferred steps share the time between their neighbours.
-    Steps never overlap (`separate`); times that may be more than 0.5 s off are flagged."""
+    A time in a short interval moves to where it cannot be more than 0.5 s off (`centre_times`);
+    steps never overlap (`separate`); times that may still be more than 0.5 s off are flagged."""
     steps: list[Step | None] = []
     for item in alignment.steps:
         if item.event is None:
@@ -373,6 +375,7 @@ def steps_from_alignment(alignment: Alignment, events: Sequence[Event], timeline
         steps.append(Step(item.action, event.t_start, event.t_end, item.confidence,
                           ("changed",) if item.changed else (), tags, event.frame_start,
                           event.frame_end, False, item.event, event.start_bounds, event.end_bounds))
+        steps[-1] = centre_times(steps[-1], timeline)
     kept = iter(separate([s for s in steps if s is not None], timeline))
     steps = [None if s is None else next(kept) for s in steps]
     actions = [s.action for s in alignment.steps]

@@ -218,19 +218,18 @@ def _rests(xy: np.ndarray, observed: np.ndarray, known: np.ndarray, still: np.nd
         obs = inside[observed[inside]]
         if obs.size == 0:
             continue
-        point = np.median(xy[obs], axis=0)
-        # the noise envelope: the largest deviation in the core of the run, where the speed
-        # estimate is not affected by the motion before or after
-        core = obs[(obs >= a + reach) & (obs <= b - reach)]
-        core = core if core.size >= 3 else obs
-        envelope = float(np.hypot(*(xy[core] - point).T).max())
-        # one frame at the still speed moves this far: the tolerance for noise-free tracks
-        tol = max(still_speed_cm_s * dt, REST_MARGIN * envelope)
-        away = ~known | (np.hypot(*(xy - point).T) > tol)
-        away = np.where(np.isnan(xy[:, 0]), True, away)
+        # Each edge is refined against the point the object rests at next to it: a rest the
+        # other hand hides for seconds may be seen a few mm apart before and after (the tag
+        # half under a finger, the lens), and that shift must not move the edges into the gap.
+        hidden = np.flatnonzero(np.diff(timeline.t[obs]) > still_min_s)
+        first_piece = obs[:hidden[0] + 1] if hidden.size else obs
+        last_piece = obs[hidden[-1] + 1:] if hidden.size else obs
+        away = _away_from(xy, known, first_piece, a, b, reach, still_speed_cm_s * dt)
         lo_probe = min(b, a + reach)
         before = np.flatnonzero(away[:lo_probe + 1])
         first = int(before[-1]) + 1 if before.size else 0
+        if hidden.size:
+            away = _away_from(xy, known, last_piece, a, b, reach, still_speed_cm_s * dt)
         hi_probe = max(first, b - reach)
         after = np.flatnonzero(away[hi_probe:])
         last = int(hi_probe + after[0]) - 1 if after.size else n - 1
@@ -246,3 +245,18 @@ def _rests(xy: np.ndarray, observed: np.ndarray, known: np.ndarray, still: np.nd
         rests.append(Rest(first, last, (float(point[0]), float(point[1])),
                           float(observed[first:last + 1].mean())))
     return tuple(r for r in rests if r.duration(timeline) >= still_min_s - 1e-9)
+
+
+def _away_from(xy: np.ndarray, known: np.ndarray, obs: np.ndarray, a: int, b: int, reach: int,
+               floor: float) -> np.ndarray:
+    """(F,) bool: frames away from the rest point of the sightings `obs` (unknown = away)."""
+    point = np.median(xy[obs], axis=0)
+    # the noise envelope: the largest deviation in the core of the run, where the speed
+    # estimate is not affected by the motion before or after
+    core = obs[(obs >= a + reach) & (obs <= b - reach)]
+    core = core if core.size >= 3 else obs
+    envelope = float(np.hypot(*(xy[core] - point).T).max())
+    # `floor`, one frame at the still speed: the tolerance for noise-free tracks
+    tol = max(floor, REST_MARGIN * envelope)
+    away = ~known | (np.hypot(*(xy - point).T) > tol)
+    return np.where(np.isnan(xy[:, 0]), True, away)
