@@ -17,6 +17,7 @@ from pipeline.segment.decode import DecodeParams, Step, decode, flag_time, overl
 from pipeline.segment.editing import Change, edit_corrections
 from pipeline.segment.stage import (
     BOUND_COLUMNS,
+    MAX_HAND_SPEED_CM_S,
     Candidate,
     Event,
     Segmentation,
@@ -101,11 +102,16 @@ def test_a_tool_dwell_is_bounded_by_the_sightings_around_its_edges(study, rig):
     place, tool = events_of(script, rig)
     assert tool.kind == "tool" and tool.action == 3
     assert (tool.frame_start, tool.frame_end) == (147, 242)
-    assert tool.start_bounds == pytest.approx((t(137), t(148)))
-    assert tool.end_bounds == pytest.approx((t(239), t(250)))
+    # the sighting out of reach before (after) the gap: it needed the way to the reach (from it)
+    # at the fastest a hand moves
+    way = {f: (float(np.hypot(*(script.position(16, np.array([t(f)]))[0] - DEST[12])))
+               - rig.thresholds.tool_radius_cm) / MAX_HAND_SPEED_CM_S for f in (137, 250)}
+    assert tool.start_bounds == pytest.approx((t(137) + way[137], t(148)))
+    assert tool.end_bounds == pytest.approx((t(239), t(250) - way[250]))
     steps = segment(script.detections(), study).actions
     row = steps[steps["action_id"] == 3].iloc[0]
-    assert [row[c] for c in BOUND_COLUMNS] == pytest.approx([t(137), t(148), t(239), t(250)])
+    assert [row[c] for c in BOUND_COLUMNS] == pytest.approx(
+        [t(137) + way[137], t(148), t(239), t(250) - way[250]])
     # 0.33 s unseen at either edge: no time can be more than 0.5 s off
     assert "uncertain_time" not in row["flags"]
 

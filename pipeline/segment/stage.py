@@ -56,6 +56,9 @@ REQUIRED_COLUMNS = ("frame", "t_ns", "tag_id", "table_x_cm", "table_y_cm", "acce
 # what segmenting reads of detections.parquet: not the corners, the largest column in memory
 DETECTION_COLUMNS = (*REQUIRED_COLUMNS, "reject_reason")
 NO_STORAGE_REST = 0.6  # confidence factor: the part was seen in storage but never at rest there
+# No hand carries a tool across the table faster than this (a fast reach peaks near 1.5 m/s):
+# a tool seen 50 cm from its target was not within reach less than 0.2 s before or after.
+MAX_HAND_SPEED_CM_S = 250.0
 
 
 class Candidate(NamedTuple):
@@ -347,14 +350,26 @@ def _dwells(ctx: _Context, tool: Track, targets: list[tuple[int, int]]) -> list[
         best = scored[0]
         worked.add(best[2])
         # the dwell's edges: between the sightings either side of its first and last frame
-        # (the recording's end bounds a dwell still going on when it stops)
+        # (the recording's end bounds a dwell still going on when it stops), narrowed by the
+        # way a sighting out of reach still had to go (or had come) at the fastest a hand moves
         s_lo, s_hi = _previous_sighting(tool.observed, a), _next_sighting(tool.observed, a, inclusive=True)
         e_lo, e_hi = _previous_sighting(tool.observed, b + 1), _next_sighting(tool.observed, b)
+        target_xy = ctx.last_known(best[2])
+        start_lo = t[a] if s_lo is None else min(
+            t[a], t[s_lo] + _travel_s(tool.xy[s_lo], target_xy[a], radius))
+        end_hi = t[-1] if e_hi is None else max(
+            t[b], t[e_hi] - _travel_s(tool.xy[e_hi], target_xy[b], radius))
         events.append(Event("tool", candidates, float(t[a]), float(t[b]), a, b,
                             {"distance_cm": best[1], "dwell_s": best[4], "coverage": coverage},
-                            (float(t[a if s_lo is None else s_lo]), float(t[a if s_hi is None else s_hi])),
-                            (float(t[b if e_lo is None else e_lo]), float(t[-1 if e_hi is None else e_hi]))))
+                            (float(start_lo), float(t[a if s_hi is None else s_hi])),
+                            (float(t[b if e_lo is None else e_lo]), float(end_hi))))
     return events
+
+
+def _travel_s(xy: np.ndarray, target: np.ndarray, radius: float) -> float:
+    """The least time (s) from `xy` to within `radius` of `target` at MAX_HAND_SPEED_CM_S."""
+    distance = float(np.hypot(*(np.asarray(xy) - np.asarray(target))))
+    return max(distance - radius, 0.0) / MAX_HAND_SPEED_CM_S if np.isfinite(distance) else 0.0
 
 
 # --------------------------------------------------------------------------- decoding -> steps
