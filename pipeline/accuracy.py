@@ -114,6 +114,7 @@ def summarise(scores: Sequence[RecordingScore]) -> pd.DataFrame:
             "mistimed steps": sum(len(s.mistimed_steps) for s in mine),
             "mistimed and unflagged": sum(len(s.unflagged_mistimed) for s in mine),
             "max t_start error (s)": max(s.max_t_start_error_s for s in mine),
+            "flagged uncertain_time": sum(len(s.uncertain_steps) for s in mine) / steps,
         })
     return pd.DataFrame(rows)
 
@@ -186,7 +187,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                           f"unflagged={list(s.unflagged_wrong)} mistimed={list(s.mistimed_steps)} "
                           f"mistimed_unflagged={list(s.unflagged_mistimed)} "
                           f"max|dt_start|={s.max_t_start_error_s:.2f}s "
-                          f"max|dt_end|={s.max_t_end_error_s:.2f}s",
+                          f"max|dt_end|={s.max_t_end_error_s:.2f}s "
+                          f"uncertain_time={list(s.uncertain_steps)}",
                           flush=True)
     summary = summarise(scores)
     print(summary.to_string(index=False))

@@ -342,6 +342,7 @@ def test_a_step_more_than_half_a_second_off_is_wrong(study):
     assert score.wrong_steps == (1, 2) and score.unflagged_wrong == (1,)  # ... two times are not
     assert score.max_t_end_error_s == pytest.approx(0.7)
     assert score.max_t_start_error_s == pytest.approx(0.4)
+    assert score.uncertain_steps == (2,)  # what the harness reports as the fraction flagged
     swapped = found.assign(action_id=[0, 1, 3, 2], t_end=[2.0, 4.0, 6.0, 8.0], flags=[[]] * 4)
     score = score_recording(swapped, truth, "P01", task="canonical", profile="default")
     assert not score.exact and score.mistimed_steps == ()  # times count only where the action is right

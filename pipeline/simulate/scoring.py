@@ -30,6 +30,7 @@ class RecordingScore:
     mistimed_steps: tuple[int, ...] = ()  # action right, t_start or t_end more than 0.5 s off
     unflagged_mistimed: tuple[int, ...] = ()
     max_t_start_error_s: float = 0.0
+    uncertain_steps: tuple[int, ...] = ()  # steps flagged `uncertain_time` (right or wrong)
 
 
 def edit_alignment(truth: Sequence[int], found: Sequence[int]) -> tuple[int, set[int]]:
@@ -80,4 +81,5 @@ def score_recording(actions: pd.DataFrame, truth: pd.DataFrame, participant: str
     return RecordingScore(participant, task, profile, len(expected), distance == 0, distance, wrong,
                           unflagged, float(max(end_error.values(), default=0.0)), mistimed,
                           tuple(s for s in mistimed if len(flags[s]) == 0),
-                          float(max(start_error.values(), default=0.0)))
+                          float(max(start_error.values(), default=0.0)),
+                          tuple(int(s) for s in steps if "uncertain_time" in list(flags[s])))
