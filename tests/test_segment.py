@@ -282,7 +282,10 @@ def test_simulated_plans_segment_to_their_truth(study, rig, task, sequence):
             assert list(row.flags) == []
         else:  # place: the hand hides the part while carried; the span ends as it settles
             assert row.evidence_tags[0] == int(true.objects)
-            assert true.t_start - 1.0 < row.t_start <= true.t_start + FRAME
+            # the start: where the evidence leaves it, or (a short interval) where it cannot be
+            # 0.5 s off wherever in the interval the truth lies
+            assert abs(row.t_start - true.t_start) <= 0.5 or "uncertain_time" in row.flags
+            assert true.t_start - 1.0 < row.t_start <= max(true.t_start + FRAME, row.t_start_hi - 0.5 + FRAME)
             # the part is in view as it settles: its stillness is found from frame-rate samples
             # of a decelerating track, so up to two frames early; the contract allows 0.5 s late
             assert true.t_end - 2 * FRAME <= row.t_end < true.t_end + 0.5

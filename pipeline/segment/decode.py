@@ -94,17 +94,20 @@ def flag_time(step: Step, tolerance: float = TIME_TOLERANCE_S) -> Step:
 
 
 def centre_times(step: Step, timeline: Timeline, tolerance: float = TIME_TOLERANCE_S) -> Step:
-    """The step with each time whose interval is at most 2 `tolerance` wide moved (the least
-    distance) to where no time in its interval is more than `tolerance` away: into
-    [hi - tolerance, lo + tolerance]. The evidence's best guess at an edge of a short gap
-    (the first frame seen at rest, 0.7 s after the last seen moving) becomes a time that is
-    right wherever in the gap the truth lies, so it needs no flag. Times whose interval is
-    wider stay where the evidence puts them (and are flagged)."""
+    """The step with each time whose interval is short enough moved (the least distance) to
+    where no time in its interval is more than `tolerance` less a frame away: into
+    [hi - slack, lo + slack], slack = tolerance - one frame (an edge is a sighting; the truth
+    may lie up to a frame beyond it). The evidence's best guess at an edge of a short gap (the
+    first frame seen at rest, 0.7 s after the last seen moving) becomes a time that is right
+    wherever in the gap the truth lies, so it needs no flag. Times whose interval is wider
+    than 2 slack stay where the evidence puts them (and are flagged)."""
+    slack = tolerance - timeline.dt
+
     def centred(t: float, bounds: tuple[float, float] | None) -> float:
-        if bounds is None or bounds[1] - bounds[0] > 2 * tolerance:
+        if bounds is None or bounds[1] - bounds[0] > 2 * slack:
             return t
         lo, hi = min(bounds[0], t), max(bounds[1], t)
-        return float(min(max(t, hi - tolerance), lo + tolerance))
+        return float(min(max(t, hi - slack), lo + slack))
 
     t_start, t_end = centred(step.t_start, step.start_bounds), centred(step.t_end, step.end_bounds)
     if (t_start, t_end) == (step.t_start, step.t_end) or t_start > t_end:

@@ -266,6 +266,12 @@ def _place_event(ctx: _Context, obj: int, sigs: list[PlaceSignature], track: Tra
         # the start: between the last sighting at rest in storage and the next sighting
         at_rest = _previous_sighting(track.observed, start + 1)
         moved = _next_sighting(track.observed, start)
+        # (a sighting a still part's scatter off the storage spot, the grasping hand over half
+        # its tag, is no evidence that it left)
+        scatter = th.still_speed_cm_s * th.still_min_s
+        home = track.xy[start if at_rest is None else at_rest]
+        while moved is not None and moved < rest.first and np.hypot(*(track.xy[moved] - home)) <= scatter:
+            moved = _next_sighting(track.observed, moved)
         start_bounds = (float(t[at_rest if at_rest is not None else start]),
                         float(t[moved if moved is not None else start]))
         # the end: between the last sighting before the rest and the first sighting in it
@@ -273,10 +279,20 @@ def _place_event(ctx: _Context, obj: int, sigs: list[PlaceSignature], track: Tra
         settled = rest.first if settled is None else settled
         before = _previous_sighting(track.observed, settled)
         end, end_lo = rest.first, float(t[before]) if before is not None else float(t[start])
-        if (before is not None and before > start
-                and t[settled] - t[before] > TIME_TOLERANCE_S):
-            # seen moving after it left storage, then hidden (a hand over it) until seen at
-            # rest: it arrived by the last evidence of motion, not seconds later
+        # Sightings a few mm off the rest just after seconds unseen (a tag half under the hand
+        # that covered it) are no evidence of motion: the part may have arrived before them.
+        moving = before
+        while (moving is not None and moving > start
+               and np.hypot(*(track.xy[moving] - np.asarray(rest.xy))) <= scatter):
+            moving = _previous_sighting(track.observed, moving)
+        if moving is not None and moving != before:
+            near = _next_sighting(track.observed, moving)
+            if near is not None and t[near] - t[moving] > th.still_min_s:
+                end_lo = float(t[moving])
+        if (before is not None and before > start and t[settled] - t[before] > TIME_TOLERANCE_S
+                and np.hypot(*(track.xy[before] - np.asarray(rest.xy))) <= th.place_radius_cm):
+            # seen moving near where it comes to rest, then hidden (a hand over it) until seen
+            # at rest: it arrived by the last evidence of motion, not seconds later
             end = before
         return Event("place", tuple(c for c, _ in candidates), float(t[start]), float(t[end]),
                      start, end,
