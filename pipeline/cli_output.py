@@ -237,7 +237,7 @@ def print_run(study: Study, run: SessionRun) -> None:
             table.add_column(METHOD_LABELS.get(method, method).replace("transferred ", ""))
         by = {m: predictions[predictions.method == m].set_index("step") for m in methods}
         for step in by[methods[0]].index:
-            true = int(by[methods[0]].loc[step, "true_action"])
+            true = int(by[methods[0]].loc[step, "true_action_id"])
             table.add_row(str(step), f"{true} {study.actual.actions[true].name}",
                           *(f"{by[m].loc[step, 'accuracy']:.2f}" for m in methods))
         print_table(table)

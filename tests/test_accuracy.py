@@ -138,7 +138,7 @@ def test_transfer_from_video_equals_transfer_from_published_sequences(study, stu
         session = load_session(folder / "session.toml", study)
         tables = transfer_session(study, session, folder / "out", config=config)
         published = tabulate([transfer_participant(study, joined.participant(study, participant), config)],
-                             config)
+                             config, study=study)
         predictions, weights = published.predictions, published.weights
         expected = predictions[predictions.participant == participant]
         pd.testing.assert_frame_equal(tables.predictions.reset_index(drop=True),

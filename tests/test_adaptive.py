@@ -156,7 +156,7 @@ def test_held_out_participant_never_reaches_the_selection(study, synthetic_joine
     pd.testing.assert_series_equal(h_before.loc["P03"], h_after.loc["P03"])
     others = h_before.index != "P03"
     assert (h_before.training_accuracy[others] != h_after.training_accuracy[others]).any()
-    p03 = {name: t.predictions.query("participant == 'P03' and method == 'adaptive'").true_action.tolist()
+    p03 = {name: t.predictions.query("participant == 'P03' and method == 'adaptive'").true_action_id.tolist()
            for name, t in (("before", before), ("after", after))}
     assert p03["before"] != p03["after"]
 
@@ -169,7 +169,7 @@ def test_tiny_prior_width_is_the_paper_method(study, synthetic_joined):
     rows = tables.predictions.set_index(["participant", "step"])
     paper, adapted = rows[rows.method == "paper"], rows[rows.method == "adaptive"]
     assert paper.accuracy.tolist() == adapted.accuracy.tolist()
-    assert [list(p) for p in paper.predicted] == [list(p) for p in adapted.predicted]
+    assert [list(p) for p in paper.predicted_action_ids] == [list(p) for p in adapted.predicted_action_ids]
 
 
 def test_cross_validation_needs_three_participants(study, synthetic_joined):

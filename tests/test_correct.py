@@ -293,7 +293,7 @@ def test_the_loop_shows_the_corrected_steps_everywhere(corrected_run: dict) -> N
     assert demos.action_id.tolist() == swapped and demos.t_start.tolist()[14] == 85.9
     predictions = pd.read_parquet(out / "P03" / "predictions.parquet").query("method == 'paper'")
     old = before["predictions"].query("method == 'paper'")
-    assert predictions.true_action.tolist() == swapped and old.true_action.tolist() != swapped
+    assert predictions.true_action_id.tolist() == swapped and old.true_action_id.tolist() != swapped
 
     # The review: the three spans say [corrected], and each has its warning line.
     rrd = read_rrd(out / "P03" / "review.rrd", only=("/actual/segments",))

@@ -180,7 +180,7 @@ def test_many_rows_show_the_first_and_count_all(study_run_layout, capsys, monkey
 
 def test_csv_and_parquet_hold_every_row(study_run_layout, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(query, "BATCH_ROWS", 100)
-    sql = "select participant, method, step, accuracy, predicted from predictions order by all"
+    sql = "select participant, method, step, accuracy, predicted_action_ids from predictions order by all"
     assert main(["query", sql, "--out", str(study_run_layout), "--parquet",
                  str(tmp_path / "p.parquet")]) == 0
     assert main(["query", sql, "--out", str(study_run_layout), "--csv", str(tmp_path / "p.csv")]) == 0
@@ -190,10 +190,11 @@ def test_csv_and_parquet_hold_every_row(study_run_layout, tmp_path, capsys, monk
     assert f"{len(expected)} rows written to {tmp_path / 'p.csv'}" in printed
     back = pq.read_table(tmp_path / "p.parquet").to_pandas()
     pd.testing.assert_series_equal(back.accuracy, expected.accuracy)
-    assert back.predicted.map(list).tolist() == expected.predicted.map(list).tolist()
+    assert back.predicted_action_ids.map(list).tolist() == expected.predicted_action_ids.map(list).tolist()
     csv = pd.read_csv(tmp_path / "p.csv")
     assert len(csv) == len(expected) and csv.accuracy.tolist() == pytest.approx(expected.accuracy.tolist())
-    assert csv.predicted.tolist() == ["[" + ", ".join(map(str, p)) + "]" for p in expected.predicted]
+    assert csv.predicted_action_ids.tolist() == ["[" + ", ".join(map(str, p)) + "]"
+                                                 for p in expected.predicted_action_ids]
     # no temporaries; the CSV export's record of what it wrote beside it (pipeline/report/exports.py)
     assert sorted(p.name for p in tmp_path.iterdir()) == [".p.csv.query.json", "p.csv", "p.parquet"]
 

@@ -248,9 +248,9 @@ def test_predictions_match_table(inputs: ReviewInputs, rrd: dict[str, list[dict]
         rows = rrd[f"/predictions/{method}/row"]
         true = temporal(rows, "true_action", "step")
         assert [s for s, _ in true] == expected.step.tolist()  # one row per step
-        assert [v[0] for _, v in true] == expected.true_action.tolist()
+        assert [v[0] for _, v in true] == expected.true_action_id.tolist()
         assert [list(v) for _, v in temporal(rows, "predicted", "step")] == \
-               [list(p) for p in expected.predicted]
+               [list(p) for p in expected.predicted_action_ids]
         accuracy = rrd[f"/predictions/{method}/accuracy"]
         running = [v[0] for _, v in temporal(accuracy, "Scalars:scalars", "step")]
         assert np.allclose(running, expected.accuracy.cumsum() / np.arange(1, len(expected) + 1))

@@ -85,7 +85,8 @@ class DetectResult:
             "participant": pa.DictionaryArray.from_arrays(constant, [self.participant]).dictionary_decode(),
             "task": pa.DictionaryArray.from_arrays(constant, [self.task]).dictionary_decode(),
             "frame": chunk.frames,
-            "t_ns": chunk.times_ns[chunk.frames - chunk.spec.start_frame],
+            "t_ns": (t_ns := chunk.times_ns[chunk.frames - chunk.spec.start_frame]),
+            "time": pa.array(t_ns, pa.int64()).cast(pa.timestamp("ns", tz="UTC")),  # the log time, typed
             "tag_id": chunk.ids,
             "cx": chunk.values[:, CX],
             "cy": chunk.values[:, CY],

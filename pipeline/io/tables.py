@@ -11,6 +11,7 @@ import pyarrow as pa
 import pyarrow.compute  # noqa: F401  (pa.compute)
 import pyarrow.parquet as pq
 
+from pipeline.io import typed
 from pipeline.io.atomic import atomic_files, atomic_path, output_error
 from pipeline.model.schemas import schema_dir
 
@@ -27,6 +28,10 @@ _TYPES: dict[str, pa.DataType] = {
     "list<float64>": pa.list_(pa.float64()),
     "list<string>": pa.list_(pa.string()),
     "timestamp[ms, UTC]": pa.timestamp("ms", tz="UTC"),
+    "timestamp[ns, UTC]": pa.timestamp("ns", tz="UTC"),
+    "duration[ns]": pa.duration("ns"),
+    typed.DICTIONARY_TYPE: typed.DICTIONARY,
+    f"list<{typed.DICTIONARY_TYPE}>": pa.list_(typed.DICTIONARY),
 }
 
 from pipeline.io.provenance import PROVENANCE_KEY  # noqa: E402 (defined without pyarrow for `pipeline query`)
@@ -37,20 +42,67 @@ class SchemaViolation(ValueError):
 
 
 @cache
+def table_spec(name: str) -> dict[str, Any]:
+    """`schemas/arrow/<name>.json` as declared."""
+    return json.loads((schema_dir() / "arrow" / f"{name}.json").read_text())
+
+
+_FIELD_KEYS = ("concept", "order", "unit")  # kept in each field's metadata besides its description
+
+
+def _order_note(column: dict[str, Any]) -> dict[str, str]:
+    """Where a categorical's order comes from (its values go under `categories` when encoded)."""
+    if "categories" in column:
+        return {"order": f"declared: schemas/categories.json {column['categories']}"}
+    return {}
+
+
+@cache
 def table_schema(name: str) -> pa.Schema:
-    spec = json.loads((schema_dir() / "arrow" / f"{name}.json").read_text())
+    spec = table_spec(name)
     fields = [pa.field(c["name"], _TYPES[c["type"]], nullable=c.get("nullable", False),
-                       metadata={"description": c.get("description", "")})
+                       metadata={"description": c.get("description", ""),
+                                 **{k: str(c[k]) for k in _FIELD_KEYS if k in c}, **_order_note(c)})
               for c in spec["columns"]]
     return pa.schema(fields, metadata={"table": name, "description": spec.get("description", "")})
 
 
+@cache
+def _plain_schema(name: str) -> pa.Schema:
+    """The declared schema with categoricals as the strings they are encoded from."""
+    schema = table_schema(name)
+    return pa.schema([f.with_type(typed.plain(f.type)) for f in schema], metadata=schema.metadata)
+
+
+def integer_concepts(name: str) -> dict[str, str]:
+    """{column: concept} of the table's declared integer columns."""
+    return {c["name"]: c["concept"] for c in table_spec(name)["columns"] if "concept" in c}
+
+
+def _typed(table: pa.Table, name: str, given: dict[str, list[str] | None],
+           concepts: dict[str, str] | None = None) -> pa.Table:
+    """Categoricals encoded in their declared order, the pandas dtypes of the integer concepts."""
+    try:
+        table = typed.encode(table, table_spec(name)["columns"], given)
+    except typed.TypingError as exc:
+        raise SchemaViolation(f"table '{name}': {exc}") from None
+    metadata = dict(table.schema.metadata or {})
+    concepts = integer_concepts(name) if concepts is None else concepts
+    metadata[b"pandas"] = typed.pandas_metadata(table, concepts)
+    return table.replace_schema_metadata(metadata)
+
+
 def to_arrow(frame: pd.DataFrame, name: str) -> pa.Table:
     """Cast a DataFrame to the declared schema: exact columns, types, no nulls where forbidden."""
-    schema = table_schema(name)
+    schema = _plain_schema(name)
     expected = schema.names
     if list(frame.columns) != expected:
         raise SchemaViolation(f"table '{name}': columns {list(frame.columns)}, expected {expected}")
+    given = {f.name: typed.given_order(frame[f.name]) for f in table_schema(name)
+             if typed.is_categorical(f.type)}
+    given_columns = [c for c, order in given.items() if order is not None]
+    if given_columns:  # a Categorical converts to strings, its order kept in `given`
+        frame = frame.astype(dict.fromkeys(given_columns, object))
     try:
         table = pa.Table.from_pandas(frame, schema=schema, preserve_index=False, safe=True)
     except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
@@ -59,7 +111,7 @@ def to_arrow(frame: pd.DataFrame, name: str) -> pa.Table:
         if not field.nullable and column.null_count:
             raise SchemaViolation(f"table '{name}': column '{field.name}' has "
                                   f"{column.null_count} null(s) but is not nullable")
-    return table
+    return _typed(table, name, given)
 
 
 def _with_provenance(table: pa.Table, provenance: dict[str, Any] | None) -> pa.Table:
@@ -72,17 +124,28 @@ def _with_provenance(table: pa.Table, provenance: dict[str, Any] | None) -> pa.T
 
 def check_arrow(table: pa.Table, name: str) -> pa.Table:
     """An Arrow table cast to the declared schema: exact columns, types, no nulls where forbidden."""
-    schema = table_schema(name)
+    schema = _plain_schema(name)
     if table.schema.names != schema.names:
         raise SchemaViolation(f"table '{name}': columns {table.schema.names}, expected {schema.names}")
     for field, column in zip(schema, table.columns, strict=True):
         if not field.nullable and column.null_count:
             raise SchemaViolation(f"table '{name}': column '{field.name}' has "
                                   f"{column.null_count} null(s) but is not nullable")
+    given = {f.name: typed.given_order(table.column(f.name)) for f in table_schema(name)
+             if typed.is_categorical(f.type)}
     try:
-        return table.cast(schema, safe=True)
+        plain = pa.Table.from_arrays([_decoded(c).cast(f.type, safe=True) for f, c in
+                                      zip(schema, table.columns, strict=True)], schema=schema)
     except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as exc:
         raise SchemaViolation(f"table '{name}': {exc}") from exc
+    return _typed(plain, name, given)
+
+
+def _decoded(column: pa.ChunkedArray) -> pa.ChunkedArray:
+    """A dictionary column as its values (cast cannot take a dictionary to another order)."""
+    if pa.types.is_dictionary(column.type):
+        return column.cast(column.type.value_type)
+    return column
 
 
 # Tables whose columns after the declared ones come from the study file (participants.json's
@@ -102,7 +165,10 @@ def _answer_tables() -> frozenset[str]:
 
 def answer_field(name: str, kind: str, metadata: dict[str, str]) -> pa.Field:
     """A study-declared column of an answers table: nullable (a question may be skipped)."""
-    return pa.field(name, ANSWER_TYPES[kind], nullable=True, metadata={**metadata, "kind": kind})
+    # one integer type per concept (io/typed.py); a choice's values for `pipeline query`'s ENUM
+    extra = ({"concept": "rating"} if kind == "likert" else
+             {"categories": metadata["choices"]} if kind == "choice" and "choices" in metadata else {})
+    return pa.field(name, ANSWER_TYPES[kind], nullable=True, metadata={**metadata, "kind": kind, **extra})
 
 
 def check_answers(table: pa.Table, name: str) -> pa.Table:
@@ -113,7 +179,10 @@ def check_answers(table: pa.Table, name: str) -> pa.Table:
     head = table.schema.names[:len(schema)]
     if head != schema.names:
         raise SchemaViolation(f"table '{name}': columns {table.schema.names}, expected {schema.names} first")
-    fields, columns = list(schema), [table.column(i).cast(f.type) for i, f in enumerate(schema)]
+    given = {f.name: typed.given_order(table.column(i)) for i, f in enumerate(schema)
+             if typed.is_categorical(f.type)}
+    plain = _plain_schema(name)
+    fields, columns = list(plain), [_decoded(table.column(i)).cast(f.type) for i, f in enumerate(plain)]
     for i in range(len(schema), table.num_columns):
         field, column = table.schema.field(i), table.column(i)
         meta = {k.decode(): v.decode() for k, v in (field.metadata or {}).items()}
@@ -141,7 +210,10 @@ def check_answers(table: pa.Table, name: str) -> pa.Table:
         if not field.nullable and column.null_count:
             raise SchemaViolation(f"table '{name}': column '{field.name}' has "
                                   f"{column.null_count} null(s) but is not nullable")
-    return pa.Table.from_arrays(columns, schema=pa.schema(fields, metadata=schema.metadata))
+    concepts = {f.name: "rating" for f in fields[len(schema):]
+                if (f.metadata or {}).get(b"kind") == b"likert"}
+    return _typed(pa.Table.from_arrays(columns, schema=pa.schema(fields, metadata=schema.metadata)), name,
+                  given, {**integer_concepts(name), **concepts})
 
 
 def _checked(frame: pd.DataFrame | pa.Table, name: str) -> pa.Table:
@@ -162,6 +234,8 @@ class TableWriter:
     def __init__(self, name: str, path: str | Path, *, provenance: dict[str, Any] | None = None,
                  rows_per_group: int = 65536) -> None:
         schema = table_schema(name)
+        schema = schema.with_metadata({**schema.metadata, b"pandas": typed.pandas_metadata(
+            schema.empty_table(), integer_concepts(name))})
         if provenance is not None:
             metadata = dict(schema.metadata or {})
             metadata[PROVENANCE_KEY] = json.dumps(provenance, sort_keys=True).encode()

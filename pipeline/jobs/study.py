@@ -752,7 +752,7 @@ def _in_status_order(plans: Sequence[SessionPlan], known: Sequence[TaskRecord],
 
 
 STATUS_COLUMNS = ("session", "participant", "recording", "stage", "state", "error", "detail", "start",
-                  "end", "duration_s", "cpu_s", "worker")
+                  "end", "duration_s", "duration", "cpu_s", "worker")
 
 
 def status_frame(records: Sequence[TaskRecord]) -> pd.DataFrame:
@@ -763,8 +763,10 @@ def status_frame(records: Sequence[TaskRecord]) -> pd.DataFrame:
         "detail": [r.detail for r in records],
         "start": pd.to_datetime([r.start for r in records], utc=True).floor("ms"),
         "end": pd.to_datetime([r.end for r in records], utc=True).floor("ms"),
-        "duration_s": [r.duration_s for r in records], "cpu_s": [r.cpu_s for r in records],
-        "worker": [r.worker for r in records]}, columns=list(STATUS_COLUMNS))
+        "duration_s": [r.duration_s for r in records],
+        "duration": pd.to_timedelta([r.duration_s for r in records], unit="s").round("ms"),
+        "cpu_s": [r.cpu_s for r in records], "worker": [r.worker for r in records]},
+        columns=list(STATUS_COLUMNS))
     return frame.astype({"duration_s": "float64", "cpu_s": "float64"})
 
 

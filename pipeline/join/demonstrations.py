@@ -24,7 +24,11 @@ from pipeline.model.tasks import is_feasible
 _ID = re.compile(r"[0-9]+")  # ASCII only: str.isdigit() also takes '²', which int() refuses
 _INTEGER = re.compile(r"-?[0-9]+")
 
-COLUMNS = ["participant", "task", "step", "action_id", "action", "source", "t_start", "t_end"]
+COLUMNS = ["participant", "task", "step", "action_id", "action", "source", "t_start", "t_end",
+           "start_time", "end_time", "duration"]
+# UTC times need the recording's MCAP log time: only demonstrations segmented from video have them.
+_NO_TIMES = {"start_time": "datetime64[ns, UTC]", "end_time": "datetime64[ns, UTC]",
+             "duration": "timedelta64[ns]"}
 
 
 def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
@@ -74,6 +78,7 @@ def _table(task: TaskSpec, participant: str, sequence: Sequence[int], source: st
         "source": [source] * n,
         "t_start": list(t_start) if t_start is not None else [None] * n,
         "t_end": list(t_end) if t_end is not None else [None] * n,
+        **{column: pd.Series([None] * n, dtype=dtype) for column, dtype in _NO_TIMES.items()},
     }, columns=COLUMNS).astype({"t_start": "Float64", "t_end": "Float64"})
 
 

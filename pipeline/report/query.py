@@ -35,13 +35,11 @@ in its order (DuckDB reads them as VARCHAR). Results are streamed in record batc
 
 from __future__ import annotations
 
-import base64
 import contextlib
 import json
 import math
 import os
 import re
-import struct
 import sys
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -53,6 +51,7 @@ from rich.table import Table
 
 from pipeline.io.provenance import PROVENANCE_KEY
 from pipeline.model.errors import InputError, OutputError
+from pipeline.report.arrow_schema import DECODE_ERRORS, FieldInfo, field_infos
 
 if TYPE_CHECKING:
     import pyarrow as pa
@@ -61,8 +60,8 @@ if TYPE_CHECKING:
 # than what is shown, or a table has dictionary columns: a query costs what DuckDB costs.
 
 STUDY_DIR = "study"
-VIEW_ORDER = ("predictions", "weights", "summary", "tests", "participants", "ratings", "explanations",
-              "demonstrations", "actions", "detections", "status")
+VIEW_ORDER = ("predictions", "weights", "weights_long", "summary", "tests", "participants", "ratings",
+              "explanations", "demonstrations", "actions", "detections", "status")
 # What runs: DuckDB's SELECT type covers WITH, DESCRIBE, SUMMARIZE, SHOW, VALUES, UNPIVOT and
 # FROM-first queries; PIVOT is a MULTI statement (checked in `read_only`); EXPLAIN of either.
 READ_ONLY = "SELECT, WITH, PIVOT, DESCRIBE, SUMMARIZE, SHOW, EXPLAIN and the PRAGMAs that read"
@@ -83,9 +82,18 @@ class View:
     source: str  # "study folder" | "participant folders"
     add_participant: bool = False  # participant column taken from the folder name
     dictionary_columns: tuple[str, ...] = ()  # stored as Arrow dictionaries of strings
+    list_dictionary_columns: tuple[str, ...] = ()  # lists of them (flags, predicted_actions)
+    duration_columns: tuple[str, ...] = ()  # Arrow duration[ns]: DuckDB reads the BIGINT ns
+    categories: tuple[tuple[str, tuple[str, ...]], ...] = ()  # declared in every file's field metadata
+    descriptions: tuple[tuple[str, str], ...] = ()  # (column, description) from the field metadata
+    derived: str = ""  # a view over other views (weights_long): its SELECT
+    description: str = ""  # the table's, from its schema (the files' key-value metadata)
 
     def sql(self, enums: dict[str, list[str]] | None = None) -> str:
-        """The SELECT behind the view; `enums` casts those columns to ENUMs of those values."""
+        """The SELECT behind the view; `enums` casts those columns (or lists of them) to ENUMs of
+        those values, durations become INTERVALs."""
+        if self.derived:
+            return self.derived
         if self.add_participant:
             select = " UNION ALL BY NAME ".join(
                 f"SELECT {_literal(f.parent.name)} AS participant, * FROM read_parquet({_literal(f)})"
@@ -93,11 +101,36 @@ class View:
         else:
             paths = ", ".join(_literal(f) for f in self.files)
             select = f"SELECT * FROM read_parquet([{paths}], union_by_name = true)"
-        if not enums:
-            return select
-        casts = ", ".join(f"CAST({_identifier(c)} AS ENUM({', '.join(map(_literal, values))})) "
-                          f"AS {_identifier(c)}" for c, values in enums.items())
-        return f"SELECT * REPLACE ({casts}) FROM ({select})"
+        casts = [f"CAST({_identifier(c)} AS ENUM({', '.join(map(_literal, values))})"
+                 f"{'[]' * (c in self.list_dictionary_columns)}) AS {_identifier(c)}"
+                 for c, values in (enums or {}).items()]
+        casts += [f"to_microseconds(CAST({_identifier(c)} AS BIGINT) // 1000) AS {_identifier(c)}"
+                  for c in self.duration_columns]  # ns -> INTERVAL (microseconds: DuckDB's unit)
+        return f"SELECT * REPLACE ({', '.join(casts)}) FROM ({select})" if casts else select
+
+
+# Views over other views, where analysts group by a feature: (name, needs, description, SELECT).
+WEIGHT_FEATURES = ("back_physical", "back_mental", "front_physical", "front_mental", "same_part", "same_tool")
+DERIVED_VIEWS = (
+    ("weights_long", "weights", "the weights table long: one row per participant, method and feature",
+     "SELECT participant, method, CAST(feature AS ENUM({features})) AS feature, weight FROM "
+     "(UNPIVOT weights ON {columns} INTO NAME feature VALUE weight)"),
+)
+DERIVED_DESCRIPTIONS = {"weights_long": (
+    ("participant", "participant id, e.g. P04"), ("method", "the weights' method, as in weights"),
+    ("feature", "the feature the weight multiplies (in the features' order: back_physical ... same_tool)"),
+    ("weight", "the weight, as in the wide table's column of that name"))}
+
+
+def _derived(views: dict[str, View]) -> list[View]:
+    found = []
+    for name, needs, description, select in DERIVED_VIEWS:
+        if needs in views and name not in views:
+            sql = select.format(features=", ".join(map(_literal, WEIGHT_FEATURES)),
+                                columns=", ".join(map(_identifier, WEIGHT_FEATURES)))
+            found.append(View(name, views[needs].files, views[needs].source, derived=sql,
+                              descriptions=DERIVED_DESCRIPTIONS[name], description=description))
+    return found
 
 
 @dataclass(frozen=True)
@@ -119,6 +152,8 @@ class ViewInfo:
     source: str
     files: tuple[Path, ...]
     columns: tuple[tuple[str, str], ...]  # (name, DuckDB type)
+    descriptions: dict[str, str] = field(default_factory=dict)  # column -> its description
+    description: str = ""  # the table's
 
 
 @dataclass
@@ -170,7 +205,7 @@ class _Footers:
                 con.close()
             for name, key, value in rows:
                 self._kv.setdefault(name, {})[key] = value
-        self._fields: dict[Path, list[tuple[str, bool]]] = {}
+        self._fields: dict[Path, list[FieldInfo]] = {}
 
     def stage(self, path: Path) -> str:
         try:
@@ -178,77 +213,76 @@ class _Footers:
         except (KeyError, ValueError, AttributeError, TypeError):  # no or foreign metadata
             return ""
 
-    def fields(self, path: Path) -> list[tuple[str, bool]]:
-        """(name, stored as a dictionary of strings) of each top-level column."""
+    def fields(self, path: Path) -> list[FieldInfo]:
+        """Each top-level column: name, kind (dictionary of strings, list of them, duration), metadata."""
         if path not in self._fields:
             schema = self._kv.get(str(path), {}).get("ARROW:schema")
             try:
-                self._fields[path] = arrow_fields(schema) if schema else _fields_by_pyarrow(path)
-            except (ValueError, IndexError, struct.error, UnicodeDecodeError):
+                self._fields[path] = field_infos(schema) if schema else _fields_by_pyarrow(path)
+            except DECODE_ERRORS:
                 self._fields[path] = _fields_by_pyarrow(path)
         return self._fields[path]
 
     def names(self, path: Path) -> list[str]:
-        return [name for name, _ in self.fields(path)]
+        return [f.name for f in self.fields(path)]
 
-    def dictionary_columns(self, paths: tuple[Path, ...]) -> tuple[str, ...]:
-        return tuple(dict.fromkeys(n for p in paths for n, is_dict in self.fields(p) if is_dict))
+    def columns(self, paths: tuple[Path, ...], kind: str) -> tuple[str, ...]:
+        return tuple(dict.fromkeys(f.name for p in paths for f in self.fields(p) if f.kind == kind))
+
+    def categories(self, paths: tuple[Path, ...]) -> tuple[tuple[str, tuple[str, ...]], ...]:
+        """(column, declared values) of the categoricals whose every file declares them."""
+        found: dict[str, dict[str, None] | None] = {}
+        for path in paths:
+            for f in self.fields(path):
+                if f.kind in ("dictionary", "list<dictionary>"):
+                    values, known = f.categories, found.get(f.name, {})
+                    merged = None if values is None or known is None else {**known, **dict.fromkeys(values)}
+                    found[f.name] = merged
+        return tuple((c, tuple(v)) for c, v in found.items() if v is not None)
+
+    def descriptions(self, paths: tuple[Path, ...]) -> tuple[tuple[str, str], ...]:
+        found: dict[str, str] = {}
+        for path in paths:
+            for f in self.fields(path):
+                if f.metadata.get("description"):
+                    found.setdefault(f.name, f.metadata["description"])
+        return tuple(found.items())
+
+    def view(self, name: str, files: tuple[Path, ...], source: str, *, add_participant: bool = False) -> View:
+        return View(name, files, source, add_participant=add_participant,
+                    dictionary_columns=self.columns(files, "dictionary"),
+                    list_dictionary_columns=self.columns(files, "list<dictionary>"),
+                    duration_columns=self.columns(files, "duration"),
+                    categories=self.categories(files), descriptions=self.descriptions(files),
+                    description=self.description(files))
+
+    def description(self, paths: tuple[Path, ...]) -> str:
+        for path in paths:
+            value = self._kv.get(str(path), {}).get("description")
+            if value:
+                return value.decode(errors="replace") if isinstance(value, bytes) else str(value)
+        return ""
 
 
-def _fields_by_pyarrow(path: Path) -> list[tuple[str, bool]]:
+def _fields_by_pyarrow(path: Path) -> list[FieldInfo]:
     import pyarrow as pa
     import pyarrow.parquet as pq
+
+    def strings(kind: pa.DataType) -> bool:
+        return pa.types.is_dictionary(kind) and (pa.types.is_string(kind.value_type)
+                                                 or pa.types.is_large_string(kind.value_type))
 
     try:
         schema = pq.read_schema(path)
     except (OSError, pa.ArrowException, ValueError):  # not Parquet: DuckDB says so when it is read
         return []
-    return [(f.name, pa.types.is_dictionary(f.type) and (pa.types.is_string(f.type.value_type)
-                                                         or pa.types.is_large_string(f.type.value_type)))
-            for f in schema]
-
-
-def _u32(data: bytes, at: int) -> int:
-    return int(struct.unpack_from("<I", data, at)[0])
-
-
-def _slot(data: bytes, table: int, slot: int) -> int | None:
-    """Where a flatbuffer table's field `slot` is, or None when it is absent."""
-    vtable = table - int(struct.unpack_from("<i", data, table)[0])
-    at = 4 + 2 * slot
-    if at + 2 > struct.unpack_from("<H", data, vtable)[0]:
-        return None
-    offset = int(struct.unpack_from("<H", data, vtable + at)[0])
-    return table + offset if offset else None
-
-
-def _follow(data: bytes, at: int | None) -> int:
-    if at is None:
-        raise ValueError("a required flatbuffer field is absent")
-    return at + _u32(data, at)
-
-
-def arrow_fields(value: bytes) -> list[tuple[str, bool]]:
-    """(name, is a dictionary of strings) of each field of a Parquet file's ARROW:schema entry:
-    a base64 Arrow IPC Schema message (format/Message.fbs, Schema.fbs), read without pyarrow."""
-    data = base64.b64decode(value)
-    start = 8 if data[:4] == b"\xff\xff\xff\xff" else 4  # continuation marker, then the length
-    message = start + _u32(data, start)
-    header_type = _slot(data, message, 1)
-    if header_type is None or data[header_type] != 1:  # MessageHeader.Schema
-        raise ValueError("not an Arrow schema message")
-    fields = _follow(data, _slot(data, _follow(data, _slot(data, message, 2)), 1))
     found = []
-    for i in range(_u32(data, fields)):
-        field_at = _follow(data, fields + 4 + 4 * i)
-        name_at = _slot(data, field_at, 0)
-        name = ""
-        if name_at is not None:
-            text = _follow(data, name_at)
-            name = data[text + 4:text + 4 + _u32(data, text)].decode()
-        type_at = _slot(data, field_at, 2)  # for a dictionary field, the type of its values
-        strings = type_at is not None and data[type_at] in (5, 20, 24)  # Utf8, LargeUtf8, Utf8View
-        found.append((name, strings and _slot(data, field_at, 4) is not None))  # 4: dictionary
+    for f in schema:
+        kind = ("dictionary" if strings(f.type) else "list<dictionary>"
+                if pa.types.is_list(f.type) and strings(f.type.value_type)
+                else "duration" if pa.types.is_duration(f.type) else "")
+        metadata = {k.decode(): v.decode() for k, v in (f.metadata or {}).items()}
+        found.append(FieldInfo(f.name, kind, metadata))
     return found
 
 
@@ -286,8 +320,7 @@ def catalog(out: str | Path) -> Catalog:
     if study_dir is not None:
         for path in _tables_in(study_dir):
             if "." not in path.stem:
-                views[path.stem] = View(path.stem, (path,), "study folder",
-                                        dictionary_columns=footers.dictionary_columns((path,)))
+                views[path.stem] = footers.view(path.stem, (path,), "study folder")
     per_folder: dict[str, list[Path]] = {}
     for folder in participants:
         for path in _tables_in(folder):
@@ -296,35 +329,41 @@ def catalog(out: str | Path) -> Catalog:
                 per_folder.setdefault(name, []).append(path)
     for name, files in per_folder.items():
         add = not all("participant" in footers.names(f) for f in files)
-        views[name] = View(name, tuple(files), "participant folders", add_participant=add,
-                           dictionary_columns=footers.dictionary_columns(tuple(files)))
+        views[name] = footers.view(name, tuple(files), "participant folders", add_participant=add)
     if not views:
         raise InputError(out, None, "no tables found: expected the study tables (`pipeline study "
                          "run` or `study reproduce`) or participant folders (`pipeline run`)"
                          + (f"; {', '.join(str(o) for o in others)} holds a study of its own: "
                             "query it with --out" if others else ""))
+    for derived in _derived(views):
+        views[derived.name] = derived
     ordered = tuple(sorted(views.values(), key=lambda v: _order(v.name)))
     return Catalog(out, study_dir, tuple(participants), ordered, tuple(others))
 
 
 def enum_values(view: View) -> dict[str, list[str]]:
-    """Each dictionary column's values in dictionary order, over the view's files and row groups
-    (a value first seen in a later file goes after the earlier ones)."""
-    if not view.dictionary_columns:
-        return {}
+    """Each dictionary column's values in order: the values every file declares in its field
+    metadata (the pipeline's tables: no pyarrow needed), else the dictionaries' own, over the
+    view's files and row groups (a value first seen in a later file goes after the earlier ones)."""
+    declared = {c: list(v) for c, v in view.categories}
+    columns = [c for c in (*view.dictionary_columns, *view.list_dictionary_columns) if c not in declared]
+    if not columns:
+        return declared
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    values: dict[str, dict[str, None]] = {c: {} for c in view.dictionary_columns}
+    values: dict[str, dict[str, None]] = {c: {} for c in columns}
     for path in view.files:
         table = pq.ParquetFile(path)
-        present = [c for c in view.dictionary_columns if c in table.schema_arrow.names]
+        present = [c for c in columns if c in table.schema_arrow.names]
         for column in present:
             for chunk in table.read(columns=[column]).column(column).chunks:
+                if isinstance(chunk, pa.ListArray):
+                    chunk = chunk.values
                 if isinstance(chunk, pa.DictionaryArray):
                     values[column].update(dict.fromkeys(v for v in chunk.dictionary.to_pylist()
                                                         if v is not None))
-    return {c: list(v) for c, v in values.items() if v}
+    return {**declared, **{c: list(v) for c, v in values.items() if v}}
 
 
 def allowed(paths: Iterable[str | Path] = ()) -> tuple[list[str], list[str]]:
@@ -621,7 +660,8 @@ def describe(out: str | Path) -> tuple[Catalog, list[ViewInfo]]:
             name = _identifier(view.name)
             columns = tuple((str(r[0]), str(r[1])) for r in con.sql(f"DESCRIBE {name}").fetchall())
             (rows,), = con.sql(f"SELECT count(*) FROM {name}").fetchall()
-            infos.append(ViewInfo(view.name, int(rows), view.source, view.files, columns))
+            infos.append(ViewInfo(view.name, int(rows), view.source, view.files, columns,
+                                  dict(view.descriptions), view.description))
     finally:
         con.close()
     return found, infos
@@ -657,8 +697,17 @@ _NUMERIC = {"TINYINT", "SMALLINT", "INTEGER", "BIGINT", "HUGEINT", "UTINYINT", "
             "UINTEGER", "UBIGINT", "FLOAT", "DOUBLE", "DECIMAL"}
 
 
+def _short_type(kind: str) -> str:
+    """An ENUM's type without its values (listed by `select distinct`): `enum (8 values)`."""
+    if kind.startswith("ENUM("):
+        count = len(duckdb.tokenize(kind.split("(", 1)[1].rsplit(")", 1)[0])) // 2 + 1
+        return f"enum ({count} values){'[]' if kind.endswith('[]') else ''}"
+    return kind.lower()
+
+
 def views_table(found: Catalog, infos: list[ViewInfo]) -> Table:
-    """`pipeline query --tables`: view, rows, where it reads from, columns and types."""
+    """`pipeline query --tables`: view, rows, where it reads from, and each column with its type
+    and description (from the tables' schemas)."""
     table = Table(title=f"views over {found.out}", header_style="bold")
     table.add_column("view")
     table.add_column("rows", justify="right")
@@ -668,10 +717,11 @@ def views_table(found: Catalog, infos: list[ViewInfo]) -> Table:
         folders = sorted({str(f.parent) for f in info.files})
         where = (f"{folders[0]}/" if len(folders) == 1
                  else f"{len(info.files)} files in {len(folders)} participant folders")
-        table.add_row(info.name, str(info.rows), where,
-                      ", ".join(f"{c} {t.lower()}" for c, t in info.columns))
+        lines = [info.description] if info.description else []
+        lines += [f"{c} {_short_type(t)}" + (f": {info.descriptions[c]}" if info.descriptions.get(c) else "")
+                  for c, t in info.columns]
+        table.add_row(info.name, str(info.rows), where, ";\n".join(lines))  # plain output: one line
     if found.other_studies:
         table.caption = ("not included (studies of their own; query them with --out): "
                          + ", ".join(str(p) for p in found.other_studies))
     return table
-

@@ -138,8 +138,8 @@ def _log_method(log: Log, entity: str, rows: pd.DataFrame, task: TaskSpec,
     indexes = [rr.TimeColumn(STEP, sequence=steps)]
     if on_video:
         indexes.append(video_time_column([starts[int(s)] for s in steps]))
-    predicted = [[int(a) for a in p] for p in rows["predicted"]]
-    true = rows["true_action"].to_numpy(dtype=np.int64)
+    predicted = [[int(a) for a in p] for p in rows["predicted_action_ids"]]
+    true = rows["true_action_id"].to_numpy(dtype=np.int64)
     correct = [int(t) in p for t, p in zip(true, predicted, strict=True)]
     accuracy = rows["accuracy"].to_numpy(dtype=float)
     running = np.cumsum(accuracy) / np.arange(1, len(accuracy) + 1)

@@ -168,7 +168,7 @@ def _strips(corners: pd.Series) -> pa.Array:
 
 def _tag_labels(det: pd.DataFrame, accepted: np.ndarray) -> pa.Array:
     ids = det["tag_id"].astype("int64").astype(str).to_numpy(dtype=object)
-    reasons = det["reject_reason"].fillna("rejected").astype(str).to_numpy(dtype=object)
+    reasons = det["reject_reason"].astype(object).fillna("rejected").astype(str).to_numpy(dtype=object)
     labels = np.where(accepted, ids, ids + " ✗ " + reasons)
     return pa.array(labels.tolist(), type=pa.utf8())
 

@@ -388,8 +388,13 @@ def _flag_low(step: Step, threshold: float) -> Step:
     return step
 
 
-def actions_frame(steps: Sequence[Step], task: TaskSpec, participant: str) -> pd.DataFrame:
-    """The actions table rows (columns exactly as schemas/arrow/actions.json)."""
+def actions_frame(steps: Sequence[Step], task: TaskSpec, participant: str, *, t0_ns: int = 0) -> pd.DataFrame:
+    """The actions table rows (columns exactly as schemas/arrow/actions.json); `t0_ns` is the
+    recording's first MCAP log time, which the UTC times count from."""
+    def utc(seconds: list[float]) -> pd.DatetimeIndex:
+        ns = np.round(np.asarray(seconds, np.float64) * 1e9).astype(np.int64)
+        return pd.to_datetime(np.int64(t0_ns) + ns, unit="ns", utc=True)
+
     rows = {
         "participant": [participant] * len(steps),
         "task": [task.key] * len(steps),
@@ -398,6 +403,9 @@ def actions_frame(steps: Sequence[Step], task: TaskSpec, participant: str) -> pd
         "action": [task.actions[s.action].name for s in steps],
         "t_start": [float(s.t_start) for s in steps],
         "t_end": [float(s.t_end) for s in steps],
+        "start_time": (start := utc([s.t_start for s in steps])),
+        "end_time": (end := utc([s.t_end for s in steps])),
+        "duration": end - start,
         **{name: [float(s.bounds()[i]) for s in steps] for i, name in enumerate(BOUND_COLUMNS)},
         "confidence": [float(s.confidence) for s in steps],
         "flags": [list(s.flags) for s in steps],
@@ -489,7 +497,7 @@ def segment_recording(detections: pd.DataFrame, study: Study, *, task: str, part
     feasible = is_feasible(spec, [s.action for s in steps])
     if not feasible:  # pragma: no cover - decoding and corrections both guarantee feasibility
         raise AssertionError(f"infeasible segmentation: {feasible.reason}")
-    actions = actions_frame(steps, spec, participant)
+    actions = actions_frame(steps, spec, participant, t0_ns=timeline.t0_ns)
     quality = quality_report(detections, tracks, timeline, rig_task=rig_task, events=events,
                              alignment=alignment, steps=steps, spec=spec,
                              participant=participant, detect_quality=detect_quality,

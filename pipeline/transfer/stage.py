@@ -165,41 +165,49 @@ def _weights_rows(result: ParticipantTransfer) -> list[dict[str, object]]:
             for method, fit in result.fits.items()]
 
 
-def _prediction_rows(result: ParticipantTransfer) -> list[dict[str, object]]:
+def _prediction_rows(result: ParticipantTransfer, names: list[str]) -> list[dict[str, object]]:
+    """`names`: the actual task's action names by id."""
     rows = []
     for method, pred in result.predictions.items():
         for step, (true, predicted, accuracy) in enumerate(
                 zip(pred.true_action, pred.predicted, pred.accuracy, strict=True)):
             q = pred.q_values[step]
             rows.append({"participant": result.participant, "method": method, "step": step,
-                         "true_action": int(true), "predicted": [int(a) for a in predicted],
+                         "true_action_id": int(true), "true_action": names[int(true)],
+                         "predicted_action_ids": [int(a) for a in predicted],
+                         "predicted_actions": [names[int(a)] for a in predicted],
                          "accuracy": float(accuracy),
                          "q_values": None if np.isnan(q).all() else [float(v) for v in q]})
     return rows
 
 
-def _feature_rows(result: ParticipantTransfer) -> list[dict[str, object]]:
+def _feature_rows(result: ParticipantTransfer, study: Study) -> list[dict[str, object]]:
     return [{"participant": result.participant, "task": task, "step": step, "action_id": int(action),
+             "action": study.tasks[task].actions[int(action)].name,
              **dict(zip(FEATURE_NAMES, map(float, result.features[task][step]), strict=True))}
             for task, sequence in result.sequences.items() for step, action in enumerate(sequence)]
 
 
-def tabulate(results: list[ParticipantTransfer], config: TransferConfig) -> TransferTables:
+def tabulate(results: list[ParticipantTransfer], config: TransferConfig, *, study: Study) -> TransferTables:
     """Per-participant results -> the study tables of the transfer (hyperparameters with adaptive),
-    and the `features` table."""
+    and the `features` table. Tasks and methods are ordered categoricals (the study's order,
+    the paper's), actions named beside their ids."""
+    names = [a.name for a in study.actual.actions]
     weights = pd.DataFrame([row for r in results for row in _weights_rows(r)],
                            columns=["participant", "method", *FEATURE_NAMES, "iterations",
                                     "converged"])
-    predictions = pd.DataFrame([row for r in results for row in _prediction_rows(r)],
-                               columns=["participant", "method", "step", "true_action",
-                                        "predicted", "accuracy", "q_values"])
+    predictions = pd.DataFrame([row for r in results for row in _prediction_rows(r, names)],
+                               columns=["participant", "method", "step", "true_action_id", "true_action",
+                                        "predicted_action_ids", "predicted_actions", "accuracy", "q_values"])
+    predictions["true_action"] = pd.Categorical(predictions.true_action, categories=names, ordered=True)
     summary, tests = summarise_predictions(predictions, config.methods)
     hyperparameters = None
     if config.adaptive is not None:
         hyperparameters = pd.DataFrame([r.hyperparameters for r in results if r.hyperparameters],
                                        columns=HYPERPARAMETER_COLUMNS)
-    features = pd.DataFrame([row for r in results for row in _feature_rows(r)],
-                            columns=["participant", "task", "step", "action_id", *FEATURE_NAMES])
+    features = pd.DataFrame([row for r in results for row in _feature_rows(r, study)],
+                            columns=["participant", "task", "step", "action_id", "action", *FEATURE_NAMES])
+    features["task"] = pd.Categorical(features.task, categories=list(study.tasks), ordered=True)
     return TransferTables(weights, predictions, summary, tests, results, hyperparameters, features)
 
 
@@ -256,4 +264,4 @@ def transfer_study(study: Study, joined: JoinedStudy, config: TransferConfig, *,
                              "out cross-validation, which needs at least 3 participants "
                              f"(got {len(results)})")
         results = cross_validate_adaptive(results, config.adaptive)
-    return tabulate(results, config)
+    return tabulate(results, config, study=study)
