@@ -72,7 +72,8 @@ def synthetic_detections(mcap: Path, participant: str, task: str) -> pd.DataFram
     accepted = (np.arange(len(frame)) % 10) != 0
     return pd.DataFrame({
         "participant": participant, "task": task, "frame": frame, "t_ns": times[frame],
-        "tag_id": tag, "cx": cx, "cy": cy, "corners": list(corners),
+        "time": pd.to_datetime(times[frame], unit="ns", utc=True), "tag_id": tag,
+        "cx": cx, "cy": cy, "corners": list(corners),
         "decision_margin": 60.0, "hamming": 0, "table_x_cm": None, "table_y_cm": None,
         "accepted": accepted, "reject_reason": np.where(accepted, None, "low_margin"),
     })

@@ -88,7 +88,8 @@ class Script:
         out = pd.DataFrame({
             "participant": participant, "task": task,
             "frame": rows["frame"].to_numpy(np.int64),
-            "t_ns": T0_NS + np.round(rows["frame"].to_numpy() / FPS * 1e9).astype(np.int64),
+            "t_ns": (t_ns := T0_NS + np.round(rows["frame"].to_numpy() / FPS * 1e9).astype(np.int64)),
+            "time": pd.to_datetime(t_ns, unit="ns", utc=True),
             "tag_id": rows["tag_id"].to_numpy(np.int64),
             "cx": rows["x"].to_numpy() * 10, "cy": rows["y"].to_numpy() * 10,
             "corners": [[0.0] * 8] * n, "decision_margin": 60.0, "hamming": 0,

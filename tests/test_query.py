@@ -32,6 +32,9 @@ STUDY_TABLES = ("participants", "ratings", "explanations", "demonstrations", "we
 PER_PARTICIPANT = ("ratings", "explanations", "demonstrations", "weights", "predictions")
 
 
+T0 = pd.Timestamp("2026-05-01 09:00", tz="UTC")  # the recordings' first MCAP log time
+
+
 def actions_from(demos: pd.DataFrame) -> pd.DataFrame:
     """A segmentation's table for each demonstrated sequence: 2 s per step."""
     n = len(demos)
@@ -39,7 +42,10 @@ def actions_from(demos: pd.DataFrame) -> pd.DataFrame:
         "participant": demos.participant.to_numpy(), "task": demos.task.to_numpy(),
         "step": demos.step.to_numpy(), "action_id": demos.action_id.to_numpy(),
         "action": demos.action.to_numpy(), "t_start": demos.step.to_numpy() * 2.0,
-        "t_end": demos.step.to_numpy() * 2.0 + 1.5, "t_start_lo": demos.step.to_numpy() * 2.0,
+        "t_end": demos.step.to_numpy() * 2.0 + 1.5,
+        "start_time": (start := T0 + pd.to_timedelta(demos.step.to_numpy() * 2.0, unit="s")),
+        "end_time": (end := start + pd.Timedelta(seconds=1.5)), "duration": end - start,
+        "t_start_lo": demos.step.to_numpy() * 2.0,
         "t_start_hi": demos.step.to_numpy() * 2.0, "t_end_lo": demos.step.to_numpy() * 2.0 + 1.5,
         "t_end_hi": demos.step.to_numpy() * 2.0 + 1.5, "confidence": np.full(n, 0.9),
         "flags": [["low_confidence"] if s == 1 else [] for s in demos.step],
@@ -49,7 +55,8 @@ def actions_from(demos: pd.DataFrame) -> pd.DataFrame:
 
 def detections_for(participant: str, task: str, frames: int) -> pd.DataFrame:
     return pd.DataFrame([{
-        "participant": participant, "task": task, "frame": f, "t_ns": f * 33_000_000, "tag_id": tag,
+        "participant": participant, "task": task, "frame": f, "t_ns": f * 33_000_000,
+        "time": pd.Timestamp(f * 33_000_000, unit="ns", tz="UTC"), "tag_id": tag,
         "cx": 10.0 + f, "cy": 20.0, "corners": [0.0] * 8, "decision_margin": 50.0, "hamming": 0,
         "table_x_cm": None, "table_y_cm": None, "accepted": tag != 99,
         "reject_reason": None if tag != 99 else "unknown_id"} for f in range(frames) for tag in (10, 99)])
@@ -94,7 +101,8 @@ def test_views_come_from_the_study_folder_and_the_participant_folders(study_run_
     assert found.study_dir == study_run_layout / "study"
     assert [p.name for p in found.participant_dirs] == [f"P0{i}" for i in range(1, 7)]
     assert found.other_studies == (study_run_layout / "example-study-results",)
-    assert [v.name for v in found.views] == ["predictions", "weights", "summary", "tests", "participants",
+    assert [v.name for v in found.views] == ["predictions", "weights", "weights_long", "summary", "tests",
+                                              "participants",
                                               "ratings", "explanations", "demonstrations", "actions",
                                               "detections"]
     for name in STUDY_TABLES:
@@ -135,7 +143,7 @@ def test_without_a_study_folder_the_participant_folders_make_the_views(study_run
 def test_a_study_reproduce_folder_is_its_own_study_folder(synthetic_results):
     found = query.catalog(synthetic_results.out)
     assert found.study_dir == synthetic_results.out and not found.participant_dirs
-    assert {v.name for v in found.views} == set(STUDY_TABLES)
+    assert {v.name for v in found.views} == {*STUDY_TABLES, "weights_long"}
     summary = synthetic_results.tables()["summary"]
     assert scalar("select count(*) from summary", synthetic_results.out) == len(summary)
     assert scalar("select count(distinct method) from summary", synthetic_results.out) == len(summary)
@@ -162,7 +170,8 @@ def test_cli_prints_a_table_as_a_person_reads_it(synthetic_results, capsys):
     assert [line.split("\t")[0] for line in lines[-n:]] == summary.method.tolist()
     assert [line.split("\t")[1] for line in lines[-n:]] == [
         f"{round(v, 3):.6g}" for v in summary.mean_accuracy]
-    assert f"{n} rows" in printed and "method" in printed and "varchar" in printed
+    # an ENUM's type names how many values it has (`select distinct` lists them)
+    assert f"{n} rows" in printed and "method" in printed and "enum (8 values)" in printed
 
 
 def test_lists_and_infinities_are_printed_readably():
@@ -222,7 +231,7 @@ def test_bad_sql_is_one_line_and_exit_2(study_run_layout, capsys, sql, message):
     err = cli_error(capsys, sql, "--out", str(study_run_layout))
     assert message in err
     if "Catalog" in message:
-        assert "(views here: predictions, weights, summary" in err
+        assert "(views here: predictions, weights, weights_long, summary" in err
 
 
 def test_copy_cannot_write_anywhere(study_run_layout, tmp_path, capsys):
@@ -260,7 +269,11 @@ def test_tables_lists_views_rows_and_columns(study_run_layout, capsys):
     found, infos = query.describe(study_run_layout)
     by_name = {i.name: i for i in infos}
     assert by_name["actions"].rows == scalar("select count(*) from actions", study_run_layout)
-    assert ("flags", "VARCHAR[]") in by_name["actions"].columns
+    flags = dict(by_name["actions"].columns)["flags"]  # the declared flags, in order
+    assert flags == "ENUM('changed', 'inferred', 'corrected', 'low_confidence', 'uncertain_time')[]"
+    assert by_name["actions"].descriptions["t_start"] == "start, seconds from the recording's first frame"
+    assert "t_start double: start, seconds from the recording's first frame" in printed
+    assert "flags enum (5 values)[]" in printed
     assert [c for c, _ in by_name["weights"].columns][:3] == ["participant", "method", "back_physical"]
     for name in by_name:
         assert f"\n{name}\t" in printed

@@ -16,7 +16,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.model.errors import InputError
-from pipeline.report import query
+from pipeline.report import arrow_schema, query
 
 
 def run(capsys, *argv: str) -> str:
@@ -38,7 +38,7 @@ def tree(folder: Path) -> dict[str, bytes]:
 
 def test_pivot_runs_alone_as_a_subquery_and_in_a_cte(synthetic_results):
     out = synthetic_results.out
-    weights = pd.read_parquet(out / "weights.parquet")
+    weights = pd.read_parquet(out / "weights.parquet").astype({"participant": str, "method": str})
     expected = weights.pivot(index="participant", columns="method", values="back_physical")
     for sql in ("pivot weights on method using first(back_physical) group by participant "
                 "order by participant",
@@ -199,9 +199,21 @@ def test_arrow_schema_is_read_as_pyarrow_reads_it(tmp_path):
     path = tmp_path / "mixed.parquet"
     pq.write_table(table, path)
     value = pq.read_metadata(path).metadata[b"ARROW:schema"]
-    assert query.arrow_fields(value) == [
+    assert arrow_schema.arrow_fields(value) == [
         ("s", True), ("i", False), ("l", True), ("plain", False), ("nested", False),
         ("struct", False), ("ünïcode name", False)]
+    # lists of dictionaries, durations and the field metadata (the declared categories)
+    flags = pa.array([["b"], []], pa.list_(pa.dictionary(pa.int32(), pa.string())))
+    typed = pa.table({"flags": flags, "d": pa.array([1, None], pa.duration("ns")), "plain": ["a", "b"]})
+    typed = typed.cast(typed.schema.set(0, typed.schema.field("flags").with_metadata(
+        {"categories": '["a", "b"]', "description": "what"})))
+    pq.write_table(typed, path)
+    value = pq.read_metadata(path).metadata[b"ARROW:schema"]
+    infos = arrow_schema.field_infos(value)
+    assert [(f.name, f.kind) for f in infos] == [("flags", "list<dictionary>"), ("d", "duration"),
+                                                 ("plain", "")]
+    assert infos[0].categories == ["a", "b"] and infos[0].metadata["description"] == "what"
+    assert infos[2].categories is None
 
 
 def test_a_query_loads_neither_pyarrow_nor_pandas(synthetic_results, tmp_path):

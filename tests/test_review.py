@@ -99,7 +99,8 @@ def detections_for(mcap: Path, task: str) -> pd.DataFrame:
             corners = [cx - 8, cy - 8, cx + 8, cy - 8, cx + 8, cy + 8, cx - 8, cy + 8]
             accepted = tag != 9
             rows.append({"participant": PARTICIPANT, "task": task, "frame": frame, "t_ns": t_ns,
-                         "tag_id": tag, "cx": cx, "cy": cy, "corners": corners,
+                         "time": pd.Timestamp(t_ns, unit="ns", tz="UTC"), "tag_id": tag,
+                         "cx": cx, "cy": cy, "corners": corners,
                          "decision_margin": 50.0, "hamming": 0, "table_x_cm": None, "table_y_cm": None,
                          "accepted": accepted, "reject_reason": None if accepted else "unknown_id"})
     return pd.DataFrame(rows)

@@ -345,7 +345,7 @@ def enum_values(view: View) -> dict[str, list[str]]:
     """Each dictionary column's values in order: the values every file declares in its field
     metadata (the pipeline's tables: no pyarrow needed), else the dictionaries' own, over the
     view's files and row groups (a value first seen in a later file goes after the earlier ones)."""
-    declared = {c: list(v) for c, v in view.categories}
+    declared = {c: list(v) for c, v in view.categories if v}  # an all-null column stays VARCHAR
     columns = [c for c in (*view.dictionary_columns, *view.list_dictionary_columns) if c not in declared]
     if not columns:
         return declared
@@ -683,7 +683,7 @@ def result_table(result: QueryResult) -> Table:
     table = Table(show_lines=False, header_style="bold")
     for name, kind in zip(result.columns, result.types, strict=True):
         numeric = kind.split("(")[0] in _NUMERIC
-        table.add_column(f"{name}\n{kind.lower()}", justify="right" if numeric else "left",
+        table.add_column(f"{name}\n{_short_type(kind)}", justify="right" if numeric else "left",
                          overflow="fold")
     for row in result.rows:
         table.add_row(*(format_value(v) for v in row))
