@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench faults accuracy lint reproduce example-study notebooks clean system-deps
+.PHONY: run test bench faults accuracy lint reproduce example-study notebooks clean system-deps data-dictionary
 
 # Rerun's SDK and CLI send anonymous usage data unless CI is set: the jobs that
 # write or read .rrd files run with CI=1. (`make test` sets it inside the suite,
@@ -67,6 +67,10 @@ faults: $(STAMP)
 # Reproduce the published study from ../shared/study-2022 (or $$STUDY_DATA).
 reproduce: $(STAMP)
 	$(BIN)/pipeline study reproduce --data $${STUDY_DATA:-../shared/study-2022} --out out/study-2022
+
+# docs/data.md, the data dictionary, from schemas/ (tests/test_data_dictionary.py fails when it is stale).
+data-dictionary: $(STAMP)
+	$(BIN)/python -m pipeline.io.data_dictionary docs/data.md
 
 lint: $(STAMP)
 	$(BIN)/ruff check pipeline tests bench

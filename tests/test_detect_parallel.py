@@ -304,7 +304,10 @@ def test_table_writer_streams_row_groups_and_checks_each_batch(tmp_path: Path,
     assert len(sizes) > 2 and all(n >= 1000 for n in sizes[:-1])
     assert sum(sizes) == result.quality["detections"]
     assert read_provenance(path) == {"stage": "test"}
-    pd.testing.assert_frame_equal(pd.read_parquet(path), result.detections)
+    back = pd.read_parquet(path)  # categoricals as the strings they encode
+    expected = result.detections
+    back = back.astype({c: expected[c].dtype for c in back if isinstance(back[c].dtype, pd.CategoricalDtype)})
+    pd.testing.assert_frame_equal(back, expected)
     first = result.table(0)
     bad = first.set_column(0, "participant", pa.nulls(first.num_rows, pa.string()))
     with pytest.raises(SchemaViolation, match="'participant' has .* null"), \

@@ -57,7 +57,7 @@ def written(study, session_run, synthetic_results, tmp_path_factory) -> dict[str
 def _spec_columns(name: str, schema: pa.Schema) -> list[dict]:
     """The declared columns, and for an answers table its study-declared ones from the fields."""
     columns = list(table_spec(name)["columns"])
-    for field in schema[len(columns):]:
+    for field in list(schema)[len(columns):]:
         meta = {k.decode(): v.decode() for k, v in (field.metadata or {}).items()}
         kind = meta["kind"]
         columns.append({"name": field.name, "type": {"likert": "int64", "text": "string"}.get(
@@ -164,8 +164,7 @@ def test_times_are_typed(written, name):
             if spec["type"].startswith("duration"):
                 assert kind == pa.duration("ns"), f"{path}: {column}"
         if {"start_time", "t_start"} <= set(columns):  # the UTC times count the video seconds
-            rows = frame.dropna(subset=["start_time"])
-            if len(rows):
+            for _, rows in frame.dropna(subset=["start_time"]).groupby("task"):  # one recording each
                 first = rows.start_time - pd.to_timedelta(rows.t_start, unit="s")
                 assert (first - first.iloc[0]).abs().max() <= pd.Timedelta(microseconds=1), path
                 assert ((rows.end_time - rows.start_time) == rows.duration).all(), path

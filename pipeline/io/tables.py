@@ -229,7 +229,8 @@ class TableWriter:
     `rows_per_group` rows (the last one may be smaller), so a long table is never whole in
     memory. Every batch is checked against the schema; provenance goes into the file's
     key-value metadata as with `write_table`. Not atomic by itself: write into a path from
-    `atomic_path` and let that rename it."""
+    `atomic_path` and let that rename it. The file's schema is the first batch's (its fields hold
+    the categoricals' values); a later batch whose categoricals differ is refused."""
 
     def __init__(self, name: str, path: str | Path, *, provenance: dict[str, Any] | None = None,
                  rows_per_group: int = 65536) -> None:
@@ -244,10 +245,21 @@ class TableWriter:
         self._schema = schema
         self._pending: list[pa.Table] = []
         self._rows = 0
-        self._writer = pq.ParquetWriter(str(path), schema)
+        self._path = str(path)
+        self._writer: pq.ParquetWriter | None = None
+
+    def _open(self, schema: pa.Schema) -> pq.ParquetWriter:
+        if self._writer is None:
+            self._schema = schema.with_metadata(self._schema.metadata)
+            self._writer = pq.ParquetWriter(self._path, self._schema)
+        return self._writer
 
     def write(self, batch: pa.Table) -> None:
         batch = check_arrow(batch, self.name).replace_schema_metadata(self._schema.metadata)
+        self._open(batch.schema)
+        if [f.metadata for f in batch.schema] != [f.metadata for f in self._schema]:
+            raise SchemaViolation(f"table '{self.name}': a batch's categoricals differ from the first "
+                                  "batch's (one file holds one dictionary per column)")
         self._pending.append(batch)
         self._rows += batch.num_rows
         if self._rows >= self.rows_per_group:
@@ -256,11 +268,14 @@ class TableWriter:
     def _flush(self) -> None:
         if self._pending:
             table = pa.concat_tables(self._pending)
-            self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
+            self._open(table.schema).write_table(table, row_group_size=max(table.num_rows, 1))
         self._pending, self._rows = [], 0
 
     def close(self) -> None:
         self._flush()
+        if self._writer is None:  # no batch: an empty table of the declared schema
+            self._open(check_arrow(_plain_schema(self.name).empty_table(), self.name).schema)
+        assert self._writer is not None
         self._writer.close()
 
     def __enter__(self) -> TableWriter:
@@ -269,7 +284,7 @@ class TableWriter:
     def __exit__(self, *exc: object) -> None:
         if exc[0] is None:
             self.close()
-        else:
+        elif self._writer is not None:
             self._writer.close()
 
 

@@ -7,7 +7,7 @@
   stage as a pandas Categorical or Arrow dictionary; else first appearance) or the name of the
   id column beside it (`"order": "action_id"`: actions in the task's order, per task).
   pandas reads them as ordered categoricals; `pipeline query` as ENUMs.
-- **Integers** are Arrow int64; each carries a `concept` (`id`, `index`, `count`, `rating`)
+- **Integers** are Arrow int64; each carries a `concept` (`id`, `index`, `count`, `time`: ns, `rating`)
   and reads in pandas as one dtype per concept: `Int64` (nullable) for ratings, a question
   may be skipped; `int64` for the rest, never null. The Parquet file's pandas metadata says so.
 - An **action** appears as id and name side by side; each id names one action (per task).
@@ -28,7 +28,7 @@ from pipeline.model.schemas import schema_dir
 DICTIONARY = pa.dictionary(pa.int32(), pa.string(), ordered=True)
 DICTIONARY_TYPE = "dictionary<int32, string, ordered>"
 # The pandas dtype each integer concept reads as.
-PANDAS_INTEGERS = {"id": "int64", "index": "int64", "count": "int64", "rating": "Int64"}
+PANDAS_INTEGERS = {"id": "int64", "index": "int64", "count": "int64", "time": "int64", "rating": "Int64"}
 
 
 class TypingError(ValueError):

@@ -51,6 +51,7 @@ from rich.table import Table
 
 from pipeline.io.provenance import PROVENANCE_KEY
 from pipeline.model.errors import InputError, OutputError
+from pipeline.model.schemas import load_json_schema
 from pipeline.report.arrow_schema import DECODE_ERRORS, FieldInfo, field_infos
 
 if TYPE_CHECKING:
@@ -109,27 +110,26 @@ class View:
         return f"SELECT * REPLACE ({', '.join(casts)}) FROM ({select})" if casts else select
 
 
-# Views over other views, where analysts group by a feature: (name, needs, description, SELECT).
-WEIGHT_FEATURES = ("back_physical", "back_mental", "front_physical", "front_mental", "same_part", "same_tool")
-DERIVED_VIEWS = (
-    ("weights_long", "weights", "the weights table long: one row per participant, method and feature",
-     "SELECT participant, method, CAST(feature AS ENUM({features})) AS feature, weight FROM "
-     "(UNPIVOT weights ON {columns} INTO NAME feature VALUE weight)"),
-)
-DERIVED_DESCRIPTIONS = {"weights_long": (
-    ("participant", "participant id, e.g. P04"), ("method", "the weights' method, as in weights"),
-    ("feature", "the feature the weight multiplies (in the features' order: back_physical ... same_tool)"),
-    ("weight", "the weight, as in the wide table's column of that name"))}
+# Views over other views, where analysts group by a feature: their columns are declared in
+# schemas/views/<name>.json (with the view they read), their SELECT here.
+DERIVED_VIEWS = {
+    "weights_long": "SELECT participant, method, CAST(feature AS ENUM({features})) AS feature, weight FROM "
+                    "(UNPIVOT weights ON {columns} INTO NAME feature VALUE weight)",
+}
 
 
 def _derived(views: dict[str, View]) -> list[View]:
     found = []
-    for name, needs, description, select in DERIVED_VIEWS:
+    for name, select in DERIVED_VIEWS.items():
+        spec = load_json_schema(f"views/{name}.json")
+        needs = spec["from"]
         if needs in views and name not in views:
-            sql = select.format(features=", ".join(map(_literal, WEIGHT_FEATURES)),
-                                columns=", ".join(map(_identifier, WEIGHT_FEATURES)))
+            features = load_json_schema("categories.json")["feature"]
+            sql = select.format(features=", ".join(map(_literal, features)),
+                                columns=", ".join(map(_identifier, features)))
             found.append(View(name, views[needs].files, views[needs].source, derived=sql,
-                              descriptions=DERIVED_DESCRIPTIONS[name], description=description))
+                              descriptions=tuple((c["name"], c["description"]) for c in spec["columns"]),
+                              description=spec["description"]))
     return found
 
 
