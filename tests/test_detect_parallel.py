@@ -292,6 +292,12 @@ def _dead_pid() -> int:
     return process.pid
 
 
+def as_written(path: Path, like: pd.DataFrame) -> pd.DataFrame:
+    """The file's rows with its categoricals as the strings they encode (the dtypes of `like`)."""
+    back = pd.read_parquet(path)
+    return back.astype({c: like[c].dtype for c in back if isinstance(back[c].dtype, pd.CategoricalDtype)})
+
+
 def test_table_writer_streams_row_groups_and_checks_each_batch(tmp_path: Path,
                                                                by_workers: dict[int, DetectResult]) -> None:
     result = by_workers[2]
@@ -304,10 +310,7 @@ def test_table_writer_streams_row_groups_and_checks_each_batch(tmp_path: Path,
     assert len(sizes) > 2 and all(n >= 1000 for n in sizes[:-1])
     assert sum(sizes) == result.quality["detections"]
     assert read_provenance(path) == {"stage": "test"}
-    back = pd.read_parquet(path)  # categoricals as the strings they encode
-    expected = result.detections
-    back = back.astype({c: expected[c].dtype for c in back if isinstance(back[c].dtype, pd.CategoricalDtype)})
-    pd.testing.assert_frame_equal(back, expected)
+    pd.testing.assert_frame_equal(as_written(path, result.detections), result.detections)
     first = result.table(0)
     bad = first.set_column(0, "participant", pa.nulls(first.num_rows, pa.string()))
     with pytest.raises(SchemaViolation, match="'participant' has .* null"), \
@@ -327,7 +330,7 @@ def test_write_detections_streams_the_parquet_and_fails_before_touching_the_mcap
         write_detections(mcap, broken, tmp_path / "d.parquet", provenance={})
     assert mcap.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["canonical.mcap"]
     write_detections(mcap, result, tmp_path / "d.parquet", provenance={"stage": "detect"})
-    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "d.parquet"), result.detections)
+    pd.testing.assert_frame_equal(as_written(tmp_path / "d.parquet", result.detections), result.detections)
 
 
 # ------------------------------------------------------------------ workers never outlive the command

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import os
 import re
 import shlex
@@ -21,7 +22,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.io.provenance import provenance
-from pipeline.io.tables import write_table
+from pipeline.io.tables import read_provenance, write_table
 from pipeline.jobs.reproduce import write_tables
 from pipeline.model.errors import InputError
 from pipeline.report import query
@@ -475,3 +476,23 @@ def test_review_open_without_a_display_names_installed_commands(monkeypatch):
     words = shlex.split(native)
     assert words[words.index("--bind") + 1] == "127.0.0.1" and "out/P04/review.rrd" in words
     assert shlex.split(served)[-3:] == ["review", "SESSION", "--serve"]
+
+
+def test_exports_keep_descriptions_and_provenance(study_run_layout, tmp_path):
+    """A Parquet export's fields keep their views' descriptions; its record (in the file, and
+    beside a CSV) names every table read with that table's own provenance."""
+    sql = "select participant, method, back_physical, 1 as one from weights order by all"
+    target = tmp_path / "w.parquet"
+    assert main(["query", sql, "--out", str(study_run_layout), "--parquet", str(target)]) == 0
+    schema = pq.read_schema(target)
+    assert schema.field("back_physical").metadata[b"description"] == b"weight of psi * physical effort"
+    assert not schema.field("one").metadata
+    record = json.loads(schema.metadata[b"pipeline.query"])
+    [entry] = record["inputs"]["weights"]
+    assert entry["provenance"] == read_provenance(entry["file"]) and entry["provenance"]["stage"]
+    assert pd.read_parquet(target).method.cat.categories[0] == "paper"  # still the paper's order
+    csv = tmp_path / "w.csv"
+    assert main(["query", "select * from weights_long", "--out", str(study_run_layout),
+                 "--csv", str(csv)]) == 0
+    beside = json.loads((tmp_path / ".w.csv.query.json").read_text())
+    assert set(beside["inputs"]) == {"weights", "weights_long"} and beside["columns"]["feature"]

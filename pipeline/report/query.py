@@ -89,6 +89,7 @@ class View:
     descriptions: tuple[tuple[str, str], ...] = ()  # (column, description) from the field metadata
     derived: str = ""  # a view over other views (weights_long): its SELECT
     description: str = ""  # the table's, from its schema (the files' key-value metadata)
+    provenance: tuple[tuple[Path, Any], ...] = ()  # (file, its provenance record or None)
 
     def sql(self, enums: dict[str, list[str]] | None = None) -> str:
         """The SELECT behind the view; `enums` casts those columns (or lists of them) to ENUMs of
@@ -254,8 +255,14 @@ class _Footers:
                     list_dictionary_columns=self.columns(files, "list<dictionary>"),
                     duration_columns=self.columns(files, "duration"),
                     categories=self.categories(files), descriptions=self.descriptions(files),
-                    description=self.description(files))
+                    description=self.description(files),
+                    provenance=tuple((f, self.provenance(f)) for f in files))
 
+    def provenance(self, path: Path) -> Any:
+        try:
+            return json.loads(self._kv[str(path)][PROVENANCE_KEY.decode()])
+        except (KeyError, ValueError, TypeError):  # no or foreign metadata
+            return None
     def description(self, paths: tuple[Path, ...]) -> str:
         for path in paths:
             value = self._kv.get(str(path), {}).get("description")
@@ -592,6 +599,11 @@ def run_query(sql: str, *, out: str | Path, max_rows: int = 50, csv: str | Path 
                     else _identifier(c) for c, t in zip(columns, types, strict=True)))
             record = exports.describe(sql=sql, out=found.out.resolve(), kind="csv" if csv is not None
                                       else "parquet")
+            named = _views_named(found, sql)
+            # what the export came from: each table read and its provenance; each column's description
+            record["inputs"] = {v.name: [{"file": str(f), "provenance": p} for f, p in v.provenance]
+                                for v in named}
+            record["columns"] = _descriptions(named, columns)
             total, shown = _write(relation, target, csv is not None, max_rows, record=record, force=force)
     except duckdb.Error as exc:
         raise InputError(None, "query", _one_line(exc, found)) from None
@@ -629,16 +641,42 @@ def _write(relation: duckdb.DuckDBPyRelation, target: Path, as_csv: bool, max_ro
         return _write_to(tmp, reader, as_csv, max_rows, record)
 
 
+def _views_named(found: Catalog, sql: str) -> list[View]:
+    """The views the statement names (its identifiers that are view names), in catalog order."""
+    names = {t[2].strip('"').lower() for t in _tokens(sql) if t[1] in ("identifier", "keyword")}
+    named = [v for v in found.views if v.name.lower() in names]
+    by_name = {v.name: v for v in found.views}
+    for view in list(named):  # a derived view reads another: its inputs count too
+        source = load_json_schema(f"views/{view.name}.json")["from"] if view.derived else None
+        if source in by_name and by_name[source] not in named:
+            named.append(by_name[source])
+    return named
+
+
+def _descriptions(views: list[View], columns: list[str]) -> dict[str, str]:
+    """Each result column's description, where the views it may come from agree on one."""
+    found: dict[str, set[str]] = {}
+    for view in views:
+        for name, text in view.descriptions:
+            found.setdefault(name, set()).add(text)
+    return {c: next(iter(found[c])) for c in columns if len(found.get(c, ())) == 1}
+
+
 def _write_to(sink: Any, reader: pa.RecordBatchReader, as_csv: bool, max_rows: int,
               record: dict[str, Any]) -> tuple[int, list[tuple[Any, ...]]]:
+    import pyarrow as pa
     import pyarrow.csv as pa_csv
     import pyarrow.parquet as pq
 
     from pipeline.report import exports
 
     total, shown = 0, []
-    writer: Any = (pa_csv.CSVWriter(sink, reader.schema) if as_csv else
-                   pq.ParquetWriter(sink, reader.schema.with_metadata(exports.parquet_metadata(record))))
+    schema = reader.schema
+    if not as_csv:  # each column keeps the description of the view column it comes from
+        described = record.get("columns", {})
+        schema = pa.schema([f.with_metadata({"description": described[f.name]}) if f.name in described else f
+                            for f in schema], metadata=exports.parquet_metadata(record))
+    writer: Any = pa_csv.CSVWriter(sink, reader.schema) if as_csv else pq.ParquetWriter(sink, schema)
     try:
         for batch in reader:
             writer.write_batch(batch)

@@ -498,6 +498,8 @@ def segment_recording(detections: pd.DataFrame, study: Study, *, task: str, part
     if not feasible:  # pragma: no cover - decoding and corrections both guarantee feasibility
         raise AssertionError(f"infeasible segmentation: {feasible.reason}")
     actions = actions_frame(steps, spec, participant, t0_ns=timeline.t0_ns)
+    # every task of the study in its order, so each recording's file declares the same ENUM
+    actions["task"] = pd.Categorical(actions.task, categories=list(study.tasks), ordered=True)
     quality = quality_report(detections, tracks, timeline, rig_task=rig_task, events=events,
                              alignment=alignment, steps=steps, spec=spec,
                              participant=participant, detect_quality=detect_quality,
