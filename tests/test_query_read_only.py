@@ -217,14 +217,15 @@ def test_arrow_schema_is_read_as_pyarrow_reads_it(tmp_path):
 
 
 def test_a_query_loads_neither_pyarrow_nor_pandas(synthetic_results, tmp_path):
-    """What a short query costs is DuckDB's: pyarrow, numpy and pandas stay unloaded (in a folder
-    without dictionary columns: their ENUMs' values are read with pyarrow, participants' choices)."""
+    """What a short query costs is DuckDB's: pyarrow, numpy and pandas stay unloaded, though every
+    table has categoricals (their declared values are read from the fields' metadata, decoded
+    without pyarrow); a foreign dictionary column without them is read with pyarrow."""
     import shutil
     import subprocess
     import sys
 
     out = tmp_path / "results"
-    shutil.copytree(synthetic_results.out, out, ignore=shutil.ignore_patterns("participants.parquet"))
+    shutil.copytree(synthetic_results.out, out)
     code = ("import sys; from pipeline.report import query; "
             "r = query.run_query('select method, count(*) from predictions group by 1', "
             f"out={str(out)!r}); "
