@@ -206,10 +206,15 @@ def test_one_video_gives_the_separate_files_results(one_video_and_separate, task
     assert meta["t0_ns"] == str(offset) and meta["clip_head_transcoded"] == "0"
     detections = pd.read_parquet(joined / f"{task}.detections.parquet")
     reference = pd.read_parquet(separate / f"{task}.detections.parquet")
-    pd.testing.assert_frame_equal(detections.drop(columns="t_ns"), reference.drop(columns="t_ns"))
+    logged = ["t_ns", "time"]  # the log times: the clip's start further on, the rest the same
+    pd.testing.assert_frame_equal(detections.drop(columns=logged), reference.drop(columns=logged))
     assert (detections.t_ns - reference.t_ns == offset).all()
+    assert (detections.time - reference.time == pd.Timedelta(offset, unit="ns")).all()
     actions = pd.read_parquet(joined / f"{task}.actions.parquet")
-    pd.testing.assert_frame_equal(actions, pd.read_parquet(separate / f"{task}.actions.parquet"))
+    alone = pd.read_parquet(separate / f"{task}.actions.parquet")
+    utc = ["start_time", "end_time"]
+    pd.testing.assert_frame_equal(actions.drop(columns=utc), alone.drop(columns=utc))
+    assert (actions[utc] - alone[utc] == pd.Timedelta(offset, unit="ns")).all().all()
     assert len(actions) == {"canonical": 6, "actual": 17}[task]
 
 
