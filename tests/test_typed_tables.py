@@ -207,3 +207,22 @@ def test_query_reads_categoricals_as_enums_in_order(written):
     weights = con.sql("select count(*) from weights").fetchall()[0][0]
     assert sum(n for *_, n in long) == 6 * weights
     assert [f for m, f, _ in long if m == "paper"] == list(typed.categories()["feature"])
+
+
+def test_the_writer_refuses_what_breaks_the_rules(tmp_path):
+    """An undeclared method, an id naming two actions: refused at write, nothing written."""
+    from pipeline.io.tables import SchemaViolation
+
+    frame = pd.DataFrame({"participant": ["P10", "P2"], "method": ["paper", "maxent"], "step": [0, 1],
+                          "true_action_id": [1, 0], "true_action": ["b", "a"],
+                          "predicted_action_ids": [[0, 1], [0]], "predicted_actions": [["a", "b"], ["a"]],
+                          "accuracy": [0.5, 1.0], "q_values": [None, [1.0]]})
+    write_table(frame, "predictions", tmp_path / "ok.parquet")
+    back = pd.read_parquet(tmp_path / "ok.parquet")
+    assert list(back.participant.cat.categories) == ["P2", "P10"] and back.true_action.cat.ordered
+    for column, value, message in (("method", ["paper", "guess"], "'guess'"),
+                                   ("true_action", ["b", "b"], "'b' has ids 1 and 0"),
+                                   ("predicted_actions", [["a", "b"], ["b"]], "id 0 names both")):
+        with pytest.raises(SchemaViolation, match=message):
+            write_table(frame.assign(**{column: value}), "predictions", tmp_path / "bad.parquet")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ok.parquet"]
