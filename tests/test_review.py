@@ -99,7 +99,8 @@ def detections_for(mcap: Path, task: str) -> pd.DataFrame:
             corners = [cx - 8, cy - 8, cx + 8, cy - 8, cx + 8, cy + 8, cx - 8, cy + 8]
             accepted = tag != 9
             rows.append({"participant": PARTICIPANT, "task": task, "frame": frame, "t_ns": t_ns,
-                         "tag_id": tag, "cx": cx, "cy": cy, "corners": corners,
+                         "time": pd.Timestamp(t_ns, unit="ns", tz="UTC"), "tag_id": tag,
+                         "cx": cx, "cy": cy, "corners": corners,
                          "decision_margin": 50.0, "hamming": 0, "table_x_cm": None, "table_y_cm": None,
                          "accepted": accepted, "reject_reason": None if accepted else "unknown_id"})
     return pd.DataFrame(rows)
@@ -248,9 +249,9 @@ def test_predictions_match_table(inputs: ReviewInputs, rrd: dict[str, list[dict]
         rows = rrd[f"/predictions/{method}/row"]
         true = temporal(rows, "true_action", "step")
         assert [s for s, _ in true] == expected.step.tolist()  # one row per step
-        assert [v[0] for _, v in true] == expected.true_action.tolist()
+        assert [v[0] for _, v in true] == expected.true_action_id.tolist()
         assert [list(v) for _, v in temporal(rows, "predicted", "step")] == \
-               [list(p) for p in expected.predicted]
+               [list(p) for p in expected.predicted_action_ids]
         accuracy = rrd[f"/predictions/{method}/accuracy"]
         running = [v[0] for _, v in temporal(accuracy, "Scalars:scalars", "step")]
         assert np.allclose(running, expected.accuracy.cumsum() / np.arange(1, len(expected) + 1))
