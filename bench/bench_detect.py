@@ -6,7 +6,9 @@ the fast path (`detect_recording`) with 1 and 2 workers on the clip looped to 2
 minutes (12 chunks of 10 s: a 9 s clip is one chunk, which one worker does alone);
 the write (detections.parquet + MCAP channels); peak RSS of a whole `detect` (detect +
 write, chunks spilled as `pipeline detect` does) in a fresh process for a 10-minute
-recording and, with BENCH_DETECT_LONG=1, a 60-minute one.
+recording and, with BENCH_DETECT_LONG=1, a 60-minute one; and issue 19's 4K rows: a 20.4 s
+render at 3840x2160, 60 fps, detected with 2 workers (x real time, against decoding it alone
+in the same run) and its peak RSS.
 
 The machine is shared: 1 and 2 workers run alternately (best of 2 each), and besides the
 wall-clock rates there is a figure other load does not distort: frames per CPU second of
@@ -44,6 +46,8 @@ CACHE = ROOT / ".bench" / "detect"
 WIDTH, HEIGHT, FPS = 1920, 1080, 30.0
 TASK, SEQUENCE = "actual", [0]  # 4 corner + 15 object tags, ~9 s
 STUDY = ROOT / "sessions" / "study.toml"
+UHD_SEQUENCE, UHD_SEED = [0, 1, 2], 2  # 20.4 s of the actual task at 3840x2160, 60 fps
+UHD_FPS = 60.0
 
 _RSS_SCRIPT = """
 import json, resource, sys
@@ -63,21 +67,30 @@ if __name__ == "__main__":
 """
 
 
-def clip() -> Path:
-    """The cached 1080p30 MCAP (rendered by the simulator, ingested)."""
+def clip(*, width: int = WIDTH, height: int = HEIGHT, fps: float = FPS, sequence: list[int] = SEQUENCE,
+         seed: int = 3) -> Path:
+    """The cached MCAP of `sequence` rendered by the simulator (1080p30 unless told), ingested."""
     from pipeline.ingest import ingest_recording
     from pipeline.simulate.render import RenderSettings, render_recording
 
-    mcap = CACHE / f"{TASK}_{HEIGHT}p.mcap"
+    name = f"{TASK}_{height}p" if (width, height, fps, seed) == (WIDTH, HEIGHT, FPS, 3) \
+        else f"{TASK}_{height}p{fps:g}_{'-'.join(map(str, sequence))}_seed{seed}"
+    mcap = CACHE / f"{name}.mcap"
     if mcap.exists():
         return mcap
     CACHE.mkdir(parents=True, exist_ok=True)
     video = mcap.with_suffix(".mp4")
     rig = load_study(STUDY).require_rig()
-    render_recording(rig, TASK, SEQUENCE, out_video=video, rng=np.random.default_rng(3),
-                     settings=RenderSettings(WIDTH, HEIGHT, FPS))
+    if not video.exists():  # the render is the expensive part: kept apart from the MCAP
+        render_recording(rig, TASK, sequence, out_video=video, rng=np.random.default_rng(seed),
+                         settings=RenderSettings(width, height, fps))
     ingest_recording(video, mcap, participant="P00", task=TASK)
     return mcap
+
+
+def uhd_clip() -> Path:
+    """The 4K60 render (UHD_SEQUENCE with seed UHD_SEED: 20.4 s), ingested."""
+    return clip(width=3840, height=2160, fps=UHD_FPS, sequence=UHD_SEQUENCE, seed=UHD_SEED)
 
 
 def looped(minutes: float) -> Path:
@@ -253,6 +266,27 @@ def peak_rss_mb(mcap: Path) -> tuple[float, float, int]:
     return usage["self"] / 1024, usage["children"] / 1024, usage["rows"]
 
 
+def uhd_rows(study) -> list[dict]:
+    """Issue 19: detect at 4K60 (the 20.4 s render) with 2 workers, >= 2x real time, <= 500 MB."""
+    mcap = uhd_clip()
+    decode = _rate(decode_only, mcap)
+    frames, two = timed_detect(mcap, study, 2)
+    duration = frames / UHD_FPS
+    main_mb, worker_mb, detections = peak_rss_mb(mcap)
+    base = "detect 4K60: decode only (1 process)"
+    return [
+        row(base, decode, "frames/s", target=f"{decode / UHD_FPS:.2f}x real time"),
+        row(f"detect 4K60 ({duration:.1f} s), 2 workers, wall: x real time", duration / two.wall, "x",
+            base, frames / two.wall / decode, target=">= 2x real time"),
+        row("detect 4K60, 2 workers, per CPU s of critical path: x real time", duration / two.critical, "x",
+            target="the wall figure on idle cores"),
+        row("load: 4K60 2-worker wall / its critical-path CPU time", two.wall / two.critical, "ratio",
+            target="1 when idle"),
+        row(f"detect 4K60 peak RSS ({detections} rows), main", main_mb, "MB", target="<= 500 MB"),
+        row("detect 4K60 peak RSS, largest worker", worker_mb, "MB", target="<= 500 MB"),
+    ]
+
+
 def run() -> list[dict]:
     short = clip()
     two_min = looped(2.0)
@@ -269,12 +303,12 @@ def run() -> list[dict]:
         row("detect 1 worker, wall", frames / one.wall, "frames/s", base, frames / one.wall / loop,
             target=">= 150 frames/s"),
         row("detect 2 workers, wall (shared machine: noisy)", frames / two.wall, "frames/s",
-            "detect 1 worker, wall", one.wall / two.wall),
+            "detect 1 worker, wall", one.wall / two.wall, target=">= 1.8x 1 worker"),
         row("detect 1 worker, per CPU s", frames / one.critical, "frames/s", base,
             frames / one.critical / loop),
         row("load: 1-worker wall / its CPU time", one.wall / one.critical, "ratio", target="1 when idle"),
         row("detect 2 workers, per CPU s of critical path", frames / two.critical, "frames/s",
-            "detect 1 worker, per CPU s", one.critical / two.critical, target=">= 1.7x 1 worker"),
+            "detect 1 worker, per CPU s", one.critical / two.critical, target=">= 1.8x 1 worker"),
         row("detect 2 workers: main process CPU", 100 * two.main / two.total, "% of all CPU"),
         row("detect 2 workers: all CPU / 1 worker's", two.total / one.total, "ratio"),
         row("detect 2 workers: least busy worker", 100 * two.busy, "% of its life",
@@ -282,6 +316,7 @@ def run() -> list[dict]:
         row("detect write (Parquet + MCAP channels)", written / write_cpu, "frames/CPU s",
             "detect 1 worker, per CPU s", (written / write_cpu) / (frames / one.critical)),
     ]
+    rows += uhd_rows(study)
     for minutes in (10, 60) if os.environ.get("BENCH_DETECT_LONG") else (10,):
         main_mb, worker_mb, detections = peak_rss_mb(looped(minutes))
         rows += [row(f"detect peak RSS {minutes} min ({detections} rows), main", main_mb, "MB",

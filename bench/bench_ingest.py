@@ -1,12 +1,18 @@
-"""Benchmark video ingest on a ~10 s 1080p30 H.264 source.
+"""Benchmark video ingest on a ~10 s 1080p30 H.264 source, and on a 4K30 one with B-frames.
 
 Rows: PyAV decode-only (the baseline), remux (the normal path), transcode (a B-frame
-copy of the same content) and MCAP size / source size. Sources are rendered once and
-cached under .bench/ingest/.
+copy of the same content) and MCAP size / source size; then issue 19's 4K row: a 24.5 s
+3840x2160 30 fps source with B-frames at 40 Mbit/s (what a 4K webcam or action camera
+records), its ingest (a transcode) in a fresh process against decoding it once with
+PyAV (threaded) in the same run, and that process's peak RSS. Sources are rendered once
+and cached under .bench/ingest/.
 """
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -18,11 +24,27 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as `python bench/bench_ingest.py`
     sys.path.insert(0, str(ROOT))
 
-from bench.common import textured_clip  # noqa: E402
+from bench.common import row, textured_clip  # noqa: E402
 from pipeline.ingest.stage import ingest_recording  # noqa: E402
 
 CACHE = ROOT / ".bench" / "ingest"
 WIDTH, HEIGHT, FPS, SECONDS = 1920, 1080, 30, 10
+UHD_SECONDS, UHD_MBIT = 24.5, 40
+UHD_TARGET, UHD_RSS_MB = 2.5, 500
+
+# A whole ingest in a fresh process: wall seconds and peak RSS (VmHWM: ru_maxrss would carry
+# over exec from this, larger, process).
+_INGEST_SCRIPT = """
+import json, sys, time
+from pathlib import Path
+from pipeline.ingest.stage import ingest_recording
+start = time.perf_counter()
+result = ingest_recording(Path(sys.argv[1]), Path(sys.argv[2]), participant="bench", task="bench")
+wall = time.perf_counter() - start
+hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM"))
+print(json.dumps({"wall": wall, "hwm_kb": hwm, "frames": result.frames, "transcoded": result.transcoded,
+                  "duration_s": result.duration_s, "mcap_bytes": result.mcap_bytes}))
+"""
 
 
 def decode_only(path: Path) -> tuple[int, float]:
@@ -43,6 +65,50 @@ def timed_ingest(source: Path, out_dir: Path, repeats: int = 1) -> tuple[object,
                                   participant="bench", task="bench")
         best = min(best, time.perf_counter() - start)
     return result, best
+
+
+def uhd_source() -> Path:
+    """24.5 s of 3840x2160 at 30 fps, 2 B-frames, 40 Mbit/s (rendered once: minutes)."""
+    return textured_clip(CACHE / f"overhead_4k30_bframes_{UHD_MBIT}mbit.mp4", UHD_SECONDS, bframes=2,
+                         bit_rate=UHD_MBIT * 1_000_000, cell=8, width=3840, height=2160,
+                         preset="superfast")
+
+
+def fresh_ingest(source: Path, out: Path) -> dict:
+    """`_INGEST_SCRIPT` on `source`: wall seconds, peak RSS (kB), frames, transcoded."""
+    done = subprocess.run([sys.executable, "-c", _INGEST_SCRIPT, str(source), str(out)], check=True,
+                          capture_output=True, text=True, cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def uhd_rows() -> list[dict]:
+    """Issue 19: ingest of the 4K30 B-frame source within 2.5x one threaded decode, <= 500 MB.
+
+    Decode and ingest alternate BENCH_REPEAT times (default 1; load on a shared machine drifts):
+    the best of each."""
+    source = uhd_source()
+    decodes, ingests = [], []
+    with tempfile.TemporaryDirectory(dir=CACHE) as tmp:
+        for k in range(int(os.environ.get("BENCH_REPEAT", "1"))):
+            decodes.append(decode_only(source))
+            ingests.append(fresh_ingest(source, Path(tmp) / f"uhd{k}.mcap"))
+    frames, decode_s = min(decodes, key=lambda d: d[1])
+    best = min(ingests, key=lambda i: i["wall"])
+    assert best["transcoded"] and best["frames"] == frames, best
+    peak = max(i["hwm_kb"] for i in ingests) / 1024
+    duration = best["duration_s"]
+    mbit = source.stat().st_size * 8 / duration / 1e6  # x264's average bitrate overshoots what was asked
+    base = f"decode once, PyAV threaded (4K30, {mbit:.0f} Mbit/s, B-frames)"
+    return [
+        row(base, decode_s, "s", target=f"{duration / decode_s:.2f}x real time"),
+        row(f"ingest 4K30 B-frames ({duration:.1f} s, {mbit:.0f} Mbit/s): transcode, fresh process",
+            best["wall"], "s", base, best["wall"] / decode_s, target=f"<= {UHD_TARGET}x decode"),
+        row("ingest 4K30 B-frames: x real time", duration / best["wall"], "x"),
+        row("ingest 4K30 B-frames: peak RSS", peak, "MB", target=f"<= {UHD_RSS_MB} MB"),
+        row("ingest 4K30 B-frames: MCAP / source size", best["mcap_bytes"] / source.stat().st_size,
+            "ratio"),
+    ]
 
 
 def run() -> list[dict]:
@@ -72,10 +138,11 @@ def run() -> list[dict]:
          "unit": "mcap/source", "target": "<= 1.05"},
         {"name": "ingest.source_mbit_s", "value": plain.stat().st_size * 8 / duration / 1e6,
          "unit": "Mbit/s"},
+        *uhd_rows(),
     ]
 
 
 if __name__ == "__main__":
-    for row in run():
-        extra = (f"  ({row['ratio']:.2f}x {row['baseline']})" if "baseline" in row else "")
-        print(f"{row['name']:34s} {row['value']:12.3f} {row['unit']}{extra}")
+    for r in run():
+        extra = (f"  ({r['ratio']:.2f}x {r['baseline']})" if r.get("ratio") is not None else "")
+        print(f"{r['name']:34s} {r['value']:12.3f} {r['unit']}{extra}")

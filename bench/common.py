@@ -28,13 +28,14 @@ def row(name: str, value: float, unit: str, baseline: str | None = None,
             "target": target}
 
 
-def textured_clip(path: Path, seconds: int, *, bframes: int = 0, crf: int | None = 23,
+def textured_clip(path: Path, seconds: float, *, bframes: int = 0, crf: int | None = 23,
                   bit_rate: int | None = None, cell: int = 4, width: int = 1920, height: int = 1080,
-                  fps: int = 30) -> Path:
-    """A 1080p30 H.264 source with realistic detail and motion, rendered once and cached.
+                  fps: int = 30, preset: str = "veryfast") -> Path:
+    """An H.264 source (1080p30 unless told) with realistic detail and motion, rendered once
+    and cached.
 
     Scrolling smoothed noise (cells of `cell` px) plus a bright block moving across gives
-    a bitrate like a real overhead camera's; 1 s GOP.
+    a bitrate like a real overhead camera's; 1 s GOP; round(fps * seconds) frames.
     """
     if path.exists():
         return path
@@ -49,13 +50,13 @@ def textured_clip(path: Path, seconds: int, *, bframes: int = 0, crf: int | None
     with av.open(str(tmp), "w") as out:
         stream = out.add_stream("libx264", rate=fps)
         stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
-        options = {"preset": "veryfast", "bf": str(bframes), "g": str(fps)}
+        options = {"preset": preset, "bf": str(bframes), "g": str(fps)}
         if bit_rate:
             stream.bit_rate = bit_rate
         elif crf is not None:
             options["crf"] = str(crf)
         stream.options = options
-        for i in range(fps * seconds):
+        for i in range(round(fps * seconds)):
             dx, dy = (3 * i) % span_x, i % span_y
             frame = np.ascontiguousarray(texture[dy:dy + height, dx:dx + width])
             left = (11 * i) % (width - 200)

@@ -40,6 +40,7 @@ MODULES = [
     "bench.bench_detect",
     "bench.bench_review",
     "bench.bench_study",
+    "bench.bench_run",
     "bench.bench_cli",
     "bench.bench_query",
 ]

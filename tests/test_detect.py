@@ -60,7 +60,8 @@ def test_config_from_study_toml(tmp_path: Path) -> None:
                "roi_scale": 2.0, "roi_margin_px": 20.0, "max_motion_px": 90.0, "mosaic_width": 800,
                "reuse_max_diff": 0.0, "min_decision_margin": 40.0, "max_hamming": 0,
                "max_speed_cm_s": 150.0, "max_teleport_frames": 5, "inlier_px": 2.5, "bump_px": 9.0,
-               "bump_min_frames": 20, "bump_min_tags": 3, "chunk_s": 4.5}
+               "bump_min_frames": 20, "bump_min_tags": 3, "chunk_s": 4.5,
+               "scale_with_resolution": False}
     defaults = DetectorConfig()
     assert set(changed) | {"threads"} == set(defaults.as_dict())
     assert all(getattr(defaults, key) != value for key, value in changed.items())

@@ -21,7 +21,15 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.detect.search import CX, FLOAT_COLS, SearchStats, TagSearch, make_detector
+from pipeline.detect.search import (
+    ALIGN,
+    CX,
+    FLOAT_COLS,
+    SearchStats,
+    TagSearch,
+    make_detector,
+    resolution_scale,
+)
 from pipeline.detect.video import ChunkFrames, DecodeDamage, keyframe_index, video_frame_count
 from pipeline.io.layout import VIDEO_TOPIC
 from pipeline.model.detector import DetectorConfig
@@ -122,18 +130,35 @@ def known_tags(study: Study, task: str) -> tuple[set[int], set[int]]:
 _DETECTORS: dict[tuple[int, int, str, tuple[float, float, bool, float, int]], Any] = {}
 
 
-def _detector(c: DetectorConfig, role: str) -> Any:
-    """This thread's detector for `role` (making one costs little beside a chunk's search).
+def _detector(c: DetectorConfig, role: str, scale: int = 1) -> Any:
+    """This thread's detector for `role` (making one costs little beside a chunk's search),
+    its quad search decimating `scale` times more than `c.quad_decimate`.
 
     The detector keeps no state between images but is not thread-safe: keyed by thread (a
     Dask worker may run chunks in several threads) and process (a forked worker makes its
     own, and leaves the copies of its parent's alone)."""
-    params = (c.quad_decimate, c.quad_sigma, c.refine_edges, c.decode_sharpening, c.threads)
+    decimate = c.quad_decimate * scale
+    params = (decimate, c.quad_sigma, c.refine_edges, c.decode_sharpening, c.threads)
     key = (os.getpid(), threading.get_ident(), role, params)
     if key not in _DETECTORS:
-        _DETECTORS[key] = make_detector(c.quad_decimate, c.quad_sigma, c.refine_edges,
+        _DETECTORS[key] = make_detector(decimate, c.quad_sigma, c.refine_edges,
                                         sharpening=c.decode_sharpening, threads=c.threads)
     return _DETECTORS[key]
+
+
+def tag_search(c: DetectorConfig, wanted: frozenset[int], shape: tuple[int, int]) -> TagSearch:
+    """The search for frames of `shape` (H, W): at 2160 lines and more (`resolution_scale`),
+    unless `c.scale_with_resolution` is off, the quad search decimates 2x (3x ...) more and
+    the crops' grid is as much coarser, so a 4K frame costs about what a 1080p one does; the
+    tags' corners are still refined and decoded on the full-resolution image."""
+    scale = resolution_scale(shape) if c.scale_with_resolution else 1
+    return TagSearch(
+        full=_detector(c, "full", scale), roi=_detector(c, "roi", scale),
+        wanted=wanted, full_every=c.full_frame_every, roi_scale=c.roi_scale,
+        roi_margin_px=c.roi_margin_px, max_motion_px=c.max_motion_px,
+        mosaic_width=c.mosaic_width, min_full_gap=c.min_full_gap, lost_full_every=c.lost_full_every,
+        reuse_max_diff=c.reuse_max_diff,
+        reuse_max_hamming=c.max_hamming, reuse_min_margin=c.min_decision_margin, align=ALIGN * scale)
 
 
 def detect_chunk(mcap_path: str | Path, spec: ChunkSpec, study: Study, *, task: str,
@@ -146,17 +171,14 @@ def detect_chunk(mcap_path: str | Path, spec: ChunkSpec, study: Study, *, task: 
     """
     c = config or study.detector
     corners, task_tags = known_tags(study, task)
-    search = TagSearch(
-        full=_detector(c, "full"), roi=_detector(c, "roi"),
-        wanted=frozenset(corners | task_tags), full_every=c.full_frame_every, roi_scale=c.roi_scale,
-        roi_margin_px=c.roi_margin_px, max_motion_px=c.max_motion_px,
-        mosaic_width=c.mosaic_width, min_full_gap=c.min_full_gap, lost_full_every=c.lost_full_every,
-        reuse_max_diff=c.reuse_max_diff,
-        reuse_max_hamming=c.max_hamming, reuse_min_margin=c.min_decision_margin)
+    wanted = frozenset(corners | task_tags)
+    search: TagSearch | None = None  # made for the first frame's size
     video = ChunkFrames(Path(mcap_path), spec.start_frame, spec.stop_frame, spec.start_ns, spec.stop_ns)
     counts, ids, hamming, values = [], [], [], []
     since = 0
     for index, _t_ns, gray in video:
+        if search is None:
+            search = tag_search(c, wanted, gray.shape)
         found = search.detect(gray, index)
         counts.append((index, len(found.ids)))
         ids.append(found.ids)
@@ -176,5 +198,6 @@ def detect_chunk(mcap_path: str | Path, spec: ChunkSpec, study: Study, *, task: 
     order = np.lexsort((values_[:, CX], ids_, frames))
     return ChunkResult(spec, np.asarray(video.times_ns, dtype=np.int64), frames[order],
                        ids_[order].astype(np.int64), hamming_[order].astype(np.int64),
-                       np.ascontiguousarray(values_[order], dtype=np.float64), search.stats,
+                       np.ascontiguousarray(values_[order], dtype=np.float64),
+                       search.stats if search is not None else SearchStats(),
                        video.damage)

@@ -3,8 +3,9 @@
 Between full-frame passes only the neighbourhood of each tracked tag is searched:
 the crops are packed into one small mosaic image and the detector runs once on it
 (one call instead of one per tag). Crop and tile origins are aligned to
-`ALIGN` px, so the detector's decimation and threshold-block grids fall on the same
-image pixels as in a full-frame pass and a resting tag decodes to the same corners.
+`ALIGN` px (times the resolution scale, `resolution_scale`), so the detector's
+decimation and threshold-block grids fall on the same image pixels as in a full-frame
+pass and a resting tag decodes to the same corners.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 import pupil_apriltags
 
 ALIGN = 8           # px; a multiple of the decimation (2) times the threshold block (4)
+SCALE_LINES = 1080  # the detector's settings are for frames of up to this many lines (or columns)
 TILE_GAP = 16       # px of flat grey between mosaic tiles
 LOST_WIDEN_PX = 6.0  # px per frame a lost tag's crop grows (for a while)
 EDGE_PX = 3.0       # a detection touching its tile edge may be a cut-off tag: dropped
@@ -100,6 +102,14 @@ def make_detector(decimate: float, sigma: float, refine: bool, *, sharpening: fl
                         refine_edges=int(refine), decode_sharpening=sharpening)
 
 
+def resolution_scale(shape: tuple[int, int]) -> int:
+    """How many times larger than 1080p the frame (H, W) is, rounded down, at least 1.
+
+    Tags are that many times more pixels across: the quad search can decimate that many times
+    more and still decode them (issue 19: a 4K frame searched like a 1080p one)."""
+    return max(1, min(shape) // SCALE_LINES)
+
+
 def _as_rows(detections: Iterable, offset: tuple[float, float] = (0.0, 0.0)) -> FrameDetections:
     dets = list(detections)
     ids = np.array([d.tag_id for d in dets], dtype=np.int64)
@@ -114,10 +124,11 @@ def _as_rows(detections: Iterable, offset: tuple[float, float] = (0.0, 0.0)) -> 
     return FrameDetections(ids, hamming, values)
 
 
-def pack_tiles(sizes: list[tuple[int, int]], width: int) -> tuple[list[tuple[int, int]], int, int]:
+def pack_tiles(sizes: list[tuple[int, int]], width: int,
+               align: int = ALIGN) -> tuple[list[tuple[int, int]], int, int]:
     """Shelf packing of (w, h) tiles into rows of `width`; (origins, mosaic w, mosaic h).
 
-    Origins are multiples of ALIGN. Deterministic: tiles keep their order.
+    Origins are multiples of `align`. Deterministic: tiles keep their order.
     """
     width = max([width, *(w + TILE_GAP for w, _ in sizes)])
     origins = []
@@ -125,19 +136,19 @@ def pack_tiles(sizes: list[tuple[int, int]], width: int) -> tuple[list[tuple[int
     row = 0
     for w, h in sizes:
         if x + w + TILE_GAP > width:
-            x, y, row = TILE_GAP, _align_up(y + row + TILE_GAP), 0
+            x, y, row = TILE_GAP, _align_up(y + row + TILE_GAP, align), 0
         origins.append((x, y))
-        x = _align_up(x + w + TILE_GAP)
+        x = _align_up(x + w + TILE_GAP, align)
         row = max(row, h)
-    return origins, _align_up(width), _align_up(y + row + TILE_GAP)
+    return origins, _align_up(width, align), _align_up(y + row + TILE_GAP, align)
 
 
-def _align_up(v: float) -> int:
-    return int(-(-int(np.ceil(v)) // ALIGN) * ALIGN)
+def _align_up(v: float, align: int = ALIGN) -> int:
+    return int(-(-int(np.ceil(v)) // align) * align)
 
 
-def _align_down(v: float) -> int:
-    return int(v) // ALIGN * ALIGN
+def _align_down(v: float, align: int = ALIGN) -> int:
+    return int(v) // align * align
 
 
 @dataclass
@@ -157,6 +168,7 @@ class TagSearch:
     reuse_max_diff: float = 6.0   # grey levels; <= 0 disables reusing unchanged crops
     reuse_max_hamming: int = 1    # only a plausible detection is worth repeating
     reuse_min_margin: float = 0.0
+    align: int = ALIGN            # px grid of crops and tiles: ALIGN x the detectors' resolution scale
     tracks: dict[int, Track] = field(default_factory=dict)
     stats: SearchStats = field(default_factory=SearchStats)
     _since_full: int = 10**9
@@ -202,18 +214,19 @@ class TagSearch:
             widen = min(LOST_WIDEN_PX * (gap - 1), self.max_motion_px) if track.lost and recent else 0.0
             half = (0.5 * self.roi_scale * track.side + self.roi_margin_px + 0.5 * np.hypot(*motion)
                     + widen)
-            x0, y0 = _align_down(max(center[0] - half, 0)), _align_down(max(center[1] - half, 0))
+            x0, y0 = (_align_down(max(center[0] - half, 0), self.align),
+                      _align_down(max(center[1] - half, 0), self.align))
             x1, y1 = min(int(center[0] + half) + 1, width), min(int(center[1] + half) + 1, height)
             if x1 - x0 > 8 and y1 - y0 > 8:
                 boxes.append((x0, y0, x1, y1))
             if track.alt is not None and frame <= track.alt_until:
                 boxes.append(_box(track.alt, 0.5 * self.roi_scale * track.side + self.roi_margin_px,
-                                  width, height))
+                                  width, height, self.align))
         self.stats.reused += len(reused)
         if not boxes:
             return _from_rows(reused)
         origins, mw, mh = pack_tiles([(x1 - x0, y1 - y0) for x0, y0, x1, y1 in boxes],
-                                     self.mosaic_width)
+                                     self.mosaic_width, self.align)
         mosaic = np.full((mh, mw), 128, dtype=np.uint8)
         for (x0, y0, x1, y1), (ox, oy) in zip(boxes, origins, strict=True):
             mosaic[oy:oy + y1 - y0, ox:ox + x1 - x0] = gray[y0:y1, x0:x1]
@@ -282,8 +295,9 @@ class TagSearch:
             # again there); one that reappears elsewhere is found by the next full pass
 
 
-def _box(center: np.ndarray, half: float, width: int, height: int) -> tuple[int, int, int, int]:
-    x0, y0 = _align_down(max(center[0] - half, 0)), _align_down(max(center[1] - half, 0))
+def _box(center: np.ndarray, half: float, width: int, height: int,
+         align: int = ALIGN) -> tuple[int, int, int, int]:
+    x0, y0 = _align_down(max(center[0] - half, 0), align), _align_down(max(center[1] - half, 0), align)
     return x0, y0, min(int(center[0] + half) + 1, width), min(int(center[1] + half) + 1, height)
 
 

@@ -11,6 +11,7 @@ import datetime as dt
 import hashlib
 import json
 import math
+import os
 import re
 import statistics
 from collections import deque
@@ -45,6 +46,8 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 REMUX_CODECS = {"h264": "h264", "hevc": "h265"}
 TRANSCODE_CODECS = {"mjpeg"}
 PROGRESS_EVERY = 10
+TRANSCODE_PRESET, TRANSCODE_CRF = "ultrafast", "23"
+TRANSCODE_THREADS = max(1, min(len(os.sched_getaffinity(0)), 8))
 MIN_CHUNK_BYTES = 32 * 1024
 MAX_CHUNK_BYTES = 8 * 1024 * 1024
 NS = 1_000_000_000
@@ -505,7 +508,11 @@ def _encode_h264(frames: Iterator[tuple[int, av.VideoFrame]], plan: _Plan,
     encoder.time_base = 1 / rate
     encoder.framerate = rate
     keyint = max(1, round(rate))
-    encoder.options = {"preset": "veryfast", "crf": "20", "bf": "0", "g": str(keyint),
+    # ultrafast at CRF 23 (the simulator's own settings): veryfast took 3.5x the CPU of decoding
+    # a 4K source and, with its lookahead and 3 frame threads, 600 MB; this is ~1.4x, ~350 MB
+    # (docs/ingest.md#transcoding). Frame threads, one per core: x264 runs beside the decoder's.
+    encoder.thread_type, encoder.thread_count = "FRAME", TRANSCODE_THREADS
+    encoder.options = {"preset": TRANSCODE_PRESET, "crf": TRANSCODE_CRF, "bf": "0", "g": str(keyint),
                        "x264-params": f"repeat-headers=1:keyint={keyint}:bframes=0"}
     params = ParamSets("h264", None)
     pending: deque[int] = deque()

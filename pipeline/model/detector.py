@@ -14,6 +14,7 @@ class DetectorConfig:
     """`[detector]` of study.toml; every key optional."""
 
     quad_decimate: float = 2.0        # 4 cm tags are ~45 px at 1080p: decimation 2 still decodes
+    scale_with_resolution: bool = True  # 2160 lines and more: decimate (and align crops) 2x more
     quad_sigma: float = 0.0
     refine_edges: bool = True
     decode_sharpening: float = 0.25
