@@ -16,12 +16,14 @@ from pipeline.accuracy import (
     published_sequences,
 )
 
-# Rendering dominates (about 50 s per participant at 25 fps), so the suite samples: the default
-# profile on P04's canonical recording (36 s of video), the hard profile on both of P05's
-# recordings (140 s), which also carry the transfer check, and the real profile's idle hand and
-# lens on P04's canonical recording at a lower resolution; `make accuracy` runs all 19, both
-# tasks, all three profiles.
+# Rendering dominates, so the suite samples: the default profile on P04's canonical recording
+# (36 s of video, 1280x720 at 25 fps), the hard profile on both of P05's recordings (140 s, at
+# 960x540: its tags are smaller there, and it costs 40 % less than 1280x720 with both sequences
+# still exact), which also carry the transfer check, and the real profile's idle hand and lens on
+# P04's canonical recording at a lower resolution; `make accuracy` runs all 19, both tasks, all
+# three profiles, at 1280x720 and 30 fps.
 SAMPLE = {("default", "P04"): ("canonical",), ("hard", "P05"): ("canonical", "actual")}
+SAMPLE_RENDER = {"default": {"width": 1280, "height": 720}, "hard": {"width": 960, "height": 540}}
 # The real profile's sample: the idle hand and the lens (with [camera] in the manifest, as a lab
 # would give it), 960x540 at 15 fps (at 640x360 detect's decimation loses the corner tags).
 REAL_SAMPLE = ("P04", "canonical")
@@ -52,7 +54,7 @@ def evaluated(study, study_data, tmp_path_factory):
     for (profile, participant), tasks in SAMPLE.items():
         results[(profile, participant)] = evaluate_participant(
             study, study_data, participant, work=work, profile=profile, fps=25.0,
-            sequences={task: sequences[participant][task] for task in tasks})
+            sequences={task: sequences[participant][task] for task in tasks}, **SAMPLE_RENDER[profile])
     return sequences, results
 
 
