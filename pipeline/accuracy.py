@@ -24,7 +24,6 @@ import tomli_w
 
 from pipeline.io import doc_blocks
 from pipeline.io.atomic import write_text_atomic
-from pipeline.io.layout import ACTIONS
 from pipeline.model.errors import InputError, OutputError
 from pipeline.model.session import MANIFEST, Intrinsics, Simulated
 from pipeline.model.study import Study
@@ -72,7 +71,7 @@ def evaluate_participant(study: Study, data_dir: Path, participant: str,
                          effects: tuple[str, ...] | None = None
                          ) -> tuple[list[RecordingScore], Path]:
     """Render, ingest, detect, segment one participant; score; return the session folder."""
-    from pipeline.jobs import detect_session, ingest_session, output_path, segment_session
+    from pipeline.jobs import catalog, detect_session, ingest_session, segment_session
     from pipeline.model.session import load_session
     from pipeline.simulate import render_session, simulate_participant
 
@@ -92,7 +91,7 @@ def evaluate_participant(study: Study, data_dir: Path, participant: str,
     detect_session(study, session, out)
     segment_session(study, session, out)
     truth = pd.read_csv(folder / "truth.csv")
-    scores = [score_recording(pd.read_parquet(output_path(out, session, task, kind=ACTIONS)),
+    scores = [score_recording(pd.read_parquet(catalog.path("actions", out, session, task)),
                               truth[truth.task == task], participant, task=task, profile=profile)
               for task in sequences]
     return scores, folder

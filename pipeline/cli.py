@@ -39,21 +39,21 @@ from pipeline.cli_output import (
     study_progress,
 )
 from pipeline.cli_parser import build_parser
-from pipeline.io.layout import FIGURES_DIR, SIMULATED_SESSIONS_DIR, STUDY_REVIEW_FILE
+from pipeline.io.layout import SIMULATED_SESSIONS_DIR
 from pipeline.io.processes import Interrupted, interrupts_kept, terminations_interrupt
 from pipeline.model.errors import InputError, OutputError
 
 if TYPE_CHECKING:
     from rich.progress import Progress
 
-    from pipeline.jobs import ProgressFactory, RecordingOutcome, RunOptions
+    from pipeline.jobs import Options, Outcome, ProgressFactory
     from pipeline.model.session import Session
     from pipeline.model.study import Study
     from pipeline.review import ServedViewer
 
-# The options of `RunOptions` and of the transfer a command may take; one it does not take keeps
+# The options of `Options` and of the transfer a command may take; one it does not take keeps
 # the default declared there.
-RUN_FIELDS = ("force", "salvage", "workers")
+RUN_FIELDS = ("force", "salvage", "workers", "scheduler", "figures")
 TRANSFER_FIELDS = ("trials", "seed")
 
 
@@ -61,14 +61,14 @@ def _given(args: argparse.Namespace, names: Sequence[str]) -> dict[str, object]:
     return {name: getattr(args, name) for name in names if hasattr(args, name)}
 
 
-def _options(args: argparse.Namespace, study: Study) -> RunOptions:
-    from pipeline.jobs import RunOptions, session_transfer_config, study_transfer_config
+def _options(args: argparse.Namespace, study: Study) -> Options:
+    from pipeline.jobs import Options, session_transfer_config, study_transfer_config
 
     transfer = _given(args, TRANSFER_FIELDS)
-    return RunOptions(out=args.out, **_given(args, RUN_FIELDS),  # type: ignore[arg-type]
-                      transfer=session_transfer_config(study, **transfer),  # type: ignore[arg-type]
-                      study_transfer=study_transfer_config(
-                          study, **transfer, **_given(args, ("adaptive",))))  # type: ignore[arg-type]
+    return Options(out=args.out, **_given(args, RUN_FIELDS),  # type: ignore[arg-type]
+                   transfer=session_transfer_config(study, **transfer),  # type: ignore[arg-type]
+                   study_transfer=study_transfer_config(
+                       study, **transfer, **_given(args, ("adaptive",))))  # type: ignore[arg-type]
 
 
 def _rendering(session: Session) -> None:
@@ -87,7 +87,7 @@ def _session(args: argparse.Namespace, progress: Progress) -> tuple[Study, Sessi
     return study, session
 
 
-StageRun = Callable[["Study", "Session", "RunOptions", "ProgressFactory"], "list[RecordingOutcome]"]
+StageRun = Callable[["Study", "Session", "Options", "ProgressFactory"], "list[Outcome]"]
 
 
 def _stage_command(run: StageRun) -> Callable[[argparse.Namespace], int]:
@@ -101,19 +101,19 @@ def _stage_command(run: StageRun) -> Callable[[argparse.Namespace], int]:
     return command
 
 
-def _ingest(study: Study, session: Session, o: RunOptions, bars: ProgressFactory) -> list[RecordingOutcome]:
+def _ingest(study: Study, session: Session, o: Options, bars: ProgressFactory) -> list[Outcome]:
     from pipeline.jobs import ingest_session
 
     return ingest_session(session, o.out, salvage=o.salvage, force=o.force, progress=bars)
 
 
-def _detect(study: Study, session: Session, o: RunOptions, bars: ProgressFactory) -> list[RecordingOutcome]:
+def _detect(study: Study, session: Session, o: Options, bars: ProgressFactory) -> list[Outcome]:
     from pipeline.jobs import detect_session
 
-    return detect_session(study, session, o.out, force=o.force, workers=o.workers, progress=bars)
+    return detect_session(study, session, o.out, force=o.force, workers=o.workers or 2, progress=bars)
 
 
-def _segment(study: Study, session: Session, o: RunOptions, bars: ProgressFactory) -> list[RecordingOutcome]:
+def _segment(study: Study, session: Session, o: Options, bars: ProgressFactory) -> list[Outcome]:
     from pipeline.jobs import segment_session
 
     return segment_session(study, session, o.out, force=o.force)
@@ -137,14 +137,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_study_run(args: argparse.Namespace) -> int:
     from pipeline.io import hints
-    from pipeline.jobs import StudyOptions, run_study, study_toml_args
+    from pipeline.jobs import FIGURES_DIR, STUDY_REVIEW_FILE, run_study, study_toml_args
     from pipeline.model.study import load_study
 
     study = load_study(args.study)
     options = _options(args, study)
-    options = StudyOptions(out=args.out, force=args.force, salvage=args.salvage, workers=args.workers,
-                           scheduler=args.scheduler, transfer=options.transfer,
-                           study_transfer=options.study_transfer, figures=args.figures)
     with study_progress() as progress:
         display = StudyDisplay(progress)
         result = run_study(study, args.sessions, options, on_cluster=display.cluster,
@@ -174,7 +171,7 @@ def cmd_study_status(args: argparse.Namespace) -> int:
 
 def cmd_study_reproduce(args: argparse.Namespace) -> int:
     from pipeline.io import hints
-    from pipeline.jobs import compare_to_truth, read_truth, reproduce, study_transfer_config
+    from pipeline.jobs import FIGURES_DIR, compare_to_truth, read_truth, reproduce, study_transfer_config
     from pipeline.model.study import load_study
 
     study = load_study(args.study)

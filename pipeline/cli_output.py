@@ -31,12 +31,11 @@ if TYPE_CHECKING:
 
     from pipeline.jobs import (
         ClusterInfo,
+        Outcome,
         ProgressFactory,
-        RecordingOutcome,
         SessionRun,
         StatusReport,
         StudyProgress,
-        TaskRecord,
         TruthComparison,
     )
     from pipeline.model.session import Session
@@ -193,7 +192,7 @@ def render_bars() -> Iterator[ProgressFactory]:
         yield progress_bars(progress)
 
 
-def print_outcomes(session: Session, outcomes: list[RecordingOutcome]) -> None:
+def print_outcomes(session: Session, outcomes: list[Outcome]) -> None:
     from pipeline.segment import format_quality
 
     for outcome in outcomes:
@@ -202,7 +201,8 @@ def print_outcomes(session: Session, outcomes: list[RecordingOutcome]) -> None:
         where = f" {outcome.output}" if outcome.output else ""
         # soft_wrap: one line per recording however narrow the terminal (or a pipe) is
         console.print(styled(style, mark, f" {outcome.stage} {session.participant} {outcome.task}: "
-                             f"{outcome.status}{where}" + (f" ({outcome.detail})" if outcome.detail else "")),
+                             f"{outcome.status}{where}"
+                             + (f" ({outcome.message})" if outcome.message else "")),
                       soft_wrap=True)
         if outcome.report is not None:
             console.print(format_quality(outcome.report), soft_wrap=True)
@@ -286,7 +286,7 @@ class StudyDisplay:
             f"{kind} {info.scheduler}: {info.workers} worker(s), {info.threads} thread(s){memory}, "
             f"dashboard {info.dashboard or 'off'}")
 
-    def update(self, state: StudyProgress, record: TaskRecord | None) -> None:
+    def update(self, state: StudyProgress, record: Outcome | None) -> None:
         from pipeline.jobs import RECORDING_STAGES, STAGES
 
         if not self.bars:

@@ -71,8 +71,7 @@ def test_default_profile_is_exact(evaluated):
 @pytest.fixture(scope="module")
 def real(study, study_data, tmp_path_factory):
     """The real-profile sample: its score, and its actions table."""
-    from pipeline.io.layout import ACTIONS
-    from pipeline.jobs import output_path
+    from pipeline.jobs import catalog
     from pipeline.model.session import load_session
 
     participant, task = REAL_SAMPLE
@@ -82,7 +81,7 @@ def real(study, study_data, tmp_path_factory):
                                             sequences={task: sequence}, **REAL_RENDER)
     session = load_session(folder / "session.toml", study)
     assert session.camera is not None  # detect is told the lens
-    actions = pd.read_parquet(output_path(folder / "out", session, task, kind=ACTIONS))
+    actions = pd.read_parquet(catalog.path("actions", folder / "out", session, task))
     return score, actions.sort_values("step")
 
 
@@ -120,8 +119,8 @@ def test_hard_profile_errors_are_flagged(evaluated):
 def test_transfer_from_video_equals_transfer_from_published_sequences(study, study_data, evaluated):
     """The published sequences of the participant rendered with both tasks, transferred in
     memory, against the whole pipeline run on its rendered videos."""
+    from pipeline.jobs import Context, Key, Options, make
     from pipeline.jobs.reproduce import load_published_study, locate_inputs
-    from pipeline.jobs.session import transfer_session
     from pipeline.model.session import load_session
     from pipeline.transfer.stage import TransferConfig, tabulate, transfer_participant
 
@@ -136,7 +135,8 @@ def test_transfer_from_video_equals_transfer_from_published_sequences(study, stu
         # cannot reach it (it reads only the order of the steps).
         assert all(score.exact for score in scores), [score.wrong_steps for score in scores]
         session = load_session(folder / "session.toml", study)
-        tables = transfer_session(study, session, folder / "out", config=config)
+        tables = make("transfer", Key(session), Context(study, Options(out=folder / "out", force=True,
+                                                                        transfer=config))).tables
         published = tabulate([transfer_participant(study, joined.participant(study, participant), config)],
                              config)
         predictions, weights = published.predictions, published.weights

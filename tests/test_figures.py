@@ -266,7 +266,7 @@ def test_study_reproduce_writes_the_figures(synthetic):
 
 
 def test_study_run_outputs_have_figures(study, synthetic, tmp_path):
-    from pipeline.jobs.session import write_study_outputs
+    from pipeline.jobs.study_tables import write_study_outputs
 
     result, tables = synthetic
     out = tmp_path / "out"

@@ -20,7 +20,7 @@ import tomli_w
 from pipeline.cli import main
 from pipeline.io.mcap_rewrite import json_channel, rewrite_mcap
 from pipeline.io.mcap_video import iter_video_messages, read_recording_metadata
-from pipeline.jobs import session as jobs_session
+from pipeline.jobs import stages as jobs_stages
 from pipeline.join.demonstrations import read_published_demonstrations, read_session_demonstration
 from pipeline.join.questionnaire import read_questionnaire
 from pipeline.model.errors import InputError
@@ -399,21 +399,21 @@ def test_up_to_date_checks_redo_unreadable_outputs_but_keep_bugs(recording, monk
             pd.DataFrame({"a": [1]}).to_parquet(table)  # readable, but without provenance
         else:
             table.write_bytes(content)
-        assert not jobs_session._is_current(table, {}, {})
+        assert not jobs_stages.is_current(table, {"inputs": {}, "parameters": {}})
     broken = recording.with_suffix(".broken")
     broken.write_bytes(b"\x89MCAP0\r\n" + b"\0" * 40)
     record = {"inputs": {}, "parameters": {}}
-    assert not jobs_session.ingest_is_current(broken, record, False)
+    assert not jobs_stages.ingest_is_current(broken, record, False)
 
     def bug(*args, **kwargs):
         raise GeneratorBug("a bug in the reader")
 
-    monkeypatch.setattr(jobs_session, "read_provenance", bug)
+    monkeypatch.setattr(jobs_stages, "read_provenance", bug)
     with pytest.raises(GeneratorBug):
-        jobs_session._is_current(table, {}, {})
-    monkeypatch.setattr(jobs_session, "mcap_provenance", bug)
+        jobs_stages.is_current(table, {"inputs": {}, "parameters": {}})
+    monkeypatch.setattr(jobs_stages, "mcap_provenance", bug)
     with pytest.raises(GeneratorBug):
-        jobs_session.ingest_is_current(recording, record, False)
+        jobs_stages.ingest_is_current(recording, record, False)
 
 
 @pytest.mark.parametrize("damage", ["half", "empty", "text"])

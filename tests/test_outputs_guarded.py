@@ -30,15 +30,9 @@ from pipeline import __version__
 from pipeline.cli import main
 from pipeline.io import atomic
 from pipeline.io.atomic import atomic_path, staged_directory, write_text_atomic
-from pipeline.io.layout import (
-    ANNOTATIONS_TOPIC,
-    DETECTIONS_TOPIC,
-    FIGURES_DIR,
-    OUTPUT_MARKER,
-    STUDY_STATUS,
-    STUDY_TABLES,
-)
+from pipeline.io.layout import ANNOTATIONS_TOPIC, DETECTIONS_TOPIC, OUTPUT_MARKER
 from pipeline.io.tables import write_table
+from pipeline.jobs.catalog import FIGURES_DIR, STUDY_STATUS, STUDY_TABLES
 from pipeline.simulate.study import simulate_study
 from tests.builders import annotated_sessions
 from tests.video_fixtures import write_video
@@ -514,9 +508,8 @@ def test_a_failed_detect_quality_write_leaves_detect_to_be_redone(study, tmp_pat
     (The detector and its MCAP writer are stand-ins: this is about the order of the commits.)"""
     from types import SimpleNamespace
 
-    import pipeline.detect
     from pipeline.jobs import detect_session, ingest_session
-    from pipeline.jobs import session as jobs_session
+    from pipeline.jobs import stages as jobs_stages
     from pipeline.model.session import load_session
     from tests.builders import canonical_script
 
@@ -527,20 +520,20 @@ def test_a_failed_detect_quality_write_leaves_detect_to_be_redone(study, tmp_pat
     quality = {"frames": 10, "rejected": {}, "accepted": int(detections.accepted.sum()),
                "detections": len(detections)}
     result = SimpleNamespace(detections=detections, homographies=[], close=lambda: None, quality=quality)
-    monkeypatch.setattr(pipeline.detect, "detect_recording", lambda *args, **kwargs: result)
-    monkeypatch.setattr(pipeline.detect, "write_detections", lambda mcap, result, target, provenance:
+    monkeypatch.setattr(jobs_stages, "detect_recording", lambda *args, **kwargs: result)
+    monkeypatch.setattr(jobs_stages, "write_detections", lambda mcap, result, target, provenance:
                         write_table(result.detections, "detections", target, provenance=provenance))
     # the stand-in writes no MCAP channels: the up-to-date check's channel test is stood in too
-    monkeypatch.setattr(jobs_session, "mcap_topics", lambda mcap: {DETECTIONS_TOPIC, ANNOTATIONS_TOPIC})
-    real = jobs_session.write_text_atomic
+    monkeypatch.setattr(jobs_stages, "mcap_topics", lambda mcap: {DETECTIONS_TOPIC, ANNOTATIONS_TOPIC})
+    real = jobs_stages.write_text_atomic
 
     def disk_full(*args):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(jobs_session, "write_text_atomic", disk_full)
+    monkeypatch.setattr(jobs_stages, "write_text_atomic", disk_full)
     with pytest.raises(OSError):
         detect_session(study, session, out)
-    monkeypatch.setattr(jobs_session, "write_text_atomic", real)
+    monkeypatch.setattr(jobs_stages, "write_text_atomic", real)
     (outcome,) = detect_session(study, session, out)
     assert outcome.status == "written" and (out / "P01" / "canonical.detect.json").is_file()
     (again,) = detect_session(study, session, out)

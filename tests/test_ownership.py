@@ -18,9 +18,10 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.io.atomic import write_text_atomic
-from pipeline.io.layout import OUTPUT_MARKER, STUDY_DIR, TRUTH_WEIGHTS_FILE
+from pipeline.io.layout import OUTPUT_MARKER, TRUTH_WEIGHTS_FILE
 from pipeline.io.outputs import read_marker, recorded_write, staged_directory, survey
 from pipeline.io.provenance import sha256_file
+from pipeline.jobs.catalog import STUDY_DIR
 from pipeline.model.names import RESERVED_PARTICIPANTS
 from pipeline.simulate.study import simulate_study
 from tests.builders import annotated_sessions
@@ -220,12 +221,13 @@ def test_a_study_runs_status_alone_is_recorded(tmp_path):
     """When the study task made no OUT/study (it failed), the status written there still comes
     with a record, so the next `study run` may replace it."""
     from pipeline.io.outputs import check_replaceable
-    from pipeline.jobs.study import ClusterInfo, StudyOptions, write_status
+    from pipeline.jobs import ClusterInfo, Options
+    from pipeline.jobs.status import write_status
 
     out = tmp_path / "out"
     cluster = ClusterInfo("inproc://", 1, 1, 0, True, None)
     for _ in range(2):
-        report = write_status(out, [], [], options=StudyOptions(out=out), cluster=cluster)
+        report = write_status(out, [], [], options=Options(out=out), cluster=cluster)
         record = read_marker(out / STUDY_DIR)
         assert record["command"] == "study run"
         assert record["files"] == {"status.parquet": sha256_file(report.path)}

@@ -281,7 +281,7 @@ def test_study_run_outputs_in_paper_style_are_kept_when_unchanged(synthetic_resu
     """`study run --figures paper`'s study folder (written through write_study_outputs, as
     tests/test_figures.py does): the paper files, and a second write draws nothing."""
     from pipeline.jobs.reproduce import write_tables
-    from pipeline.jobs.session import write_study_outputs
+    from pipeline.jobs.study_tables import write_study_outputs
     from pipeline.transfer.stage import TransferConfig
 
     tables = synthetic_results.tables()

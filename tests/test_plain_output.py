@@ -10,7 +10,7 @@ import pytest
 from rich.table import Table
 
 from pipeline import cli_output as cli
-from pipeline.jobs import RecordingOutcome, SessionRun
+from pipeline.jobs import Outcome, SessionRun
 
 MARKUP = "[adaptive] [red]x[/] [/]"
 LONG = "a-very-long-word-that-a-terminal-would-wrap " * 4
@@ -73,8 +73,7 @@ def test_results_keep_markup_like_text_and_whole_rows(capsys: pytest.CaptureFixt
 
 def test_messages_print_user_and_table_text_as_it_is(capsys: pytest.CaptureFixture[str]) -> None:
     session = SimpleNamespace(participant="P01")
-    outcome = RecordingOutcome(stage="ingest", task="canonical", output=None, status="failed",
-                               detail=f"{MARKUP} {LONG}")
+    outcome = Outcome(None, "P01", "canonical", "ingest", "failed", detail=f"{MARKUP} {LONG}")
     cli.print_outcomes(session, [outcome])  # type: ignore[arg-type]
     assert capsys.readouterr().out == f"✗ ingest P01 canonical: failed ({MARKUP} {LONG})\n"
 
@@ -87,9 +86,9 @@ def test_messages_print_user_and_table_text_as_it_is(capsys: pytest.CaptureFixtu
 
     progress = cli.study_progress()
     display = cli.StudyDisplay(progress)
-    from pipeline.jobs.study import StudyProgress, TaskRecord
+    from pipeline.jobs import StudyProgress
 
-    record = TaskRecord("P01", "P01 [red]canonical[/]", "canonical", "ingest", "failed",
+    record = Outcome("P01", "P01 [red]canonical[/]", "canonical", "ingest", "failed",
                         error=f"error: {MARKUP}")
     display.update(StudyProgress(total=1, stages={"ingest": [0, 1]}), record)
     assert capsys.readouterr().out == f"✗ ingest P01 [red]canonical[/] canonical: failed ({MARKUP})\n"

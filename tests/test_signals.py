@@ -323,7 +323,8 @@ def test_a_termination_outside_the_pools_stops_like_ctrl_c(ingested: dict[str, P
 def test_an_interrupted_study_run_sweeps_only_what_dead_processes_of_this_host_left(tmp_path: Path) -> None:
     """What `study run` removes after closing its cluster on a signal (sweep_interrupted)."""
     from pipeline.io.atomic import HOST
-    from pipeline.jobs.study import SessionPlan, sweep_interrupted
+    from pipeline.jobs.plan import SessionPlan
+    from pipeline.jobs.study import sweep_interrupted
     from pipeline.model.session import Session
 
     dead = subprocess.Popen([sys.executable, "-c", "pass"])

@@ -29,10 +29,10 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.detect import ChunkSpec, plan_chunks
-from pipeline.jobs import study as study_jobs
+from pipeline.jobs import cluster as cluster_jobs
+from pipeline.jobs.plan import SessionPlan, plan_tasks
 from pipeline.jobs.reproduce import write_tables
-from pipeline.jobs.session import collect_study_tables
-from pipeline.jobs.study import SessionPlan, plan_tasks
+from pipeline.jobs.study_tables import collect_study_tables
 from pipeline.model.session import Simulated, load_session
 from pipeline.simulate.study import simulate_study
 from pipeline.transfer import TransferConfig
@@ -237,7 +237,7 @@ def test_bad_arguments_give_one_line_and_exit_2(sessions, tmp_path, capsys, monk
     assert "no session folders" in capsys.readouterr().err
     assert _study_run(sessions, tmp_path / "o", "--workers", "0")[0] == 2
     assert "--workers: expected an integer 1-64, got '0'" in capsys.readouterr().err
-    monkeypatch.setattr(study_jobs, "CONNECT_TIMEOUT_S", 2)
+    monkeypatch.setattr(cluster_jobs, "CONNECT_TIMEOUT_S", 2)
     assert _study_run(sessions, tmp_path / "o", "--scheduler", "tcp://127.0.0.1:9")[0] == 2
     assert "--scheduler: cannot connect to tcp://127.0.0.1:9" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
@@ -359,7 +359,9 @@ def test_an_interrupted_run_picks_up_where_it_stopped(sessions, local_run, tmp_p
 
 def test_a_task_records_what_became_of_it(study, sessions, tmp_path):
     """`run_task` as a worker runs it, in this process: render, a failed upstream, a crash."""
-    from pipeline.jobs.study import StageOptions, TaskRecord, TaskSpec, run_task
+    from pipeline.jobs import Options, Outcome
+    from pipeline.jobs.plan import StudyTask
+    from pipeline.jobs.tasks import run_task
     from pipeline.simulate.session import manifest_text
 
     folder = tmp_path / "sim"
@@ -367,18 +369,18 @@ def test_a_task_records_what_became_of_it(study, sessions, tmp_path):
     (folder / "session.toml").write_text(manifest_text("P07", ("canonical", "actual"), Simulated(
         seed=1, user_id=7, width=320, height=240, fps=2.0)))
     session = load_session(folder, study, check_files=False)
-    options = StageOptions(tmp_path / "out", False, False, TransferConfig(trials=2))
-    render = run_task(TaskSpec("render/sim", "render", "sim", session), study, options)
+    options = Options(tmp_path / "out", transfer=TransferConfig(trials=2))
+    render = run_task(StudyTask("render/sim", "render", "sim", session), study, options)
     assert render.state == "done" and render.detail.startswith("rendered 3 missing file(s)")
     assert (folder / "actual.mp4").is_file() and not load_session(folder, study).missing_files()
     assert render.worker is None and render.duration_s > 0  # not on a Dask worker
-    failed = TaskRecord("sim", "P07", "actual", "ingest", "failed", "error: x")
-    spec = TaskSpec("detect/sim/actual", "detect", "sim", session, "actual", ("ingest/sim/actual",))
+    failed = Outcome("sim", "P07", "actual", "ingest", "failed", "error: x")
+    spec = StudyTask("detect/sim/actual", "detect", "sim", session, "actual", ("ingest/sim/actual",))
     blocked = run_task(spec, study, options, failed)
     assert (blocked.state, blocked.error, blocked.start) == ("not run", "ingest P07 actual failed", None)
-    segment = TaskSpec("segment/sim/actual", "segment", "sim", session, "actual", (spec.key,))
+    segment = StudyTask("segment/sim/actual", "segment", "sim", session, "actual", (spec.key,))
     assert run_task(segment, study, options, blocked).error == "ingest P07 actual failed"
-    crash = run_task(TaskSpec("review/sim", "review", "sim", None), study, options)
+    crash = run_task(StudyTask("review/sim", "review", "sim", None), study, options)
     assert crash.state == "failed" and crash.error == "AssertionError: "
     # a bug's traceback is kept for whoever debugs it (bad input's one line is enough)
     assert crash.detail.startswith("Traceback") and "in _session" in crash.detail
@@ -390,14 +392,14 @@ def test_the_progress_display_shows_tasks_and_stages():
     from rich.console import Console
 
     from pipeline.cli import StudyDisplay, study_progress
-    from pipeline.jobs.study import StudyProgress, TaskRecord
+    from pipeline.jobs import Outcome, StudyProgress
 
     progress = study_progress()
     display = StudyDisplay(progress)
     state = StudyProgress(total=8, stages={"ingest": [0, 3], "detect": [0, 3], "transfer": [0, 2]})
     display.update(state, None)
     for stage in ("ingest", "ingest", "detect"):
-        record = TaskRecord("P01", "P01", "canonical", stage, "done")
+        record = Outcome("P01", "P01", "canonical", stage, "done")
         state.count(record)
         display.update(state, record)
     screen = Console(record=True, width=100, file=io.StringIO())
@@ -416,7 +418,7 @@ def _slow_chunk(spec: ChunkSpec) -> int:
 
 
 def _chunks_in_a_task(specs: list[ChunkSpec]) -> tuple[list[int], int, list[str], float]:
-    from pipeline.jobs.study import DaskChunks
+    from pipeline.jobs.cluster import DaskChunks
 
     chunks = DaskChunks()
     order = list(chunks(_slow_chunk, specs))

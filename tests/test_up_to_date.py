@@ -21,7 +21,7 @@ import pipeline.join
 import pipeline.segment
 import pipeline.transfer
 from pipeline.io.mcap_video import read_recording_metadata
-from pipeline.jobs.session import detect_session, ingest_session, segment_session, transfer_or_skip
+from pipeline.jobs import Context, Key, Options, detect_session, ingest_session, make, segment_session
 from pipeline.model.session import load_session
 from pipeline.model.study import Study, parse_study
 from pipeline.simulate.study import simulate_study
@@ -57,8 +57,8 @@ def run_stages(case: Case, *, force: bool = False) -> dict[str, str]:
     outcomes = [*ingest_session(session, case.out, force=force),
                 *detect_session(case.study, session, case.out, force=force, workers=1),
                 *segment_session(case.study, session, case.out, force=force)]
-    transferred, _ = transfer_or_skip(case.study, session, case.out,
-                                      config=TransferConfig(trials=case.trials), force=force)
+    transferred = make("transfer", Key(session), Context(case.study, Options(
+        out=case.out, force=force, transfer=TransferConfig(trials=case.trials))))
     found = {o.stage: o.status for o in [*outcomes, transferred]
              if o.task in ("canonical", "canonical+actual")}
     assert set(found) == set(STAGES), found

@@ -14,9 +14,8 @@ from typing import Any
 import pyarrow as pa
 
 from pipeline.io.atomic import refuse_special, write_text_atomic
-from pipeline.io.layout import ACTIONS, DETECTIONS
 from pipeline.io.tables import read_provenance
-from pipeline.jobs.session import _read_output, _require, output_path, segment_context
+from pipeline.jobs import catalog
 from pipeline.model.errors import InputError, OutputError
 from pipeline.model.session import load_session
 from pipeline.model.study import Study
@@ -53,12 +52,10 @@ def correct_session(study: Study, session_path: Path, out_dir: Path, change: Any
     # Written only as a regular file of the session folder: a link's target or a pipe is not
     # the pipeline's to replace (and reading a FIFO would wait forever).
     refuse_special(path, hint=f"put the corrections in a regular file {path.name} of the session folder")
-    detections_file = _require(output_path(out_dir, session, change.task, kind=DETECTIONS), "detect",
-                               session, out_dir)
-    actions_file = _require(output_path(out_dir, session, change.task, kind=ACTIONS), "segment",
-                            session, out_dir)
-    detections = _read_output(detections_file, "detect", session, out_dir)
-    detect_quality, t0 = segment_context(out_dir, session, change.task)
+    catalog.require("detections", out_dir, session, change.task)
+    actions_file = catalog.require("actions", out_dir, session, change.task)
+    detections = catalog.read_table("detections", out_dir, session, change.task)
+    detect_quality, t0 = catalog.segment_context(out_dir, session, change.task)
     auto = segment_recording(detections, study, task=change.task, participant=session.participant,
                              detect_quality=detect_quality, t0_ns=t0)
     try:
@@ -70,7 +67,8 @@ def correct_session(study: Study, session_path: Path, out_dir: Path, change: Any
     made_with = _parameters(actions_file).get("corrections_sha256")
     current = made_with == (hashlib.sha256(data).hexdigest() if data is not None else None)
     edited = edit_corrections(text, path, study, change, auto.steps, recording_timeline(detections, t0),
-                              _read_output(actions_file, "segment", session, out_dir), table_current=current,
+                              catalog.read_table("actions", out_dir, session, change.task),
+                              table_current=current,
                               actions_file=actions_file, segment_command=segment_command)
     try:
         write_text_atomic(path, edited.text)

@@ -14,10 +14,11 @@ import pyarrow as pa
 
 from pipeline.io import tables as table_io
 from pipeline.io.atomic import staged_directory
-from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE, STUDY_TABLES
+from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE
 from pipeline.io.outputs import check_replaceable
 from pipeline.io.processes import machine_workers
 from pipeline.io.provenance import provenance
+from pipeline.jobs.catalog import FIGURES_DIR, STUDY_TABLES
 from pipeline.join import JoinedStudy, join, read_published_demonstrations, read_questionnaire
 from pipeline.model.errors import InputError
 from pipeline.model.inputs import require_regular
@@ -121,7 +122,6 @@ def reproduce(study: Study, data_dir: str | Path, out_dir: str | Path,
     if study.source is not None:
         sources["study"] = study.source
     record = provenance(sources, config.as_dict(), stage=COMMAND)
-    from pipeline.io.layout import FIGURES_DIR
     from pipeline.report import write_figures
 
     out = Path(out_dir)

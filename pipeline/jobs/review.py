@@ -12,8 +12,10 @@ from pathlib import Path
 
 from pipeline.io import hints
 from pipeline.io.outputs import check_output_tree
+from pipeline.jobs.catalog import review_path, review_sources
+from pipeline.jobs.make import ProgressFactory
 from pipeline.jobs.run import prepare_session, review_study_tables, study_review_files, study_toml_args
-from pipeline.jobs.session import ProgressFactory, review_path, review_session, review_sources
+from pipeline.jobs.session import review_session
 from pipeline.model.errors import InputError
 from pipeline.model.session import Session, load_session
 from pipeline.model.study import load_study
@@ -62,7 +64,8 @@ def review_command(study_toml: Path | None, *, session: Path | None, study_out: 
             check_output_tree(out, command="pipeline review")  # before anything is written
             prepared = prepare_session(session, study, render_progress=bars, on_render=on_render)
         result = review_session(study, prepared, out)
-        path, warnings = result.path, tuple(result.warnings)
+        assert result.output is not None
+        path, warnings = result.output, result.warnings
     else:
         raise InputError(None, "review", "give a SESSION or --study OUT")
     opened = open_viewer(path, serve_command=f"{refresh} --serve") if open_viewer_after else None

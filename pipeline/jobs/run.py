@@ -8,44 +8,39 @@ factory for the bars; nothing here prints.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from pipeline.io.layout import ACTIONS, STUDY_DIR, STUDY_REVIEW_FILE, TRUTH_WEIGHTS_FILE, table_file
-from pipeline.jobs.session import (
-    ProgressFactory,
-    RecordingOutcome,
-    detect_session,
-    ingest_session,
-    join_session,
-    mcap_path,
-    not_run,
-    output_path,
-    recording_dir,
-    review_session,
-    segment_session,
-    transfer_or_skip,
-)
+from pipeline.io import hints
+from pipeline.io.layout import TRUTH_WEIGHTS_FILE
+from pipeline.io.outputs import recorded_write
+from pipeline.jobs import catalog
+from pipeline.jobs.catalog import STUDY_DIR, STUDY_REVIEW_FILE, table_file
+from pipeline.jobs.demonstrations import join_session
+from pipeline.jobs.make import Context, Key, ProgressFactory, make, make_all
+from pipeline.jobs.outcome import NO_VIDEO, Options, Outcome, blocker, not_run
+from pipeline.jobs.session import recording_keys
 from pipeline.model.errors import InputError
 from pipeline.model.session import Session, load_session, require_files
 from pipeline.model.study import Study, find_study
-from pipeline.transfer import FEATURE_NAMES, AdaptiveConfig, AdaptiveParams, TransferConfig, TransferTables
+from pipeline.model.tasks import build_task_graph
+from pipeline.transfer import (
+    FEATURE_NAMES,
+    N_FEATURES,
+    AdaptiveConfig,
+    AdaptiveParams,
+    TransferConfig,
+    TransferTables,
+    cosine_to_truth,
+    predict_sequence,
+    state_features,
+)
 
-OnStage = Callable[[Session, list[RecordingOutcome]], None]
-
-
-@dataclass(frozen=True)
-class RunOptions:
-    out: Path = Path("out")
-    force: bool = False
-    salvage: bool = False
-    workers: int = 2
-    transfer: TransferConfig = field(default_factory=TransferConfig)  # per session
-    study_transfer: TransferConfig | None = None  # the study tables' (default: `transfer`)
+OnStage = Callable[[Session, list[Outcome]], None]
 
 
 def session_transfer_config(study: Study, *, trials: int = 100, seed: int = 0) -> TransferConfig:
@@ -85,7 +80,7 @@ class Output:
 @dataclass
 class SessionRun:
     session: Session
-    outcomes: list[RecordingOutcome] = field(default_factory=list)
+    outcomes: list[Outcome] = field(default_factory=list)
     tables: TransferTables | None = None
     stopped: str | None = None            # why the run stopped early, if it did
     steps: dict[str, tuple[int, list[int]]] = field(default_factory=dict)  # task -> (steps, flagged)
@@ -108,7 +103,7 @@ def prepare_session(path: Path, study: Study, *,
     """Load a manifest; a simulated session's missing files are rendered first (first use)."""
     session = load_session(path, study, check_files=False)
     if session.missing_files() and session.simulated is not None:
-        from pipeline.simulate import render_missing
+        from pipeline.simulate import render_missing  # the renderer loads only for a session to render
 
         if on_render:
             on_render(session)
@@ -133,8 +128,6 @@ def read_truth(truth_csv: Path) -> pd.DataFrame:
 def compare_to_truth(weights: pd.DataFrame, truth_csv: Path | pd.DataFrame) -> list[TruthComparison]:
     """How close the learned weights are to the true ones (weights matter only up to scale),
     beside what the untrained all-ones vector (where the IRL fits start) scores against them."""
-    from pipeline.transfer import cosine_to_truth
-
     truth = truth_csv if isinstance(truth_csv, pd.DataFrame) else read_truth(truth_csv)
     out = []
     for method, group in weights.groupby("method", sort=False):
@@ -147,57 +140,49 @@ def compare_to_truth(weights: pd.DataFrame, truth_csv: Path | pd.DataFrame) -> l
     return out
 
 
-def run_session(study: Study, session: Session, options: RunOptions, *,
+def run_session(study: Study, session: Session, options: Options, *,
                 progress: ProgressFactory | None = None, on_stage: OnStage | None = None) -> SessionRun:
-    """ingest -> detect -> segment -> join + transfer (with a questionnaire) -> review."""
+    """ingest -> detect -> segment -> join + transfer (with a questionnaire) -> review: `make`
+    on each; a recording an earlier stage failed on is not run further."""
     run = SessionRun(session)
+    context = Context(study, options, progress, workers=options.workers or 2)
 
-    def stage(outcomes: list[RecordingOutcome]) -> list[RecordingOutcome]:
+    def stage(outcomes: list[Outcome]) -> list[Outcome]:
         run.outcomes.extend(outcomes)
         if on_stage:
             on_stage(session, outcomes)
         return outcomes
 
-    out = options.out
-    ok = {"written", "up to date"}
-
-    def carried(outcomes: list[RecordingOutcome], tasks: list[str], later: str) -> list[str]:
-        """The recordings a later stage works on; the others get a "not run" outcome."""
-        failed = [o.task for o in outcomes if o.status not in ok and o.task in tasks]
-        why = {o.task: f"{o.stage} failed" for o in outcomes}
-        for task in failed:
-            stage(not_run([task], later, why[task]))
-        return [t for t in tasks if t not in failed]
-
-    ingested = stage(ingest_session(session, out, salvage=options.salvage, force=options.force,
-                                    progress=progress))
-    videos = [o.task for o in ingested if o.status != "no video"]
-    videos = carried(ingested, videos, "detect")
-    detected = stage(detect_session(study, session, out, force=options.force, workers=options.workers,
-                                    progress=progress, tasks=videos))
-    videos = carried(detected, videos, "segment")
-    segmented = stage(segment_session(study, session, out, force=options.force, tasks=videos))
-    videos = carried(segmented, videos, "transfer")
-    failed = sorted({o.task for o in run.outcomes if o.status in ("failed", "not run")})
+    ingested = stage(make_all("ingest", session, recording_keys(session, videos=False), context))
+    last = {o.recording: o for o in ingested if o.state != NO_VIDEO}   # each video's latest outcome
+    for name in ("detect", "segment"):
+        keys = []
+        for task, outcome in last.items():
+            if (before := blocker([outcome])) is None:
+                keys.append(Key(session, task))
+            else:
+                stage([not_run(replace(outcome, stage=name), before, short=True)])
+        last = {o.recording: o for o in stage(make_all(name, session, keys, context))}
+    failed = sorted({o.task for o in run.outcomes if blocker([o]) is not None})
     if session.questionnaire is None:
         run.notes.append(f"{session.participant}: no questionnaire in {session.manifest}, so no ratings "
                          "to join: stopped after segmenting (add `questionnaire = ...`).")
     elif failed:
         run.notes.append(f"{session.participant}: no transfer: {', '.join(failed)} failed (see above).")
     else:
-        transferred, run.tables = transfer_or_skip(study, session, out, config=options.transfer,
-                                                   force=options.force)
+        transferred = make("transfer", Key(session), context)
+        run.tables = transferred.tables
         stage([transferred])
-    review = review_session(study, session, out)
-    run.review_warnings = tuple(review.warnings)
-    _summarise(run, study, out, review.path)
+    review = make("review", Key(session), context)
+    run.review_warnings = review.warnings
+    _summarise(run, study, options.out, review.output)
     return run
 
 
 def _summarise(run: SessionRun, study: Study, out: Path, review_path: Path | None) -> None:
     session = run.session
     for task in session.recordings:
-        actions = output_path(out, session, task, kind=ACTIONS)
+        actions = catalog.path("actions", out, session, task)
         if actions.is_file():
             frame = pd.read_parquet(actions, columns=["step", "flags"])
             run.steps[task] = (len(frame), [int(s) for s, f in zip(frame["step"], frame["flags"], strict=True)
@@ -207,13 +192,11 @@ def _summarise(run: SessionRun, study: Study, out: Path, review_path: Path | Non
     truth = session.root / TRUTH_WEIGHTS_FILE
     if run.tables is not None and session.simulated is not None and truth.is_file():
         run.truth = compare_to_truth(run.tables.weights, truth)
-    from pipeline.io import hints
-
     for task in session.recordings:
-        mcap = mcap_path(out, session, task)
+        mcap = catalog.path("mcap", out, session, task)
         if mcap.is_file():
             run.outputs.append(Output(mcap, "open it in Foxglove"))
-    folder = recording_dir(out, session)
+    folder = catalog.participant_dir(out, session.participant)
     names = sorted(p.name.removesuffix(".parquet") for p in folder.glob("*.parquet"))
     if names:
         views = {n.rsplit(".", 1)[-1] for n in names}
@@ -226,9 +209,6 @@ def _summarise(run: SessionRun, study: Study, out: Path, review_path: Path | Non
 
 def all_ones_accuracy(study: Study, session: Session, out: Path) -> float:
     """Mean accuracy of the all-ones weights predicting the session's actual demonstration."""
-    from pipeline.model.tasks import build_task_graph
-    from pipeline.transfer import N_FEATURES, predict_sequence, state_features
-
     data = join_session(study, session, out).participant(study, session.participant)
     actual = build_task_graph(study.actual)
     return predict_sequence(actual, state_features(actual, data.actual_ratings), np.ones(N_FEATURES),
@@ -258,7 +238,7 @@ def study_review_files(out: Path) -> tuple[Path, list[Path]]:
 
 def review_study_tables(out: Path) -> Path:
     """Write OUT/study.rrd (or OUT/study/study.rrd) from the study tables found there."""
-    from pipeline.review import write_study_review
+    from pipeline.review import write_study_review  # Rerun loads here, not with the CLI
 
     target, sources = study_review_files(out)
     tables: dict[str, Any] = {}
@@ -266,8 +246,6 @@ def review_study_tables(out: Path) -> Path:
         if not path.is_file():
             raise InputError(path, None, "missing: run `pipeline study run` or `study reproduce`")
         tables[path.stem] = pd.read_parquet(path)
-    from pipeline.io.outputs import recorded_write
-
     with recorded_write(target, suffix=".rrd") as tmp:  # the study folder's record lists it
         write_study_review(tables["predictions"], tables["weights"], tmp)
     return target

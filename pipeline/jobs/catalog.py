@@ -1,0 +1,175 @@
+"""The catalog: every dataset the pipeline writes into the output tree, by name, with its path
+rule, the stage that writes it, its format and its table contract. The one place that knows
+where `actual.actions.parquet` lives.
+
+    OUT/<participant>/<task>.<kind>        per recording: mcap, detections, detect_quality,
+                                           actions, quality
+    OUT/<participant>/<table>.parquet      per session: the transfer's tables, features
+    OUT/<participant>/review.rrd           per session: the review
+    OUT/study/<table>.parquet, study.rrd,  per study run (`study reproduce` writes the same
+      status.parquet, figures/             tables into its own --out)
+
+A stage reads its inputs through `require` and `read_table` (a missing or damaged input is bad
+input naming the command that makes it) and writes to the paths `path` gives; the writers are
+the stage packages' own (`write_detections`, `write_segmentation`, `io.tables.write_table`:
+the table's contract is its name in schemas/arrow/). The MCAP channel and metadata names, which
+the stage packages use too, stay in `pipeline.io.layout`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.io import hints
+from pipeline.io.mcap_video import read_recording_metadata
+from pipeline.model.errors import InputError
+from pipeline.model.inputs import require_regular
+from pipeline.model.session import Session
+
+RECORDING, SESSION, STUDY = "recording", "session", "study"
+
+# The kinds of a recording's files: OUT/<participant>/<task>.<kind>.
+MCAP = "mcap"
+DETECTIONS = "detections.parquet"
+DETECT_QUALITY = "detect.json"
+ACTIONS = "actions.parquet"
+QUALITY = "quality.json"
+
+REVIEW_FILE = "review.rrd"
+STUDY_REVIEW_FILE = "study.rrd"
+STUDY_DIR = "study"
+FIGURES_DIR = "figures"  # beside the study tables: OUT/figures/, OUT/study/figures/
+# Tables a participant's transfer writes and a study concatenates; then recomputed over all.
+PARTICIPANT_TABLES = ("participants", "ratings", "explanations", "demonstrations", "weights",
+                      "predictions")
+SUMMARY_TABLES = ("summary", "tests")
+STUDY_TABLES = PARTICIPANT_TABLES + SUMMARY_TABLES
+HYPERPARAMETERS = "hyperparameters"  # with `adaptive` only
+# One row per (session, recording, stage) of a study run, in OUT/study/ beside the tables.
+STUDY_STATUS = "status"
+# Per participant only (not concatenated into the study): the features of each demonstrated state.
+FEATURES_TABLE = "features"
+# The tables a participant's review shows (beside each recording's MCAP, detections, actions).
+REVIEW_TABLES = ("predictions", "weights", "ratings", "explanations", FEATURES_TABLE)
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """One dataset of the output tree."""
+
+    name: str
+    unit: str             # RECORDING (OUT/<P>/<task>.<file>), SESSION (OUT/<P>/<file>), STUDY (OUT/study/)
+    file: str
+    stage: str            # the stage (and `pipeline` command) that writes it
+    schema: str | None = None   # its contract, schemas/arrow/<schema>.json (Parquet only)
+
+    def path(self, out: Path, participant: str | None = None, task: str | None = None) -> Path:
+        if self.unit == STUDY:
+            return Path(out) / STUDY_DIR / self.file
+        assert participant is not None, f"{self.name} is a {self.unit}'s: it needs a participant"
+        if self.unit == SESSION:
+            return participant_dir(out, participant) / self.file
+        assert task is not None, f"{self.name} is a recording's: it needs a task"
+        return participant_dir(out, participant) / f"{task}.{self.file}"
+
+
+def _tables(names: tuple[str, ...], unit: str, stage: str, prefix: str = "") -> dict[str, Dataset]:
+    return {prefix + name: Dataset(prefix + name, unit, f"{name}.parquet", stage, name) for name in names}
+
+
+CATALOG: dict[str, Dataset] = {
+    "mcap": Dataset("mcap", RECORDING, MCAP, "ingest"),
+    "detections": Dataset("detections", RECORDING, DETECTIONS, "detect", "detections"),
+    "detect_quality": Dataset("detect_quality", RECORDING, DETECT_QUALITY, "detect"),
+    "actions": Dataset("actions", RECORDING, ACTIONS, "segment", "actions"),
+    "quality": Dataset("quality", RECORDING, QUALITY, "segment"),
+    **_tables((*STUDY_TABLES, FEATURES_TABLE, HYPERPARAMETERS), SESSION, "transfer"),
+    "review": Dataset("review", SESSION, REVIEW_FILE, "review"),
+    **_tables((*STUDY_TABLES, HYPERPARAMETERS, STUDY_STATUS), STUDY, "study run", "study/"),
+    "study/review": Dataset("study/review", STUDY, STUDY_REVIEW_FILE, "study run"),
+}
+
+
+def participant_dir(out: Path, participant: str) -> Path:
+    return Path(out) / participant
+
+
+def table_file(folder: Path, table: str) -> Path:
+    return Path(folder) / f"{table}.parquet"
+
+
+def path(name: str, out: Path, session: Session | None = None, task: str | None = None) -> Path:
+    """Where dataset `name` of `session` (and recording `task`) lives below `out`."""
+    return CATALOG[name].path(out, session.participant if session is not None else None, task)
+
+
+def redo_command(stage: str, session: Session, out: Path, *, force: bool = False) -> str:
+    """The command that (re)makes `stage`'s outputs of `session`, runnable as printed."""
+    words = hints.command("pipeline", stage, session.root, "--out", out, *(["--force"] if force else []))
+    return f"`{words}`"
+
+
+def require(name: str, out: Path, session: Session, task: str | None = None) -> Path:
+    """The path of an earlier stage's output; missing, it is bad input naming the command."""
+    target = path(name, out, session, task)
+    require_regular(target)  # a FIFO where an earlier stage's output should be is not "missing"
+    if not target.is_file():
+        command = redo_command(CATALOG[name].stage, session, out)
+        raise InputError(target, None, f"missing: run {command} first")
+    return target
+
+
+def read_table(name: str, out: Path, session: Session, task: str | None = None, *,
+               columns: tuple[str, ...] | None = None) -> pd.DataFrame:
+    """An earlier stage's Parquet output, required (only those of `columns` it has, when given:
+    the reader reports missing ones); a damaged one is bad input naming the stage to redo."""
+    target = require(name, out, session, task)
+    try:
+        if columns is None:
+            return pd.read_parquet(target)
+        present = set(pq.read_schema(target).names)
+        return pd.read_parquet(target, columns=[c for c in columns if c in present])
+    except (OSError, pa.ArrowException) as exc:
+        raise InputError(target, None, f"not a readable Parquet file ({exc}); redo it with "
+                         f"{redo_command(CATALOG[name].stage, session, out, force=True)}") from None
+
+
+def table_or_none(name: str, out: Path, session: Session, task: str | None = None) -> pd.DataFrame | None:
+    target = path(name, out, session, task)
+    return pd.read_parquet(target) if target.is_file() else None
+
+
+def read_json(name: str, out: Path, session: Session, task: str | None = None) -> Any:
+    """A JSON output (a quality report), None when there is none."""
+    target = path(name, out, session, task)
+    return json.loads(target.read_text()) if target.is_file() else None
+
+
+def segment_context(out: Path, session: Session, task: str,
+                    meta: dict[str, str] | None = None) -> tuple[dict | None, int | None]:
+    """What segmenting a recording needs besides its detections: detect's quality report and
+    the time of the recording's first frame (video_time 0), from the MCAP's metadata `meta`
+    (read here when not given)."""
+    detect_quality = read_json("detect_quality", out, session, task)
+    if meta is None:
+        mcap = path("mcap", out, session, task)
+        meta = read_recording_metadata(mcap) if mcap.is_file() else {}
+    return detect_quality, int(meta.get("t0_ns", meta.get("start_time_ns"))) if meta else None
+
+
+def review_sources(out: Path, session: Session) -> list[Path]:
+    """The files a session's review.rrd is made from (those that exist or may)."""
+    per_task = [path(name, out, session, task) for task in session.recordings
+                for name in ("mcap", "detections", "actions")]
+    return per_task + [path(name, out, session) for name in REVIEW_TABLES]
+
+
+def review_path(out: Path, session: Session) -> Path:
+    return path("review", out, session)

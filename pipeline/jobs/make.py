@@ -1,0 +1,142 @@
+"""One way to run a stage: `make(stage, key, context)`.
+
+    the stage's inputs, required from the catalog (missing or special: bad input, exit 2)
+      -> its provenance record: what it reads (with digests) and its parameters (keys.py)
+      -> up to date? (the output's provenance names the same; not with --force) -> UP_TO_DATE
+      -> the stage package, called at its boundary; it writes to the catalog's paths -> DONE
+      -> one `Outcome`
+
+Each stage declares itself once (`Stage`, in pipeline/jobs/stages.py): its unit (recording,
+session), the catalog datasets it reads and writes, its parameters, its up-to-date check and
+its function. A recording the stage cannot use is a FAILED outcome and the others go on; bad
+input of a session stage (or of the session, such as its corrections) is raised: exit 2 in
+`pipeline run`, a failed task in `study run` (pipeline/jobs/tasks.py). `make_all` runs a stage
+over several keys of one session, checking every key's inputs before any work.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field, replace
+from importlib import import_module
+from pathlib import Path
+from typing import Any
+
+from pipeline.io.atomic import refuse_special
+from pipeline.io.provenance import provenance
+from pipeline.jobs import catalog
+from pipeline.jobs.outcome import FAILED, Options, Outcome, one_line
+from pipeline.model.errors import InputError
+from pipeline.model.session import Session
+from pipeline.model.study import Study
+
+Progress = Callable[[int, int | None], None]
+ProgressFactory = Callable[[str], Progress]
+Sources = dict[str, str | Path | tuple[str | Path, str]]  # name -> path, or (path, sha256)
+
+
+@dataclass(frozen=True)
+class Key:
+    """What a stage runs on: a recording of a session, or a session."""
+
+    session: Session
+    recording: str | None = None
+    folder: str | None = None    # the session folder's name, for a study run's status
+
+
+@dataclass
+class Context:
+    """What every `make` of one run shares."""
+
+    study: Study | None            # None: ingest alone (`pipeline ingest` reads no study)
+    options: Options
+    progress: ProgressFactory | None = None
+    workers: int = 2               # detect's local processes (a study's task: 1, its chunks on Dask)
+    runner: Any = None             # detect's chunk runner (pipeline.detect.pool.run_chunks's signature)
+    memo: dict[Any, Any] = field(default_factory=dict)  # per run: video digests, a session's corrections
+
+    @property
+    def out(self) -> Path:
+        return self.options.out
+
+    def require_study(self) -> Study:
+        assert self.study is not None, "every stage but ingest reads the study declaration"
+        return self.study
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    unit: str                                    # catalog.RECORDING or catalog.SESSION
+    inputs: tuple[str, ...]                      # catalog datasets required before it runs
+    outputs: tuple[str, ...]                     # catalog datasets it writes
+    parameters: Callable[[Context, Key], dict[str, Any]]       # pipeline/jobs/keys.py
+    sources: Callable[[Context, Key], Sources]                 # what it reads (provenance, up to date)
+    current: Callable[[Context, Key, dict[str, Any]], Outcome | None]   # its outcome if up to date
+    run: Callable[[Context, Key, dict[str, Any]], Outcome]     # the stage package, writing its outputs
+    prepare: Callable[[Context, Session], None] | None = None  # per session, before any key
+    skip: Callable[[Context, Key], Outcome | None] | None = None   # a key it has nothing to do for
+    fatal: Callable[[Context, Key, InputError], bool] | None = None  # bad input of the session, raised
+    refuse_outputs: bool = True   # refuse special output paths before any work
+
+
+STAGES: dict[str, Stage] = {}
+
+
+def declare(stage: Stage) -> Stage:
+    STAGES[stage.name] = stage
+    return stage
+
+
+def stage_of(name: str) -> Stage:
+    """The declared stage. The declarations (pipeline/jobs/stages.py) import the stage packages
+    (PyAV, the segmenter, Rerun: seconds), so they load on the first make, not with the CLI."""
+    if not STAGES:
+        import_module("pipeline.jobs.stages")
+    return STAGES[name]
+
+
+def base(stage: str, key: Key) -> Outcome:
+    return Outcome(key.folder, key.session.participant, key.recording, stage, FAILED)
+
+
+def check(stage: Stage, session: Session, keys: Sequence[Key], context: Context) -> None:
+    """Before any work: the session's own inputs, every key's inputs (missing: bad input naming
+    the command that makes them) and output paths (a symlink, FIFO, socket or device is refused,
+    so a stage is not left with some outputs new and the rest old)."""
+    if stage.prepare is not None:
+        stage.prepare(context, session)
+    for key in keys:
+        for name in stage.inputs:
+            catalog.require(name, context.out, key.session, key.recording)
+    if stage.refuse_outputs:
+        for key in keys:
+            for name in stage.outputs:
+                refuse_special(catalog.path(name, context.out, key.session, key.recording))
+
+
+def make(name: str, key: Key, context: Context, *, checked: bool = False) -> Outcome:
+    """Stage `name` on `key`: up to date, done, or (a recording it cannot use) failed."""
+    stage = stage_of(name)
+    if stage.skip is not None and (skipped := stage.skip(context, key)) is not None:
+        return skipped
+    if not checked:
+        check(stage, key.session, [key], context)
+    try:
+        record = provenance(stage.sources(context, key), stage.parameters(context, key), stage.name)
+        if not context.options.force and (current := stage.current(context, key, record)) is not None:
+            return current
+        return stage.run(context, key, record)
+    except InputError as exc:
+        if stage.unit != catalog.RECORDING or (stage.fatal is not None and stage.fatal(context, key, exc)):
+            raise
+        return replace(base(stage.name, key), error=one_line(exc), problem=exc)
+
+
+def make_all(name: str, session: Session, keys: Iterable[Key], context: Context) -> list[Outcome]:
+    """Stage `name` on every key of `session`, in order: the session's and every key's inputs
+    checked first (the session's even without keys: a video stage needs the study's rig)."""
+    keys = list(keys)
+    stage = stage_of(name)
+    check(stage, session, [k for k in keys if stage.skip is None or stage.skip(context, k) is None], context)
+    return [make(name, key, context, checked=True) for key in keys]

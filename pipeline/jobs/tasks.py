@@ -1,0 +1,145 @@
+"""The body of a study run's task, as a Dask worker runs it: one `make` (a recording's detect
+with its chunks as Dask tasks of their own), or the render and study-table tasks around them.
+
+A task never raises: it returns an `Outcome` (done, up to date, failed with the one-line error,
+or not run because a task before it did not succeed: `outcome.blocker`, the rule `pipeline run`
+follows too), so one broken session does not stop the others.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+
+from pipeline.io.atomic import staged_directory
+from pipeline.jobs.catalog import STUDY_DIR
+from pipeline.jobs.cluster import DaskChunks, worker_address
+from pipeline.jobs.make import Context, Key, make
+from pipeline.jobs.outcome import (
+    DONE,
+    FAILED,
+    NOT_RUN,
+    SUCCEEDED,
+    UP_TO_DATE,
+    Options,
+    Outcome,
+    blocker,
+    not_run,
+    one_line,
+)
+from pipeline.jobs.plan import StudyTask
+from pipeline.jobs.study_tables import STUDY_RUN, write_study_outputs
+from pipeline.model.errors import InputError
+from pipeline.model.session import Session, require_files
+from pipeline.model.study import Study
+
+# (outcome, CPU s of the chunk tasks or None): while a detect task's chunks run, its worker runs
+# other tasks too, so its own CPU is counted by thread (`run_task`), the chunks' by theirs.
+TaskResult = tuple[Outcome, float | None]
+
+
+def _session(task: StudyTask) -> Session:
+    assert task.session is not None
+    return task.session
+
+
+def _key(task: StudyTask) -> Key:
+    return Key(_session(task), task.recording, task.folder)
+
+
+def _render(task: StudyTask, study: Study, options: Options, upstream: Sequence[Outcome]) -> TaskResult:
+    from pipeline.simulate import render_missing  # the renderer loads only on a worker that renders
+
+    session = _session(task)
+    missing = len(session.missing_files())
+    render_missing(study, session)
+    require_files(session)
+    return _outcome(task, DONE, f"rendered {missing} missing file(s) of the simulated session"), None
+
+
+def _stage(task: StudyTask, study: Study, options: Options, upstream: Sequence[Outcome]) -> TaskResult:
+    return make(task.stage, _key(task), Context(study, options, workers=1)), None
+
+
+def _detect(task: StudyTask, study: Study, options: Options, upstream: Sequence[Outcome]) -> TaskResult:
+    """Detection of one recording: its chunks (`pipeline.detect.plan_chunks`) run as Dask tasks
+    of their own, so one long video spreads over the workers; this task merges and writes.
+    Off a Dask worker (a test calling `run_task`), the chunks run here, one after the other."""
+    if worker_address() is None:
+        return _stage(task, study, options, upstream)[0], 0.0
+    chunks = DaskChunks()
+    outcome = make("detect", _key(task), Context(study, options, workers=1, runner=chunks))
+    if outcome.state == DONE:
+        outcome = replace(outcome, detail=f"{outcome.detail}; {chunks.count} chunk task(s) on "
+                          f"{len(chunks.workers)} worker(s)")
+    return outcome, chunks.cpu_s
+
+
+def _transfer(task: StudyTask, study: Study, options: Options, upstream: Sequence[Outcome]) -> TaskResult:
+    """The session's transfer; its status says what it found (the mean accuracy per method)."""
+    outcome = make("transfer", _key(task), Context(study, options))
+    fixed = options.transfer.adaptive.fixed if options.transfer.adaptive is not None else None
+    note = (f"; adaptive: hyperparameters from {study.source or 'the study file'} (temperature "
+            f"{fixed.temperature:g}, prior width {fixed.prior_width:g}), not cross-validated"
+            if fixed is not None else "")
+    if outcome.state == UP_TO_DATE:
+        return replace(outcome, detail=note.removeprefix("; ") or None), None
+    assert outcome.tables is not None
+    accuracy = outcome.tables.predictions.groupby("method", sort=False)["accuracy"].mean()
+    return replace(outcome, detail="mean accuracy " + ", ".join(f"{m} {a:.3f}" for m, a in accuracy.items())
+                   + note), None
+
+
+def _study_tables(task: StudyTask, study: Study, options: Options, upstream: Sequence[Outcome]) -> TaskResult:
+    """OUT/study/ over the sessions whose transfer succeeded, in session-folder order."""
+    ok = [r for r in upstream if r.state in SUCCEEDED and r.participant]
+    if not ok:
+        with staged_directory(options.out / STUDY_DIR, command=STUDY_RUN,
+                              inputs=[path for _, path in task.manifests]):
+            pass  # the study folder is this run's: no tables, only the status written next
+        return _outcome(task, NOT_RUN, error=("no session's transfer succeeded" if upstream
+                                              else "no session has a questionnaire")), None
+    manifests = dict(task.manifests)
+    write_study_outputs(options.out, [r.participant for r in ok if r.participant],
+                        [manifests[str(r.folder)] for r in ok],
+                        config=options.study_transfer or options.transfer, study=study,
+                        figures=options.figures)
+    return _outcome(task, DONE, f"{len(ok)} of {len(upstream)} sessions with a questionnaire"), None
+
+
+_TASKS: dict[str, Callable[[StudyTask, Study, Options, Sequence[Outcome]], TaskResult]] = {
+    "render": _render, "ingest": _stage, "detect": _detect, "segment": _stage,
+    "transfer": _transfer, "review": _stage, "study": _study_tables}
+
+
+def _outcome(task: StudyTask, state: str, detail: str | None = None, *, error: str | None = None) -> Outcome:
+    participant = task.session.participant if task.session else None
+    return Outcome(task.folder, participant, task.recording, task.stage, state, error, detail)
+
+
+def _now() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+def run_task(task: StudyTask, study: Study, options: Options, *upstream: Outcome) -> Outcome:
+    """Run one task; never raises: the outcome, the one-line error or why it did not run."""
+    base = _outcome(task, NOT_RUN)
+    if task.stage != "study" and (before := blocker(upstream)) is not None:
+        return not_run(base, before)
+    start, cpu, thread_cpu = _now(), time.process_time(), time.thread_time()
+    try:
+        outcome, chunks_cpu = _TASKS[task.stage](task, study, options, upstream)
+    # A task's failure, bad input or a bug of ours, must not stop the other sessions (issue 12):
+    # it is recorded, not hidden: its status row names the type (not "error:" as bad input is),
+    # a bug's row keeps its traceback in `detail`, and the study run exits 1.
+    except Exception as exc:  # isolation, not hiding: recorded with its traceback, the run exits 1
+        outcome, chunks_cpu = replace(base, state=FAILED, error=one_line(exc), detail=None if isinstance(
+            exc, InputError) else "".join(traceback.format_exception(exc)).rstrip()), None
+    used = (time.thread_time() - thread_cpu + chunks_cpu if chunks_cpu is not None
+            else time.process_time() - cpu)
+    # the client keeps the record, not the tables (they are on disk) nor the exception
+    return replace(outcome, start=start, end=_now(), worker=worker_address(), cpu_s=used, tables=None,
+                   problem=None)
