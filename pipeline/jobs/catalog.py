@@ -101,8 +101,19 @@ def participant_dir(out: Path, participant: str) -> Path:
     return Path(out) / participant
 
 
+def study_dir(out: Path) -> Path:
+    """OUT/study/: a study run's tables (`study reproduce` writes the same into its own --out)."""
+    return Path(out) / STUDY_DIR
+
+
 def table_file(folder: Path, table: str) -> Path:
+    """A table in a folder of tables: OUT/<participant>/, OUT/study/, `study reproduce`'s --out."""
     return Path(folder) / f"{table}.parquet"
+
+
+def participant_table(out: Path, participant: str, table: str) -> Path:
+    """OUT/<participant>/<table>.parquet (by participant id: the study tables join them)."""
+    return CATALOG[table].path(out, participant)
 
 
 def path(name: str, out: Path, session: Session | None = None, task: str | None = None) -> Path:

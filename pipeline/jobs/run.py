@@ -19,7 +19,7 @@ from pipeline.io import hints
 from pipeline.io.layout import TRUTH_WEIGHTS_FILE
 from pipeline.io.outputs import recorded_write
 from pipeline.jobs import catalog
-from pipeline.jobs.catalog import STUDY_DIR, STUDY_REVIEW_FILE, table_file
+from pipeline.jobs.catalog import STUDY_REVIEW_FILE, study_dir, table_file
 from pipeline.jobs.demonstrations import join_session
 from pipeline.jobs.make import Context, Key, ProgressFactory, make, make_all
 from pipeline.jobs.outcome import NO_VIDEO, Options, Outcome, blocker, not_run
@@ -232,7 +232,7 @@ def _same_file(a: Path, b: Path) -> bool:
 
 def study_review_files(out: Path) -> tuple[Path, list[Path]]:
     """OUT/study.rrd (or OUT/study/study.rrd) and the study tables it is made from."""
-    folder = out / STUDY_DIR if (out / STUDY_DIR).is_dir() else out
+    folder = study_dir(out) if study_dir(out).is_dir() else out
     return folder / STUDY_REVIEW_FILE, [table_file(folder, name) for name in ("predictions", "weights")]
 
 

@@ -13,7 +13,8 @@ import pyarrow as pa
 from pipeline.io.outputs import read_marker, recorded_write, staged_directory
 from pipeline.io.provenance import provenance
 from pipeline.io.tables import write_table
-from pipeline.jobs.catalog import STUDY_DIR, STUDY_STATUS, table_file
+from pipeline.jobs import catalog
+from pipeline.jobs.catalog import STUDY_STATUS
 from pipeline.jobs.cluster import ClusterInfo
 from pipeline.jobs.outcome import DONE, FAILED, STATES, SUCCEEDED, Options, Outcome
 from pipeline.jobs.plan import RECORDING_STAGES, STAGES, SessionPlan
@@ -84,7 +85,7 @@ def status_frame(records: Sequence[Outcome]) -> pd.DataFrame:
 def write_status(out: Path, records: Sequence[Outcome], plans: Sequence[SessionPlan], *,
                  options: Options, cluster: ClusterInfo) -> StatusReport:
     """OUT/study/status.parquet, written after the study task swapped OUT/study/ in."""
-    path = table_file(Path(out) / STUDY_DIR, STUDY_STATUS)
+    path = catalog.path("study/status", out)
     manifests = {f"session_{i}": plan.session.manifest for i, plan in enumerate(plans)
                  if plan.session is not None}
     record = provenance(manifests, {"workers": cluster.workers, "scheduler": options.scheduler,
@@ -101,7 +102,7 @@ def write_status(out: Path, records: Sequence[Outcome], plans: Sequence[SessionP
 
 def read_status(out: Path) -> StatusReport:
     """OUT/study/status.parquet of the last `study run` into OUT."""
-    path = table_file(Path(out) / STUDY_DIR, STUDY_STATUS)
+    path = catalog.path("study/status", out)
     if not path.is_file():
         raise InputError(path, None, "missing: run `pipeline study run SESSIONS_DIR --out OUT` first")
     try:

@@ -33,7 +33,8 @@ from pipeline.detect import SPILL_KIND, sweep_spills
 from pipeline.io.atomic import stale_temporaries, sweep_stale
 from pipeline.io.outputs import check_output_tree, check_replaceable
 from pipeline.io.processes import SignalFlag, signals_deferred
-from pipeline.jobs.catalog import HYPERPARAMETERS, STUDY_DIR, STUDY_TABLES, participant_dir, table_file
+from pipeline.jobs import catalog
+from pipeline.jobs.catalog import HYPERPARAMETERS, STUDY_TABLES, participant_dir, study_dir
 from pipeline.jobs.cluster import ClusterInfo, open_cluster, workers_leave_ctrl_c
 from pipeline.jobs.outcome import FAILED, NOT_RUN, Options, Outcome, one_line
 from pipeline.jobs.plan import SessionPlan, StudyTask, load_plans, plan_tasks
@@ -86,7 +87,7 @@ def run_study(study: Study, sessions_dir: Path, options: Options, *,
     specs, known = plan_tasks(plans)
     # OUT/study is replaced whole at the end: refuse it now, not after every session has run
     check_output_tree(options.out, command=STUDY_RUN)
-    check_replaceable(options.out / STUDY_DIR, command=STUDY_RUN,
+    check_replaceable(study_dir(options.out), command=STUDY_RUN,
                       inputs=[sessions_dir, study.source, *(p.path for p in plans)])
     progress = StudyProgress(total=len(specs) + len(known))
     for stage in [*(r.stage for r in known), *(s.stage for s in specs)]:
@@ -111,11 +112,11 @@ def run_study(study: Study, sessions_dir: Path, options: Options, *,
             raise
         ordered = in_status_order(plans, known, [records[s.key] for s in specs])
         status = write_status(options.out, ordered, plans, options=options, cluster=cluster)
-    run = StudyRun(ordered, status, cluster, options.out / STUDY_DIR)
+    run = StudyRun(ordered, status, cluster, study_dir(options.out))
     if status.summary.tables_written:
-        run.tables = {name: pd.read_parquet(table_file(run.study_dir, name))
-                      for name in (*STUDY_TABLES, HYPERPARAMETERS)
-                      if table_file(run.study_dir, name).is_file()}
+        found = {name: catalog.path(f"study/{name}", options.out)
+                 for name in (*STUDY_TABLES, HYPERPARAMETERS)}
+        run.tables = {name: pd.read_parquet(path) for name, path in found.items() if path.is_file()}
     return run
 
 # `.<name>.tmp-…`/`.staging-…`/`.old-…` (pipeline/io/atomic.py), `.<stem>.detect-chunks.…`

@@ -16,10 +16,9 @@ from pipeline.jobs.catalog import (
     FIGURES_DIR,
     HYPERPARAMETERS,
     PARTICIPANT_TABLES,
-    STUDY_DIR,
     STUDY_REVIEW_FILE,
-    participant_dir,
-    table_file,
+    participant_table,
+    study_dir,
 )
 from pipeline.jobs.reproduce import write_tables
 from pipeline.join import JoinedStudy
@@ -37,16 +36,16 @@ def collect_study_tables(out_dir: Path, participants: list[str],
                          methods: tuple[str, ...]) -> dict[str, pd.DataFrame]:
     """Concatenate the participants' tables and recompute summary and tests over them all."""
     tables: dict[str, Any] = {
-        name: pd.concat([pd.read_parquet(out_dir / p / f"{name}.parquet") for p in participants],
+        name: pd.concat([pd.read_parquet(participant_table(out_dir, p, name)) for p in participants],
                         ignore_index=True) for name in PARTICIPANT_TABLES if name != "participants"}
     # Arrow, not pandas: the answers' field metadata (Qualtrics ids, scales) is part of the table;
     # promote_options: each file's choices are those its participant used (re-encoded on write)
     tables["participants"] = pa.concat_tables(
-        [pq.read_table(out_dir / p / "participants.parquet") for p in participants],
+        [pq.read_table(participant_table(out_dir, p, "participants")) for p in participants],
         promote_options="permissive")
     tables["summary"], tables["tests"] = summarise_predictions(tables["predictions"], methods)
     # `adaptive` with study.toml's hyperparameters: say so at the study level too
-    chosen = [table_file(participant_dir(out_dir, p), HYPERPARAMETERS) for p in participants]
+    chosen = [participant_table(out_dir, p, HYPERPARAMETERS) for p in participants]
     if any(path.is_file() for path in chosen):
         tables["hyperparameters"] = pd.concat([pd.read_parquet(path) for path in chosen if path.is_file()],
                                               ignore_index=True)
@@ -84,11 +83,11 @@ def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[P
         tables = study_level_transfer(study, tables, participants, config=config)
     record = provenance({f"session_{i}": path for i, path in enumerate(sessions)}, config.as_dict(),
                         STUDY_RUN)
-    study_dir = out_dir / STUDY_DIR
-    with staged_directory(study_dir, command=STUDY_RUN, inputs=sessions) as staging:
+    folder = study_dir(out_dir)
+    with staged_directory(folder, command=STUDY_RUN, inputs=sessions) as staging:
         write_tables(staging, tables, record)
         write_figures(tables, staging / FIGURES_DIR, provenance=record, style=figures,
-                      previous=study_dir / FIGURES_DIR if (study_dir / FIGURES_DIR).is_dir() else None,
+                      previous=folder / FIGURES_DIR if (folder / FIGURES_DIR).is_dir() else None,
                       questionnaire=study.questionnaire if study is not None else None)
         write_study_review(tables["predictions"], tables["weights"], staging / STUDY_REVIEW_FILE)
-    return study_dir, tables
+    return folder, tables

@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import replace
 
 from pipeline.io.atomic import staged_directory
-from pipeline.jobs.catalog import STUDY_DIR
+from pipeline.jobs.catalog import study_dir
 from pipeline.jobs.cluster import DaskChunks, worker_address
 from pipeline.jobs.make import Context, Key, make
 from pipeline.jobs.outcome import (
@@ -97,7 +97,7 @@ def _study_tables(task: StudyTask, study: Study, options: Options, upstream: Seq
     """OUT/study/ over the sessions whose transfer succeeded, in session-folder order."""
     ok = [r for r in upstream if r.state in SUCCEEDED and r.participant]
     if not ok:
-        with staged_directory(options.out / STUDY_DIR, command=STUDY_RUN,
+        with staged_directory(study_dir(options.out), command=STUDY_RUN,
                               inputs=[path for _, path in task.manifests]):
             pass  # the study folder is this run's: no tables, only the status written next
         return _outcome(task, NOT_RUN, error=("no session's transfer succeeded" if upstream
