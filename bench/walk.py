@@ -4,12 +4,14 @@
 
 Runs `pipeline run SESSION --out OUT` in this process with a profile hook and records every
 function of the package that receives the output folder (an argument equal to OUT, or holding
-it as `.out`), in the order first called. Prints the modules in that order and:
+it as `.out`), and which such function called it. Prints the calls (caller -> callee, each
+counted once) and:
 
-- hops: the functions `out` passes through (each counted once);
-- modules: how many modules they live in;
-- returns: hops into a module the walk had already left (A -> B -> A counts one);
-- climbs: hops from `pipeline.io` back up into `pipeline.jobs`.
+- functions: the functions `out` passes through, and the modules they live in;
+- hops: the calls between them (each a step down and, on return, a step back up);
+- returns into a module already left: the calls that cross modules (their return goes back);
+- climbs from io into jobs: the calls from `pipeline.jobs` into `pipeline.io` (their return
+  climbs back up).
 
 Run it on an OUT the session has already been run into (every stage up to date: the walk is
 the orchestration's, and it takes seconds).
@@ -35,6 +37,8 @@ def main() -> int:
     root = str(Path(pipeline.__file__).parent)
     out = args.out
     seen: dict[tuple[str, str], None] = {}
+    edges: dict[tuple[tuple[str, str], tuple[str, str]], None] = {}
+    live: dict[int, tuple[str, str]] = {}  # id(frame) -> function, for frames that hold `out`
 
     def holds_out(value: object) -> bool:
         try:
@@ -45,34 +49,37 @@ def main() -> int:
             return False
 
     def hook(frame, event, arg):  # noqa: ANN001
+        if event == "return":
+            live.pop(id(frame), None)
+            return
         if event != "call" or not frame.f_code.co_filename.startswith(root):
             return
         code = frame.f_code
         names = code.co_varnames[:code.co_argcount + code.co_kwonlyargcount]
         if any(holds_out(frame.f_locals.get(name)) for name in names):
-            seen.setdefault((frame.f_globals.get("__name__", "?"), code.co_qualname), None)
+            function = (frame.f_globals.get("__name__", "?"), code.co_qualname)
+            seen.setdefault(function, None)
+            live[id(frame)] = function
+            parent = frame.f_back
+            while parent is not None and id(parent) not in live:
+                parent = parent.f_back
+            if parent is not None:
+                edges.setdefault((live[id(parent)], function), None)
 
     sys.setprofile(hook)
     try:
         code = cli_main(["run", str(args.session), "--out", str(out)])
     finally:
         sys.setprofile(None)
-    hops = list(seen)
-    modules, left, returns, climbs = [], set(), 0, 0
-    previous = None
-    for module, function in hops:
-        if module != previous:
-            if module in left:
-                returns += 1
-            if previous is not None:
-                left.add(previous)
-                climbs += previous.startswith("pipeline.io") and module.startswith("pipeline.jobs")
-            if module not in modules:
-                modules.append(module)
-        print(f"  {module}.{function}")
-        previous = module
-    print(f"exit {code}: {len(hops)} hops over {len(modules)} modules, {returns} returns into a module "
-          f"already left, {climbs} climbs from pipeline.io into pipeline.jobs")
+    modules = list(dict.fromkeys(module for module, _ in seen))
+    crossing = [(a, b) for a, b in edges if a[0] != b[0]]
+    climbs = [(a, b) for a, b in crossing
+              if a[0].startswith("pipeline.jobs") and b[0].startswith("pipeline.io")]
+    for (a, b) in edges:
+        print(f"  {a[0]}.{a[1]} -> {b[0]}.{b[1]}")
+    print(f"exit {code}: {len(seen)} functions over {len(modules)} modules ({', '.join(modules)}); "
+          f"{len(edges)} hops, {len(crossing)} returns into a module already left, {len(climbs)} climbs "
+          "from pipeline.io into pipeline.jobs")
     return 0
 
 

@@ -78,6 +78,9 @@ class Stage:
     skip: Callable[[Context, Key], Outcome | None] | None = None   # a key it has nothing to do for
     fatal: Callable[[Context, Key, InputError], bool] | None = None  # bad input of the session, raised
     refuse_outputs: bool = True   # refuse special output paths before any work
+    # sources it cannot read are bad input (exit 2; ingest: the session's own video), not a
+    # failed recording (detect: an earlier stage's damaged MCAP)
+    sources_are_input: bool = False
 
 
 STAGES: dict[str, Stage] = {}
@@ -122,11 +125,15 @@ def make(name: str, key: Key, context: Context, *, checked: bool = False) -> Out
         return skipped
     if not checked:
         check(stage, key.session, [key], context)
+    def record() -> dict[str, Any]:
+        return provenance(stage.sources(context, key), stage.parameters(context, key), stage.name)
+
+    made = record() if stage.sources_are_input else None
     try:
-        record = provenance(stage.sources(context, key), stage.parameters(context, key), stage.name)
-        if not context.options.force and (current := stage.current(context, key, record)) is not None:
+        made = made or record()
+        if not context.options.force and (current := stage.current(context, key, made)) is not None:
             return current
-        return stage.run(context, key, record)
+        return stage.run(context, key, made)
     except InputError as exc:
         if stage.unit != catalog.RECORDING or (stage.fatal is not None and stage.fatal(context, key, exc)):
             raise

@@ -169,7 +169,8 @@ INGEST = declare(Stage(
     "ingest", RECORDING, inputs=(), outputs=("mcap",),
     parameters=lambda c, k: ingest_parameters(k.session, _recording(k), k.session.recordings[_recording(k)]),
     sources=_video_sources, current=_ingest_current, run=_ingest, skip=_no_video,
-    refuse_outputs=False))  # ingest_recording refuses them itself, after its up-to-date check
+    refuse_outputs=False,  # ingest_recording refuses them itself, after its up-to-date check
+    sources_are_input=True))
 
 
 # ---------------------------------------------------------------- detect
