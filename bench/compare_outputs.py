@@ -11,10 +11,11 @@ output paths and SOURCE_DATE_EPOCH set, so provenance (paths, times) is the same
   demonstrations), one with an unknown task (its load fails: exit 1), and the example session;
 - `study reproduce` on the published study (../shared/study-2022) and on the simulated one.
 
-Compared: exit codes, stdout and stderr (progress bars are off in a pipe), and every file
-written: Parquet by content (schema, metadata and rows), JSON parsed, MCAP record by record,
-anything else byte for byte; `status.parquet` by its rows without times, worker and CPU, and
-Rerun recordings (`.rrd`, which carry a random recording id) only by name. `--quick` leaves out
+Compared: exit codes, stdout and stderr (progress bars are off in a pipe; a local cluster's port
+aside), and every file written: Parquet by content (schema, metadata and rows), JSON parsed,
+PNG by pixels and text, MCAP record by record, anything else byte for byte; `status.parquet` by
+its rows without times, worker and CPU, an output folder's record by the names of the files it
+lists, and Rerun recordings (`.rrd`, which carry a random recording id) only by name. `--quick` leaves out
 the example session (its rendering and detection take minutes). Prints one line per difference;
 exit 1 if there is any.
 """
@@ -24,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -112,7 +114,7 @@ bad.mkdir()
 
 
 def run_revision(rev: str, work: Path, results: Path, *, quick: bool) -> None:
-    source = work / f"src-{rev.replace('/', '_')}"
+    source = work / "src"  # the same path for both: provenance names the packaged study.toml
     shutil.rmtree(source, ignore_errors=True)
     export(rev, source)
     if not (work / "annotated").exists():
@@ -134,8 +136,18 @@ def run_revision(rev: str, work: Path, results: Path, *, quick: bool) -> None:
 STATUS_VARIABLE = ("start", "end", "duration_s", "cpu_s", "worker")
 
 
+# Where an earlier version of this script exported each revision (src-<rev>); now both use src/.
+SOURCE = re.compile(rb"/src-[^/]+/")
+
+
+def normalised(data: bytes) -> bytes:
+    return SOURCE.sub(b"/src/", data)
+
+
 def same_parquet(a: Path, b: Path) -> str | None:
     ta, tb = pq.read_table(a), pq.read_table(b)
+    ta, tb = (t.replace_schema_metadata({k: normalised(v) for k, v in (t.schema.metadata or {}).items()})
+              for t in (ta, tb))
     if a.name == "status.parquet":
         ta, tb = (t.drop_columns(list(STATUS_VARIABLE)).replace_schema_metadata(None) for t in (ta, tb))
         # a bug's traceback names the source folder of its revision
@@ -144,6 +156,25 @@ def same_parquet(a: Path, b: Path) -> str | None:
     if ta.schema != tb.schema or ta.schema.metadata != tb.schema.metadata:
         return "schema or metadata differ"
     return None if ta.equals(tb) else "rows differ"
+
+
+def json_content(path: Path) -> object:
+    """Parsed; an output folder's record (.assembly-pipeline.json) by the names of the files it
+    lists: their digests follow their bytes (a status table's times, a recording's random id),
+    which are compared file by file."""
+    data = json.loads(normalised(path.read_bytes()))
+    if path.name == ".assembly-pipeline.json" and isinstance(data.get("files"), dict):
+        data["files"] = sorted(data["files"])
+    return data
+
+
+def png_content(path: Path) -> tuple:
+    """Pixels and text chunks (the provenance record), the source folder's name aside."""
+    from PIL import Image
+
+    with Image.open(path) as image:
+        text = {k: normalised(str(v).encode()) for k, v in getattr(image, "text", {}).items()}
+        return image.size, image.mode, image.tobytes(), sorted(text.items())
 
 
 def mcap_records(path: Path) -> list[tuple]:
@@ -160,6 +191,11 @@ def mcap_records(path: Path) -> list[tuple]:
     return [tuple(map(str, channels)), tuple(metadata), tuple(messages)]
 
 
+def printed_form(text: object) -> object:
+    """What a command printed, the local cluster's port (a free one, chosen by the OS) aside."""
+    return re.sub(r"tcp://127\.0\.0\.1:\d+", "tcp://127.0.0.1:PORT", text) if isinstance(text, str) else text
+
+
 def compare(a: Path, b: Path) -> list[str]:
     found = []
     files_a = {p.relative_to(a) for p in a.rglob("*") if p.is_file()}
@@ -172,7 +208,8 @@ def compare(a: Path, b: Path) -> list[str]:
             pa_printed, pb_printed = json.loads(pa_.read_text()), json.loads(pb.read_text())
             for name in pa_printed:
                 for what in ("exit", "stdout", "stderr"):
-                    if pa_printed[name][what] != pb_printed.get(name, {}).get(what):
+                    theirs = pb_printed.get(name, {}).get(what)
+                    if printed_form(pa_printed[name][what]) != printed_form(theirs):
                         found.append(f"{name}: {what} differs:\n--- first\n{pa_printed[name][what]}\n"
                                      f"--- second\n{pb_printed.get(name, {}).get(what)}")
             continue
@@ -181,11 +218,14 @@ def compare(a: Path, b: Path) -> list[str]:
         if rel.suffix == ".parquet":
             why = same_parquet(pa_, pb)
         elif rel.suffix == ".json":
-            why = None if json.loads(pa_.read_text()) == json.loads(pb.read_text()) else "content differs"
+            same = json_content(pa_) == json_content(pb)
+            why = None if same else "content differs"
+        elif rel.suffix == ".png":
+            why = None if png_content(pa_) == png_content(pb) else "pixels or text differ"
         elif rel.suffix == ".mcap":
             why = None if mcap_records(pa_) == mcap_records(pb) else "records differ"
         else:
-            why = None if pa_.read_bytes() == pb.read_bytes() else "bytes differ"
+            why = None if normalised(pa_.read_bytes()) == normalised(pb.read_bytes()) else "bytes differ"
         if why:
             found.append(f"{rel}: {why}")
     return found
@@ -199,13 +239,15 @@ def main() -> int:
     parser.add_argument("--quick", action="store_true", help="without the example session")
     parser.add_argument("--keep-first", action="store_true",
                         help="reuse the first revision's results already in --work")
+    parser.add_argument("--compare-only", action="store_true",
+                        help="compare the results already in --work, run nothing")
     parser.add_argument("--first-only", action="store_true",
                         help="run the first revision only (for --keep-first)")
     args = parser.parse_args()
     work = (args.work or Path(tempfile.mkdtemp(prefix="compare-outputs-"))).resolve()
     work.mkdir(parents=True, exist_ok=True)
     for rev, name in ((args.first, "first"), (args.second, "second")):
-        if name == "first" and args.keep_first and (work / name).is_dir():
+        if args.compare_only or name == "first" and args.keep_first and (work / name).is_dir():
             continue  # made by an earlier call with the same --work
         run_revision(rev, work, work / name, quick=args.quick)
         if args.first_only:
