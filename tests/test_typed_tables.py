@@ -23,8 +23,9 @@ import pytest
 
 from pipeline.io import typed
 from pipeline.io.tables import table_spec, write_table
+from pipeline.jobs.outcome import Outcome
 from pipeline.jobs.reproduce import load_published_study, locate_inputs, write_study_tables
-from pipeline.jobs.study import TaskRecord, status_frame
+from pipeline.jobs.status import status_frame
 from pipeline.model.schemas import schema_dir
 from pipeline.report import query
 from pipeline.transfer.adaptive import AdaptiveConfig
@@ -42,9 +43,9 @@ def written(study, session_run, synthetic_results, tmp_path_factory) -> dict[str
     tables = transfer_study(study, joined, TransferConfig(trials=2, adaptive=TINY))
     write_study_tables(root / "adaptive", joined, tables, record={"stage": "study reproduce"})
     start = dt.datetime(2026, 5, 1, 9, 0, tzinfo=dt.UTC)
-    records = [TaskRecord("P03", "P03", "canonical", "detect", "done", start=start,
+    records = [Outcome("P03", "P03", "canonical", "detect", "done", start=start,
                           end=start + dt.timedelta(seconds=2.5), worker="tcp://127.0.0.1:1", cpu_s=2.0),
-               TaskRecord(None, None, None, "study", "not run", error="a session failed")]
+               Outcome(None, None, None, "study", "not run", error="a session failed")]
     write_table(status_frame(records), "status", root / "status.parquet", provenance={"stage": "study run"})
     found: dict[str, list[Path]] = {}
     for folder in (session_run.out, synthetic_results.out, synthetic_results.data, root):
