@@ -89,7 +89,7 @@ def real(study, study_data, tmp_path_factory):
 
 def test_real_profile_sequence_is_exact(real):
     """The idle hand lands on the short bolt 0.9 s after it comes to rest and stays 5.5 s (over
-    the screw-short-bolt dwell): the place is still observed (issue 19, §3)."""
+    the screw-short-bolt dwell): the place is still observed."""
     score, _ = real
     assert score.exact, (score.participant, score.task, score.wrong_steps)
 

@@ -1,4 +1,4 @@
-"""Issue 20 §5: every cosine to the true weights is printed beside the all-ones vector's (where the
+"""Every cosine to the true weights is printed beside the all-ones vector's (where the
 IRL fits start), so a learned figure is read against what no learning scores."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The bad-input matrix (issue 9, section 2): one table of cases across every input.
+"""The bad-input matrix: one table of cases across every input.
 
 Each case damages one input of a small, known-good world (a synthetic study in the
 published layout, an annotated session, a session with two tiny videos, an ingested
@@ -11,9 +11,6 @@ MCAP, a session with detections), runs one command in-process through
 - no traceback;
 - every file that was there before is byte-identical afterwards, and no file or folder
   is left that the case does not expect (no partial output, no temporary file).
-
-Cases that another branch of issue 9 fixes are marked `xfail(strict=True)` with the
-branch: the lead flips them when merging.
 """
 
 from __future__ import annotations
@@ -51,7 +48,6 @@ from tests.helpers import ROOT
 from tests.video_fixtures import pattern, stamps, truncate, write_mkv, write_video
 
 STUDY_TOML = ROOT / "sessions" / "study.toml"
-H9C = pytest.mark.xfail(strict=True, reason="issue 9 defect 3, fixed on branch h9c")
 
 # ------------------------------------------------------------------ the world every case starts from
 
@@ -161,7 +157,7 @@ def survey_duplicate_after_q1(rows: list[list[str]]) -> None:
 
 
 def survey_rename(renames: dict[str, str]) -> Callable[[Path], None]:
-    """A re-export whose column ids changed (issue 20)."""
+    """A re-export whose column ids changed."""
     def change(rows: list[list[str]]) -> None:
         rows[0] = [renames.get(name, name) for name in rows[0]]
     return edit_csv(SURVEY, change)
@@ -169,7 +165,7 @@ def survey_rename(renames: dict[str, str]) -> Callable[[Path], None]:
 
 def survey_as_codes(line: int = 0, column: str = "", code: str = "") -> Callable[[Path], None]:
     """The survey in Qualtrics' numeric-codes form ("values"), through the study file's codes;
-    then `column` of file line `line` set to `code` (issue 20)."""
+    then `column` of file line `line` set to `code`."""
     answers = {a.column: a for a in load_study(STUDY_TOML).questionnaire.answers if a.kind == "choice"}
 
     def change(rows: list[list[str]]) -> None:
@@ -492,7 +488,7 @@ CASES = [
          e("expected a rating 1-7, got 'lots'"), survey_cell(6, "Q8_3", "lots")),
     Case("questionnaire-rating-fraction", reproduce(), 2, Q, "line 4, participant P01, column Q7_1",
          e("expected a rating 1-7, got '4.5'"), survey_cell(4, "Q7_1", "4.5")),
-    # a value is quoted up to 200 characters, then its length (issue 17, one line)
+    # a value is quoted up to 200 characters, then its length
     Case("questionnaire-rating-huge", reproduce(), 2, Q, "line 4, participant P01, column Q7_1",
          e("rating " + "9" * 200 + "…(400 characters) outside 1-7"), survey_cell(4, "Q7_1", "9" * 400)),
     Case("questionnaire-rating-missing", reproduce(), 2, Q, "line 4, participant P01, column Q14_1",
@@ -1092,7 +1088,7 @@ CASES = [
          e("after corrections step 3 ('screw long bolt') would start at ") + r"\d+\.\d{3} s, "
          + e("before step 2 ('insert short wire') ends at 11.000 s: steps must not overlap"),
          write("seg/P01/corrections.toml", "[[canonical]]\nstep = 2\nt_end = 11.0\n")),
-    # ---------------------------------------------------------------- calibrate (issue 19)
+    # ---------------------------------------------------------------- calibrate
     Case("video-no-board-calibrate", ("calibrate", "{root}/sources/good.mp4", "--out", "{root}/camera.toml"),
          2, "{root}/sources/good.mp4", None,
          e("the ChArUco board (5x7 squares of 40 mm, 20 mm markers, DICT_6X6_250) was found in 0 of "

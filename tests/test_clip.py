@@ -1,4 +1,4 @@
-"""One video per session (issue 12, section 2): a recording names a span of a video (`clip`);
+"""One video per session: a recording names a span of a video (`clip`);
 ingest keeps only that span, cut at packets by PTS, the first GOP re-encoded when the in-point
 is not a keyframe; video_time 0 is the in-point and the MCAP's timestamps stay
 start_time + time in the video."""

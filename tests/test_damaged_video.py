@@ -1,4 +1,4 @@
-"""A video damaged in the middle (issue 9, defect 3): one line per recording without --salvage,
+"""A video damaged in the middle: one line per recording without --salvage,
 the readable parts with it; the other recordings go on. (Damage only decoding reveals:
 tests/test_decode_damage.py.)"""
 

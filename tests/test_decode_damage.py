@@ -1,4 +1,4 @@
-"""Damage that only decoding reveals (issue 9, defect 3): detect counts and reports the
+"""Damage that only decoding reveals: detect counts and reports the
 undecodable and concealed frames and goes on, one image per frame, times aligned."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Detect at 4K (issue 19): the quad search decimates with the frame's size, detections hold."""
+"""Detect at 4K: the quad search decimates with the frame's size, detections hold."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Exit codes of the session jobs (issue 9, defect 11): every stage reports per recording, a
+"""Exit codes of the session jobs: every stage reports per recording, a
 recording that fails in detect or segment does not stop the others, and the exit code is 1
 when any recording failed (2 stays for bad input: manifests, corrections, the study)."""
 

@@ -1,4 +1,4 @@
-"""An image folder with a gap keeps its timing (issue 17, point 8): the number in a frame's
+"""An image folder with a gap keeps its timing: the number in a frame's
 name gives its time (frame n at (n - first) / fps), so frames after missing ones stay where
 they were taken, and the gap is a warning and the `missing_frames` metadata."""
 

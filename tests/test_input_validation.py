@@ -1,4 +1,4 @@
-"""Issue 9, defects 2, 6, 8, 9, 14 and 15: inputs the pipeline used to accept (or crash on)
+"""Inputs the pipeline used to accept (or crash on)
 that are now refused with one line, and errors that are no longer hidden.
 
 The broad sweep over every input is `tests/test_bad_inputs.py`; these tests pin each defect.

@@ -1,4 +1,4 @@
-"""Only regular files are read (issue 17, point 6): a FIFO, socket or device given as an input
+"""Only regular files are read: a FIFO, socket or device given as an input
 is refused at once (one line, exit 2), never read; a FIFO would block a reader forever and
 /dev/zero never ends. Every test here is guarded, so that a regression fails instead of
 hanging: a command runs in a subprocess with a timeout, a call in a thread joined with one

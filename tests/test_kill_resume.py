@@ -1,4 +1,4 @@
-"""Kill and resume (issue 9, section 2): `kill -9` of `pipeline run` and `study run` at points
+"""Kill and resume: `kill -9` of `pipeline run` and `study run` at points
 chosen by frame and record counts (pipeline/io/faults.py), then the same command again: the
 outputs equal a clean run's (Parquet contents and provenance, MCAP messages and metadata,
 review data), no temporary file is left, no process of the killed run is alive.

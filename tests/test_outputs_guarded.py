@@ -2,7 +2,7 @@
 is one line and exit 2, stale temporaries of dead runs are swept (only theirs), a failed
 write is never taken for an up-to-date one, and atomic writes are durable and thread-safe.
 
-Issue 9, defects 1, 5, 7, 10, 12 and 16. Everything runs in-process except where a process
+Everything runs in-process except where a process
 has to die (a SIGKILLed writer) or lose its capabilities (root ignores permissions).
 """
 
@@ -160,7 +160,7 @@ def test_an_empty_folder_is_used(data, tmp_path):
 
 
 def test_older_outputs_without_a_marker_are_refused(data, tmp_path, capsys):
-    """Issue 17 changed this rule: the record is the only authority. Files with the pipeline's
+    """The record is the only authority. Files with the pipeline's
     provenance but no record (as an earlier version left them) are refused, not replaced."""
     out = tmp_path / "out"
     assert main(reproduce_argv(data, out)) == 0
@@ -173,7 +173,7 @@ def test_older_outputs_without_a_marker_are_refused(data, tmp_path, capsys):
 
 
 def test_a_listed_file_rewritten_without_its_record_is_refused(data, tmp_path, capsys):
-    """Issue 17 changed this rule: a listed table rewritten after the record (provenance and
+    """A listed table rewritten after the record (provenance and
     all) is no longer the command's; a later stage that rewrites one records it (review
     --study: tests/test_ownership.py)."""
     out = tmp_path / "out"

@@ -1,4 +1,4 @@
-"""Ownership by record, not by shape (issue 17, points 4 and 5).
+"""Ownership by record, not by shape.
 
 A command that replaces a folder whole removes only the files its record
 (`.assembly-pipeline.json`) lists as its own; provenance makes no file its own. Each test

@@ -195,7 +195,7 @@ def test_cli_missing_participant_column(synthetic, tmp_path, capsys):
     path.write_text(path.read_text().replace("Q1,", "Q1x,", 1))
     err = cli_error(capsys, "study", "reproduce", "--data", str(synthetic), "--out",
                     str(tmp_path / "out"))
-    # a renamed column: the one line names the missing and the unexpected one (issue 20)
+    # a renamed column: the one line names the missing and the unexpected one
     assert "survey_data.csv: row 1: columns do not match the study file's questionnaire mapping: " \
         "missing Q1; unexpected Q1x" in err
 

@@ -1,4 +1,4 @@
-"""`pipeline review` on a full disk (issue 17, one line): the recording cannot be written.
+"""`pipeline review` on a full disk: the recording cannot be written.
 
 Rerun writes the `.rrd` from a thread of its own, which stops on the OS error and leaves the
 SDK to raise `RuntimeError: File-writer thread shut down prematurely` (and its Rust logger to

@@ -1,4 +1,4 @@
-"""`pipeline review --serve` serves the review to its user only (issue 17, point 2 and `GET *`).
+"""`pipeline review --serve` serves the review to its user only.
 
 Nothing is served without the per-serve secret in the printed URL and a `Host` of this
 server; no other port is open (Rerun's own ports check neither). Another local user

@@ -1,4 +1,4 @@
-"""The other hand over a part just placed (issue 19, §3): the part comes to rest, is seen there
+"""The other hand over a part just placed: the part comes to rest, is seen there
 for a moment, then the idle hand covers it for seconds; when the hand lifts, the tag is seen a
 few millimetres off (a finger's shadow on its edge, the lens). The place is still found and
 ends where the part was first seen at rest, not at its first sighting after the hand."""

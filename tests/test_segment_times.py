@@ -1,4 +1,4 @@
-"""`uncertain_time` means what it says (issue 19, §3): a time whose interval is at most 1 s wide
+"""`uncertain_time` means what it says: a time whose interval is at most 1 s wide
 (less a frame either side) is reported where it cannot be more than 0.5 s off, so it needs no
 flag; only a time that may really be further off is flagged."""
 

@@ -1,4 +1,4 @@
-"""Signals everywhere alike (issue 17, points 9 and 10), on a machine under load.
+"""Signals everywhere alike, on a machine under load.
 
 - Ctrl-C to the main `pipeline detect` process only (not its workers: a `kill -INT PID`),
   TRIES times in a loop, each time once the run is in a known state: its worker pool starting

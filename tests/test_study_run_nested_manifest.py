@@ -1,4 +1,4 @@
-"""`study run` over a session whose manifest nests too deeply (issue 17, one line).
+"""`study run` over a session whose manifest nests too deeply.
 
 tomllib parses nested arrays by recursion and the schema check walks dotted-key tables by
 recursion: either raised RecursionError, which no stage handles, and the whole study stopped

@@ -1,4 +1,4 @@
-"""Video timestamps that go back or repeat (issue 17, point 7) are re-stamped in order, never
+"""Video timestamps that go back or repeat are re-stamped in order, never
 written as they are: the MCAP's log times strictly increase, detect decodes every frame in
 its place, and the repair is a warning and the `restamped_frames` metadata. A run that
 cannot be placed honestly is refused with its frame number."""

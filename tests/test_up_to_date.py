@@ -1,4 +1,4 @@
-"""Resumability keyed on everything an output depends on (issue 9, defect 13): change any input,
+"""Resumability keyed on everything an output depends on: change any input,
 parameter, study/rig configuration or stage algorithm version and that stage (and what reads
 it) reruns; change nothing and every stage is skipped."""
 

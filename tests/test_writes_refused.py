@@ -1,4 +1,4 @@
-"""Writes only where they may (issue 17, points 1 and 3).
+"""Writes only where they may.
 
 - the atomic writers refuse a symlink, FIFO, socket or device at a target, and leave it (and
   every other target of the set) as it was;
