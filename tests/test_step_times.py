@@ -15,16 +15,13 @@ from pipeline.model.tasks import build_task_graph
 from pipeline.segment.corrections import load_corrections
 from pipeline.segment.decode import DecodeParams, Step, decode, flag_time, overlaps
 from pipeline.segment.editing import Change, edit_corrections
+from pipeline.segment.events import MAX_HAND_SPEED_CM_S, Candidate, Event, detect_events
 from pipeline.segment.stage import (
     BOUND_COLUMNS,
-    MAX_HAND_SPEED_CM_S,
-    Candidate,
-    Event,
     Segmentation,
     actions_frame,
     build_tracks,
     check_steps,
-    detect_events,
     recording_timeline,
     segment_recording,
     steps_from_alignment,

@@ -20,11 +20,10 @@ off gets the flag `uncertain_time`.
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -34,12 +33,11 @@ from pipeline.io.layout import SEGMENTS_TOPIC
 from pipeline.io.mcap_rewrite import json_channel, rewrite_mcap
 from pipeline.io.tables import table_schema, to_arrow, write_table
 from pipeline.model.errors import InputError
-from pipeline.model.rig import PlaceSignature, Rig, RigTask, ToolSignature
+from pipeline.model.rig import Rig, RigTask
 from pipeline.model.study import Study, TaskSpec
 from pipeline.model.tasks import build_task_graph, is_feasible
 from pipeline.segment.corrections import Corrections, apply_corrections
 from pipeline.segment.decode import (
-    TIME_TOLERANCE_S,
     Alignment,
     DecodeParams,
     Step,
@@ -49,51 +47,18 @@ from pipeline.segment.decode import (
     flag_time,
     separate,
 )
-from pipeline.segment.tracks import Rest, Timeline, Track, build_timeline, build_track, true_runs
+from pipeline.segment.events import Event, detect_events
+from pipeline.segment.tracks import Timeline, Track, build_timeline, build_track
 
 SEGMENT_SCHEMA = "action_segment"
+
 REQUIRED_COLUMNS = ("frame", "t_ns", "tag_id", "table_x_cm", "table_y_cm", "accepted")
+
+
+
 # what segmenting reads of detections.parquet: not the corners, the largest column in memory
 DETECTION_COLUMNS = (*REQUIRED_COLUMNS, "reject_reason")
-NO_STORAGE_REST = 0.6  # confidence factor: the part was seen in storage but never at rest there
-# No hand carries a tool across the table faster than this (a fast reach peaks near 1.5 m/s):
-# a tool seen 50 cm from its target was not within reach less than 0.2 s before or after.
-MAX_HAND_SPEED_CM_S = 250.0
 
-
-class Candidate(NamedTuple):
-    """One reading of an event: action, confidence, the tags supporting it."""
-
-    action: int
-    confidence: float
-    tags: tuple[int, ...]
-
-
-@dataclass(frozen=True)
-class Event:
-    """A raw place or tool event; `candidates[0]` is the best reading."""
-
-    kind: str  # "place" | "tool"
-    candidates: tuple[Candidate, ...]
-    t_start: float
-    t_end: float
-    frame_start: int
-    frame_end: int
-    detail: dict[str, float] = field(default_factory=dict, compare=False)
-    start_bounds: tuple[float, float] | None = None  # where the evidence leaves the start (None: exact)
-    end_bounds: tuple[float, float] | None = None
-
-    @property
-    def action(self) -> int:
-        return self.candidates[0].action
-
-    @property
-    def confidence(self) -> float:
-        return self.candidates[0].confidence
-
-    @property
-    def tags(self) -> tuple[int, ...]:
-        return self.candidates[0].tags
 
 
 @dataclass(frozen=True)
@@ -104,54 +69,6 @@ class Segmentation:
     t0_ns: int = 0
     steps: tuple[Step, ...] = ()
 
-
-# --------------------------------------------------------------------------- helpers
-
-
-def _sigmoid(x: float) -> float:
-    return 1.0 / (1.0 + math.exp(-max(min(x, 50.0), -50.0)))
-
-
-def _margin(value: float, threshold: float, scale_fraction: float = 0.15) -> float:
-    """0.5 exactly at the threshold, -> 1 as `value` clears it (positive = on the good side)."""
-    return _sigmoid((value - threshold) / (scale_fraction * abs(threshold) or 1.0))
-
-
-def _coverage_score(coverage: float) -> float:
-    # a third of the frames seen is already convincing; none is not evidence
-    return _sigmoid((coverage - 0.3) / 0.1)
-
-
-def _in_zone(zone: Any, xy: np.ndarray) -> np.ndarray:
-    x, y = xy[..., 0], xy[..., 1]
-    with np.errstate(invalid="ignore"):
-        return (x >= zone.x0) & (x < zone.x1) & (y >= zone.y0) & (y < zone.y1)
-
-
-def _previous_sighting(observed: np.ndarray, frame: int) -> int | None:
-    """The last observed frame before `frame` (None if none)."""
-    seen = np.flatnonzero(observed[:max(frame, 0)])
-    return int(seen[-1]) if seen.size else None
-
-
-def _next_sighting(observed: np.ndarray, frame: int, *, inclusive: bool = False) -> int | None:
-    """The first observed frame after (or at, `inclusive`) `frame` (None if none)."""
-    first = frame if inclusive else frame + 1
-    seen = np.flatnonzero(observed[first:])
-    return int(first + seen[0]) if seen.size else None
-
-
-def _close_gaps(mask: np.ndarray, t: np.ndarray, max_gap_s: float) -> np.ndarray:
-    """Fill False runs shorter than `max_gap_s` between True runs (brief exits, e.g. wobble)."""
-    out = mask.copy()
-    runs = true_runs(mask)
-    for (_, b), (a2, _) in zip(runs[:-1], runs[1:], strict=True):
-        if t[a2] - t[b] <= max_gap_s:
-            out[b:a2] = True
-    return out
-
-
-# --------------------------------------------------------------------------- tracks
 
 
 def build_tracks(detections: pd.DataFrame, timeline: Timeline, tags: Sequence[int],
@@ -171,224 +88,13 @@ def build_tracks(detections: pd.DataFrame, timeline: Timeline, tags: Sequence[in
     return tracks
 
 
+
 def _usable(detections: pd.DataFrame) -> np.ndarray:
     accepted = detections["accepted"].fillna(False).to_numpy(bool)
     x = pd.to_numeric(detections["table_x_cm"], errors="coerce").to_numpy(np.float64)
     y = pd.to_numeric(detections["table_y_cm"], errors="coerce").to_numpy(np.float64)
     return accepted & np.isfinite(x) & np.isfinite(y)
 
-
-# --------------------------------------------------------------------------- events
-
-
-@dataclass(frozen=True)
-class _Context:
-    rig: Rig
-    task: RigTask
-    tracks: dict[int, Track]
-    timeline: Timeline
-
-    def last_known(self, tag: int) -> np.ndarray:
-        """(F, 2) last known position; fixed objects fall back to the rig's position."""
-        track = self.tracks.get(tag)
-        out = track.last_known() if track is not None else np.full((self.timeline.n_frames, 2), np.nan)
-        fixed = {o.id: o.position for o in self.task.fixed}
-        if tag in fixed:
-            missing = np.isnan(out[:, 0])
-            if track is not None and track.n_observed:
-                # a fixed object seen later was there all along: back-fill its first sighting
-                out[missing] = track.xy[int(np.argmax(track.observed))]
-            else:
-                out[missing] = fixed[tag]
-        return out
-
-
-def detect_events(tracks: dict[int, Track], timeline: Timeline, rig: Rig, *, task_key: str) -> list[Event]:
-    """Place and tool events by the rig's signatures, in time order (by t_end)."""
-    ctx = _Context(rig, rig.tasks[task_key], tracks, timeline)
-    events = _place_events(ctx)
-    events += _tool_events(ctx)
-    return sorted(events, key=lambda e: (e.t_end, e.t_start, e.action))
-
-
-def _place_events(ctx: _Context) -> list[Event]:
-    by_object: dict[int, list[PlaceSignature]] = {}
-    for sig in ctx.task.signatures:
-        if isinstance(sig, PlaceSignature):
-            for obj in sig.objects:
-                by_object.setdefault(obj, []).append(sig)
-    events = []
-    for obj, sigs in by_object.items():
-        track = ctx.tracks.get(obj)
-        if track is not None and track.n_observed:
-            event = _place_event(ctx, obj, sigs, track)
-            if event is not None:
-                events.append(event)
-    return events
-
-
-def _place_event(ctx: _Context, obj: int, sigs: list[PlaceSignature], track: Track) -> Event | None:
-    """The first storage -> workbench rest of `obj` near one of its anchors (placed once)."""
-    rig, th, t = ctx.rig, ctx.rig.thresholds, ctx.timeline.t
-    in_storage = _in_zone(rig.storage, track.xy) & track.observed
-    last_storage: Rest | None = None
-    for rest in track.rests:
-        zone = rig.zone_of(*rest.xy)
-        if zone == "storage":
-            last_storage = rest
-            continue
-        if zone != "workbench":
-            continue
-        if last_storage is not None:
-            start, leave = last_storage.last, 1.0
-        else:
-            seen = np.flatnonzero(in_storage[:rest.first])
-            if not seen.size:
-                continue  # never seen in storage: no evidence it was picked up there
-            start, leave = int(seen[-1]), NO_STORAGE_REST
-        window = min(rest.last, ctx.timeline.frame_at(t[rest.first] + th.still_min_s))
-        coverage = float(track.observed[rest.first:window + 1].mean())
-        still = _margin(rest.duration(ctx.timeline), th.still_min_s)
-        candidates = []
-        for sig in sigs:
-            anchor = ctx.last_known(sig.anchor)[rest.first]
-            if np.isnan(anchor).any():
-                continue
-            distance = float(np.hypot(*(np.asarray(rest.xy) - anchor)))
-            if distance <= th.place_radius_cm:
-                # 1 cm inside a 20 cm radius is already fairly clear: scale 5 % of the radius
-                near = _sigmoid((th.place_radius_cm - distance) / (0.05 * th.place_radius_cm))
-                conf = max(near * still * _coverage_score(coverage) * leave, 1e-3)
-                candidates.append((Candidate(sig.action, conf, (obj, sig.anchor)), distance))
-        if not candidates:
-            continue  # put down elsewhere on the bench; it may still be moved to its anchor
-        candidates.sort(key=lambda c: (-c[0].confidence, c[1]))
-        # the start: between the last sighting at rest in storage and the next sighting
-        at_rest = _previous_sighting(track.observed, start + 1)
-        moved = _next_sighting(track.observed, start)
-        # (a sighting a still part's scatter off the storage spot, the grasping hand over half
-        # its tag, is no evidence that it left)
-        scatter = th.still_speed_cm_s * th.still_min_s
-        home = track.xy[start if at_rest is None else at_rest]
-        while moved is not None and moved < rest.first and np.hypot(*(track.xy[moved] - home)) <= scatter:
-            moved = _next_sighting(track.observed, moved)
-        start_bounds = (float(t[at_rest if at_rest is not None else start]),
-                        float(t[moved if moved is not None else start]))
-        # the end: between the last sighting before the rest and the first sighting in it
-        settled = _next_sighting(track.observed, rest.first, inclusive=True)
-        settled = rest.first if settled is None else settled
-        before = _previous_sighting(track.observed, settled)
-        end, end_lo = rest.first, float(t[before]) if before is not None else float(t[start])
-        # Sightings a few mm off the rest just after seconds unseen (a tag half under the hand
-        # that covered it) are no evidence of motion: the part may have arrived before them.
-        moving = before
-        while (moving is not None and moving > start
-               and np.hypot(*(track.xy[moving] - np.asarray(rest.xy))) <= scatter):
-            moving = _previous_sighting(track.observed, moving)
-        if moving is not None and moving != before:
-            near = _next_sighting(track.observed, moving)
-            if near is not None and t[near] - t[moving] > th.still_min_s:
-                end_lo = float(t[moving])
-        if (before is not None and before > start and t[settled] - t[before] > TIME_TOLERANCE_S
-                and np.hypot(*(track.xy[before] - np.asarray(rest.xy))) <= th.place_radius_cm):
-            # seen moving near where it comes to rest, then hidden (a hand over it) until seen
-            # at rest: it arrived by the last evidence of motion, not seconds later
-            end = before
-        return Event("place", tuple(c for c, _ in candidates), float(t[start]), float(t[end]),
-                     start, end,
-                     {"distance_cm": candidates[0][1], "still_s": rest.duration(ctx.timeline),
-                      "coverage": coverage},
-                     start_bounds, (min(end_lo, float(t[end])), max(float(t[settled]), float(t[end]))))
-    return None
-
-
-def _tool_events(ctx: _Context) -> list[Event]:
-    by_tool: dict[int, list[ToolSignature]] = {}
-    for sig in ctx.task.signatures:
-        if isinstance(sig, ToolSignature):
-            by_tool.setdefault(sig.tool, []).append(sig)
-    events = []
-    for tool, sigs in by_tool.items():
-        track = ctx.tracks.get(tool)
-        if track is not None and track.n_observed:
-            events += _dwells(ctx, track, [(x, s.action) for s in sigs for x in s.targets])
-    return events
-
-
-def _dwells(ctx: _Context, tool: Track, targets: list[tuple[int, int]]) -> list[Event]:
-    """Dwells of one tool, each on the target nearest to it; other targets within reach
-    over most of the dwell are alternatives (two bolts close together)."""
-    th, t = ctx.rig.thresholds, ctx.timeline.t
-    radius = th.tool_radius_cm
-    usable = tool.known & (tool.gap_s <= th.max_gap_s) & _in_zone(ctx.rig.workbench, tool.xy)
-    dist = np.full((len(targets), ctx.timeline.n_frames), np.inf)
-    for j, (target, _) in enumerate(targets):
-        where = ctx.last_known(target)
-        ok = usable & _in_zone(ctx.rig.workbench, where)  # a target counts once it is on the bench
-        with np.errstate(invalid="ignore"):
-            d = np.hypot(*(tool.xy - where).T)
-        dist[j, ok] = d[ok]
-    if not len(targets):
-        return []
-    nearest = np.argmin(dist, axis=0)
-    near = dist.min(axis=0) < radius
-    spans = []
-    for j in range(len(targets)):
-        for a, b in true_runs(_close_gaps(near & (nearest == j), t, th.max_gap_s)):
-            if t[b] - t[a] >= th.tool_dwell_s:
-                spans.append((a, b, j))
-    spans.sort()
-    worked: set[int] = set()
-    events = []
-    for a, b, j in spans:
-        length = float(t[b] - t[a])
-        coverage = float(tool.observed[a:b + 1].mean())
-        scored = []
-        for k, (target, action) in enumerate(targets):
-            within = dist[k, a:b + 1] < radius
-            if target in worked or (k != j and within.mean() < 0.5):
-                continue  # each target is worked on once; a later dwell on it is no new action
-            distance = float(np.median(dist[k, a:b + 1][within]))
-            dwell = length * float(within.mean())
-            score = (_margin(dwell, th.tool_dwell_s)
-                     * _sigmoid((radius - distance) / (0.1 * radius)) * _coverage_score(coverage))
-            scored.append((score, distance, target, action, dwell))
-        if not scored:
-            continue
-        scored.sort(key=lambda s: (-s[0], s[1], s[2]))
-        best_per_action: dict[int, tuple] = {}
-        for item in scored:
-            best_per_action.setdefault(item[3], item)
-        total = sum(item[0] for item in best_per_action.values())
-        # targets of two signatures both fit (e.g. a main-wing and the tail-wing bolt): share the belief
-        candidates = tuple(Candidate(item[3], max(item[0] * item[0] / total, 1e-3), (tool.tag, item[2]))
-                           for item in best_per_action.values())
-        best = scored[0]
-        worked.add(best[2])
-        # the dwell's edges: between the sightings either side of its first and last frame
-        # (the recording's end bounds a dwell still going on when it stops), narrowed by the
-        # way a sighting out of reach still had to go (or had come) at the fastest a hand moves
-        s_lo, s_hi = _previous_sighting(tool.observed, a), _next_sighting(tool.observed, a, inclusive=True)
-        e_lo, e_hi = _previous_sighting(tool.observed, b + 1), _next_sighting(tool.observed, b)
-        target_xy = ctx.last_known(best[2])
-        start_lo = t[a] if s_lo is None else min(
-            t[a], t[s_lo] + _travel_s(tool.xy[s_lo], target_xy[a], radius))
-        end_hi = t[-1] if e_hi is None else max(
-            t[b], t[e_hi] - _travel_s(tool.xy[e_hi], target_xy[b], radius))
-        events.append(Event("tool", candidates, float(t[a]), float(t[b]), a, b,
-                            {"distance_cm": best[1], "dwell_s": best[4], "coverage": coverage},
-                            (float(start_lo), float(t[a if s_hi is None else s_hi])),
-                            (float(t[b if e_lo is None else e_lo]), float(end_hi))))
-    return events
-
-
-def _travel_s(xy: np.ndarray, target: np.ndarray, radius: float) -> float:
-    """The least time (s) from `xy` to within `radius` of `target` at MAX_HAND_SPEED_CM_S."""
-    distance = float(np.hypot(*(np.asarray(xy) - np.asarray(target))))
-    return max(distance - radius, 0.0) / MAX_HAND_SPEED_CM_S if np.isfinite(distance) else 0.0
-
-
-# --------------------------------------------------------------------------- decoding -> steps
 
 
 def steps_from_alignment(alignment: Alignment, events: Sequence[Event], timeline: Timeline,
@@ -416,10 +122,12 @@ def steps_from_alignment(alignment: Alignment, events: Sequence[Event], timeline
     return [flag_time(_flag_low(s, params.low_confidence)) for s in out]
 
 
+
 def _flag_low(step: Step, threshold: float) -> Step:
     if step.confidence < threshold and "low_confidence" not in step.flags:
         return replace(step, flags=(*step.flags, "low_confidence"))
     return step
+
 
 
 def actions_frame(steps: Sequence[Step], task: TaskSpec, participant: str, *, t0_ns: int = 0) -> pd.DataFrame:
@@ -455,7 +163,9 @@ def actions_frame(steps: Sequence[Step], task: TaskSpec, participant: str, *, t0
                          "confidence": "float64", "corrected": "bool"})
 
 
+
 BOUND_COLUMNS = ("t_start_lo", "t_start_hi", "t_end_lo", "t_end_hi")
+
 
 
 def check_steps(actions: pd.DataFrame) -> None:
@@ -476,8 +186,6 @@ def check_steps(actions: pd.DataFrame) -> None:
         raise AssertionError(f"step {k}: a time outside its interval")
 
 
-# --------------------------------------------------------------------------- public API
-
 
 def recording_timeline(detections: pd.DataFrame, t0_ns: int | None = None,
                        frame_times_ns: np.ndarray | None = None) -> Timeline:
@@ -487,6 +195,7 @@ def recording_timeline(detections: pd.DataFrame, t0_ns: int | None = None,
         return build_timeline(np.arange(times.size), times, t0_ns)
     return build_timeline(detections["frame"].to_numpy(np.int64),
                           detections["t_ns"].to_numpy(np.int64), t0_ns)
+
 
 
 def segment_recording(detections: pd.DataFrame, study: Study, *, task: str, participant: str,
@@ -541,6 +250,7 @@ def segment_recording(detections: pd.DataFrame, study: Study, *, task: str, part
     return Segmentation(actions, events, quality, timeline.t0_ns, tuple(steps))
 
 
+
 def quality_report(detections: pd.DataFrame, tracks: dict[int, Track], timeline: Timeline,
                    *, rig_task: RigTask, events: Sequence[Event], alignment: Alignment,
                    steps: Sequence[Step], spec: TaskSpec, participant: str,
@@ -583,6 +293,7 @@ def quality_report(detections: pd.DataFrame, tracks: dict[int, Track], timeline:
     }
 
 
+
 def _homography_summary(detect_quality: dict[str, Any]) -> dict[str, Any] | None:
     """Detect's homography error (and bumps), without its per-segment detail."""
     value = detect_quality.get("homography")
@@ -590,6 +301,7 @@ def _homography_summary(detect_quality: dict[str, Any]) -> dict[str, Any] | None
         return {k: value[k] for k in ("reprojection_error_px", "bumps") if k in value}
     flat = {k: v for k, v in sorted(detect_quality.items()) if "homography" in k}
     return flat or None
+
 
 
 def format_quality(quality: dict[str, Any]) -> str:
@@ -605,6 +317,7 @@ def format_quality(quality: dict[str, Any]) -> str:
         flags = ", ".join(s["flags"])
         lines.append(f"  step {s['step']}: {s['action']} [{flags}] conf {s['confidence']:.2f}")
     return "\n".join(lines)
+
 
 
 def segment_messages(seg: Segmentation) -> list[tuple[int, dict[str, Any]]]:
@@ -623,6 +336,7 @@ def segment_messages(seg: Segmentation) -> list[tuple[int, dict[str, Any]]]:
     return sorted(out, key=lambda m: (m[0], m[1]["step"]))
 
 
+
 def write_segmentation(mcap_path: Path | None, seg: Segmentation, parquet_path: Path, *, quality_path: Path,
                        provenance: dict) -> None:
     """Quality JSON, the MCAP channel (if an MCAP is given), then actions.parquet (schema-checked
@@ -635,6 +349,7 @@ def write_segmentation(mcap_path: Path | None, seg: Segmentation, parquet_path: 
     if mcap_path is not None:
         rewrite_mcap(mcap_path, add=[json_channel(SEGMENTS_TOPIC, SEGMENT_SCHEMA, segment_messages(seg))])
     write_table(seg.actions, "actions", parquet_path, provenance=provenance)
+
 
 
 def _jsonable(value: Any) -> Any:
