@@ -133,7 +133,7 @@ def run_revision(rev: str, work: Path, results: Path, *, quick: bool) -> None:
     shutil.move(work / "out", results)
 
 
-STATUS_VARIABLE = ("start", "end", "duration_s", "cpu_s", "worker")
+STATUS_VARIABLE = ("start", "end", "duration_s", "duration", "cpu_s", "worker")
 
 
 # Where an earlier version of this script exported each revision (src-<rev>); now both use src/.
