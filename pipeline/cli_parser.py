@@ -416,7 +416,7 @@ def _figures_arg(parser: argparse.ArgumentParser) -> None:
 def _adaptive_arg(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--adaptive", action="store_true",
                         help="also the `adaptive` and `hindsight` methods (hyperparameters by "
-                        "leave-one-participant-out cross-validation; about 1.2 s more)")
+                        "leave-one-participant-out cross-validation; its cost: docs/performance.md)")
 
 
 def _transfer_args(job: argparse.ArgumentParser) -> None:
