@@ -6,6 +6,9 @@ import fcntl
 import os
 import pickle
 import shutil
+import subprocess
+import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple, TypeVar
@@ -27,6 +30,23 @@ os.environ["CI"] = os.environ.get("CI") or "1"
 
 def study_data_dir() -> Path:
     return Path(os.environ.get("STUDY_DATA", ROOT.parent / "shared" / "study-2022"))
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_pyfunc_call(pyfuncitem: pytest.Function) -> bool | None:
+    """A `main_thread` test (signal handlers, Ctrl-C) where this worker runs tests off the main
+    thread runs in a pytest process of its own instead: execnet sometimes starts an xdist
+    worker's session on another thread (a startup race, more likely on a loaded machine:
+    pytest-dev/execnet#96), where no signal handler can be set and the kernel's SIGINT goes to
+    the main thread."""
+    if (pyfuncitem.get_closest_marker("main_thread") is None
+            or threading.current_thread() is threading.main_thread()):
+        return None
+    done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:xdist", "-p", "no:cacheprovider",
+                           pyfuncitem.nodeid], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                          check=False)
+    assert done.returncode == 0, f"{pyfuncitem.nodeid} in a process of its own:\n{done.stdout[-4000:]}"
+    return True
 
 
 Built = TypeVar("Built")

@@ -26,6 +26,9 @@ from tests.builders import interrupt_pool_start
 from tests.helpers import ROOT
 from tests.procs import alive, descendants, needs_proc
 
+# Signal handlers and Ctrl-C in this process: the main thread's (tests/conftest.py).
+pytestmark = pytest.mark.main_thread
+
 
 def _pid_and_square(x: int) -> tuple[int, int]:
     return os.getpid(), x * x
