@@ -232,6 +232,7 @@ def test_the_first_worker_error_stops_the_run_and_its_workers() -> None:
     assert set(_live_children()) - before == set()
 
 
+@pytest.mark.main_thread  # signal handlers in this process
 def test_ctrl_c_while_the_workers_start_stops_the_run_cleanly(monkeypatch: pytest.MonkeyPatch) -> None:
     """The signal waits until the pool is up, then stops the run like any Ctrl-C: no traceback
     of the pool's own, no worker left."""

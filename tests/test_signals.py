@@ -176,6 +176,7 @@ def _interrupt_detect(ingested: dict[str, Path], out: Path, tmp_path: Path, atte
     assert sorted(p.name for p in folder.iterdir()) == ["canonical.mcap"], where
 
 
+@pytest.mark.main_thread  # signal handlers in this process
 def test_ctrl_c_to_the_main_process_during_detect_never_hangs(ingested: dict[str, Path], busy: None,
                                                               tmp_path: Path) -> None:
     out = tmp_path / "out"
@@ -351,6 +352,7 @@ def test_an_interrupted_study_run_sweeps_only_what_dead_processes_of_this_host_l
     assert [p for p in stale if os.path.lexists(p)] == [] and all(p.exists() for p in kept)
 
 
+@pytest.mark.main_thread  # signal handlers in this process
 def test_a_signal_while_the_spill_folder_is_made_leaves_no_folder(ingested: dict[str, Path], tmp_path: Path,
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     """The moment the loop above catches only under load (`_pool_starting`): Ctrl-C right after the
