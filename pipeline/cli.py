@@ -26,6 +26,7 @@ from pipeline.cli_output import (
     StudyDisplay,
     console,
     new_progress,
+    print_bugs,
     print_hint,
     print_note,
     print_outcomes,
@@ -147,6 +148,7 @@ def cmd_study_run(args: argparse.Namespace) -> int:
         result = run_study(study, args.sessions, options, on_cluster=display.cluster,
                            on_task=display.update)  # prints each failure as it happens
     console.print(result.status.summary.line(), soft_wrap=True)
+    print_bugs(result.status)
     if result.tables is not None:
         print_results(result.tables["summary"], result.tables["tests"], study.actual.n_steps,
                       predictions=result.tables["predictions"],

@@ -311,6 +311,20 @@ def study_progress() -> Progress:
                     disable=not console.is_terminal)  # a pipe gets no bars (nor their blank line)
 
 
+def print_bugs(report: StatusReport) -> None:
+    """A task that failed of a bug of ours (not bad input) shows its traceback on stderr, as a
+    bug in any other command does: `study run` goes on with the other sessions, but the bug is
+    not left to a status.parquet cell."""
+    import sys
+
+    for row in report.frame.itertuples():
+        if row.state == "failed" and isinstance(row.detail, str) and row.detail.startswith("Traceback"):
+            who = row.participant if isinstance(row.participant, str) else row.session
+            where = " ".join(str(part) for part in (row.stage, who, row.recording) if isinstance(part, str))
+            print(f"bug: {where} failed (a bug of the pipeline; please report it):\n{row.detail}",
+                  file=sys.stderr)
+
+
 def print_status(report: StatusReport) -> None:
     """`study status`: one row per task of the last study run, then the summary line."""
     import pandas as pd

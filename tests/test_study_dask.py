@@ -20,6 +20,7 @@ import subprocess
 import sys
 import threading
 import time
+import traceback
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -385,6 +386,30 @@ def test_a_task_records_what_became_of_it(study, sessions, tmp_path):
     # a bug's traceback is kept for whoever debugs it (bad input's one line is enough)
     assert crash.detail.startswith("Traceback") and "in _session" in crash.detail
     assert crash.detail.rstrip().endswith("AssertionError")
+
+
+def test_study_run_prints_a_bugs_traceback_and_not_bad_inputs(capsys):
+    """A task that failed of a bug shows its traceback on stderr after the run; a bad input's
+    failure stays its one line (in the status table), and a task that did its work says nothing."""
+    from pipeline.cli_output import print_bugs
+    from pipeline.jobs import Outcome
+    from pipeline.jobs.status import StatusReport, StatusSummary, status_frame
+
+    try:
+        raise KeyError("frame")
+    except KeyError as exc:
+        trace = "".join(traceback.format_exception(exc)).rstrip()
+    rows = [Outcome("s1", "P01", "actual", "segment", "failed", "KeyError: 'frame'", trace),
+            Outcome("s2", "P02", "actual", "ingest", "failed", "error: actual.mp4: frame 3: bad"),
+            Outcome("s3", "P03", None, "transfer", "done", detail="mean accuracy paper 0.9")]
+    summary = StatusSummary({"failed": 2, "done": 1}, 3, ["P03"], [], True)
+    print_bugs(StatusReport(Path("status.parquet"), status_frame(rows), summary))
+    printed = capsys.readouterr()
+    assert printed.out == ""
+    first, *rest = printed.err.splitlines()
+    assert first == "bug: segment P01 actual failed (a bug of the pipeline; please report it):"
+    assert rest[0] == "Traceback (most recent call last):" and rest[-1] == "KeyError: 'frame'"
+    assert "P02" not in printed.err and "P03" not in printed.err
 
 
 def test_the_progress_display_shows_tasks_and_stages():

@@ -132,10 +132,11 @@ def run_task(task: StudyTask, study: Study, options: Options, *upstream: Outcome
     start, cpu, thread_cpu = _now(), time.process_time(), time.thread_time()
     try:
         outcome, chunks_cpu = _TASKS[task.stage](task, study, options, upstream)
-    # A task's failure, bad input or a bug of ours, must not stop the other sessions (issue 12):
-    # it is recorded, not hidden: its status row names the type (not "error:" as bad input is),
-    # a bug's row keeps its traceback in `detail`, and the study run exits 1.
-    except Exception as exc:  # isolation, not hiding: recorded with its traceback, the run exits 1
+    # A task's failure, bad input or a bug of ours, must not stop the other sessions: it is
+    # recorded, not hidden. Its status row names the type (not "error:" as bad input is); a bug's
+    # row keeps its traceback in `detail`, which `study run` prints on stderr (cli_output.
+    # print_bugs); and the run exits 1.
+    except Exception as exc:  # a bug's traceback is printed and kept, and the run exits 1
         outcome, chunks_cpu = replace(base, state=FAILED, error=one_line(exc), detail=None if isinstance(
             exc, InputError) else "".join(traceback.format_exception(exc)).rstrip()), None
     used = (time.thread_time() - thread_cpu + chunks_cpu if chunks_cpu is not None
