@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as `python bench/bench_detect.py`
     sys.path.insert(0, str(ROOT))
 
-from bench.common import row  # noqa: E402
+from bench.common import print_rows, row  # noqa: E402
 from pipeline.detect import detect_recording, write_detections  # noqa: E402
 from pipeline.detect.video import decode_range  # noqa: E402
 from pipeline.model.study import load_study  # noqa: E402
@@ -326,7 +326,4 @@ def run() -> list[dict]:
 
 
 if __name__ == "__main__":
-    for r in run():
-        ratio = f"  {r['ratio']:.2f}x {r['baseline']}" if r.get("ratio") is not None else ""
-        print(f"{r['name']:<48} {r['value']:>9.1f} {r['unit']:<12} {r.get('target', ''):<18}{ratio}",
-              flush=True)
+    print_rows(run())

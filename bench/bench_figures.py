@@ -13,7 +13,7 @@ from typing import Any
 import pandas as pd
 
 from bench.bench_transfer import study_data
-from bench.common import best_time, row
+from bench.common import best_time, print_rows, row
 from pipeline.io.processes import machine_workers
 from pipeline.model.study import load_study
 from pipeline.report.figures import write_figures
@@ -68,5 +68,4 @@ def run() -> list[dict[str, Any]]:
 
 
 if __name__ == "__main__":
-    for r in run():
-        print(r)
+    print_rows(run())

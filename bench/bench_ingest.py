@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as `python bench/bench_ingest.py`
     sys.path.insert(0, str(ROOT))
 
-from bench.common import row, textured_clip  # noqa: E402
+from bench.common import print_rows, row, textured_clip  # noqa: E402
 from pipeline.ingest.stage import ingest_recording  # noqa: E402
 
 CACHE = ROOT / ".bench" / "ingest"
@@ -143,6 +143,4 @@ def run() -> list[dict]:
 
 
 if __name__ == "__main__":
-    for r in run():
-        extra = (f"  ({r['ratio']:.2f}x {r['baseline']})" if r.get("ratio") is not None else "")
-        print(f"{r['name']:34s} {r['value']:12.3f} {r['unit']}{extra}")
+    print_rows(run())

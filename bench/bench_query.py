@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as `python bench/bench_query.py`
     sys.path.insert(0, str(ROOT))
 
-from bench.common import row  # noqa: E402
+from bench.common import print_rows, row  # noqa: E402
 
 CACHE = ROOT / ".bench" / "query"
 REPEAT = int(os.environ.get("BENCH_QUERY_REPEAT", "5"))
@@ -82,5 +82,4 @@ def run() -> list[dict[str, Any]]:
 
 
 if __name__ == "__main__":
-    for r in run():
-        print(r)
+    print_rows(run())

@@ -6,6 +6,7 @@ frames with the same H.264 settings (the floor any renderer pays for encoding).
 
 from __future__ import annotations
 
+import sys
 import tempfile
 import time
 from fractions import Fraction
@@ -14,8 +15,13 @@ from pathlib import Path
 import av
 import numpy as np
 
-from pipeline.model.study import load_study
-from pipeline.simulate.render import RenderSettings, render_recording
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as `python bench/bench_render.py`
+    sys.path.insert(0, str(ROOT))
+
+from bench.common import print_rows  # noqa: E402
+from pipeline.model.study import load_study  # noqa: E402
+from pipeline.simulate.render import RenderSettings, render_recording  # noqa: E402
 
 SEQUENCE = [0, 3]  # a place and a tool step: carry, blur, dwell with wobble
 
@@ -63,5 +69,4 @@ def run() -> list[dict]:
 
 
 if __name__ == "__main__":
-    for row in run():
-        print(row)
+    print_rows(run())

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as `python bench/bench_review.py`
     sys.path.insert(0, str(ROOT))
 
-from bench.common import textured_clip  # noqa: E402
+from bench.common import print_rows, textured_clip  # noqa: E402
 from pipeline.ingest.stage import ingest_recording  # noqa: E402
 from pipeline.io.mcap_video import iter_video_messages  # noqa: E402
 from pipeline.model.study import Study, load_study  # noqa: E402
@@ -153,7 +153,4 @@ def run() -> list[dict]:
 
 
 if __name__ == "__main__":
-    for row in run():
-        extra = f"  ({row['ratio']:.2f}x {row['baseline']})" if row.get("baseline") else ""
-        target = f"  [target {row['target']}]" if row.get("target") else ""
-        print(f"{row['name']:30s} {row['value']:12.3f} {row['unit']}{extra}{target}")
+    print_rows(run())

@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as `python bench/bench_run.py`
     sys.path.insert(0, str(ROOT))
 
-from bench.common import row  # noqa: E402
+from bench.common import print_rows, row  # noqa: E402
 
 CACHE = ROOT / ".bench" / "run"
 STUDY_TOML = ROOT / "sessions" / "study.toml"
@@ -137,7 +137,4 @@ def run() -> list[dict[str, Any]]:
 
 
 if __name__ == "__main__":
-    for r in run():
-        ratio = f"  {r['ratio']:.2f}x {r['baseline']}" if r.get("ratio") is not None else ""
-        print(f"{r['name']:<70} {r['value']:>8.2f} {r['unit']:<4} {r.get('target', ''):<16}{ratio}",
-              flush=True)
+    print_rows(run())

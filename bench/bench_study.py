@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as `python bench/bench_study.py`
     sys.path.insert(0, str(ROOT))
 
-from bench.common import row  # noqa: E402
+from bench.common import print_rows, row  # noqa: E402
 from pipeline.io.mcap_video import read_recording_metadata  # noqa: E402
 from pipeline.model.session import Simulated  # noqa: E402
 from pipeline.model.study import load_study  # noqa: E402
@@ -261,5 +261,4 @@ def run() -> list[dict[str, Any]]:
 
 
 if __name__ == "__main__":
-    for r in run():
-        print(r)
+    print_rows(run())

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import best_time, row
+from bench.common import best_time, print_rows, row
 from pipeline.join.stage import ParticipantData
 from pipeline.model.study import Study, load_study
 from pipeline.model.tasks import build_task_graph
@@ -111,5 +111,4 @@ def run() -> list[dict[str, Any]]:
 
 
 if __name__ == "__main__":
-    for r in run():
-        print(r)
+    print_rows(run())

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,14 @@ def row(name: str, value: float, unit: str, baseline: str | None = None,
         ratio: float | None = None, target: str = "") -> dict[str, Any]:
     return {"name": name, "value": value, "unit": unit, "baseline": baseline, "ratio": ratio,
             "target": target}
+
+
+def print_rows(rows: Iterable[dict[str, Any]]) -> None:
+    """A module's rows as `python bench/bench_<name>.py` prints them (`make bench` draws its table)."""
+    for r in rows:
+        ratio = f"  {r['ratio']:.2f}x {r['baseline']}" if r.get("ratio") is not None else ""
+        print(f"{r['name']:<70} {r['value']:>10.3g} {r['unit']:<12} {r.get('target') or '':<18}{ratio}",
+              flush=True)
 
 
 def textured_clip(path: Path, seconds: float, *, bframes: int = 0, crf: int | None = 23,
