@@ -24,7 +24,6 @@ def format_value(value: Any) -> str:
     return str(value)
 
 
-
 def result_table(result: QueryResult) -> Table:
     """The rows kept for display as a rich table, with the row count in its caption."""
     table = Table(show_lines=False, header_style="bold")
@@ -40,10 +39,8 @@ def result_table(result: QueryResult) -> Table:
     return table
 
 
-
 _NUMERIC = {"TINYINT", "SMALLINT", "INTEGER", "BIGINT", "HUGEINT", "UTINYINT", "USMALLINT",
             "UINTEGER", "UBIGINT", "FLOAT", "DOUBLE", "DECIMAL"}
-
 
 
 def _short_type(kind: str) -> str:
@@ -52,7 +49,6 @@ def _short_type(kind: str) -> str:
         count = len(duckdb.tokenize(kind.split("(", 1)[1].rsplit(")", 1)[0])) // 2 + 1
         return f"enum ({count} values){'[]' if kind.endswith('[]') else ''}"
     return kind.lower()
-
 
 
 def views_table(found: Catalog, infos: list[ViewInfo]) -> Table:

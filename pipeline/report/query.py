@@ -61,7 +61,6 @@ from pipeline.report.views import Catalog, View, ViewInfo, catalog, enum_values,
 BATCH_ROWS = 65_536
 
 
-
 @dataclass
 class QueryResult:
     columns: list[str]
@@ -70,7 +69,6 @@ class QueryResult:
     total_rows: int
     written: Path | None = None
     statement: str = field(default="SELECT", repr=False)
-
 
 
 class Connection:
@@ -118,7 +116,6 @@ class Connection:
         self.duckdb.close()
 
 
-
 def connect(source: str | Path | Catalog, *, allow: Iterable[str | Path] = ()) -> Connection:
     """An in-memory DuckDB connection with one view per table, reading only OUT and `allow`.
 
@@ -139,10 +136,8 @@ def connect(source: str | Path | Catalog, *, allow: Iterable[str | Path] = ()) -
     return Connection(con, found)
 
 
-
 def _batches(relation: duckdb.DuckDBPyRelation) -> Iterator[pa.RecordBatch]:
     yield from relation.to_arrow_reader(BATCH_ROWS)
-
 
 
 def run_query(sql: str, *, out: str | Path, max_rows: int = 50, csv: str | Path | None = None,
@@ -211,16 +206,13 @@ def run_query(sql: str, *, out: str | Path, max_rows: int = 50, csv: str | Path 
     return QueryResult(columns, types, shown, total, target, kind)
 
 
-
 def _nested(kind: str) -> bool:
     return kind.endswith("]") or kind.split("(")[0] in ("STRUCT", "MAP", "UNION")
-
 
 
 def _rows(batch: pa.RecordBatch) -> list[tuple[Any, ...]]:
     data = batch.to_pydict()
     return list(zip(*data.values(), strict=True)) if data else []
-
 
 
 def _write(relation: duckdb.DuckDBPyRelation, target: Path, as_csv: bool, max_rows: int, *,
@@ -243,7 +235,6 @@ def _write(relation: duckdb.DuckDBPyRelation, target: Path, as_csv: bool, max_ro
         return _write_to(tmp, reader, as_csv, max_rows, record)
 
 
-
 def _views_named(found: Catalog, sql: str) -> list[View]:
     """The views the statement names (its identifiers that are view names), in catalog order."""
     names = {t[2].strip('"').lower() for t in sql_tokens(sql) if t[1] in ("identifier", "keyword")}
@@ -256,7 +247,6 @@ def _views_named(found: Catalog, sql: str) -> list[View]:
     return named
 
 
-
 def _descriptions(views: list[View], columns: list[str]) -> dict[str, str]:
     """Each result column's description, where the views it may come from agree on one."""
     found: dict[str, set[str]] = {}
@@ -264,7 +254,6 @@ def _descriptions(views: list[View], columns: list[str]) -> dict[str, str]:
         for name, text in view.descriptions:
             found.setdefault(name, set()).add(text)
     return {c: next(iter(found[c])) for c in columns if len(found.get(c, ())) == 1}
-
 
 
 def _write_to(sink: Any, reader: pa.RecordBatchReader, as_csv: bool, max_rows: int,
@@ -291,7 +280,6 @@ def _write_to(sink: Any, reader: pa.RecordBatchReader, as_csv: bool, max_rows: i
     finally:
         writer.close()
     return total, shown
-
 
 
 def describe(out: str | Path) -> tuple[Catalog, list[ViewInfo]]:

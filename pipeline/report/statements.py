@@ -19,14 +19,12 @@ from pipeline.report.views import Catalog
 READ_ONLY = "SELECT, WITH, PIVOT, DESCRIBE, SUMMARIZE, SHOW, EXPLAIN and the PRAGMAs that read"
 
 
-
 # PRAGMAs that only report (each is a table function too); others change settings or run SQL
 # from files (import_database), so they are refused.
 READ_ONLY_PRAGMAS = frozenset({
     "table_info", "show", "show_tables", "show_tables_expanded", "show_databases",
     "database_list", "database_size", "version", "platform", "functions", "collations",
     "storage_info", "metadata_info", "user_agent"})
-
 
 
 def allowed(paths: Iterable[str | Path] = ()) -> tuple[list[str], list[str]]:
@@ -45,7 +43,6 @@ def allowed(paths: Iterable[str | Path] = ()) -> tuple[list[str], list[str]]:
     return list(dict.fromkeys(folders)), list(dict.fromkeys(files))
 
 
-
 def one_line(error: duckdb.Error, found: Catalog) -> str:
     lines = [line.strip() for line in str(error).splitlines()]
     kept = [line for line in lines if line and not line.startswith("LINE ") and set(line) != {"^"}]
@@ -57,7 +54,6 @@ def one_line(error: duckdb.Error, found: Catalog) -> str:
     return message
 
 
-
 def sql_tokens(sql: str) -> list[tuple[int, str, str]]:
     """(offset, type, text) of each token but comments, by DuckDB's own tokenizer."""
     found = duckdb.tokenize(sql)
@@ -66,11 +62,9 @@ def sql_tokens(sql: str) -> list[tuple[int, str, str]]:
             for (offset, kind), end in zip(found, ends, strict=True) if kind.name != "comment"]
 
 
-
 def _refused(what: str) -> InputError:
     return InputError(None, "query", f"{what} is refused: only read-only statements run here "
                       f"({READ_ONLY}); the output folder is read, never changed")
-
 
 
 def read_only(con: duckdb.DuckDBPyConnection, sql: str, found: Catalog) -> str:
@@ -82,7 +76,6 @@ def read_only(con: duckdb.DuckDBPyConnection, sql: str, found: Catalog) -> str:
     if len(statements) != 1:
         raise InputError(None, "query", f"expected one SQL statement, got {len(statements)}")
     return _kind(con, statements[0].query, statements[0].type.name)
-
 
 
 def _kind(con: duckdb.DuckDBPyConnection, sql: str, kind: str) -> str:

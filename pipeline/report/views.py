@@ -28,9 +28,7 @@ VIEW_ORDER = ("predictions", "weights", "weights_long", "summary", "tests", "par
               "explanations", "demonstrations", "actions", "detections", "status")
 
 
-
 PER_SESSION_STAGES = ("detect", "segment", "transfer")  # provenance stages of `pipeline run`
-
 
 
 @dataclass(frozen=True)
@@ -68,14 +66,12 @@ class View:
         return f"SELECT * REPLACE ({', '.join(casts)}) FROM ({select})" if casts else select
 
 
-
 # Views over other views, where analysts group by a feature: their columns are declared in
 # schemas/views/<name>.json (with the view they read), their SELECT here.
 DERIVED_VIEWS = {
     "weights_long": "SELECT participant, method, CAST(feature AS ENUM({features})) AS feature, weight FROM "
                     "(UNPIVOT weights ON {columns} INTO NAME feature VALUE weight)",
 }
-
 
 
 def _derived(views: dict[str, View]) -> list[View]:
@@ -93,7 +89,6 @@ def _derived(views: dict[str, View]) -> list[View]:
     return found
 
 
-
 @dataclass(frozen=True)
 class Catalog:
     out: Path
@@ -104,7 +99,6 @@ class Catalog:
 
     def view(self, name: str) -> View:
         return next(v for v in self.views if v.name == name)
-
 
 
 @dataclass(frozen=True)
@@ -118,26 +112,21 @@ class ViewInfo:
     description: str = ""  # the table's
 
 
-
 def literal(value: object) -> str:
     return "'" + str(value).replace("'", "''") + "'"
-
 
 
 def identifier(name: str) -> str:
     return '"' + name.replace('"', '""') + '"'
 
 
-
 def _order(name: str) -> tuple[int, str]:
     return (VIEW_ORDER.index(name) if name in VIEW_ORDER else len(VIEW_ORDER), name)
-
 
 
 def _tables_in(folder: Path) -> list[Path]:
     # is_file(): a FIFO or socket named *.parquet is no table (reading it would wait forever)
     return sorted(p for p in folder.glob("*.parquet") if not p.name.startswith(".") and p.is_file())
-
 
 
 class _Footers:
@@ -227,7 +216,6 @@ class _Footers:
         return ""
 
 
-
 def _fields_by_pyarrow(path: Path) -> list[FieldInfo]:
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -250,14 +238,12 @@ def _fields_by_pyarrow(path: Path) -> list[FieldInfo]:
     return found
 
 
-
 def _kind_of_folder(folder: Path, footers: _Footers) -> str:
     """"participant", "study" (another study's results) or "other", by the tables' provenance."""
     stages = {footers.stage(p) for p in _tables_in(folder)}
     if any(s.startswith("study") for s in stages):
         return "study"
     return "participant" if stages & set(PER_SESSION_STAGES) else "other"
-
 
 
 def catalog(out: str | Path) -> Catalog:
@@ -307,7 +293,6 @@ def catalog(out: str | Path) -> Catalog:
     return Catalog(out, study_dir, tuple(participants), ordered, tuple(others))
 
 
-
 def enum_values(view: View) -> dict[str, list[str]]:
     """Each dictionary column's values in order: the values every file declares in its field
     metadata (the pipeline's tables: no pyarrow needed), else the dictionaries' own, over the
@@ -331,7 +316,6 @@ def enum_values(view: View) -> dict[str, list[str]]:
                     values[column].update(dict.fromkeys(v for v in chunk.dictionary.to_pylist()
                                                         if v is not None))
     return {**declared, **{c: list(v) for c, v in values.items() if v}}
-
 
 
 def sql_list(values: list[str]) -> str:

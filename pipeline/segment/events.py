@@ -20,11 +20,9 @@ from pipeline.segment.tracks import Rest, Timeline, Track, true_runs
 NO_STORAGE_REST = 0.6  # confidence factor: the part was seen in storage but never at rest there
 
 
-
 # No hand carries a tool across the table faster than this (a fast reach peaks near 1.5 m/s):
 # a tool seen 50 cm from its target was not within reach less than 0.2 s before or after.
 MAX_HAND_SPEED_CM_S = 250.0
-
 
 
 class Candidate(NamedTuple):
@@ -33,7 +31,6 @@ class Candidate(NamedTuple):
     action: int
     confidence: float
     tags: tuple[int, ...]
-
 
 
 @dataclass(frozen=True)
@@ -63,10 +60,8 @@ class Event:
         return self.candidates[0].tags
 
 
-
 def _sigmoid(x: float) -> float:
     return 1.0 / (1.0 + math.exp(-max(min(x, 50.0), -50.0)))
-
 
 
 def _margin(value: float, threshold: float, scale_fraction: float = 0.15) -> float:
@@ -74,11 +69,9 @@ def _margin(value: float, threshold: float, scale_fraction: float = 0.15) -> flo
     return _sigmoid((value - threshold) / (scale_fraction * abs(threshold) or 1.0))
 
 
-
 def _coverage_score(coverage: float) -> float:
     # a third of the frames seen is already convincing; none is not evidence
     return _sigmoid((coverage - 0.3) / 0.1)
-
 
 
 def _in_zone(zone: Any, xy: np.ndarray) -> np.ndarray:
@@ -87,12 +80,10 @@ def _in_zone(zone: Any, xy: np.ndarray) -> np.ndarray:
         return (x >= zone.x0) & (x < zone.x1) & (y >= zone.y0) & (y < zone.y1)
 
 
-
 def _previous_sighting(observed: np.ndarray, frame: int) -> int | None:
     """The last observed frame before `frame` (None if none)."""
     seen = np.flatnonzero(observed[:max(frame, 0)])
     return int(seen[-1]) if seen.size else None
-
 
 
 def _next_sighting(observed: np.ndarray, frame: int, *, inclusive: bool = False) -> int | None:
@@ -100,7 +91,6 @@ def _next_sighting(observed: np.ndarray, frame: int, *, inclusive: bool = False)
     first = frame if inclusive else frame + 1
     seen = np.flatnonzero(observed[first:])
     return int(first + seen[0]) if seen.size else None
-
 
 
 def _close_gaps(mask: np.ndarray, t: np.ndarray, max_gap_s: float) -> np.ndarray:
@@ -111,7 +101,6 @@ def _close_gaps(mask: np.ndarray, t: np.ndarray, max_gap_s: float) -> np.ndarray
         if t[a2] - t[b] <= max_gap_s:
             out[b:a2] = True
     return out
-
 
 
 @dataclass(frozen=True)
@@ -136,14 +125,12 @@ class _Context:
         return out
 
 
-
 def detect_events(tracks: dict[int, Track], timeline: Timeline, rig: Rig, *, task_key: str) -> list[Event]:
     """Place and tool events by the rig's signatures, in time order (by t_end)."""
     ctx = _Context(rig, rig.tasks[task_key], tracks, timeline)
     events = _place_events(ctx)
     events += _tool_events(ctx)
     return sorted(events, key=lambda e: (e.t_end, e.t_start, e.action))
-
 
 
 def _place_events(ctx: _Context) -> list[Event]:
@@ -160,7 +147,6 @@ def _place_events(ctx: _Context) -> list[Event]:
             if event is not None:
                 events.append(event)
     return events
-
 
 
 def _place_event(ctx: _Context, obj: int, sigs: list[PlaceSignature], track: Track) -> Event | None:
@@ -238,7 +224,6 @@ def _place_event(ctx: _Context, obj: int, sigs: list[PlaceSignature], track: Tra
     return None
 
 
-
 def _tool_events(ctx: _Context) -> list[Event]:
     by_tool: dict[int, list[ToolSignature]] = {}
     for sig in ctx.task.signatures:
@@ -250,7 +235,6 @@ def _tool_events(ctx: _Context) -> list[Event]:
         if track is not None and track.n_observed:
             events += _dwells(ctx, track, [(x, s.action) for s in sigs for x in s.targets])
     return events
-
 
 
 def _dwells(ctx: _Context, tool: Track, targets: list[tuple[int, int]]) -> list[Event]:
@@ -318,7 +302,6 @@ def _dwells(ctx: _Context, tool: Track, targets: list[tuple[int, int]]) -> list[
                             (float(start_lo), float(t[a if s_hi is None else s_hi])),
                             (float(t[b if e_lo is None else e_lo]), float(end_hi))))
     return events
-
 
 
 def _travel_s(xy: np.ndarray, target: np.ndarray, radius: float) -> float:

@@ -55,10 +55,8 @@ SEGMENT_SCHEMA = "action_segment"
 REQUIRED_COLUMNS = ("frame", "t_ns", "tag_id", "table_x_cm", "table_y_cm", "accepted")
 
 
-
 # what segmenting reads of detections.parquet: not the corners, the largest column in memory
 DETECTION_COLUMNS = (*REQUIRED_COLUMNS, "reject_reason")
-
 
 
 @dataclass(frozen=True)
@@ -68,7 +66,6 @@ class Segmentation:
     quality: dict[str, Any]
     t0_ns: int = 0
     steps: tuple[Step, ...] = ()
-
 
 
 def build_tracks(detections: pd.DataFrame, timeline: Timeline, tags: Sequence[int],
@@ -88,13 +85,11 @@ def build_tracks(detections: pd.DataFrame, timeline: Timeline, tags: Sequence[in
     return tracks
 
 
-
 def _usable(detections: pd.DataFrame) -> np.ndarray:
     accepted = detections["accepted"].fillna(False).to_numpy(bool)
     x = pd.to_numeric(detections["table_x_cm"], errors="coerce").to_numpy(np.float64)
     y = pd.to_numeric(detections["table_y_cm"], errors="coerce").to_numpy(np.float64)
     return accepted & np.isfinite(x) & np.isfinite(y)
-
 
 
 def steps_from_alignment(alignment: Alignment, events: Sequence[Event], timeline: Timeline,
@@ -122,12 +117,10 @@ def steps_from_alignment(alignment: Alignment, events: Sequence[Event], timeline
     return [flag_time(_flag_low(s, params.low_confidence)) for s in out]
 
 
-
 def _flag_low(step: Step, threshold: float) -> Step:
     if step.confidence < threshold and "low_confidence" not in step.flags:
         return replace(step, flags=(*step.flags, "low_confidence"))
     return step
-
 
 
 def actions_frame(steps: Sequence[Step], task: TaskSpec, participant: str, *, t0_ns: int = 0) -> pd.DataFrame:
@@ -163,9 +156,7 @@ def actions_frame(steps: Sequence[Step], task: TaskSpec, participant: str, *, t0
                          "confidence": "float64", "corrected": "bool"})
 
 
-
 BOUND_COLUMNS = ("t_start_lo", "t_start_hi", "t_end_lo", "t_end_hi")
-
 
 
 def check_steps(actions: pd.DataFrame) -> None:
@@ -186,7 +177,6 @@ def check_steps(actions: pd.DataFrame) -> None:
         raise AssertionError(f"step {k}: a time outside its interval")
 
 
-
 def recording_timeline(detections: pd.DataFrame, t0_ns: int | None = None,
                        frame_times_ns: np.ndarray | None = None) -> Timeline:
     """The frame grid a segmentation (and its corrections) is timed on."""
@@ -195,7 +185,6 @@ def recording_timeline(detections: pd.DataFrame, t0_ns: int | None = None,
         return build_timeline(np.arange(times.size), times, t0_ns)
     return build_timeline(detections["frame"].to_numpy(np.int64),
                           detections["t_ns"].to_numpy(np.int64), t0_ns)
-
 
 
 def segment_recording(detections: pd.DataFrame, study: Study, *, task: str, participant: str,
@@ -250,7 +239,6 @@ def segment_recording(detections: pd.DataFrame, study: Study, *, task: str, part
     return Segmentation(actions, events, quality, timeline.t0_ns, tuple(steps))
 
 
-
 def quality_report(detections: pd.DataFrame, tracks: dict[int, Track], timeline: Timeline,
                    *, rig_task: RigTask, events: Sequence[Event], alignment: Alignment,
                    steps: Sequence[Step], spec: TaskSpec, participant: str,
@@ -293,7 +281,6 @@ def quality_report(detections: pd.DataFrame, tracks: dict[int, Track], timeline:
     }
 
 
-
 def _homography_summary(detect_quality: dict[str, Any]) -> dict[str, Any] | None:
     """Detect's homography error (and bumps), without its per-segment detail."""
     value = detect_quality.get("homography")
@@ -301,7 +288,6 @@ def _homography_summary(detect_quality: dict[str, Any]) -> dict[str, Any] | None
         return {k: value[k] for k in ("reprojection_error_px", "bumps") if k in value}
     flat = {k: v for k, v in sorted(detect_quality.items()) if "homography" in k}
     return flat or None
-
 
 
 def format_quality(quality: dict[str, Any]) -> str:
@@ -317,7 +303,6 @@ def format_quality(quality: dict[str, Any]) -> str:
         flags = ", ".join(s["flags"])
         lines.append(f"  step {s['step']}: {s['action']} [{flags}] conf {s['confidence']:.2f}")
     return "\n".join(lines)
-
 
 
 def segment_messages(seg: Segmentation) -> list[tuple[int, dict[str, Any]]]:
@@ -336,7 +321,6 @@ def segment_messages(seg: Segmentation) -> list[tuple[int, dict[str, Any]]]:
     return sorted(out, key=lambda m: (m[0], m[1]["step"]))
 
 
-
 def write_segmentation(mcap_path: Path | None, seg: Segmentation, parquet_path: Path, *, quality_path: Path,
                        provenance: dict) -> None:
     """Quality JSON, the MCAP channel (if an MCAP is given), then actions.parquet (schema-checked
@@ -349,7 +333,6 @@ def write_segmentation(mcap_path: Path | None, seg: Segmentation, parquet_path: 
     if mcap_path is not None:
         rewrite_mcap(mcap_path, add=[json_channel(SEGMENTS_TOPIC, SEGMENT_SCHEMA, segment_messages(seg))])
     write_table(seg.actions, "actions", parquet_path, provenance=provenance)
-
 
 
 def _jsonable(value: Any) -> Any:
