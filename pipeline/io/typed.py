@@ -82,7 +82,9 @@ def _flat(column: pa.ChunkedArray) -> pa.Array:
 
 
 def _first_seen(values: pa.Array) -> list[str]:
-    return [v for v in dict.fromkeys(values.to_pylist()) if v is not None]
+    """The distinct values in the order they first appear (Arrow's unique keeps that order;
+    a detections table has a row per tag per frame: no Python list of it)."""
+    return [v for v in pc.unique(values).to_pylist() if v is not None]
 
 
 def _by_ids(table: pa.Table, name: str, ids: str) -> list[str]:
@@ -133,8 +135,9 @@ def encode(table: pa.Table, specs: list[dict[str, Any]], given: dict[str, list[s
         name = spec["name"]
         if spec["type"] not in (DICTIONARY_TYPE, f"list<{DICTIONARY_TYPE}>"):
             continue
-        if spec.get("order") not in (None, "natural", "given") and "categories" not in spec:
-            _by_ids(table, name, spec["order"])  # checked even when the stage gave the order
+        if (spec.get("order") not in (None, "natural", "given") and "categories" not in spec
+                and given.get(name) is not None):
+            _by_ids(table, name, spec["order"])  # checked when the stage gave the order (else order_of does)
         values = pa.array(order_of(spec, table, given.get(name)), pa.string())
         index = table.column_names.index(name)
         column = table.column(index)
