@@ -159,6 +159,20 @@ def test_a_fifo_named_like_a_table_is_not_read(synthetic_results, tmp_path):
     assert scalar("select count(*) from summary", out) == len(synthetic_results.tables()["summary"])
 
 
+@pytest.mark.parametrize("damage", ["not parquet", "cut in half"])
+def test_a_damaged_table_is_one_line_naming_it(synthetic_results, tmp_path, capsys, damage):
+    out = tmp_path / "results"
+    shutil.copytree(synthetic_results.out, out)
+    table = out / "summary.parquet"
+    data = table.read_bytes()
+    table.write_bytes(b"garbage" if damage == "not parquet" else data[:len(data) // 2] + data[-8:])
+    err = cli_error(capsys, "select count(*) from weights", "--out", str(out))
+    assert err.startswith(f"error: {table}: view summary: cannot be read as a table (")
+    assert err.endswith("redo the stage that wrote it")
+    with pytest.raises(InputError, match="view summary: cannot be read"):
+        query.connect(out)  # the notebooks' way in: the same one line
+
+
 def test_cli_prints_a_table_as_a_person_reads_it(synthetic_results, capsys):
     out = str(synthetic_results.out)
     assert main(["query", "select method, round(mean_accuracy, 3) as mean from summary "

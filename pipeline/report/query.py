@@ -125,7 +125,13 @@ def connect(source: str | Path | Catalog, *, allow: Iterable[str | Path] = ()) -
     folders, files = allowed(allow)
     con = duckdb.connect(":memory:")
     for view in found.views:
-        con.execute(f"CREATE VIEW {identifier(view.name)} AS {view.sql(enum_values(view))}")
+        try:
+            con.execute(f"CREATE VIEW {identifier(view.name)} AS {view.sql(enum_values(view))}")
+        except duckdb.Error as error:  # a damaged table: bad input, named, not a traceback
+            con.close()
+            files = view.files[0] if len(view.files) == 1 else None
+            raise InputError(files, f"view {view.name}", f"cannot be read as a table "
+                             f"({one_line(error, found)}); redo the stage that wrote it") from None
     folders.insert(0, str(found.out.resolve()) + "/")
     con.execute(f"SET allowed_directories = {sql_list(folders)}")
     if files:
