@@ -6,6 +6,7 @@ import fcntl
 import os
 import pickle
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -26,6 +27,18 @@ STUDY_TOML = ROOT / "sessions" / "study.toml"
 # Rerun's SDK and CLI from sending usage data.
 UNDER_CI = bool(os.environ.get("CI"))
 os.environ["CI"] = os.environ.get("CI") or "1"
+
+# The signal tests expect the handling an interactive shell gives: Python's KeyboardInterrupt
+# for SIGINT, termination for SIGTERM and SIGHUP. A suite started in the background of a
+# script (`make test &`, no job control) inherits SIGINT ignored, `nohup` SIGHUP ignored, and
+# Python keeps an ignored signal ignored (so would every process a test starts): restore them.
+# Only the main thread may (an xdist worker off it re-runs such tests: pytest_pyfunc_call).
+RESTORED_SIGNALS = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL,
+                    signal.SIGHUP: signal.SIG_DFL}
+if threading.current_thread() is threading.main_thread():
+    for _signal, _handler in RESTORED_SIGNALS.items():
+        if signal.getsignal(_signal) is signal.SIG_IGN:
+            signal.signal(_signal, _handler)
 
 
 def study_data_dir() -> Path:

@@ -86,6 +86,26 @@ def _live_children() -> set[int]:
 
 
 @needs_proc
+def test_the_signal_tests_hold_when_the_suite_starts_with_signals_ignored() -> None:
+    """`make test &` in a script starts the suite with SIGINT ignored (and `nohup`, SIGHUP): the
+    suite restores what an interactive shell gives (tests/conftest.py), or the test above and
+    every Ctrl-C test would fail ("the held SIGINT never arrived")."""
+    def ignore() -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
+
+    probe = ("import signal; print(signal.getsignal(signal.SIGINT) is signal.SIG_IGN, "
+             "signal.getsignal(signal.SIGHUP) is signal.SIG_IGN)")
+    inherited = subprocess.run([sys.executable, "-c", probe], preexec_fn=ignore, capture_output=True,
+                               text=True, check=True)
+    assert inherited.stdout.split() == ["True", "True"]  # what the suite would start with
+    done = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:xdist", "-p", "no:cacheprovider",
+         f"{__file__}::test_a_signal_waits_out_the_hold_and_then_arrives"],
+        preexec_fn=ignore, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert done.returncode == 0 and "1 passed" in done.stdout, done.stdout + done.stderr
+
+
 def test_ctrl_c_while_the_workers_start_stops_the_map_cleanly(monkeypatch: pytest.MonkeyPatch) -> None:
     before = _live_children()   # what earlier tests left running (e.g. a resource tracker)
     interrupt_pool_start(monkeypatch)
