@@ -113,6 +113,26 @@ def test_a_tool_dwell_is_bounded_by_the_sightings_around_its_edges(study, rig):
     assert "uncertain_time" not in row["flags"]
 
 
+def test_a_dwell_split_by_a_long_gap_is_flagged_not_ended_at_the_gap(study, rig):
+    """The screwdriver at the bolt from 5 s to 11 s, unseen over 7.5..8.2 s (longer than
+    `max_gap_s`) and seen within reach on both sides: the step ends at the gap (the part after
+    it is no new action), but its end may lie anywhere up to the first sighting out of reach,
+    so it is flagged, never reported confidently 3 s early."""
+    script = bench(14.0).move(12, 2.0, 3.0, DEST[12])
+    head = (DEST[12][0] + 0.8, DEST[12][1] - 0.6)
+    script.move(16, 4.0, 5.0, head).move(16, 11.0, 12.0, HOME[16]).hide(12, 4.9, 11.1)
+    script.hide(16, 7.5, 8.2)
+    assert rig.thresholds.max_gap_s < 8.2 - 7.5
+    frames = np.arange(int(14.0 * FPS))
+    reach = np.hypot(*(script.position(16, frames / FPS) - DEST[12]).T) < rig.thresholds.tool_radius_cm
+    leaves = t(int(np.flatnonzero(reach)[-1]))  # the truth: the last frame within reach
+    (tool,) = [e for e in events_of(script, rig) if e.kind == "tool"]
+    assert tool.end_bounds[0] <= 7.5 + FRAME and tool.end_bounds[0] <= leaves <= tool.end_bounds[1]
+    row = segment(script.detections(), study).actions.set_index("action_id").loc[3]
+    assert row.t_end_lo <= leaves <= row.t_end_hi and abs(row.t_end - leaves) > 0.5
+    assert "uncertain_time" in row["flags"]
+
+
 def test_the_flag_is_the_rule_max_t_minus_lo_hi_minus_t_over_half_a_second():
     def step(t_start, t_end, start_bounds, end_bounds, flags=()):
         return Step(0, t_start, t_end, 0.9, flags, start_bounds=start_bounds, end_bounds=end_bounds)

@@ -287,12 +287,15 @@ def _dwells(ctx: _Context, tool: Track, targets: list[tuple[int, int]]) -> list[
                            for item in best_per_action.values())
         best = scored[0]
         worked.add(best[2])
-        # the dwell's edges: between the sightings either side of its first and last frame
-        # (the recording's end bounds a dwell still going on when it stops), narrowed by the
-        # way a sighting out of reach still had to go (or had come) at the fastest a hand moves
-        s_lo, s_hi = _previous_sighting(tool.observed, a), _next_sighting(tool.observed, a, inclusive=True)
-        e_lo, e_hi = _previous_sighting(tool.observed, b + 1), _next_sighting(tool.observed, b)
+        # the dwell's edges: between its first (last) frame and the sighting out of reach
+        # before (after) it (the recording's ends bound a dwell going on there), narrowed by
+        # the way that sighting still had to go (or had come) at the fastest a hand moves. A
+        # sighting still within reach across a gap is no edge: the dwell may have gone on.
         target_xy = ctx.last_known(best[2])
+        with np.errstate(invalid="ignore"):
+            out_of_reach = tool.observed & (np.hypot(*(tool.xy - target_xy).T) >= radius)
+        s_lo, s_hi = _previous_sighting(out_of_reach, a), _next_sighting(tool.observed, a, inclusive=True)
+        e_lo, e_hi = _previous_sighting(tool.observed, b + 1), _next_sighting(out_of_reach, b)
         start_lo = t[a] if s_lo is None else min(
             t[a], t[s_lo] + _travel_s(tool.xy[s_lo], target_xy[a], radius))
         end_hi = t[-1] if e_hi is None else max(
