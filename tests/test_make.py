@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from pipeline.io.tables import SchemaViolation
 from pipeline.jobs import catalog, make_all
 from pipeline.jobs.make import STAGES, Context, Key, stage_of
 from pipeline.jobs.outcome import (
@@ -54,11 +55,13 @@ def test_the_catalog_knows_where_each_dataset_lives(session, tmp_path):
 
 def test_every_stage_reads_and_writes_only_catalog_datasets():
     stage_of("ingest")  # the declarations load on first use
-    assert set(STAGES) == {"ingest", "detect", "segment", "transfer", "review"}
+    assert set(STAGES) == {"render", "ingest", "detect", "segment", "transfer", "review", "study"}
     for stage in STAGES.values():
         assert set(stage.inputs) | set(stage.outputs) <= set(catalog.CATALOG), stage.name
-        # each output is the stage's own, but the MCAP, to which detect and segment add channels
-        assert all(catalog.CATALOG[name].stage == stage.name or name == "mcap" for name in stage.outputs)
+        # each output is the stage's own (the study's: `study run`'s), but the MCAP, to which
+        # detect and segment add channels
+        assert all(catalog.CATALOG[name].stage in (stage.name, stage.recorded_as) or name == "mcap"
+                   for name in stage.outputs)
         # an input is an earlier stage's output: the command a missing one names makes it
         assert all(catalog.CATALOG[name].stage != stage.name for name in stage.inputs)
 
@@ -111,3 +114,26 @@ def test_a_recording_the_stage_cannot_use_is_a_failed_outcome(study, session, tm
     outcomes = make_all("detect", session, [Key(session, "actual"), Key(session, "canonical")], context)
     assert [(o.recording, o.state) for o in outcomes] == [("actual", FAILED), ("canonical", FAILED)]
     assert all(o.error.startswith("error: ") and o.problem is not None for o in outcomes)
+
+
+def test_the_catalog_reads_and_writes_its_datasets(session, tmp_path):
+    """Each dataset has its writer: the catalog's (tables as a set, JSON reports) or, named, its
+    stage package's; what the catalog writes its reader reads back."""
+    import pandas as pd
+
+    for dataset in catalog.CATALOG.values():
+        table = dataset.schema is not None and dataset.writer is None  # catalog.write_tables
+        assert (dataset.write is not None) + (dataset.writer is not None) + table == 1, dataset
+        if dataset.writer is not None:
+            module, function = dataset.writer.rsplit(".", 1)
+            assert callable(getattr(__import__(module, fromlist=[function]), function)), dataset.writer
+    out = tmp_path / "out"
+    (out / "P01").mkdir(parents=True)
+    written = catalog.write("detect_quality", {"accepted": 3}, out, session, "actual")
+    assert written == out / "P01" / "actual.detect.json"
+    assert catalog.read_or_none("detect_quality", out, session, "actual") == {"accepted": 3}
+    assert catalog.read_or_none("detect_quality", out, session, "canonical") is None
+    tests = pd.DataFrame({"comparison": pd.Series([], dtype=str)})
+    with pytest.raises(SchemaViolation):  # checked against its contract: nothing written
+        catalog.write_tables({"study/tests": tests}, tmp_path / "staged", record=None)
+    assert not (tmp_path / "staged" / "tests.parquet").exists()

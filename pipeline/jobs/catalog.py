@@ -1,6 +1,6 @@
 """The catalog: every dataset the pipeline writes into the output tree, by name, with its path
-rule, the stage that writes it, its format and its table contract. The one place that knows
-where `actual.actions.parquet` lives.
+rule, the stage that writes it, its reader and writer and its table contract. The one place
+that knows where `actual.actions.parquet` lives.
 
     OUT/<participant>/<task>.<kind>        per recording: mcap, detections, detect_quality,
                                            actions, quality
@@ -10,15 +10,18 @@ where `actual.actions.parquet` lives.
       status.parquet, figures/             tables into its own --out)
 
 A stage reads its inputs through `require` and `read_table` (a missing or damaged input is bad
-input naming the command that makes it) and writes to the paths `path` gives; the writers are
-the stage packages' own (`write_detections`, `write_segmentation`, `io.tables.write_table`:
-the table's contract is its name in schemas/arrow/). The MCAP channel and metadata names, which
-the stage packages use too, stay in `pipeline.io.layout`.
+input naming the command that makes it). The catalog writes the tables (`write_tables`: checked
+against their contract, schemas/arrow/<schema>.json, as a set) and the JSON reports (`write`);
+a dataset whose writer is its stage package's (`Dataset.writer`: the MCAP, which ingest streams
+and detect and segment add channels to beside their tables; the review) is written there, to
+the path `path` gives. The MCAP channel and metadata names, which the stage packages use too,
+stay in `pipeline.io.layout`.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +31,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline.io import hints
+from pipeline.io import tables as table_io
+from pipeline.io.atomic import write_text_atomic
 from pipeline.io.mcap_video import read_recording_metadata
 from pipeline.model.errors import InputError
 from pipeline.model.inputs import require_regular
@@ -60,6 +65,14 @@ FEATURES_TABLE = "features"
 REVIEW_TABLES = ("predictions", "weights", "ratings", "explanations", FEATURES_TABLE)
 
 
+def read_json_file(path: Path) -> Any:
+    return json.loads(Path(path).read_text())
+
+
+def write_json_file(path: Path, value: Any) -> None:
+    write_text_atomic(path, json.dumps(value, indent=2, sort_keys=True, default=str) + "\n")
+
+
 @dataclass(frozen=True)
 class Dataset:
     """One dataset of the output tree."""
@@ -69,6 +82,11 @@ class Dataset:
     file: str
     stage: str            # the stage (and `pipeline` command) that writes it
     schema: str | None = None   # its contract, schemas/arrow/<schema>.json (Parquet only)
+    read: Callable[[Path], Any] | None = None
+    # The catalog's writer (`write`; a table's is `write_tables`), or None and `writer`: the stage
+    # package's function that writes it (with the MCAP's channels, or streaming)
+    write: Callable[[Path, Any], None] | None = None
+    writer: str | None = None
 
     def path(self, out: Path, participant: str | None = None, task: str | None = None) -> Path:
         if self.unit == STUDY:
@@ -81,19 +99,26 @@ class Dataset:
 
 
 def _tables(names: tuple[str, ...], unit: str, stage: str, prefix: str = "") -> dict[str, Dataset]:
-    return {prefix + name: Dataset(prefix + name, unit, f"{name}.parquet", stage, name) for name in names}
+    return {prefix + name: Dataset(prefix + name, unit, f"{name}.parquet", stage, name, pd.read_parquet)
+            for name in names}
 
 
 CATALOG: dict[str, Dataset] = {
-    "mcap": Dataset("mcap", RECORDING, MCAP, "ingest"),
-    "detections": Dataset("detections", RECORDING, DETECTIONS, "detect", "detections"),
-    "detect_quality": Dataset("detect_quality", RECORDING, DETECT_QUALITY, "detect"),
-    "actions": Dataset("actions", RECORDING, ACTIONS, "segment", "actions"),
-    "quality": Dataset("quality", RECORDING, QUALITY, "segment"),
+    "mcap": Dataset("mcap", RECORDING, MCAP, "ingest", read=read_recording_metadata,
+                    writer="pipeline.ingest.ingest_recording"),
+    "detections": Dataset("detections", RECORDING, DETECTIONS, "detect", "detections", pd.read_parquet,
+                          writer="pipeline.detect.write_detections"),
+    "detect_quality": Dataset("detect_quality", RECORDING, DETECT_QUALITY, "detect", None, read_json_file,
+                              write_json_file),
+    "actions": Dataset("actions", RECORDING, ACTIONS, "segment", "actions", pd.read_parquet,
+                       writer="pipeline.segment.write_segmentation"),
+    "quality": Dataset("quality", RECORDING, QUALITY, "segment", None, read_json_file,
+                       writer="pipeline.segment.write_segmentation"),
     **_tables((*STUDY_TABLES, FEATURES_TABLE, HYPERPARAMETERS), SESSION, "transfer"),
-    "review": Dataset("review", SESSION, REVIEW_FILE, "review"),
+    "review": Dataset("review", SESSION, REVIEW_FILE, "review", writer="pipeline.review.write_review"),
     **_tables((*STUDY_TABLES, HYPERPARAMETERS, STUDY_STATUS), STUDY, "study run", "study/"),
-    "study/review": Dataset("study/review", STUDY, STUDY_REVIEW_FILE, "study run"),
+    "study/review": Dataset("study/review", STUDY, STUDY_REVIEW_FILE, "study run",
+                            writer="pipeline.review.write_study_review"),
 }
 
 
@@ -119,6 +144,29 @@ def participant_table(out: Path, participant: str, table: str) -> Path:
 def path(name: str, out: Path, session: Session | None = None, task: str | None = None) -> Path:
     """Where dataset `name` of `session` (and recording `task`) lives below `out`."""
     return CATALOG[name].path(out, session.participant if session is not None else None, task)
+
+
+def write(name: str, value: Any, out: Path, session: Session | None = None, task: str | None = None) -> Path:
+    """Dataset `name` (one the catalog writes, not a table) of `session` (and recording `task`)."""
+    dataset, target = CATALOG[name], path(name, out, session, task)
+    assert dataset.write is not None, f"{name} is written by {dataset.writer or 'write_tables'}"
+    dataset.write(target, value)
+    return target
+
+
+def write_tables(tables: Mapping[str, pd.DataFrame | pa.Table], folder: Path, *,
+                 record: dict[str, Any] | None) -> dict[str, Path]:
+    """Tables (dataset name -> frame) of one folder into `folder` (theirs, or one staged to
+    replace it whole: OUT/study/'s, `study reproduce`'s --out), each checked against its
+    contract and with provenance `record`, as a set: all are written to temporaries before any
+    is renamed into place, in the order given (a failure leaves the old set)."""
+    datasets = [CATALOG[name] for name in tables]
+    for dataset in datasets:
+        assert dataset.schema is not None and dataset.file == f"{dataset.schema}.parquet", dataset
+    written = table_io.write_tables(folder, {d.schema: frame for d, frame in zip(datasets, tables.values(),
+                                                                                 strict=True) if d.schema},
+                                    provenance=record)
+    return {d.name: written[d.schema] for d in datasets if d.schema}
 
 
 def redo_command(stage: str, session: Session, out: Path, *, force: bool = False) -> str:
@@ -152,15 +200,11 @@ def read_table(name: str, out: Path, session: Session, task: str | None = None, 
                          f"{redo_command(CATALOG[name].stage, session, out, force=True)}") from None
 
 
-def table_or_none(name: str, out: Path, session: Session, task: str | None = None) -> pd.DataFrame | None:
-    target = path(name, out, session, task)
-    return pd.read_parquet(target) if target.is_file() else None
-
-
-def read_json(name: str, out: Path, session: Session, task: str | None = None) -> Any:
-    """A JSON output (a quality report), None when there is none."""
-    target = path(name, out, session, task)
-    return json.loads(target.read_text()) if target.is_file() else None
+def read_or_none(name: str, out: Path, session: Session, task: str | None = None) -> Any:
+    """A dataset through its reader (a table, a quality report), None when there is none."""
+    reader, target = CATALOG[name].read, path(name, out, session, task)
+    assert reader is not None, f"{name} has no reader"
+    return reader(target) if target.is_file() else None
 
 
 def segment_context(out: Path, session: Session, task: str,
@@ -168,7 +212,7 @@ def segment_context(out: Path, session: Session, task: str,
     """What segmenting a recording needs besides its detections: detect's quality report and
     the time of the recording's first frame (video_time 0), from the MCAP's metadata `meta`
     (read here when not given)."""
-    detect_quality = read_json("detect_quality", out, session, task)
+    detect_quality = read_or_none("detect_quality", out, session, task)
     if meta is None:
         mcap = path("mcap", out, session, task)
         meta = read_recording_metadata(mcap) if mcap.is_file() else {}

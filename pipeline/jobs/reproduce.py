@@ -18,7 +18,8 @@ from pipeline.io.layout import DEMO_FILES, QUESTIONNAIRE_FILE
 from pipeline.io.outputs import check_replaceable
 from pipeline.io.processes import machine_workers
 from pipeline.io.provenance import provenance
-from pipeline.jobs.catalog import FIGURES_DIR, STUDY_TABLES
+from pipeline.jobs import catalog
+from pipeline.jobs.catalog import FIGURES_DIR, HYPERPARAMETERS, STUDY_DIR, STUDY_TABLES
 from pipeline.join import JoinedStudy, join, read_published_demonstrations, read_questionnaire
 from pipeline.model.errors import InputError
 from pipeline.model.inputs import require_regular
@@ -74,10 +75,10 @@ def write_tables(out_dir: Path, frames: dict[str, pd.DataFrame | pa.Table],
     return table_io.write_tables(out_dir, frames, provenance=record)
 
 
-def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTables,
-                       *, record: dict[str, object]) -> dict[str, Path]:
+def study_frames(joined: JoinedStudy, tables: TransferTables) -> dict[str, pd.DataFrame | pa.Table]:
     """The eight study tables of a join and its transfer (nine with `adaptive`: hyperparameters),
-    in STUDY_TABLES order (a session's up-to-date check reads the last one, so it is renamed last)."""
+    in the order written: STUDY_TABLES, hyperparameters before the last (a session's up-to-date
+    check reads the last one, so it is renamed last)."""
     assert joined.answers is not None, "a join read from the questionnaire has its answers"
     frames: dict[str, pd.DataFrame | pa.Table] = {
         "participants": joined.answers, "ratings": joined.ratings, "explanations": joined.explanations,
@@ -85,10 +86,18 @@ def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTable
         "predictions": tables.predictions, "summary": tables.summary, "tests": tables.tests,
     }
     if tables.hyperparameters is not None:
-        frames["hyperparameters"] = tables.hyperparameters
-    order = [*STUDY_TABLES[:-1], *(["hyperparameters"] if "hyperparameters" in frames else []),
-             STUDY_TABLES[-1]]
-    return write_tables(out_dir, {name: frames[name] for name in order}, record)
+        frames[HYPERPARAMETERS] = tables.hyperparameters
+    order = [*STUDY_TABLES[:-1], *([HYPERPARAMETERS] if HYPERPARAMETERS in frames else []), STUDY_TABLES[-1]]
+    return {name: frames[name] for name in order}
+
+
+def write_study_tables(out_dir: Path, joined: JoinedStudy, tables: TransferTables,
+                       *, record: dict[str, object]) -> dict[str, Path]:
+    """The study tables (`study_frames`) into `out_dir`, as the study-level datasets of the
+    catalog (study/<table>: OUT/study/'s, here `study reproduce`'s own --out), as a set."""
+    written = catalog.write_tables({f"{STUDY_DIR}/{name}": frame for name, frame in
+                                    study_frames(joined, tables).items()}, out_dir, record=record)
+    return {name.removeprefix(f"{STUDY_DIR}/"): path for name, path in written.items()}
 
 
 COMMAND = "study reproduce"

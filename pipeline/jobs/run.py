@@ -100,14 +100,14 @@ class SessionRun:
 def prepare_session(path: Path, study: Study, *,
                     render_progress: ProgressFactory | None = None,
                     on_render: Callable[[Session], None] | None = None) -> Session:
-    """Load a manifest; a simulated session's missing files are rendered first (first use)."""
+    """Load a manifest; a simulated session's missing files are rendered first (first use:
+    the render stage, as a study run's task)."""
     session = load_session(path, study, check_files=False)
     if session.missing_files() and session.simulated is not None:
-        from pipeline.simulate import render_missing  # the renderer loads only for a session to render
-
         if on_render:
             on_render(session)
-        render_missing(study, session, progress=render_progress)
+        # render writes into the session folder, nothing below an output tree: Options() as is
+        make("render", Key(session), Context(study, Options(), render_progress))
         session = load_session(path, study, check_files=False)
     require_files(session)
     return session

@@ -24,12 +24,11 @@ from mcap.exceptions import McapError
 
 from pipeline.detect import detect_recording, write_detections
 from pipeline.ingest import ingest_recording, source_sha256
-from pipeline.io.atomic import write_text_atomic
 from pipeline.io.layout import ANNOTATIONS_TOPIC, DETECTIONS_TOPIC, SEGMENTS_TOPIC
 from pipeline.io.mcap_rewrite import topics as mcap_topics
 from pipeline.io.mcap_video import read_recording_metadata
 from pipeline.io.provenance import sha256_file
-from pipeline.io.tables import read_provenance, write_table
+from pipeline.io.tables import read_provenance
 from pipeline.jobs import catalog
 from pipeline.jobs.catalog import FEATURES_TABLE, HYPERPARAMETERS, RECORDING, SESSION, STUDY_TABLES
 from pipeline.jobs.demonstrations import join_session, transfer_sources
@@ -42,9 +41,9 @@ from pipeline.jobs.keys import (
     segment_parameters,
     transfer_parameters,
 )
-from pipeline.jobs.make import Context, Key, Sources, Stage, base, declare
+from pipeline.jobs.make import Context, Key, Made, Sources, Stage, base, declare
 from pipeline.jobs.outcome import DONE, NO_VIDEO, UP_TO_DATE, Outcome
-from pipeline.jobs.reproduce import write_study_tables
+from pipeline.jobs.reproduce import study_frames
 from pipeline.model.errors import InputError
 from pipeline.model.session import Session
 from pipeline.review import RecordingInputs, ReviewInputs, write_review
@@ -210,8 +209,7 @@ def _detect(context: Context, key: Key, record: dict[str, Any]) -> Outcome:
                               spill_dir=mcap.parent,  # chunk results on disk
                               progress=_progress(context, f"detect {session.participant} {task}"))
     try:
-        write_text_atomic(catalog.path("detect_quality", out, session, task),
-                          json.dumps(result.quality, indent=2, sort_keys=True, default=str) + "\n")
+        catalog.write("detect_quality", result.quality, out, session, task)
         write_detections(mcap, result, target, provenance=record)  # the table the check reads: last
     finally:
         result.close()
@@ -269,7 +267,7 @@ def _segment_current(context: Context, key: Key, record: dict[str, Any]) -> Outc
     mcap = catalog.path("mcap", context.out, key.session, key.recording)
     if is_current(target, record, mcap=mcap if mcap.is_file() else None, topics_needed=(SEGMENTS_TOPIC,)):
         return _up_to_date(key, "segment", target,
-                           report=catalog.read_json("quality", context.out, key.session, key.recording))
+                           report=catalog.read_or_none("quality", context.out, key.session, key.recording))
     return None
 
 
@@ -305,7 +303,8 @@ SEGMENT = declare(Stage(
 # ---------------------------------------------------------------- transfer
 
 
-TRANSFER_OUTPUTS = (FEATURES_TABLE, *STUDY_TABLES, HYPERPARAMETERS)
+# In the order written: the last is what the up-to-date check reads (renamed last).
+TRANSFER_OUTPUTS = (FEATURES_TABLE, *STUDY_TABLES[:-1], HYPERPARAMETERS, STUDY_TABLES[-1])
 
 
 def transfer_label(context: Context) -> str:
@@ -314,7 +313,7 @@ def transfer_label(context: Context) -> str:
 
 def _transfer_current(context: Context, key: Key, record: dict[str, Any]) -> Outcome | None:
     out, session = context.out, key.session
-    last = catalog.path(STUDY_TABLES[-1], out, session)
+    last = catalog.path(TRANSFER_OUTPUTS[-1], out, session)
     if not (catalog.path(FEATURES_TABLE, out, session).is_file() and is_current(last, record)):
         return None
     read = {name: pd.read_parquet(catalog.path(name, out, session))
@@ -323,22 +322,16 @@ def _transfer_current(context: Context, key: Key, record: dict[str, Any]) -> Out
                        subject=transfer_label(context), tables=TransferTables(participants=[], **read))
 
 
-def _transfer(context: Context, key: Key, record: dict[str, Any]) -> Outcome:
-    """Join the session's ratings and demonstrations, transfer, write the study tables' rows."""
+def _transfer(context: Context, key: Key, record: dict[str, Any]) -> Made:
+    """Join the session's ratings and demonstrations, transfer: the features and the study
+    tables' rows, which `make` writes (and removes an earlier run's hyperparameters)."""
     out, session, config = context.out, key.session, context.options.transfer
     joined = join_session(context.require_study(), session, out)
     tables = transfer_study(context.require_study(), joined, config)
+    made = {FEATURES_TABLE: tables.features, **study_frames(joined, tables)}
     folder = catalog.participant_dir(out, session.participant)
-    # Before the study tables: the last of those is what the up-to-date check reads.
-    write_table(tables.features, FEATURES_TABLE, catalog.path(FEATURES_TABLE, out, session),
-                provenance=record)
-    # write_study_tables writes STUDY_TABLES in order: the last one is what the check reads
-    written = write_study_tables(folder, joined, tables, record=record)
-    stale = catalog.path(HYPERPARAMETERS, out, session)  # from an earlier run with [adaptive]
-    if HYPERPARAMETERS not in written and stale.is_file():
-        stale.unlink()
-    count = len(STUDY_TABLES) + 1 + (tables.hyperparameters is not None)  # + features (+ hyperparameters)
-    return _done(key, "transfer", folder, f"{count} tables", subject=transfer_label(context), tables=tables)
+    return Made(_done(key, "transfer", folder, f"{len(made)} tables", subject=transfer_label(context),
+                      tables=tables), made)
 
 
 TRANSFER = declare(Stage(
@@ -357,10 +350,10 @@ def review_inputs(context: Context, session: Session) -> ReviewInputs:
     for task in session.recordings:
         mcap = catalog.path("mcap", out, session, task)
         recordings[task] = RecordingInputs(
-            task, mcap if mcap.is_file() else None, catalog.table_or_none("detections", out, session, task),
-            catalog.table_or_none("actions", out, session, task))
+            task, mcap if mcap.is_file() else None, catalog.read_or_none("detections", out, session, task),
+            catalog.read_or_none("actions", out, session, task))
     return ReviewInputs(context.require_study(), session.participant, recordings,
-                        **{name: catalog.table_or_none(name, out, session) for name in catalog.REVIEW_TABLES})
+                        **{name: catalog.read_or_none(name, out, session) for name in catalog.REVIEW_TABLES})
 
 
 def _review(context: Context, key: Key, record: dict[str, Any]) -> Outcome:

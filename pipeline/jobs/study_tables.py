@@ -12,15 +12,16 @@ import pyarrow.parquet as pq
 
 from pipeline.io.atomic import staged_directory
 from pipeline.io.provenance import provenance
+from pipeline.jobs import catalog
 from pipeline.jobs.catalog import (
     FIGURES_DIR,
     HYPERPARAMETERS,
     PARTICIPANT_TABLES,
+    STUDY_DIR,
     STUDY_REVIEW_FILE,
     participant_table,
     study_dir,
 )
-from pipeline.jobs.reproduce import write_tables
 from pipeline.join import JoinedStudy
 from pipeline.model.session import MANIFEST
 from pipeline.model.study import Study
@@ -65,13 +66,21 @@ def study_level_transfer(study: Study, tables: dict[str, pd.DataFrame], particip
 STUDY_RUN = "study run"
 
 
+def study_record(sessions: list[Path], config: TransferConfig) -> dict[str, Any]:
+    """The study tables' provenance: the manifests of the sessions they join, the transfer's
+    parameters (what the study stage declares: pipeline/jobs/study_stages.py)."""
+    return provenance({f"session_{i}": path for i, path in enumerate(sessions)}, config.as_dict(), STUDY_RUN)
+
+
 def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[Path],
                         *, config: TransferConfig, study: Study | None = None,
-                        figures: str = "report") -> tuple[Path, dict[str, pd.DataFrame]]:
+                        figures: str = "report",
+                        record: dict[str, Any] | None = None) -> tuple[Path, dict[str, pd.DataFrame]]:
     """OUT/study/: the participants' tables joined, summary and tests over them all, the
     figures (OUT/study/figures/) and study.rrd. The folder is replaced whole. With
     cross-validated `adaptive` in `config` (needs `study`), the transfer is recomputed over
-    all participants. `figures`: their style; one whose tables are unchanged is copied."""
+    all participants. `figures`: their style; one whose tables are unchanged is copied.
+    `record`: their provenance (default: `study_record`)."""
     # report and review (matplotlib, rerun) load here, where the study figures are drawn
     from pipeline.report import write_figures
     from pipeline.review import write_study_review
@@ -81,11 +90,12 @@ def write_study_outputs(out_dir: Path, participants: list[str], sessions: list[P
         if study is None:
             raise ValueError("cross-validated `adaptive` needs the study declaration")
         tables = study_level_transfer(study, tables, participants, config=config)
-    record = provenance({f"session_{i}": path for i, path in enumerate(sessions)}, config.as_dict(),
-                        STUDY_RUN)
+    record = record or study_record(sessions, config)
     folder = study_dir(out_dir)
     with staged_directory(folder, command=STUDY_RUN, inputs=sessions) as staging:
-        write_tables(staging, tables, record)
+        # the study-level datasets of the catalog (study/<table>), staged to replace OUT/study/
+        catalog.write_tables({f"{STUDY_DIR}/{name}": frame for name, frame in tables.items()}, staging,
+                             record=record)
         write_figures(tables, staging / FIGURES_DIR, provenance=record, style=figures,
                       previous=folder / FIGURES_DIR if (folder / FIGURES_DIR).is_dir() else None,
                       questionnaire=study.questionnaire if study is not None else None)

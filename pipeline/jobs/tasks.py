@@ -1,5 +1,7 @@
-"""The body of a study run's task, as a Dask worker runs it: one `make` (a recording's detect
-with its chunks as Dask tasks of their own), or the render and study-table tasks around them.
+"""The body of a study run's task, as a Dask worker runs it: one `make` of a declared stage
+(pipeline/jobs/stages.py, study_stages.py): a simulated session's render, a recording's ingest,
+detect (its chunks as Dask tasks of their own) and segment, a session's transfer and review,
+the study tables.
 
 A task never raises: it returns an `Outcome` (done, up to date, failed with the one-line error,
 or not run because a task before it did not succeed: `outcome.blocker`, the rule `pipeline run`
@@ -14,15 +16,13 @@ import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 
-from pipeline.io.atomic import staged_directory
-from pipeline.jobs.catalog import study_dir
+from pipeline.jobs.catalog import STUDY
 from pipeline.jobs.cluster import DaskChunks, worker_address
-from pipeline.jobs.make import Context, Key, make
+from pipeline.jobs.make import Context, Key, make, stage_of
 from pipeline.jobs.outcome import (
     DONE,
     FAILED,
     NOT_RUN,
-    SUCCEEDED,
     UP_TO_DATE,
     Options,
     Outcome,
@@ -31,9 +31,8 @@ from pipeline.jobs.outcome import (
     one_line,
 )
 from pipeline.jobs.plan import StudyTask
-from pipeline.jobs.study_tables import STUDY_RUN, write_study_outputs
+from pipeline.jobs.study_stages import study_key
 from pipeline.model.errors import InputError
-from pipeline.model.session import Session, require_files
 from pipeline.model.study import Study
 
 # (outcome, CPU s of the chunk tasks or None): while a detect task's chunks run, its worker runs
@@ -41,27 +40,15 @@ from pipeline.model.study import Study
 TaskResult = tuple[Outcome, float | None]
 
 
-def _session(task: StudyTask) -> Session:
+def _key(task: StudyTask, upstream: Sequence[Outcome]) -> Key:
+    if stage_of(task.stage).unit == STUDY:
+        return study_key(task.manifests, upstream)
     assert task.session is not None
-    return task.session
-
-
-def _key(task: StudyTask) -> Key:
-    return Key(_session(task), task.recording, task.folder)
-
-
-def _render(task: StudyTask, study: Study, options: Options, upstream: Sequence[Outcome]) -> TaskResult:
-    from pipeline.simulate import render_missing  # the renderer loads only on a worker that renders
-
-    session = _session(task)
-    missing = len(session.missing_files())
-    render_missing(study, session)
-    require_files(session)
-    return _outcome(task, DONE, f"rendered {missing} missing file(s) of the simulated session"), None
+    return Key(task.session, task.recording, task.folder)
 
 
 def _stage(task: StudyTask, study: Study, options: Options, upstream: Sequence[Outcome]) -> TaskResult:
-    return make(task.stage, _key(task), Context(study, options, workers=1)), None
+    return make(task.stage, _key(task, upstream), Context(study, options, workers=1)), None
 
 
 def _detect(task: StudyTask, study: Study, options: Options, upstream: Sequence[Outcome]) -> TaskResult:
@@ -71,7 +58,7 @@ def _detect(task: StudyTask, study: Study, options: Options, upstream: Sequence[
     if worker_address() is None:
         return _stage(task, study, options, upstream)[0], 0.0
     chunks = DaskChunks()
-    outcome = make("detect", _key(task), Context(study, options, workers=1, runner=chunks))
+    outcome = make("detect", _key(task, upstream), Context(study, options, workers=1, runner=chunks))
     if outcome.state == DONE:
         outcome = replace(outcome, detail=f"{outcome.detail}; {chunks.count} chunk task(s) on "
                           f"{len(chunks.workers)} worker(s)")
@@ -80,7 +67,7 @@ def _detect(task: StudyTask, study: Study, options: Options, upstream: Sequence[
 
 def _transfer(task: StudyTask, study: Study, options: Options, upstream: Sequence[Outcome]) -> TaskResult:
     """The session's transfer; its status says what it found (the mean accuracy per method)."""
-    outcome = make("transfer", _key(task), Context(study, options))
+    outcome = make("transfer", _key(task, upstream), Context(study, options))
     fixed = options.transfer.adaptive.fixed if options.transfer.adaptive is not None else None
     note = (f"; adaptive: hyperparameters from {study.source or 'the study file'} (temperature "
             f"{fixed.temperature:g}, prior width {fixed.prior_width:g}), not cross-validated"
@@ -93,31 +80,14 @@ def _transfer(task: StudyTask, study: Study, options: Options, upstream: Sequenc
                    + note), None
 
 
-def _study_tables(task: StudyTask, study: Study, options: Options, upstream: Sequence[Outcome]) -> TaskResult:
-    """OUT/study/ over the sessions whose transfer succeeded, in session-folder order."""
-    ok = [r for r in upstream if r.state in SUCCEEDED and r.participant]
-    if not ok:
-        with staged_directory(study_dir(options.out), command=STUDY_RUN,
-                              inputs=[path for _, path in task.manifests]):
-            pass  # the study folder is this run's: no tables, only the status written next
-        return _outcome(task, NOT_RUN, error=("no session's transfer succeeded" if upstream
-                                              else "no session has a questionnaire")), None
-    manifests = dict(task.manifests)
-    write_study_outputs(options.out, [r.participant for r in ok if r.participant],
-                        [manifests[str(r.folder)] for r in ok],
-                        config=options.study_transfer or options.transfer, study=study,
-                        figures=options.figures)
-    return _outcome(task, DONE, f"{len(ok)} of {len(upstream)} sessions with a questionnaire"), None
-
-
 _TASKS: dict[str, Callable[[StudyTask, Study, Options, Sequence[Outcome]], TaskResult]] = {
-    "render": _render, "ingest": _stage, "detect": _detect, "segment": _stage,
-    "transfer": _transfer, "review": _stage, "study": _study_tables}
+    "render": _stage, "ingest": _stage, "detect": _detect, "segment": _stage,
+    "transfer": _transfer, "review": _stage, "study": _stage}
 
 
-def _outcome(task: StudyTask, state: str, detail: str | None = None, *, error: str | None = None) -> Outcome:
+def _outcome(task: StudyTask, state: str) -> Outcome:
     participant = task.session.participant if task.session else None
-    return Outcome(task.folder, participant, task.recording, task.stage, state, error, detail)
+    return Outcome(task.folder, participant, task.recording, task.stage, state)
 
 
 def _now() -> dt.datetime:
@@ -127,7 +97,8 @@ def _now() -> dt.datetime:
 def run_task(task: StudyTask, study: Study, options: Options, *upstream: Outcome) -> Outcome:
     """Run one task; never raises: the outcome, the one-line error or why it did not run."""
     base = _outcome(task, NOT_RUN)
-    if task.stage != "study" and (before := blocker(upstream)) is not None:
+    # a failed upstream stops every stage but the study's, which joins those that succeeded
+    if stage_of(task.stage).unit != STUDY and (before := blocker(upstream)) is not None:
         return not_run(base, before)
     start, cpu, thread_cpu = _now(), time.process_time(), time.thread_time()
     try:
