@@ -384,7 +384,7 @@ def test_a_task_records_what_became_of_it(study, sessions, tmp_path):
     crash = run_task(StudyTask("review/sim", "review", "sim", None), study, options)
     assert crash.state == "failed" and crash.error == "AssertionError: "
     # a bug's traceback is kept for whoever debugs it (bad input's one line is enough)
-    assert crash.detail.startswith("Traceback") and "in _session" in crash.detail
+    assert crash.detail.startswith("Traceback") and "tasks.py\", line" in crash.detail
     assert crash.detail.rstrip().endswith("AssertionError")
 
 
