@@ -4,15 +4,16 @@
       -> its provenance record: what it reads (with digests) and its parameters (keys.py)
       -> up to date? (the output's provenance names the same; not with --force) -> UP_TO_DATE
       -> the stage package, called at its boundary -> DONE
-      -> what it made written through the catalog (`Made`; or by the stage package's own
-         writer where that also adds channels to the MCAP or streams: catalog.Dataset.write)
+      -> what it made written through the catalog (`Made`: a stage's tables, as one set), or
+         by the stage package's own writer where that streams or also adds channels to the
+         MCAP (catalog.Dataset.writer names it)
       -> one `Outcome`
 
 Each stage declares itself once (`Stage`, in pipeline/jobs/stages.py and, for the study run's
 render and study tables, pipeline/jobs/study_stages.py): its unit (recording, session, study),
 the catalog datasets it reads and writes, its parameters, its up-to-date check and its
 function. A recording the stage cannot use is a FAILED outcome and the others go on; bad
-input of a session stage (or of the session, such as its corrections) is raised: exit 2 in
+input of a session or study stage (or of the session, such as its corrections) is raised: exit 2 in
 `pipeline run`, a failed task in `study run` (pipeline/jobs/tasks.py). `make_all` runs a stage
 over several keys of one session, checking every key's inputs before any work.
 """
