@@ -24,6 +24,7 @@ import tomli_w
 
 from pipeline.io import doc_blocks
 from pipeline.io.atomic import write_text_atomic
+from pipeline.io.processes import machine_workers, process_map
 from pipeline.model.errors import InputError, OutputError
 from pipeline.model.session import MANIFEST, Intrinsics, Simulated
 from pipeline.model.study import Study
@@ -97,6 +98,28 @@ def evaluate_participant(study: Study, data_dir: Path, participant: str,
     return scores, folder
 
 
+def score_line(s: RecordingScore) -> str:
+    """One recording's scores as the run prints them."""
+    return (f"{s.profile:7s} {s.participant} {s.task:9s} exact={s.exact} "
+            f"edit={s.edit_distance} wrong={list(s.wrong_steps)} "
+            f"unflagged={list(s.unflagged_wrong)} mistimed={list(s.mistimed_steps)} "
+            f"mistimed_unflagged={list(s.unflagged_mistimed)} "
+            f"max|dt_start|={s.max_t_start_error_s:.2f}s "
+            f"max|dt_end|={s.max_t_end_error_s:.2f}s "
+            f"uncertain_time={list(s.uncertain_steps)}")
+
+
+def _evaluate_and_print(job: tuple[Study, Path, str, dict[str, tuple[int, ...]], Path, str]
+                        ) -> list[RecordingScore]:
+    """One participant of one profile (in a worker process, or not), its lines printed as it
+    finishes: a run of an hour says how far it is."""
+    study, data_dir, participant, sequences, work, profile = job
+    scores, _ = evaluate_participant(study, data_dir, participant, sequences=sequences, work=work,
+                                     profile=profile)
+    print("\n".join(score_line(s) for s in scores), flush=True)
+    return scores
+
+
 def summarise(scores: Sequence[RecordingScore]) -> pd.DataFrame:
     rows = []
     for profile in sorted({s.profile for s in scores}):
@@ -153,6 +176,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--profiles", nargs="+", default=list(PROFILES))
     parser.add_argument("--participants", nargs="*", help="default: all")
     parser.add_argument("--work", type=Path, help="keep the rendered sessions here")
+    parser.add_argument("--workers", type=int, default=machine_workers(),
+                        help="participants evaluated at once, each in a process of its own (default: "
+                             "one per core); the scores do not depend on it")
     parser.add_argument("--no-write", action="store_true", help="print only; leave the page as it is")
     parser.add_argument("--page", type=Path, help=f"the page whose `{BLOCK}` block a whole run rewrites "
                                                   "(default: docs/performance.md of this checkout)")
@@ -173,22 +199,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     start, at_start = doc_blocks.now(), doc_blocks.machine()
     with tempfile.TemporaryDirectory() as tmp:
         work = args.work or Path(tmp)
-        scores = []
-        for profile in args.profiles:
-            for participant in chosen:
-                result, _ = evaluate_participant(study, args.data, participant,
-                                                 sequences=sequences[participant],
-                                                 work=work, profile=profile)
-                scores.extend(result)
-                for s in result:
-                    print(f"{profile:7s} {participant} {s.task:9s} exact={s.exact} "
-                          f"edit={s.edit_distance} wrong={list(s.wrong_steps)} "
-                          f"unflagged={list(s.unflagged_wrong)} mistimed={list(s.mistimed_steps)} "
-                          f"mistimed_unflagged={list(s.unflagged_mistimed)} "
-                          f"max|dt_start|={s.max_t_start_error_s:.2f}s "
-                          f"max|dt_end|={s.max_t_end_error_s:.2f}s "
-                          f"uncertain_time={list(s.uncertain_steps)}",
-                          flush=True)
+        jobs = [(study, args.data, participant, sequences[participant], work, profile)
+                for profile in args.profiles for participant in chosen]
+        scores = [s for result in process_map(_evaluate_and_print, jobs, workers=args.workers)
+                  for s in result]
     summary = summarise(scores)
     print(summary.to_string(index=False))
     if page is None:

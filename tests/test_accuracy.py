@@ -9,6 +9,7 @@ import sys
 import pandas as pd
 import pytest
 
+from pipeline import accuracy
 from pipeline.accuracy import (
     T_END_TOLERANCE_S,
     edit_alignment,
@@ -36,6 +37,35 @@ def test_make_accuracy_runs_without_a_warning():
     run = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-m", "pipeline.accuracy",
                           "--help"], capture_output=True, text=True, timeout=120, check=False)
     assert run.returncode == 0 and "RuntimeWarning" not in run.stderr, run.stderr
+
+
+def _fake_scores(study, data_dir, participant, *, sequences, work, profile, **_):
+    """What evaluate_participant returns, made up from the arguments (no rendering): a step
+    wrong in P06's hard recordings, all else exact."""
+    from pipeline.simulate import RecordingScore
+
+    wrong = (1,) if (profile, participant) == ("hard", "P06") else ()
+    return [RecordingScore(participant, task, profile, len(seq), not wrong, len(wrong), wrong, (),
+                           0.1 * int(participant[1:])) for task, seq in sequences.items()], work
+
+
+def test_the_harness_scores_the_same_whatever_the_worker_count(study_data, monkeypatch, capfd):
+    """`--workers` spreads participants over processes (forked: they see the patched function);
+    the printed lines (in the order they finish) and the summary are the same."""
+    monkeypatch.setattr(accuracy, "evaluate_participant", _fake_scores)
+    argv = ["--data", str(study_data), "--no-write", "--profiles", "default", "hard",
+            "--participants", "P04", "P05", "P06"]
+    printed = {}
+    for workers in (1, 2):
+        assert accuracy.main([*argv, "--workers", str(workers)]) == 0
+        printed[workers] = capfd.readouterr().out.splitlines()
+    lines = [line for line in printed[1] if " exact=" in line]
+    assert len(lines) == 3 * 2 * 2 and sorted(lines) == sorted(x for x in printed[2] if " exact=" in x)
+    summary = [line for line in printed[1] if " exact=" not in line]
+    assert summary == [line for line in printed[2] if " exact=" not in line]
+    hard = next(line for line in summary if line.split()[0] == "hard")
+    # recordings, exact ones, steps right: 3 x (6 + 17) steps, one wrong in each of P06's two
+    assert hard.split()[1:4] == ["6", "4", f"{1 - 2 / 69:.6f}"]
 
 
 def test_edit_alignment_by_hand():
