@@ -180,3 +180,52 @@ def test_simulate_study_with_video_names_its_population_in_every_session(tmp_pat
     assert main(["simulate", "study", "--out", str(tmp_path / "s"), "--participants", "2",
                  "--seed", "3", "--video"]) == 0
     assert len(given) == 2 and all(t > 0 and p == "published" for t, p in given)
+
+
+def test_the_rating_tables_marginals_are_counts_shrunk_toward_the_pooled_distribution():
+    """By hand: 4 participants, 2 actions, scale 1-3. Physical ratings of action 0 are
+    1, 1, 1, 2; the pooled physical ratings (both actions) 1 x5, 2 x2, 3 x1, + 0.5 each,
+    so pooled = (5.5, 2.5, 1.5) / 9.5; with 2 pseudo-observations p = (3 + 2 pooled_v ...) / 6."""
+    from pipeline.simulate.ratings import _marginals
+
+    ratings = np.array([[[1, 1], [2, 3]], [[1, 2], [1, 3]], [[1, 2], [3, 3]], [[2, 2], [1, 3]]])
+    p = _marginals(ratings, (1, 3), 2.0)
+    pooled = np.array([5.5, 2.5, 1.5]) / 9.5
+    assert p.shape == (2, 2, 3)
+    assert p[0, 0] == pytest.approx((np.array([3, 1, 0]) + 2 * pooled) / 6)
+    assert p.sum(axis=-1) == pytest.approx(np.ones((2, 2)))
+
+
+def test_simulated_ratings_have_the_fitted_marginals_and_are_correlated_as_fitted(study):
+    """4000 participants' ratings: each (task, action, kind)'s frequencies are its stored
+    categorical (SE of a frequency <= 0.008, so 0.035 is > 4 SE); the latent correlation is a
+    correlation matrix, and the same action's physical and mental ratings go together."""
+    model = load_population("published").ratings
+    assert model is not None
+    assert model.covers("actual", study.actual_task, study.actual.n_actions, study.questionnaire.scale)
+    assert not model.covers("actual", study.actual_task, study.actual.n_actions + 1, (1, 7))
+    rng = np.random.default_rng(0)
+    draws = [model.draw(rng) for _ in range(4000)]
+    for role in ("canonical", "actual"):
+        got = np.stack([d[role] for d in draws])  # (4000, A, 2)
+        table = model.probabilities[role]  # (A, 2, 7)
+        assert got.shape == (4000, *table.shape[:2]) and got.min() >= 1 and got.max() <= 7
+        freq = np.stack([(got == v).mean(axis=0) for v in range(1, 8)], axis=-1)
+        assert np.abs(freq - table).max() < 0.035
+    c = model.latent_correlation()
+    assert np.diag(c) == pytest.approx(1.0) and np.linalg.eigvalsh(c).min() > -1e-9
+    actual = np.stack([d["actual"] for d in draws]).astype(float)
+    same_action = np.mean([np.corrcoef(actual[:, a, 0], actual[:, a, 1])[0, 1] for a in range(8)])
+    other_action = np.mean([np.corrcoef(actual[:, a, 0], actual[:, (a + 1) % 8, 1])[0, 1] for a in range(8)])
+    assert same_action > other_action + 0.1 > 0.1
+
+
+def test_the_published_population_draws_shaped_ratings_and_other_tasks_stay_uniform(study):
+    """A participant of `published` has the stored model's ratings; the `optimal` one's ratings
+    are still uniform draws (its outputs are unchanged)."""
+    people = simulate_participants(study, 40, 1, population="published")
+    actual = np.stack([p.ratings[study.actual_task][:, :2] for p in people])
+    optimal = np.stack([p.ratings[study.actual_task][:, :2]
+                        for p in simulate_participants(study, 40, 1, population="optimal")])
+    # published ratings are mostly low (mean ~2.3), uniform ones average 4
+    assert actual.mean() < 3.0 < optimal.mean()

@@ -9,7 +9,10 @@ The model (population `published`):
     Q(s, a) = R(s) + V(s'), V by undiscounted value iteration of R = phi @ w (transfer/planning.py)
 
     on the canonical task the temperature is tau * exp(canonical_offset); on step t of T it is
-    also multiplied by exp(progress_slope * (1/2 - t / T)) (stored as 0: it did not help)
+    also multiplied by exp(progress_slope * (1/2 - t / T)): people are less predictable early
+    in a task than late (the published per-step profiles)
+    the effort ratings the features are built from: ratings.py (published-shaped marginals,
+    correlated within a participant), stored under "ratings"
 
 so a participant plans with their own weights and chooses noisily among the plans; tau -> 0
 is today's optimal demonstrator (greedy, ties at random), tau -> inf a random chooser. Weights
@@ -18,10 +21,11 @@ of weights summing to 1 (features are L2-normalised per task, so Q differences a
 
 Population `optimal` is the simulator's original one: w ~ U[0.2, 1)^6, tau = 0.
 
-The fit has two stages. Stage 2 (`calibrate`): alpha's shape from stage 1, its concentration,
-mu and canonical_offset (sigma held at CALIBRATION_SIGMA) on the grid CALIBRATION_GRID, matching
-the published mean accuracy of `paper`, random weights and random actions on simulated studies
-(stage 1's temperatures make far noisier studies than the published one; docs/simulated-population.md).
+The fit has three parts. The rating model (ratings.py) from the published ratings alone.
+Stage 2 (`calibrate`): alpha's shape from stage 1, its concentration, mu and progress_slope
+(sigma and canonical_offset held) on the grid CALIBRATION_GRID, matching the published mean and
+per-step accuracy of `paper`, random weights and random actions on simulated studies (stage 1's
+temperatures make far noisier studies than the published one; docs/simulated-population.md).
 
 Stage 1 (`fit`): maximum marginal likelihood of the participants' canonical and actual
 demonstrations, given the features of their own ratings, over theta = (log alpha (6,), mu,
@@ -45,7 +49,7 @@ from __future__ import annotations
 import argparse
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +57,7 @@ from scipy.optimize import minimize
 from scipy.special import gammaln, logsumexp
 
 from pipeline.model.tasks import TaskGraph
+from pipeline.simulate.ratings import RatingModel, fit_rating_model, rating_model_from_dict
 from pipeline.transfer import N_FEATURES, best_actions, step_q_values, value_iteration
 
 POPULATIONS_DIR = Path(__file__).parent / "populations"
@@ -72,6 +77,7 @@ class FittedPopulation:
     canonical_offset: float = 0.0  # log tau on the canonical task minus log tau on the actual one
     progress_slope: float = 0.0  # log tau at step t is log tau + slope * (1/2 - t / T)
     name: str = "published"
+    ratings: RatingModel | None = None  # None: ratings uniform on the scale (ratings.py)
 
     @property
     def label(self) -> str:
@@ -88,10 +94,11 @@ class FittedPopulation:
         return weights, float(np.exp(self.mu + self.sigma * rng.standard_normal()))
 
     def as_dict(self) -> dict[str, object]:
-        return {"model": "w ~ Dirichlet(alpha); log tau ~ Normal(mu, sigma); Boltzmann(Q / tau)",
-                "alpha": [float(a) for a in self.alpha], "mu": float(self.mu),
-                "sigma": float(self.sigma), "canonical_offset": float(self.canonical_offset),
-                "progress_slope": float(self.progress_slope)}
+        out = {"model": "w ~ Dirichlet(alpha); log tau ~ Normal(mu, sigma); Boltzmann(Q / tau)",
+               "alpha": [float(a) for a in self.alpha], "mu": float(self.mu),
+               "sigma": float(self.sigma), "canonical_offset": float(self.canonical_offset),
+               "progress_slope": float(self.progress_slope)}
+        return out if self.ratings is None else {**out, "ratings": self.ratings.as_dict()}
 
 
 def load_population(name: str = DEFAULT_POPULATION, *, path: Path | None = None) -> FittedPopulation:
@@ -100,9 +107,11 @@ def load_population(name: str = DEFAULT_POPULATION, *, path: Path | None = None)
     alpha = np.asarray(document["alpha"], dtype=float)
     if alpha.shape != (N_FEATURES,) or not np.all(alpha > 0) or not document["sigma"] >= 0:
         raise ValueError(f"{name}: expected alpha ({N_FEATURES},) > 0 and sigma >= 0")
+    ratings = document.get("ratings")
     return FittedPopulation(alpha, float(document["mu"]), float(document["sigma"]),
                             float(document.get("canonical_offset", 0.0)),
-                            float(document.get("progress_slope", 0.0)), name)
+                            float(document.get("progress_slope", 0.0)), name,
+                            None if ratings is None else rating_model_from_dict(ratings))
 
 
 def boltzmann_policy(q: np.ndarray, temperature: float) -> np.ndarray:
@@ -271,43 +280,54 @@ def _published_inputs(data: Path, study_path: Path | None):
                      d.canonical_sequence, d.actual_sequence) for d in people]
 
 
-CALIBRATION_GRID = {"concentration": (1.0, 2.0, 4.0), "mu": (-10.0, -9.0, -8.5),
-                    "canonical_offset": (5.5, 7.0, 8.5)}
+CALIBRATION_GRID = {"concentration": (1.5, 2.0, 3.0), "mu": (-11.5, -11.0, -10.5, -10.0),
+                    "progress_slope": (6.0, 8.0, 10.0)}
 CALIBRATION_SIGMA = 1.5
+CALIBRATION_OFFSET = 7.0  # the canonical task's; with shaped ratings 5.5-8.5 hardly differ
 CALIBRATED = ("paper", "random_weights", "random_actions")
+STEP_SE_FLOOR = 0.02  # steps every published participant got right have SE 0
 
 
-def calibrate(study, published, shape: FittedPopulation, *, studies: int = 2,
+def calibrate(study, published, shape: FittedPopulation, *, studies: int = 8,
               trials: int = 20) -> tuple[FittedPopulation, float]:
     """Stage 2: alpha's shape from the likelihood fit, its concentration and the temperatures
-    (mu, the canonical task's offset; sigma held) by matching the mean accuracies of CALIBRATED
-    on `studies` simulated studies per grid point (seeds 1000..) to the published ones, in units
-    of their SE over participants. Returns the best population and its squared error."""
+    (mu and the progress slope; sigma and the canonical offset held) by matching the accuracy
+    of CALIBRATED on `studies` simulated studies per grid point (seeds 1000..) to the published
+    one: the squared error of each method's mean in units of its SE over participants, plus the
+    mean over steps of the squared error of its per-step mean in units of that step's SE
+    (floored at STEP_SE_FLOOR). Returns the best population and its error."""
     from pipeline.join import ParticipantData
     from pipeline.simulate.study import simulate_participants
     from pipeline.transfer import TransferConfig, transfer_participant
 
     config = TransferConfig(methods=("paper",), oracle=False, trials=trials)
 
-    def means(people) -> tuple[np.ndarray, np.ndarray]:
+    def accuracy(people) -> np.ndarray:
+        """(participants, methods, T) per-step accuracy."""
         results = [transfer_participant(study, d, config) for d in people]
-        per = np.array([[r.predictions[m].mean_accuracy for m in CALIBRATED] for r in results])
-        return per.mean(axis=0), per.std(axis=0, ddof=1) / np.sqrt(len(per))
+        return np.array([[r.predictions[m].accuracy for m in CALIBRATED] for r in results])
 
-    target, se = means(published)
+    def se(x: np.ndarray) -> np.ndarray:
+        return x.std(axis=0, ddof=1) / np.sqrt(len(x))
+
+    real = accuracy(published)
+    target, target_se = real.mean(axis=(0, 2)), se(real.mean(axis=2))
+    profile, profile_se = real.mean(axis=0), np.maximum(se(real), STEP_SE_FLOOR)
     best: tuple[float, FittedPopulation] | None = None
     for c in CALIBRATION_GRID["concentration"]:
         for mu in CALIBRATION_GRID["mu"]:
-            for offset in CALIBRATION_GRID["canonical_offset"]:
-                candidate = FittedPopulation(shape.alpha * c, mu, CALIBRATION_SIGMA, offset)
-                sims = [means([ParticipantData(p.participant, p.ratings[study.canonical_task][:, :2],
-                                               p.ratings[study.actual_task][:, :2],
-                                               p.sequences[study.canonical_task],
-                                               p.sequences[study.actual_task])
-                               for p in simulate_participants(study, len(published), 1000 + s,
-                                                              population=candidate)])[0]
-                        for s in range(studies)]
-                error = float(np.sum(((np.mean(sims, axis=0) - target) / se) ** 2))
+            for slope in CALIBRATION_GRID["progress_slope"]:
+                candidate = FittedPopulation(shape.alpha * c, mu, CALIBRATION_SIGMA,
+                                             CALIBRATION_OFFSET, slope, ratings=shape.ratings)
+                sims = np.stack([accuracy([ParticipantData(
+                    p.participant, p.ratings[study.canonical_task][:, :2],
+                    p.ratings[study.actual_task][:, :2], p.sequences[study.canonical_task],
+                    p.sequences[study.actual_task])
+                    for p in simulate_participants(study, len(published), 1000 + s,
+                                                   population=candidate)]).mean(axis=0)
+                    for s in range(studies)]).mean(axis=0)  # (methods, T)
+                error = float(np.sum(((sims.mean(axis=1) - target) / target_se) ** 2)
+                              + np.sum(np.mean(((sims - profile) / profile_se) ** 2, axis=1)))
                 if best is None or error < best[0]:
                     best = (error, candidate)
     assert best is not None
@@ -337,9 +357,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                      "random_chooser": float(random_chooser[held].mean()),
                      "optimal_zero_likelihood": int(np.sum(ll[held][:, :, 0].max(axis=1) < -50))})
         print(json.dumps(rows[-1]))
+    ratings, correlations = fit_rating_model(
+        {"canonical": np.stack([d.canonical_ratings for d in data]),
+         "actual": np.stack([d.actual_ratings for d in data])},
+        tasks={"canonical": study.canonical_task, "actual": study.actual_task},
+        scale=study.questionnaire.scale)
     shape = fit(ll, draws)
-    population, error = calibrate(study, data, shape)
+    population, error = calibrate(study, data, replace(shape, ratings=ratings))
     document = {**population.as_dict(), "likelihood_fit": shape.as_dict(),
+                "rating_correlations": correlations,
                 "calibration_error": error, "fitted_to": str(args.data), "participants": len(people),
                 "draws": args.draws, "seed": args.seed,
                 "command": "python -m pipeline.simulate.population --data DATA --out FILE",

@@ -120,9 +120,12 @@ def simulate_participant(study: Study, number: int, rng: np.random.Generator,
         weights = WEIGHT_LOW + (1.0 - WEIGHT_LOW) * rng.random(N_FEATURES)
     weights = np.asarray(weights, dtype=float)
     ratings, sequences = {}, {}
+    shaped = None if fitted is None or fitted.ratings is None else fitted.ratings.draw(rng)
     for role, key in (("canonical", study.canonical_task), ("actual", study.actual_task)):
         task = study.tasks[key]
         ratings[key] = rng.integers(lo, hi + 1, size=(task.n_actions, 3))
+        if shaped is not None and fitted.ratings.covers(role, key, task.n_actions, (lo, hi)):
+            ratings[key][:, :2] = shaped[role]  # effort shaped like the published; familiarity uniform
         graph = build_task_graph(task)
         phi = state_features(graph, ratings[key][:, :2])
         sequences[key] = (optimal_sequence(graph, phi, weights, rng=rng) if fitted is None
