@@ -27,7 +27,7 @@ run: $(STAMP)
 
 # A synthetic study in the published layout, reproduced, with the true weights to compare.
 example-study: $(STAMP)
-	$(BIN)/pipeline simulate study --out out/example-study --seed 7 --population optimal
+	$(BIN)/pipeline simulate study --out out/example-study --seed 7 --population published
 	$(BIN)/pipeline study reproduce --data out/example-study --out out/example-study-results --truth out/example-study/truth_weights.csv
 
 # The analyst notebooks, executed on what `make run` / `make example-study` wrote, or on any

@@ -49,7 +49,10 @@ class SessionRun:
 
 def synthetic_study_results(study: Study, root: Path, *, participants: int = 6,
                             seed: int = 7) -> StudyResults:
-    """`make example-study` in small: a synthetic study reproduced, with its true weights."""
+    """`make example-study` in small: a synthetic study reproduced, with its true weights. Its
+    people are the `optimal` population's (the API default), not the fitted one `make
+    example-study` now simulates: with the fitted population's sparse Dirichlet weights all 6
+    answer some factor question alike, and the answer-figure tests' Spearman rho is undefined."""
     simulate_study(study, root / "data", participants, seed=seed)
     result = reproduce(study, root / "data", root / "results", config=TransferConfig(trials=10))
     return StudyResults(root / "data", root / "results", result)

@@ -103,7 +103,7 @@ def test_the_cli_simulates_the_published_population_by_default_and_the_optimal_o
     assert optimal["truth_weights.csv"] != default["truth_weights.csv"]
 
 
-def test_three_simulated_studies_reproduce_the_reports_paper_accuracy(study):
+def test_three_simulated_studies_reproduce_the_reports_paper_and_random_actions_accuracy(study):
     """The docs' simulated mean of `paper` (20 studies), from 3 studies of 19: their mean's SD
     across seed sets is ~0.012 (the studies' SD ~0.02 / sqrt 3), so 0.04 is > 3 SD."""
     from pipeline.report.population import simulated_study
@@ -113,8 +113,13 @@ def test_three_simulated_studies_reproduce_the_reports_paper_accuracy(study):
     config = TransferConfig(methods=("paper",), oracle=False, trials=5)
     population = load_population("published")
     assert isinstance(population, FittedPopulation)
-    means = [simulated_study(study, 19, seed, population, config)["paper"].mean() for seed in range(3)]
-    assert np.mean(means) == pytest.approx(documented, abs=0.04)
+    runs = [simulated_study(study, 19, seed, population, config) for seed in range(3)]
+    assert np.mean([r["paper"].mean() for r in runs]) == pytest.approx(documented, abs=0.04)
+    # random actions depend only on the states visited (the ratings and the temperatures):
+    # the studies' SD ~0.012, so 0.025 is > 3 SD of a 3-study mean
+    row = next(line for line in DOCS.read_text().splitlines() if line.startswith("| random actions |"))
+    documented = float(re.split(r"\s*\|\s*", row)[3].split()[0])
+    assert np.mean([r["random_actions"].mean() for r in runs]) == pytest.approx(documented, abs=0.025)
 
 
 def test_the_bundled_example_is_drawn_from_the_fitted_population_and_learning_shows(study):
@@ -229,3 +234,38 @@ def test_the_published_population_draws_shaped_ratings_and_other_tasks_stay_unif
                         for p in simulate_participants(study, 40, 1, population="optimal")])
     # published ratings are mostly low (mean ~2.3), uniform ones average 4
     assert actual.mean() < 3.0 < optimal.mean()
+
+
+def test_the_stored_rating_model_is_what_the_fit_computes_from_the_published_ratings(study, study_data):
+    """The fit command's rating part, run on the published ratings, gives the stored tables
+    (rounded to 6 decimals in the file) and loadings."""
+    from pipeline.simulate.population import _published_inputs
+    from pipeline.simulate.ratings import fit_rating_model
+
+    _, _, data, _ = _published_inputs(study_data, None)
+    model, correlations = fit_rating_model(
+        {"canonical": np.stack([d.canonical_ratings for d in data]),
+         "actual": np.stack([d.actual_ratings for d in data])},
+        tasks={"canonical": study.canonical_task, "actual": study.actual_task},
+        scale=study.questionnaire.scale)
+    stored = load_population("published").ratings
+    assert stored is not None and model.smoothing == stored.smoothing
+    for role in ("canonical", "actual"):
+        assert model.probabilities[role] == pytest.approx(stored.probabilities[role], abs=2e-6)
+        assert model.loadings[role] == pytest.approx(stored.loadings[role])
+    assert model.shared == pytest.approx(stored.shared)
+    assert set(correlations) >= {"across_tasks", "actual_action", "canonical_kind"}
+
+
+def test_a_rating_table_of_the_wrong_shape_is_refused(tmp_path):
+    """A stored table that is not (A, 2, scale size) per task is an error naming the task."""
+    import json
+
+    from pipeline.simulate.population import POPULATIONS_DIR
+
+    document = json.loads((POPULATIONS_DIR / "published.json").read_text())
+    document["ratings"]["tasks"]["actual"]["probabilities"] = [[[0.5, 0.5]] * 2] * 8
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(document))
+    with pytest.raises(ValueError, match=r"ratings\.actual: expected \(A, 2, 7\)"):
+        load_population("published", path=bad)

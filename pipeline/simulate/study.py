@@ -1,10 +1,11 @@
 """Synthetic participants with known weights, written in the published formats.
 
-Each participant gets random 1-7 ratings and preference weights from a
-population (population.py): `optimal` (weights U[0.2, 1)^6, demonstrations the
-greedy policy of those weights on both tasks, ties broken by the seeded
-generator) or `published` (fitted to the 2022 study: Dirichlet weights and a
-Boltzmann chooser with a log-normal temperature per participant). The files match the authors' release so
+Each participant gets 1-7 ratings and preference weights from a population
+(population.py): `optimal` (uniform ratings, weights U[0.2, 1)^6, demonstrations
+the greedy policy of those weights on both tasks, ties broken by the seeded
+generator) or `published` (fitted to the 2022 study: effort ratings shaped like
+its ones (ratings.py), Dirichlet weights and a Boltzmann chooser with a
+log-normal temperature per participant). The files match the authors' release so
 `study reproduce` reads them unchanged: a Qualtrics legacy export (with
 placeholder identifying columns, which the reader must drop) and the
 published demonstration layout.
