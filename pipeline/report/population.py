@@ -120,6 +120,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--study", type=Path, default=None)
     parser.add_argument("--studies", type=int, default=20)
     parser.add_argument("--trials", type=int, default=20, help="random-weight trials per participant")
+    parser.add_argument("--first-seed", type=int, default=0, help="first simulated study's seed")
     parser.add_argument("--figures", type=Path, default=Path("docs/figures"))
     args = parser.parse_args(argv)
     study = load_study(args.study)
@@ -133,7 +134,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     published = [joined.participant(study, p) for p in joined.participants]
     start = time.perf_counter()
     c = compare(study, published, studies=args.studies, trials=args.trials,
-                population=load_population())
+                population=load_population(), first_seed=args.first_seed)
     text, ok = table(c)
     print(text)
     print(f"targets {'met' if ok else 'NOT met'}; {args.studies} studies of {len(published)} in "
