@@ -269,11 +269,12 @@ def fake_evaluation(monkeypatch: pytest.MonkeyPatch) -> list[tuple[str, str]]:
 def test_a_whole_accuracy_run_writes_its_block(fake_evaluation, tmp_path: Path) -> None:
     page = tmp_path / "performance.md"
     page.write_text(page_with("old\n", "make accuracy"))
-    assert evaluate.main(["--data", str(tmp_path), "--page", str(page)]) == 0
+    # one worker: the fake records its calls in this process (forked workers' would stay there)
+    assert evaluate.main(["--data", str(tmp_path), "--page", str(page), "--workers", "1"]) == 0
     assert len(fake_evaluation) == 2 * len(evaluate.PROFILES)  # 2 participants, every profile
     text = page.read_text()
     run, summary = evaluate.parse_accuracy_block(doc_blocks.block(text, "make accuracy"))
-    assert run.command == f"python -m pipeline.accuracy --data {tmp_path} --page {page}"
+    assert run.command == f"python -m pipeline.accuracy --data {tmp_path} --page {page} --workers 1"
     assert summary.to_dict("records") == [
         {"profile": p, "recordings": 2, "exact sequences": 2, "steps right (edit distance)": 1.0,
          "wrong steps": 0, "wrong and unflagged": 0, "max t_end error (s)": 0.25}
@@ -286,12 +287,12 @@ def test_a_partial_or_failed_accuracy_run_leaves_the_page(fake_evaluation, tmp_p
     page.write_text(page_with("old\n", "make accuracy"))
     before = page.read_bytes()
     for partial in (["--participants", "P01"], ["--profiles", "hard"], ["--no-write"]):
-        assert evaluate.main(["--data", str(tmp_path), "--page", str(page), *partial]) == 0
+        assert evaluate.main(["--data", str(tmp_path), "--page", str(page), "--workers", "1", *partial]) == 0
         assert page.read_bytes() == before
     assert "not written: a run of some participants or profiles" in capsys.readouterr().out
     fake_evaluation.append(("crash", ""))
     with pytest.raises(RuntimeError, match="detection crashed"):   # the whole run's last recording
-        evaluate.main(["--data", str(tmp_path), "--page", str(page)])
+        evaluate.main(["--data", str(tmp_path), "--page", str(page), "--workers", "1"])
     assert fake_evaluation[-1] == ("hard", "P02") and page.read_bytes() == before
 
 

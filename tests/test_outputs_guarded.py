@@ -525,15 +525,17 @@ def test_a_failed_detect_quality_write_leaves_detect_to_be_redone(study, tmp_pat
                         write_table(result.detections, "detections", target, provenance=provenance))
     # the stand-in writes no MCAP channels: the up-to-date check's channel test is stood in too
     monkeypatch.setattr(jobs_stages, "mcap_topics", lambda mcap: {DETECTIONS_TOPIC, ANNOTATIONS_TOPIC})
-    real = jobs_stages.write_text_atomic
+    from pipeline.jobs import catalog as jobs_catalog  # it writes the quality report
+
+    real = jobs_catalog.write_text_atomic
 
     def disk_full(*args):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(jobs_stages, "write_text_atomic", disk_full)
+    monkeypatch.setattr(jobs_catalog, "write_text_atomic", disk_full)
     with pytest.raises(OSError):
         detect_session(study, session, out)
-    monkeypatch.setattr(jobs_stages, "write_text_atomic", real)
+    monkeypatch.setattr(jobs_catalog, "write_text_atomic", real)
     (outcome,) = detect_session(study, session, out)
     assert outcome.status == "written" and (out / "P01" / "canonical.detect.json").is_file()
     (again,) = detect_session(study, session, out)
