@@ -101,15 +101,16 @@ def run_task(task: StudyTask, study: Study, options: Options, *upstream: Outcome
     if stage_of(task.stage).unit != STUDY and (before := blocker(upstream)) is not None:
         return not_run(base, before)
     start, cpu, thread_cpu = _now(), time.process_time(), time.thread_time()
+    # A task's failure must not stop the other sessions: it is recorded, never hidden.
     try:
         outcome, chunks_cpu = _TASKS[task.stage](task, study, options, upstream)
-    # A task's failure, bad input or a bug of ours, must not stop the other sessions: it is
-    # recorded, not hidden. Its status row names the type (not "error:" as bad input is); a bug's
-    # row keeps its traceback in `detail`, which `study run` prints on stderr (cli_output.
-    # print_bugs); and the run exits 1.
-    except Exception as exc:  # a bug's traceback is printed and kept, and the run exits 1
-        outcome, chunks_cpu = replace(base, state=FAILED, error=one_line(exc), detail=None if isinstance(
-            exc, InputError) else "".join(traceback.format_exception(exc)).rstrip()), None
+    except InputError as exc:  # bad input: its one line says it all
+        outcome, chunks_cpu = replace(base, state=FAILED, error=one_line(exc)), None
+    except Exception as exc:  # noqa: BLE001 a bug of ours, not hidden: its row names the type and
+        # keeps the traceback, which `study run` prints on stderr (cli_output.print_bugs), and the
+        # run exits 1 (tests/test_study_dask.py::test_study_run_prints_a_bugs_traceback_and_not_bad_inputs)
+        outcome, chunks_cpu = replace(base, state=FAILED, error=one_line(exc),
+                                      detail="".join(traceback.format_exception(exc)).rstrip()), None
     used = (time.thread_time() - thread_cpu + chunks_cpu if chunks_cpu is not None
             else time.process_time() - cpu)
     # the client keeps the record, not the tables (they are on disk) nor the exception
