@@ -29,17 +29,21 @@ def run() -> list[dict[str, Any]]:
             data_dir, label = Path(tmp) / "data", "synthetic 19 participants"
             simulate_study(load_study(None), data_dir, 19, seed=0)
         out = Path(tmp) / "out"
-        cli = [sys.executable, "-m", "pipeline.cli", "study", "reproduce", "--data", str(data_dir),
-               "--figures", "paper"]
-        fresh, again = [], []
-        for i in range(3):  # interleaved, so both see the same load
+        cli = [sys.executable, "-m", "pipeline.cli", "study", "reproduce", "--data", str(data_dir)]
+        fresh, again, report = [], [], []
+        for i in range(3):  # interleaved, so all three see the same load
             t0 = time.perf_counter()
-            subprocess.run([*cli, "--out", str(out / str(i))], check=True, capture_output=True)
+            subprocess.run([*cli, "--figures", "paper", "--out", str(out / str(i))], check=True,
+                           capture_output=True)
             fresh.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            subprocess.run([*cli, "--out", str(out / str(i))], check=True, capture_output=True)
+            subprocess.run([*cli, "--figures", "paper", "--out", str(out / str(i))], check=True,
+                           capture_output=True)
             again.append(time.perf_counter() - t0)
-        wall, wall_again = min(fresh), min(again)
+            t0 = time.perf_counter()  # the default style, `report`
+            subprocess.run([*cli, "--out", str(out / f"report{i}")], check=True, capture_output=True)
+            report.append(time.perf_counter() - t0)
+        wall, wall_again, wall_report = min(fresh), min(again), min(report)
         tables = {name: pd.read_parquet(out / "0" / f"{name}.parquet") for name in TABLES}
         workers = machine_workers()  # as `study reproduce` draws them
         questionnaire = load_study(None).questionnaire  # the answers' figures' comparisons
@@ -54,12 +58,14 @@ def run() -> list[dict[str, Any]]:
             style="paper", workers=workers), repeat=3)
 
     name = f"study reproduce --figures paper, {label}"
+    name_report = f"study reproduce (figures: report, the default), {label}"
     return [
         row(name, wall, "s wall"),
         row("figures drawn (all five), paper style (PDF + SVG + 300 dpi PNG)", draw["paper"], "s wall",
             name, draw["paper"] / wall, "<= 0.33 of reproduce"),
+        row(name_report, wall_report, "s wall"),
         row("figures drawn (all five), report style (PNG + SVG)", draw["report"], "s wall",
-            name, draw["report"] / wall, "<= 0.33 of reproduce"),
+            name_report, draw["report"] / wall_report, "<= 0.33 of reproduce"),
         row("figures drawn, paper style, the three of the methods only", draw["three"], "s wall",
             name, draw["three"] / wall, "printed"),
         row(f"{name}, again into the same folder (figures unchanged: copied)", wall_again, "s wall",

@@ -96,6 +96,24 @@ def test_pdf_text_is_text_and_holds_no_title_or_caption(paper):
     assert not made["accuracy_per_step"].figure.axes[0].get_title()
 
 
+def pdf_font_names(path: Path) -> set[str]:
+    """The base font names of every font on every page, without their subset prefixes."""
+    names = set()
+    for page in PdfReader(path).pages:
+        for font in page["/Resources"]["/Font"].values():
+            names.add(str(font.get_object()["/BaseFont"]).split("+")[-1])
+    return names
+
+
+def test_paper_text_is_set_in_stix_tick_labels_included(paper):
+    """Tick labels are made when a figure is drawn: the typeface must hold at saving too."""
+    folder, _, _ = paper
+    for name in NAMES:
+        assert pdf_font_names(folder / f"{name}.pdf") == {"STIXGeneral-Regular"}, name
+        families = {e.get("style", "") for e in ET.parse(folder / f"{name}.svg").iter(f"{SVG}text")}
+        assert families and all("font-family: 'STIXGeneral', serif" in f for f in families), name
+
+
 def test_report_style_keeps_title_and_caption_in_the_image(tables):
     made = {f.name: f for f in study_figures(tables["predictions"], tables["weights"], tables["summary"],
                                              tables["tests"])}

@@ -4,7 +4,8 @@ figure with fixed margins and its caption strip, and the per-participant means t
 Two styles. `report` (the default): title and caption drawn in the image, PNG at 110 dpi
 and SVG. `paper`: no title or caption in the image (the captions go to
 `figures/captions.md`), PDF (TrueType text, not paths) + SVG + PNG at 300 dpi, the
-Okabe–Ito colourblind-safe palette with one colour per method in every figure.
+Okabe–Ito colourblind-safe palette with one colour per method in every figure, and text in
+STIX (STYLE_RC), the Times-compatible face of the papers the figures go into.
 """
 
 from __future__ import annotations
@@ -26,6 +27,14 @@ DPI = 110
 STYLE_FORMATS = {"report": FORMATS, "paper": ("pdf", "svg", "png")}
 STYLE_DPI = {"report": DPI, "paper": 300}
 CAPTIONS_FILE = "captions.md"  # the `paper` style's captions, beside the figures
+# matplotlib settings each style is built and saved under (tick labels are made at drawing
+# time, so saving needs them too). `paper`: STIX, shipped with matplotlib, has every glyph the
+# figures use (ψ, ε, ρ, −) and, with its small layout tables, costs a PDF about half the time
+# of DejaVu Sans (shaping the text and subsetting the embedded font; bench/bench_figures.py).
+STYLE_RC: dict[str, dict[str, object]] = {
+    "report": {},
+    "paper": {"font.family": "serif", "font.serif": ["STIXGeneral"], "mathtext.fontset": "stix"},
+}
 
 FEATURE_TEXT = {
     "back_physical": "ψ·εp (physical effort, late)",

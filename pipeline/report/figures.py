@@ -43,6 +43,7 @@ from pipeline.report.drawing import (  # noqa: F401  (re-exported: the figures' 
     OKABE_ITO,
     STYLE_DPI,
     STYLE_FORMATS,
+    STYLE_RC,
     STYLES,
     TRUTH_COLOUR,
     WEIGHTS_SOURCE,
@@ -97,11 +98,13 @@ def study_figures(predictions: pd.DataFrame, weights: pd.DataFrame, summary: pd.
                   questionnaire: QuestionnaireSpec | None = None,
                   style: str = "report") -> list[StudyFigure]:
     """The figures from the study tables, in FIGURE_ORDER; nothing is read or written. The
-    answers' figures only with `participants` and a `questionnaire` declaring their comparisons."""
+    answers' figures only with `participants` and a `questionnaire` declaring their comparisons.
+    A figure saved by hand takes the style's typeface within `rc_context(STYLE_RC[style])`
+    (its tick labels are made when it is drawn); `write_figures` saves them so."""
     _check_style(style)
     tables = {"predictions": predictions, "weights": weights, "summary": summary, "tests": tests,
               "truth": truth, "participants": participants}
-    with rc_context(BUILD_RC):
+    with rc_context(BUILD_RC | STYLE_RC[style]):
         return [FIGURE_BUILDERS[name](tables, style=style, questionnaire=questionnaire)
                 for name in drawable(tables, questionnaire)]
 
@@ -149,14 +152,15 @@ def _save_figure(job: tuple[str, Mapping[str, pd.DataFrame], Path, dict[str, Any
     """Draw one figure and write it in every format (in a worker process, or not); the paths
     and the caption."""
     name, tables, folder, base, style, questionnaire = job
-    with rc_context(BUILD_RC):
+    with rc_context(BUILD_RC | STYLE_RC[style]):
         item = FIGURE_BUILDERS[name](tables, style=style, questionnaire=questionnaire)
     record = json.dumps(base | {FIGURE_KEY: figure_fingerprint(name, tables, style, questionnaire)},
                         sort_keys=True, default=str)
     written = []
     dpi = STYLE_DPI[style]
     # Text as text: TrueType (42) in PDFs, not Type 3 glyph procedures.
-    with rc_context({"svg.hashsalt": "assembly-pipeline", "svg.fonttype": "none", "pdf.fonttype": 42}):
+    with rc_context({"svg.hashsalt": "assembly-pipeline", "svg.fonttype": "none", "pdf.fonttype": 42,
+                     **STYLE_RC[style]}):
         for fmt in STYLE_FORMATS[style]:
             target = folder / f"{item.name}.{fmt}"
             metadata: dict[str, str | None]
