@@ -264,6 +264,10 @@ def test_figures_are_redrawn_only_when_their_tables_change(paper, tables, tmp_pa
     (tmp_path / "gone" / "weights.pdf").unlink()
     write_figures(tables, tmp_path / "refilled", style="paper", previous=tmp_path / "gone")
     assert calls == ["weights"]  # a format missing: that figure is drawn again
+    calls.clear()
+    monkeypatch.setattr(fig, "DRAWING_VERSION", fig.DRAWING_VERSION + 1)
+    write_figures(tables, tmp_path / "restyled", style="paper", previous=folder)
+    assert sorted(calls) == ["accuracy_per_step", "participant_accuracy", "weights"]  # drawn anew
 
 
 def test_reproduce_twice_draws_once_and_prints_the_all_ones_baseline(tmp_path, capsys, monkeypatch):

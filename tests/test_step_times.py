@@ -133,6 +133,23 @@ def test_a_dwell_split_by_a_long_gap_is_flagged_not_ended_at_the_gap(study, rig)
     assert "uncertain_time" in row["flags"]
 
 
+def test_a_dwell_with_no_sighting_out_of_reach_before_it_may_have_begun_at_the_start(study, rig):
+    """The bolt's part hidden until 10 s (its place unknown before), the screwdriver seen at
+    home until 9.5 s, then unseen until it is at the bolt at 12 s: no sighting before the dwell
+    is known to be out of reach, so its start may lie anywhere back to the recording's start
+    (the recording bounds it), and it is flagged, never reported as exactly 12 s."""
+    script = bench(16.0).move(12, 2.0, 3.0, DEST[12])
+    head = (DEST[12][0] + 0.8, DEST[12][1] - 0.6)
+    script.move(16, 9.5, 9.8, head).move(16, 14.0, 15.0, HOME[16]).hide(12, 0.0, 10.0)
+    script.hide(16, 9.55, 12.0)
+    (tool,) = [e for e in events_of(script, rig) if e.kind == "tool"]
+    assert tool.t_start >= 12.0 - FRAME  # first seen within reach at 12 s
+    assert tool.start_bounds[0] == pytest.approx(0.0)  # the truth, 9.8 s, lies within
+    row = segment(script.detections(), study).actions.set_index("action_id").loc[3]
+    assert row.t_start_lo <= 9.8 <= row.t_start_hi
+    assert "uncertain_time" in row["flags"]
+
+
 def test_the_flag_is_the_rule_max_t_minus_lo_hi_minus_t_over_half_a_second():
     def step(t_start, t_end, start_bounds, end_bounds, flags=()):
         return Step(0, t_start, t_end, 0.9, flags, start_bounds=start_bounds, end_bounds=end_bounds)

@@ -29,8 +29,8 @@ STYLE_DPI = {"report": DPI, "paper": 300}
 CAPTIONS_FILE = "captions.md"  # the `paper` style's captions, beside the figures
 # matplotlib settings each style is built and saved under (tick labels are made at drawing
 # time, so saving needs them too). `paper`: STIX, shipped with matplotlib, has every glyph the
-# figures use (ψ, ε, ρ, −) and, with its small layout tables, costs a PDF about half the time
-# of DejaVu Sans (shaping the text and subsetting the embedded font; bench/bench_figures.py).
+# figures use (ψ, ε, ρ, −) and, with its small layout tables, costs a PDF less time than
+# DejaVu Sans (shaping the text and subsetting the embedded font; docs/published-study.md).
 STYLE_RC: dict[str, dict[str, object]] = {
     "report": {},
     "paper": {"font.family": "serif", "font.serif": ["STIXGeneral"], "mathtext.fontset": "stix"},

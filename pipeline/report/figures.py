@@ -87,6 +87,10 @@ FIGURE_TABLES = {"weights": ("weights", "truth"), "participant_accuracy": ("pred
 # (fontTools' subsetter, for the embedded fonts) and first Spearman's rho, about a second each.
 _PRELOADED = (matplotlib.backends.backend_pdf, matplotlib.backends.backend_svg, subset, scipy.stats)
 FIGURE_KEY = "figure"  # the provenance record's entry with the fingerprint
+# Bump when what a figure looks like changes (2: the paper style in STIX): figures drawn by
+# another version are redrawn, not copied; the package version alone does not move between
+# releases.
+DRAWING_VERSION = 2
 # Titles at a fixed height: matplotlib otherwise measures every axis' tick labels at each save
 # to lift a title clear of top ticks, which these figures do not have (a sixth of a PDF's time).
 BUILD_RC = {"axes.titley": 1.0}
@@ -138,9 +142,9 @@ def table_digest(frame: pd.DataFrame | None) -> str | None:
 
 def figure_fingerprint(name: str, tables: Mapping[str, pd.DataFrame | None], style: str,
                        questionnaire: QuestionnaireSpec | None = None) -> dict[str, Any]:
-    """What a figure depends on: its tables' digests, the style and the drawing code's version
-    (the answers' figures: also study.toml's comparisons)."""
-    found = {"name": name, "style": style, "version": __version__,
+    """What a figure depends on: its tables' digests, the style, the package's and the drawing
+    code's versions (the answers' figures: also study.toml's comparisons)."""
+    found = {"name": name, "style": style, "version": __version__, "drawing": DRAWING_VERSION,
              "tables": {t: table_digest(tables.get(t)) for t in FIGURE_TABLES[name]}}
     if name in ANSWER_FIGURES:
         found["comparisons"] = comparisons_record(name, questionnaire)

@@ -17,7 +17,7 @@ from pipeline.segment.stage import (
 # Bump when this stage's results change (actions, quality.json and the segments channel):
 # outputs made by another version are redone. The package version is not part of the
 # up-to-date key (pipeline/jobs/keys.py), so a release does not redo every output.
-ALGORITHM_VERSION = 2
+ALGORITHM_VERSION = 3
 
 __all__ = ["ALGORITHM_VERSION", "CORRECTIONS_FILE", "DETECTION_COLUMNS", "Change", "Corrections", "Edited",
            "Segmentation", "edit_corrections", "format_quality", "load_corrections", "recording_timeline",

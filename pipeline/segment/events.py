@@ -290,13 +290,15 @@ def _dwells(ctx: _Context, tool: Track, targets: list[tuple[int, int]]) -> list[
         # the dwell's edges: between its first (last) frame and the sighting out of reach
         # before (after) it (the recording's ends bound a dwell going on there), narrowed by
         # the way that sighting still had to go (or had come) at the fastest a hand moves. A
-        # sighting still within reach across a gap is no edge: the dwell may have gone on.
+        # sighting still within reach across a gap is no edge: the dwell may have gone on; nor
+        # is one while the target's place is not known yet (no sighting out of reach before
+        # the dwell: it may have begun at the recording's start).
         target_xy = ctx.last_known(best[2])
         with np.errstate(invalid="ignore"):
             out_of_reach = tool.observed & (np.hypot(*(tool.xy - target_xy).T) >= radius)
         s_lo, s_hi = _previous_sighting(out_of_reach, a), _next_sighting(tool.observed, a, inclusive=True)
         e_lo, e_hi = _previous_sighting(tool.observed, b + 1), _next_sighting(out_of_reach, b)
-        start_lo = t[a] if s_lo is None else min(
+        start_lo = t[0] if s_lo is None else min(
             t[a], t[s_lo] + _travel_s(tool.xy[s_lo], target_xy[a], radius))
         end_hi = t[-1] if e_hi is None else max(
             t[b], t[e_hi] - _travel_s(tool.xy[e_hi], target_xy[b], radius))

@@ -5,7 +5,9 @@ are tied, and a participant who rates one action high rates the others (and that
 other kind of effort) high too. The model is a Gaussian copula with fitted marginals:
 
     marginal of (task role r, action a, kind k): a categorical over the scale's L values,
-    p[r][a, k] (L,) = (count of each value among the N published participants + s) / (N + L s)
+    p[r][a, k] (L,) = (count of each value among the N published participants + s q[r, k])
+                      / (N + s),
+    q[r, k] (L,) the pooled distribution of task r's kind-k ratings over all its actions
 
     latent z (one per (r, a, k), 2 A_canonical + 2 A_actual of them) ~ Normal(0, C),
     z_{r,a,k} = l_g g + l_t[r] f_r + l_k[r] h_{r,k} + l_a[r] c_{r,a} + l_e[r] e_{r,a,k}
