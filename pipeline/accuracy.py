@@ -69,9 +69,10 @@ def session_manifest(folder: Path, participant: str, tasks: Sequence[str], *, qu
 def evaluate_participant(study: Study, data_dir: Path, participant: str,
                          *, sequences: dict[str, tuple[int, ...]], work: Path, profile: str,
                          seed: int = 0, fps: float = 30.0, width: int = 1280, height: int = 720,
-                         effects: tuple[str, ...] | None = None
+                         effects: tuple[str, ...] | None = None, detect_workers: int = 2
                          ) -> tuple[list[RecordingScore], Path]:
-    """Render, ingest, detect, segment one participant; score; return the session folder."""
+    """Render, ingest, detect (over `detect_workers` processes; the detections do not depend
+    on it), segment one participant; score; return the session folder."""
     from pipeline.jobs import catalog, detect_session, ingest_session, segment_session
     from pipeline.model.session import load_session
     from pipeline.simulate import render_session, simulate_participant
@@ -89,7 +90,7 @@ def evaluate_participant(study: Study, data_dir: Path, participant: str,
     session = load_session(manifest, study)
     out = folder / "out"
     ingest_session(session, out)
-    detect_session(study, session, out)
+    detect_session(study, session, out, workers=detect_workers)
     segment_session(study, session, out)
     truth = pd.read_csv(folder / "truth.csv")
     scores = [score_recording(pd.read_parquet(catalog.path("actions", out, session, task)),
@@ -109,13 +110,13 @@ def score_line(s: RecordingScore) -> str:
             f"uncertain_time={list(s.uncertain_steps)}")
 
 
-def _evaluate_and_print(job: tuple[Study, Path, str, dict[str, tuple[int, ...]], Path, str]
+def _evaluate_and_print(job: tuple[Study, Path, str, dict[str, tuple[int, ...]], Path, str, int]
                         ) -> list[RecordingScore]:
     """One participant of one profile (in a worker process, or not), its lines printed as it
     finishes: a run of an hour says how far it is."""
-    study, data_dir, participant, sequences, work, profile = job
+    study, data_dir, participant, sequences, work, profile, detect_workers = job
     scores, _ = evaluate_participant(study, data_dir, participant, sequences=sequences, work=work,
-                                     profile=profile)
+                                     profile=profile, detect_workers=detect_workers)
     print("\n".join(score_line(s) for s in scores), flush=True)
     return scores
 
@@ -199,7 +200,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     start, at_start = doc_blocks.now(), doc_blocks.machine()
     with tempfile.TemporaryDirectory() as tmp:
         work = args.work or Path(tmp)
-        jobs = [(study, args.data, participant, sequences[participant], work, profile)
+        # participants side by side each detect in one process: no more processes than cores
+        detect_workers = 1 if args.workers > 1 else machine_workers()
+        jobs = [(study, args.data, participant, sequences[participant], work, profile, detect_workers)
                 for profile in args.profiles for participant in chosen]
         scores = [s for result in process_map(_evaluate_and_print, jobs, workers=args.workers)
                   for s in result]

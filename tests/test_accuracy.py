@@ -16,6 +16,7 @@ from pipeline.accuracy import (
     evaluate_participant,
     published_sequences,
 )
+from pipeline.io.processes import machine_workers
 
 # Rendering dominates, so the suite samples: the default profile on P04's canonical recording
 # (36 s of video, 1280x720 at 25 fps), the hard profile on both of P05's recordings (140 s, at
@@ -39,11 +40,12 @@ def test_make_accuracy_runs_without_a_warning():
     assert run.returncode == 0 and "RuntimeWarning" not in run.stderr, run.stderr
 
 
-def _fake_scores(study, data_dir, participant, *, sequences, work, profile, **_):
+def _fake_scores(study, data_dir, participant, *, sequences, work, profile, detect_workers, **_):
     """What evaluate_participant returns, made up from the arguments (no rendering): a step
-    wrong in P06's hard recordings, all else exact."""
+    wrong in P06's hard recordings, all else exact; it prints the detect workers it was given."""
     from pipeline.simulate import RecordingScore
 
+    print(f"detect workers {detect_workers}", flush=True)
     wrong = (1,) if (profile, participant) == ("hard", "P06") else ()
     return [RecordingScore(participant, task, profile, len(seq), not wrong, len(wrong), wrong, (),
                            0.1 * int(participant[1:])) for task, seq in sequences.items()], work
@@ -61,8 +63,13 @@ def test_the_harness_scores_the_same_whatever_the_worker_count(study_data, monke
         printed[workers] = capfd.readouterr().out.splitlines()
     lines = [line for line in printed[1] if " exact=" in line]
     assert len(lines) == 3 * 2 * 2 and sorted(lines) == sorted(x for x in printed[2] if " exact=" in x)
-    summary = [line for line in printed[1] if " exact=" not in line]
-    assert summary == [line for line in printed[2] if " exact=" not in line]
+    # participants side by side detect in one process each; one at a time, over every core
+    assert {x for x in printed[2] if x.startswith("detect workers")} == {"detect workers 1"}
+    assert {x for x in printed[1] if x.startswith("detect workers")} == {
+        f"detect workers {machine_workers()}"}
+    summary = [line for line in printed[1] if " exact=" not in line and not line.startswith("detect")]
+    assert summary == [line for line in printed[2] if " exact=" not in line
+                       and not line.startswith("detect")]
     hard = next(line for line in summary if line.split()[0] == "hard")
     # recordings, exact ones, steps right: 3 x (6 + 17) steps, one wrong in each of P06's two
     assert hard.split()[1:4] == ["6", "4", f"{1 - 2 / 69:.6f}"]

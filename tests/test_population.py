@@ -225,7 +225,7 @@ def test_simulated_ratings_have_the_fitted_marginals_and_are_correlated_as_fitte
     assert same_action > other_action + 0.1 > 0.1
 
 
-def test_the_published_population_draws_shaped_ratings_and_other_tasks_stay_uniform(study):
+def test_the_published_population_draws_shaped_ratings_and_optimal_stays_uniform(study):
     """A participant of `published` has the stored model's ratings; the `optimal` one's ratings
     are still uniform draws (its outputs are unchanged)."""
     people = simulate_participants(study, 40, 1, population="published")
