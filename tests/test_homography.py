@@ -136,6 +136,41 @@ def test_bump_with_too_few_corners_falls_back_to_the_moved_homography() -> None:
     assert _table_error_cm(segments[1].array, bumped) < 0.1
 
 
+def test_a_corner_seen_only_after_a_bump_anchors_the_stretch_before_it() -> None:
+    """Tag 3 under a tool at home until the camera is knocked at frame 100 (then seen): the
+    stretch after the bump has its own fit, and the one before takes it, moved back by the
+    similarity of the three corners both see; every point of the table lands where it is."""
+    rng = np.random.default_rng(8)
+    turn = np.deg2rad(2.5)
+    knock = np.array([[np.cos(turn), -np.sin(turn), 20.0], [np.sin(turn), np.cos(turn), -14.0],
+                      [0.0, 0.0, 1.0]])
+    bumped = knock @ TABLE_TO_IMAGE
+    f0, i0, xy0 = _observations(TABLE_TO_IMAGE, range(0, 100), rng, hidden={3: range(0, 100)})
+    f1, i1, xy1 = _observations(bumped, range(100, 250), rng, hidden={3: range(100, 180)})
+    segments, inlier = estimate_segments(np.concatenate([f0, f1]), np.concatenate([i0, i1]),
+                                         np.vstack([xy0, xy1]), corners=CORNERS, n_frames=250)
+    assert [(s.start_frame, s.end_frame, s.bumped) for s in segments] == [(0, 100, False),
+                                                                          (100, 250, True)]
+    assert inlier.all()
+    assert segments[0].corners_seen == (0, 1, 2)
+    assert segments[0].fallback == "next segment moved by 3 corner tags (similarity)"
+    assert segments[1].fallback is None and segments[1].corners_seen == (0, 1, 2, 3)
+    assert _table_error_cm(segments[0].array, TABLE_TO_IMAGE) < 0.1
+    assert _table_error_cm(segments[1].array, bumped) < 0.05
+
+
+def test_no_stretch_between_bumps_with_four_corners_names_each_stretch() -> None:
+    rng = np.random.default_rng(9)
+    bumped = np.array([[1.0, 0.0, 25.0], [0.0, 1.0, 18.0], [0.0, 0.0, 1.0]]) @ TABLE_TO_IMAGE
+    f0, i0, xy0 = _observations(TABLE_TO_IMAGE, range(0, 100), rng, hidden={3: range(0, 100)})
+    f1, i1, xy1 = _observations(bumped, range(100, 200), rng, hidden={0: range(100, 200)})
+    with pytest.raises(NotEnoughCorners) as raised:
+        estimate_segments(np.concatenate([f0, f1]), np.concatenate([i0, i1]), np.vstack([xy0, xy1]),
+                          corners=CORNERS, n_frames=200)
+    assert str(raised.value) == ("no stretch between camera bumps sees four corner tags: "
+                                 "frames 0-99 [0, 1, 2]; frames 100-199 [1, 2, 3]")
+
+
 def test_fewer_than_four_corners_cannot_make_a_homography() -> None:
     rng = np.random.default_rng(7)
     f, i, xy = _observations(TABLE_TO_IMAGE, range(50), rng, hidden={1: range(50)})

@@ -219,10 +219,12 @@ def estimate_segments(frames: np.ndarray, ids: np.ndarray, xy: np.ndarray,
     """Homography segments covering frames [0, n_frames) and an inlier flag per observation.
 
     Observations are corner-tag detections (frame, tag id, image xy); `corners` maps
-    each corner tag id to its table-plane centre. Raises NotEnoughCorners when the
-    first segment has fewer than four distinct corner tags; a later (bumped) segment
-    with fewer falls back to the previous homography moved by the similarity transform
-    of the corners it does see.
+    each corner tag id to its table-plane centre. A segment (the frames between camera
+    bumps) that sees four distinct corner tags gets its own fit. The first such segment
+    anchors the others: one with fewer corners takes its neighbour's homography, toward the
+    anchor, moved by the similarity transform of the corners both see (a later segment its
+    previous one's; one before the anchor, e.g. a corner under a tool at home until the
+    camera was knocked, its next one's). Raises NotEnoughCorners when no segment sees four.
     """
     frames = np.asarray(frames, dtype=np.int64)
     ids = np.asarray(ids, dtype=np.int64)
@@ -231,65 +233,87 @@ def estimate_segments(frames: np.ndarray, ids: np.ndarray, xy: np.ndarray,
     starts = [0, *find_bumps(frames[known], ids[known], xy[known], params=params)]
     ends = [*starts[1:], n_frames]
     inlier = np.zeros(len(frames), dtype=bool)
-    segments: list[HomographySegment] = []
-    previous_medians: dict[int, np.ndarray] = {}
-    for index, (start, end) in enumerate(zip(starts, ends, strict=True)):
+    spans, medians, closes = [], [], []
+    for start, end in zip(starts, ends, strict=True):
         in_seg = known & (frames >= start) & (frames < end)
-        medians = {int(tag): np.median(xy[in_seg & (ids == tag)], axis=0)
-                   for tag in np.unique(ids[in_seg])}
+        found = {int(tag): np.median(xy[in_seg & (ids == tag)], axis=0) for tag in np.unique(ids[in_seg])}
         close = np.zeros(len(frames), dtype=bool)
-        for tag, median in medians.items():
+        for tag, median in found.items():
             sel = in_seg & (ids == tag)
             close[sel] = np.hypot(*(xy[sel] - median).T) <= params.inlier_px
         inlier |= close
-        fallback = None
-        if len(medians) >= 4:
-            tags = sorted(medians)
-            # Least squares over every inlier sighting. The table points take one value per
-            # corner tag, so sum_i |H(t_i) - x_i|^2 = sum_c n_c |H(t_c) - mean_c|^2 + const, and
-            # with four corners a homography meets every mean exactly: fitting the four inlier
-            # means is the same fit, without an N-point problem's time and memory (an hour of
-            # video has ~400k corner sightings).
-            image_pts = np.array([xy[close & (ids == t)].mean(axis=0) if (close & (ids == t)).any()
-                                  else medians[t] for t in tags], dtype=float)
-            table_pts = np.array([corners[int(t)] for t in tags], dtype=float)
-            table_to_image, _ = cv2.findHomography(table_pts, image_pts, 0)
-            if table_to_image is None:
-                raise NotEnoughCorners(f"frames {start}-{end}: degenerate corner tag positions")
-            h = np.linalg.inv(table_to_image)
-        elif index == 0:
-            raise NotEnoughCorners(f"only corner tags {sorted(medians)} seen")
+        spans.append((start, end, in_seg))
+        medians.append(found)
+        closes.append(close)
+    anchor = next((k for k, found in enumerate(medians) if len(found) >= 4), None)
+    if anchor is None:
+        if len(medians) == 1:
+            raise NotEnoughCorners(f"only corner tags {sorted(medians[0])} seen")
+        raise NotEnoughCorners("no stretch between camera bumps sees four corner tags: " + "; ".join(
+            f"frames {start}-{end - 1} {sorted(found)}"
+            for (start, end, _), found in zip(spans, medians, strict=True)))
+    homographies: dict[int, tuple[np.ndarray, str | None]] = {}
+    seen: dict[int, np.ndarray] = {}  # the corners' medians over the segments done, nearest last
+    for k in [*range(anchor, len(spans)), *range(anchor - 1, -1, -1)]:
+        if k == anchor - 1:
+            seen = dict(medians[anchor])  # backwards from the anchor
+        if len(medians[k]) >= 4:
+            homographies[k] = (_fit_segment(corners, medians[k], xy, ids, closes[k], spans[k][:2]), None)
         else:
-            tags = sorted(medians)
-            h, fallback = _moved(segments[-1].array, previous_medians, medians)
+            toward = k - 1 if k > anchor else k + 1
+            homographies[k] = _moved(homographies[toward][0], seen, medians[k],
+                                     "previous" if k > anchor else "next")
+        seen = {**seen, **medians[k]}
+    segments: list[HomographySegment] = []
+    for k, ((start, end, in_seg), close) in enumerate(zip(spans, closes, strict=True)):
+        h, fallback = homographies[k]
         errors = reprojection_errors(h, xy[close],
                                      np.array([corners[int(t)] for t in ids[close]], dtype=float))
         rms = float(np.sqrt(np.mean(errors ** 2))) if len(errors) else 0.0
         segments.append(HomographySegment(
             start_frame=int(start), end_frame=int(end), matrix=_as_matrix(h),
             inliers=int(close.sum()), observations=int(in_seg.sum()),
-            reprojection_error_px=rms, bumped=index > 0, corners_seen=tuple(tags),
+            reprojection_error_px=rms, bumped=k > 0, corners_seen=tuple(sorted(medians[k])),
             fallback=fallback))
-        previous_medians = {**previous_medians, **medians}
     return segments, inlier
 
 
+def _fit_segment(corners: Mapping[int, tuple[float, float]], medians: Mapping[int, np.ndarray],
+                 xy: np.ndarray, ids: np.ndarray, close: np.ndarray, span: tuple[int, int]) -> np.ndarray:
+    """A segment's image -> table homography from its corner tags' inlier sightings.
+
+    Least squares over every inlier sighting. The table points take one value per corner tag,
+    so sum_i |H(t_i) - x_i|^2 = sum_c n_c |H(t_c) - mean_c|^2 + const, and with four corners a
+    homography meets every mean exactly: fitting the four inlier means is the same fit, without
+    an N-point problem's time and memory (an hour of video has ~400k corner sightings).
+    """
+    tags = sorted(medians)
+    image_pts = np.array([xy[close & (ids == t)].mean(axis=0) if (close & (ids == t)).any()
+                          else medians[t] for t in tags], dtype=float)
+    table_pts = np.array([corners[int(t)] for t in tags], dtype=float)
+    table_to_image, _ = cv2.findHomography(table_pts, image_pts, 0)
+    if table_to_image is None:
+        raise NotEnoughCorners(f"frames {span[0]}-{span[1]}: degenerate corner tag positions")
+    return np.linalg.inv(table_to_image)
+
+
 def _moved(previous: np.ndarray, before: Mapping[int, np.ndarray],
-           after: Mapping[int, np.ndarray]) -> tuple[np.ndarray, str]:
-    """The previous homography composed with the image motion of the shared corner tags."""
+           after: Mapping[int, np.ndarray], neighbour: str = "previous") -> tuple[np.ndarray, str]:
+    """A neighbouring segment's homography (`previous`) composed with the image motion of the
+    shared corner tags, from where they were there (`before`) to here (`after`)."""
     shared = sorted(set(before) & set(after))
     if not shared:
-        return previous, "previous segment (no shared corner tags)"
+        return previous, f"{neighbour} segment (no shared corner tags)"
     src = np.array([before[t] for t in shared], dtype=np.float64)
     dst = np.array([after[t] for t in shared], dtype=np.float64)
     if len(shared) == 1:
         motion = np.eye(3)
         motion[:2, 2] = dst[0] - src[0]
-        how = "previous segment shifted by 1 corner tag"
+        how = f"{neighbour} segment shifted by 1 corner tag"
     else:
         affine, _ = cv2.estimateAffinePartial2D(src, dst, method=cv2.LMEDS)
         motion = np.vstack([affine, [0.0, 0.0, 1.0]])
-        how = f"previous segment moved by {len(shared)} corner tags (similarity)"
+        how = f"{neighbour} segment moved by {len(shared)} corner tags (similarity)"
     h = previous @ np.linalg.inv(motion)
     return h / h[2, 2], how
 

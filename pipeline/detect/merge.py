@@ -184,8 +184,11 @@ def merge_chunks(mcap_path: str | Path, chunks: Sequence[ChunkResult], study: St
                                           corners=corner_centres, n_frames=n_frames,
                                           params=homography_params(config))[0]
                         if camera is not None else None)
-    except NotEnoughCorners:
+    except NotEnoughCorners as exc:
         seen = sorted(set(c_tags.tolist()))
+        if set(seen) >= set(corner_ids):  # each seen, but never four between two camera bumps
+            raise InputError(mcap_path, VIDEO_TOPIC,
+                             f"{exc}: cannot compute the table homography") from None
         lead = (f"only corner tags {seen} of {sorted(corner_ids)}" if seen
                 else f"no corner tags {_id_range(corner_ids)}")
         raise InputError(mcap_path, VIDEO_TOPIC,
