@@ -15,8 +15,9 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -89,14 +90,41 @@ def evaluate_participant(study: Study, data_dir: Path, participant: str,
                                 camera=session_camera(study, simulated, number))
     session = load_session(manifest, study)
     out = folder / "out"
-    ingest_session(session, out)
-    detect_session(study, session, out, workers=detect_workers)
-    segment_session(study, session, out)
+    failed = run_stages(list(sequences), stages=(
+        lambda tasks: ingest_session(session, out, tasks=tasks),
+        lambda tasks: detect_session(study, session, out, workers=detect_workers, tasks=tasks),
+        lambda tasks: segment_session(study, session, out, tasks=tasks)))
     truth = pd.read_csv(folder / "truth.csv")
-    scores = [score_recording(pd.read_parquet(catalog.path("actions", out, session, task)),
-                              truth[truth.task == task], participant, task=task, profile=profile)
-              for task in sequences]
+    scores = []
+    for task in sequences:
+        if task in failed:
+            print(f"{profile:7s} {participant} {task:9s} failed: {failed[task]}", flush=True)
+        found = NO_ACTIONS if task in failed else pd.read_parquet(catalog.path("actions", out, session, task))
+        scores.append(score_recording(found, truth[truth.task == task], participant, task=task,
+                                      profile=profile))
     return scores, folder
+
+
+# A recording a stage failed on has no steps: not exact, every true step missed, none of them
+# a confident wrong step (the failure is reported, not a result).
+NO_ACTIONS = pd.DataFrame({"step": pd.Series(dtype="int64"), "action_id": pd.Series(dtype="int64"),
+                           "t_start": pd.Series(dtype="float64"), "t_end": pd.Series(dtype="float64"),
+                           "flags": pd.Series(dtype="object")})
+
+
+def run_stages(tasks: list[str], *, stages: Sequence[Callable[[list[str]], list[Any]]]
+               ) -> dict[str, str]:
+    """Each stage (called with the recordings' tasks) on the recordings no earlier stage failed
+    on; {task: the failure's line}. A run of 114 recordings goes on past one that a stage
+    cannot handle (it is scored as missed) instead of stopping with the first."""
+    from pipeline.jobs.outcome import FAILED
+
+    failed: dict[str, str] = {}
+    for stage in stages:
+        for outcome in stage([t for t in tasks if t not in failed]):
+            if outcome.state == FAILED and outcome.recording:
+                failed[outcome.recording] = f"{outcome.stage}: {outcome.error}"
+    return failed
 
 
 def score_line(s: RecordingScore) -> str:

@@ -75,6 +75,32 @@ def test_the_harness_scores_the_same_whatever_the_worker_count(study_data, monke
     assert hard.split()[1:4] == ["6", "4", f"{1 - 2 / 69:.6f}"]
 
 
+def test_a_recording_a_stage_fails_on_is_scored_missed_and_the_others_go_on():
+    """Detect fails on `actual`: segment runs on `canonical` only, and `actual` scores as no step
+    found (not exact, every true step missed, none a confident wrong step)."""
+    from pipeline.jobs.outcome import DONE, FAILED, Outcome
+
+    calls = []
+
+    def stage(name, fails=()):
+        def run(tasks):
+            calls.append((name, list(tasks)))
+            error = "error: actual.mcap: /overhead/video: no corner tags"
+            return [Outcome("S", "P04", t, name, FAILED if t in fails else DONE,
+                            error=error if t in fails else None) for t in tasks]
+        return run
+
+    failed = accuracy.run_stages(["canonical", "actual"], stages=(
+        stage("ingest"), stage("detect", fails=("actual",)), stage("segment")))
+    assert calls == [("ingest", ["canonical", "actual"]), ("detect", ["canonical", "actual"]),
+                     ("segment", ["canonical"])]
+    assert failed == {"actual": "detect: error: actual.mcap: /overhead/video: no corner tags"}
+    truth = pd.DataFrame({"step": [0, 1, 2], "action_id": [4, 2, 7], "t_start": [1.0, 3.0, 5.0],
+                          "t_end": [2.0, 4.0, 6.0]})
+    score = accuracy.score_recording(accuracy.NO_ACTIONS, truth, "P04", task="actual", profile="real")
+    assert (score.exact, score.edit_distance, score.wrong_steps, score.unflagged_wrong) == (False, 3, (), ())
+
+
 def test_edit_alignment_by_hand():
     assert edit_alignment([0, 1, 2], [0, 1, 2]) == (0, {0, 1, 2})
     distance, kept = edit_alignment([0, 1, 2, 3], [0, 2, 3])  # one step missed
