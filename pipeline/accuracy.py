@@ -117,7 +117,7 @@ def run_stages(tasks: list[str], *, stages: Sequence[Callable[[list[str]], list[
     """Each stage (called with the recordings' tasks) on the recordings no earlier stage failed
     on; {task: the failure's line}. A run of 114 recordings goes on past one that a stage
     cannot handle (it is scored as missed) instead of stopping with the first."""
-    from pipeline.jobs.outcome import FAILED
+    from pipeline.jobs import FAILED
 
     failed: dict[str, str] = {}
     for stage in stages:

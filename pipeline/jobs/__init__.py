@@ -10,7 +10,7 @@ from pipeline.jobs.correct import correct_session
 from pipeline.jobs.design import run_design
 from pipeline.jobs.init import init_study_folder
 from pipeline.jobs.make import Context, Key, ProgressFactory, make, make_all
-from pipeline.jobs.outcome import Options, Outcome
+from pipeline.jobs.outcome import FAILED, Options, Outcome
 from pipeline.jobs.plan import RECORDING_STAGES, STAGES
 from pipeline.jobs.reproduce import load_published_study, locate_inputs, reproduce
 from pipeline.jobs.review import review_command
@@ -31,10 +31,10 @@ from pipeline.jobs.session import detect_session, ingest_session, review_session
 from pipeline.jobs.status import StatusReport, read_status
 from pipeline.jobs.study import StudyProgress, StudyRun, run_study
 
-__all__ = ["FIGURES_DIR", "RECORDING_STAGES", "STAGES", "STUDY_REVIEW_FILE", "ClusterInfo", "Context", "Key",
-           "Options", "Outcome", "ProgressFactory", "SessionRun", "StatusReport", "StudyProgress",
-           "StudyRun", "TruthComparison", "calibrate_camera", "check_scheduler", "compare_to_truth",
-           "correct_session", "detect_session", "ingest_session", "init_study_folder",
+__all__ = ["FAILED", "FIGURES_DIR", "RECORDING_STAGES", "STAGES", "STUDY_REVIEW_FILE", "ClusterInfo",
+           "Context", "Key", "Options", "Outcome", "ProgressFactory", "SessionRun", "StatusReport",
+           "StudyProgress", "StudyRun", "TruthComparison", "calibrate_camera", "check_scheduler",
+           "compare_to_truth", "correct_session", "detect_session", "ingest_session", "init_study_folder",
            "load_published_study", "locate_inputs", "make", "make_all", "prepare_session", "read_status",
            "read_truth", "reproduce", "review_command", "review_path", "review_session", "review_sources",
            "review_study_tables", "run_design", "run_session", "run_study", "segment_session",
