@@ -98,7 +98,7 @@ def evaluate_participant(study: Study, data_dir: Path, participant: str,
     scores = []
     for task in sequences:
         if task in failed:
-            print(f"{profile:7s} {participant} {task:9s} failed: {failed[task]}", flush=True)
+            _say(f"{profile:7s} {participant} {task:9s} failed: {failed[task]}")
         found = NO_ACTIONS if task in failed else pd.read_parquet(catalog.path("actions", out, session, task))
         scores.append(score_recording(found, truth[truth.task == task], participant, task=task,
                                       profile=profile))
@@ -145,8 +145,14 @@ def _evaluate_and_print(job: tuple[Study, Path, str, dict[str, tuple[int, ...]],
     study, data_dir, participant, sequences, work, profile, detect_workers = job
     scores, _ = evaluate_participant(study, data_dir, participant, sequences=sequences, work=work,
                                      profile=profile, detect_workers=detect_workers)
-    print("\n".join(score_line(s) for s in scores), flush=True)
+    _say("\n".join(score_line(s) for s in scores))
     return scores
+
+
+def _say(text: str) -> None:
+    """`text` and its newline in one write: lines of workers side by side never interleave."""
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()
 
 
 def summarise(scores: Sequence[RecordingScore]) -> pd.DataFrame:

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import functools
 import subprocess
 import sys
 
@@ -40,36 +41,43 @@ def test_make_accuracy_runs_without_a_warning():
     assert run.returncode == 0 and "RuntimeWarning" not in run.stderr, run.stderr
 
 
-def _fake_scores(study, data_dir, participant, *, sequences, work, profile, detect_workers, **_):
+def _fake_scores(study, data_dir, participant, *, sequences, work, profile, detect_workers,
+                 given=None, **_):
     """What evaluate_participant returns, made up from the arguments (no rendering): a step
-    wrong in P06's hard recordings, all else exact; it prints the detect workers it was given."""
+    wrong in P06's hard recordings, all else exact. The detect workers it was given go to a
+    file of its own in the folder `given` (forked workers write there too, without racing)."""
     from pipeline.simulate import RecordingScore
 
-    print(f"detect workers {detect_workers}", flush=True)
+    if given is not None:
+        (given / f"{profile}-{participant}").write_text(str(detect_workers))
     wrong = (1,) if (profile, participant) == ("hard", "P06") else ()
     return [RecordingScore(participant, task, profile, len(seq), not wrong, len(wrong), wrong, (),
                            0.1 * int(participant[1:])) for task, seq in sequences.items()], work
 
 
-def test_the_harness_scores_the_same_whatever_the_worker_count(study_data, monkeypatch, capfd):
+def test_the_harness_scores_the_same_whatever_the_worker_count(study_data, monkeypatch, capfd,
+                                                                 tmp_path):
     """`--workers` spreads participants over processes (forked: they see the patched function);
     the printed lines (in the order they finish) and the summary are the same."""
-    monkeypatch.setattr(accuracy, "evaluate_participant", _fake_scores)
     argv = ["--data", str(study_data), "--no-write", "--profiles", "default", "hard",
             "--participants", "P04", "P05", "P06"]
-    printed = {}
+    printed, given = {}, {}
     for workers in (1, 2):
+        given[workers] = tmp_path / f"workers-{workers}"
+        given[workers].mkdir()
+        monkeypatch.setattr(accuracy, "evaluate_participant",
+                            functools.partial(_fake_scores, given=given[workers]))
         assert accuracy.main([*argv, "--workers", str(workers)]) == 0
         printed[workers] = capfd.readouterr().out.splitlines()
     lines = [line for line in printed[1] if " exact=" in line]
     assert len(lines) == 3 * 2 * 2 and sorted(lines) == sorted(x for x in printed[2] if " exact=" in x)
     # participants side by side detect in one process each; one at a time, over every core
-    assert {x for x in printed[2] if x.startswith("detect workers")} == {"detect workers 1"}
-    assert {x for x in printed[1] if x.startswith("detect workers")} == {
-        f"detect workers {machine_workers()}"}
-    summary = [line for line in printed[1] if " exact=" not in line and not line.startswith("detect")]
-    assert summary == [line for line in printed[2] if " exact=" not in line
-                       and not line.startswith("detect")]
+    for workers, each in ((2, "1"), (1, str(machine_workers()))):
+        assert sorted(f.name for f in given[workers].iterdir()) == sorted(
+            f"{p}-{q}" for p in ("default", "hard") for q in ("P04", "P05", "P06"))
+        assert {f.read_text() for f in given[workers].iterdir()} == {each}
+    summary = [line for line in printed[1] if " exact=" not in line]
+    assert summary == [line for line in printed[2] if " exact=" not in line]
     hard = next(line for line in summary if line.split()[0] == "hard")
     # recordings, exact ones, steps right: 3 x (6 + 17) steps, one wrong in each of P06's two
     assert hard.split()[1:4] == ["6", "4", f"{1 - 2 / 69:.6f}"]
