@@ -23,6 +23,7 @@ import time
 import traceback
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 
 import pandas as pd
 import psutil
@@ -362,6 +363,7 @@ def test_a_task_records_what_became_of_it(study, sessions, tmp_path):
     """`run_task` as a worker runs it, in this process: render, a failed upstream, a crash."""
     from pipeline.jobs import Options, Outcome
     from pipeline.jobs.plan import StudyTask
+    from pipeline.jobs.study import _collect
     from pipeline.jobs.tasks import run_task
     from pipeline.simulate.session import manifest_text
 
@@ -381,11 +383,63 @@ def test_a_task_records_what_became_of_it(study, sessions, tmp_path):
     assert (blocked.state, blocked.error, blocked.start) == ("not run", "ingest P07 actual failed", None)
     segment = StudyTask("segment/sim/actual", "segment", "sim", session, "actual", (spec.key,))
     assert run_task(segment, study, options, blocked).error == "ingest P07 actual failed"
-    crash = run_task(StudyTask("review/sim", "review", "sim", None), study, options)
+    # a bug raises out of the task; Dask hands the client its exception and traceback
+    crash_spec = StudyTask("review/sim", "review", "sim", None)
+    with pytest.raises(AssertionError) as raised:
+        run_task(crash_spec, study, options)
+    future = SimpleNamespace(status="error", exception=lambda: raised.value,
+                             traceback=lambda: raised.value.__traceback__)
+    crash = _collect(future, crash_spec, {})
     assert crash.state == "failed" and crash.error == "AssertionError: "
     # a bug's traceback is kept for whoever debugs it (bad input's one line is enough)
     assert crash.detail.startswith("Traceback") and "tasks.py\", line" in crash.detail
     assert crash.detail.rstrip().endswith("AssertionError")
+
+
+def test_a_sessions_bug_fails_its_tasks_and_the_study_still_joins_the_others(monkeypatch):
+    """On a real (in-process) Dask cluster: session b's transfer raises a bug. Its record is
+    failed with the traceback, its review is not run, session a goes on, and the study task
+    runs with both transfers' records (it joins those that succeeded)."""
+    from distributed import Client, LocalCluster
+
+    from pipeline.io.processes import SignalFlag
+    from pipeline.jobs import Options, Outcome
+    from pipeline.jobs import tasks as tasks_module
+    from pipeline.jobs.plan import StudyTask
+    from pipeline.jobs.study import StudyProgress, _execute
+
+    given = {}
+
+    def transfer(task, study, options, upstream):
+        if task.folder == "b":
+            raise ZeroDivisionError("a bug of ours")
+        return Outcome(task.folder, "P01", None, "transfer", "done"), None
+
+    def review(task, study, options, upstream):
+        return Outcome(task.folder, "P01", None, "review", "done"), None
+
+    def study_stage(task, study, options, upstream):
+        given["study"] = [(o.folder, o.state) for o in upstream]
+        return Outcome(None, None, None, "study", "done"), None
+
+    monkeypatch.setattr(tasks_module, "_TASKS", {"transfer": transfer, "review": review,
+                                                 "study": study_stage})
+    specs = [StudyTask("transfer/a", "transfer", "a", None), StudyTask("transfer/b", "transfer", "b", None),
+             StudyTask("review/a", "review", "a", None, None, ("transfer/a",)),
+             StudyTask("review/b", "review", "b", None, None, ("transfer/b",)),
+             StudyTask("study", "study", None, None, None, ("transfer/a", "transfer/b"), -1)]
+    # in this process (its threads; inproc transport, no socket), so the patched stages run
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        records = _execute(client, specs, None, Options(Path("out")), StudyProgress(total=5), None,
+                           SignalFlag())
+    assert records["transfer/b"].state == "failed"
+    assert records["transfer/b"].error == "ZeroDivisionError: a bug of ours"
+    bug = records["transfer/b"].detail
+    assert bug.startswith("Traceback") and "in transfer" in bug and bug.endswith("a bug of ours")
+    assert records["review/b"].state == "not run"
+    assert [records[k].state for k in ("transfer/a", "review/a", "study")] == ["done", "done", "done"]
+    assert given["study"] == [("a", "done"), ("b", "failed")]
 
 
 def test_study_run_prints_a_bugs_traceback_and_not_bad_inputs(capsys):

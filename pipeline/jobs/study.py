@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 import re
 import time
+import traceback
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -34,8 +35,9 @@ from pipeline.io.atomic import stale_temporaries, sweep_stale
 from pipeline.io.outputs import check_output_tree, check_replaceable
 from pipeline.io.processes import SignalFlag, signals_deferred
 from pipeline.jobs import catalog
-from pipeline.jobs.catalog import HYPERPARAMETERS, STUDY_TABLES, participant_dir, study_dir
+from pipeline.jobs.catalog import HYPERPARAMETERS, STUDY, STUDY_TABLES, participant_dir, study_dir
 from pipeline.jobs.cluster import ClusterInfo, open_cluster, workers_leave_ctrl_c
+from pipeline.jobs.make import stage_of
 from pipeline.jobs.outcome import FAILED, NOT_RUN, Options, Outcome, one_line
 from pipeline.jobs.plan import SessionPlan, StudyTask, load_plans, plan_tasks
 from pipeline.jobs.status import StatusReport, in_status_order, write_status
@@ -153,16 +155,28 @@ def _execute(client: Any, specs: Sequence[StudyTask], study: Study, options: Opt
     token = uuid.uuid4().hex[:8]
     futures: dict[str, Any] = {}
     by_future: dict[str, StudyTask] = {}
-    for spec in specs:
-        future = client.submit(run_task, spec, study, options, *(futures[k] for k in spec.needs),
+    records: dict[str, Outcome] = {}
+
+    def submit(spec: StudyTask, upstream: Sequence[Any]) -> Any:
+        future = client.submit(run_task, spec, study, options, *upstream,
                                key=f"{spec.stage}-{token}-{spec.key}", priority=spec.priority, pure=False)
         futures[spec.key] = future
         by_future[future.key] = spec
-    records: dict[str, Outcome] = {}
+        return future
+
+    # The study-level tasks join the sessions that succeeded: they are given their upstream's
+    # records once all are in, never the futures, which Dask would err with a task's bug.
+    later = [spec for spec in specs if stage_of(spec.stage).unit == STUDY]
+    for spec in specs:
+        if spec not in later:
+            submit(spec, [futures[k] for k in spec.needs])
     try:
         completed = as_completed(list(futures.values()), loop=client.loop)
-        while not completed.is_empty():
+        while not completed.is_empty() or later:
             stop.check()   # a signal's flag, every POLL_S at the latest
+            for spec in [s for s in later if all(k in records for k in s.needs)]:
+                later.remove(spec)
+                completed.add(submit(spec, [records[k] for k in spec.needs]))
             batch = completed.next_batch(block=False)
             if not batch:
                 time.sleep(POLL_S)
@@ -179,17 +193,20 @@ def _execute(client: Any, specs: Sequence[StudyTask], study: Study, options: Opt
 
 
 def _collect(future: Any, spec: StudyTask, futures: dict[str, Any]) -> Outcome:
-    """The task's record; a task Dask could not run (its worker died, say) is failed, and its
-    dependents, which Dask errs with it, are not run."""
+    """The task's record. A task that raised (a bug of ours) or that Dask could not run (its
+    worker died, say) is failed, a bug with its traceback; its dependents, which Dask errs
+    with it, are not run."""
     if future.status == "finished":
         return future.result()
     participant = spec.session.participant if spec.session else None
     base = Outcome(spec.folder, participant, spec.recording, spec.stage, FAILED)
-    upstream = [futures[k] for k in spec.needs]
-    if any(f.status != "finished" for f in upstream):
+    upstream = [futures[k] for k in spec.needs if k in futures]
+    if stage_of(spec.stage).unit != STUDY and any(f.status != "finished" for f in upstream):
         return replace(base, state=NOT_RUN, error="a task before it could not run")
     try:
         exc = future.exception()
     except BaseException as cancelled:  # a cancelled future raises instead
-        exc = cancelled
-    return replace(base, error=one_line(exc))
+        return replace(base, error=one_line(cancelled))
+    tb = future.traceback()  # None when the task never ran (its worker died)
+    trace = "".join(traceback.format_exception(type(exc), exc, tb)).rstrip() if tb is not None else None
+    return replace(base, error=one_line(exc), detail=trace)

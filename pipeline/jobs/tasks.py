@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import datetime as dt
 import time
-import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 
@@ -95,22 +94,18 @@ def _now() -> dt.datetime:
 
 
 def run_task(task: StudyTask, study: Study, options: Options, *upstream: Outcome) -> Outcome:
-    """Run one task; never raises: the outcome, the one-line error or why it did not run."""
+    """Run one task: the outcome, the one-line error of bad input, or why it did not run. A bug
+    of ours raises: Dask carries it to the client, which records the task failed with its
+    traceback (study._collect), prints that, and exits 1."""
     base = _outcome(task, NOT_RUN)
     # a failed upstream stops every stage but the study's, which joins those that succeeded
     if stage_of(task.stage).unit != STUDY and (before := blocker(upstream)) is not None:
         return not_run(base, before)
     start, cpu, thread_cpu = _now(), time.process_time(), time.thread_time()
-    # A task's failure must not stop the other sessions: it is recorded, never hidden.
     try:
         outcome, chunks_cpu = _TASKS[task.stage](task, study, options, upstream)
     except InputError as exc:  # bad input: its one line says it all
         outcome, chunks_cpu = replace(base, state=FAILED, error=one_line(exc)), None
-    except Exception as exc:  # noqa: BLE001 a bug of ours, not hidden: its row names the type and
-        # keeps the traceback, which `study run` prints on stderr (cli_output.print_bugs), and the
-        # run exits 1 (tests/test_study_dask.py::test_study_run_prints_a_bugs_traceback_and_not_bad_inputs)
-        outcome, chunks_cpu = replace(base, state=FAILED, error=one_line(exc),
-                                      detail="".join(traceback.format_exception(exc)).rstrip()), None
     used = (time.thread_time() - thread_cpu + chunks_cpu if chunks_cpu is not None
             else time.process_time() - cpu)
     # the client keeps the record, not the tables (they are on disk) nor the exception
