@@ -13,6 +13,7 @@ import pandas as pd
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
+from matplotlib import rc_context
 from PIL import Image
 from pypdf import PdfReader
 
@@ -324,3 +325,99 @@ def test_study_run_outputs_in_paper_style_are_kept_when_unchanged(synthetic_resu
     write_study_outputs(out, participants, sources, config=TransferConfig(trials=5), figures="paper")
     assert calls == []
     assert {n: (study_dir / "figures" / n).read_bytes() for n in names} == before
+
+
+def drawn_texts(figure) -> list:
+    """The texts a reader sees once `figure` is drawn: visible, not empty, and, for tick labels,
+    only those of ticks inside their axis' view (matplotlib keeps the others, undrawn)."""
+    from matplotlib.text import Text
+
+    figure.canvas.draw()
+    hidden = set()
+    for ax in figure.axes:
+        for axis in (ax.xaxis, ax.yaxis):
+            lo, hi = sorted(axis.get_view_interval())
+            span = hi - lo
+            for tick in axis.get_major_ticks() + axis.get_minor_ticks():
+                if not lo - 1e-9 * span <= tick.get_loc() <= hi + 1e-9 * span:
+                    hidden |= {id(tick.label1), id(tick.label2)}
+    return [t for t in figure.findobj(Text)
+            if t.get_visible() and t.get_text().strip() and id(t) not in hidden]
+
+
+@pytest.fixture(scope="module", params=["synthetic", "published"])
+def print_sized(request, study):
+    """Every figure of the paper style (the answers' two included), from the synthetic study's
+    tables and from the published study's 19 participants (the crowded case)."""
+    results = request.getfixturevalue(f"{request.param}_results")
+    tables = results.tables()
+    return study_figures(tables["predictions"], tables["weights"], tables["summary"], tables["tests"],
+                         participants=tables["participants"], questionnaire=study.questionnaire,
+                         style="paper")
+
+
+def test_paper_figures_are_laid_out_at_print_size(print_sized):
+    """At most a two-column page wide, no text under 6 pt at that size, and no text overlapping
+    another or cut by the figure's edge: what a journal's reader sees, not a shrunk poster."""
+    assert {f.name for f in print_sized} == {*NAMES, "factors", "similarity"}
+    for item in print_sized:
+        assert_print_sized(item)
+
+
+def test_many_participants_name_every_kth_in_the_weights_figure():
+    """45 participants do not fit a 6 pt label each under a 3.2 in panel: every k-th is named."""
+    rng = np.random.default_rng(0)
+    people = [f"P{i:03d}" for i in range(45)]
+    weights = pd.DataFrame([{"participant": p, "method": m, **{f: rng.uniform(0.3, 2) for f in FEATURE_NAMES}}
+                            for p in people for m in ("paper", "maxent")])
+    item = fig.weights_figure(weights, style="paper")
+    assert_print_sized(item)
+    labels = [t.get_text() for t in item.figure.axes[-1].get_xticklabels()]
+    assert len(labels) == 45 and labels[0] == "P000" and "" in labels
+    named = [i for i, label in enumerate(labels) if label]
+    assert len(set(np.diff(named))) == 1 and all(labels[i] == people[i] for i in named)
+
+
+def assert_print_sized(item) -> None:
+    figure = item.figure
+    width, height = figure.get_size_inches()
+    assert width <= fig.PAGE_WIDTH + 1e-9, item.name
+    with rc_context(fig.STYLE_RC["paper"]):  # as write_figures draws it
+        texts = drawn_texts(figure)
+        boxes = [t.get_window_extent() for t in texts]
+    sizes = {round(t.get_fontsize(), 2) for t in texts}
+    assert min(sizes) >= fig.MIN_TEXT_PT, (item.name, sorted(sizes))
+    pixel = 1.0  # at 300 dpi: text may touch, not overlap
+    for text, box in zip(texts, boxes, strict=True):
+        assert box.x0 >= -pixel and box.y0 >= -pixel and box.x1 <= width * figure.dpi + pixel \
+            and box.y1 <= height * figure.dpi + pixel, (item.name, text.get_text())
+    for i, a in enumerate(boxes):
+        for j in range(i + 1, len(boxes)):
+            assert not overlap(a, boxes[j], pixel), (item.name, texts[i].get_text(), texts[j].get_text())
+    # nor inside another panel (a figure's own text, e.g. its legend: inside none)
+    panels = [(ax, ax.get_window_extent()) for ax in figure.axes]
+    for text, box in zip(texts, boxes, strict=True):
+        for ax, panel in panels:
+            assert ax is text.axes or not overlap(box, panel, pixel), (item.name, text.get_text())
+
+
+def overlap(a, b, margin: float) -> bool:
+    """Whether boxes `a` and `b` share more than `margin` pixels each way."""
+    return min(a.x1, b.x1) - max(a.x0, b.x0) > margin and min(a.y1, b.y1) - max(a.y0, b.y0) > margin
+
+
+def test_paper_pdfs_are_page_wide_at_most_with_no_text_under_6_pt(paper):
+    """The PDF as a typesetter places it: its page at most PAGE_WIDTH wide, every text it sets
+    (font size from its `Tf` operators) at least 6 pt."""
+    folder, _, _ = paper
+    for name in NAMES:
+        page = PdfReader(folder / f"{name}.pdf").pages[0]
+        assert float(page.mediabox.width) <= fig.PAGE_WIDTH * 72 + 0.01, name
+        sizes: list[float] = []
+
+        def set_size(text, cm, tm, font, size, sizes=sizes) -> None:
+            if text.strip():  # the size as set: Tf's, times the text and current matrices' scale
+                sizes.append(size * abs(tm[3] or tm[1]) * abs(cm[3] or cm[1]))
+
+        page.extract_text(visitor_text=set_size)
+        assert sizes and min(sizes) >= fig.MIN_TEXT_PT - 0.01, (name, sorted(set(sizes))[:5])

@@ -26,7 +26,14 @@ import numpy as np
 import pandas as pd
 
 from pipeline.model.study import ACCURACY_MEASURE, AnswerSpec, ComparisonSpec, QuestionnaireSpec
-from pipeline.report.drawing import FEATURE_TEXT, StudyFigure, method_colours, new_figure, participant_means
+from pipeline.report.drawing import (
+    FEATURE_TEXT,
+    PAGE_WIDTH,
+    StudyFigure,
+    method_colours,
+    new_figure,
+    participant_means,
+)
 from pipeline.report.labels import method_label, methods_in_role
 
 ANSWER_FIGURES = ("factors", "similarity")
@@ -172,14 +179,21 @@ def answers_figure(name: str, tables: Mapping[str, pd.DataFrame | None],
             f"{letter} {spec.name} vs {measure}: " + ", ".join(
                 f"{c.method} {c.text()}" for c in found if (c.answer, c.measure) == (spec.name, measure))
             for letter, (spec, measure) in zip(letters, pairs, strict=True)) + "."
-    columns = min(max(1, len(pairs)), 4)
+    paper = style == "paper"
+    columns = min(max(1, len(pairs)), 3 if paper else 4)
     rows = -(-max(1, len(pairs)) // columns)
     text_lines = max(1, len(methods))
-    head = 0.6 if style == "paper" else 0.95  # the letters; the title and the panels' titles
-    row_height = 2.9 + 0.14 * text_lines + (0.25 if style == "report" else 0.0)
-    figure = new_figure(3.3 * columns + 0.5, row_height * rows + 0.9 + head, caption, left=0.75,
-                        right=0.15, top=head, bottom=0.85, wspace=0.35,
-                        hspace=1.05 / (row_height - 1.05), style=style)
+    if paper:  # print size: three panels a row across the page at most
+        plot, gap, column = 1.3 + 0.1 * text_lines, 0.6, (PAGE_WIDTH - 0.65) / 3
+        figure = new_figure(column * columns + 0.65, rows * plot + (rows - 1) * gap + 0.2 + 0.5,
+                            caption, left=0.55, right=0.1, top=0.2, bottom=0.5, wspace=0.3,
+                            hspace=gap / plot, style=style)
+    else:
+        head = 0.95  # the title and the panels' titles
+        row_height = 2.9 + 0.14 * text_lines + 0.25
+        figure = new_figure(3.3 * columns + 0.5, row_height * rows + 0.9 + head, caption, left=0.75,
+                            right=0.15, top=head, bottom=0.85, wspace=0.35,
+                            hspace=1.05 / (row_height - 1.05), style=style)
     by_panel = {(c.answer, c.measure): [] for c in found}
     for c in found:
         by_panel[(c.answer, c.measure)].append(c)
@@ -196,25 +210,27 @@ def answers_figure(name: str, tables: Mapping[str, pd.DataFrame | None],
             both = pd.concat([answers, values], axis=1).dropna().sort_index()
             x = both.iloc[:, 0].to_numpy() + offset + rng.uniform(-0.05, 0.05, len(both))
             y = both.iloc[:, 1].to_numpy()
-            ax.scatter(x, y, s=12, alpha=0.75, color=colours[stat.method], linewidths=0,
+            ax.scatter(x, y, s=6 if paper else 12, alpha=0.75, color=colours[stat.method], linewidths=0,
                        label=method_label(stat.method), gid=f"answers/{spec.name}/{measure}/{stat.method}")
             lo_hi += [y.min(), y.max()] if len(y) else []
         lo, hi = (min(lo_hi), max(lo_hi)) if lo_hi else (0.0, 1.0)
         span = (hi - lo) or max(abs(hi), 1.0) * 0.1
         # room above the data for the statistic, so that it hides no marker
-        ax.set_ylim(lo - 0.08 * span, hi + span * (0.12 + 0.13 * len(stats)))
+        # a line of the statistic, as a share of the panel's height (paper: 6 pt on `plot` in)
+        line, headroom = (6 / 72 * 1.3 / plot, 0.1) if paper else (0.085, 0.13)
+        ax.set_ylim(lo - 0.08 * span, hi + span * (0.12 + headroom * len(stats)))
         for k, stat in enumerate(stats):
-            ax.text(0.03, 0.97 - 0.085 * k, f"{stat.method}: {stat.text()}", transform=ax.transAxes,
-                    fontsize=6.5, va="top", ha="left", color=colours[stat.method],
+            ax.text(0.03, 0.97 - line * k, f"{stat.method}: {stat.text()}", transform=ax.transAxes,
+                    fontsize=6 if paper else 6.5, va="top", ha="left", color=colours[stat.method],
                     gid=f"rho/{spec.name}/{measure}/{stat.method}")
         ticks, labels = _ticks(spec, answers)
-        ax.set_xticks(ticks, labels, fontsize=7)
+        ax.set_xticks(ticks, labels, fontsize=6.5 if paper else 7)
         ax.set_xlim(ticks[0] - 0.5, ticks[-1] + 0.5)
-        ax.tick_params(axis="y", labelsize=7)
-        ax.set_xlabel(textwrap.fill(spec.name, 34), fontsize=7.5)
-        ax.set_ylabel(_measure_label(measure), fontsize=7.5)
+        ax.tick_params(axis="y", labelsize=6.5 if paper else 7)
+        ax.set_xlabel(textwrap.fill(spec.name, 34), fontsize=7 if paper else 7.5)
+        ax.set_ylabel(_measure_label(measure), fontsize=7 if paper else 7.5)
         ax.grid(alpha=0.3, axis="y")
-        if style == "paper":
+        if paper:
             ax.set_title(letter, fontsize=8, loc="left")
         else:
             ax.set_title(textwrap.fill(spec.description or spec.name, 48), fontsize=7)

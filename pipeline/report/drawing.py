@@ -4,8 +4,9 @@ figure with fixed margins and its caption strip, and the per-participant means t
 Two styles. `report` (the default): title and caption drawn in the image, PNG at 110 dpi
 and SVG. `paper`: no title or caption in the image (the captions go to
 `figures/captions.md`), PDF (TrueType text, not paths) + SVG + PNG at 300 dpi, the
-Okabe–Ito colourblind-safe palette with one colour per method in every figure, and text in
-STIX (STYLE_RC), the Times-compatible face of the papers the figures go into.
+Okabe–Ito colourblind-safe palette with one colour per method in every figure, text in
+STIX (STYLE_RC), the Times-compatible face of the papers the figures go into, and each
+figure laid out at its printed size: at most PAGE_WIDTH wide, no text under MIN_TEXT_PT.
 """
 
 from __future__ import annotations
@@ -31,10 +32,17 @@ CAPTIONS_FILE = "captions.md"  # the `paper` style's captions, beside the figure
 # time, so saving needs them too). `paper`: STIX, shipped with matplotlib, has every glyph the
 # figures use (ψ, ε, ρ, −) and, with its small layout tables, costs a PDF less time than
 # DejaVu Sans (shaping the text and subsetting the embedded font; docs/published-study.md).
+# Text sizes: the paper style's are the print sizes (its figures are laid out at PAGE_WIDTH).
 STYLE_RC: dict[str, dict[str, object]] = {
     "report": {},
-    "paper": {"font.family": "serif", "font.serif": ["STIXGeneral"], "mathtext.fontset": "stix"},
+    "paper": {"font.family": "serif", "font.serif": ["STIXGeneral"], "mathtext.fontset": "stix",
+              "font.size": 8, "axes.titlesize": 8, "axes.labelsize": 8, "xtick.labelsize": 7,
+              "ytick.labelsize": 7, "legend.fontsize": 7, "legend.title_fontsize": 7},
 }
+# The `paper` style's figures are drawn at the size they are printed: a two-column page's text
+# width (ACM 7.0 in; IEEE 7.16 in) at most, so that no text is shrunk below MIN_TEXT_PT.
+PAGE_WIDTH = 7.0
+MIN_TEXT_PT = 6.0
 
 FEATURE_TEXT = {
     "back_physical": "ψ·εp (physical effort, late)",
@@ -110,16 +118,17 @@ def new_figure(width: float, height: float, caption: str, *, left: float, right:
                 top: float, bottom: float, wspace: float = 0.2, hspace: float = 0.2,
                 style: str = "report") -> Figure:
     """A figure on an Agg canvas with fixed margins (inches) and `caption` in a strip below
-    (`report`; `paper`: no caption strip, and `top` less the title's room).
+    (`report`; `paper`: exactly `width` × `height`, its printed size, without the caption,
+    and at most PAGE_WIDTH wide).
 
     Fixed margins rather than constrained layout: the text is ours and known, and the
     layout solver would cost about half of the drawing time.
     """
     if style == "paper":
-        height -= 0.16 * (textwrap.fill(caption, int(width * 15.5)).count("\n") + 1) + 0.2
+        if width > PAGE_WIDTH + 1e-9:
+            raise ValueError(f"a paper figure {width:.2f} in wide: at most {PAGE_WIDTH} in")
         figure = Figure(figsize=(width, height), dpi=STYLE_DPI[style])
         FigureCanvasAgg(figure)
-        top = max(0.15, top - 0.3)
         figure.subplots_adjust(left=left / width, right=1 - right / width, top=1 - top / height,
                                bottom=bottom / height, wspace=wspace, hspace=hspace)
         return figure

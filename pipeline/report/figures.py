@@ -40,7 +40,9 @@ from pipeline.report.drawing import (  # noqa: F401  (re-exported: the figures' 
     DPI,
     FEATURE_TEXT,
     FORMATS,
+    MIN_TEXT_PT,
     OKABE_ITO,
+    PAGE_WIDTH,
     STYLE_DPI,
     STYLE_FORMATS,
     STYLE_RC,
@@ -87,10 +89,11 @@ FIGURE_TABLES = {"weights": ("weights", "truth"), "participant_accuracy": ("pred
 # (fontTools' subsetter, for the embedded fonts) and first Spearman's rho, about a second each.
 _PRELOADED = (matplotlib.backends.backend_pdf, matplotlib.backends.backend_svg, subset, scipy.stats)
 FIGURE_KEY = "figure"  # the provenance record's entry with the fingerprint
-# Bump when what a figure looks like changes (2: the paper style in STIX): figures drawn by
+# Bump when what a figure looks like changes (2: the paper style in STIX; 3: laid out at its
+# print size, PAGE_WIDTH wide at most): figures drawn by
 # another version are redrawn, not copied; the package version alone does not move between
 # releases.
-DRAWING_VERSION = 2
+DRAWING_VERSION = 3
 # Titles at a fixed height: matplotlib otherwise measures every axis' tick labels at each save
 # to lift a title clear of top ticks, which these figures do not have (a sixth of a PDF's time).
 BUILD_RC = {"axes.titley": 1.0}

@@ -40,6 +40,7 @@ from matplotlib.collections import LineCollection
 from pipeline.report.drawing import (
     FEATURE_TEXT,
     LINESTYLES,
+    PAGE_WIDTH,
     TRUTH_COLOUR,
     WEIGHTS_SOURCE,
     WORSE_COLOUR,
@@ -75,10 +76,16 @@ def accuracy_per_step_figure(predictions: pd.DataFrame, summary: pd.DataFrame, *
                "the canonical task; dashed: baselines"
                + (f"; dotted, without a band: {references_clause(methods)}." if references else "."))
     # The legend goes below the axes, two methods a row: inside, it would hide data.
+    paper = style == "paper"
     legend_rows = -(-len(methods) // 2)
-    legend_height = 0.19 * (legend_rows + 1) + 0.15
-    figure = new_figure(8.5, 5.6 + legend_height, caption, left=0.7, right=0.2, top=0.4,
-                         bottom=0.55 + legend_height, style=style)
+    legend_height = (0.15 if paper else 0.19) * (legend_rows + 1) + 0.15
+    below = 0.45 if paper else 0.55  # the step numbers and the axis label
+    if paper:  # its print size: the plot 3 in high, the page's width
+        figure = new_figure(PAGE_WIDTH, 0.1 + 3.0 + below + legend_height, caption, left=0.55,
+                            right=0.1, top=0.1, bottom=below + legend_height, style=style)
+    else:
+        figure = new_figure(8.5, 5.6 + legend_height, caption, left=0.7, right=0.2, top=0.4,
+                            bottom=below + legend_height, style=style)
     ax = figure.add_subplot()
     for method in methods:
         x, mean, se = step_mean_and_se(predictions, method)  # steps as the tables number them
@@ -96,10 +103,10 @@ def accuracy_per_step_figure(predictions: pd.DataFrame, summary: pd.DataFrame, *
     ax.set_ylim(0, 1.05)
     ax.set_xticks(np.unique(predictions.step))
     ax.grid(alpha=0.3)
-    legend_top = figure.subplotpars.bottom - 0.5 / figure.get_figheight()
+    legend_top = figure.subplotpars.bottom - (below - 0.05 * paper) / figure.get_figheight()
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, legend_top), bbox_transform=figure.transFigure,
-              ncols=2, fontsize=8.5, title="method: mean over steps and participants",
-              title_fontsize=8.5, frameon=False)
+              ncols=2, fontsize=7 if paper else 8.5, title="method: mean over steps and participants",
+              title_fontsize=7 if paper else 8.5, frameon=False)
     if style == "report":
         ax.set_title(f"Next-action prediction on the actual task ({n_participants} participants)")
     return StudyFigure("accuracy_per_step", figure, caption)
@@ -123,13 +130,24 @@ def weights_figure(weights: pd.DataFrame, *, truth: pd.DataFrame | None = None,
                + ". The IRL fits start from w = 1 (dotted line); weights matter only up to scale "
                "for a greedy policy."
                + (" Grey crosses: the true weights (--truth), as given." if truth is not None else ""))
-    width = min(14.0, max(8.0, 0.28 * len(participants) * 2 + 1.5))
-    legend_columns = max(1, min(len(methods) + (truth is not None), int((width - 0.3) // 3.3)))
-    legend_rows = -(-(len(methods) + (truth is not None)) // legend_columns)
-    height = 8.3 + 0.22 * legend_rows
-    figure = new_figure(width, height, caption, left=0.75, right=0.2, top=0.85 + 0.22 * legend_rows,
-                         bottom=0.5, wspace=0.04, hspace=0.42, style=style)
+    paper = style == "paper"
+    entries = len(methods) + (truth is not None)
+    if paper:  # print size: the page's width, panels 1.35 in high
+        width = PAGE_WIDTH
+        legend_columns = max(1, min(entries, int((width - 0.3) // 2.2)))
+        legend_rows = -(-entries // legend_columns)
+        plot, gap, top = 1.35, 0.45, 0.45 + 0.17 * legend_rows
+        figure = new_figure(width, top + 3 * plot + 2 * gap + 0.35, caption, left=0.6, right=0.1,
+                            top=top, bottom=0.35, wspace=0.04, hspace=gap / plot, style=style)
+    else:
+        width = min(14.0, max(8.0, 0.28 * len(participants) * 2 + 1.5))
+        legend_columns = max(1, min(entries, int((width - 0.3) // 3.3)))
+        legend_rows = -(-entries // legend_columns)
+        height = 8.3 + 0.22 * legend_rows
+        figure = new_figure(width, height, caption, left=0.75, right=0.2, top=0.85 + 0.22 * legend_rows,
+                            bottom=0.5, wspace=0.04, hspace=0.42, style=style)
     axes = figure.subplots(3, 2, sharex=True, sharey=True).ravel()
+    size = 0.55 if paper else 1.0  # markers at print size
     offsets = np.linspace(-0.18, 0.18, len(methods)) if len(methods) > 1 else np.zeros(1)
     shift = dict(zip(methods, offsets, strict=True))
     for ax, feature in zip(axes, FEATURE_NAMES, strict=True):
@@ -143,26 +161,33 @@ def weights_figure(weights: pd.DataFrame, *, truth: pd.DataFrame | None = None,
             rows = weights[weights.method == method]
             x = rows.participant.map(index).to_numpy() + offset
             hollow = method_role(method) == "reference"
-            marker = ({"s": 18, "facecolors": "white", "edgecolors": colours[method],
-                       "linewidths": 1.1} if hollow else {"s": 16, "color": colours[method]})
+            marker = ({"s": 18 * size, "facecolors": "white", "edgecolors": colours[method],
+                       "linewidths": 1.1 * size ** 0.5} if hollow else
+                      {"s": 16 * size, "color": colours[method]})
             ax.scatter(x, rows[feature].to_numpy(), zorder=2, label=method_label(method),
                        gid=f"weights/{feature}/{method}", **marker)
         if truth is not None:
             ax.scatter(truth.participant.map(index).to_numpy(), truth[feature].to_numpy(), marker="x",
-                       s=22, linewidths=1.2, color=TRUTH_COLOUR, zorder=3, label="true weight (--truth)",
-                       gid=f"weights/{feature}/truth")
+                       s=22 * size, linewidths=1.2 * size ** 0.5, color=TRUTH_COLOUR, zorder=3,
+                       label="true weight (--truth)", gid=f"weights/{feature}/truth")
         ax.axhline(1.0, color="#555555", linewidth=0.7, linestyle=":")
-        ax.set_title(f"{feature}\n{FEATURE_TEXT.get(feature, '')}", fontsize=9)
+        ax.set_title(f"{feature}\n{FEATURE_TEXT.get(feature, '')}", fontsize=7.5 if paper else 9)
         ax.grid(alpha=0.3, axis="y")
+    # every participant named where the panel has room for a 6 pt label a tenth of an inch
+    # apart (paper: about 30), else every k-th
+    panel_width = (width - (0.7 if paper else 0.95)) / 2
+    every = max(1, int(-(-len(participants) * 0.1 // panel_width))) if paper else 1
     for ax in axes[-2:]:
-        ax.set_xticks(range(len(participants)), participants, rotation=90, fontsize=7)
+        ax.set_xticks(range(len(participants)))
+        ax.set_xticklabels([p if i % every == 0 else "" for i, p in enumerate(participants)],
+                           rotation=90, fontsize=6 if paper else 7)
     for ax in axes[::2]:
         ax.set_ylabel("learned weight")
     handles, labels = axes[0].get_legend_handles_labels()
     height = figure.get_figheight()
     legend_at = 0.36 if style == "report" else 0.06  # below the title; `paper` has none
     figure.legend(handles, labels, loc="upper left", bbox_to_anchor=(0.05 / width, 1 - legend_at / height),
-                  ncols=legend_columns, fontsize=8.5, frameon=False)
+                  ncols=legend_columns, fontsize=7 if paper else 8.5, frameon=False)
     if style == "report":
         learned = ("Weights learned from the canonical demonstration" if not references else
                    "Learned weights per participant")
@@ -243,19 +268,19 @@ def _participant_accuracy_panels(predictions: pd.DataFrame, pairs: list[tuple[st
     caption += " " + "; ".join(
         f"{letter} {method_label(m)} vs {method_label(b)}: {test_text(test_rows.get((m, b)))}"
         for letter, (m, b) in zip(letters, pairs, strict=True)) + ("." if pairs else "")
-    row_height = 3.2
-    figure = new_figure(4.0 * columns + 0.6, row_height * rows + 1.2 + 0.36, caption, left=0.8,
-                         right=0.25, top=0.65, bottom=0.55, wspace=0.06,
-                         hspace=0.75 / (row_height - 0.75), style="paper")
+    plot, gap, column = 1.6, 0.7, (PAGE_WIDTH - 0.65) / 3  # print size: three panels a row at most
+    figure = new_figure(column * columns + 0.65, rows * plot + (rows - 1) * gap + 0.2 + 0.45, caption,
+                        left=0.5, right=0.15, top=0.2, bottom=0.45, wspace=0.06,
+                        hspace=gap / plot, style="paper")
     first = None
     for i, ((method, baseline), letter) in enumerate(zip(pairs, letters, strict=True)):
         ax = figure.add_subplot(rows, columns, i + 1, sharey=first)
         first = first or ax
         _draw_pairs(ax, predictions, method, baseline, colours[method],
                     reference=method_role(method) == "reference", style="paper")
-        ax.set_title(letter, fontsize=9, loc="left")
+        ax.set_title(letter, fontsize=8, loc="left")
         if i % columns == 0:
-            ax.set_ylabel("participant's mean accuracy")
+            ax.set_ylabel("participant's mean accuracy", fontsize=7.5)
         else:
             ax.tick_params(labelleft=False)
     return StudyFigure("participant_accuracy", figure, caption)
@@ -270,22 +295,25 @@ def _draw_pairs(ax: Any, predictions: pd.DataFrame, method: str, baseline: str,
     worse = b < a
     colours = np.where(worse, WORSE_COLOUR[style], colour)
     line = ":" if reference else "-"
+    paper = style == "paper"  # at print size: thinner lines, smaller marks and text
     # `paper`: worse is also dashed, so it reads without colour
-    styles = [("--" if w else line) for w in worse] if style == "paper" else line
+    styles = [("--" if w else line) for w in worse] if paper else line
     ax.add_collection(LineCollection([[(0, y0), (1, y1)] for y0, y1 in zip(a, b, strict=True)],
-                                     colors=colours, linewidths=1.0, alpha=0.7,
+                                     colors=colours, linewidths=0.8 if paper else 1.0, alpha=0.7,
                                      linestyles=styles, gid=f"pairs/{method}/{baseline}"))
-    ax.scatter(np.r_[np.zeros(len(a)), np.ones(len(b))], np.r_[a, b], s=9,
+    ax.scatter(np.r_[np.zeros(len(a)), np.ones(len(b))], np.r_[a, b], s=5 if paper else 9,
                color=np.r_[colours, colours], zorder=2)
+    # paper: 6 pt names on a 1.6 in panel of about 0.6 accuracy stay apart 0.03 apart
     for y, names in _label_groups([(float(y), str(p)) for p, y, w in zip(both, b, worse, strict=True)
-                                   if w], tolerance=0.012):
-        ax.annotate(", ".join(names), (1, y), xytext=(4, 0), textcoords="offset points",
-                    fontsize=7, va="center", color="#a0522d" if style == "report" else "#444444")
+                                   if w], tolerance=0.03 if paper else 0.012):
+        ax.annotate(", ".join(names), (1, y), xytext=(3 if paper else 4, 0), textcoords="offset points",
+                    fontsize=6 if paper else 7, va="center", color="#444444" if paper else "#a0522d")
     # `paper`: the means in the method's colour too (black is a method's there: `oracle`)
-    ax.plot([0, 1], [float(a.mean()), float(b.mean())], linewidth=2.5, marker="s",
-            color="black" if style == "report" else colour,
-            markersize=5, gid=f"pair-mean/{method}/{baseline}")
-    ax.set_xticks([0, 1], [textwrap.fill(method_label(m), 24) for m in (baseline, method)], fontsize=8)
+    ax.plot([0, 1], [float(a.mean()), float(b.mean())], linewidth=1.8 if paper else 2.5, marker="s",
+            color=colour if paper else "black",
+            markersize=3.5 if paper else 5, gid=f"pair-mean/{method}/{baseline}")
+    ax.set_xticks([0, 1], [textwrap.fill(method_label(m), 22 if paper else 24) for m in (baseline, method)],
+                  fontsize=6.5 if paper else 8)
     ax.set_xlim(-0.25, 1.35)
     ax.grid(alpha=0.3, axis="y")
 
