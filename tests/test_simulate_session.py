@@ -133,3 +133,81 @@ def test_a_session_of_one_task_renders_the_same_video(study, tmp_path):
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "one" / "truth.csv"),
                                   both[both.task == "actual"].reset_index(drop=True))
     assert load_session(tmp_path / "one" / "session.toml", study).recordings.keys() == {"actual"}
+
+
+def test_a_changed_simulated_renders_again_and_never_over_a_users_file(study, tmp_path):
+    """The render record (rendered.json): files rendered from one [simulated] are rendered
+    again when it changes, by `pipeline run` and as a study run's task; a file that is not the
+    rendered one (replaced, or not recorded) stops the render and is kept."""
+    from pipeline.jobs.plan import SessionPlan, plan_tasks
+    from pipeline.jobs.run import prepare_session
+    from pipeline.model.errors import InputError
+    from pipeline.model.session import RENDER_RECORD, Simulated
+    from pipeline.simulate.session import manifest_text
+
+    folder = tmp_path / "sim"
+    folder.mkdir()
+    manifest = folder / "session.toml"
+
+    def write(seed: int) -> None:
+        manifest.write_text(manifest_text("P07", ("canonical", "actual"), Simulated(
+            seed=seed, user_id=7, width=320, height=240, fps=2.0)))
+
+    def files() -> dict[str, bytes]:
+        return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.name != "session.toml"}
+
+    write(1)
+    prepare_session(folder, study)
+    first = files()
+    assert set(first) == {"canonical.mp4", "actual.mp4", "truth.csv", "truth_weights.csv",
+                          "questionnaire.csv", RENDER_RECORD}
+    record = load_session(folder, study).render_record()
+    assert record["simulated"]["seed"] == 1
+    assert record["files"]["truth.csv"] == hashlib.sha256(first["truth.csv"]).hexdigest()
+    prepare_session(folder, study)
+    assert files() == first  # the same [simulated]: nothing rendered
+    write(2)
+    session = load_session(folder, study, check_files=False)
+    assert session.needs_render()
+    assert [s.stage for s in plan_tasks([SessionPlan("sim", folder, session)])[0]][0] == "render"
+    prepare_session(folder, study)
+    second = files()
+    assert second["truth.csv"] != first["truth.csv"] and second["canonical.mp4"] != first["canonical.mp4"]
+    assert load_session(folder, study).render_record()["simulated"]["seed"] == 2
+
+    (folder / "questionnaire.csv").write_text("the lab's own answers\n")
+    write(3)
+    with pytest.raises(InputError) as refused:
+        prepare_session(folder, study)
+    assert refused.value.where == "simulated" and "questionnaire.csv was replaced" in str(refused.value)
+    assert (folder / "questionnaire.csv").read_text() == "the lab's own answers\n"
+    assert {n: b for n, b in files().items() if n != "questionnaire.csv"} == \
+        {n: b for n, b in second.items() if n != "questionnaire.csv"}  # nothing else touched
+    # files without a record are not known to be ours: kept as they are, never rendered over
+    (folder / RENDER_RECORD).unlink()
+    assert not load_session(folder, study, check_files=False).needs_render()
+    (folder / "actual.mp4").unlink()
+    with pytest.raises(InputError, match="is not a file rendered.json shows as rendered"):
+        prepare_session(folder, study)
+    assert (folder / "canonical.mp4").read_bytes() == second["canonical.mp4"]
+
+
+def test_a_lens_other_than_the_manifests_camera_is_refused_before_rendering(study, tmp_path):
+    """A new seed of a session with a lens draws another lens than its [camera] gives: detect
+    would undistort with the wrong one, so the render stops and prints the values to paste."""
+    from pipeline.jobs.run import prepare_session
+    from pipeline.model.errors import InputError
+    from pipeline.model.session import Simulated
+    from pipeline.simulate.session import manifest_text, session_camera
+
+    folder = tmp_path / "lens"
+    folder.mkdir()
+    first = Simulated(seed=1, user_id=7, width=320, height=240, fps=2.0, lens="wide")
+    camera = session_camera(study, first, 7)
+    text = manifest_text("P07", ("canonical", "actual"), first, camera)
+    (folder / "session.toml").write_text(text.replace("seed = 1", "seed = 2"))
+    with pytest.raises(InputError) as refused:
+        prepare_session(folder, study)
+    lens = session_camera(study, Simulated(seed=2, user_id=7, width=320, height=240, fps=2.0, lens="wide"), 7)
+    assert refused.value.where == "camera" and f"fx = {lens.fx}" in str(refused.value)
+    assert lens != camera and sorted(p.name for p in folder.iterdir()) == ["session.toml"]

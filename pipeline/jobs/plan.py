@@ -58,7 +58,7 @@ def load_plans(study: Study, sessions_dir: Path) -> list[SessionPlan]:
     for folder in folders:
         try:
             session = load_session(folder, study, check_files=False)
-            if not (session.simulated is not None and session.missing_files()):
+            if not session.needs_render():
                 require_files(session)  # a simulated session's missing files are rendered by a task
         except InputError as exc:
             plans.append(SessionPlan(folder.name, folder, None, f"error: {exc}"))
@@ -99,7 +99,7 @@ def plan_tasks(plans: Sequence[SessionPlan]) -> tuple[list[StudyTask], list[Outc
         sizes = {task: _size_mb(rec.video) for task, rec in session.recordings.items()}
         priority = max(sizes.values(), default=0)
         first: tuple[str, ...] = ()
-        if session.simulated is not None and session.missing_files():
+        if session.needs_render():
             specs.append(StudyTask(f"render/{f}", "render", f, session, priority=priority))
             first = (specs[-1].key,)
         last = []

@@ -103,7 +103,7 @@ def prepare_session(path: Path, study: Study, *,
     """Load a manifest; a simulated session's missing files are rendered first (first use:
     the render stage, as a study run's task)."""
     session = load_session(path, study, check_files=False)
-    if session.missing_files() and session.simulated is not None:
+    if session.needs_render():
         if on_render:
             on_render(session)
         # render writes into the session folder, nothing below an output tree: Options() as is

@@ -7,9 +7,10 @@ video (file or image folder) or a hand-annotated demonstration CSV.
 from __future__ import annotations
 
 import datetime as dt
+import json
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,10 @@ from pipeline.model.study import Study
 from pipeline.model.tomlfile import loads_toml
 
 MANIFEST = "session.toml"
+# Beside a simulated session's manifest: the [simulated] its files were rendered from and each
+# file's SHA-256 (simulate/session.py writes it), so that a changed [simulated] renders them
+# again, replacing only files that are still the ones rendered.
+RENDER_RECORD = "rendered.json"
 _EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.UTC)
 _LAST = dt.datetime(2262, 4, 11, tzinfo=dt.UTC)
 
@@ -85,6 +90,29 @@ class Session:
         if self.questionnaire is not None and not _exists(self.questionnaire, self.manifest, "questionnaire"):
             missing.append(("questionnaire", self.questionnaire))
         return missing
+
+
+    def needs_render(self) -> bool:
+        """A simulated session with files missing, or rendered from another [simulated] than
+        the manifest's (its render record says so; files without a record are left as they are)."""
+        if self.simulated is None:
+            return False
+        record = self.render_record()
+        return bool(self.missing_files()) or (record is not None and record.get("simulated")
+                                              != simulated_fields(self.simulated))
+
+    def render_record(self) -> dict[str, Any] | None:
+        """The render record beside the manifest (None: there is none, or it is not ours)."""
+        try:
+            record = json.loads((self.root / RENDER_RECORD).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+        return record if isinstance(record, dict) and isinstance(record.get("files"), dict) else None
+
+
+def simulated_fields(simulated: Simulated) -> dict[str, Any]:
+    """[simulated] as its render record keeps it (JSON: tuples as lists)."""
+    return json.loads(json.dumps(asdict(simulated)))
 
 
 def _exists(path: Path, manifest: Path, key: str) -> bool:

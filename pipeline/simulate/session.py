@@ -9,6 +9,7 @@ own seeded stream, so re-rendering one recording reproduces it exactly.
 from __future__ import annotations
 
 import datetime as dt
+import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -17,11 +18,13 @@ import numpy as np
 import pandas as pd
 import tomli_w
 
+from pipeline import __version__
 from pipeline.io.atomic import atomic_path, staged_directory, write_text_atomic
 from pipeline.io.layout import TRUTH_WEIGHTS_FILE
 from pipeline.io.outputs import check_out_path, check_owner, survey, write_marker
+from pipeline.io.provenance import sha256_file
 from pipeline.model.errors import InputError
-from pipeline.model.session import MANIFEST, Intrinsics, Session, Simulated
+from pipeline.model.session import MANIFEST, RENDER_RECORD, Intrinsics, Session, Simulated, simulated_fields
 from pipeline.model.study import Study
 from pipeline.model.tasks import is_feasible
 from pipeline.simulate.lens import draw_lens, lens_intrinsics
@@ -107,8 +110,12 @@ FORCE_HINT = "or --force to overwrite only the simulator's files in it"
 
 def session_files(study: Study) -> list[str]:
     """The files a simulated session folder holds (what `--force` overwrites)."""
-    return [*(f"{task}.mp4" for task in (study.canonical_task, study.actual_task)), TRUTH,
-            TRUTH_WEIGHTS_FILE, QUESTIONNAIRE, MANIFEST]
+    return [*rendered_names((study.canonical_task, study.actual_task)), RENDER_RECORD, MANIFEST]
+
+
+def rendered_names(tasks: Sequence[str]) -> list[str]:
+    """The files a simulated session's render writes beside its manifest (and its record)."""
+    return [f"{task}.mp4" for task in tasks] + [TRUTH, TRUTH_WEIGHTS_FILE, QUESTIONNAIRE]
 
 
 def simulate_session(study: Study, out_dir: str | Path, user_id: int, *, simulated: Simulated,
@@ -177,6 +184,10 @@ def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipa
     with atomic_path(out / TRUTH_WEIGHTS_FILE) as tmp:
         truth_table([person]).to_csv(tmp, index=False)
     write_qualtrics_export(out / QUESTIONNAIRE, study, [person])
+    write_text_atomic(out / RENDER_RECORD, json.dumps(
+        {"simulated": simulated_fields(simulated), "pipeline": __version__,
+         "files": {name: sha256_file(out / name) for name in rendered_names(tuple(tasks))}},
+        indent=1) + "\n")
     manifest = out / MANIFEST
     if write_manifest:
         write_text_atomic(manifest, manifest_text(
@@ -185,10 +196,29 @@ def render_session(study: Study, out_dir: str | Path, person: SyntheticParticipa
 
 
 def render_missing(study: Study, session: Session, progress: ProgressFactory | None = None) -> None:
-    """First use of a simulated session: render its files, keeping its manifest."""
+    """First use of a simulated session, or its [simulated] changed since its files were
+    rendered: render its files, keeping its manifest. A file the render record does not show
+    as rendered (replaced since, or no record) is the user's, and is not overwritten."""
     assert session.simulated is not None
+    record = session.render_record()
+    ours = record["files"] if record is not None else {}
+    for name in rendered_names((study.canonical_task, study.actual_task)):  # what the render writes
+        path = session.root / name
+        if path.exists() and ours.get(name) != sha256_file(path):
+            changed = ("was replaced since it was rendered" if name in ours
+                       else f"is not a file {RENDER_RECORD} shows as rendered")
+            raise InputError(session.manifest, "simulated",
+                             f"its files are to be rendered, but {path} {changed}: move it away "
+                             f"(it is kept, not overwritten)")
     user_id = session.simulated.user_id
     person = simulate_participant(study, user_id, synthetic_participant_rng(session.simulated.seed, user_id),
                                   population=session.simulated.population)
+    lens = session_camera(study, session.simulated, person.number)
+    if lens != session.camera:  # detect would undistort with another lens than the one rendered
+        wanted = ("no [camera]" if lens is None else
+                  f"fx = {lens.fx}, fy = {lens.fy}, cx = {lens.cx}, cy = {lens.cy}, "
+                  f"distortion = {list(lens.distortion)}")
+        raise InputError(session.manifest, "camera",
+                         f"[simulated] renders with {wanted}; the manifest's [camera] says otherwise")
     render_session(study, session.root, person, simulated=session.simulated, progress=progress,
                    write_manifest=False)
