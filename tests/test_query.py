@@ -510,3 +510,25 @@ def test_exports_keep_descriptions_and_provenance(study_run_layout, tmp_path):
                  "--csv", str(csv)]) == 0
     beside = json.loads((tmp_path / ".w.csv.query.json").read_text())
     assert set(beside["inputs"]) == {"weights", "weights_long"} and beside["columns"]["feature"]
+
+
+def test_features_long_is_the_features_table_long_in_the_features_order(simulated_run):
+    """A `pipeline run` folder's features (one row per task and step, six columns): the long
+    view has one row per feature of each, its value the wide column's, `feature` an ENUM in the
+    features' order and `task`/`action` the wide table's ENUMs."""
+    from pipeline.transfer.features import FEATURE_NAMES
+
+    con = query.connect(simulated_run.out)
+    wide = con.sql("select * from features order by task, step").df()
+    long = con.sql("select * from features_long").df()
+    assert len(long) == 6 * len(wide) == 6 * (6 + 17)
+    types = dict(con.sql("select column_name, column_type from (describe features_long)").fetchall())
+    assert types["feature"] == "ENUM(" + ", ".join(f"'{f}'" for f in FEATURE_NAMES) + ")"
+    assert types["task"].startswith("ENUM(") and types["action"].startswith("ENUM(")
+    for feature in FEATURE_NAMES:
+        rows = long[long.feature == feature].sort_values(["task", "step"])
+        np.testing.assert_array_equal(rows.value.to_numpy(), wide[feature].to_numpy())
+        assert rows.action.tolist() == wide.action.tolist()
+    first = con.sql("select feature from features_long where task = 'actual' and step = 0 "
+                    "order by feature").fetchall()  # the ENUM's order
+    assert [f for (f,) in first] == list(FEATURE_NAMES)

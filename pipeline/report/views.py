@@ -1,6 +1,6 @@
 """The views of an output folder: which tables make each view (the study folder, the
 participant folders, told apart by provenance), their fields from the Parquet footers, the
-derived views (weights_long) and each dictionary column's ENUM values."""
+derived views (weights_long, features_long) and each dictionary column's ENUM values."""
 
 from __future__ import annotations
 
@@ -25,7 +25,8 @@ if TYPE_CHECKING:
 STUDY_DIR = "study"
 
 VIEW_ORDER = ("predictions", "weights", "weights_long", "summary", "tests", "participants", "ratings",
-              "explanations", "demonstrations", "actions", "detections", "status")
+              "explanations", "demonstrations", "features", "features_long", "actions", "detections",
+              "status")
 
 
 PER_SESSION_STAGES = ("detect", "segment", "transfer")  # provenance stages of `pipeline run`
@@ -71,6 +72,8 @@ class View:
 DERIVED_VIEWS = {
     "weights_long": "SELECT participant, method, CAST(feature AS ENUM({features})) AS feature, weight FROM "
                     "(UNPIVOT weights ON {columns} INTO NAME feature VALUE weight)",
+    "features_long": "SELECT participant, task, step, action_id, action, CAST(feature AS ENUM({features})) "
+                     "AS feature, value FROM (UNPIVOT features ON {columns} INTO NAME feature VALUE value)",
 }
 
 
