@@ -91,7 +91,6 @@ class Session:
             missing.append(("questionnaire", self.questionnaire))
         return missing
 
-
     def needs_render(self) -> bool:
         """A simulated session with files missing, or rendered from another [simulated] than
         the manifest's (its render record says so; files without a record are left as they are)."""
