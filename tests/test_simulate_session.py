@@ -180,6 +180,8 @@ def test_a_changed_simulated_renders_again_and_never_over_a_users_file(study, tm
     with pytest.raises(InputError) as refused:
         prepare_session(folder, study)
     assert refused.value.where == "simulated" and "questionnaire.csv was replaced" in str(refused.value)
+    assert main(["run", str(folder), "--out", str(tmp_path / "out")]) == 2  # the user's exit code
+    assert not (tmp_path / "out").exists()
     assert (folder / "questionnaire.csv").read_text() == "the lab's own answers\n"
     assert {n: b for n, b in files().items() if n != "questionnaire.csv"} == \
         {n: b for n, b in second.items() if n != "questionnaire.csv"}  # nothing else touched
@@ -211,3 +213,7 @@ def test_a_lens_other_than_the_manifests_camera_is_refused_before_rendering(stud
     lens = session_camera(study, Simulated(seed=2, user_id=7, width=320, height=240, fps=2.0, lens="wide"), 7)
     assert refused.value.where == "camera" and f"fx = {lens.fx}" in str(refused.value)
     assert lens != camera and sorted(p.name for p in folder.iterdir()) == ["session.toml"]
+    # as a user runs it: exit 2, one line naming the manifest's [camera], nothing written
+    out = tmp_path / "out"
+    assert main(["run", str(folder), "--out", str(out)]) == 2
+    assert not out.exists() and sorted(p.name for p in folder.iterdir()) == ["session.toml"]
