@@ -293,6 +293,40 @@ def test_study_run_stops_cleanly_on_a_signal(study_sessions: Path, busy: None, t
     assert _temporaries(out) == []
 
 
+def test_a_closing_worker_keeps_quiet_about_its_heartbeat_and_a_running_one_does_not() -> None:
+    """A worker's heartbeat that fails because the worker is closing (the cluster's close after a
+    signal) printed an ERROR traceback on a run that stopped cleanly; one that fails while the
+    worker runs (the scheduler lost) is still printed."""
+    import logging
+    from types import SimpleNamespace
+
+    from distributed.core import Status
+
+    from pipeline.jobs.worker_setup import HEARTBEAT_FAILED, HeartbeatWhileClosing, dask_setup
+
+    worker = SimpleNamespace(status=Status.running)
+    logger, seen = logging.getLogger("distributed.worker"), []
+    handler = logging.Handler()
+    handler.emit = lambda record: seen.append((worker.status, record.getMessage()))  # type: ignore[method-assign]
+    ctrl_c = signal.getsignal(signal.SIGINT)
+    dask_setup(worker)   # what the preload runs in each worker process
+    log_filter = next(f for f in logger.filters if isinstance(f, HeartbeatWhileClosing))
+    logger.addHandler(handler)
+    try:
+        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+        for status in (Status.running, Status.closing, Status.closing_gracefully, Status.closed):
+            worker.status = status
+            logger.error(HEARTBEAT_FAILED + ".")
+            logger.error("another error")
+    finally:
+        logger.removeHandler(handler)
+        logger.removeFilter(log_filter)
+        signal.signal(signal.SIGINT, ctrl_c)
+    assert seen == [(Status.running, HEARTBEAT_FAILED + "."), (Status.running, "another error"),
+                    (Status.closing, "another error"), (Status.closing_gracefully, "another error"),
+                    (Status.closed, "another error")]
+
+
 # ------------------------------------------------------------------ outside the worker pools
 
 

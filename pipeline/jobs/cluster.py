@@ -167,10 +167,11 @@ def _has_bokeh() -> bool:
 WORKER_SETUP = "pipeline.jobs.worker_setup"
 
 
-def workers_leave_ctrl_c() -> contextlib.AbstractContextManager[object]:
+def workers_preloaded() -> contextlib.AbstractContextManager[object]:
     """The worker processes of a LocalCluster started inside preload WORKER_SETUP (as well as
-    any preload configured), which ignores Ctrl-C there: the nannies read the setting when the
-    cluster makes them, and keep it for any worker they restart."""
+    any preload configured), which ignores Ctrl-C there and keeps a closing worker's heartbeat
+    error off the terminal: the nannies read the setting when the cluster makes them, and keep
+    it for any worker they restart."""
     import dask
     import distributed  # noqa: F401  (its defaults in dask.config first: set() restores only what it saw)
 

@@ -36,7 +36,7 @@ from pipeline.io.outputs import check_output_tree, check_replaceable
 from pipeline.io.processes import SignalFlag, signals_deferred
 from pipeline.jobs import catalog
 from pipeline.jobs.catalog import HYPERPARAMETERS, STUDY, STUDY_TABLES, participant_dir, study_dir
-from pipeline.jobs.cluster import ClusterInfo, open_cluster, workers_leave_ctrl_c
+from pipeline.jobs.cluster import ClusterInfo, open_cluster, workers_preloaded
 from pipeline.jobs.make import stage_of
 from pipeline.jobs.outcome import FAILED, NOT_RUN, Options, Outcome, one_line
 from pipeline.jobs.plan import SessionPlan, StudyTask, load_plans, plan_tasks
@@ -102,7 +102,7 @@ def run_study(study: Study, sessions_dir: Path, options: Options, *,
     # cluster's start or close (half a cluster left, semaphores leaked, workers orphaned).
     with signals_deferred() as stop:
         try:
-            with workers_leave_ctrl_c(), open_cluster(options) as (client, cluster):
+            with workers_preloaded(), open_cluster(options) as (client, cluster):
                 stop.check()
                 if on_cluster:
                     on_cluster(cluster)
