@@ -5,6 +5,7 @@ whatever the worker count."""
 from __future__ import annotations
 
 import argparse
+import gc
 import hashlib
 import multiprocessing as mp
 import os
@@ -54,6 +55,26 @@ def test_one_worker_or_one_item_runs_here() -> None:
 def test_an_error_in_a_worker_reaches_the_caller() -> None:
     with pytest.raises(ValueError, match="item 3"):
         process_map(_fail_on_three, range(6), workers=2)
+
+
+_HELD_BY_THE_PARENT = [object() for _ in range(3)]
+
+
+def _frozen_and_collected(_: int) -> tuple[int, bool]:
+    """What a worker sees: how many objects are frozen, and whether a full collection looks at
+    an object the parent made (gc.get_objects lists only what collections look at)."""
+    tracked = any(obj is _HELD_BY_THE_PARENT for obj in gc.get_objects(generation=2))
+    return gc.get_freeze_count(), tracked
+
+
+def test_workers_see_the_parents_objects_frozen_and_the_parent_gets_them_back() -> None:
+    """Full collections in a worker skip what it inherited (gc.freeze before the fork), which
+    costs the figures a tenth of their time otherwise; the parent collects as before after."""
+    gc.collect()
+    results = process_map(_frozen_and_collected, range(2), workers=2)
+    assert all(count > 1000 and not tracked for count, tracked in results), results
+    assert gc.get_freeze_count() == 0
+    assert any(obj is _HELD_BY_THE_PARENT for obj in gc.get_objects(generation=2))
 
 
 def _signal_handlers(_: int) -> tuple[object, object]:

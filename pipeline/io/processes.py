@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import gc
 import multiprocessing as mp
 import os
 import signal
@@ -242,6 +243,19 @@ def init_worker(parent: int) -> None:
             signal.signal(getattr(signal, name), signal.SIG_DFL)
 
 
+@contextlib.contextmanager
+def frozen_for_fork() -> Iterator[None]:
+    """Forks made inside see every object this process holds frozen (`gc.freeze`: Python's
+    advice for fork without exec): their full collections then skip the parent's modules and
+    tables (a tenth of drawing the figures, measured with `gc.callbacks`) and leave those pages
+    shared. The objects return to this process's collections afterwards."""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 def kill_workers(pool: ProcessPoolExecutor) -> None:
     """Kill the pool's workers now (Python 3.14 has pool.kill_workers(); 3.11 does not)."""
     killer = getattr(pool, "kill_workers", None)
@@ -291,7 +305,8 @@ def process_map(function: Callable[[T], R], items: Iterable[T], *, workers: int,
         try:
             # A fork pool starts all its workers at the first submission, so nothing `meanwhile`
             # imports or holds is forked into them half-done.
-            futures = [pool.submit(function, item) for item in items]
+            with frozen_for_fork():
+                futures = [pool.submit(function, item) for item in items]
             stop.check()
             if meanwhile is not None:
                 meanwhile()
