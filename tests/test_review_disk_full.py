@@ -2,9 +2,10 @@
 
 Rerun writes the `.rrd` from a thread of its own, which stops on the OS error and leaves the
 SDK to raise `RuntimeError: File-writer thread shut down prematurely` (and its Rust logger to
-print three lines of its own). The user is promised an output error instead: exit 2, one line
-naming `review.rrd` and the OS's reason, no traceback, nothing else on stderr, the inputs
-byte-identical and no temporary left.
+print three lines of its own), or, now and then, to wait forever in its flush or disconnect.
+The user is promised an output error instead: exit 2, one line naming `review.rrd` and the
+OS's reason, no traceback, nothing else on stderr, the inputs byte-identical and no
+temporary left.
 
 Two real ways a write fails, each in a `pipeline` process of its own: a tmpfs mounted just
 big enough for the inputs (ENOSPC, as root: the suite runs as root, see the brief's setpriv
@@ -19,6 +20,7 @@ import resource
 import shutil
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -90,3 +92,59 @@ def test_a_file_size_limit_is_one_output_error(session: Path, tmp_path: Path) ->
         resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 16, 1 << 16))
 
     check(review(session, out, preexec_fn=limit), out, before, "File too large")
+
+
+class _Stream:
+    """A RecordingStream whose flush times out `timeouts` times, writing `grow` bytes to the
+    file each time, then succeeds (`timeouts=None`: never does), and whose disconnect waits
+    until `released` is set."""
+
+    def __init__(self, path: Path, *, timeouts: int | None, grow: int) -> None:
+        self.path, self.timeouts, self.grow, self.calls = path, timeouts, grow, 0
+        self.released = threading.Event()
+
+    def flush(self, *, timeout_sec: float) -> None:
+        self.calls += 1
+        if self.timeouts is not None and self.calls > self.timeouts:
+            return
+        with self.path.open("ab") as handle:
+            handle.write(bytes(self.grow))
+        raise RuntimeError("Flush timed out - not all log messages were sent")
+
+    def disconnect(self) -> None:
+        self.released.wait()
+
+
+def test_a_flush_that_never_ends_while_nothing_is_written_is_the_writers_failure(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Rerun's flush and disconnect could wait forever once its file writer had died (`review`
+    hung 300 s under RLIMIT_FSIZE on a loaded machine): a file that stops growing ends the
+    flush with an error, and a disconnect that does not return is left behind."""
+    from pipeline.review import recording
+
+    monkeypatch.setattr(recording, "FLUSH_SLICE_S", 0.01)
+    monkeypatch.setattr(recording, "FLUSH_STALL_S", 0.2)
+    monkeypatch.setattr(recording, "CLOSE_WAIT_S", 0.2)
+    path = tmp_path / "review.rrd"
+    path.write_bytes(b"x")
+    stuck = _Stream(path, timeouts=None, grow=0)
+    with pytest.raises(RuntimeError, match="wrote nothing"):
+        recording.flush_written(stuck, path)
+    assert stuck.calls >= 2
+    unregistered = []
+    monkeypatch.setattr(recording.rr, "unregister_shutdown", lambda: unregistered.append(True))
+    recording._close_abandoned(stuck)   # returns although the disconnect still waits
+    assert stuck in recording._ABANDONED and unregistered == [True]   # Rerun's at-exit wait too
+    stuck.released.set()
+
+
+def test_a_slow_flush_that_keeps_writing_is_waited_for(tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    from pipeline.review import recording
+
+    monkeypatch.setattr(recording, "FLUSH_SLICE_S", 0.01)
+    monkeypatch.setattr(recording, "FLUSH_STALL_S", 0.0)   # any slice without a byte would fail
+    path = tmp_path / "review.rrd"
+    slow = _Stream(path, timeouts=5, grow=10)
+    recording.flush_written(slow, path)
+    assert slow.calls == 6 and path.stat().st_size == 50

@@ -10,6 +10,8 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import NoReturn
@@ -120,12 +122,53 @@ def _recording(recording_id: str, path: Path) -> Iterator[rr.RecordingStream]:
         raise
     finally:
         try:
-            rec.flush()
+            flush_written(rec, path)
         except RuntimeError:  # "File-writer thread shut down prematurely": a write failed
+            _close_abandoned(rec)
             if not failed:  # else the block's own error is the one to report
                 _raise_write_error(path)
-        finally:
+        else:
             rec.disconnect()
+
+
+# Rerun 0.41's flush, and its disconnect, can wait forever once the file writer has died of an
+# OS error (1 `review` in 60 under RLIMIT_FSIZE beside two busy loops) instead of raising.
+# The flush is waited for in slices, and a file that stops growing for FLUSH_STALL_S while it
+# waits counts as that death; the stream is then closed from a thread of its own.
+FLUSH_SLICE_S = 1.0
+FLUSH_STALL_S = 30.0
+CLOSE_WAIT_S = 5.0
+_ABANDONED: list[rr.RecordingStream] = []   # never collected here: its drop could wait too
+
+
+def flush_written(rec: rr.RecordingStream, path: Path) -> None:
+    """`rec.flush()` until everything logged is in `path`; RuntimeError when the writer stopped
+    (Rerun's own error, or no byte written to `path` for FLUSH_STALL_S)."""
+    size, since = -1, time.monotonic()
+    while True:
+        try:
+            rec.flush(timeout_sec=FLUSH_SLICE_S)
+            return
+        except RuntimeError as exc:
+            if "timed out" not in str(exc):
+                raise
+        now_size = path.stat().st_size if path.exists() else 0
+        if now_size != size:
+            size, since = now_size, time.monotonic()
+        elif time.monotonic() - since > FLUSH_STALL_S:
+            raise RuntimeError(f"Rerun's file writer wrote nothing to {path} for {FLUSH_STALL_S:.0f} s")
+
+
+def _close_abandoned(rec: rr.RecordingStream) -> None:
+    """Close a stream whose writer died; one that does not close in CLOSE_WAIT_S is left to
+    its thread, and Rerun's at-exit shutdown, which would wait on it, is unregistered (every
+    other recording here is flushed and closed by the code that wrote it)."""
+    _ABANDONED.append(rec)
+    closing = threading.Thread(target=rec.disconnect, name="rerun-disconnect", daemon=True)
+    closing.start()
+    closing.join(CLOSE_WAIT_S)
+    if closing.is_alive():
+        rr.unregister_shutdown()
 
 
 def _raise_write_error(path: Path) -> NoReturn:
