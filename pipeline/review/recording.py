@@ -127,6 +127,9 @@ def _recording(recording_id: str, path: Path) -> Iterator[rr.RecordingStream]:
             _close_abandoned(rec)
             if not failed:  # else the block's own error is the one to report
                 _raise_write_error(path)
+        except BaseException:  # Ctrl-C while flushing: the writer is alive, close it
+            rec.disconnect()
+            raise
         else:
             rec.disconnect()
 
