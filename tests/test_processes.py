@@ -77,6 +77,22 @@ def test_workers_see_the_parents_objects_frozen_and_the_parent_gets_them_back() 
     assert any(obj is _HELD_BY_THE_PARENT for obj in gc.get_objects(generation=2))
 
 
+def test_detect_workers_see_the_parents_objects_frozen_too() -> None:
+    """detect's chunk pool forks its workers the same way (pipeline/detect/pool.py)."""
+    import contextlib
+
+    from pipeline.detect.chunks import ChunkSpec
+    from pipeline.detect.pool import run_chunks
+
+    gc.collect()
+    specs = [ChunkSpec(k, 10 * k, 10 * k + 10, k, k + 1) for k in range(2)]
+    with contextlib.closing(run_chunks(lambda spec, progress: _frozen_and_collected(spec.index),
+                                       specs, workers=2)) as results:
+        seen = list(results)
+    assert all(count > 1000 and not tracked for count, tracked in seen), seen
+    assert gc.get_freeze_count() == 0
+
+
 def _signal_handlers(_: int) -> tuple[object, object]:
     return signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
 

@@ -23,7 +23,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from typing import Any
 
 from pipeline.detect.chunks import ChunkProgress, ChunkResult, ChunkSpec
-from pipeline.io.processes import init_worker, kill_workers, signals_deferred
+from pipeline.io.processes import frozen_for_fork, init_worker, kill_workers, signals_deferred
 
 Job = Callable[..., ChunkResult]          # job(spec, progress=...) -> ChunkResult
 Progress = Callable[[int, int | None], None]
@@ -100,7 +100,8 @@ def _in_processes(job: Job, specs: list[ChunkSpec], workers: int,
                         return
                     pending.append(pool.submit(_run_one, spec))
 
-            refill()
+            with frozen_for_fork():   # the first submission forks the workers
+                refill()
             while pending:
                 stop.check()
                 wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
