@@ -755,6 +755,38 @@ def test_ctrl_c_the_moment_the_url_is_out_stops_cleanly(served_session: tuple[Pa
             os.killpg(process.pid, signal.SIGKILL)
 
 
+# Runs `serve_until_stopped` (the real server replaced: nothing is served) once per function
+# call its stop loop makes, with Ctrl-C raised at that call (a profile hook runs the handler
+# right there, as the interpreter would if the signal came then). One call is inside an
+# Event's `wait()` with its lock held: a handler that took that lock waited there for ever.
+_SIGNAL_AT_EVERY_CALL = """
+import contextlib, signal, sys
+from pathlib import Path
+from pipeline.review import viewer
+viewer.serve = lambda path: contextlib.nullcontext(viewer.ServedViewer("http://127.0.0.1:9/s/"))
+viewer.STOP_POLL_S = 0.001
+for at in range(1, CALLS + 1):
+    calls = [0]
+    def hook(frame, event, arg):
+        if event in ("call", "c_call"):
+            calls[0] += 1
+            if calls[0] == at:
+                sys.setprofile(None)
+                signal.raise_signal(signal.SIGINT)
+    stopped = viewer.serve_until_stopped(Path("review.rrd"), on_ready=lambda _s: sys.setprofile(hook))
+    assert stopped == "stopped (SIGINT)", stopped
+print("stopped every time")
+"""
+
+
+def test_a_stop_signal_at_any_point_of_the_serve_loop_stops_it() -> None:
+    script = _SIGNAL_AT_EVERY_CALL.replace("CALLS", "40")
+    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env={**CI_ENV, "PYTHONPATH": str(ROOT)},
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "stopped every time"
+
+
 @needs_proc
 def test_study_serve_only_serves(tables: dict[str, pd.DataFrame], tmp_path: Path) -> None:
     """`pipeline review --study OUT --serve` serves OUT/study/study.rrd as it is: older than

@@ -41,7 +41,7 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from pipeline.io.hints import has_display
-from pipeline.io.processes import HELD_SIGNALS, die_with_parent_preexec, handlers_set
+from pipeline.io.processes import HELD_SIGNALS, SignalFlag, die_with_parent_preexec, handlers_set
 from pipeline.model.errors import InputError
 from pipeline.review.webpage import LOOPBACK, AppFile, start_page_server
 
@@ -52,6 +52,7 @@ APP_FILES = ("index.html", "re_viewer.js", "re_viewer_bg.wasm", "favicon.ico", "
              "sw.js")
 NEEDED_APP_FILES = APP_FILES[:3]
 RRD_MAGIC = b"RRF2"
+STOP_POLL_S = 0.2   # how soon a served viewer sees its stop signal
 
 
 # --------------------------------------------------------------------------- the rerun binary
@@ -183,21 +184,18 @@ def serve_until_stopped(path: Path, *, on_ready: Callable[[ServedViewer], None])
     gets the served viewer once its URL is known (to print it).
 
     The signal handlers are in place before anything starts, so a signal sent as soon as the
-    URL is out still stops it cleanly. Returns what happened. Call from the main thread
-    (signal handlers live there)."""
-    stop = threading.Event()
-    caught: list[int] = []
-
-    def handler(signum: int, _frame: Any) -> None:
-        caught.append(signum)
-        stop.set()
-
-    with handlers_set(HELD_SIGNALS, handler), serve(path) as served:
-        if not stop.is_set():
+    URL is out still stops it cleanly. The handler only records the signal, and this loop
+    polls for it: a handler that set a `threading.Event` could run while the main thread held
+    that Event's lock inside `wait()`, and waited on it for ever (a Ctrl-C as the URL came out,
+    1 in thousands). Returns what happened. Call from the main thread (signal handlers live
+    there)."""
+    flag = SignalFlag()
+    with handlers_set(HELD_SIGNALS, flag), serve(path) as served:
+        if not flag.received:
             on_ready(served)
-        while not stop.is_set():
-            stop.wait(0.2)
-    return f"stopped ({signal.Signals(caught[0]).name})"
+        while not flag.received:
+            time.sleep(STOP_POLL_S)
+    return f"stopped ({signal.Signals(flag.received[0]).name})"
 
 
 def serve_review(path: Path, sources: Iterable[Path], *, refresh: str, on_note: Callable[[str], None],
