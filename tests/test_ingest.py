@@ -146,14 +146,15 @@ def test_vfr_timestamps_follow_pts_not_header_rate(videos, tmp_path):
     assert result.duration_s == pytest.approx(container_duration, abs=1e-6)
 
 
-def test_chunks_zstd_about_one_second_with_summary(videos, tmp_path):
+def test_chunks_stored_uncompressed_about_one_second_with_summary(videos, tmp_path):
     result = ingest(videos["h264_mp4"], tmp_path)   # 2.4 s of video
     with open(result.path, "rb") as handle:
         summary = make_reader(handle).get_summary()
     assert summary is not None and summary.statistics.message_count == FRAMES
     chunks = summary.chunk_indexes
     assert len(chunks) >= 3
-    assert all(c.compression == "zstd" for c in chunks)
+    assert all(c.compression == "" for c in chunks)  # video: zstd would cost time and save nothing
+    assert sum(c.uncompressed_size for c in chunks) == sum(c.compressed_size for c in chunks)
     assert all(c.message_end_time - c.message_start_time <= 1_000_000_000 for c in chunks)
 
 

@@ -43,6 +43,7 @@ from pipeline.ingest.writing import WriteStats, write_mcap
 from pipeline.io.annexb import ParamSets, is_keyframe
 from pipeline.io.atomic import atomic_path
 from pipeline.io.layout import PROVENANCE_METADATA
+from pipeline.io.read_ahead import read_ahead
 from pipeline.model.errors import InputError
 from pipeline.model.inputs import require_regular
 from pipeline.model.session import Intrinsics
@@ -51,6 +52,7 @@ REMUX_CODECS = {"h264": "h264", "hevc": "h265"}
 TRANSCODE_CODECS = {"mjpeg"}
 TRANSCODE_PRESET, TRANSCODE_CRF = "ultrafast", "23"
 TRANSCODE_THREADS = max(1, min(len(os.sched_getaffinity(0)), 8))
+DECODE_AHEAD = 2   # decoded frames waiting for the encoder (a 4K one is 12 MB)
 
 
 @dataclass(frozen=True)
@@ -171,8 +173,13 @@ def _ingest_file(source: Path, tmp: Path, participant: str, task: str, start_tim
                 plan.transcode_reason = str(reason)
                 plan.codec, plan.damage, plan.head_transcoded = "h264", None, 0
     warnings.clear()
-    with _open_container(source) as container:
-        decoded = _in_clip(_decode_frames(source, container, salvage, warnings), plan.clip_ns)
+    # The decoder runs a few frames ahead in a thread of its own, beside the encoder. Its
+    # warnings end its frames (it stops at the first it cannot read), so they are passed on
+    # when its frames end: where they would have come without the thread.
+    decoder_warnings: list[str] = []
+    with _open_container(source) as container, read_ahead(
+            _in_clip(_decode_frames(source, container, salvage, decoder_warnings), plan.clip_ns),
+            depth=DECODE_AHEAD, on_end=lambda: warnings.extend(decoder_warnings)) as decoded:
         frames = _encode_h264(decoded, plan)
         stats = write_mcap(tmp, plan, frames, participant=participant, task=task,
                             start_time_ns=start_time_ns, extra=extra,
@@ -405,7 +412,8 @@ def _encode_h264(frames: Iterator[tuple[int, av.VideoFrame]], plan: Plan,
     keyint = max(1, round(rate))
     # ultrafast at CRF 23 (the simulator's own settings): veryfast took 3.5x the CPU of decoding
     # a 4K source and, with its lookahead and 3 frame threads, 600 MB; this is ~1.4x, ~350 MB
-    # (docs/ingest.md#transcoding). Frame threads, one per core: x264 runs beside the decoder's.
+    # (docs/ingest.md#transcoding). Frame threads, one per core and one more: x264 runs beside
+    # the decoder's, and the extra one keeps the cores busy while a frame waits on its reference.
     encoder.thread_type, encoder.thread_count = "FRAME", TRANSCODE_THREADS
     encoder.options = {"preset": TRANSCODE_PRESET, "crf": TRANSCODE_CRF, "bf": "0", "g": str(keyint),
                        "x264-params": f"repeat-headers=1:keyint={keyint}:bframes=0"}

@@ -57,7 +57,9 @@ def write_mcap(tmp: Path, plan: Plan, frames: Iterator[Frame], *, participant: s
     """Stream frames into an MCAP at `tmp`, flushing a chunk about every second of video."""
     frames = _in_order(frames, plan, warnings)
     with open(tmp, "wb") as handle:
-        writer = Writer(handle, chunk_size=_chunk_bytes(plan), compression=CompressionType.ZSTD)
+        # Chunks stored as they are: H.264 does not compress further, and zstd over a 4K
+        # transcode's chunks took 2.9 s of a 31 s ingest, in the thread that feeds the encoder.
+        writer = Writer(handle, chunk_size=_chunk_bytes(plan), compression=CompressionType.NONE)
         writer.start(profile="", library=f"assembly-pipeline {__version__}")
         video = writer.register_channel(VIDEO_TOPIC, "protobuf",
                                         register_schema(writer, CompressedVideo))
