@@ -330,29 +330,55 @@ def test_a_closing_worker_keeps_quiet_about_its_heartbeat_and_a_running_one_does
 # ------------------------------------------------------------------ outside the worker pools
 
 
-@pytest.mark.parametrize("how", ("SIGTERM", "SIGHUP") if FAULTS else ("SIGHUP",))
-def test_a_termination_outside_the_pools_stops_like_ctrl_c(ingested: dict[str, Path], busy: None,
-                                                           tmp_path: Path, how: str) -> None:
-    """SIGTERM / SIGHUP while ingest writes its MCAP (no worker pool: the command's own
-    process): not the end on the spot, but Ctrl-C's clean-up, exit code and message."""
-    out, marker, trace, stderr_path = tmp_path / "out", uuid.uuid4().hex, tmp_path / "trace", tmp_path / "err"
+def _ingest_stopped(session: Path, out: Path, how: str, tmp_path: Path, *, after_frames: int) -> int:
+    """`pipeline ingest SESSION` stopped by `how` once it wrote `after_frames` frames to its
+    MCAP; checks that it stopped as Ctrl-C stops it (exit code, `interrupted`, no process and
+    nothing partial left) and returns how many frames it had written."""
+    marker, trace, stderr_path = uuid.uuid4().hex, tmp_path / "trace", tmp_path / "err"
     with stderr_path.open("w") as stderr:
         process = subprocess.Popen(
-            [sys.executable, "-m", "pipeline.cli", "ingest", str(ingested["session"]), "--out", str(out)],
-            env=_env(marker, PIPELINE_FAULT_TRACE=str(trace)), stdout=subprocess.DEVNULL, stderr=stderr)
+            [sys.executable, "-m", "pipeline.cli", "ingest", str(session), "--out", str(out)],
+            env=_env(marker, PIPELINE_FAULT_TRACE=str(trace)), stdout=subprocess.DEVNULL, stderr=stderr,
+            start_new_session=True)
         try:
-            _wait_for(lambda: any(" ingest.frame " in line for line in _lines(trace)), process,
-                      "ingest to write a frame")
+            _wait_for(lambda: sum(" ingest.frame " in line for line in _lines(trace)) >= after_frames,
+                      process, f"ingest to write {after_frames} frame(s)")
             code = _stopped(process, how, marker)
         finally:
             if process.poll() is None:
                 process.kill()
                 process.wait()
     printed = stderr_path.read_text()
-    assert code == 128 + getattr(signal, how), printed
+    assert code == 128 + getattr(signal, how.split()[0]), printed
     assert "Traceback" not in printed and printed.strip().splitlines()[-1:] == ["interrupted"], printed
     _no_process_left(marker)
     assert _temporaries(out) == [] and not (out / "P02" / "canonical.mcap").exists()
+    return sum(" ingest.frame " in line for line in _lines(trace))
+
+
+@pytest.mark.parametrize("how", ("SIGTERM", "SIGHUP") if FAULTS else ("SIGHUP",))
+def test_a_termination_outside_the_pools_stops_like_ctrl_c(ingested: dict[str, Path], busy: None,
+                                                           tmp_path: Path, how: str) -> None:
+    """SIGTERM / SIGHUP while ingest writes its MCAP (no worker pool: the command's own
+    process): not the end on the spot, but Ctrl-C's clean-up, exit code and message."""
+    _ingest_stopped(ingested["session"], tmp_path / "out", how, tmp_path, after_frames=1)
+
+
+@pytest.mark.parametrize("how", ("SIGINT group", "SIGTERM"))
+def test_a_signal_during_a_transcode_stops_it_and_its_decoder_thread(busy: None, tmp_path: Path,
+                                                                    how: str) -> None:
+    """A source with B-frames is transcoded, its decoder a few frames ahead in a thread of its
+    own (pipeline/io/read_ahead.py): Ctrl-C or SIGTERM while the frames are written still ends
+    the command with Ctrl-C's clean-up, exit code and message, and leaves nothing partial."""
+    from tests.video_fixtures import write_video
+
+    session = tmp_path / "session"
+    session.mkdir()
+    write_video(session / "canonical.mp4", frames=900, bframes=2, width=640, height=360)
+    (session / "session.toml").write_text(
+        'participant = "P02"\n[recordings.canonical]\nvideo = "canonical.mp4"\n')
+    written = _ingest_stopped(session, tmp_path / "out", how, tmp_path, after_frames=10)
+    assert written < 900, "the transcode ended before its signal: nothing was tested"
 
 
 def test_an_interrupted_study_run_sweeps_only_what_dead_processes_of_this_host_left(tmp_path: Path) -> None:

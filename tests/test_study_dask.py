@@ -343,7 +343,10 @@ def test_an_interrupted_run_picks_up_where_it_stopped(sessions, local_run, tmp_p
     code, processes = _interrupt(command, lambda _: any(out.glob("*/canonical.detections.parquet")), "kill")
     assert code == -signal.SIGKILL and len(processes) >= 2  # the run and its worker
     _wait_for(lambda: _gone(processes), 30, "the cluster's processes to exit")
-    [first] = [path.parent.name for path in out.glob("*/canonical.detections.parquet")]
+    # the one waited for, and any other that finished between that look and the kill (these
+    # recordings' detects take a fraction of a second; the look and the kill, under load, more)
+    detected = sorted(path.parent.name for path in out.glob("*/canonical.detections.parquet"))
+    assert detected
     assert not (out / "study").exists()  # the study folder comes last: nothing half-written
     assert len(list((out / ".scratch").iterdir())) == 1  # the killed run's Dask scratch, in --out
     # Ctrl-C as soon as the next run has its cluster: it stops, cancels and closes it
@@ -355,7 +358,9 @@ def test_an_interrupted_run_picks_up_where_it_stopped(sessions, local_run, tmp_p
     assert not (out / ".scratch").exists()  # the killed run's swept, its own removed
     code, _ = _study_run(sessions, out, "--workers", "1")
     assert code == 1
-    assert _row(_status(out), first, "detect", "canonical").state == "up to date"
+    status = _status(out)
+    assert [_row(status, person, "detect", "canonical").state for person in detected] == \
+        ["up to date"] * len(detected)
     _assert_same_tables(_outputs(out), _outputs(local_run[0]))
 
 
