@@ -412,8 +412,7 @@ def _encode_h264(frames: Iterator[tuple[int, av.VideoFrame]], plan: Plan,
     keyint = max(1, round(rate))
     # ultrafast at CRF 23 (the simulator's own settings): veryfast took 3.5x the CPU of decoding
     # a 4K source and, with its lookahead and 3 frame threads, 600 MB; this is ~1.4x, ~350 MB
-    # (docs/ingest.md#transcoding). Frame threads, one per core and one more: x264 runs beside
-    # the decoder's, and the extra one keeps the cores busy while a frame waits on its reference.
+    # (docs/ingest.md#transcoding). Frame threads, one per core: x264 runs beside the decoder's.
     encoder.thread_type, encoder.thread_count = "FRAME", TRANSCODE_THREADS
     encoder.options = {"preset": TRANSCODE_PRESET, "crf": TRANSCODE_CRF, "bf": "0", "g": str(keyint),
                        "x264-params": f"repeat-headers=1:keyint={keyint}:bframes=0"}

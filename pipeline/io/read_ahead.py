@@ -2,8 +2,8 @@
 
 A transcode decodes (PyAV) and encodes (libx264), and both release the GIL; fed from one
 thread, each waited for the other, and the transcode of a 4K source kept 1.4 of 2 cores busy.
-With the decoder a few frames ahead in its own thread, both run at once (1.9 cores, about a
-third less wall time; docs/ingest.md#transcoding).
+With the decoder a few frames ahead in its own thread, both run at once (1.9 cores, a fifth to
+a third less wall time in same-run comparisons; docs/ingest.md#transcoding).
 """
 
 from __future__ import annotations

@@ -187,7 +187,7 @@ def serve_until_stopped(path: Path, *, on_ready: Callable[[ServedViewer], None])
     URL is out still stops it cleanly. The handler only records the signal, and this loop
     polls for it: a handler that set a `threading.Event` could run while the main thread held
     that Event's lock inside `wait()`, and waited on it for ever (a Ctrl-C as the URL came out,
-    1 in thousands). Returns what happened. Call from the main thread (signal handlers live
+    once in CI). Returns what happened. Call from the main thread (signal handlers live
     there)."""
     flag = SignalFlag()
     with handlers_set(HELD_SIGNALS, flag), serve(path) as served:
