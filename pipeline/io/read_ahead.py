@@ -62,15 +62,12 @@ def read_ahead(items: Iterator[T], *, depth: int,
                 close()
 
     def consume() -> Iterator[T]:
-        while True:
-            item = handoff.get()
-            if item is _END or isinstance(item, _Failed):
-                if on_end is not None:
-                    on_end()
-                if isinstance(item, _Failed):
-                    raise item.error
-                return
+        while (item := handoff.get()) is not _END and not isinstance(item, _Failed):
             yield item  # type: ignore[misc]
+        if on_end is not None:
+            on_end()
+        if isinstance(item, _Failed):
+            raise item.error
 
     producer = threading.Thread(target=produce, name="read ahead", daemon=True)
     producer.start()
