@@ -55,6 +55,11 @@ def test_one_row_per_participant_typed_as_declared(study, published_results):
     schema = pq.read_schema(path)
     frame = pd.read_parquet(path)
     assert len(frame) == 19 and frame.participant.is_unique and frame.participant.iloc[0] == "P04"
+    # the declared natural order, as in every other table, not the export's rows (P23 before P22)
+    ids = list(frame.participant.cat.categories)
+    assert ids == sorted(ids, key=lambda p: int(p[1:])) == list(
+        pd.read_parquet(published_results.out / "weights.parquet").participant.cat.categories)
+    assert (frame.participant < "P23").sum() == 18
     assert schema.names == ["participant", *(a.name for a in study.questionnaire.answers)]
     by_name = {a.name: a for a in study.questionnaire.answers}
     for field in schema:

@@ -119,10 +119,10 @@ def order_of(spec: dict[str, Any], table: pa.Table, given: list[str] | None) -> 
         return list(categories()[spec["categories"]])
     rule = spec.get("order", "given")
     present = _first_seen(_flat(table.column(name)))
+    if rule == "natural":  # whatever order a stage hands over (e.g. an export's rows: P23, P22)
+        return sorted(dict.fromkeys([*(given or []), *present]), key=natural_key)
     if given is not None:
         return given + [v for v in present if v not in given]  # the check below names strays
-    if rule == "natural":
-        return sorted(present, key=natural_key)
     if rule == "given":
         return present
     return _by_ids(table, name, rule)
