@@ -364,20 +364,26 @@ def test_a_termination_outside_the_pools_stops_like_ctrl_c(ingested: dict[str, P
     _ingest_stopped(ingested["session"], tmp_path / "out", how, tmp_path, after_frames=1)
 
 
-@pytest.mark.parametrize("how", ("SIGINT group", "SIGTERM"))
-def test_a_signal_during_a_transcode_stops_it_and_its_decoder_thread(busy: None, tmp_path: Path,
-                                                                    how: str) -> None:
-    """A source with B-frames is transcoded, its decoder a few frames ahead in a thread of its
-    own (pipeline/io/read_ahead.py): Ctrl-C or SIGTERM while the frames are written still ends
-    the command with Ctrl-C's clean-up, exit code and message, and leaves nothing partial."""
+@pytest.fixture(scope="module")
+def bframe_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A session whose one video has B-frames (ingest transcodes it): 900 frames, 30 s, written
+    once for the tests below, before their busy cores (writing it takes longer than its ingest)."""
     from tests.video_fixtures import write_video
 
-    session = tmp_path / "session"
-    session.mkdir()
+    session = tmp_path_factory.mktemp("bframes")
     write_video(session / "canonical.mp4", frames=900, bframes=2, width=640, height=360)
     (session / "session.toml").write_text(
         'participant = "P02"\n[recordings.canonical]\nvideo = "canonical.mp4"\n')
-    written = _ingest_stopped(session, tmp_path / "out", how, tmp_path, after_frames=10)
+    return session
+
+
+@pytest.mark.parametrize("how", ("SIGINT group", "SIGTERM"))
+def test_a_signal_during_a_transcode_stops_it_and_its_decoder_thread(bframe_session: Path, busy: None,
+                                                                    tmp_path: Path, how: str) -> None:
+    """A source with B-frames is transcoded, its decoder a few frames ahead in a thread of its
+    own (pipeline/io/read_ahead.py): Ctrl-C or SIGTERM while the frames are written still ends
+    the command with Ctrl-C's clean-up, exit code and message, and leaves nothing partial."""
+    written = _ingest_stopped(bframe_session, tmp_path / "out", how, tmp_path, after_frames=10)
     assert written < 900, "the transcode ended before its signal: nothing was tested"
 
 
