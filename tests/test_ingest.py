@@ -13,7 +13,7 @@ import pytest
 from mcap.reader import make_reader
 
 from pipeline import __version__
-from pipeline.ingest.stage import Intrinsics, ingest_recording
+from pipeline.ingest.stage import Intrinsics, ingest_recording, transcode_threads
 from pipeline.io.annexb import nal_units
 from pipeline.io.mcap_video import iter_decoded_messages, iter_video_messages, read_recording_metadata
 from pipeline.io.provenance import sha256_file
@@ -201,6 +201,18 @@ def test_transcoded_sources(videos, tmp_path, name, frames, reason):
     keyframes = [s for s in samples if 5 in nal_types(s, hevc=False)]
     assert len(keyframes) >= frames // 30 + 1  # one a second
     assert all({7, 8} <= nal_types(s, hevc=False) for s in keyframes)
+
+
+def test_frame_threads_one_per_core_and_one_more_up_to_1080p(videos, tmp_path):
+    assert transcode_threads(1280, 720, cores=2) == transcode_threads(1920, 1080, cores=2) == 3
+    assert transcode_threads(3840, 2160, cores=2) == 2  # 4K: each thread holds frames of its own
+    assert transcode_threads(640, 360, cores=1) == 2 and transcode_threads(3840, 2160, cores=1) == 1
+    assert transcode_threads(1280, 720, cores=16) == transcode_threads(3840, 2160, cores=16) == 8
+    # what x264 was given, from the settings it writes into the stream (an SEI message)
+    result = ingest(videos["bframes_mp4"], tmp_path)
+    first = next(m.data for _, m in iter_video_messages(result.path))
+    expected = transcode_threads(result.width - result.width % 2, result.height - result.height % 2)
+    assert f" threads={expected} ".encode() in first
 
 
 def test_bframe_source_timestamps_are_presentation_order(videos, tmp_path):

@@ -51,7 +51,9 @@ from pipeline.model.session import Intrinsics
 REMUX_CODECS = {"h264": "h264", "hevc": "h265"}
 TRANSCODE_CODECS = {"mjpeg"}
 TRANSCODE_PRESET, TRANSCODE_CRF = "ultrafast", "23"
-TRANSCODE_THREADS = max(1, min(len(os.sched_getaffinity(0)), 8))
+CORES = len(os.sched_getaffinity(0))
+# x264's frame threads: one per core, and one more for frames up to 1080p (`transcode_threads`).
+MAX_TRANSCODE_THREADS, EXTRA_THREAD_PIXELS = 8, 1920 * 1088
 DECODE_AHEAD = 2   # decoded frames waiting for the encoder (a 4K one is 12 MB)
 
 
@@ -412,8 +414,8 @@ def _encode_h264(frames: Iterator[tuple[int, av.VideoFrame]], plan: Plan,
     keyint = max(1, round(rate))
     # ultrafast at CRF 23 (the simulator's own settings): veryfast took 3.5x the CPU of decoding
     # a 4K source and, with its lookahead and 3 frame threads, 600 MB; this is ~1.4x, ~350 MB
-    # (docs/ingest.md#transcoding). Frame threads, one per core: x264 runs beside the decoder's.
-    encoder.thread_type, encoder.thread_count = "FRAME", TRANSCODE_THREADS
+    # (docs/ingest.md#transcoding).
+    encoder.thread_type, encoder.thread_count = "FRAME", transcode_threads(width, height)
     encoder.options = {"preset": TRANSCODE_PRESET, "crf": TRANSCODE_CRF, "bf": "0", "g": str(keyint),
                        "x264-params": f"repeat-headers=1:keyint={keyint}:bframes=0"}
     params = ParamSets("h264", None)
@@ -426,6 +428,16 @@ def _encode_h264(frames: Iterator[tuple[int, av.VideoFrame]], plan: Plan,
         image.pts, image.time_base = index, encoder.time_base
         yield from _packets_out(encoder.encode(image), pending, params)
     yield from _packets_out(encoder.encode(None), pending, params)
+
+
+def transcode_threads(width: int, height: int, *, cores: int = CORES) -> int:
+    """x264's frame threads for `width` x `height` frames on `cores` cores: one per core, so it
+    runs beside the decoder's threads, and one more up to 1080p, where x264 with a thread per
+    core waits on itself (2 cores, 720p: 14 % less wall and CPU with 3 threads). Not above: each
+    thread holds frames of its own, and a 4K transcode with 3 went over 500 MB
+    (docs/ingest.md#transcoding)."""
+    extra = width * height <= EXTRA_THREAD_PIXELS
+    return max(1, min(cores + extra, MAX_TRANSCODE_THREADS))
 
 
 def _packets_out(packets: list[av.Packet], pending: deque[int],
