@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import sys
 from fractions import Fraction
 from pathlib import Path
 
@@ -213,6 +214,16 @@ def test_frame_threads_one_per_core_and_one_more_up_to_1080p(videos, tmp_path):
     first = next(m.data for _, m in iter_video_messages(result.path))
     expected = transcode_threads(result.width - result.width % 2, result.height - result.height % 2)
     assert f" threads={expected} ".encode() in first
+
+
+def test_a_video_is_ingested_without_opencv(videos, tmp_path):
+    """OpenCV (15 MB of a 4K transcode's peak RSS) is for image folders only."""
+    script = ("import sys; from pathlib import Path; from pipeline.ingest.stage import ingest_recording; "
+              "ingest_recording(Path(sys.argv[1]), Path(sys.argv[2]), participant='P01', task='canonical'); "
+              "print('cv2' in sys.modules)")
+    argv = [sys.executable, "-c", script, str(videos["bframes_mp4"]), str(tmp_path / "a.mcap")]
+    done = subprocess.run(argv, capture_output=True, text=True, check=True, timeout=120)
+    assert done.stdout.split() == ["False"] and (tmp_path / "a.mcap").is_file()
 
 
 def test_bframe_source_timestamps_are_presentation_order(videos, tmp_path):

@@ -9,7 +9,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import av
-import cv2
+import numpy as np
 
 from pipeline.ingest.frames import NS, fail_or_warn
 from pipeline.io.provenance import sha256_file
@@ -54,11 +54,19 @@ def frame_ranges(ranges: list[tuple[int, int]]) -> str:
     return ", ".join(f"frame {a}" if a == b else f"frames {a}-{b}" for a, b in ranges)
 
 
+def read_image(path: Path) -> np.ndarray | None:
+    """(H, W, 3) BGR, or None where OpenCV cannot read it. OpenCV is imported here, not with
+    the module: a video's ingest never needs it (15 MB of a 4K transcode's peak RSS)."""
+    import cv2
+
+    return cv2.imread(str(path), cv2.IMREAD_COLOR)
+
+
 def read_images(numbered: list[tuple[int, Path]], width: int, height: int, fps: float,
                  salvage: bool, warnings: list[str]) -> Iterator[tuple[int, av.VideoFrame]]:
     origin = numbered[0][0]
     for number, path in numbered:
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        bgr = read_image(path)
         if bgr is None or bgr.shape[:2] != (height, width):
             problem = ("unreadable image" if bgr is None
                        else f"image is {bgr.shape[1]}x{bgr.shape[0]}, expected {width}x{height}")

@@ -20,7 +20,6 @@ from typing import Any
 
 import av
 import av.error
-import cv2
 
 from pipeline.ingest.clip import ClipHead, HeadUndecodable
 from pipeline.ingest.frames import (
@@ -36,6 +35,7 @@ from pipeline.ingest.images import (
     frame_ranges,
     image_gaps,
     numbered_image_frames,
+    read_image,
     read_images,
     source_bytes,
 )
@@ -54,7 +54,7 @@ TRANSCODE_PRESET, TRANSCODE_CRF = "ultrafast", "23"
 CORES = len(os.sched_getaffinity(0))
 # x264's frame threads: one per core, and one more for frames up to 1080p (`transcode_threads`).
 MAX_TRANSCODE_THREADS, EXTRA_THREAD_PIXELS = 8, 1920 * 1088
-DECODE_AHEAD = 2   # decoded frames waiting for the encoder (a 4K one is 12 MB)
+DECODE_AHEAD = 3   # decoded frames waiting for the encoder (a 4K one is 12 MB)
 
 
 @dataclass(frozen=True)
@@ -454,7 +454,7 @@ def _image_source(folder: Path, fps: float, salvage: bool, warnings: list[str],
         raise InputError(folder, None, f"image frame rate must be positive, got {fps}")
     numbered = numbered_image_frames(folder)
     files = [path for _, path in numbered]
-    first = cv2.imread(str(files[0]), cv2.IMREAD_COLOR)
+    first = read_image(files[0])
     if first is None:
         raise InputError(files[0], "frame 0", "unreadable image (expected png/jpg)")
     height, width = first.shape[:2]
