@@ -97,6 +97,17 @@ print(" ".join(sorted({m.split(".")[0] for m in sys.modules})))
 """
 
 
+def test_the_stages_load_without_scipy_signal() -> None:
+    """scipy.signal (0.9 s to import: a third of an up-to-date `pipeline ingest`) only once a
+    recording is segmented."""
+    script = ("import sys; from pipeline.jobs.make import stage_of; "
+              "[stage_of(name) for name in ('ingest', 'detect', 'segment', 'transfer', 'review')]; "
+              "import pipeline.segment; print('scipy.signal' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True,
+                          check=True)
+    assert done.stdout.split() == ["False"]
+
+
 @pytest.mark.parametrize("argv", [["--help"], ["--version"], ["run", "--help"],
                                   ["study", "reproduce", "--help"], ["run"]], ids=" ".join)
 def test_help_imports_no_heavy_library(argv: list[str]) -> None:

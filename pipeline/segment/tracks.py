@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 MEDIAN_WINDOW_S = 0.15   # outlier filter width (about 5 frames at 30 fps)
 SPEED_WINDOW_S = 0.5     # smoothing for the speed estimate; jitter ~0.2 cm -> ~0.4 cm/s
@@ -196,6 +195,10 @@ def build_track(tag: int, frames: np.ndarray, xy: np.ndarray, timeline: Timeline
     seg = grid[span]
     if span.size >= 3:
         window = min(_odd_window(SPEED_WINDOW_S, dt, 5), span.size if span.size % 2 else span.size - 1)
+        # imported here: scipy.signal takes 0.9 s to import, which every command that only looks
+        # at the stages (an up-to-date segment, ingest, review) would pay
+        from scipy.signal import savgol_filter
+
         smooth = savgol_filter(seg, window, 2, axis=0) if window >= 3 else seg
         v = np.gradient(smooth, t[span], axis=0)
         speed[span] = np.hypot(v[:, 0], v[:, 1])
