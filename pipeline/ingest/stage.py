@@ -10,7 +10,6 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
-import os
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -43,6 +42,7 @@ from pipeline.ingest.writing import WriteStats, write_mcap
 from pipeline.io.annexb import ParamSets, is_keyframe
 from pipeline.io.atomic import atomic_path
 from pipeline.io.layout import PROVENANCE_METADATA
+from pipeline.io.processes import machine_workers
 from pipeline.io.read_ahead import read_ahead
 from pipeline.model.errors import InputError
 from pipeline.model.inputs import require_regular
@@ -51,7 +51,6 @@ from pipeline.model.session import Intrinsics
 REMUX_CODECS = {"h264": "h264", "hevc": "h265"}
 TRANSCODE_CODECS = {"mjpeg"}
 TRANSCODE_PRESET, TRANSCODE_CRF = "ultrafast", "23"
-CORES = len(os.sched_getaffinity(0))
 # x264's frame threads: one per core, and one more for frames up to 1080p (`transcode_threads`).
 MAX_TRANSCODE_THREADS, EXTRA_THREAD_PIXELS = 8, 1920 * 1088
 DECODE_AHEAD = 3   # decoded frames waiting for the encoder (a 4K one is 12 MB)
@@ -430,14 +429,14 @@ def _encode_h264(frames: Iterator[tuple[int, av.VideoFrame]], plan: Plan,
     yield from _packets_out(encoder.encode(None), pending, params)
 
 
-def transcode_threads(width: int, height: int, *, cores: int = CORES) -> int:
+def transcode_threads(width: int, height: int, *, cores: int | None = None) -> int:
     """x264's frame threads for `width` x `height` frames on `cores` cores: one per core, so it
     runs beside the decoder's threads, and one more up to 1080p, where x264 with a thread per
     core waits on itself (2 cores, 720p: 14 % less wall and CPU with 3 threads). Not above: each
     thread holds frames of its own, and a 4K transcode with 3 went over 500 MB
-    (docs/ingest.md#transcoding)."""
+    (docs/ingest.md#transcoding). `cores`: this process's (machine_workers) unless given."""
     extra = width * height <= EXTRA_THREAD_PIXELS
-    return max(1, min(cores + extra, MAX_TRANSCODE_THREADS))
+    return max(1, min((cores or machine_workers()) + extra, MAX_TRANSCODE_THREADS))
 
 
 def _packets_out(packets: list[av.Packet], pending: deque[int],
