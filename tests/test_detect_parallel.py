@@ -232,6 +232,45 @@ def test_the_first_worker_error_stops_the_run_and_its_workers() -> None:
     assert set(_live_children()) - before == set()
 
 
+def test_the_parent_sleeps_while_a_later_chunk_waits_for_the_first(monkeypatch: pytest.MonkeyPatch,
+                                                                    tmp_path: Path) -> None:
+    """Chunk 1 ends first; chunk 0 then runs on for a second. The parent waits for it in
+    POLL_S steps, not in a loop that takes a core from the workers (as it did: its wait
+    returned at once while any later chunk was done)."""
+    import pipeline.detect.pool as pool
+
+    calls = 0
+    real_wait = pool.wait
+
+    def counted(*args, **kwargs):
+        nonlocal calls
+        calls += 1
+        return real_wait(*args, **kwargs)
+
+    monkeypatch.setattr(pool, "wait", counted)
+    done_first = tmp_path / "chunk-1-done"
+
+    def job(spec: ChunkSpec, progress) -> ChunkResult:  # runs in a worker
+        if spec.index == 1:
+            done_first.touch()
+        else:
+            deadline = time.monotonic() + 30
+            while not done_first.exists() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            time.sleep(1.0)   # chunk 1 is done all this while
+        return ChunkResult(spec, np.arange(spec.frames, dtype=np.int64), *(np.zeros(0, np.int64),) * 3,
+                           np.zeros((0, 11)), SearchStats())
+
+    specs = [ChunkSpec(k, 10 * k, 10 * k + 10, k, k + 1) for k in range(2)]
+    start = time.monotonic()
+    with contextlib.closing(run_chunks(job, specs, workers=2)) as results:
+        assert [r.spec.index for r in results] == [0, 1]
+    elapsed = time.monotonic() - start
+    assert done_first.exists() and elapsed >= 1.0
+    # one wait per POLL_S at most, and one per completion; a spinning loop makes thousands
+    assert calls <= elapsed / pool.POLL_S + 5, (calls, elapsed)
+
+
 @pytest.mark.main_thread  # signal handlers in this process
 def test_ctrl_c_while_the_workers_start_stops_the_run_cleanly(monkeypatch: pytest.MonkeyPatch) -> None:
     """The signal waits until the pool is up, then stops the run like any Ctrl-C: no traceback

@@ -104,7 +104,10 @@ def _in_processes(job: Job, specs: list[ChunkSpec], workers: int,
                 refill()
             while pending:
                 stop.check()
-                wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
+                # only the running ones: a later chunk already done would end every wait at
+                # once while the first still runs, and the loop would spin on a core
+                wait([f for f in pending if not f.done()], timeout=POLL_S,
+                     return_when=FIRST_COMPLETED)
                 stop.check()
                 drain()
                 while pending and pending[0].done():
