@@ -373,6 +373,21 @@ def test_write_detections_streams_the_parquet_and_fails_before_touching_the_mcap
     pd.testing.assert_frame_equal(as_written(tmp_path / "d.parquet", result.detections), result.detections)
 
 
+def test_channels_made_in_a_child_write_the_same_recording(rendered_canonical: Path,
+                                                           by_workers: dict[int, DetectResult],
+                                                           tmp_path: Path) -> None:
+    """With workers, the channels' messages are encoded in a child process beside the rewrite:
+    the MCAP is the same, byte for byte."""
+    written = {}
+    for workers in (1, 2):
+        mcap = tmp_path / f"{workers}.mcap"
+        shutil.copy(rendered_canonical, mcap)
+        write_detections(mcap, by_workers[2], tmp_path / f"{workers}.parquet", provenance={},
+                         workers=workers)
+        written[workers] = mcap.read_bytes()
+    assert written[1] == written[2] != rendered_canonical.read_bytes()
+
+
 # ------------------------------------------------------------------ workers never outlive the command
 
 

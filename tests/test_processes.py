@@ -20,7 +20,8 @@ import pandas as pd
 import pytest
 
 from pipeline import cli
-from pipeline.io.processes import interrupts_kept, process_map, signals_held
+from pipeline.io.processes import CHILD_BATCH, interrupts_kept, made_in_child, process_map, signals_held
+from pipeline.model.errors import InputError
 from pipeline.report import write_figures
 from pipeline.transfer import TransferConfig, transfer_study
 from tests.builders import interrupt_pool_start
@@ -55,6 +56,78 @@ def test_one_worker_or_one_item_runs_here() -> None:
 def test_an_error_in_a_worker_reaches_the_caller() -> None:
     with pytest.raises(ValueError, match="item 3"):
         process_map(_fail_on_three, range(6), workers=2)
+
+
+def _pids_and_numbers(n: int):
+    for k in range(n):
+        yield os.getpid(), k
+
+
+def test_items_made_in_a_child_arrive_in_order_whole() -> None:
+    n = 3 * CHILD_BATCH + 5   # batches and a last partial one
+    items = list(made_in_child(lambda: _pids_and_numbers(n)))
+    assert [k for _, k in items] == list(range(n))
+    assert len({pid for pid, _ in items}) == 1 and items[0][0] != os.getpid()
+
+
+def _fails_after_two(error: Exception):
+    yield 1
+    yield 2
+    raise error
+
+
+def test_the_childs_error_reaches_the_caller_after_its_items() -> None:
+    got = []
+    bad_input = InputError("v.mcap", "frame 2", "undecodable video")
+    with pytest.raises(InputError, match=r"^v.mcap: frame 2: undecodable video$"):
+        for item in made_in_child(lambda: _fails_after_two(bad_input), batch=1):
+            got.append(item)
+    assert got == [1, 2]
+    # a bug keeps where it happened: the child's traceback, as a note
+    with pytest.raises(ValueError, match="^a bug\n") as caught:  # the note follows
+        list(made_in_child(lambda: _fails_after_two(ValueError("a bug"))))
+    note = caught.value.__notes__[0]
+    assert note.startswith("in the child process:") and "_fails_after_two" in note
+
+
+def _forever(pids: mp.Queue):
+    pids.put(os.getpid())
+    k = 0
+    while True:
+        yield k
+        k += 1
+
+
+@needs_proc
+def test_stopping_early_ends_the_child() -> None:
+    pids = mp.get_context("fork").Queue()
+    items = made_in_child(lambda: _forever(pids), batch=4)
+    assert next(items) == 0
+    child = pids.get(timeout=30)
+    assert alive(child)
+    items.close()
+    assert not alive(child)   # closed: killed and reaped
+
+
+def _dies():
+    yield 1
+    os.kill(os.getpid(), signal.SIGKILL)
+    yield 2
+
+
+def test_a_child_that_dies_is_an_error_not_a_short_result() -> None:
+    got = []
+    with pytest.raises(RuntimeError, match=r"ended without them \(exit code -9\)"):
+        for item in made_in_child(_dies, batch=1):
+            got.append(item)
+    assert got == [1]
+
+
+def test_a_process_that_cannot_fork_makes_the_items_itself(monkeypatch: pytest.MonkeyPatch) -> None:
+    import pipeline.io.processes as processes
+
+    monkeypatch.setattr(processes, "can_fork_workers", lambda: False)
+    assert {pid for pid, _ in made_in_child(lambda: _pids_and_numbers(5))} == {os.getpid()}
 
 
 _HELD_BY_THE_PARENT = [object() for _ in range(3)]

@@ -43,9 +43,9 @@ from pipeline.detect.spill import SpilledChunks
 from pipeline.detect.vetting import REASONS, classify, mark_duplicates, teleports
 from pipeline.io.atomic import atomic_path
 from pipeline.io.layout import ANNOTATIONS_TOPIC, DETECTIONS_METADATA, DETECTIONS_TOPIC
-from pipeline.io.mcap_rewrite import json_channel, protobuf_channel, rewrite_mcap
+from pipeline.io.mcap_rewrite import encode_json, encoded_json_channel, encoded_protobuf_channel, rewrite_mcap
 from pipeline.io.mcap_video import read_calibration
-from pipeline.io.processes import signals_held
+from pipeline.io.processes import made_in_child, signals_held
 from pipeline.io.tables import TableWriter
 from pipeline.model.detector import DetectorConfig
 from pipeline.model.study import Study
@@ -167,29 +167,41 @@ def annotation_messages(result: DetectResult) -> Iterator[tuple[int, ImageAnnota
 
 
 def write_detections(mcap_path: str | Path, result: DetectResult, parquet_path: str | Path,
-                     *, provenance: dict[str, Any]) -> None:
+                     *, provenance: dict[str, Any], workers: int = 1) -> None:
     """detections.parquet into its temporary file (checked against the schema batch by
     batch, in row groups), both channels and a summary record into the MCAP, then the
     Parquet file renamed into place: it is what the up-to-date check reads, so it is
-    committed last, and a schema failure leaves the MCAP untouched.
+    committed last, and a schema failure leaves the MCAP untouched. With `workers` > 1 the
+    channels' messages are made in a child process while this one copies the recording
+    (`made_in_child`): the same bytes, about half the time.
     """
     with atomic_path(parquet_path) as tmp:
         with TableWriter("detections", tmp, provenance=provenance) as writer:
             for table in result.tables():
                 writer.write(table)
-        _write_channels(Path(mcap_path), result)
+        _write_channels(Path(mcap_path), result, workers=workers)
 
 
-def _write_channels(mcap_path: Path, result: DetectResult) -> None:
+def encoded_frame_messages(result: DetectResult) -> Iterator[tuple[int, bytes, bytes]]:
+    """`frame_messages` as the channels' payloads: (t_ns, JSON, serialized ImageAnnotations)."""
+    for t_ns, message, drawn in frame_messages(result):
+        yield t_ns, encode_json(message), drawn.SerializeToString()
+
+
+def _write_channels(mcap_path: Path, result: DetectResult, *, workers: int = 1) -> None:
     summary = {"participant": result.participant, "task": result.task,
                "frames": str(result.quality["frames"]),
                "homographies": json.dumps([s.as_dict() for s in result.homographies]),
                "rejected": json.dumps(result.quality["rejected"])}
+    # making and encoding the messages is half the rewrite's time: in a child beside it
+    frames = (made_in_child(partial(encoded_frame_messages, result)) if workers > 1
+              else encoded_frame_messages(result))
     # one pass makes both channels' messages; the rewrite takes them in time order, so the
     # tee holds about one frame's
-    detections, annotations = itertools.tee(frame_messages(result), 2)
+    detections, annotations = itertools.tee(frames, 2)
     rewrite_mcap(mcap_path,
-                 add=[json_channel(DETECTIONS_TOPIC, "tag_detections", ((t, m) for t, m, _ in detections)),
-                      protobuf_channel(ANNOTATIONS_TOPIC, ImageAnnotations,
-                                       ((t, a) for t, _, a in annotations))],
+                 add=[encoded_json_channel(DETECTIONS_TOPIC, "tag_detections",
+                                           ((t, m) for t, m, _ in detections)),
+                      encoded_protobuf_channel(ANNOTATIONS_TOPIC, ImageAnnotations,
+                                               ((t, a) for t, _, a in annotations))],
                  metadata={DETECTIONS_METADATA: summary})

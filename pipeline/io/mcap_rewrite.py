@@ -42,19 +42,34 @@ def _mcap_schema(name: str) -> bytes:
     return (schema_dir() / "mcap" / f"{name}.schema.json").read_bytes()
 
 
+def encode_json(message: Mapping[str, Any]) -> bytes:
+    """A JSON channel's payload: compact, as every JSON channel here writes it."""
+    return json.dumps(message, separators=(",", ":")).encode()
+
+
 def json_channel(topic: str, schema: str, messages: Iterable[tuple[int, Mapping[str, Any]]]) -> NewChannel:
     """A JSON channel whose JSON Schema is `schemas/mcap/<schema>.schema.json`."""
-    payloads = ((t, json.dumps(m, separators=(",", ":")).encode()) for t, m in messages)
+    return encoded_json_channel(topic, schema, ((t, encode_json(m)) for t, m in messages))
+
+
+def encoded_json_channel(topic: str, schema: str, payloads: Iterable[tuple[int, bytes]]) -> NewChannel:
+    """`json_channel` of messages already encoded (`encode_json`)."""
     return NewChannel(topic, schema, "jsonschema", _mcap_schema(schema), "json", payloads)
 
 
 def protobuf_channel(topic: str, message_type: type,
                      messages: Iterable[tuple[int, Any]]) -> NewChannel:
     """A protobuf channel (e.g. foxglove.ImageAnnotations) with its file-descriptor set."""
+    return encoded_protobuf_channel(topic, message_type,
+                                    ((t, m.SerializeToString()) for t, m in messages))
+
+
+def encoded_protobuf_channel(topic: str, message_type: type,
+                             payloads: Iterable[tuple[int, bytes]]) -> NewChannel:
+    """`protobuf_channel` of messages already serialized."""
     from mcap_protobuf.schema import build_file_descriptor_set
 
     descriptor = build_file_descriptor_set(message_type).SerializeToString()
-    payloads = ((t, m.SerializeToString()) for t, m in messages)
     return NewChannel(topic, message_type.DESCRIPTOR.full_name, "protobuf", descriptor, "protobuf",
                       payloads)
 

@@ -330,3 +330,72 @@ def process_map(function: Callable[[T], R], items: Iterable[T], *, workers: int,
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
         return results
+
+
+# items a forked child sends at once: a pipe holds one batch while the child makes the next
+CHILD_BATCH = 32
+
+
+def made_in_child(produce: Callable[[], Iterable[T]], *, batch: int = CHILD_BATCH) -> Iterator[T]:
+    """The items of `produce()`, made in a forked child process while this one uses them: a
+    two-stage pipeline on two cores (e.g. a recording's messages encoded there, written here).
+
+    The child runs at most a batch ahead (a pipe's send waits for the receiver), so memory
+    stays at about two batches. Items must pickle. The child's error is raised here, with its
+    traceback as a note; a child that dies without a word is a RuntimeError. Closing the
+    iterator early, an error here or a signal ends the child (it also dies with this process,
+    as every worker does). A process that cannot fork makes the items itself."""
+    if not can_fork_workers():
+        yield from produce()
+        return
+    context = mp.get_context("fork")
+    receiver, sender = context.Pipe(duplex=False)
+    child = context.Process(target=_produce_into, args=(produce, sender, os.getpid(), batch),
+                            daemon=True, name="made-in-child")
+    with signals_held(), frozen_for_fork():   # started whole, or not at all
+        child.start()
+    sender.close()
+    try:
+        while True:
+            try:
+                kind, value = receiver.recv()
+            except EOFError:
+                child.join(5)
+                raise RuntimeError("the process making the items ended without them (exit code "
+                                   f"{child.exitcode})") from None
+            if kind == "items":
+                yield from value
+            elif kind == "error":
+                raise value
+            else:
+                return
+    finally:
+        if child.is_alive():
+            child.kill()
+        child.join()
+        receiver.close()
+
+
+def _produce_into(produce: Callable[[], Iterable[T]], sender: Any, parent: int, batch: int) -> None:
+    init_worker(parent)
+    try:
+        items: list[T] = []
+        for item in produce():
+            items.append(item)
+            if len(items) >= batch:
+                sender.send(("items", items))
+                items = []
+        sender.send(("items", items))
+        sender.send(("end", None))
+    except BaseException as exc:  # any error goes to the parent, which raises it
+        import pickle
+        import traceback
+
+        exc.add_note("in the child process:\n" + traceback.format_exc().rstrip())
+        try:
+            pickle.dumps(exc)
+        except Exception:  # an exception that does not pickle: its text
+            exc = RuntimeError(f"{type(exc).__name__}: {exc}\n{exc.__notes__[-1]}")
+        sender.send(("error", exc))
+    finally:
+        sender.close()

@@ -210,7 +210,8 @@ def _detect(context: Context, key: Key, record: dict[str, Any]) -> Outcome:
                               progress=_progress(context, f"detect {session.participant} {task}"))
     try:
         catalog.write("detect_quality", result.quality, out, session, task)
-        write_detections(mcap, result, target, provenance=record)  # the table the check reads: last
+        write_detections(mcap, result, target, provenance=record,  # the table the check reads: last
+                         workers=context.workers)
     finally:
         result.close()
     accepted = result.quality["accepted"]
