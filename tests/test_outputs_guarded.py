@@ -521,7 +521,7 @@ def test_a_failed_detect_quality_write_leaves_detect_to_be_redone(study, tmp_pat
                "detections": len(detections)}
     result = SimpleNamespace(detections=detections, homographies=[], close=lambda: None, quality=quality)
     monkeypatch.setattr(jobs_stages, "detect_recording", lambda *args, **kwargs: result)
-    monkeypatch.setattr(jobs_stages, "write_detections", lambda mcap, result, target, provenance:
+    monkeypatch.setattr(jobs_stages, "write_detections", lambda mcap, result, target, provenance, workers=1:
                         write_table(result.detections, "detections", target, provenance=provenance))
     # the stand-in writes no MCAP channels: the up-to-date check's channel test is stood in too
     monkeypatch.setattr(jobs_stages, "mcap_topics", lambda mcap: {DETECTIONS_TOPIC, ANNOTATIONS_TOPIC})

@@ -79,14 +79,16 @@ def _fails_after_two(error: Exception):
 def test_the_childs_error_reaches_the_caller_after_its_items() -> None:
     got = []
     bad_input = InputError("v.mcap", "frame 2", "undecodable video")
-    with pytest.raises(InputError, match=r"^v.mcap: frame 2: undecodable video$"):
+    with pytest.raises(InputError) as caught:
         for item in made_in_child(lambda: _fails_after_two(bad_input), batch=1):
             got.append(item)
     assert got == [1, 2]
-    # a bug keeps where it happened: the child's traceback, as a note
-    with pytest.raises(ValueError, match="^a bug\n") as caught:  # the note follows
+    assert str(caught.value) == "v.mcap: frame 2: undecodable video"   # the CLI's one line
+    # where it happened: the child's traceback, as one note (a bug needs it)
+    with pytest.raises(ValueError) as caught:
         list(made_in_child(lambda: _fails_after_two(ValueError("a bug"))))
-    note = caught.value.__notes__[0]
+    assert str(caught.value) == "a bug"
+    [note] = caught.value.__notes__
     assert note.startswith("in the child process:") and "_fails_after_two" in note
 
 

@@ -366,7 +366,9 @@ def made_in_child(produce: Callable[[], Iterable[T]], *, batch: int = CHILD_BATC
             if kind == "items":
                 yield from value
             elif kind == "error":
-                raise value
+                error, where = value
+                error.add_note(where)
+                raise error
             else:
                 return
     finally:
@@ -391,11 +393,13 @@ def _produce_into(produce: Callable[[], Iterable[T]], sender: Any, parent: int, 
         import pickle
         import traceback
 
-        exc.add_note("in the child process:\n" + traceback.format_exc().rstrip())
+        # the traceback as text beside the error, noted by the parent: whether a pickled
+        # exception keeps its notes depends on what else is loaded (tblib, with Dask)
+        where = "in the child process:\n" + traceback.format_exc().rstrip()
         try:
             pickle.dumps(exc)
         except Exception:  # an exception that does not pickle: its text
-            exc = RuntimeError(f"{type(exc).__name__}: {exc}\n{exc.__notes__[-1]}")
-        sender.send(("error", exc))
+            exc = RuntimeError(f"{type(exc).__name__}: {exc}")
+        sender.send(("error", (exc, where)))
     finally:
         sender.close()
