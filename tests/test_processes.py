@@ -92,6 +92,18 @@ def test_the_childs_error_reaches_the_caller_after_its_items() -> None:
     assert note.startswith("in the child process:") and "_fails_after_two" in note
 
 
+class _HoldsALock(Exception):
+    def __init__(self) -> None:
+        super().__init__("held")
+        self.lock = threading.Lock()   # does not pickle
+
+
+def test_an_error_that_does_not_pickle_arrives_as_its_text() -> None:
+    with pytest.raises(RuntimeError, match=r"^_HoldsALock: held\n") as caught:
+        list(made_in_child(lambda: _fails_after_two(_HoldsALock())))
+    assert "_fails_after_two" in caught.value.__notes__[0]
+
+
 def _forever(pids: mp.Queue):
     pids.put(os.getpid())
     k = 0

@@ -398,7 +398,8 @@ def _produce_into(produce: Callable[[], Iterable[T]], sender: Any, parent: int, 
         where = "in the child process:\n" + traceback.format_exc().rstrip()
         try:
             pickle.dumps(exc)
-        except Exception:  # an exception that does not pickle: its text
+        # what pickle raises for an object it cannot pickle (a lock, a local class): its text
+        except (pickle.PicklingError, TypeError, AttributeError):
             exc = RuntimeError(f"{type(exc).__name__}: {exc}")
         sender.send(("error", (exc, where)))
     finally:
