@@ -14,8 +14,9 @@ import pytest
 from mcap.reader import make_reader
 
 from pipeline import __version__
-from pipeline.ingest.stage import Intrinsics, ingest_recording, transcode_threads
+from pipeline.ingest.stage import Intrinsics, ingest_recording
 from pipeline.io.annexb import nal_units
+from pipeline.io.encoder_threads import transcode_threads
 from pipeline.io.mcap_video import iter_decoded_messages, iter_video_messages, read_recording_metadata
 from pipeline.io.provenance import sha256_file
 from pipeline.model.errors import InputError
@@ -204,16 +205,13 @@ def test_transcoded_sources(videos, tmp_path, name, frames, reason):
     assert all({7, 8} <= nal_types(s, hevc=False) for s in keyframes)
 
 
-def test_frame_threads_one_per_core_and_one_more_up_to_1080p(videos, tmp_path):
-    assert transcode_threads(1280, 720, cores=2) == transcode_threads(1920, 1080, cores=2) == 3
-    assert transcode_threads(3840, 2160, cores=2) == 2  # 4K: each thread holds frames of its own
-    assert transcode_threads(640, 360, cores=1) == 2 and transcode_threads(3840, 2160, cores=1) == 1
-    assert transcode_threads(1280, 720, cores=16) == transcode_threads(3840, 2160, cores=16) == 8
-    # what x264 was given, from the settings it writes into the stream (an SEI message)
+def test_the_transcode_gives_x264_its_frame_threads(videos, tmp_path):
+    """What x264 was given, from the settings it writes into the stream (an SEI message); which
+    counts, and that they do not depend on the machine: tests/test_encoder_threads.py."""
     result = ingest(videos["bframes_mp4"], tmp_path)
     first = next(m.data for _, m in iter_video_messages(result.path))
-    expected = transcode_threads(result.width - result.width % 2, result.height - result.height % 2)
-    assert f" threads={expected} ".encode() in first
+    kind, count = transcode_threads(result.width - result.width % 2, result.height - result.height % 2)
+    assert kind == "FRAME" and f" threads={count} ".encode() in first and b" sliced_threads=0 " in first
 
 
 def test_a_video_is_ingested_without_opencv(videos, tmp_path):

@@ -20,6 +20,7 @@ import av
 import av.error
 
 from pipeline.io.annexb import is_keyframe
+from pipeline.io.encoder_threads import SLICE_THREADS, X265_PARAMS
 
 DECODERS = {"h264": "h264", "h265": "hevc"}
 ENCODERS = {"h264": "libx264", "h265": "libx265"}
@@ -62,13 +63,14 @@ class ClipHead:
         encoder.width, encoder.height, encoder.pix_fmt = self.width, self.height, "yuv420p"
         encoder.time_base = Fraction(1, 1000)
         encoder.framerate = Fraction(30)
-        if self.codec == "h264":
+        if self.codec == "h264":  # threads fixed, not counted from the cores (io/encoder_threads.py)
+            encoder.thread_type, encoder.thread_count = SLICE_THREADS
             encoder.options = {"preset": "veryfast", "crf": "18", "bf": "0", "g": str(n + 1),
                                "x264-params": f"repeat-headers=1:keyint={n + 1}:scenecut=0:bframes=0"}
         else:
             encoder.options = {"preset": "ultrafast", "crf": "18",
                                "x265-params": f"log-level=none:bframes=0:keyint={n + 1}:scenecut=0:"
-                                              "repeat-headers=1"}
+                                              f"repeat-headers=1:{X265_PARAMS}"}
         packets = []
         for index, picture in enumerate(pictures):
             image = picture.reformat(format="yuv420p")

@@ -41,8 +41,8 @@ from pipeline.ingest.images import (
 from pipeline.ingest.writing import WriteStats, write_mcap
 from pipeline.io.annexb import ParamSets, is_keyframe
 from pipeline.io.atomic import atomic_path
+from pipeline.io.encoder_threads import transcode_threads
 from pipeline.io.layout import PROVENANCE_METADATA
-from pipeline.io.processes import machine_workers
 from pipeline.io.read_ahead import read_ahead
 from pipeline.model.errors import InputError
 from pipeline.model.inputs import require_regular
@@ -51,8 +51,6 @@ from pipeline.model.session import Intrinsics
 REMUX_CODECS = {"h264": "h264", "hevc": "h265"}
 TRANSCODE_CODECS = {"mjpeg"}
 TRANSCODE_PRESET, TRANSCODE_CRF = "ultrafast", "23"
-# x264's frame threads: one per core, and one more for frames up to 1080p (`transcode_threads`).
-MAX_TRANSCODE_THREADS, EXTRA_THREAD_PIXELS = 8, 1920 * 1088
 DECODE_AHEAD = 3   # decoded frames waiting for the encoder (a 4K one is 12 MB)
 
 
@@ -413,8 +411,9 @@ def _encode_h264(frames: Iterator[tuple[int, av.VideoFrame]], plan: Plan,
     keyint = max(1, round(rate))
     # ultrafast at CRF 23 (the simulator's own settings): veryfast took 3.5x the CPU of decoding
     # a 4K source and, with its lookahead and 3 frame threads, 600 MB; this is ~1.4x, ~350 MB
-    # (docs/ingest.md#transcoding).
-    encoder.thread_type, encoder.thread_count = "FRAME", transcode_threads(width, height)
+    # (docs/ingest.md#transcoding). Frame threads by the frame size alone: their count
+    # changes x264's bytes (io/encoder_threads.py).
+    encoder.thread_type, encoder.thread_count = transcode_threads(width, height)
     encoder.options = {"preset": TRANSCODE_PRESET, "crf": TRANSCODE_CRF, "bf": "0", "g": str(keyint),
                        "x264-params": f"repeat-headers=1:keyint={keyint}:bframes=0"}
     params = ParamSets("h264", None)
@@ -427,16 +426,6 @@ def _encode_h264(frames: Iterator[tuple[int, av.VideoFrame]], plan: Plan,
         image.pts, image.time_base = index, encoder.time_base
         yield from _packets_out(encoder.encode(image), pending, params)
     yield from _packets_out(encoder.encode(None), pending, params)
-
-
-def transcode_threads(width: int, height: int, *, cores: int | None = None) -> int:
-    """x264's frame threads for `width` x `height` frames on `cores` cores: one per core, so it
-    runs beside the decoder's threads, and one more up to 1080p, where x264 with a thread per
-    core waits on itself (2 cores, 720p: 14 % less wall and CPU with 3 threads). Not above: each
-    thread holds frames of its own, and a 4K transcode with 3 went over 500 MB
-    (docs/ingest.md#transcoding). `cores`: this process's (machine_workers) unless given."""
-    extra = width * height <= EXTRA_THREAD_PIXELS
-    return max(1, min((cores or machine_workers()) + extra, MAX_TRANSCODE_THREADS))
 
 
 def _packets_out(packets: list[av.Packet], pending: deque[int],

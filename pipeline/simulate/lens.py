@@ -18,6 +18,7 @@ import numpy as np
 
 from pipeline.detect import CRITERIA, Board, distortion_vector
 from pipeline.io.atomic import atomic_path
+from pipeline.io.encoder_threads import SLICE_THREADS
 from pipeline.model.rig import Rig
 from pipeline.model.session import Intrinsics
 
@@ -129,6 +130,7 @@ def render_board_video(out_video: str | Path, *, camera: Intrinsics, width: int,
           av.open(str(tmp), "w", format="mp4") as container):
         stream = container.add_stream("libx264", rate=rate)
         stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+        stream.thread_type, stream.thread_count = SLICE_THREADS  # io/encoder_threads.py
         stream.options = {"preset": "ultrafast", "crf": "14", "g": "1"}
         for i in range(views):
             sign = 1 if i % 2 else -1

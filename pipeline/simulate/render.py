@@ -24,6 +24,7 @@ import pandas as pd
 from av.video.frame import PictureType
 
 from pipeline.io.atomic import atomic_path
+from pipeline.io.encoder_threads import SLICE_THREADS
 from pipeline.model.rig import Rig
 from pipeline.simulate.frames import Scene
 from pipeline.simulate.profiles import EFFECTS, PROFILES, RenderSettings, check_settings, effects_of
@@ -71,6 +72,8 @@ def _encode(scene: Scene, path: Path, settings: RenderSettings,
         stream.width, stream.height = settings.width, settings.height
         stream.pix_fmt = "yuv420p"
         stream.codec_context.time_base = 1 / rate
+        # the same seed, the same bytes on any machine (io/encoder_threads.py)
+        stream.thread_type, stream.thread_count = SLICE_THREADS
         stream.options = {"preset": "ultrafast", "crf": "23", "bf": "0", "g": str(gop),
                           "x264-params": "scenecut=0:bframes=0"}
         index, times = scene.frames
