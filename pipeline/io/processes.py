@@ -13,10 +13,12 @@ import ctypes
 import gc
 import multiprocessing as mp
 import os
+import pickle
 import signal
 import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ALL_COMPLETED, FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from typing import Any, TypeVar
@@ -390,17 +392,13 @@ def _produce_into(produce: Callable[[], Iterable[T]], sender: Any, parent: int, 
         sender.send(("items", items))
         sender.send(("end", None))
     except BaseException as exc:  # any error goes to the parent, which raises it
-        import pickle
-        import traceback
-
         # the traceback as text beside the error, noted by the parent: whether a pickled
         # exception keeps its notes depends on what else is loaded (tblib, with Dask)
         where = "in the child process:\n" + traceback.format_exc().rstrip()
-        try:
-            pickle.dumps(exc)
+        try:  # a send pickles whole before it writes: a failed one sends nothing
+            sender.send(("error", (exc, where)))
         # what pickle raises for an object it cannot pickle (a lock, a local class): its text
         except (pickle.PicklingError, TypeError, AttributeError):
-            exc = RuntimeError(f"{type(exc).__name__}: {exc}")
-        sender.send(("error", (exc, where)))
+            sender.send(("error", (RuntimeError(f"{type(exc).__name__}: {exc}"), where)))
     finally:
         sender.close()
