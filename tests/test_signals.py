@@ -293,38 +293,100 @@ def test_study_run_stops_cleanly_on_a_signal(study_sessions: Path, busy: None, t
     assert _temporaries(out) == []
 
 
-def test_a_closing_worker_keeps_quiet_about_its_heartbeat_and_a_running_one_does_not() -> None:
-    """A worker's heartbeat that fails because the worker is closing (the cluster's close after a
-    signal) printed an ERROR traceback on a run that stopped cleanly; one that fails while the
-    worker runs (the scheduler lost) is still printed."""
+def test_a_closing_worker_keeps_quiet_about_its_lost_connection_and_a_running_one_does_not() -> None:
+    """What a worker logs when its scheduler connection closes under it, because the worker is
+    closing (the cluster's close after a signal), printed ERROR tracebacks on runs that stopped
+    cleanly: its heartbeat's failure, and tornado's report of its client's callbacks failing
+    (a detect task's cancel of its chunks: `CommClosedError`, the CI failure of 2026-12-21; the
+    client's periodic scheduler query: "ConnectionPool is closed"). Each is made here by Dask's
+    and tornado's own code; all are dropped while the worker closes and printed while it runs
+    (the scheduler lost), and a callback error of anything but the client always is."""
+    import asyncio
     import logging
     from types import SimpleNamespace
 
+    from distributed import Client
+    from distributed.comm import CommClosedError
     from distributed.core import Status
+    from tornado.ioloop import IOLoop, PeriodicCallback
 
-    from pipeline.jobs.worker_setup import HEARTBEAT_FAILED, HeartbeatWhileClosing, dask_setup
+    from pipeline.jobs.worker_setup import (
+        CALLBACK_ERRORS,
+        HEARTBEAT_FAILED,
+        LostConnectionWhileClosing,
+        dask_setup,
+    )
 
+    class ClosedConnections(Client):
+        """A client that still runs, whose scheduler connection and connection pool are closed."""
+        _Client__loop = None  # never connected: nothing for __del__ to close
+
+        def __init__(self) -> None:
+            self.status = "running"
+            self.scheduler_comm = SimpleNamespace(send=self._closed)
+            self.scheduler = SimpleNamespace(identity=self._pool_closed)
+
+        def __repr__(self) -> str:
+            return "<Client: closed connections>"
+
+        @staticmethod
+        def _closed(msg: object) -> None:
+            raise CommClosedError("Comm <TCP (closed) Client->Scheduler> already closed.")
+
+        @staticmethod
+        async def _pool_closed(**_: object) -> None:
+            queried.append(True)
+            raise RuntimeError("ConnectionPool is closed")
+
+    queried: list[bool] = []
+    client = ClosedConnections()
     worker = SimpleNamespace(status=Status.running)
-    logger, seen = logging.getLogger("distributed.worker"), []
+    loggers, seen = [logging.getLogger(n) for n in ("distributed.worker", CALLBACK_ERRORS)], []
     handler = logging.Handler()
-    handler.emit = lambda record: seen.append((worker.status, record.getMessage()))  # type: ignore[method-assign]
+    handler.emit = lambda record: seen.append(   # type: ignore[method-assign]
+        (worker.status, record.name, record.exc_info[0].__name__ if record.exc_info else None))
+
+    def callbacks_fail() -> None:
+        """As Dask runs them: the send scheduled on the loop, the periodic query; and a callback
+        that is not the client's."""
+        async def run() -> None:
+            loop = IOLoop.current()
+            loop.add_callback(client._send_to_scheduler_safe, {"op": "cancel-keys", "keys": []})
+            loop.add_callback(lambda: 1 / 0)
+            query = PeriodicCallback(client._update_scheduler_info, 1)
+            queried.clear()
+            query.start()
+            while not queried:   # the query ran, and failed (logged in the same step), after
+                await asyncio.sleep(0.001)   # the two callbacks queued before it
+            query.stop()
+        asyncio.run(run())
+
     ctrl_c = signal.getsignal(signal.SIGINT)
     dask_setup(worker)   # what the preload runs in each worker process
-    log_filter = next(f for f in logger.filters if isinstance(f, HeartbeatWhileClosing))
-    logger.addHandler(handler)
+    log_filter = next(f for f in loggers[0].filters if isinstance(f, LostConnectionWhileClosing))
+    for logger in loggers:
+        logger.addHandler(handler)
     try:
         assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
         for status in (Status.running, Status.closing, Status.closing_gracefully, Status.closed):
             worker.status = status
-            logger.error(HEARTBEAT_FAILED + ".")
-            logger.error("another error")
+            loggers[0].error(HEARTBEAT_FAILED + ".")
+            loggers[0].error("another error")
+            callbacks_fail()
     finally:
-        logger.removeHandler(handler)
-        logger.removeFilter(log_filter)
+        for logger in loggers:
+            logger.removeHandler(handler)
+            logger.removeFilter(log_filter)
         signal.signal(signal.SIGINT, ctrl_c)
-    assert seen == [(Status.running, HEARTBEAT_FAILED + "."), (Status.running, "another error"),
-                    (Status.closing, "another error"), (Status.closing_gracefully, "another error"),
-                    (Status.closed, "another error")]
+    worker_log, callback = "distributed.worker", CALLBACK_ERRORS
+    running = [row for row in seen if row[0] == Status.running]
+    assert sorted(running, key=str) == sorted([
+        (Status.running, worker_log, None), (Status.running, worker_log, None),
+        (Status.running, callback, "CommClosedError"), (Status.running, callback, "RuntimeError"),
+        (Status.running, callback, "ZeroDivisionError")], key=str), running
+    for status in (Status.closing, Status.closing_gracefully, Status.closed):
+        assert [row for row in seen if row[0] == status] == [
+            (status, worker_log, None), (status, callback, "ZeroDivisionError")], seen
 
 
 # ------------------------------------------------------------------ outside the worker pools

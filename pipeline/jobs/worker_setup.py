@@ -11,11 +11,16 @@ from typing import Any
 # it, which happens when the worker closes while a heartbeat is on the way: the command's
 # cluster close, e.g. after Ctrl-C or SIGTERM, printed it on a run that ended cleanly.
 HEARTBEAT_FAILED = "Failed to communicate with scheduler during heartbeat"
+# Where tornado logs (with a traceback) a callback's error. While the worker closes, its
+# client's callbacks fail on the connections the close takes from under them: a detect task's
+# cancel of its chunks (`CommClosedError`: the CI failure of 2026-12-21), the client's periodic
+# scheduler query ("ConnectionPool is closed": the worker closed the connections it shares).
+CALLBACK_ERRORS = "tornado.application"
 
 
 def dask_setup(worker: Any) -> None:
     ignore_ctrl_c()
-    quiet_heartbeat_while_closing(worker)
+    quiet_lost_connections_while_closing(worker)
 
 
 def ignore_ctrl_c() -> None:
@@ -26,9 +31,10 @@ def ignore_ctrl_c() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-class HeartbeatWhileClosing(logging.Filter):
-    """Drops HEARTBEAT_FAILED once `worker` is no longer running (closing, retiring, closed):
-    a lost connection then is the close itself. While it runs, the message stays."""
+class LostConnectionWhileClosing(logging.Filter):
+    """Drops what the worker's lost scheduler connection logs (HEARTBEAT_FAILED; an error in a
+    callback of its Dask client) once `worker` is no longer running (closing, retiring,
+    closed): the connection's loss then is the close itself. While it runs, both stay."""
 
     def __init__(self, worker: Any) -> None:
         super().__init__()
@@ -37,11 +43,23 @@ class HeartbeatWhileClosing(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         from distributed.core import Status
 
-        running = self.worker.status in (Status.running, Status.paused)
-        return running or not record.getMessage().startswith(HEARTBEAT_FAILED)
+        if self.worker.status in (Status.running, Status.paused):
+            return True
+        return not (str(record.msg).startswith(HEARTBEAT_FAILED) or _a_clients_callback(record))
 
 
-def quiet_heartbeat_while_closing(worker: Any) -> logging.Filter:
-    log_filter = HeartbeatWhileClosing(worker)
-    logging.getLogger("distributed.worker").addFilter(log_filter)
+def _a_clients_callback(record: logging.LogRecord) -> bool:
+    """Whether `record` is tornado's "Exception in callback %r" for a method of a Dask client
+    (bound, or in a functools.partial, as the client schedules them)."""
+    from distributed import Client
+
+    args = record.args if isinstance(record.args, tuple) else ()
+    callback = getattr(args[0], "func", args[0]) if args else None
+    return record.name == CALLBACK_ERRORS and isinstance(getattr(callback, "__self__", None), Client)
+
+
+def quiet_lost_connections_while_closing(worker: Any) -> logging.Filter:
+    log_filter = LostConnectionWhileClosing(worker)
+    for name in ("distributed.worker", CALLBACK_ERRORS):
+        logging.getLogger(name).addFilter(log_filter)
     return log_filter
