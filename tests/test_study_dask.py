@@ -442,6 +442,11 @@ def test_a_sessions_bug_fails_its_tasks_and_the_study_still_joins_the_others(mon
     assert records["transfer/b"].error == "ZeroDivisionError: a bug of ours"
     bug = records["transfer/b"].detail
     assert bug.startswith("Traceback") and "in transfer" in bug and bug.endswith("a bug of ours")
+    # when, where and for how long it ran, as for a task that did not raise
+    failed, done = records["transfer/b"], records["transfer/a"]
+    assert failed.start is not None and failed.end is not None and failed.start <= failed.end
+    assert failed.worker == done.worker and failed.worker is not None
+    assert failed.cpu_s is not None and failed.cpu_s >= 0
     assert records["review/b"].state == "not run"
     assert [records[k].state for k in ("transfer/a", "review/a", "study")] == ["done", "done", "done"]
     assert given["study"] == [("a", "done"), ("b", "failed")]

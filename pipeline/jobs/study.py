@@ -209,4 +209,7 @@ def _collect(future: Any, spec: StudyTask, futures: dict[str, Any]) -> Outcome:
         return replace(base, error=one_line(cancelled))
     tb = future.traceback()  # None when the task never ran (its worker died)
     trace = "".join(traceback.format_exception(type(exc), exc, tb)).rstrip() if tb is not None else None
+    timing = getattr(exc, "task_timing", None)  # run_task's, when the task itself raised
+    if timing is not None:
+        base = replace(base, start=timing.start, end=timing.end, worker=timing.worker, cpu_s=timing.cpu_s)
     return replace(base, error=one_line(exc), detail=trace)

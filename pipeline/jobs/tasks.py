@@ -13,7 +13,7 @@ from __future__ import annotations
 import datetime as dt
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 from pipeline.jobs.catalog import STUDY
 from pipeline.jobs.cluster import DaskChunks, worker_address
@@ -106,8 +106,23 @@ def run_task(task: StudyTask, study: Study, options: Options, *upstream: Outcome
         outcome, chunks_cpu = _TASKS[task.stage](task, study, options, upstream)
     except InputError as exc:  # bad input: its one line says it all
         outcome, chunks_cpu = replace(base, state=FAILED, error=one_line(exc)), None
+    except Exception as bug:
+        # the client records it failed; when, where and for how long ride with the exception
+        # (pickled with it: an exception's attributes are part of its state)
+        bug.task_timing = TaskTiming(start, _now(), worker_address(), time.process_time() - cpu)  # type: ignore[attr-defined]
+        raise
     used = (time.thread_time() - thread_cpu + chunks_cpu if chunks_cpu is not None
             else time.process_time() - cpu)
     # the client keeps the record, not the tables (they are on disk) nor the exception
     return replace(outcome, start=start, end=_now(), worker=worker_address(), cpu_s=used, tables=None,
                    problem=None)
+
+
+@dataclass(frozen=True)
+class TaskTiming:
+    """When a task that raised ran, where, and its worker process's CPU seconds meanwhile."""
+
+    start: dt.datetime
+    end: dt.datetime
+    worker: str | None
+    cpu_s: float
