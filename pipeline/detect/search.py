@@ -12,10 +12,13 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
 import pupil_apriltags
+
+from pipeline.io.c_warnings import c_warnings_dropped
 
 ALIGN = 8           # px; a multiple of the decimation (2) times the threshold block (4)
 SCALE_LINES = 1080  # the detector's settings are for frames of up to this many lines (or columns)
@@ -91,9 +94,14 @@ pupil_apriltags.Detector.__del__ = _free_detector  # type: ignore[method-assign]
 
 class SafeDetector(pupil_apriltags.Detector):
     """The Detector the pipeline makes; freed by `_free_detector` (as every Detector is, once this
-    module is imported)."""
+    module is imported). Its C library's "WRN: Matrix is singular." (a candidate quad whose
+    homography has no solution: no tag) stays off the terminal (pipeline/io/c_warnings.py)."""
 
     __del__ = _free_detector
+
+    def detect(self, img: np.ndarray, *args: Any, **kwargs: Any) -> list[pupil_apriltags.Detection]:
+        with c_warnings_dropped():
+            return super().detect(img, *args, **kwargs)
 
 
 def make_detector(decimate: float, sigma: float, refine: bool, *, sharpening: float,
