@@ -505,3 +505,62 @@ def test_a_signal_while_the_spill_folder_is_made_leaves_no_folder(ingested: dict
         detect_recording(ingested["out"] / "P02" / "canonical.mcap", load_study(ingested["study"]),
                          task="canonical", participant="P02", workers=1, spill_dir=spill_dir)
     assert list(spill_dir.iterdir()) == []
+
+
+def test_a_clients_closed_stream_keeps_quiet_once_a_cluster_was_opened(tmp_path: Path) -> None:
+    """`make faults` failed once in 12 runs of `study run` on SIGINT: the command's own Dask
+    client logged "Batched Comm Closed" (INFO, with a traceback) as its connection closed,
+    after the cluster's close had undone `silence_logs`. Made here by Dask's own BatchedSend
+    on a closed connection: printed before any cluster is opened; not after (`open_cluster`
+    installs the filter, even for a call it refuses), while its WARNING records still print."""
+    import asyncio
+    import logging
+
+    from distributed.batched import BatchedSend
+    from distributed.comm import CommClosedError
+
+    from pipeline.jobs.cluster import ClosedCommInfo, open_cluster
+    from pipeline.jobs.outcome import Options
+    from pipeline.model.errors import InputError
+
+    class ClosedComm:
+        def closed(self) -> bool:
+            return False
+
+        async def write(self, *_: object, **__: object) -> int:
+            raise CommClosedError()
+
+        def abort(self) -> None:
+            pass
+
+    async def send_on_a_closed_connection() -> None:
+        stream = BatchedSend(interval="1ms")
+        stream.start(ClosedComm())
+        stream.send({"op": "close-client"})
+        await stream.stopped.wait()   # its write failed and it gave up (logged, or not)
+
+    logger, seen = logging.getLogger("distributed.batched"), []
+    handler = logging.Handler(logging.DEBUG)
+    handler.emit = lambda record: seen.append((record.levelname, str(record.msg)))  # type: ignore[method-assign]
+    before, level = list(logger.filters), logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)   # what the cluster's close restores
+    try:
+        for f in [f for f in logger.filters if isinstance(f, ClosedCommInfo)]:
+            logger.removeFilter(f)
+        asyncio.run(send_on_a_closed_connection())
+        printed_before = list(seen)
+        seen.clear()
+        with pytest.raises(InputError), open_cluster(Options(tmp_path / "out", workers=0)):
+            pass
+        asyncio.run(send_on_a_closed_connection())
+        logger.warning("Batched Comm Closed, as a warning")
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(level)
+        for f in list(logger.filters):
+            logger.removeFilter(f)
+        for f in before:
+            logger.addFilter(f)
+    assert printed_before == [("INFO", "Batched Comm Closed %r")], printed_before
+    assert seen == [("WARNING", "Batched Comm Closed, as a warning")], seen

@@ -103,6 +103,30 @@ def check_scheduler(address: str) -> str:
     return address
 
 
+# Logged by a Dask client's batched stream (INFO, with a traceback) when its connection closes
+# while a message is on the way: the client's own close after Ctrl-C, with the LocalCluster's
+# `silence_logs` level already undone by the cluster's close (make faults: SIGINT, 1 run in 12).
+COMM_CLOSED = "Batched Comm Closed"
+
+
+class ClosedCommInfo(logging.Filter):
+    """Drops COMM_CLOSED: a closed connection at INFO level says nothing to a user of a command
+    that closes its own cluster; what a run's failure means is said by the run."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.levelno <= logging.INFO and str(record.msg).startswith(COMM_CLOSED))
+
+
+def quiet_closed_comms() -> logging.Filter:
+    """ClosedCommInfo on Dask's batched-stream logger of this process (once)."""
+    logger = logging.getLogger("distributed.batched")
+    found = next((f for f in logger.filters if isinstance(f, ClosedCommInfo)), None)
+    if found is None:
+        found = ClosedCommInfo()
+        logger.addFilter(found)
+    return found
+
+
 @contextlib.contextmanager
 def open_cluster(options: Options) -> Iterator[tuple[Any, ClusterInfo]]:
     """A client of a LocalCluster on 127.0.0.1 (closed on exit), or of `options.scheduler`.
@@ -112,6 +136,7 @@ def open_cluster(options: Options) -> Iterator[tuple[Any, ClusterInfo]]:
     import dask
     from distributed import Client, LocalCluster
 
+    quiet_closed_comms()  # for the rest of the process: the client's close may log after ours
     if options.workers is not None and options.workers < 1:
         raise InputError(None, "--workers", f"expected at least 1 worker process, got {options.workers}")
     if options.scheduler is None:
