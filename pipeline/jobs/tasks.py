@@ -106,7 +106,7 @@ def run_task(task: StudyTask, study: Study, options: Options, *upstream: Outcome
         outcome, chunks_cpu = _TASKS[task.stage](task, study, options, upstream)
     except InputError as exc:  # bad input: its one line says it all
         outcome, chunks_cpu = replace(base, state=FAILED, error=one_line(exc)), None
-    except Exception as bug:
+    except Exception as bug:  # any bug of ours: re-raised unchanged below, so none is hidden
         # the client records it failed; when, where and for how long ride with the exception
         # (pickled with it: an exception's attributes are part of its state)
         bug.task_timing = TaskTiming(start, _now(), worker_address(), time.process_time() - cpu)  # type: ignore[attr-defined]
